@@ -1,0 +1,61 @@
+"""The ``labctl`` command line: one Typer app, one sub-module per command group.
+
+Start-up must stay fast (``labctl --help`` well under 0.5 s), so this module and the
+command modules import only the standard library, typer and rich at top level; numpy,
+scipy, h5py and matplotlib are imported inside the command bodies that need them.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from labctl import __version__
+from labctl.commands.guard import state as _state
+
+app = typer.Typer(
+    name="labctl",
+    help="Lab instrument and calibration tool for a contactless rotary ultrasonic motor.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"labctl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    debug: bool = typer.Option(False, "--debug", help="Show tracebacks of errors."),
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version."
+    ),
+) -> None:
+    """Lab instrument and calibration tool for a contactless rotary ultrasonic motor."""
+    if debug:
+        _state["debug"] = True
+
+
+def _register() -> None:
+    from labctl.commands import bench, model, runs
+
+    model.register(app)
+    app.add_typer(runs.app, name="runs", help="List and inspect run files.")
+    app.add_typer(bench.app, name="bench", help="Bench description files and devices.")
+
+
+_register()
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app(prog_name="labctl")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

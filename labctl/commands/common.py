@@ -1,0 +1,67 @@
+"""Options every command shares, with the exact names the conventions fix.
+
+``--bench PATH``  TOML bench description (default ``./labctl.toml``, else the built-in
+                  emulated bench).
+``--out DIR``     where the run's HDF5 file goes (default ``./runs``).
+``--json``        one JSON summary object on stdout, nothing else there.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+BENCH_OPTION = typer.Option(
+    None,
+    "--bench",
+    help="Bench description (TOML). Default: ./labctl.toml if present, else the built-in "
+    "emulated bench.",
+    show_default=False,
+)
+OUT_OPTION = typer.Option(
+    Path("runs"), "--out", help="Directory for run files (one new HDF5 file per run)."
+)
+JSON_OPTION = typer.Option(
+    False, "--json", help="Print one JSON summary on stdout; everything else goes to stderr."
+)
+FIGURE_FORMAT_OPTION = typer.Option(
+    "png", "--figure-format", help="Figure file format: png, svg or pdf."
+)
+
+
+def parse_floats(text: str, option: str, count: int | None = None) -> list[float]:
+    """Parse ``"1,0.8,0.6"`` for ``option``; InputError names the option on bad text."""
+    import math
+
+    from labctl.errors import InputError
+
+    try:
+        values = [float(v) for v in text.replace(" ", "").split(",") if v != ""]
+    except ValueError:
+        raise InputError(f"{option} {text!r}: expected comma-separated numbers",
+                         hint=f"e.g. {option} 1,0.8,0.6") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise InputError(f"{option} {text!r}: expected finite comma-separated numbers")
+    if count is not None and len(values) != count:
+        raise InputError(f"{option} {text!r}: expected {count} values, got {len(values)}")
+    return values
+
+
+def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | None = None,
+              links: dict | None = None):  # -> labctl.store.Run
+    """Create the run's HDF5 file under ``out`` and say where it is (stderr)."""
+    import sys
+
+    from labctl.console import err
+    from labctl.store import RunStore
+
+    run = RunStore(out).create(procedure, params=params, bench=bench,
+                               command_line=list(sys.argv), seed=seed, links=links)
+    err.print(f"run file: {run.path}")
+    return run
+
+
+def figure_stem(run, name: str) -> Path:
+    """Figures sit next to the run file and share its name: ``<run>-<name>.<fmt>``."""
+    return Path(run.path).with_name(f"{Path(run.path).stem}-{name}")

@@ -1,0 +1,51 @@
+"""The one wrapper every command body runs in: errors become a message and an exit code."""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import typer
+
+from labctl.errors import EXIT_INTERRUPTED, LabctlError
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+state = {"debug": bool(os.environ.get("LABCTL_DEBUG"))}
+
+
+def guarded(func: F) -> F:
+    """Run a command body, turning labctl errors into a message and an exit code.
+
+    No traceback reaches the user unless ``--debug`` (or ``LABCTL_DEBUG=1``) is given.
+    """
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from labctl.console import err
+
+        try:
+            return func(*args, **kwargs)
+        except LabctlError as exc:
+            if state["debug"]:
+                err.print_exception()
+            err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False, soft_wrap=True)
+            raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:
+            err.print("[yellow]interrupted[/yellow]: outputs off, completed points kept.")
+            raise typer.Exit(EXIT_INTERRUPTED) from None
+        except (typer.Exit, typer.Abort, SystemExit):
+            raise
+        except Exception as exc:  # an internal error: say so plainly, keep the trace on demand
+            if state["debug"]:
+                err.print_exception()
+            err.print(
+                f"[red]internal error:[/red] {type(exc).__name__}: {exc}\n"
+                "  This is a bug in labctl; run again with --debug for the traceback.",
+                soft_wrap=True,
+            )
+            raise typer.Exit(1) from None
+
+    return wrapper  # type: ignore[return-value]

@@ -1,0 +1,342 @@
+"""Bench description files (TOML): schema, validation, and how a command finds its bench.
+
+A bench file has these sections (every key optional unless marked required):
+
+``[stator]``     geometry and working mode the user knows (k, n, radii, nominal frequency).
+``[ports]``      pyserial URLs of the devices (a real bench).
+``[limits]``     safety limits, enforced by the drivers.
+``[rotor]``      nominal rotor values (mass, inertia).
+``[controller]`` position-loop defaults.
+``[emulator]``   planted physics of an emulated bench. Goes to the emulator and nowhere else:
+                 :class:`BenchConfig` (what procedures receive) has no field for it.
+
+A file with ``[emulator]`` and no ``[ports]`` is an emulated bench; one with ``[ports]`` is a
+real bench; both at once is an error. Unknown keys, wrong types and out-of-range values are
+errors naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from labctl.errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+DEFAULT_BENCH_FILE = Path("labctl.toml")
+BUILTIN_BENCH = Path(__file__).parent / "data" / "emulated-bench.toml"
+
+
+@dataclass(frozen=True)
+class Key:
+    """One key of the schema: its type, default, unit, range and meaning."""
+
+    kind: str  # "float", "int", "str", "bool", "floats" (list of float)
+    default: Any
+    doc: str
+    units: str = ""
+    min: float | None = None
+    max: float | None = None
+    length: int | None = None  # for lists; None = any; -1 = the bench's n
+    open_min: bool = False  # min is exclusive
+
+
+# Sections of the bench file. The emulator's keys are planted physics: their defaults are the
+# paper's bench with the imperfections documented in docs/bench.md.
+SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
+    "stator": {
+        "k": Key("int", 11, "working mode: nodal diameters of the doublet", min=1, max=200),
+        "n": Key("int", 3, "number of equally spaced actuators", min=3, max=64),
+        "r_in_m": Key("float", 0.050, "inner radius of the annulus", "m", min=0, open_min=True),
+        "r_out_m": Key("float", 0.075, "outer radius of the annulus", "m", min=0, open_min=True),
+        "thickness_m": Key("float", 0.005, "annulus thickness", "m", min=0, open_min=True),
+        "nominal_freq_Hz": Key("float", 28000.0, "nominal drive frequency", "Hz", min=1000,
+                               max=200000),
+    },
+    "ports": {
+        "fpga": Key("str", None, "pyserial URL of the FPGA board (required on a real bench)"),
+        "amplifiers": Key("str", None, "pyserial URL of the amplifier rack, if separate"),
+    },
+    "limits": {
+        "max_drive": Key("float", 0.8, "largest drive amplitude per channel, fraction of full "
+                         "scale", "1", min=0, max=1, open_min=True),
+        "full_scale_V": Key("float", 200.0, "amplifier output amplitude at full scale", "V",
+                            min=0, open_min=True),
+        "max_slew_per_s": Key("float", 5.0, "largest change of drive amplitude per second, "
+                              "fraction of full scale per second", "1/s", min=0, open_min=True),
+        "max_speed_rad_s": Key("float", 30.0, "rotor over-speed trip", "rad/s", min=0,
+                               open_min=True),
+    },
+    "rotor": {
+        "mass_kg": Key("float", 0.030, "rotor mass", "kg", min=0, open_min=True),
+        "inertia_kg_m2": Key("float", 8.4e-5, "rotor moment of inertia about its axis",
+                             "kg m^2", min=0, open_min=True),
+    },
+    "controller": {
+        "kp": Key("float", 2.0, "proportional gain", "1/rad", min=0),
+        "ki": Key("float", 0.5, "integral gain", "1/(rad s)", min=0),
+        "kd": Key("float", 0.2, "derivative gain", "s/rad", min=0),
+        "derivative_filter_Hz": Key("float", 50.0, "derivative low-pass corner", "Hz", min=0,
+                                    open_min=True),
+        "loop_rate_Hz": Key("float", 1000.0, "position-loop rate on the FPGA", "Hz", min=10,
+                            max=20000),
+        "u_limit": Key("float", 1.0, "output limit |u|", "1", min=0, max=1, open_min=True),
+    },
+    "emulator": {
+        "seed": Key("int", 0, "seed of the emulator's random generators", min=0),
+        "actuators": {
+            "gains": Key("floats", [1.0, 0.8, 0.6], "per-actuator force gain g_r", "1", min=0,
+                         length=-1),
+            "phase_lags_deg": Key("floats", [0.0, 0.0, 0.0], "per-actuator phase lag: actuator "
+                                  "r applies g_r F_r cos(w t - phi_r - lag_r)", "deg",
+                                  min=-180, max=180, length=-1),
+        },
+    },
+}
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What procedures and drivers may know about a bench (never the planted physics)."""
+
+    source: str
+    emulated: bool
+    stator: dict[str, Any]
+    ports: dict[str, Any]
+    limits: dict[str, Any]
+    rotor: dict[str, Any]
+    controller: dict[str, Any]
+    name: str = ""
+
+    def describe(self) -> dict[str, Any]:
+        """A JSON-able description for run files (no emulator section)."""
+        return {
+            "source": self.source,
+            "emulated": self.emulated,
+            "name": self.name,
+            "stator": self.stator,
+            "ports": self.ports,
+            "limits": self.limits,
+            "rotor": self.rotor,
+            "controller": self.controller,
+        }
+
+
+@dataclass(frozen=True)
+class EmulatorSpec:
+    """The ``[emulator]`` section, for the emulator only."""
+
+    params: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def seed(self) -> int:
+        return int(self.params.get("seed", 0))
+
+    @property
+    def bench_id(self) -> str:
+        """Stable id of an emulated bench: a hash of its planted physics and seed."""
+        text = json.dumps(self.params, sort_keys=True, separators=(",", ":"))
+        return "emu-" + hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+@dataclass(frozen=True)
+class LoadedBench:
+    config: BenchConfig
+    emulator: EmulatorSpec | None
+    explicit: dict[str, set[str]]  # keys the file set, per section path (for `bench check`)
+
+
+def _suggest(name: str, options: list[str]) -> str | None:
+    close = difflib.get_close_matches(name, options, n=1)
+    return f"did you mean '{close[0]}'?" if close else None
+
+
+def _check_value(path: str, key: str, spec: Key, value: Any, n: int) -> Any:
+    def bad(msg: str, hint: str | None = None) -> ConfigError:
+        return ConfigError(msg, path=path, key=key, hint=hint)
+
+    if spec.kind == "str":
+        if not isinstance(value, str) or not value:
+            raise bad(f"expected a non-empty string, got {value!r}")
+        return value
+    if spec.kind == "bool":
+        if not isinstance(value, bool):
+            raise bad(f"expected true or false, got {value!r}")
+        return value
+    if spec.kind == "floats":
+        if not isinstance(value, list):
+            raise bad(f"expected a list of numbers, got {value!r}")
+        want = n if spec.length == -1 else spec.length
+        if want is not None and len(value) != want:
+            raise bad(f"expected {want} values (one per actuator), got {len(value)}")
+        return [_check_number(bad, spec, v, float) for v in value]
+    if spec.kind == "int":
+        return _check_number(bad, spec, value, int)
+    return _check_number(bad, spec, value, float)
+
+
+def _check_number(bad: Any, spec: Key, value: Any, kind: type) -> Any:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise bad(f"expected a number, got {value!r}")
+    if kind is int and not isinstance(value, int):
+        raise bad(f"expected a whole number, got {value!r}")
+    if not math.isfinite(value):
+        raise bad(f"must be finite, got {value!r}")
+    unit = f" {spec.units}" if spec.units and spec.units != "1" else ""
+    if spec.min is not None and (value <= spec.min if spec.open_min else value < spec.min):
+        rel = ">" if spec.open_min else ">="
+        raise bad(f"{value!r} is out of range: must be {rel} {spec.min}{unit}")
+    if spec.max is not None and value > spec.max:
+        raise bad(f"{value!r} is out of range: must be <= {spec.max}{unit}")
+    return kind(value)
+
+
+def _validate_table(path: str, prefix: str, schema: dict[str, Any], table: dict[str, Any],
+                    n: int, explicit: dict[str, set[str]]) -> dict[str, Any]:
+    """Fill defaults and validate one (sub)table, recursing into sub-sections."""
+    out: dict[str, Any] = {}
+    for key in table:
+        if key not in schema:
+            where = f"{prefix}.{key}" if prefix else key
+            raise ConfigError("unknown key", path=path, key=where,
+                              hint=_suggest(key, list(schema)) or
+                              f"known keys here: {', '.join(schema)}")
+    for key, spec in schema.items():
+        where = f"{prefix}.{key}" if prefix else key
+        if isinstance(spec, dict):
+            sub = table.get(key, {})
+            if not isinstance(sub, dict):
+                raise ConfigError("expected a table (section)", path=path, key=where)
+            out[key] = _validate_table(path, where, spec, sub, n, explicit)
+        elif key in table:
+            explicit.setdefault(prefix, set()).add(key)
+            out[key] = _check_value(path, where, spec, table[key], n)
+        else:
+            out[key] = list(spec.default) if isinstance(spec.default, list) else spec.default
+            if spec.kind == "floats" and spec.length == -1 and len(out[key]) != n:
+                out[key] = [spec.default[0]] * n if key != "phase_lags_deg" else [0.0] * n
+    return out
+
+
+def parse_bench(text: str, source: str) -> LoadedBench:
+    """Validate the text of a bench file; ``source`` names it in messages."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"not valid TOML: {exc}", path=source) from None
+    top_keys = set(SCHEMA) | {"name"}
+    for key in raw:
+        if key not in top_keys:
+            raise ConfigError("unknown section", path=source, key=key,
+                              hint=_suggest(key, sorted(top_keys)) or
+                              f"sections are: {', '.join(sorted(top_keys))}")
+    has_ports, has_emu = "ports" in raw, "emulator" in raw
+    if has_ports and has_emu:
+        raise ConfigError("a bench file has either [ports] (a real bench) or [emulator] (an "
+                          "emulated bench), not both", path=source,
+                          hint="split it into two files")
+    if not has_ports and not has_emu:
+        raise ConfigError("the file names no [ports] and has no [emulator] section, so it "
+                          "describes no bench", path=source,
+                          hint="add [ports] fpga = \"/dev/ttyUSB0\" for hardware, or an "
+                          "[emulator] section for an emulated bench")
+    name = raw.get("name", "")
+    if not isinstance(name, str):
+        raise ConfigError("expected a string", path=source, key="name")
+    explicit: dict[str, set[str]] = {}
+    sections: dict[str, dict[str, Any]] = {}
+    stator_raw = raw.get("stator", {})
+    if not isinstance(stator_raw, dict):
+        raise ConfigError("expected a table (section)", path=source, key="stator")
+    sections["stator"] = _validate_table(source, "stator", SCHEMA["stator"], stator_raw, 3,
+                                         explicit)
+    n = sections["stator"]["n"]
+    for sec in ("ports", "limits", "rotor", "controller", "emulator"):
+        sub = raw.get(sec, {})
+        if not isinstance(sub, dict):
+            raise ConfigError("expected a table (section)", path=source, key=sec)
+        if sec == "emulator" and not has_emu:
+            continue
+        sections[sec] = _validate_table(source, sec, SCHEMA[sec], sub, n, explicit)
+    st = sections["stator"]
+    if st["r_in_m"] >= st["r_out_m"]:
+        raise ConfigError(f"r_in_m = {st['r_in_m']} m must be smaller than r_out_m = "
+                          f"{st['r_out_m']} m", path=source, key="stator.r_in_m")
+    from labctl.waves import check_wavenumber  # light: numpy only
+
+    try:
+        check_wavenumber(n, st["k"])
+    except Exception as exc:
+        raise ConfigError(str(exc), path=source, key="stator.k") from None
+    if has_ports and not sections["ports"].get("fpga"):
+        raise ConfigError("a real bench needs the FPGA's port", path=source, key="ports.fpga",
+                          hint='e.g. fpga = "/dev/ttyUSB0" or "socket://127.0.0.1:5025"')
+    config = BenchConfig(
+        source=source, emulated=has_emu, name=name, stator=st, ports=sections["ports"],
+        limits=sections["limits"], rotor=sections["rotor"], controller=sections["controller"],
+    )
+    emulator = EmulatorSpec(sections["emulator"]) if has_emu else None
+    return LoadedBench(config, emulator, explicit)
+
+
+def load_bench_file(path: Path) -> LoadedBench:
+    """Read and validate a bench file; errors name the file and key."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError("no such file", path=str(path),
+                          hint="give an existing bench TOML with --bench, or leave --bench "
+                          "out to use the built-in emulated bench") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read: {exc}", path=str(path)) from None
+    return parse_bench(text, str(path))
+
+
+def resolve_bench(path: Path | None) -> LoadedBench:
+    """The bench a command runs on: ``--bench``, else ./labctl.toml, else the built-in one."""
+    if path is not None:
+        return load_bench_file(path)
+    if DEFAULT_BENCH_FILE.exists():
+        return load_bench_file(DEFAULT_BENCH_FILE)
+    loaded = load_bench_file(BUILTIN_BENCH)
+    return LoadedBench(
+        BenchConfig(**{**loaded.config.__dict__, "source": "built-in emulated bench"}),
+        loaded.emulator, loaded.explicit)
+
+
+def explain(loaded: LoadedBench) -> list[dict[str, Any]]:
+    """Every key of the bench with its value, origin (file/default), unit and meaning."""
+    rows: list[dict[str, Any]] = []
+    cfg = loaded.config
+    values: dict[str, Any] = {
+        "stator": cfg.stator, "ports": cfg.ports, "limits": cfg.limits, "rotor": cfg.rotor,
+        "controller": cfg.controller,
+    }
+    if loaded.emulator is not None:
+        values["emulator"] = loaded.emulator.params
+
+    def walk(prefix: str, schema: dict[str, Any], vals: dict[str, Any]) -> None:
+        for key, spec in schema.items():
+            where = f"{prefix}.{key}"
+            if isinstance(spec, dict):
+                walk(where, spec, vals.get(key, {}))
+                continue
+            origin = "file" if key in loaded.explicit.get(prefix, set()) else "default"
+            rows.append({"key": where, "value": vals.get(key), "origin": origin,
+                         "units": spec.units, "meaning": spec.doc})
+
+    for sec, vals in values.items():
+        if sec == "ports" and loaded.emulator is not None:
+            continue
+        walk(sec, SCHEMA[sec], vals)  # type: ignore[arg-type]
+    return rows

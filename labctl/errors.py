@@ -1,0 +1,64 @@
+"""Error types and the exit codes every labctl command uses.
+
+Exit codes (fixed; scripts rely on them):
+
+====  =========================================================
+0     success
+2     bad input or configuration (:class:`InputError`)
+3     hardware or link fault (:class:`HardwareError`)
+4     the run finished but missed its own criterion (:class:`CriterionNotMet`)
+130   interrupted (Ctrl-C / SIGINT)
+====  =========================================================
+"""
+
+from __future__ import annotations
+
+EXIT_OK = 0
+EXIT_INPUT = 2
+EXIT_HARDWARE = 3
+EXIT_CRITERION = 4
+EXIT_INTERRUPTED = 130
+
+
+class LabctlError(Exception):
+    """Base of every error labctl reports to a user without a traceback."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, *, hint: str | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.hint = hint
+
+    def __str__(self) -> str:
+        return self.message if not self.hint else f"{self.message}\n  hint: {self.hint}"
+
+
+class InputError(LabctlError, ValueError):
+    """Bad input: an option value, a config file, a data file. Exit code 2."""
+
+    exit_code = EXIT_INPUT
+
+
+class ConfigError(InputError):
+    """A config file is invalid; the message names the file and the key."""
+
+    def __init__(self, message: str, *, path: str | None = None, key: str | None = None,
+                 hint: str | None = None) -> None:
+        parts = [p for p in (path, f"key '{key}'" if key else None) if p]
+        prefix = ": ".join(parts)
+        super().__init__(f"{prefix}: {message}" if prefix else message, hint=hint)
+        self.path = path
+        self.key = key
+
+
+class HardwareError(LabctlError):
+    """A device or link fault: timeout, corrupt frame, amplifier fault. Exit code 3."""
+
+    exit_code = EXIT_HARDWARE
+
+
+class CriterionNotMet(LabctlError):
+    """The run completed but missed its own acceptance criterion. Exit code 4."""
+
+    exit_code = EXIT_CRITERION

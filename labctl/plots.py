@@ -1,0 +1,124 @@
+"""Figures for papers: matplotlib (Agg) with labelled axes, units and colour bars.
+
+Every figure is written next to its run file together with a CSV of exactly the plotted data,
+so a reader can re-plot it in their own tool. Phases are plotted in units of pi, as in the paper.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMATS = ("png", "svg", "pdf")
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def check_format(fmt: str) -> str:
+    """Validate a ``--figure-format`` value."""
+    from labctl.errors import InputError
+
+    fmt = fmt.lower().lstrip(".")
+    if fmt not in FORMATS:
+        raise InputError(f"--figure-format {fmt!r} is not supported",
+                         hint=f"use one of: {', '.join(FORMATS)}")
+    return fmt
+
+
+def write_csv(path: Path, header: Sequence[str], columns: Sequence[np.ndarray],
+              comment: str = "") -> Path:
+    """Write equal-length columns as CSV; ``comment`` lines start with '#'."""
+    cols = [np.asarray(c).ravel() for c in columns]
+    with open(path, "w", newline="") as fh:
+        for line in comment.splitlines():
+            fh.write(f"# {line}\n")
+        w = csv.writer(fh)
+        w.writerow(header)
+        for row in zip(*cols, strict=True):
+            w.writerow([f"{v:.12g}" if isinstance(v, (float, np.floating)) else v for v in row])
+    return path
+
+
+def phase_map(stem: Path, fmt: str, phi2: np.ndarray, phi3: np.ndarray, values: np.ndarray,
+              *, label: str, title: str, paths: Sequence[tuple[np.ndarray, np.ndarray, str]] = (),
+              points: Sequence[tuple[float, float, str]] = (), cmap: str = "viridis",
+              vmin: float | None = None, vmax: float | None = None) -> list[Path]:
+    """A map over (phi2, phi3) like the paper's Figs. 5, 6, 8, plus its CSV.
+
+    ``values`` is indexed ``[i2, i3]`` (phi2 along x, phi3 along y). ``paths`` are drawn dashed
+    (the control path, as in the paper); ``points`` are marked and labelled.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.6, 4.6), dpi=150)
+    mesh = ax.pcolormesh(phi2 / np.pi, phi3 / np.pi, np.asarray(values).T, shading="nearest",
+                         cmap=cmap, vmin=vmin, vmax=vmax, rasterized=True)
+    bar = fig.colorbar(mesh, ax=ax)
+    bar.set_label(label)
+    for p2, p3, name in paths:
+        ax.plot(np.mod(p2, 2 * np.pi) / np.pi, np.mod(p3, 2 * np.pi) / np.pi, "--", color="w",
+                lw=1.6, label=name)
+        ax.plot(np.mod(p2, 2 * np.pi) / np.pi, np.mod(p3, 2 * np.pi) / np.pi, "--", color="k",
+                lw=0.8)
+    for p2, p3, name in points:
+        ax.plot(p2 / np.pi, p3 / np.pi, "o", ms=6, mfc="none", mec="r", mew=1.5)
+        ax.annotate(name, (p2 / np.pi, p3 / np.pi), textcoords="offset points", xytext=(5, 5),
+                    color="r", fontsize=7)
+    ax.set_xlabel(r"$\varphi_2$ / $\pi$ (rad/$\pi$)")
+    ax.set_ylabel(r"$\varphi_3$ / $\pi$ (rad/$\pi$)")
+    ax.set_xlim(0, 2)
+    ax.set_ylim(0, 2)
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+    if paths:
+        ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+    fig.tight_layout()
+    out = stem.with_suffix(f".{fmt}")
+    fig.savefig(out)
+    plt.close(fig)
+    g2, g3 = np.meshgrid(phi2, phi3, indexing="ij")
+    csv_path = write_csv(stem.with_suffix(".csv"), ["phi2_rad", "phi3_rad", label],
+                         [g2, g3, np.asarray(values)], comment=title)
+    return [out, csv_path]
+
+
+def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarray, str]],
+           *, xlabel: str, ylabel: str, title: str, panels: Sequence[int] | None = None,
+           panel_labels: Sequence[str] = (), styles: Sequence[str] | None = None) -> list[Path]:
+    """Curves against one x axis (Figs. 7, 9, 13), optionally in stacked panels, plus a CSV.
+
+    ``panels[i]`` puts series i in panel ``panels[i]``; ``panel_labels`` are the y labels.
+    """
+    plt = _pyplot()
+    panels = list(panels) if panels is not None else [0] * len(series)
+    npanel = max(panels) + 1
+    fig, axes = plt.subplots(npanel, 1, figsize=(5.6, 2.4 + 1.8 * npanel), dpi=150,
+                             sharex=True, squeeze=False)
+    for i, (y, name) in enumerate(series):
+        ax = axes[panels[i], 0]
+        style = styles[i] if styles else "-"
+        ax.plot(x, y, style, label=name, lw=1.4)
+    for j in range(npanel):
+        ax = axes[j, 0]
+        ax.set_ylabel(panel_labels[j] if j < len(panel_labels) else ylabel)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[-1, 0].set_xlabel(xlabel)
+    axes[0, 0].set_title(title, fontsize=9)
+    fig.tight_layout()
+    out = stem.with_suffix(f".{fmt}")
+    fig.savefig(out)
+    plt.close(fig)
+    csv_path = write_csv(stem.with_suffix(".csv"), [xlabel] + [name for _, name in series],
+                         [x] + [y for y, _ in series], comment=title)
+    return [out, csv_path]
