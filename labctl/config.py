@@ -18,8 +18,6 @@ errors naming the file and the key.
 from __future__ import annotations
 
 import difflib
-import hashlib
-import json
 import math
 import sys
 from dataclasses import dataclass, field
@@ -145,8 +143,9 @@ class EmulatorSpec:
     @property
     def bench_id(self) -> str:
         """Stable id of an emulated bench: a hash of its planted physics and seed."""
-        text = json.dumps(self.params, sort_keys=True, separators=(",", ":"))
-        return "emu-" + hashlib.sha256(text.encode()).hexdigest()[:10]
+        from labctl.benchstate import emulated_bench_id
+
+        return emulated_bench_id(self.params, self.seed)
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,11 @@ def _pyplot() -> Any:
     return plt
 
 
+def _with_ext(stem: Path, ext: str) -> Path:
+    # Run names contain dots (milliseconds), so Path.with_suffix would cut them: append instead.
+    return stem.parent / f"{stem.name}.{ext}"
+
+
 def check_format(fmt: str) -> str:
     """Validate a ``--figure-format`` value."""
     from labctl.errors import InputError
@@ -83,11 +88,11 @@ def phase_map(stem: Path, fmt: str, phi2: np.ndarray, phi3: np.ndarray, values: 
     if paths:
         ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
     fig.tight_layout()
-    out = stem.with_suffix(f".{fmt}")
+    out = _with_ext(stem, fmt)
     fig.savefig(out)
     plt.close(fig)
     g2, g3 = np.meshgrid(phi2, phi3, indexing="ij")
-    csv_path = write_csv(stem.with_suffix(".csv"), ["phi2_rad", "phi3_rad", label],
+    csv_path = write_csv(_with_ext(stem, "csv"), ["phi2_rad", "phi3_rad", label],
                          [g2, g3, np.asarray(values)], comment=title)
     return [out, csv_path]
 
@@ -116,9 +121,9 @@ def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarra
     axes[-1, 0].set_xlabel(xlabel)
     axes[0, 0].set_title(title, fontsize=9)
     fig.tight_layout()
-    out = stem.with_suffix(f".{fmt}")
+    out = _with_ext(stem, fmt)
     fig.savefig(out)
     plt.close(fig)
-    csv_path = write_csv(stem.with_suffix(".csv"), [xlabel] + [name for _, name in series],
+    csv_path = write_csv(_with_ext(stem, "csv"), [xlabel] + [name for _, name in series],
                          [x] + [y for y, _ in series], comment=title)
     return [out, csv_path]

@@ -468,7 +468,7 @@ class WaveState:
 
     @classmethod
     def from_modal(cls, C: complex, S: complex) -> WaveState:
-        """From the modal phasors ``(C, S)`` of ``w = Re{(C cos k theta + S sin k theta) e^{iwt}}``."""
+        """From the modal phasors of ``w = Re{(C cos k theta + S sin k theta) e^{iwt}}``."""
         f, b = wave_amplitudes(C, S)
         return cls(complex(f), complex(b))
 
@@ -572,7 +572,7 @@ def phasor_fit(t: Any, x: Any, omega: float) -> PhasorFit:
     N = t.size
     if N < 4:
         raise InputError(f"phasor fit needs at least 4 samples, got {N}")
-    # Remove the mean of t from the phase argument? No: the phase must stay referenced to t=0.
+    # Phase stays referenced to t = 0 (actuator 1's drive), so t is not re-centred.
     ph = omega * t
     A = np.column_stack([np.cos(ph), -np.sin(ph), np.ones(N)])
     coef, *_ = np.linalg.lstsq(A, x, rcond=None)

@@ -44,8 +44,10 @@ def _model_inputs(k: int, n: int, gains: str | None, lags: str | None):
                          "(phi2, phi3) of exactly three actuators",
                          hint="the wave model itself (labctl.waves) supports any n >= 3")
     g = parse_floats(gains, "--gains", n) if gains else [1.0] * n
-    if any(v < 0 for v in g) or max(g) == 0:
-        raise InputError(f"--gains {gains!r}: gains must be >= 0 and not all zero")
+    if any(v <= 0 for v in g):
+        raise InputError(f"--gains {gains!r}: every gain must be > 0",
+                         hint="with a dead actuator the travelling-wave points become lines, "
+                         "not points; model a weak one instead (e.g. 0.05)")
     lag_deg = parse_floats(lags, "--phase-lags-deg", n) if lags else [0.0] * n
     return tuple(g), tuple(float(np.deg2rad(v)) for v in lag_deg), lag_deg
 
@@ -117,8 +119,8 @@ def map_command(
         run.write_nxdata("path", signal=("twr", prof.twr, "1"), axes=[("u", prof.u, "1")],
                          extra=[("phi2", prof.phi2, "rad"), ("phi3", prof.phi3, "rad"),
                                 ("amplitude", prof.peak, "1")])
-        pts = [(m.phi2, m.phi3, f"{'+' if m.direction > 0 else '-'}"
-                f"{' strong' if m.strong else ''}") for m in minima]
+        pts = [(m.phi2, m.phi3, f"{m.direction:+d} {'strong' if m.strong else 'weak'}")
+               for m in minima]
         dashed = [(prof.phi2, prof.phi3, _line_label(ctl))]
         files = plots.phase_map(figure_stem(run, "twr-map"), fmt, tmap.phi2, tmap.phi3,
                                 tmap.twr, label="TWR (1)", vmin=0, vmax=1, paths=dashed,
@@ -140,7 +142,7 @@ def map_command(
             "amplitude_measure": "peak a = |A_f| + |A_b| for unit actuator forces",
             "run_file": str(run.path), "figures": [str(f) for f in files],
         }
-        run.set_results(summary)
+        run.set_results(summary, key=["grid_min_twr", "line_twr_at.-1", "line_twr_at.1"])
     if json_out:
         emit_json(summary)
         return
@@ -152,7 +154,8 @@ def map_command(
                       f"{m['direction']:+d}", f"{m['amplitude']:.3f}",
                       "strong" if m["strong"] else "weak")
     err.print(table)
-    err.print(f"{_line_label(ctl)}: TWR at u = -1: {prof.twr[0]:.3f}, at u = +1: {prof.twr[-1]:.3f}")
+    err.print(f"{_line_label(ctl)}: TWR at u = -1: {prof.twr[0]:.3f}, "
+              f"at u = +1: {prof.twr[-1]:.3f}")
     for f in files:
         err.print(f"figure: {f}")
 
@@ -168,7 +171,7 @@ def path_command(
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
 ) -> None:
-    """TWR(u), SWR^-1(u) and amplitude change along Eq. 27 or a line of the Eq. 28 form (Figs. 7, 9).
+    """TWR(u), SWR^-1(u) and amplitude change along Eq. 27 or an Eq. 28 line (Figs. 7, 9).
 
     Amplitudes: peak a = |A_f| + |A_b| (the ellipse's semi-major axis) and RMS
     sqrt(|A_f|^2 + |A_b|^2); changes are in % of their value at u = 0.
@@ -195,8 +198,9 @@ def path_command(
                          extra=[("swr_inv", prof.swr_inv, "1"), ("phi2", prof.phi2, "rad"),
                                 ("phi3", prof.phi3, "rad"), ("peak", prof.peak, "1"),
                                 ("rms", prof.rms, "1"),
-                                ("peak_change_pct", prof.peak_change_pct, "percent"),
-                                ("rms_change_pct", prof.rms_change_pct, "percent")],
+                                # stored as fractions: SI has no percent
+                                ("peak_change", prof.peak_change_pct / 100, "1"),
+                                ("rms_change", prof.rms_change_pct / 100, "1")],
                          default=True)
         title = f"{_line_label(ctl)}, k = {k}, gains {list(g)}, lags {lag_deg} deg"
         files = plots.curves(figure_stem(run, "twr-swr"), fmt, prof.u,
@@ -224,7 +228,7 @@ def path_command(
                                   "change in % of the value at u = 0",
             "run_file": str(run.path), "figures": [str(f) for f in files],
         }
-        run.set_results(summary)
+        run.set_results(summary, key=["twr_at.-1", "twr_at.1", "min_twr"])
     if json_out:
         emit_json(summary)
         return

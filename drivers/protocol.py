@@ -1,0 +1,942 @@
+"""Messages of the bench wire protocol, version 1: header, command table, encode/decode.
+
+A *message* is the payload of one frame (see :mod:`drivers.framing`). It is a fixed
+16-byte little-endian header followed by a body laid out by the command table::
+
+    offset size type  field
+    0      1    u8    version   protocol major version (PROTOCOL_MAJOR)
+    1      1    u8    kind      1 request, 2 reply, 3 event
+    2      2    u16   seq       request sequence number; replies and events echo it
+    4      1    u8    command   command id (table below)
+    5      1    u8    status    0 in requests; Status code in replies and events
+    6      2    u16   reserved  0 (receivers ignore it)
+    8      8    u64   clock_ns  device clock in ns (0 in requests)
+
+Body = the layout's fixed fields (``struct``, little-endian, packed) and, if the layout
+has one, a *block*: a ``u32`` record count and that many packed records (binary bulk
+data: float64 pairs for complex captures, int32 counts with u64 timestamps for logs).
+A reply whose status is not OK carries instead a UTF-8 text detail (at most 255 bytes).
+
+The same functions serve both ends: the host uses :func:`encode_request` and
+:func:`decode_reply`; a device or the emulator uses :func:`decode_request`,
+:func:`encode_reply` and :func:`encode_event`. docs/protocol.md is the specification.
+
+The command table is declared one command a line; a layout is a string of
+``name:type`` items with an optional range ``[lo,hi]`` or choice set ``{a,b}``, and an
+optional block ``| blockname= name:type ...``. Types: ``u8 u16 u32 u64 i8 i16 i32 i64
+f4 f8 bool sN`` (N-byte NUL-padded ASCII) and, in blocks only, ``c16`` (complex128:
+float64 real, float64 imaginary). Field names carry their unit (``_hz``, ``_s``,
+``_rad``, ``_ns``, ``_v``, ``_a``, ``counts``); amplitudes and u are dimensionless.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import struct
+import zlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+from labctl.errors import HardwareError, InputError
+
+PROTOCOL_MAJOR = 1
+PROTOCOL_MINOR = 0
+
+HEADER = struct.Struct("<BBHBBHQ")
+HEADER_SIZE = HEADER.size  # 16
+#: Largest message (header + body) either side may send; a frame is at most ~65.8 kB.
+MAX_MESSAGE = 65536
+MAX_DETAIL = 255
+#: Device log memory, in records, for encoder and loop logs (1 MiB records).
+MAX_LOG_RECORDS = 1 << 20
+#: Most points of a reference sequence (run_loop).
+MAX_REFERENCE_POINTS = 4096
+
+
+class Kind(IntEnum):
+    """Message kind (header byte 1)."""
+
+    REQUEST = 1
+    REPLY = 2
+    EVENT = 3
+
+
+class Status(IntEnum):
+    """Status / error codes (header byte 5). docs/protocol.md gives the full meanings."""
+
+    OK = 0
+    UNKNOWN_COMMAND = 1   # the device does not implement this command id
+    BAD_LENGTH = 2        # the request body does not match the command's layout
+    BAD_VALUE = 3         # a field outside the device's range (detail names it)
+    BAD_VERSION = 4       # header protocol major version differs from the device's
+    BUSY = 5              # a long operation runs and this command would interfere
+    NOT_READY = 6         # a precondition is missing (detail says which)
+    NO_DATA = 7           # read of a stale op id, or offset past the end of the data
+    TOO_LARGE = 8         # the request exceeds device memory
+    ABORTED = 9           # long operation ended by abort or by outputs switched off
+    ENCODER_LOST = 10     # encoder signal lost: outputs turned off
+    WATCHDOG = 11         # no host traffic within the watchdog time: outputs turned off
+    AMP_FAULT = 12        # an amplifier fault (over-current, dead channel, trip)
+    INTERNAL = 13         # device internal error
+
+
+class OpState(IntEnum):
+    """State of the last long operation (``status`` reply field ``op_state``)."""
+
+    IDLE = 0      # none since power-up
+    RUNNING = 1
+    DONE = 2
+    ABORTED = 3
+    FAILED = 4
+
+
+class DriveMode(IntEnum):
+    """Where the drive's amplitudes and phases come from (``status.drive_mode``)."""
+
+    DIRECT = 0    # set_drive values
+    PATH = 1      # control path evaluated at u
+
+
+class AntiWindup(IntEnum):
+    """Anti-windup method of the position loop (``configure_loop.antiwindup``)."""
+
+    NONE = 0
+    CLAMP = 1         # conditional integration: freeze the integrator while saturated
+    BACK_CALC = 2     # back-calculation: integrator += kaw * (u_applied - u_unclipped) dt
+
+
+#: Capability bits of ``identify.capabilities``.
+CAP_DRIVE, CAP_SENSORS, CAP_ENCODER, CAP_LOOP, CAP_AMPLIFIER = 1, 2, 4, 8, 16
+
+
+class ProtocolError(HardwareError):
+    """A message from the device that does not follow the protocol."""
+
+
+class RequestError(ProtocolError):
+    """A request a device must refuse; carries what the error reply needs.
+
+    Attributes
+    ----------
+    status : Status
+        Code to send back (BAD_LENGTH, UNKNOWN_COMMAND, BAD_VERSION, BAD_VALUE).
+    seq, command_id : int or None
+        From the header, if it was readable (no reply is possible without them).
+    detail : str
+        Text for the error reply.
+    """
+
+    def __init__(self, status: Status, detail: str, *, seq: int | None = None,
+                 command_id: int | None = None) -> None:
+        super().__init__(f"{status.name}: {detail}")
+        self.status = status
+        self.detail = detail
+        self.seq = seq
+        self.command_id = command_id
+
+
+class DeviceError(HardwareError):
+    """The device answered with an error status.
+
+    Attributes
+    ----------
+    status : Status or int
+        The code (an int if this labctl does not know it).
+    command : str
+        The command that failed.
+    detail : str
+        The device's text.
+    """
+
+    def __init__(self, command: str, status: Status | int, detail: str = "", *,
+                 port: str | None = None) -> None:
+        name = status.name if isinstance(status, Status) else f"code {status}"
+        where = f" on {port}" if port else ""
+        text = f"device{where} refused {command}: {name}"
+        if detail:
+            text += f" ({detail})"
+        super().__init__(text, hint=_STATUS_HINTS.get(status))
+        self.status = status
+        self.command = command
+        self.detail = detail
+
+
+_STATUS_HINTS: dict[Any, str] = {
+    Status.BAD_VERSION: "the device firmware and labctl speak different protocol versions",
+    Status.BUSY: "a long operation is running: wait for it or send abort",
+    Status.WATCHDOG: "the host was silent longer than the watchdog time",
+    Status.AMP_FAULT: "check the amplifier status and clear the faults",
+    Status.ENCODER_LOST: "check the encoder magnet and cable",
+}
+
+
+# --------------------------------------------------------------------------- layouts
+
+_TYPES: dict[str, tuple[str, str]] = {  # type -> (struct code, numpy dtype)
+    "u8": ("B", "<u1"), "u16": ("H", "<u2"), "u32": ("I", "<u4"), "u64": ("Q", "<u8"),
+    "i8": ("b", "<i1"), "i16": ("h", "<i2"), "i32": ("i", "<i4"), "i64": ("q", "<i8"),
+    "f4": ("f", "<f4"), "f8": ("d", "<f8"), "bool": ("?", "<u1"), "c16": ("", "<c16"),
+}
+_ITEM = re.compile(r"^([a-z_][a-z0-9_]*):([a-z0-9]+)(\[[^\]]*\]|\{[^}]*\})?$")
+
+
+def _number(text: str) -> float:
+    """Parse a bound like ``1e3``, ``-2pi`` or ``pi``."""
+    text = text.strip()
+    if text.endswith("pi"):
+        head = text[:-2]
+        return (float(head) if head not in ("", "-", "+") else float(head + "1")) * math.pi
+    return float(text)
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a layout.
+
+    Attributes
+    ----------
+    name : str
+        Field name; its suffix gives the unit (``_hz``, ``_s``, ``_rad``, ``_ns``...).
+    type : str
+        Wire type (``u8`` ... ``f8``, ``bool``, ``sN``, ``c16``).
+    lo, hi : float or None
+        Closed range a request value must lie in.
+    choices : tuple of int or None
+        Allowed values, if the field is an enumeration.
+    """
+
+    name: str
+    type: str
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple[int, ...] | None = None
+
+    @property
+    def struct_code(self) -> str:
+        if self.type.startswith("s"):
+            return f"{int(self.type[1:])}s"
+        return _TYPES[self.type][0]
+
+    @property
+    def dtype(self) -> str:
+        if self.type.startswith("s"):
+            return f"S{int(self.type[1:])}"
+        return _TYPES[self.type][1]
+
+    @property
+    def is_float(self) -> bool:
+        return self.type in ("f4", "f8", "c16")
+
+    def describe_range(self) -> str:
+        if self.choices is not None:
+            return "{" + ", ".join(str(c) for c in self.choices) + "}"
+        if self.lo is not None:
+            return f"[{self.lo:g}, {self.hi:g}]"
+        return ""
+
+
+def _parse_field(item: str) -> Field:
+    m = _ITEM.match(item)
+    if not m:
+        raise ValueError(f"bad layout item {item!r}")
+    name, typ, rng = m.groups()
+    if typ not in _TYPES and not re.fullmatch(r"s[1-9][0-9]*", typ):
+        raise ValueError(f"unknown type {typ!r} in {item!r}")
+    lo = hi = None
+    choices = None
+    if rng and rng.startswith("["):
+        lo, hi = (_number(x) for x in rng[1:-1].split(","))
+    elif rng:
+        choices = tuple(int(x) for x in rng[1:-1].split(","))
+    return Field(name, typ, lo, hi, choices)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The body layout of one message: fixed fields, then an optional block.
+
+    Attributes
+    ----------
+    fields : tuple of Field
+        Fixed fields, packed in order.
+    block_name : str or None
+        Keyword under which the block travels in ``**fields`` / ``Message.fields``.
+    block : tuple of Field
+        Record fields of the block (empty if there is no block). A one-field block is
+        exchanged as a plain 1-D array, a multi-field one as a numpy structured array.
+    """
+
+    fields: tuple[Field, ...] = ()
+    block_name: str | None = None
+    block: tuple[Field, ...] = ()
+    packer: struct.Struct = field(init=False, repr=False, compare=False)
+    dtype: np.dtype | None = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if any(f.type == "c16" for f in self.fields):
+            raise ValueError("c16 is allowed in blocks only")
+        object.__setattr__(
+            self, "packer", struct.Struct("<" + "".join(f.struct_code for f in self.fields)))
+        dt = np.dtype([(f.name, f.dtype) for f in self.block]) if self.block else None
+        object.__setattr__(self, "dtype", dt)
+
+    @classmethod
+    def parse(cls, spec: str) -> Layout:
+        """Build a layout from ``"a:u8 b:f8[0,1] | blk= x:f8 y:i32"``."""
+        head, _, tail = spec.partition("|")
+        fields = tuple(_parse_field(t) for t in head.split())
+        if not tail.strip():
+            return cls(fields)
+        tokens = tail.split()
+        if not tokens[0].endswith("="):
+            raise ValueError(f"block needs a name ('name= ...') in {spec!r}")
+        return cls(fields, tokens[0][:-1], tuple(_parse_field(t) for t in tokens[1:]))
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.fields) + ((self.block_name,) if self.block else ())
+
+    @property
+    def fixed_size(self) -> int:
+        """Bytes of the fixed part, plus the block count if there is a block."""
+        return self.packer.size + (4 if self.block else 0)
+
+    @property
+    def record_size(self) -> int:
+        return self.dtype.itemsize if self.dtype is not None else 0
+
+
+@dataclass(frozen=True)
+class Command:
+    """One entry of the command table.
+
+    Attributes
+    ----------
+    id : int
+        Command id (header byte 4).
+    name : str
+        Name used by :func:`encode_request` and in logs.
+    kind : str
+        ``"idempotent"`` (safe to resend: the transport retries it), ``"long"`` (a long
+        operation: immediate ACK reply, then an ``op_done`` event; never resent) or
+        ``"event"`` (sent by the device only).
+    request, reply : Layout
+        Body layouts.
+    check : callable or None
+        Cross-field validator ``check(fields) -> message or None`` for requests.
+    doc : str
+        One-line meaning.
+    """
+
+    id: int
+    name: str
+    kind: str
+    request: Layout
+    reply: Layout
+    check: Callable[[Mapping[str, Any]], str | None] | None = field(default=None, repr=False)
+    doc: str = field(default="", repr=False)
+
+    def __repr__(self) -> str:
+        return f"Command(0x{self.id:02x} {self.name}, {self.kind})"
+
+    @property
+    def idempotent(self) -> bool:
+        return self.kind == "idempotent"
+
+    @property
+    def long(self) -> bool:
+        return self.kind == "long"
+
+
+# --------------------------------------------------------------------------- checks
+
+def _chk_path(f: Mapping[str, Any]) -> str | None:
+    if not f["u_min"] < f["u_max"]:
+        return f"u_min ({f['u_min']}) must be below u_max ({f['u_max']})"
+    n = f["n_points"] * f["n_channels"]
+    if len(f["points"]) != n:
+        return (f"points has {len(f['points'])} records; n_points * n_channels = {n} "
+                "(point-major, channel-minor)")
+    return None
+
+
+def _chk_modulate(f: Mapping[str, Any]) -> str | None:
+    if abs(f["u0"]) + f["amp_u"] > 1.0:
+        return f"|u0| + amp_u = {abs(f['u0']) + f['amp_u']:g} exceeds 1 (u is in [-1, 1])"
+    return None
+
+
+def _chk_loop(f: Mapping[str, Any]) -> str | None:
+    if not f["u_min"] < f["u_max"]:
+        return f"u_min ({f['u_min']}) must be below u_max ({f['u_max']})"
+    if f["d_filter_hz"] >= f["rate_hz"] / 2:
+        return (f"d_filter_hz ({f['d_filter_hz']:g}) must be below the Nyquist frequency "
+                f"rate_hz/2 = {f['rate_hz'] / 2:g}")
+    return None
+
+
+def _chk_run_loop(f: Mapping[str, Any]) -> str | None:
+    ref = f["reference"]
+    if not 1 <= len(ref) <= MAX_REFERENCE_POINTS:
+        return f"reference needs 1..{MAX_REFERENCE_POINTS} points, got {len(ref)}"
+    t = ref["t_s"]
+    if t[0] != 0.0:
+        return f"reference must start at t_s = 0 (got {t[0]:g})"
+    if np.any(np.diff(t) < 0):
+        return "reference t_s must be non-decreasing (equal times make a step)"
+    if t[-1] > f["duration_s"]:
+        return f"reference runs to {t[-1]:g} s, past duration_s = {f['duration_s']:g} s"
+    return None
+
+
+def _chk_encoder(f: Mapping[str, Any]) -> str | None:
+    n = f["rate_hz"] * f["duration_s"]
+    if n > MAX_LOG_RECORDS:
+        return f"rate_hz * duration_s = {n:.0f} records exceeds the log memory " \
+               f"({MAX_LOG_RECORDS})"
+    return None
+
+
+def _chk_drive(f: Mapping[str, Any]) -> str | None:
+    if not 1 <= len(f["channels"]) <= 16:
+        return f"channels needs 1..16 records (one per channel), got {len(f['channels'])}"
+    return None
+
+
+# --------------------------------------------------------------------------- the table
+
+_ACK = "op_id:u16 duration_s:f8 records:u32"
+_READ = "op_id:u16 offset:u32 count:u32[1,65536]"
+_STATUS = ("outputs_enabled:bool drive_mode:u8 ramping:bool freq_hz:f8 u:f8 path_points:u16 "
+           "path_crc:u32 encoder_ok:bool watchdog_s:f8 watchdog_tripped:bool op_state:u8 op_cmd:u8 "
+           "op_id:u16 op_seq:u16 op_status:u8 op_records:u32 op_t_start_ns:u64")
+_IDENTIFY = ("model:s16 serial:s16 firmware:s16 proto_major:u8 proto_minor:u8 "
+             "capabilities:u32 n_channels:u8 n_sensors:u8 encoder_cpr:u32")
+_LOOP = ("rate_hz:f8[10,20000] kp:f8[0,1e6] ki:f8[0,1e6] kd:f8[0,1e6] d_filter_hz:f8[0.01,1e4] "
+         "antiwindup:u8{0,1,2} kaw:f8[0,1e6] u_min:f8[-1,1] u_max:f8[-1,1] "
+         "deadzone:f8[0,0.5] dz_band:f8[1e-6,0.5] kff_v:f8[-1e3,1e3] u_bias:f8[-1,1]")
+_AMP = ("enabled:bool gain_v:f8 v_max:f8 | channels= enabled:bool over_current:bool "
+        "dead:bool tripped:bool voltage_v:f8 current_a:f8")
+
+I, L, E = "idempotent", "long", "event"
+
+
+def _c(id_: int, name: str, kind: str, request: str | None, reply: str,
+       check: Callable[[Mapping[str, Any]], str | None] | None = None, doc: str = ""
+       ) -> Command:
+    return Command(id_, name, kind, Layout.parse(request or ""), Layout.parse(reply),
+                   check, doc)
+
+
+_TABLE: tuple[Command, ...] = (
+    # id  name                kind request                                 reply
+    _c(0x01, "identify", I, "", _IDENTIFY, doc="device, serial number, protocol version"),
+    _c(0x02, "status", I, "", _STATUS, doc="outputs, watchdog, last long operation"),
+    _c(0x03, "set_watchdog", I, "timeout_s:f8[0.01,600]", "", doc="watchdog time, s"),
+    _c(0x04, "abort", I, "", "op_id:u16 was_running:bool", doc="stop the long operation"),
+    _c(0x10, "set_frequency", I, "freq_hz:f8[1000,100000]", "", doc="drive frequency, Hz"),
+    _c(0x11, "set_drive", I, "ramp_s:f8[0,60] | channels= amplitude:f8[0,1] "
+       "phase_rad:f8[-4pi,4pi]", "", _chk_drive, "all channels' amplitude+phase, atomically"),
+    _c(0x12, "output_enable", I, "enable:bool", "", doc="drive outputs on/off"),
+    _c(0x13, "load_path", I, "u_min:f8[-1,1] u_max:f8[-1,1] n_points:u16[2,1024] "
+       "n_channels:u8[1,16] | points= amplitude:f8[0,1] phase_rad:f8[-16pi,16pi]",
+       "path_crc:u32", _chk_path, "control path: amplitude, phase per channel vs u"),
+    _c(0x14, "set_u", I, "u:f8[-1,1]", "", doc="drive from the control path at u"),
+    _c(0x15, "modulate", L, "u0:f8[-1,1] amp_u:f8[0,1] freq_hz:f8[0.001,500] "
+       "closed_loop:bool duration_s:f8[0.001,3600] log_every:u16[1,10000]", _ACK,
+       _chk_modulate, "u = u0 + amp_u sin(2 pi f t), open loop or added to the loop"),
+    _c(0x20, "configure_loop", I, _LOOP, "", _chk_loop, doc="position loop settings"),
+    _c(0x21, "run_loop", L, "duration_s:f8[0.001,3600] log_every:u16[1,10000] relative:bool "
+       "| reference= t_s:f8[0,3600] ref_counts:i32", _ACK, _chk_run_loop,
+       "position loop on a reference sequence"),
+    _c(0x22, "capture_encoder", L, "rate_hz:f8[1,100000] duration_s:f8[0.001,3600]", _ACK,
+       _chk_encoder, "log encoder counts at a rate for a duration"),
+    _c(0x23, "get_position", I, "", "counts:i32 encoder_ok:bool", doc="encoder now"),
+    _c(0x30, "capture_sensors", L, "n_periods:u32[1,10000000] repeats:u32[1,100000]", _ACK,
+       doc="complex sensor amplitudes over N drive periods"),
+    _c(0x40, "read_sensors", I, _READ, "op_id:u16 offset:u32 total:u32 n_sensors:u8 "
+       "n_periods:u32 freq_hz:f8 | x= x:c16", doc="fetch a sensor capture"),
+    _c(0x41, "read_encoder_log", I, _READ,
+       "op_id:u16 offset:u32 total:u32 | records= t_ns:u64 counts:i32",
+       doc="fetch an encoder log"),
+    _c(0x42, "read_loop_log", I, _READ, "op_id:u16 offset:u32 total:u32 | records= "
+       "t_ns:u64 ref_counts:i32 counts:i32 u:f8", doc="fetch a loop/modulation log"),
+    _c(0x50, "amp_enable", I, "enable:bool", "", doc="all amplifier channels on/off"),
+    _c(0x51, "amp_status", I, "", _AMP, doc="amplifier state and per-channel faults"),
+    _c(0x52, "amp_clear_faults", I, "", "faults_left:bool", doc="clear latched faults"),
+    _c(0x70, "op_done", E, None, "op_id:u16 op_cmd:u8 records:u32 t_start_ns:u64",
+       doc="a long operation ended (status says how)"),
+)
+
+COMMANDS: dict[str, Command] = {c.name: c for c in _TABLE}
+BY_ID: dict[int, Command] = {c.id: c for c in _TABLE}
+assert len(COMMANDS) == len(BY_ID) == len(_TABLE), "duplicate command name or id"
+
+
+def command(cmd: str | int | Command) -> Command:
+    """Look a command up by name, id or pass it through; InputError if unknown."""
+    if isinstance(cmd, Command):
+        return cmd
+    table = BY_ID if isinstance(cmd, int) else COMMANDS
+    try:
+        return table[cmd]  # type: ignore[index]
+    except KeyError:
+        raise InputError(f"unknown protocol command {cmd!r}",
+                         hint="known: " + ", ".join(COMMANDS)) from None
+
+
+def max_records(cmd: str | int | Command, side: str = "reply") -> int:
+    """Most block records one ``side`` ("request"/"reply") message of ``cmd`` can hold."""
+    layout = getattr(command(cmd), side)
+    if not layout.block:
+        return 0
+    return (MAX_MESSAGE - HEADER_SIZE - layout.fixed_size) // layout.record_size
+
+
+# --------------------------------------------------------------------------- values
+
+def _check_value(f: Field, value: Any) -> tuple[Any, str | None]:
+    """Coerce one fixed-field value; return (value, error message or None)."""
+    t = f.type
+    if t.startswith("s"):
+        if not isinstance(value, str):
+            return value, f"expected text, got {type(value).__name__}"
+        raw = value.encode("ascii", "replace")
+        if len(raw) > int(t[1:]):
+            return value, f"text longer than {t[1:]} bytes"
+        return raw, None
+    if t == "bool":
+        if value not in (0, 1) or isinstance(value, float):
+            return value, f"expected a boolean, got {value!r}"
+        return bool(value), None
+    if f.is_float:
+        try:
+            x = float(value)
+        except (TypeError, ValueError):
+            return value, f"expected a number, got {value!r}"
+        if not math.isfinite(x):
+            return x, f"{x} is not finite"
+        if f.lo is not None and not f.lo <= x <= f.hi:
+            return x, f"{x:g} outside {f.describe_range()}"
+        return x, None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        return value, f"expected an integer, got {value!r}"
+    x = int(value)
+    info = np.iinfo(np.dtype(f.dtype))
+    if not info.min <= x <= info.max:
+        return x, f"{x} does not fit {t}"
+    if f.choices is not None and x not in f.choices:
+        return x, f"{x} not in {f.describe_range()}"
+    if f.lo is not None and not f.lo <= x <= f.hi:
+        return x, f"{x} outside {f.describe_range()}"
+    return x, None
+
+
+def _to_block(layout: Layout, value: Any) -> tuple[np.ndarray | None, str | None]:
+    """Coerce a block value (array, structured array, dict of columns, list of tuples)."""
+    dt = layout.dtype
+    try:
+        if len(layout.block) == 1:
+            name = layout.block[0].name
+            if isinstance(value, np.ndarray) and value.dtype.names:
+                value = value[name]
+            arr = np.asarray(value)
+            if arr.ndim != 1:
+                return None, f"expected a 1-D array, got shape {arr.shape}"
+            if np.iscomplexobj(arr) and layout.block[0].type != "c16":
+                return None, "complex values for a real field"
+            out = np.zeros(len(arr), dt)
+            out[name] = arr
+        elif isinstance(value, Mapping):
+            n = {len(np.atleast_1d(value[k])) for k in dt.names}
+            if len(n) != 1:
+                return None, "columns of different lengths"
+            out = np.zeros(n.pop(), dt)
+            for k in dt.names:
+                out[k] = value[k]
+        elif isinstance(value, np.ndarray) and value.dtype.names:
+            out = np.zeros(len(value), dt)
+            for k in dt.names:
+                out[k] = value[k]
+        else:
+            out = np.array([tuple(r) for r in value], dtype=dt)
+    except KeyError as exc:
+        return None, f"missing column {exc.args[0]!r} (needs {', '.join(dt.names)})"
+    except (TypeError, ValueError) as exc:
+        return None, f"cannot read records ({', '.join(dt.names)}): {exc}"
+    return out, None
+
+
+def _check_block(layout: Layout, arr: np.ndarray) -> str | None:
+    for f in layout.block:
+        col = arr[f.name]
+        if f.is_float and not np.all(np.isfinite(col)):
+            i = int(np.flatnonzero(~np.isfinite(col))[0])
+            return f"record {i} {f.name} = {col[i]} is not finite"
+        if f.choices is not None:
+            bad = ~np.isin(col, f.choices)
+        elif f.lo is not None:
+            bad = (col < f.lo) | (col > f.hi)
+        else:
+            continue
+        if np.any(bad):
+            i = int(np.flatnonzero(bad)[0])
+            return f"record {i} {f.name} = {col[i]:g} outside {f.describe_range()}"
+    return None
+
+
+def _validate(cmd: Command, fields: Mapping[str, Any]) -> tuple[dict[str, Any], str | None]:
+    """Coerce and range-check request fields; return (fields, first problem or None)."""
+    layout = cmd.request
+    missing = [n for n in layout.names if n not in fields]
+    extra = [n for n in fields if n not in layout.names]
+    if missing or extra:
+        parts = []
+        if missing:
+            parts.append("missing " + ", ".join(missing))
+        if extra:
+            parts.append("unknown " + ", ".join(extra))
+        want = ", ".join(layout.names) or "no fields"
+        return dict(fields), "; ".join(parts) + f" (takes {want})"
+    out: dict[str, Any] = {}
+    for f in layout.fields:
+        value, err = _check_value(f, fields[f.name])
+        if err:
+            return out, f"{f.name}: {err}"
+        out[f.name] = value
+    if layout.block:
+        arr, err = _to_block(layout, fields[layout.block_name])
+        if err is None:
+            err = _check_block(layout, arr)
+        if err:
+            return out, f"{layout.block_name}: {err}"
+        out[layout.block_name] = arr
+    if cmd.check is not None:
+        view = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in out.items()}
+        err = cmd.check(view)
+        if err:
+            return out, err
+    return out, None
+
+
+def _pack(layout: Layout, values: Mapping[str, Any]) -> bytes:
+    body = layout.packer.pack(*(values[f.name] for f in layout.fields))
+    if layout.block:
+        arr = values[layout.block_name]
+        body += struct.pack("<I", len(arr)) + arr.tobytes()
+    return body
+
+
+def _unpack(layout: Layout, body: bytes) -> dict[str, Any]:
+    """Parse a body; raises ValueError on a length mismatch."""
+    n = layout.packer.size
+    if len(body) < n:
+        raise ValueError(f"body of {len(body)} bytes, layout needs {layout.fixed_size}")
+    values = layout.packer.unpack_from(body)
+    out: dict[str, Any] = {}
+    for f, v in zip(layout.fields, values, strict=True):
+        if f.type.startswith("s"):
+            v = v.rstrip(b"\x00").decode("ascii", "replace")
+        out[f.name] = v
+    if not layout.block:
+        if len(body) != n:
+            raise ValueError(f"body of {len(body)} bytes, layout needs {n}")
+        return out
+    if len(body) < n + 4:
+        raise ValueError(f"body of {len(body)} bytes, too short for the block count")
+    (count,) = struct.unpack_from("<I", body, n)
+    size = count * layout.record_size
+    if len(body) != n + 4 + size:
+        raise ValueError(f"block announces {count} records ({size} bytes), body holds "
+                         f"{len(body) - n - 4}")
+    arr = np.frombuffer(body, dtype=layout.dtype, count=count, offset=n + 4).copy()
+    out[layout.block_name] = arr[layout.block[0].name] if len(layout.block) == 1 else arr
+    return out
+
+
+# --------------------------------------------------------------------------- messages
+
+@dataclass(frozen=True)
+class Header:
+    """The 16-byte message header."""
+
+    version: int
+    kind: int
+    seq: int
+    command_id: int
+    status: int
+    clock_ns: int
+
+
+def peek_header(payload: bytes) -> Header:
+    """Parse the header of a message; ProtocolError if it is shorter than 16 bytes."""
+    if len(payload) < HEADER_SIZE:
+        raise ProtocolError(f"message of {len(payload)} bytes is shorter than its "
+                            f"{HEADER_SIZE}-byte header")
+    v, kind, seq, cid, status, _reserved, clock = HEADER.unpack_from(payload)
+    return Header(v, kind, seq, cid, status, clock)
+
+
+@dataclass(frozen=True)
+class Message:
+    """A decoded message of any kind.
+
+    ``msg["name"]`` gives a field (a block is a numpy array under its block name).
+    ``clock_ns`` is the device clock (replies and events), ns since device power-up.
+    """
+
+    kind: Kind
+    command: Command
+    seq: int
+    status: Status | int = Status.OK
+    clock_ns: int = 0
+    fields: dict[str, Any] = field(default_factory=dict)
+    detail: str = ""
+    version: int = PROTOCOL_MAJOR
+
+    def __getitem__(self, key: str) -> Any:
+        return self.fields[key]
+
+    def __repr__(self) -> str:
+        return f"<Message {describe(self)}>"
+
+    @property
+    def name(self) -> str:
+        return self.command.name
+
+    @property
+    def ok(self) -> bool:
+        return self.status == Status.OK
+
+    @property
+    def clock_s(self) -> float:
+        """Device clock in seconds."""
+        return self.clock_ns * 1e-9
+
+
+def as_status(code: int) -> Status | int:
+    """``Status(code)``, or the plain int for a code this labctl does not know."""
+    try:
+        return Status(code)
+    except ValueError:
+        return code
+
+
+def _header(kind: Kind, seq: int, cmd: Command, status: int, clock_ns: int,
+            version: int = PROTOCOL_MAJOR) -> bytes:
+    if not 0 <= seq <= 0xFFFF:
+        raise InputError(f"sequence number {seq} does not fit u16")
+    if not 0 <= clock_ns < 1 << 64:
+        raise InputError(f"clock_ns {clock_ns} does not fit u64")
+    return HEADER.pack(version, int(kind), seq, cmd.id, int(status), 0, int(clock_ns))
+
+
+def _check_size(cmd: Command, data: bytes) -> bytes:
+    if len(data) > MAX_MESSAGE:
+        raise InputError(f"{cmd.name}: message of {len(data)} bytes exceeds the protocol "
+                         f"limit of {MAX_MESSAGE}", hint="send the data in smaller blocks")
+    return data
+
+
+def encode_request(cmd: str | int | Command, seq: int, **fields: Any) -> bytes:
+    """Build a request message (a frame payload) after validating every value.
+
+    Parameters
+    ----------
+    cmd : str, int or Command
+        Command name (``"set_frequency"``), id or table entry.
+    seq : int
+        Sequence number, 0..65535 (the transport uses 1..65535).
+    **fields
+        The request layout's fields, in the units their names carry; a block as an
+        array, structured array, dict of columns or list of tuples.
+
+    Raises
+    ------
+    InputError
+        Unknown command, missing/unknown field, or a value outside its range.
+    """
+    c = command(cmd)
+    if c.kind == E:
+        raise InputError(f"{c.name} is an event: only devices send it")
+    values, err = _validate(c, fields)
+    if err:
+        raise InputError(f"{c.name}: {err}", hint=_layout_hint(c.request))
+    return _check_size(c, _header(Kind.REQUEST, seq, c, 0, 0) + _pack(c.request, values))
+
+
+def _layout_hint(layout: Layout) -> str | None:
+    parts = [f"{f.name} {f.describe_range()}".strip() for f in layout.fields]
+    if layout.block:
+        rec = ", ".join(f"{f.name} {f.describe_range()}".strip() for f in layout.block)
+        parts.append(f"{layout.block_name}: records of ({rec})")
+    return "fields: " + "; ".join(parts) if parts else None
+
+
+def decode_request(payload: bytes) -> Message:
+    """Parse and validate a request (device side).
+
+    Raises
+    ------
+    RequestError
+        With the status the device should answer: BAD_LENGTH (short header or body
+        mismatch), BAD_VERSION, UNKNOWN_COMMAND, BAD_VALUE. ``seq`` and ``command_id``
+        are set when the header was readable; without them no reply is possible.
+    """
+    if len(payload) < HEADER_SIZE:
+        raise RequestError(Status.BAD_LENGTH, f"{len(payload)}-byte message has no header")
+    h = peek_header(payload)
+    ids = {"seq": h.seq, "command_id": h.command_id}
+    if h.kind != Kind.REQUEST:
+        raise RequestError(Status.BAD_LENGTH, f"message kind {h.kind} is not a request",
+                           **ids)
+    # identify keeps its layout in every version, so any host can learn the version.
+    if h.version != PROTOCOL_MAJOR and h.command_id != COMMANDS["identify"].id:
+        raise RequestError(Status.BAD_VERSION, f"device speaks protocol {PROTOCOL_MAJOR}, "
+                           f"request is version {h.version}", **ids)
+    c = BY_ID.get(h.command_id)
+    if c is None or c.kind == E:
+        raise RequestError(Status.UNKNOWN_COMMAND, f"command id 0x{h.command_id:02x}", **ids)
+    try:
+        raw = _unpack(c.request, payload[HEADER_SIZE:])
+    except ValueError as exc:
+        raise RequestError(Status.BAD_LENGTH, f"{c.name}: {exc}", **ids) from None
+    values, err = _validate(c, raw)
+    if err:
+        raise RequestError(Status.BAD_VALUE, f"{c.name}: {err}", **ids)
+    values = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in values.items()}
+    return Message(Kind.REQUEST, c, h.seq, Status.OK, 0, values, version=h.version)
+
+
+def _encode_body(c: Command, fields: Mapping[str, Any]) -> bytes:
+    layout = c.reply
+    missing = [n for n in layout.names if n not in fields]
+    extra = [n for n in fields if n not in layout.names]
+    if missing or extra:
+        raise InputError(f"{c.name} reply: missing {missing}, unknown {extra}")
+    values: dict[str, Any] = {}
+    for f in layout.fields:
+        v, err = _check_value(Field(f.name, f.type), fields[f.name])  # no range on replies
+        if err:
+            raise InputError(f"{c.name} reply: {f.name}: {err}")
+        values[f.name] = v
+    if layout.block:
+        arr, err = _to_block(layout, fields[layout.block_name])
+        if err:
+            raise InputError(f"{c.name} reply: {layout.block_name}: {err}")
+        values[layout.block_name] = arr
+    return _pack(layout, values)
+
+
+def encode_reply(cmd: str | int | Command, seq: int, clock_ns: int,
+                 status: Status | int = Status.OK, detail: str = "", **fields: Any) -> bytes:
+    """Build a reply message (device side).
+
+    With ``status`` OK the body is the command's reply layout from ``**fields``; with an
+    error status the body is ``detail`` (UTF-8, truncated to 255 bytes) and no fields.
+    ``clock_ns`` is the device clock at the time of the reply.
+    """
+    c = command(cmd)
+    head = _header(Kind.REPLY, seq, c, status, clock_ns)
+    if status != Status.OK:
+        if fields:
+            raise InputError(f"{c.name}: an error reply carries only a detail text")
+        return head + detail.encode("utf-8")[:MAX_DETAIL]
+    return _check_size(c, head + _encode_body(c, fields))
+
+
+def encode_error(command_id: int, seq: int, clock_ns: int, status: Status | int,
+                 detail: str = "") -> bytes:
+    """Error reply for a request whose command id may be unknown (device side)."""
+    head = HEADER.pack(PROTOCOL_MAJOR, Kind.REPLY, seq, command_id, int(status), 0,
+                       int(clock_ns))
+    return head + detail.encode("utf-8")[:MAX_DETAIL]
+
+
+def encode_event(cmd: str | int | Command, seq: int, clock_ns: int,
+                 status: Status | int = Status.OK, **fields: Any) -> bytes:
+    """Build an event message (device side), e.g. ``op_done``; ``seq`` echoes the request
+    that started the operation, ``status`` says how it ended."""
+    c = command(cmd)
+    if c.kind != E:
+        raise InputError(f"{c.name} is not an event")
+    return _check_size(c, _header(Kind.EVENT, seq, c, status, clock_ns) + _encode_body(c, fields))
+
+
+def decode_reply(payload: bytes) -> Message:
+    """Parse a reply or event (host side).
+
+    Returns
+    -------
+    Message
+        ``kind`` REPLY or EVENT; for an error reply ``status`` is the code (a
+        :class:`Status`, or an int this labctl does not know), ``detail`` the text and
+        ``fields`` empty. Nothing is raised for an error status: see :func:`check`.
+
+    Raises
+    ------
+    ProtocolError
+        Short header, a request (or unknown kind), another major version, an unknown
+        command id, or a body that does not match the layout.
+    """
+    h = peek_header(payload)
+    if h.kind not in (Kind.REPLY, Kind.EVENT):
+        raise ProtocolError(f"expected a reply or event, got message kind {h.kind}")
+    c = BY_ID.get(h.command_id)
+    if c is None:
+        raise ProtocolError(f"reply for unknown command id 0x{h.command_id:02x}")
+    kind = Kind(h.kind)
+    if (kind == Kind.EVENT) != (c.kind == E):
+        raise ProtocolError(f"{c.name} arrived as message kind {kind.name}")
+    status = as_status(h.status)
+    body = payload[HEADER_SIZE:]
+    if kind == Kind.REPLY and status != Status.OK:
+        return Message(kind, c, h.seq, status, h.clock_ns, {},
+                       body.decode("utf-8", "replace"), h.version)
+    if h.version != PROTOCOL_MAJOR and c.name != "identify":
+        raise ProtocolError(f"{c.name} reply in protocol version {h.version}; labctl "
+                            f"speaks version {PROTOCOL_MAJOR}",
+                            hint="update labctl or the device firmware")
+    try:
+        fields = _unpack(c.reply, body)
+    except ValueError as exc:
+        raise ProtocolError(f"{c.name} reply: {exc}") from None
+    return Message(kind, c, h.seq, status, h.clock_ns, fields, "", h.version)
+
+
+def check(msg: Message, port: str | None = None) -> Message:
+    """Return ``msg`` if its status is OK, else raise :class:`DeviceError`."""
+    if msg.kind == Kind.REPLY and msg.status != Status.OK:
+        raise DeviceError(msg.name, msg.status, msg.detail, port=port)
+    return msg
+
+
+def path_crc(payload: bytes) -> int:
+    """CRC-32 of a load_path request body: the ``path_crc`` the device reports.
+
+    A host compares it with ``status.path_crc`` to know which calibration is loaded.
+    """
+    return zlib.crc32(payload[HEADER_SIZE:]) & 0xFFFFFFFF
+
+
+def describe(msg: Message, limit: int = 6) -> str:
+    """One-line human summary of a message for logs: name, seq, status, fields."""
+    parts = [f"{msg.kind.name.lower()} {msg.name} seq={msg.seq}"]
+    if msg.kind != Kind.REQUEST:
+        st = msg.status.name if isinstance(msg.status, Status) else str(msg.status)
+        parts.append(f"status={st} clock={msg.clock_ns * 1e-9:.6f}s")
+    if msg.detail:
+        parts.append(repr(msg.detail))
+    shown = 0
+    for k, v in msg.fields.items():
+        if isinstance(v, np.ndarray):
+            parts.append(f"{k}=[{len(v)} records]")
+        elif shown < limit:
+            parts.append(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v!r}")
+            shown += 1
+    return " ".join(parts)

@@ -1,0 +1,549 @@
+"""The host side of the wire protocol over any pyserial URL.
+
+:class:`Transport` owns one port: it frames and sends requests, matches replies by
+sequence number, checks every CRC, resends idempotent commands a bounded number of times,
+refuses to share its port with a second process, and logs every exchange (logger
+``labctl.wire`` at DEBUG; optionally a wire-log file with hex and decoded text).
+
+Long operations (``kind == "long"`` in the command table) are started with
+:meth:`Transport.start`, which returns the device's immediate ACK, and finished with
+:meth:`Transport.wait_done`, which blocks on the serial port (never on a sleep) until the
+device's ``op_done`` event arrives; when the line stays silent it polls ``status``, which
+also recovers a lost event. :meth:`Transport.run` does both.
+"""
+
+from __future__ import annotations
+
+import collections
+import errno
+import fcntl
+import logging
+import os
+import re
+import select
+import socket
+import threading
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, TextIO
+
+from drivers import protocol as P
+from drivers.framing import FrameDecoder, encode_frame
+from labctl.errors import HardwareError, InputError
+
+log = logging.getLogger("labctl.wire")
+
+DEFAULT_TIMEOUT = 1.0
+DEFAULT_RETRIES = 2
+DEFAULT_BAUDRATE = 921600
+#: An exchange gives up after this long even while bytes keep arriving.
+MAX_EXCHANGE_S = 120.0
+
+
+class PortBusyError(HardwareError):
+    """Another process (or another Transport in this one) holds the port."""
+
+
+class LinkError(HardwareError):
+    """No valid reply: timeout, corrupt frames, a wrong reply, or the link went away."""
+
+
+def lock_path(url: str, lock_dir: str | os.PathLike = "/tmp") -> Path | None:
+    """Advisory lock file guarding ``url``, or None for ``loop://`` (private to a process).
+
+    Device paths are resolved (``/dev/serial/by-id/...`` and ``/dev/ttyUSB0`` share a
+    lock); ``spy://`` and URL options (``?logging=debug``) are ignored, so
+    ``spy:///dev/ttyUSB0`` and ``/dev/ttyUSB0`` share a lock too.
+    """
+    target = url.split("?", 1)[0]
+    if target.startswith("spy://"):
+        target = target[len("spy://"):]
+    if target.startswith("loop://"):
+        return None
+    if "://" not in target:
+        target = os.path.realpath(target)
+    key = re.sub(r"[^A-Za-z0-9.-]+", "_", target).strip("_") or "port"
+    return Path(lock_dir) / f"labctl-{key}.lock"
+
+
+def _is_device_path(url: str) -> bool:
+    return "://" not in url or url.startswith("spy://")
+
+
+class _PortLock:
+    """``fcntl.flock`` on a lock file holding the owner's pid (released on close/exit)."""
+
+    def __init__(self, path: Path, url: str) -> None:
+        self.path = path
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = ""
+            try:
+                text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+                holder = f" (held by pid {int(text)})" if text.isdigit() else ""
+            except (OSError, ValueError):
+                pass
+            os.close(fd)
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise
+            raise PortBusyError(
+                f"port {url} is in use by another labctl process{holder}",
+                hint=f"stop that process (or its emulator/bench session) first; lock file "
+                     f"{path}") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self.fd: int | None = fd
+
+    def release(self) -> None:
+        if self.fd is not None:
+            # Truncate first so a stale pid is never reported; the file itself stays
+            # (unlinking a lock file races with a process that just opened it).
+            os.ftruncate(self.fd, 0)
+            os.close(self.fd)
+            self.fd = None
+
+
+def _summary(fields: dict[str, Any], limit: int = 8) -> str:
+    """Request fields for logs: scalars as they are, blocks as a record count."""
+    parts = []
+    for k, v in list(fields.items())[:limit]:
+        if isinstance(v, (str, int, float, bool)):
+            parts.append(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v!r}")
+        else:
+            try:
+                parts.append(f"{k}=[{len(v)} records]")
+            except TypeError:
+                parts.append(f"{k}=?")
+    return " ".join(parts)
+
+
+class _Failed(Exception):
+    """One exchange failed (internal): reason text, and whether a retry is sensible."""
+
+
+class Transport:
+    """One open device link, speaking :mod:`drivers.protocol` over :mod:`drivers.framing`.
+
+    Parameters
+    ----------
+    url : str
+        Any pyserial URL: a device path (``/dev/ttyUSB0``, a pty ``/dev/pts/N``),
+        ``socket://127.0.0.1:PORT``, ``loop://``, ``spy://PATH?file=...``.
+    timeout : float
+        Seconds of silence after which an exchange fails (reset while a long reply is
+        still arriving, up to :data:`MAX_EXCHANGE_S`).
+    retries : int
+        Extra attempts for idempotent commands after a failed exchange (timeout, corrupt
+        frame, malformed reply). Long operations are never resent.
+    wire_log : path or None
+        Append one line per frame (time, direction, message hex, decoded summary).
+    baudrate : int
+        For real serial ports; ignored by socket/loop URLs.
+    lock_dir : path
+        Where the advisory lock files live (default ``/tmp``).
+
+    Raises
+    ------
+    PortBusyError
+        The port is held by another process (names the pid when known).
+    HardwareError
+        The port cannot be opened.
+    InputError
+        The URL is not a valid pyserial URL.
+    """
+
+    def __init__(self, url: str, *, timeout: float = DEFAULT_TIMEOUT,
+                 retries: int = DEFAULT_RETRIES, wire_log: str | os.PathLike | None = None,
+                 baudrate: int = DEFAULT_BAUDRATE, lock_dir: str | os.PathLike = "/tmp"
+                 ) -> None:
+        import serial  # pyserial; imported here so `import drivers.transport` stays light
+
+        if not isinstance(url, str) or not url.strip():
+            raise InputError(f"invalid port {url!r}", hint="e.g. /dev/ttyUSB0 or "
+                             "socket://127.0.0.1:5000")
+        if timeout <= 0 or retries < 0:
+            raise InputError(f"timeout must be > 0 and retries >= 0 (got {timeout}, "
+                             f"{retries})")
+        self.url = url
+        self.timeout = float(timeout)
+        self.retries = int(retries)
+        self._serial = serial
+        self._lock = threading.RLock()
+        self._decoder = FrameDecoder(P.MAX_MESSAGE)
+        self._events: collections.deque[P.Message] = collections.deque(maxlen=256)
+        self._seq = 0
+        self._dirty = True          # the device's receiver may hold a partial frame
+        self._t0 = time.monotonic()
+        self.stats = collections.Counter()
+        self._wire: TextIO | None = None
+        path = lock_path(url, lock_dir)
+        self._port_lock = _PortLock(path, url) if path is not None else None
+        try:
+            kwargs: dict[str, Any] = {"baudrate": baudrate, "timeout": 0,
+                                      "write_timeout": max(2.0, self.timeout)}
+            if _is_device_path(url):
+                kwargs["exclusive"] = True
+            try:
+                self.port = serial.serial_for_url(url, **kwargs)
+            except ValueError as exc:
+                raise InputError(f"invalid port URL {url!r}: {exc}") from None
+            except serial.SerialException as exc:
+                text = str(exc)
+                if "exclusive" in text.lower():
+                    raise PortBusyError(f"port {url} is held exclusively by another "
+                                        f"process: {text}",
+                                        hint="find it with `fuser " + url + "`") from None
+                raise HardwareError(f"cannot open port {url}: {text}",
+                                    hint="check the port named in the bench TOML, "
+                                    "that the device (or emulator) is running, and "
+                                    "permissions (group dialout)") from None
+            try:
+                self._fd: int | None = self.port.fileno()
+            except (AttributeError, OSError, ValueError):
+                self._fd = None   # loop:// has no file descriptor
+            if wire_log is not None:
+                self._wire = open(wire_log, "a", encoding="utf-8")  # noqa: SIM115
+                self._wire.write(f"# {datetime.now(timezone.utc).isoformat()} open {url}\n")
+        except BaseException:
+            self._release()
+            raise
+
+    # ------------------------------------------------------------------ lifetime
+
+    def close(self) -> None:
+        """Close the port, the wire log and release the lock (idempotent)."""
+        with self._lock:
+            try:
+                port = getattr(self, "port", None)
+                sock = getattr(port, "_socket", None)
+                if sock is not None and type(port).__module__.endswith("protocol_socket"):
+                    # pyserial's socket close() sleeps 0.3 s "for quick reconnects"; our
+                    # servers (emulator, test devices) do not need it, so close directly.
+                    try:
+                        sock.shutdown(socket.SHUT_RDWR)
+                    except OSError:
+                        pass
+                    sock.close()
+                    port._socket = None
+                    port.is_open = False
+                elif port is not None and port.is_open:
+                    port.close()
+            finally:
+                self._release()
+
+    def _release(self) -> None:
+        if self._wire is not None:
+            self._wire.close()
+            self._wire = None
+        if self._port_lock is not None:
+            self._port_lock.release()
+            self._port_lock = None
+
+    def __enter__(self) -> Transport:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Transport({self.url!r})"
+
+    # ------------------------------------------------------------------ public API
+
+    def request(self, cmd: str, /, *, timeout: float | None = None, **fields: Any
+                ) -> P.Message:
+        """Send one command and return its checked reply.
+
+        Parameters
+        ----------
+        cmd : str
+            Command name from :data:`drivers.protocol.COMMANDS`.
+        timeout : float, optional
+            Overrides the transport's silence timeout for this exchange.
+        **fields
+            The command's request fields (validated before anything is sent).
+
+        Returns
+        -------
+        Message
+            The reply (for a long operation: its ACK, see :meth:`start`).
+
+        Raises
+        ------
+        InputError
+            Invalid field values (nothing was sent).
+        DeviceError
+            The device answered with an error status (never resent).
+        LinkError
+            No valid reply after the allowed attempts. For a command that is not
+            idempotent this happens after the first failed exchange, since the device
+            may have executed it.
+        """
+        c = P.command(cmd)
+        if c.kind == P.E:
+            raise InputError(f"{c.name} is an event: only devices send it")
+        payload = bytearray(P.encode_request(c, 0, **fields))   # validates first
+        attempts = 1 + (self.retries if c.idempotent else 0)
+        reasons: list[str] = []
+        with self._lock:
+            for attempt in range(attempts):
+                seq = self._next_seq()
+                payload[2:4] = seq.to_bytes(2, "little")
+                last = attempt == attempts - 1
+                try:
+                    reply = self._exchange(c, bytes(payload), seq, timeout, fail_fast=not last,
+                                           summary=_summary(fields))
+                except BaseException as exc:
+                    # a Ctrl-C or a link error mid-exchange can leave a partial frame
+                    self._dirty = True
+                    if not isinstance(exc, _Failed):
+                        raise
+                    reasons.append(str(exc))
+                    self._dirty = True
+                    self.stats["failed_exchanges"] += 1
+                    if not last:
+                        self.stats["retries"] += 1
+                        log.warning("%s: %s (seq %d); retrying (%d/%d)", self.url, exc, seq,
+                                    attempt + 1, self.retries)
+                    continue
+                return P.check(reply, self.url)
+        if c.idempotent:
+            raise LinkError(
+                f"no valid reply to {c.name} from {self.url} after {attempts} attempts: "
+                + "; ".join(reasons),
+                hint="check the cable/port and that the device is powered; "
+                     "`labctl bench info` identifies it")
+        raise LinkError(
+            f"no valid reply to {c.name} from {self.url}: {reasons[-1]}; not resent "
+            f"because {c.name} is not idempotent: the device may or may not have started it",
+            hint="query the device status (op_seq tells whether it started), abort it if "
+                 "needed, then start again")
+
+    def start(self, cmd: str, /, *, timeout: float | None = None, **fields: Any
+              ) -> P.Message:
+        """Start a long operation; return its ACK (``op_id``, ``duration_s``, ``records``)."""
+        c = P.command(cmd)
+        if not c.long:
+            raise InputError(f"{c.name} is not a long operation; use request()")
+        return self.request(c.name, timeout=timeout, **fields)
+
+    def wait_done(self, ack: P.Message, *, timeout: float | None = None,
+                  check: bool = True) -> P.Message:
+        """Block until the long operation ``ack`` started has ended; return its ``op_done``.
+
+        The wait reads the port (it never sleeps a computed time). Whenever the line stays
+        silent for the transport timeout it polls ``status``: that proves the device is
+        alive and recovers a lost ``op_done`` (the returned event is then rebuilt from the
+        status, with ``seq`` of the starting request).
+
+        Parameters
+        ----------
+        ack : Message
+            The reply of :meth:`start`.
+        timeout : float, optional
+            Wall-clock limit; default ``1.25 * duration_s + 5 * timeout`` (the device's
+            expected duration; an emulator in emulated time finishes much sooner).
+        check : bool
+            Raise :class:`~drivers.protocol.DeviceError` if the operation did not end OK
+            (aborted, encoder lost, watchdog, amplifier fault).
+        """
+        op_id = ack["op_id"]
+        limit = timeout if timeout is not None else 1.25 * ack["duration_s"] + 5 * self.timeout
+        t_end = time.monotonic() + limit
+        with self._lock:
+            while True:
+                ev = self._pop_event(op_id)
+                if ev is None:
+                    now = time.monotonic()
+                    if now >= t_end:
+                        raise LinkError(f"{ack.name} (op {op_id}) on {self.url} did not "
+                                        f"finish within {limit:.3g} s",
+                                        hint="the operation may still run: send abort")
+                    if self._pump(min(self.timeout, t_end - now)):
+                        continue
+                    ev = self._status_event(ack)
+                    if ev is None:
+                        continue
+                if check and ev.status != P.Status.OK:
+                    st = ev.status.name if isinstance(ev.status, P.Status) else ev.status
+                    raise P.DeviceError(ack.name, ev.status,
+                                        f"op {op_id} ended {st} after {ev['records']} records",
+                                        port=self.url)
+                return ev
+
+    def run(self, cmd: str, /, *, timeout: float | None = None, **fields: Any
+            ) -> tuple[P.Message, P.Message]:
+        """Start a long operation and wait for it: returns ``(ack, op_done)``."""
+        ack = self.start(cmd, **fields)
+        return ack, self.wait_done(ack, timeout=timeout)
+
+    def events(self) -> list[P.Message]:
+        """Take the events received so far and not yet consumed by :meth:`wait_done`."""
+        with self._lock:
+            out = list(self._events)
+            self._events.clear()
+            return out
+
+    # ------------------------------------------------------------------ internals
+
+    def _next_seq(self) -> int:
+        # 1..65535: seq 0 never appears in a request, so it can never match a stale reply
+        self._seq = self._seq % 0xFFFF + 1
+        return self._seq
+
+    def _pop_event(self, op_id: int) -> P.Message | None:
+        for ev in self._events:
+            if ev.fields.get("op_id") == op_id:
+                # drop this and any duplicate (a late event after a status recovery)
+                keep = [e for e in self._events if e.fields.get("op_id") != op_id]
+                self._events.clear()
+                self._events.extend(keep)
+                return ev
+        return None
+
+    def _status_event(self, ack: P.Message) -> P.Message | None:
+        st = self.request("status")
+        if st["op_id"] != ack["op_id"]:
+            raise LinkError(f"{ack.name} (op {ack['op_id']}) vanished on {self.url}: the "
+                            f"device reports op {st['op_id']} (was it reset?)")
+        if st["op_state"] == P.OpState.RUNNING:
+            return None
+        self.stats["events_recovered"] += 1
+        log.warning("%s: op_done for op %d not received; recovered from status", self.url,
+                    ack["op_id"])
+        return P.Message(P.Kind.EVENT, P.COMMANDS["op_done"], ack.seq, P.as_status(st["op_status"]),
+                         st.clock_ns, {"op_id": st["op_id"], "op_cmd": st["op_cmd"],
+                                       "records": st["op_records"],
+                                       "t_start_ns": st["op_t_start_ns"]})
+
+    def _write(self, data: bytes) -> None:
+        try:
+            self.port.write(data)
+        except self._serial.SerialTimeoutException:
+            raise _Failed(f"write timed out on {self.url}") from None
+        except (self._serial.SerialException, OSError) as exc:
+            raise LinkError(f"link to {self.url} lost while writing: {exc}") from None
+
+    def _read(self, wait: float) -> bytes:
+        """Bytes available within ``wait`` seconds (b"" if none)."""
+        port = self.port
+        try:
+            if self._fd is not None:
+                ready, _, _ = select.select([self._fd], [], [], max(wait, 0.0))
+                if not ready:
+                    return b""
+                return port.read(1 << 16)
+            # loop:// has no descriptor: block in pyserial for the first byte
+            port.timeout = max(wait, 0.0)
+            first = port.read(1)
+            port.timeout = 0
+            return first + port.read(port.in_waiting) if first else b""
+        except (self._serial.SerialException, OSError) as exc:
+            raise LinkError(f"link to {self.url} lost: {exc}",
+                            hint="the device or emulator closed the connection") from None
+
+    def _feed(self, data: bytes) -> list[bytes]:
+        bad = self._decoder.bad_frames
+        payloads = self._decoder.feed(data)
+        n_bad = self._decoder.bad_frames - bad
+        if n_bad:
+            self.stats["bad_frames"] += n_bad
+            log.warning("%s: %d corrupt frame(s) dropped: %s", self.url, n_bad,
+                        self._decoder.last_error)
+            self._wire_line("RX!", b"", f"bad frame: {self._decoder.last_error}")
+        return payloads
+
+    def _decode(self, payload: bytes) -> P.Message | None:
+        """Decode one received payload; queue events; None for anything unusable."""
+        self.stats["rx_frames"] += 1
+        try:
+            msg = P.decode_reply(payload)
+        except P.ProtocolError as exc:
+            self.stats["bad_messages"] += 1
+            log.warning("%s: malformed message dropped: %s", self.url, exc)
+            self._wire_line("RX!", payload, f"malformed: {exc}")
+            return None
+        self._wire_line("RX", payload, P.describe(msg))
+        if msg.kind == P.Kind.EVENT:
+            log.debug("%s: %s", self.url, P.describe(msg))
+            self._events.append(msg)
+            return None
+        return msg
+
+    def _pump(self, wait: float) -> bool:
+        """Read for up to ``wait`` s, queueing events; stale replies dropped. True if any."""
+        data = self._read(wait)
+        if not data:
+            return False
+        for payload in self._feed(data):
+            msg = self._decode(payload)
+            if msg is not None:
+                self.stats["stale_replies"] += 1
+                log.debug("%s: stale reply dropped: %s", self.url, P.describe(msg))
+        return True
+
+    def _exchange(self, c: P.Command, payload: bytes, seq: int, timeout: float | None,
+                  fail_fast: bool, summary: str = "") -> P.Message:
+        """Send one request and wait for the reply with its seq; _Failed if none."""
+        silence = self.timeout if timeout is None else float(timeout)
+        frame = encode_frame(payload)
+        if self._dirty:
+            # terminate whatever partial frame the device's receiver may hold
+            frame = b"\x00" + frame
+            self._dirty = False
+        t_send = time.monotonic()
+        self._wire_line("TX", payload, f"request {c.name} seq={seq} {summary}".rstrip())
+        self._write(frame)
+        self.stats["tx_frames"] += 1
+        t_cap = t_send + MAX_EXCHANGE_S
+        deadline = t_send + silence
+        while True:
+            now = time.monotonic()
+            if now >= deadline:
+                raise _Failed(f"no reply to {c.name} within {silence:g} s")
+            data = self._read(deadline - now)
+            if not data:
+                continue
+            bad = self._decoder.bad_frames
+            payloads = self._feed(data)
+            corrupt = self._decoder.bad_frames > bad
+            if self._decoder.pending:
+                # a long frame is still arriving: the timeout counts silence, not size
+                deadline = min(max(deadline, time.monotonic() + silence), t_cap)
+            found: P.Message | None = None
+            wrong: str | None = None
+            # decode the whole chunk: events after the reply must be queued, not lost
+            for rx in payloads:
+                msg = self._decode(rx)
+                if msg is None:
+                    continue
+                if msg.seq != seq or found is not None or wrong is not None:
+                    self.stats["stale_replies"] += 1
+                    log.debug("%s: stale reply dropped (want seq %d): %s", self.url, seq,
+                              P.describe(msg))
+                elif msg.command.id != c.id:
+                    wrong = f"reply seq {seq} is for {msg.name}, not {c.name}"
+                else:
+                    found = msg
+            if wrong is not None:
+                raise _Failed(wrong)
+            if found is not None:
+                dt = (time.monotonic() - t_send) * 1e3
+                log.debug("%s: %s seq=%d %s-> %s in %.1f ms", self.url, c.name, seq,
+                          summary + " " if summary else "", P.describe(found), dt)
+                return found
+            if corrupt and fail_fast:
+                # our reply may have been the corrupt frame: resend now, not at the timeout
+                raise _Failed(f"corrupt frame while waiting for {c.name}: "
+                              f"{self._decoder.last_error}")
+
+    def _wire_line(self, direction: str, payload: bytes, text: str) -> None:
+        if self._wire is None:
+            return
+        t = time.monotonic() - self._t0
+        self._wire.write(f"{t:12.6f} {direction:3s} {len(payload):6d} {payload.hex(' ')} | "
+                         f"{text}\n")
+        self._wire.flush()

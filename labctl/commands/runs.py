@@ -1,0 +1,225 @@
+"""``labctl runs list [DIR]`` and ``labctl runs show RUN``: what the run files say.
+
+Top level imports only typer and the standard library (start-up time); h5py, numpy and rich
+are imported inside the command bodies.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from labctl.commands.common import JSON_OPTION
+from labctl.commands.guard import guarded
+
+app = typer.Typer(no_args_is_help=True, help="List and inspect run files.")
+
+_STYLE = {
+    "success": "green",
+    "aborted": "yellow",
+    "failed": "red",
+    "incomplete": "magenta",
+    "running": "cyan",
+    "unreadable": "red",
+}
+
+
+def _status(status: str, upper: bool = False) -> str:
+    return f"[{_STYLE.get(status, 'white')}]{status.upper() if upper else status}[/]"
+
+
+def _fmt_duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    minutes, sec = divmod(seconds, 60)
+    if minutes < 60:
+        return f"{int(minutes)} min {sec:.0f} s"
+    hours, minutes = divmod(minutes, 60)
+    return f"{int(hours)} h {int(minutes)} min"
+
+
+def _fmt_time(t: Any) -> str:
+    return t.strftime("%Y-%m-%d %H:%M:%S") if t is not None else "-"
+
+
+def _fmt_value(value: Any, width: int = 70) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, str):
+        text = value
+    else:
+        text = json.dumps(value, separators=(", ", ": "), default=str)
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
+def _flatten(mapping: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    rows: list[tuple[str, Any]] = []
+    for key, value in mapping.items():
+        if isinstance(value, dict) and value and not set(value) <= {"re", "im"}:
+            rows.extend(_flatten(value, f"{prefix}{key}."))
+        else:
+            rows.append((f"{prefix}{key}", value))
+    return rows
+
+
+def _esc(value: Any, width: int = 70) -> str:
+    """A data value as display text, with rich markup characters escaped."""
+    from rich.markup import escape
+
+    return escape(_fmt_value(value, width))
+
+
+def _kv_table(title: str, rows: list[tuple[str, str]]) -> Any:
+    """Two-column table; values are rich markup (escape data with :func:`_esc`)."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(title=title, title_justify="left", show_header=False, box=None,
+                  padding=(0, 1))
+    table.add_column(style="bold", no_wrap=True)
+    table.add_column(overflow="fold")
+    for key, value in rows:
+        table.add_row(escape(key), value)
+    return table
+
+
+def _list_entry(rec: Any) -> dict[str, Any]:
+    return {
+        "file": str(rec.path),
+        "name": rec.path.name,
+        "procedure": rec.procedure,
+        "status": rec.status,
+        "message": rec.message,
+        "start_utc": rec.start_utc.isoformat() if rec.start_utc else None,
+        "end_utc": rec.end_utc.isoformat() if rec.end_utc else None,
+        "duration_s": rec.duration,
+        "key_results": rec.key_values() if rec.status != "unreadable" else {},
+        "seed": rec.seed,
+        "bench_id": rec.bench_id,
+    }
+
+
+@app.command("list")
+@guarded
+def list_(
+    directory: Path | None = typer.Argument(
+        None, help="Run directory (default: ./runs).", show_default=False),
+    json_out: bool = JSON_OPTION,
+) -> None:
+    """List the runs in DIR: procedure, start time, status, duration, key results."""
+    from labctl.console import emit_json, err
+    from labctl.store import list_runs
+
+    if directory is None and not Path("runs").exists():
+        records = []  # no run yet in the default place: an empty list, not an error
+        shown = Path("runs")
+    else:
+        shown = directory or Path("runs")
+        records = list_runs(shown)
+    if json_out:
+        emit_json({"dir": str(shown), "count": len(records),
+                   "runs": [_list_entry(r) for r in records]})
+        return
+    if not records:
+        err.print(f"no run files in {shown}")
+        return
+    from rich import box
+    from rich.table import Table
+
+    table = Table(title=f"runs in {_esc(str(shown), 200)}", title_justify="left",
+                  box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
+    # wide terminals show each file name on one line; narrow ones fold it rather than
+    # dropping columns
+    table.add_column("file", overflow="fold", min_width=16)
+    table.add_column("procedure", overflow="fold")
+    table.add_column("start (UTC)", overflow="fold")
+    table.add_column("status", no_wrap=True)
+    table.add_column("duration", justify="right", no_wrap=True)
+    table.add_column("key results", overflow="fold", min_width=10)
+    for rec in records:
+        if rec.status == "unreadable":
+            key = f"[dim]{_esc(rec.message, 200)}[/]"
+        else:
+            key = ", ".join(f"{_esc(k)}={_esc(v, 24)}" for k, v in rec.key_values().items())
+        table.add_row(_esc(rec.path.name, 200), _esc(rec.procedure or "-"),
+                      _fmt_time(rec.start_utc), _status(rec.status),
+                      _fmt_duration(rec.duration), key)
+    err.print(table)
+    counts: dict[str, int] = {}
+    for rec in records:
+        counts[rec.status] = counts.get(rec.status, 0) + 1
+    err.print(f"{len(records)} run(s): " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+
+
+@app.command("show")
+@guarded
+def show(
+    run: Path = typer.Argument(..., help="The run file (.h5).", show_default=False),
+    json_out: bool = JSON_OPTION,
+) -> None:
+    """Show everything about one run: provenance, parameters, results, links, datasets."""
+    from labctl.console import emit_json, err
+    from labctl.store import open_run
+
+    rec = open_run(run)
+    if json_out:
+        emit_json({**rec.summary(), "incomplete": rec.incomplete})
+        return
+    from rich.table import Table
+
+    if rec.status in ("incomplete", "running", "failed", "aborted"):
+        err.print(f"{_status(rec.status, upper=True)}: {_esc(rec.message, 300)}")
+    provenance = [
+        ("file", _esc(str(rec.path), 200)),
+        ("procedure", _esc(rec.procedure or "-")),
+        ("status", _status(rec.status) + (f" ({_esc(rec.message, 200)})" if rec.message else "")),
+        ("start (UTC)", rec.start_utc.isoformat() if rec.start_utc else "-"),
+        ("end (UTC)", rec.end_utc.isoformat() if rec.end_utc else "-"),
+        ("duration", _fmt_duration(rec.duration)),
+        ("seed", "-" if rec.seed is None else str(rec.seed)),
+        ("bench id", _esc(rec.bench_id or "-")),
+        ("labctl", _esc(f"{rec.labctl_version} (run file schema {rec.schema_version}, "
+                        f"h5py {rec.h5py_version}, HDF5 {rec.hdf5_version})", 200)),
+        ("command line", _esc(" ".join(rec.command_line) or "-", 500)),
+        ("default plot", _esc(rec.default or "-")),
+    ]
+    err.print(_kv_table("run", provenance))
+    for title, mapping in (("parameters", rec.params), ("bench", rec.bench),
+                           ("results", rec.results)):
+        if mapping:
+            err.print(_kv_table(title, [(k, _esc(v)) for k, v in _flatten(mapping)]))
+    if rec.provides:
+        err.print(_kv_table("provides (usable as --<role> RUN)",
+                            [(role, _esc(value)) for role, value in rec.provides.items()]))
+
+    def where(p: Path) -> str:
+        return _esc(str(p), 300) + ("" if p.exists() else " [red](missing)[/]")
+
+    if rec.links:
+        err.print(_kv_table("used runs", [(role, where(p)) for role, p in rec.links.items()]))
+    if rec.files:
+        err.print(_kv_table("files", [(f.role, where(f.path)) for f in rec.files]))
+    if rec.nxdata:
+        table = Table(title="data (NXdata groups)", title_justify="left")
+        table.add_column("group / dataset", overflow="fold")
+        table.add_column("role")
+        table.add_column("shape", no_wrap=True)
+        table.add_column("dtype")
+        table.add_column("units")
+        table.add_column("points", justify="right")
+        for g in rec.nxdata.values():
+            kind = "stream" if g.stream else "NXdata"
+            table.add_row(f"[bold]{_esc(g.name)}[/]", kind, "", "", "", str(g.points))
+            for name, ds in g.columns.items():
+                role = ("signal" if name == g.signal else "axis" if name in g.axes
+                        else "auxiliary" if name in g.auxiliary else "")
+                table.add_row(f"  {_esc(name)}", role, "x".join(map(str, ds.shape)) or "scalar",
+                              ds.dtype, _esc(ds.units or "-"), "")
+        err.print(table)
+    for note in rec.notes:
+        err.print(f"[yellow]note:[/] {_esc(note, 500)}")
