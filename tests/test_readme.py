@@ -2,7 +2,7 @@
 
 A console block line ``$ labctl ...`` is a command; a following line ``# exit N`` (optional)
 states an expected non-zero exit code. Commands run in a scratch directory with ``--out``
-pointing there when they write runs.
+(their default ``./runs``).
 """
 
 from __future__ import annotations
@@ -38,7 +38,9 @@ def test_readme_has_examples() -> None:
 @pytest.mark.parametrize(("command", "code"), readme_commands())
 def test_readme_command_runs(command: str, code: int, tmp_path: Path) -> None:
     args = shlex.split(command)[1:]
-    args = [a.replace("runs/", f"{tmp_path}/") if a.startswith("runs/") else a for a in args]
+    # files of the repository (e.g. the built-in bench) are named relative to its root
+    args = [str(ROOT / a) if not a.startswith("-") and "/" in a and (ROOT / a).exists() else a
+            for a in args]
     if args and args[0] == "runs" and len(args) > 1 and args[1] == "show":
         # show the newest run made by the map example
         made = run_labctl("map", "--resolution", "31", "--out", str(tmp_path), "--json")

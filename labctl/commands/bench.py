@@ -40,7 +40,7 @@ def check(
     err.print(f"[green]{file}: valid[/green] ({kind} bench"
               + (f", bench id {summary['bench_id']}" if summary["bench_id"] else "") + ")")
     if loaded.emulator is not None:
-        err.print("The [emulator] section is planted physics: it goes to the emulator only; "
+        err.print("The \\[emulator] section is planted physics: it goes to the emulator only; "
                   "procedures never see it.")
     table = Table(show_lines=False)
     for col in ("key", "value", "from", "units", "meaning"):
