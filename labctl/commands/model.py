@@ -182,7 +182,7 @@ def path_command(
     from labctl import plots
     from labctl.console import emit_json, err
     from labctl.errors import InputError
-    from labctl.wavemap import path_profile
+    from labctl.wavemap import EQ27, path_profile
 
     fmt = plots.check_format(figure_format)
     if not 3 <= points <= 100001:
@@ -203,9 +203,13 @@ def path_command(
                                 ("rms_change", prof.rms_change_pct / 100, "1")],
                          default=True)
         title = f"{_line_label(ctl)}, k = {k}, gains {list(g)}, lags {lag_deg} deg"
+        ideal = path_profile(k, line=EQ27, u=prof.u)  # Fig. 7a, the ideal bench, to compare
         files = plots.curves(figure_stem(run, "twr-swr"), fmt, prof.u,
-                             [(prof.twr, "TWR"), (prof.swr_inv, "SWR^-1")],
-                             xlabel="u (1)", ylabel="ratio (1)", title=title, panels=[0, 1],
+                             [(prof.twr, "TWR"), (ideal.twr, "TWR, ideal bench on Eq. 27"),
+                              (prof.swr_inv, "SWR^-1"),
+                              (ideal.swr_inv, "SWR^-1, ideal bench on Eq. 27")],
+                             xlabel="u (1)", ylabel="ratio (1)", title=title,
+                             panels=[0, 0, 1, 1], styles=["-", "--", "-", "--"],
                              panel_labels=["TWR (1)", "SWR$^{-1}$ (1)"])
         files += plots.curves(figure_stem(run, "amplitude"), fmt, prof.u,
                               [(prof.peak_change_pct, "peak a"), (prof.rms_change_pct, "RMS")],
