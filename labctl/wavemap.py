@@ -174,7 +174,12 @@ def _figures(f: np.ndarray, b: np.ndarray, scale: float
     return tw, sw, np.where(null | standing, 0, dr).astype(int)
 
 
-def _sums(bf: np.ndarray, bb: np.ndarray, phi2: Any, phi3: Any) -> tuple[Any, Any]:
+def wave_sums(bf: np.ndarray, bb: np.ndarray, phi2: Any, phi3: Any) -> tuple[Any, Any]:
+    """``(A_f, A_b) = (sum_r bf_r e^{-i phi_r}, sum_r bb_r e^{-i phi_r})`` with phi_1 = 0.
+
+    Unit drive amplitudes; ``bf``, ``bb`` are per-actuator coefficients (see
+    :func:`minima_from_coefficients`). Broadcasts over phi2, phi3 (rad).
+    """
     e2 = np.exp(-1j * np.asarray(phi2, dtype=float))
     e3 = np.exp(-1j * np.asarray(phi3, dtype=float))
     return bf[0] + bf[1] * e2 + bf[2] * e3, bb[0] + bb[1] * e2 + bb[2] * e3
@@ -381,7 +386,7 @@ def _refine_local_minima(bf: np.ndarray, bb: np.ndarray, resolution: int
 
     phi = _TWO_PI * np.arange(resolution) / resolution
     h = _TWO_PI / resolution
-    f, b = _sums(bf, bb, phi[:, None], phi[None, :])
+    f, b = wave_sums(bf, bb, phi[:, None], phi[None, :])
     tw = twr(f, b)
     found: list[tuple[float, float]] = []
     for i2, i3 in _grid_local_minima(tw):
@@ -420,7 +425,7 @@ def _refine_local_minima(bf: np.ndarray, bb: np.ndarray, resolution: int
 
 
 def _make_minimum(bf: np.ndarray, bb: np.ndarray, p: tuple[float, float]) -> Minimum | None:
-    af, ab = _sums(bf, bb, p[0], p[1])
+    af, ab = wave_sums(bf, bb, p[0], p[1])
     fa, fb = abs(complex(af)), abs(complex(ab))
     amp = fa + fb
     if not amp > 1e-9 * (np.abs(bf).sum()):
@@ -468,6 +473,23 @@ def find_minima(k: int, gains: Any = (1.0, 1.0, 1.0), phase_lags: Any = (0.0, 0.
     if min(act.gains) <= 0:
         raise InputError(f"find_minima needs all gains > 0, got {act.gains}",
                          hint="with a dead actuator the minima form lines, not points")
+    return minima_from_coefficients(bf, bb, seed_resolution)
+
+
+def minima_from_coefficients(bf: Any, bb: Any, seed_resolution: int = 96) -> list[Minimum]:
+    """:func:`find_minima` for any linear bench: ``A_f = sum_r bf_r e^{-i phi_r}``, likewise A_b.
+
+    ``bf``, ``bb`` (3 complex each) are the per-actuator coefficients of the forward and
+    backward waves for unit drive amplitudes with phase 0; the plain modal model gives them
+    from gains and lags, a calibration identifies them on the bench (any units: amplitudes
+    in the result are in the units of the coefficients). Same accuracy and ordering as
+    :func:`find_minima`.
+    """
+    bf = np.asarray(bf, dtype=complex).ravel()
+    bb = np.asarray(bb, dtype=complex).ravel()
+    if bf.shape != (_N,) or bb.shape != (_N,):
+        raise InputError(f"expected 3 forward and 3 backward coefficients, got {bf.size}, "
+                         f"{bb.size}")
     if not 16 <= int(seed_resolution) <= 1000:
         raise InputError(f"seed_resolution must be in 16..1000, got {seed_resolution}")
     points: list[tuple[float, float]] = []
@@ -573,10 +595,10 @@ def path_profile(k: int, line: Line = EQ27, u: Any = None, gains: Any = (1.0, 1.
     if u.ndim != 1 or u.size == 0 or not np.all(np.isfinite(u)):
         raise InputError("u must be a non-empty 1-D array of finite control values")
     phi2, phi3 = line.phases(u)
-    af, ab = _sums(bf, bb, phi2, phi3)
+    af, ab = wave_sums(bf, bb, phi2, phi3)
     f, b = np.abs(af), np.abs(ab)
     peak, rms = f + b, np.hypot(f, b)
-    f0, b0 = (abs(complex(z)) for z in _sums(bf, bb, *line.phases(0.0)))
+    f0, b0 = (abs(complex(z)) for z in wave_sums(bf, bb, *line.phases(0.0)))
     p0, r0 = f0 + b0, math.hypot(f0, b0)
     with np.errstate(invalid="ignore", divide="ignore"):
         pk = 100.0 * (peak / p0 - 1.0) if p0 > 0 else np.full_like(peak, np.nan)

@@ -1,0 +1,459 @@
+/*
+ * sim._squeeze: period map of the squeeze-film Reynolds solver (the C kernel).
+ *
+ * One entry point, period_map(), doing exactly the arithmetic of sim/squeeze_ref.py
+ * (period_map there is the executable specification; read its docstring for the scheme):
+ * nondimensional isothermal Reynolds equation in Q = P^2,
+ *     (P H)_tau = A(H) Q,   P = sqrt(Q),   Q = 1 on both radial edges, periodic in theta,
+ * conservative vertex-centred finite volumes in space, Crank-Nicolson in time, each step solved
+ * by Newton on sqrt(Q) with an approximately factorised ADI correction (tridiagonal solves in
+ * rho, periodic tridiagonal solves in theta), iterated until the step residual is small.
+ *
+ * Python validates every input (sim/squeeze.py); this file only re-checks array sizes.
+ * The GIL is released while the kernel runs.
+ *
+ * Array layout: unknowns are (ni, nth) C-order with ni = M - 1 interior radial nodes,
+ * radial face coefficients (M, nth); face f lies between nodes f and f + 1.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+
+#define STATUS_OK 0
+#define STATUS_INNER_NOT_CONVERGED 1
+#define STATUS_NONPOSITIVE 2
+#define STATUS_NOMEM 3
+#define MAX_SHIFTS 32
+
+typedef struct {
+    int M, ni, nth, nsteps;
+    double sigma, dtheta, dphi;
+    double af_re, af_im, ab_re, ab_im;
+    const double *rho, *r_node, *r_face;
+} problem;
+
+typedef struct {
+    int status;
+    long inner_total;
+    int inner_peak;
+    double inner_res;
+} stats;
+
+/* Work space: one malloc, carved into arrays. */
+typedef struct {
+    double *g, *wr, *wt, *bn_re, *bn_im, *bf_re, *bf_im, *wn, *wf, *wf1;
+    double *hn, *h1, *cr, *ct, *cr1, *ct1;
+    double *p, *qn, *qprev, *cst, *res, *d, *y, *delta, *op, *flux;
+    double *lo_r, *up_r, *di_r, *cp_r;
+    double *lo_t, *up_t, *di_t, *cp_t, *u_t, *v_t, *x_t, *rhs_t;
+    double *block;
+} work;
+
+static int work_alloc(work *w, const problem *pb)
+{
+    size_t ni = (size_t)pb->ni, M = (size_t)pb->M, nth = (size_t)pb->nth;
+    size_t a = ni * nth, f = M * nth;
+    size_t total = ni + M + ni + 7 * nth + 2 * a + 2 * f + 2 * a   /* geometry, levels */
+                   + 10 * a + f                                    /* step arrays */
+                   + 4 * a + 8 * nth;                              /* solver */
+    double *b = (double *)malloc(total * sizeof(double));
+    if (b == NULL) return -1;
+    w->block = b;
+#define TAKE(ptr, n) do { (ptr) = b; b += (n); } while (0)
+    TAKE(w->g, ni); TAKE(w->wr, M); TAKE(w->wt, ni);
+    TAKE(w->bn_re, nth); TAKE(w->bn_im, nth); TAKE(w->bf_re, nth); TAKE(w->bf_im, nth);
+    TAKE(w->wn, nth); TAKE(w->wf, nth); TAKE(w->wf1, nth);
+    TAKE(w->hn, a); TAKE(w->h1, a); TAKE(w->cr, f); TAKE(w->cr1, f);
+    TAKE(w->ct, a); TAKE(w->ct1, a);
+    TAKE(w->p, a); TAKE(w->qn, a); TAKE(w->qprev, a); TAKE(w->cst, a); TAKE(w->res, a); TAKE(w->d, a);
+    TAKE(w->y, a); TAKE(w->delta, a); TAKE(w->op, a); TAKE(w->di_r, a); TAKE(w->flux, f);
+    TAKE(w->lo_r, a); TAKE(w->up_r, a); TAKE(w->cp_r, a); TAKE(w->di_t, a);
+    TAKE(w->lo_t, nth); TAKE(w->up_t, nth); TAKE(w->cp_t, nth); TAKE(w->u_t, nth);
+    TAKE(w->v_t, nth); TAKE(w->x_t, nth); TAKE(w->rhs_t, nth);
+#undef TAKE
+    return 0;
+}
+
+/* Geometry factors and the spatial phasors B = a_f e^{-i phi} + a_b e^{+i phi}. */
+static void geometry(const problem *pb, work *w)
+{
+    const double *rho = pb->rho;
+    for (int i = 0; i < pb->ni; i++) {
+        w->g[i] = 1.0 / (pb->sigma * rho[i + 1] * (0.5 * (rho[i + 2] - rho[i])));
+        w->wt[i] = 1.0 / (2.0 * pb->sigma * (rho[i + 1] * rho[i + 1]) * (pb->dtheta * pb->dtheta));
+    }
+    for (int f = 0; f < pb->M; f++)
+        w->wr[f] = 0.25 * (rho[f + 1] + rho[f]) / (rho[f + 1] - rho[f]);
+    for (int j = 0; j < pb->nth; j++) {
+        double phn = j * pb->dphi, phf = phn + 0.5 * pb->dphi;
+        double cn = cos(phn), sn = sin(phn), cf = cos(phf), sf = sin(phf);
+        /* a e^{-i phi} + b e^{i phi} */
+        w->bn_re[j] = (pb->af_re * cn + pb->af_im * sn) + (pb->ab_re * cn - pb->ab_im * sn);
+        w->bn_im[j] = (pb->af_im * cn - pb->af_re * sn) + (pb->ab_im * cn + pb->ab_re * sn);
+        w->bf_re[j] = (pb->af_re * cf + pb->af_im * sf) + (pb->ab_re * cf - pb->ab_im * sf);
+        w->bf_im[j] = (pb->af_im * cf - pb->af_re * sf) + (pb->ab_im * cf + pb->ab_re * sf);
+    }
+}
+
+/* Gap at time level n: H at nodes, radial face coefficients wr H^3, theta face wt H^3, W at
+ * theta faces. */
+static void levels(const problem *pb, work *w, int n, double *hn, double *cr, double *ct,
+                   double *wf)
+{
+    const int nth = pb->nth;
+    double tau = 2.0 * M_PI * n / pb->nsteps;
+    double e_re = cos(tau), e_im = sin(tau);
+    for (int j = 0; j < nth; j++) {
+        w->wn[j] = e_re * w->bn_re[j] - e_im * w->bn_im[j];
+        wf[j] = e_re * w->bf_re[j] - e_im * w->bf_im[j];
+    }
+    for (int i = 0; i < pb->ni; i++) {
+        double rn = pb->r_node[i + 1];
+        for (int j = 0; j < nth; j++) {
+            double h = 1.0 - rn * w->wn[j];
+            double ht = 1.0 - rn * wf[j];
+            hn[i * nth + j] = h;
+            ct[i * nth + j] = w->wt[i] * (ht * ht * ht);
+        }
+    }
+    for (int f = 0; f < pb->M; f++) {
+        double rf = pb->r_face[f];
+        for (int j = 0; j < nth; j++) {
+            double h = 1.0 - rf * w->wn[j];
+            cr[f * nth + j] = w->wr[f] * (h * h * h);
+        }
+    }
+}
+
+/* out = A(H) q with Q = 1 on both radial edges. */
+static void apply_operator(const problem *pb, work *w, const double *q, const double *cr,
+                           const double *ct, double *out)
+{
+    const int nth = pb->nth, ni = pb->ni;
+    double *flux = w->flux;
+    for (int f = 0; f <= ni; f++) {
+        for (int j = 0; j < nth; j++) {
+            double qa = (f == 0) ? 1.0 : q[(f - 1) * nth + j];
+            double qb = (f == ni) ? 1.0 : q[f * nth + j];
+            flux[f * nth + j] = cr[f * nth + j] * (qb - qa);
+        }
+    }
+    for (int i = 0; i < ni; i++) {
+        const double *qi = q + (size_t)i * nth, *ci = ct + (size_t)i * nth;
+        double *oi = out + (size_t)i * nth;
+        /* theta flux at face j+1/2; the face before j = 0 is the last one (periodic) */
+        double ft_prev = ci[nth - 1] * (qi[0] - qi[nth - 1]);
+        for (int j = 0; j < nth; j++) {
+            int jp = (j + 1 == nth) ? 0 : j + 1;
+            double ft = ci[j] * (qi[jp] - qi[j]);
+            oi[j] = w->g[i] * (flux[(i + 1) * nth + j] - flux[i * nth + j]) + (ft - ft_prev);
+            ft_prev = ft;
+        }
+    }
+}
+
+/* Thomas algorithm down the radial index, all theta columns at once. */
+static void solve_radial(const problem *pb, work *w, const double *lo, const double *di,
+                         const double *up, const double *rhs, double *x)
+{
+    const int nth = pb->nth, ni = pb->ni;
+    double *cp = w->cp_r;
+    for (int j = 0; j < nth; j++) {
+        double inv = 1.0 / di[j];
+        cp[j] = up[j] * inv;
+        x[j] = rhs[j] * inv;
+    }
+    for (int i = 1; i < ni; i++) {
+        for (int j = 0; j < nth; j++) {
+            size_t k = (size_t)i * nth + j;
+            double inv = 1.0 / (di[k] - lo[k] * cp[k - nth]);
+            cp[k] = up[k] * inv;
+            x[k] = (rhs[k] - lo[k] * x[k - nth]) * inv;
+        }
+    }
+    for (int i = ni - 2; i >= 0; i--) {
+        for (int j = 0; j < nth; j++) {
+            size_t k = (size_t)i * nth + j;
+            x[k] = x[k] - cp[k] * x[k + nth];
+        }
+    }
+}
+
+/* Periodic tridiagonal solve of one row of length n >= 3 (see solve_periodic_rows). */
+static void solve_periodic(int n, const double *lo, const double *di, const double *up,
+                           const double *rhs, double *cp, double *u, double *v, double *x)
+{
+    int m = n - 1;
+    double inv = 1.0 / di[0];
+    cp[0] = up[0] * inv;
+    u[0] = rhs[0] * inv;
+    v[0] = -lo[0] * inv;
+    for (int j = 1; j < m; j++) {
+        inv = 1.0 / (di[j] - lo[j] * cp[j - 1]);
+        cp[j] = up[j] * inv;
+        u[j] = (rhs[j] - lo[j] * u[j - 1]) * inv;
+        double vr = (j == m - 1) ? -up[m - 1] : 0.0;
+        v[j] = (vr - lo[j] * v[j - 1]) * inv;
+    }
+    for (int j = m - 2; j >= 0; j--) {
+        u[j] = u[j] - cp[j] * u[j + 1];
+        v[j] = v[j] - cp[j] * v[j + 1];
+    }
+    double xl = (rhs[m] - up[m] * u[0] - lo[m] * u[m - 1])
+                / (di[m] + up[m] * v[0] + lo[m] * v[m - 1]);
+    for (int j = 0; j < m; j++) x[j] = u[j] + xl * v[j];
+    x[m] = xl;
+}
+
+/* Peaceman-Rachford shift cycle (see adi_shifts in squeeze_ref.py): geometric shifts over
+ * [1/2, beta], beta = 1/2 + 2 min(max di_r/D, max di_t/D), about one per factor e^2. di_t must hold
+ * the theta diagonal half (ct_j + ct_{j-1}) here: it is computed on the fly. */
+static int adi_shifts(const problem *pb, const work *w, double half, double *shifts)
+{
+    const int nth = pb->nth;
+    double mr = 0.0, mt = 0.0;
+    for (int i = 0; i < pb->ni; i++) {
+        for (int j = 0; j < nth; j++) {
+            size_t k = (size_t)i * nth + j;
+            int jm = (j == 0) ? nth - 1 : j - 1;
+            double dr = w->di_r[k] / w->d[k];
+            double dt = (half * (w->ct[k] + w->ct[(size_t)i * nth + jm])) / w->d[k];
+            if (dr > mr) mr = dr;
+            if (dt > mt) mt = dt;
+        }
+    }
+    double alpha = 0.5, beta = alpha + 2.0 * (mr < mt ? mr : mt);
+    int count = (int)ceil(log(beta / alpha) / 2.0);
+    if (count < 1) count = 1;
+    if (count > MAX_SHIFTS) count = MAX_SHIFTS;
+    for (int j = 0; j < count; j++) shifts[j] = alpha * pow(beta / alpha, (j + 0.5) / count);
+    return count;
+}
+
+static void swap(double **a, double **b)
+{
+    double *t = *a;
+    *a = *b;
+    *b = t;
+}
+
+/* The kernel: n_periods periods from q (in/out); sums over the last period's levels. */
+static void run(const problem *pb, work *w, double *q, double *sum_p, double *sum_h3q,
+                double *sum_pdh, int n_periods, double inner_tol, int inner_max, stats *st)
+{
+    const int nth = pb->nth, ni = pb->ni, fixed = inner_tol < 0.0;
+    const size_t a = (size_t)ni * nth;
+    const double dt = 2.0 * M_PI / pb->nsteps, half = 0.5 * dt;
+    double rmax = 0.0;
+
+    geometry(pb, w);
+    for (int period = 0; period < n_periods; period++) {
+        memset(sum_p, 0, a * sizeof(double));
+        memset(sum_h3q, 0, a * sizeof(double));
+        memset(sum_pdh, 0, a * sizeof(double));
+        levels(pb, w, 0, w->hn, w->cr, w->ct, w->wf);
+        for (int n = 0; n < pb->nsteps; n++) {
+            for (int i = 0; i < ni; i++) {
+                double mrn = -pb->r_node[i + 1];
+                for (int j = 0; j < nth; j++) {
+                    size_t k = (size_t)i * nth + j;
+                    int jm = (j == 0) ? nth - 1 : j - 1;
+                    double pk = sqrt(q[k]), h = w->hn[k];
+                    w->p[k] = pk;
+                    sum_p[k] += pk;
+                    sum_h3q[k] += h * h * h * q[k];
+                    sum_pdh[k] += pk * (mrn * (w->wf[j] - w->wf[jm]));
+                }
+            }
+            apply_operator(pb, w, q, w->cr, w->ct, w->op);
+            for (size_t k = 0; k < a; k++) w->cst[k] = w->hn[k] * w->p[k] + half * w->op[k];
+            levels(pb, w, n + 1, w->h1, w->cr1, w->ct1, w->wf1);
+            swap(&w->cr, &w->cr1);
+            swap(&w->ct, &w->ct1);
+            const double *cr = w->cr, *ct = w->ct;
+            for (int i = 0; i < ni; i++) {
+                double hg = -half * w->g[i], pg = half * w->g[i];
+                for (int j = 0; j < nth; j++) {
+                    size_t k = (size_t)i * nth + j;
+                    w->lo_r[k] = hg * cr[i * nth + j];
+                    w->up_r[k] = hg * cr[(i + 1) * nth + j];
+                    w->di_r[k] = pg * (cr[i * nth + j] + cr[(i + 1) * nth + j]);
+                }
+            }
+            /* initial guess: linear extrapolation from levels n-1, n (plain Q^n at n = 0) */
+            int extrap = n > 0;
+            for (size_t k = 0; k < a && extrap; k++)
+                if (!(2.0 * q[k] - w->qprev[k] > 0.0)) extrap = 0;
+            for (size_t k = 0; k < a; k++) w->qn[k] = extrap ? 2.0 * q[k] - w->qprev[k] : q[k];
+            int it = 0, nshift = 1;
+            double shifts[MAX_SHIFTS];
+            for (;;) {
+                apply_operator(pb, w, w->qn, cr, ct, w->op);
+                rmax = 0.0;
+                for (size_t k = 0; k < a; k++) {
+                    double pq = sqrt(w->qn[k]);
+                    double r = w->cst[k] + half * w->op[k] - w->h1[k] * pq;
+                    w->res[k] = r;
+                    w->d[k] = w->h1[k] / (2.0 * pq);
+                    double ar = fabs(r);
+                    if (!(ar <= rmax)) rmax = ar; /* also propagates NaN */
+                }
+                if (fixed) {
+                    if (it == inner_max) break;
+                } else if (rmax <= inner_tol) {
+                    break;
+                } else if (it == inner_max || !isfinite(rmax)) {
+                    st->status = STATUS_INNER_NOT_CONVERGED;
+                    break;
+                }
+                if (it == 0) nshift = (nth > 1) ? adi_shifts(pb, w, half, shifts) : 1;
+                if (nth == 1) shifts[0] = 0.5;
+                double r = shifts[it % nshift], rp = r + 0.5, r2 = 2.0 * r;
+                for (size_t k = 0; k < a; k++) w->di_t[k] = rp * w->d[k] + w->di_r[k];
+                solve_radial(pb, w, w->lo_r, w->di_t, w->up_r, w->res, w->y);
+                if (nth > 1) {
+                    for (int i = 0; i < ni; i++) {
+                        const double *ci = ct + (size_t)i * nth;
+                        const double *di = w->d + (size_t)i * nth, *yi = w->y + (size_t)i * nth;
+                        for (int j = 0; j < nth; j++) {
+                            int jm = (j == 0) ? nth - 1 : j - 1;
+                            w->lo_t[j] = -half * ci[jm];
+                            w->up_t[j] = -half * ci[j];
+                            w->x_t[j] = rp * di[j] + half * (ci[j] + ci[jm]);
+                            w->rhs_t[j] = r2 * di[j] * yi[j];
+                        }
+                        solve_periodic(nth, w->lo_t, w->x_t, w->up_t, w->rhs_t, w->cp_t,
+                                       w->u_t, w->v_t, w->delta + (size_t)i * nth);
+                    }
+                } else {
+                    for (size_t k = 0; k < a; k++) w->delta[k] = w->y[k];
+                }
+                int bad = 0;
+                for (size_t k = 0; k < a; k++) {
+                    double v = w->qn[k] + w->delta[k];
+                    w->qn[k] = v;
+                    if (!(v > 0.0) || !isfinite(v)) bad = 1;
+                }
+                it++;
+                if (bad) {
+                    st->status = STATUS_NONPOSITIVE;
+                    break;
+                }
+            }
+            st->inner_total += it;
+            if (it > st->inner_peak) st->inner_peak = it;
+            if (!(rmax <= st->inner_res)) st->inner_res = rmax;
+            if (st->status != STATUS_OK) {
+                memcpy(q, w->qn, a * sizeof(double));
+                return;
+            }
+            memcpy(w->qprev, q, a * sizeof(double));
+            memcpy(q, w->qn, a * sizeof(double));
+            swap(&w->hn, &w->h1);
+            swap(&w->wf, &w->wf1);
+        }
+    }
+}
+
+static int get_buf(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writable, const char *name)
+{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) != 0) return -1;
+    if (view->itemsize != (Py_ssize_t)sizeof(double) || view->format == NULL ||
+        strcmp(view->format, "d") != 0 || view->len != n * (Py_ssize_t)sizeof(double)) {
+        PyErr_Format(PyExc_ValueError, "%s: expected %zd contiguous float64 values", name, n);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+PyDoc_STRVAR(period_map_doc,
+"period_map(rho, r_node, r_face, q, sum_p, sum_h3q, sum_pdh, nth, dtheta, dphi, sigma,\n"
+"           af_re, af_im, ab_re, ab_im, nsteps, n_periods, inner_tol, inner_max)\n"
+"--\n\n"
+"Integrate n_periods periods of the nondimensional squeeze-film scheme from Q = q.\n\n"
+"rho, r_node: (M+1,) radial nodes and mode shape; r_face: (M,) mode shape at faces;\n"
+"q: ((M-1)*nth,) Q = P^2 at interior nodes, overwritten with the final state;\n"
+"sum_p, sum_h3q, sum_pdh: ((M-1)*nth,) outputs, sums over the last period's time levels.\n"
+"Returns (status, inner_total, inner_peak, inner_res); status 0 ok, 1 a step's Newton/ADI\n"
+"iteration did not reach inner_tol in inner_max corrections, 2 Q became <= 0 or not finite.\n"
+"inner_tol < 0: exactly inner_max corrections per step. The GIL is released while running.\n"
+"Inputs are validated by sim.squeeze; see sim/squeeze_ref.py for the scheme.");
+
+static PyObject *py_period_map(PyObject *self, PyObject *args)
+{
+    (void)self;
+    PyObject *o_rho, *o_rn, *o_rf, *o_q, *o_sp, *o_sh, *o_sd;
+    problem pb;
+    int n_periods, inner_max;
+    double inner_tol;
+    if (!PyArg_ParseTuple(args, "OOOOOOOidddddddiidi", &o_rho, &o_rn, &o_rf, &o_q, &o_sp,
+                          &o_sh, &o_sd, &pb.nth, &pb.dtheta, &pb.dphi, &pb.sigma, &pb.af_re,
+                          &pb.af_im, &pb.ab_re, &pb.ab_im, &pb.nsteps, &n_periods, &inner_tol,
+                          &inner_max))
+        return NULL;
+    Py_buffer b_rho;
+    if (PyObject_GetBuffer(o_rho, &b_rho, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) return NULL;
+    Py_ssize_t np1 = b_rho.len / (Py_ssize_t)sizeof(double);
+    PyBuffer_Release(&b_rho);
+    if (np1 < 4 || pb.nth < 1 || (pb.nth > 1 && pb.nth < 3) || pb.nsteps < 2 || n_periods < 1 ||
+        inner_max < 0) {
+        PyErr_SetString(PyExc_ValueError, "period_map: grid or count out of range");
+        return NULL;
+    }
+    pb.M = (int)(np1 - 1);
+    pb.ni = pb.M - 1;
+    Py_ssize_t a = (Py_ssize_t)pb.ni * pb.nth;
+    Py_buffer views[7];
+    PyObject *objs[7] = {o_rho, o_rn, o_rf, o_q, o_sp, o_sh, o_sd};
+    Py_ssize_t sizes[7] = {np1, np1, pb.M, a, a, a, a};
+    const char *names[7] = {"rho", "r_node", "r_face", "q", "sum_p", "sum_h3q", "sum_pdh"};
+    int got = 0;
+    for (; got < 7; got++)
+        if (get_buf(objs[got], &views[got], sizes[got], got >= 3, names[got]) != 0) break;
+    if (got < 7) {
+        for (int i = 0; i < got; i++) PyBuffer_Release(&views[i]);
+        return NULL;
+    }
+    pb.rho = (const double *)views[0].buf;
+    pb.r_node = (const double *)views[1].buf;
+    pb.r_face = (const double *)views[2].buf;
+    stats st = {STATUS_OK, 0, 0, 0.0};
+    work w;
+    int alloc_failed;
+    Py_BEGIN_ALLOW_THREADS
+    alloc_failed = work_alloc(&w, &pb);
+    if (!alloc_failed) {
+        run(&pb, &w, (double *)views[3].buf, (double *)views[4].buf, (double *)views[5].buf,
+            (double *)views[6].buf, n_periods, inner_tol, inner_max, &st);
+        free(w.block);
+    }
+    Py_END_ALLOW_THREADS
+    for (int i = 0; i < 7; i++) PyBuffer_Release(&views[i]);
+    if (alloc_failed) return PyErr_NoMemory();
+    return Py_BuildValue("(ilid)", st.status, st.inner_total, st.inner_peak, st.inner_res);
+}
+
+static PyMethodDef methods[] = {
+    {"period_map", py_period_map, METH_VARARGS, period_map_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_squeeze",
+    "C kernel of the squeeze-film solver (see sim/squeeze.py and sim/squeeze_ref.py).", -1,
+    methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__squeeze(void)
+{
+    return PyModule_Create(&module);
+}
