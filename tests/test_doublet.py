@@ -1,0 +1,58 @@
+"""Doublet fit on synthetic two-mode responses with known poles, orientation and noise."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from labctl.errors import CriterionNotMet, InputError
+from procedures.doublet import fit_doublet
+
+
+def synth(f, f1, f2, z1, z2, alpha, noise, rng, patterns=((1.0, 0.0), (-0.5, 0.87))):
+    w = 2 * np.pi * f
+    v1 = np.array([math.cos(alpha), math.sin(alpha)])
+    v2 = np.array([-math.sin(alpha), math.cos(alpha)])
+    cols = []
+    for q in patterns:
+        q = np.asarray(q)
+        y = np.zeros((f.size, 2), complex)
+        for fm, zm, v in ((f1, z1, v1), (f2, z2, v2)):
+            wm = 2 * np.pi * fm
+            y += np.outer(wm**2 / (wm**2 - w**2 + 2j * zm * wm * w), v * (v @ q))
+        cols.append(y)
+    Y = np.hstack(cols)
+    scale = np.abs(Y).max()
+    return Y + noise * scale * (rng.normal(size=Y.shape) + 1j * rng.normal(size=Y.shape))
+
+
+@pytest.mark.parametrize(("split", "alpha"), [(20.0, 0.3), (60.0, 1.1), (5.0, 0.0)])
+def test_recovers_planted_doublet(split: float, alpha: float) -> None:
+    rng = np.random.default_rng(7)
+    f0, zeta = 28000.0, 1 / 1600  # Q = 800: linewidth 35 Hz
+    f = np.linspace(f0 - 150, f0 + 150, 41)
+    Y = synth(f, f0 - split / 2, f0 + split / 2, zeta, zeta * 1.2, alpha, 1e-3, rng)
+    fit = fit_doublet(f, Y)
+    assert fit.freqs_hz[0] == pytest.approx(f0 - split / 2, abs=0.5)
+    assert fit.freqs_hz[1] == pytest.approx(f0 + split / 2, abs=0.5)
+    assert fit.split_hz == pytest.approx(split, abs=1.0)
+    assert fit.operating_hz == pytest.approx(f0, abs=0.5)
+    assert sorted(fit.zetas) == pytest.approx(sorted([zeta, 1.2 * zeta]), rel=0.05)
+    assert fit.residual_rel < 0.01
+    # the quoted uncertainties are honest: errors within 5 sigma
+    assert abs(fit.freqs_hz[0] - (f0 - split / 2)) < 5 * fit.freqs_sigma_hz[0] + 0.05
+    if split >= 20:
+        lower_mode_alpha = alpha % math.pi
+        assert abs(math.remainder(fit.orientation_rad[0] - lower_mode_alpha, math.pi)) < 0.05
+
+
+def test_refuses_too_few_points_and_nonsense() -> None:
+    with pytest.raises(InputError):
+        fit_doublet(np.arange(5.0), np.zeros((5, 4), complex))
+    rng = np.random.default_rng(0)
+    f = np.linspace(27000, 29000, 30)
+    junk = rng.normal(size=(30, 4)) + 1j * rng.normal(size=(30, 4))
+    with pytest.raises(CriterionNotMet):
+        fit_doublet(f, junk)
