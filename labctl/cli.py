@@ -42,11 +42,14 @@ def _root(
 
 
 def _register() -> None:
-    from labctl.commands import bench, model, runs
+    from labctl.commands import bench, model, runs, scan, sim
 
     model.register(app)
+    scan.register(app)
     app.add_typer(runs.app, name="runs", help="List and inspect run files.")
     app.add_typer(bench.app, name="bench", help="Bench description files and devices.")
+    app.add_typer(sim.app, name="sim", help="Squeeze-film simulator: lift and torque "
+                  "(Eqs. 19-21).")
 
 
 _register()

@@ -16,7 +16,7 @@ import numpy as np
 FORMATS = ("png", "svg", "pdf")
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -25,7 +25,7 @@ def _pyplot() -> Any:
     return plt
 
 
-def _with_ext(stem: Path, ext: str) -> Path:
+def with_ext(stem: Path, ext: str) -> Path:
     # Run names contain dots (milliseconds), so Path.with_suffix would cut them: append instead.
     return stem.parent / f"{stem.name}.{ext}"
 
@@ -64,7 +64,7 @@ def phase_map(stem: Path, fmt: str, phi2: np.ndarray, phi3: np.ndarray, values: 
     ``values`` is indexed ``[i2, i3]`` (phi2 along x, phi3 along y). ``paths`` are drawn dashed
     (the control path, as in the paper); ``points`` are marked and labelled.
     """
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.6, 4.6), dpi=150)
     mesh = ax.pcolormesh(phi2 / np.pi, phi3 / np.pi, np.asarray(values).T, shading="nearest",
                          cmap=cmap, vmin=vmin, vmax=vmax, rasterized=True)
@@ -88,11 +88,11 @@ def phase_map(stem: Path, fmt: str, phi2: np.ndarray, phi3: np.ndarray, values: 
     if paths:
         ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
     fig.tight_layout()
-    out = _with_ext(stem, fmt)
+    out = with_ext(stem, fmt)
     fig.savefig(out)
     plt.close(fig)
     g2, g3 = np.meshgrid(phi2, phi3, indexing="ij")
-    csv_path = write_csv(_with_ext(stem, "csv"), ["phi2_rad", "phi3_rad", label],
+    csv_path = write_csv(with_ext(stem, "csv"), ["phi2_rad", "phi3_rad", label],
                          [g2, g3, np.asarray(values)], comment=title)
     return [out, csv_path]
 
@@ -104,7 +104,7 @@ def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarra
 
     ``panels[i]`` puts series i in panel ``panels[i]``; ``panel_labels`` are the y labels.
     """
-    plt = _pyplot()
+    plt = pyplot()
     panels = list(panels) if panels is not None else [0] * len(series)
     npanel = max(panels) + 1
     fig, axes = plt.subplots(npanel, 1, figsize=(5.6, 2.4 + 1.8 * npanel), dpi=150,
@@ -121,9 +121,9 @@ def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarra
     axes[-1, 0].set_xlabel(xlabel)
     axes[0, 0].set_title(title, fontsize=9)
     fig.tight_layout()
-    out = _with_ext(stem, fmt)
+    out = with_ext(stem, fmt)
     fig.savefig(out)
     plt.close(fig)
-    csv_path = write_csv(_with_ext(stem, "csv"), [xlabel] + [name for _, name in series],
+    csv_path = write_csv(with_ext(stem, "csv"), [xlabel] + [name for _, name in series],
                          [x] + [y for y, _ in series], comment=title)
     return [out, csv_path]

@@ -1,0 +1,416 @@
+"""``labctl scan FILE...`` (process vibrometer scans) and ``labctl scan synth`` (make one).
+
+``labctl scan FILE...`` is short for ``labctl scan process FILE...``: the group sends anything
+that is not a sub-command name to ``process``. Top level imports only typer and the standard
+library (CLI start-up); numpy, pyuff, h5py and matplotlib load inside the command bodies.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import typer
+from typer.core import TyperGroup
+
+from labctl.commands.common import (
+    BENCH_OPTION,
+    FIGURE_FORMAT_OPTION,
+    JSON_OPTION,
+    OUT_OPTION,
+    figure_stem,
+    parse_floats,
+    start_run,
+)
+from labctl.commands.guard import guarded
+
+_DEFAULT = "process"
+
+
+class _ScanGroup(TyperGroup):
+    """A group whose default sub-command is ``process``: ``scan FILE...`` == ``scan process
+    FILE...`` (a file literally named like a sub-command needs a path, e.g. ``./synth``)."""
+
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
+        if args and args[0] not in self.commands and args[0] not in ("-h", "--help"):
+            args = [_DEFAULT, *args]
+        return super().parse_args(ctx, args)
+
+
+app = typer.Typer(
+    cls=_ScanGroup,
+    no_args_is_help=True,
+    add_completion=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+    help="Laser-vibrometer scans (section 4.2.1, Figs. 11-13): `labctl scan FILE... [OPTIONS]` "
+    "processes UFF 58 / CSV exports into TWR, SWR^-1, direction and modal purity per radius "
+    "(same as `labctl scan process`); `labctl scan synth -o FILE` writes a synthetic scan "
+    "with planted truth.",
+)
+
+
+def _geometry(bench_cfg: Any, centre: str | None, theta0_deg: float | None,
+              clockwise: bool) -> Any:
+    import math
+
+    from procedures.scan import Geometry
+
+    st = bench_cfg.stator
+    if centre is not None:
+        c = tuple(parse_floats(centre, "--centre", 2))
+    else:
+        # A bench file may state the centre and angle reference (keys the bench schema may
+        # grow); the default is the coordinate origin and theta0 = 0.
+        c = tuple(st.get("scan_centre_m", (0.0, 0.0)))
+    th0 = theta0_deg if theta0_deg is not None else float(st.get("scan_theta0_deg", 0.0))
+    return Geometry(centre=(float(c[0]), float(c[1])), theta0=math.radians(th0),
+                    r_in=float(st["r_in_m"]), r_out=float(st["r_out_m"]), clockwise=clockwise)
+
+
+def _significant(rf: Any) -> bool:
+    import math
+
+    return math.isfinite(rf.swr_inv_sigma) and abs(rf.swr_inv) > 3 * rf.swr_inv_sigma
+
+
+def _fmt(v: Any, spec: str) -> str:
+    import math
+
+    return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else \
+        format(v, spec)
+
+
+def process_command(
+    files: list[Path] = typer.Argument(..., help="Scan files (UFF 58 or CSV), one per "
+                                       "actuator-phase setting, or one holding several.",
+                                       show_default=False),
+    u: str | None = typer.Option(None, "--u", help="Control value u of each setting, in file "
+                                 "order, e.g. -1,-0.5,0,0.5,1 (default: the u the files "
+                                 "state, e.g. 'u=0.5' in UFF ID line 4).", show_default=False),
+    centre: str | None = typer.Option(None, "--centre", help="Ring centre X,Y in the scan's "
+                                      "coordinates (m). Default: origin.", show_default=False),
+    theta0_deg: float | None = typer.Option(None, "--theta0-deg", help="Scan-coordinate "
+                                            "angle of actuator 1 (deg, counter-clockwise "
+                                            "from +x about +z). Default 0.",
+                                            show_default=False),
+    clockwise: bool = typer.Option(False, "--clockwise", help="The scan's +z points away "
+                                   "from the rotor side: theta runs clockwise in its "
+                                   "coordinates (mirrors every direction)."),
+    freq: float | None = typer.Option(None, "--freq", help="Drive frequency (Hz). Default: "
+                                      "from the file or estimated from the data.",
+                                      show_default=False),
+    k: int | None = typer.Option(None, "--k", help="Working wavenumber (default: the "
+                                 "bench's stator.k).", show_default=False),
+    window: str | None = typer.Option(None, "--window", help="Window of spectrum data if the "
+                                      "file does not name it: hann, flattop or rect.",
+                                      show_default=False),
+    radius_tol: float = typer.Option(0.5e-3, "--radius-tol", help="Radius jump (m) that "
+                                     "starts a new scan radius."),
+    drop_off_annulus: bool = typer.Option(False, "--drop-off-annulus", help="Ignore points "
+                                          "off the annulus (warning) instead of refusing."),
+    line: str | None = typer.Option(None, "--line", help="Control line s2,c2,s3,c3 (units "
+                                    "of pi) for the model comparison (default Eq. 27).",
+                                    show_default=False),
+    gains: str | None = typer.Option(None, "--gains", help="Actuator gains for the model "
+                                     "comparison (default 1,1,1).", show_default=False),
+    bench: Path | None = BENCH_OPTION,
+    out: Path = OUT_OPTION,
+    figure_format: str = FIGURE_FORMAT_OPTION,
+    json_out: bool = JSON_OPTION,
+) -> None:
+    """Process vibrometer scans: per radius the wavenumber spectrum, A_f, A_b, TWR, SWR^-1,
+    direction and contamination; across settings TWR(u) against the model (Fig. 13).
+
+    `labctl scan FILE...` is the same command.
+    """
+    import math
+
+    import numpy as np
+    from rich.table import Table
+
+    from labctl import plots, scanplots
+    from labctl.config import resolve_bench
+    from labctl.console import emit_json, err, warn
+    from labctl.errors import InputError
+    from labctl.scanio import read_scan
+    from labctl.wavemap import EQ27, Line
+    from labctl.waves import check_wavenumber
+    from procedures.scan import process_scan, summary
+
+    fmt = plots.check_format(figure_format)
+    loaded = resolve_bench(bench)
+    cfg = loaded.config
+    kk = int(cfg.stator["k"]) if k is None else k
+    check_wavenumber(int(cfg.stator["n"]), kk)
+    if window is not None and window not in ("hann", "flattop", "rect"):
+        raise InputError(f"--window {window!r}: use hann, flattop or rect")
+    if freq is not None and not (math.isfinite(freq) and freq > 0):
+        raise InputError(f"--freq {freq}: must be a positive frequency in Hz")
+    if not radius_tol > 0:
+        raise InputError(f"--radius-tol {radius_tol}: must be > 0 (m)")
+    geom = _geometry(cfg, centre, theta0_deg, clockwise)
+    uu = parse_floats(u, "--u") if u else None
+    ln = Line.parse(line) if line else EQ27
+    g = parse_floats(gains, "--gains", 3) if gains else [1.0, 1.0, 1.0]
+    scans = [read_scan(f) for f in files]
+    res = process_scan(scans, k=kk, geometry=geom, u=uu, freq_hz=freq,
+                       nominal_hz=float(cfg.stator["nominal_freq_Hz"]), radius_tol=radius_tol,
+                       drop_off_annulus=drop_off_annulus, window=window, line=ln, gains=g)
+    summ = summary(res)
+    params = {"files": [str(f) for f in files], "u": uu, "k": kk,
+              "centre_m": list(geom.centre), "theta0_rad": geom.theta0,
+              "clockwise": clockwise, "freq_Hz": freq, "window": window,
+              "radius_tol_m": radius_tol, "drop_off_annulus": drop_off_annulus,
+              "line": {"s2": ln.s2, "c2": ln.c2, "s3": ln.s3, "c3": ln.c3}, "gains": g}
+    units = {s.units for s in res.settings}
+    # One unit for the run file's datasets; settings in different units (an FRF file next to
+    # a time file) are stored as they are, labelled "1", with each setting's unit in the JSON.
+    unit = units.pop() if len(units) == 1 else "1"
+    run = start_run(out, "scan", params, cfg.describe())
+    with run:
+        _write_data(run, res, unit, np)
+        files_out = scanplots.circumference_figure(figure_stem(run, "circumference"), fmt,
+                                                   res.settings, unit)
+        files_out += scanplots.complex_plane_figure(figure_stem(run, "complex-plane"), fmt,
+                                                    res.settings, unit)
+        if len(res.settings) > 1 and all(s.u is not None for s in res.settings):
+            files_out += scanplots.twr_u_figure(
+                figure_stem(run, "twr-u"), fmt, res.settings, res.model,
+                title=f"TWR(u), SWR$^{{-1}}$(u), k = {kk}; model on line "
+                f"{ln.s2:.3g},{ln.c2:.3g},{ln.s3:.3g},{ln.c3:.3g}, gains "
+                f"{','.join(f'{v:g}' for v in g)}")
+        for f in files_out:
+            run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
+        summ["run_file"] = str(run.path)
+        summ["figures"] = [str(f) for f in files_out]
+        run.set_results(summ)
+    for w in res.warnings:
+        warn(w)
+    if json_out:
+        emit_json(summ)
+        return
+    from rich import box
+
+    scale, alab = (1e6, "um") if unit == "m" else (1.0, unit)
+    for i, s in enumerate(res.settings):
+        err.print(f"setting {i}: {s.file}" + (f" [{s.label}]" if s.label else "")
+                  + f", {s.kind} data, f = {_fmt(s.freq_hz, '.2f')} Hz ({s.freq_source})")
+    table = Table(title=f"Per radius, k = {kk} (TWR 0 = travelling, 1 = standing)",
+                  box=box.SIMPLE_HEAD, padding=(0, 1), pad_edge=False,
+                  collapse_padding=True)
+    for col in ("u/set", "r mm", "k*", f"|Af| {alab}", f"|Ab| {alab}", "TWR", "+-",
+                "SWR^-1", "dir", "cont%", "ellTWR"):
+        table.add_column(col, justify="right")
+    for i, s in enumerate(res.settings):
+        tag = _fmt(s.u, "+.3g") if s.u is not None else f"#{i}"
+        for rf in s.rings:
+            table.add_row(tag, f"{1e3 * rf.radius:.1f}",
+                          str(rf.k_dominant), f"{scale * abs(rf.A_f):.3g}",
+                          f"{scale * abs(rf.A_b):.3g}", f"{rf.twr:.4f}",
+                          _fmt(rf.twr_sigma, ".4f"), f"{rf.swr_inv:+.3f}",
+                          f"{rf.direction:+d}" if _significant(rf) else f"({rf.direction:+d})",
+                          f"{rf.contamination_pct:.2f}",
+                          _fmt(rf.ellipse.twr if rf.ellipse else None, ".3f"))
+        table.add_row(tag, "all", "", "", "", f"{s.twr:.4f}",
+                      _fmt(s.twr_sigma, ".4f"), f"{s.swr_inv:+.3f}", f"{s.direction:+d}",
+                      "", "", style="bold", end_section=True)
+    err.print(table)
+    err.print("k* = dominant wavenumber; dir in () = not significant (standing within 3 "
+              "sigma); cont% = RMS share of the response outside |m| = k (noise floor in the "
+              "JSON); ellTWR = direct ellipse fit (cross-check only)")
+    if res.model is not None:
+        mt = Table(title=f"Measured against the model (line {ln}, gains {g})")
+        for col in ("u", "TWR meas.", "TWR model", "SWR^-1 meas.", "SWR^-1 model"):
+            mt.add_column(col, justify="right")
+        for row in summ["model"]["comparison"]:
+            mt.add_row(f"{row['u']:+.3g}", _fmt(row["twr_measured"], ".4f"),
+                       _fmt(row["twr_model"], ".4f"), _fmt(row["swr_inv_measured"], "+.4f"),
+                       _fmt(row["swr_inv_model"], "+.4f"))
+        err.print(mt)
+    for f in files_out:
+        err.print(f"figure: {f}")
+
+
+def _write_data(run: Any, res: Any, unit: str, np: Any) -> None:
+    """Raw amplitudes, wavenumber spectra and per-radius results into the run file."""
+    pts = [s.points for s in res.settings]
+    setting = np.concatenate([np.full(p.point.size, i) for i, p in enumerate(pts)])
+    W = np.concatenate([p.W for p in pts])
+    run.write_nxdata(
+        "points", signal=("amplitude", np.abs(W), unit),
+        axes=[("index", np.arange(W.size), "1")],
+        extra=[("W", W, unit), ("sigma", np.concatenate([p.sigma for p in pts]), unit),
+               ("point", np.concatenate([p.point for p in pts]), "1"),
+               ("setting", setting, "1"), ("ring", np.concatenate([p.ring for p in pts]), "1"),
+               ("x", np.concatenate([p.x for p in pts]), "m"),
+               ("y", np.concatenate([p.y for p in pts]), "m"),
+               ("z", np.concatenate([p.z for p in pts]), "m"),
+               ("r", np.concatenate([p.r for p in pts]), "m"),
+               ("theta", np.concatenate([p.theta for p in pts]), "rad")],
+        attrs={"convention": "w(t) = Re(W e^{i w t}); theta counter-clockwise, 0 at "
+               "actuator 1"})
+    rings = [(i, rf) for i, s in enumerate(res.settings) for rf in s.rings]
+    M = max(int(rf.m.max()) for _, rf in rings)
+    m = np.arange(-M, M + 1)
+    B = np.full((len(rings), m.size), np.nan + 0j)
+    Bs = np.full((len(rings), m.size), np.nan)
+    for j, (_, rf) in enumerate(rings):
+        sl = slice(M - int(rf.m.max()), M + int(rf.m.max()) + 1)
+        B[j, sl] = rf.B
+        Bs[j, sl] = rf.B_sigma
+    run.write_nxdata(
+        "spectra", signal=("amplitude", np.abs(B), unit),
+        axes=[("ring_index", np.arange(len(rings)), "1"), ("m", m, "1")],
+        extra=[("B", B, unit), ("B_sigma", Bs, unit),
+               ("setting", np.array([i for i, _ in rings]), "1"),
+               ("radius", np.array([rf.radius for _, rf in rings]), "m")],
+        attrs={"convention": "W(theta) = sum_m B_m e^{-i m theta}; m > 0 toward +theta; "
+               "NaN outside each ring's fitted range"})
+    col = {name: np.array([getattr(rf, name) for _, rf in rings]) for name in
+           ("twr", "twr_sigma", "twr_floor", "swr_inv", "swr_inv_sigma", "direction",
+            "k_dominant", "contamination_pct", "contamination_floor_pct", "A_f", "A_b",
+            "sigma_f", "sigma_b", "radius", "vif", "coverage_deg")}
+    run.write_nxdata(
+        "rings", signal=("twr", col["twr"], "1"),
+        axes=[("ring_index", np.arange(len(rings)), "1")],
+        extra=[("setting", np.array([i for i, _ in rings]), "1"),
+               ("radius", col["radius"], "m"), ("twr_sigma", col["twr_sigma"], "1"),
+               ("twr_floor", col["twr_floor"], "1"), ("swr_inv", col["swr_inv"], "1"),
+               ("swr_inv_sigma", col["swr_inv_sigma"], "1"),
+               ("direction", col["direction"], "1"), ("k_dominant", col["k_dominant"], "1"),
+               ("contamination", col["contamination_pct"] / 100.0, "1"),
+               ("contamination_floor", col["contamination_floor_pct"] / 100.0, "1"),
+               ("A_f", col["A_f"], unit), ("A_b", col["A_b"], unit),
+               ("sigma_f", col["sigma_f"], unit), ("sigma_b", col["sigma_b"], unit),
+               ("vif", col["vif"], "1"),
+               ("coverage", np.deg2rad(col["coverage_deg"]), "rad")],
+        default=len(res.settings) == 1)
+    if all(s.u is not None for s in res.settings):
+        uv = np.array([s.u for s in res.settings], dtype=float)
+        extra = [("swr_inv", np.array([s.swr_inv for s in res.settings]), "1"),
+                 ("twr_sigma", np.array([s.twr_sigma for s in res.settings]), "1"),
+                 ("swr_inv_sigma", np.array([s.swr_inv_sigma for s in res.settings]), "1")]
+        if res.model is not None:
+            extra += [("twr_model", res.model["at_u"]["twr"], "1"),
+                      ("swr_inv_model", res.model["at_u"]["swr_inv"], "1")]
+        run.write_nxdata("twr_u", signal=("twr", np.array([s.twr for s in res.settings]), "1"),
+                         axes=[("u", uv, "1")], extra=extra,
+                         default=len(res.settings) > 1)
+
+
+def synth_command(
+    output: Path = typer.Option(..., "-o", "--output", help="Output file (.uff, or .csv for "
+                                "the CSV format).", show_default=False),
+    u: str = typer.Option("0", "--u", help="Control values, one setting each, e.g. "
+                          "-1,-0.5,0,0.5,1 (phases from --line)."),
+    phases: str | None = typer.Option(None, "--phases", help="Drive phases phi2,phi3 in "
+                                      "units of pi per setting, ';'-separated, instead of "
+                                      "--u, e.g. '1.333,0.667;0.667,1.333'.",
+                                      show_default=False),
+    line: str | None = typer.Option(None, "--line", help="Control line s2,c2,s3,c3 (units "
+                                    "of pi; default Eq. 27).", show_default=False),
+    gains: str | None = typer.Option(None, "--gains", help="Actuator gains (default: the "
+                                     "emulated bench's, else 1,1,1).", show_default=False),
+    phase_lags_deg: str | None = typer.Option(None, "--phase-lags-deg", help="Actuator phase "
+                                              "lags in deg (default: the emulated bench's).",
+                                              show_default=False),
+    k: int | None = typer.Option(None, "--k", help="Wavenumber (default: the bench's).",
+                                 show_default=False),
+    radii: str = typer.Option("0.055,0.0625,0.07", "--radii", help="Scan radii (m)."),
+    points: int = typer.Option(48, "--points", help="Points per radius before dropping."),
+    dropped: int = typer.Option(3, "--dropped", help="Points dropped at random per radius."),
+    arc_deg: float = typer.Option(360.0, "--arc-deg", help="Angular extent of the scan."),
+    noise: float = typer.Option(0.01, "--noise", help="Standard error of each point's "
+                                "complex amplitude relative to the peak amplitude."),
+    contamination: str | None = typer.Option(None, "--contamination", help="Other "
+                                             "wavenumbers m:relative amplitude, e.g. "
+                                             "'10:0.05,-12:0.03' (m > 0 toward +theta).",
+                                             show_default=False),
+    kind: str = typer.Option("time", "--kind", help="time, frf, cross, spectrum, auto or "
+                             "phasor (CSV)."),
+    quantity: str = typer.Option("velocity", "--quantity", help="velocity, displacement or "
+                                 "acceleration."),
+    amplitude: float = typer.Option(1e-6, "--amplitude", help="Modal amplitude (m) per unit "
+                                    "normalised force."),
+    freq: float | None = typer.Option(None, "--freq", help="Drive frequency (Hz; default: "
+                                      "the bench's nominal).", show_default=False),
+    centre: str = typer.Option("0,0", "--centre", help="Ring centre X,Y in scan coordinates "
+                               "(m)."),
+    theta0_deg: float = typer.Option(0.0, "--theta0-deg", help="Scan angle of actuator 1."),
+    split: bool = typer.Option(False, "--split", help="One file per setting "
+                               "(<stem>-<i><ext>) instead of one holding all."),
+    node_dataset: int = typer.Option(15, "--node-dataset", help="UFF node dataset: 15 or "
+                                     "2411."),
+    seed: int = typer.Option(0, "--seed", help="Random seed."),
+    bench: Path | None = BENCH_OPTION,
+    json_out: bool = JSON_OPTION,
+) -> None:
+    """Write a synthetic scan of the modelled ring with planted truth (UFF 58 or CSV)."""
+    import math
+
+    from labctl.config import resolve_bench
+    from labctl.console import emit_json, err
+    from labctl.errors import InputError
+    from labctl.wavemap import EQ27, Line
+    from sim.scan_synth import SynthSpec, synthesize, write_scan
+
+    loaded = resolve_bench(bench)
+    st = loaded.config.stator
+    emu = loaded.emulator.params.get("actuators", {}) if loaded.emulator else {}
+    g = parse_floats(gains, "--gains", 3) if gains else list(emu.get("gains", [1.0] * 3))
+    lag = parse_floats(phase_lags_deg, "--phase-lags-deg", 3) if phase_lags_deg else \
+        list(emu.get("phase_lags_deg", [0.0] * 3))
+    ph = None
+    if phases:
+        ph = []
+        for part in phases.split(";"):
+            p2, p3 = parse_floats(part, "--phases", 2)
+            ph.append((p2 * math.pi, p3 * math.pi))
+    cont: dict[int, float] = {}
+    if contamination:
+        for item in contamination.split(","):
+            try:
+                m_s, a_s = item.split(":")
+                cont[int(m_s)] = float(a_s)
+            except ValueError:
+                raise InputError(f"--contamination {contamination!r}: expected m:amplitude "
+                                 "pairs", hint="e.g. --contamination 10:0.05,-12:0.03") from None
+    if node_dataset not in (15, 2411):
+        raise InputError(f"--node-dataset {node_dataset}: use 15 or 2411")
+    c = parse_floats(centre, "--centre", 2)
+    spec = SynthSpec(
+        k=int(st["k"]) if k is None else k, u=tuple(parse_floats(u, "--u")), phases=ph,
+        line=Line.parse(line) if line else EQ27, gains=tuple(g),
+        phase_lags=tuple(math.radians(v) for v in lag), amplitude_m=amplitude,
+        radii=tuple(parse_floats(radii, "--radii")), points_per_ring=points, dropped=dropped,
+        arc=math.radians(arc_deg), centre=(c[0], c[1]), theta0=math.radians(theta0_deg),
+        noise=noise, contamination=cont, kind=kind, quantity=quantity,
+        freq_hz=float(st["nominal_freq_Hz"]) if freq is None else freq, seed=seed)
+    scan = synthesize(spec)
+    written = write_scan(scan, output, split=split, node_dataset=node_dataset)
+    truth = [{"u": t.u, "phi2": t.phi2, "phi3": t.phi3, "A_f": t.A_f, "A_b": t.A_b,
+              "twr": t.twr, "swr_inv": t.swr_inv, "direction": t.direction,
+              "contamination_pct": t.contamination_pct} for t in scan.truth]
+    summ = {"procedure": "scan-synth", "files": [str(p) for p in written], "k": spec.k,
+            "kind": kind, "quantity": quantity, "noise": noise, "gains": g,
+            "phase_lags_deg": lag, "freq_Hz": spec.freq_hz, "points": len(scan.nodes),
+            "truth": truth}
+    if json_out:
+        emit_json(summ)
+        return
+    for p in written:
+        err.print(f"wrote {p}")
+    for t in truth:
+        err.print(f"  u = {t['u']}: TWR {t['twr']:.4f}, SWR^-1 {t['swr_inv']:+.4f}, "
+                  f"direction {t['direction']:+d}")
+
+
+app.command(_DEFAULT)(guarded(process_command))
+app.command("synth")(guarded(synth_command))
+
+
+def register(root: typer.Typer) -> None:
+    """Add the ``scan`` group to the root app."""
+    root.add_typer(app, name="scan", help="Laser-vibrometer scans: `labctl scan FILE...` "
+                   "(= `scan process`) gives TWR, SWR^-1, direction and modal purity per "
+                   "radius (Figs. 11-13); `labctl scan synth -o FILE` writes a synthetic scan.")
