@@ -8,6 +8,7 @@ scipy, h5py and matplotlib are imported inside the command bodies that need them
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import typer
 
@@ -35,17 +36,24 @@ def _root(
     version: bool = typer.Option(
         False, "--version", callback=_version, is_eager=True, help="Print the version."
     ),
+    wire_log: Path | None = typer.Option(
+        None, "--wire-log", help="Append every frame exchanged with the bench's devices "
+        "(time, direction, hex, decoded) to this file.", show_default=False,
+    ),
 ) -> None:
     """Lab instrument and calibration tool for a contactless rotary ultrasonic motor."""
     if debug:
         _state["debug"] = True
+    _state["wire_log"] = wire_log
 
 
 def _register() -> None:
-    from labctl.commands import bench, model, runs, scan, sim
+    from labctl.commands import bench, calibrate, emulate, model, runs, scan, sim
 
     model.register(app)
+    calibrate.register(app)
     scan.register(app)
+    emulate.register(app)
     app.add_typer(runs.app, name="runs", help="List and inspect run files.")
     app.add_typer(bench.app, name="bench", help="Bench description files and devices.")
     app.add_typer(sim.app, name="sim", help="Squeeze-film simulator: lift and torque "

@@ -99,6 +99,98 @@ SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
                                   "r applies g_r F_r cos(w t - phi_r - lag_r)", "deg",
                                   min=-180, max=180, length=-1),
         },
+        # Planted physics of sim/plant.py; docs/bench.md ("The emulator's physics") derives
+        # the defaults.
+        "ring": {
+            "freq_offset_Hz": Key("float", 35.0, "mean natural frequency of the k doublet minus "
+                                  "stator.nominal_freq_Hz", "Hz", min=-5000, max=5000),
+            "split_Hz": Key("float", 20.0, "natural frequency of the second (sine-like) doublet "
+                            "mode minus the first's", "Hz", min=-2000, max=2000),
+            "q_factor": Key("float", 700.0, "quality factor Q = 1/(2 zeta) of both doublet "
+                            "modes", "1", min=10, max=1e5),
+            "orientation_deg": Key("float", 2.0, "mechanical angle of the first doublet mode's "
+                                   "antinode (mode shape cos k(theta - psi))", "deg",
+                                   min=-180, max=180),
+            "modal_gain_m": Key("float", 3.3e-6, "physical modal amplitude at resonance per "
+                                "unit generalised force (T normalisation, drive amplitudes in "
+                                "full-scale units, gain 1)", "m", min=0, open_min=True),
+            "uniform_freq_Hz": Key("float", 24000.0, "natural frequency of the uniform (k = 0) "
+                                   "mode", "Hz", min=100, max=500000),
+            "uniform_q": Key("float", 300.0, "quality factor of the uniform mode", "1", min=1,
+                             max=1e5),
+            "contamination": Key("floats", [0.005, -0.005], "quasi-static response of the "
+                                 "k-1 and k+1 doublets relative to the working doublet's "
+                                 "resonant gain (sign: in phase / in antiphase with the force)",
+                                 "1", min=-0.5, max=0.5, length=2),
+            "drift_Hz_per_s": Key("float", 0.0, "drift of every ring natural frequency "
+                                  "(thermal), linear in emulated time", "Hz/s", min=-100,
+                                  max=100),
+        },
+        "sensors": {
+            "gain_error": Key("float", 0.005, "rms relative gain error of the vibration "
+                              "sensors (one fixed draw per sensor from the seed)", "1", min=0,
+                              max=0.5),
+            "noise_m": Key("float", 2e-8, "rms magnitude of the complex noise of a capture over "
+                           "ONE drive period; falls as 1/sqrt(N) for N periods", "m", min=0),
+            "encoder_bits": Key("int", 14, "encoder resolution: 2^bits counts per revolution",
+                                min=8, max=24),
+        },
+        "amplifiers": {
+            "gain_V": Key("float", 200.0, "amplifier output amplitude at full-scale drive", "V",
+                          min=0, open_min=True),
+            "v_max_V": Key("float", 250.0, "rated output amplitude", "V", min=0, open_min=True),
+            "current_A_per_V": Key("float", 0.001, "load current amplitude per output volt "
+                                   "(Langevin transducer at resonance)", "A/V", min=0),
+            "overcurrent_A": Key("float", 0.5, "over-current trip threshold per channel", "A",
+                                 min=0, open_min=True),
+        },
+        "rotor": {
+            "mass_kg": Key("float", 0.030, "true rotor mass (levitation: F_L(h) = m g)", "kg",
+                           min=0, open_min=True),
+            "inertia_kg_m2": Key("float", 8.4e-5, "true total moment of inertia J1 + J2", "kg m^2",
+                                 min=0, open_min=True),
+            "c0_Nm": Key("float", 3e-6, "bearing Coulomb friction torque (Eq. 29's c0)", "N m",
+                         min=0),
+            "stiction_Nm": Key("float", 4.5e-6, "bearing breakaway torque (>= c0_Nm: the dead "
+                               "zone of Fig. 14)", "N m", min=0),
+            "c1_Nms": Key("float", 1.5e-5, "linear (viscous, air Couette) drag coefficient",
+                          "N m s/rad", min=0),
+            "c2_Nms2": Key("float", 5e-6, "quadratic (aerodynamic) drag coefficient",
+                           "N m s^2/rad^2", min=0),
+            "initial_angle_rad": Key("float", 0.0, "rotor angle at power-up", "rad",
+                                     min=-1e4, max=1e4),
+            "touchdown_gap_m": Key("float", 5e-6, "smallest gap the rotor can float at; below "
+                                   "it the rotor rests on the stator", "m", min=0,
+                                   open_min=True),
+            "contact_friction": Key("float", 0.3, "friction coefficient rotor-stator when "
+                                    "touched down", "1", min=0, max=2),
+        },
+        "torsion": {
+            "pole_freq_Hz": Key("float", 3.7, "torsional pole pair (two-inertia mode) natural "
+                                "frequency", "Hz", min=0.1, max=200),
+            "pole_damping": Key("float", 0.03, "damping ratio of the pole pair", "1", min=0,
+                                max=1),
+            "zero_freq_Hz": Key("float", 8.0, "complex zero pair of u -> encoder angle; 0 = the "
+                                "encoder reads the hub inertia J2 (no complex zero); must be >= "
+                                "sqrt(1 - inertia_ratio) * pole_freq_Hz", "Hz", min=0,
+                                max=10000),
+            "inertia_ratio": Key("float", 0.3, "J2 / (J1 + J2): hub (bearing, axle, encoder "
+                                 "magnet) share of the inertia; the film drives J1 (the disk)",
+                                 "1", min=0.01, max=0.99),
+        },
+        "film": {
+            "viscosity_Pa_s": Key("float", 1.81e-5, "dynamic viscosity of the air film",
+                                  "Pa s", min=0, open_min=True),
+            "ambient_Pa": Key("float", 101325.0, "ambient pressure p_a", "Pa", min=0,
+                              open_min=True),
+        },
+        "faults": {
+            "corrupt_rate": Key("float", 0.0, "fraction of reply bytes flipped on the wire "
+                                "from power-up", "1", min=0, max=1),
+            "encoder_lost": Key("bool", False, "no encoder signal from power-up"),
+            "dead_channel": Key("int", 0, "amplifier channel dead from power-up (0: none)",
+                                min=0, max=64),
+        },
     },
 }
 
@@ -132,9 +224,14 @@ class BenchConfig:
 
 @dataclass(frozen=True)
 class EmulatorSpec:
-    """The ``[emulator]`` section, for the emulator only."""
+    """The ``[emulator]`` section, for the emulator only.
+
+    ``params`` holds every key with defaults filled in (what the emulator plants); ``written``
+    the section as the file wrote it, which names the bench.
+    """
 
     params: dict[str, Any] = field(default_factory=dict)
+    written: dict[str, Any] = field(default_factory=dict)
 
     @property
     def seed(self) -> int:
@@ -142,10 +239,14 @@ class EmulatorSpec:
 
     @property
     def bench_id(self) -> str:
-        """Stable id of an emulated bench: a hash of its planted physics and seed."""
+        """Stable id of an emulated bench: a hash of its ``[emulator]`` section and seed.
+
+        The section as written (not the filled-in defaults), so that a new default in a later
+        labctl does not orphan a bench's stored calibration.
+        """
         from labctl.benchstate import emulated_bench_id
 
-        return emulated_bench_id(self.params, self.seed)
+        return emulated_bench_id(self.written, self.seed)
 
 
 @dataclass(frozen=True)
@@ -284,7 +385,7 @@ def parse_bench(text: str, source: str) -> LoadedBench:
         source=source, emulated=has_emu, name=name, stator=st, ports=sections["ports"],
         limits=sections["limits"], rotor=sections["rotor"], controller=sections["controller"],
     )
-    emulator = EmulatorSpec(sections["emulator"]) if has_emu else None
+    emulator = EmulatorSpec(sections["emulator"], dict(raw["emulator"])) if has_emu else None
     return LoadedBench(config, emulator, explicit)
 
 

@@ -127,3 +127,38 @@ def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarra
     csv_path = write_csv(with_ext(stem, "csv"), [xlabel] + [name for _, name in series],
                          [x] + [y for y, _ in series], comment=title)
     return [out, csv_path]
+
+
+def response_figure(stem: Path, fmt: str, freqs: np.ndarray, data: np.ndarray,
+                    model_freqs: np.ndarray, model: np.ndarray, names: Sequence[str],
+                    modal_freqs: Sequence[float], *, title: str) -> list[Path]:
+    """Frequency responses (magnitude and phase) with the fitted model and the modal lines."""
+    plt = pyplot()
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(6.0, 5.6), dpi=150, sharex=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for j, name in enumerate(names):
+        c = colours[j % len(colours)]
+        ax_m.semilogy(freqs, np.abs(data[:, j]), "o", ms=3, color=c, label=name)
+        ax_m.semilogy(model_freqs, np.abs(model[:, j]), "-", lw=1, color=c)
+        ax_p.plot(freqs, np.angle(data[:, j]), "o", ms=3, color=c)
+        ax_p.plot(model_freqs, np.angle(model[:, j]), "-", lw=1, color=c)
+    for f in modal_freqs:
+        for ax in (ax_m, ax_p):
+            ax.axvline(f, color="k", ls="--", lw=0.8)
+    ax_m.set_ylabel("|response| (m per unit drive)")
+    ax_p.set_ylabel("phase (rad)")
+    ax_p.set_xlabel("drive frequency (Hz)")
+    ax_m.set_title(title, fontsize=9)
+    ax_m.legend(fontsize=7)
+    for ax in (ax_m, ax_p):
+        ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    out = with_ext(stem, fmt)
+    fig.savefig(out)
+    plt.close(fig)
+    cols = [freqs]
+    header = ["freq_Hz"]
+    for j, name in enumerate(names):
+        cols += [data[:, j].real, data[:, j].imag]
+        header += [f"Re {name} (m)", f"Im {name} (m)"]
+    return [out, write_csv(with_ext(stem, "csv"), header, cols, comment=title)]

@@ -35,6 +35,16 @@ class DoubletFit:
     zetas_sigma: tuple[float, float]
     orientation_rad: tuple[float, float]
     residual_rel: float
+    coefficients: np.ndarray | None = None  # (3, P): the two modes' residues, then a constant
+
+    def predict(self, freqs_hz: np.ndarray) -> np.ndarray:
+        """The fitted response at ``freqs_hz`` (N, P), for plots and residual checks."""
+        if self.coefficients is None:
+            raise ValueError("this fit carries no coefficients")
+        w = 2 * np.pi * np.asarray(freqs_hz, float)
+        p = np.array([2 * np.pi * self.freqs_hz[0], self.zetas[0],
+                      2 * np.pi * self.freqs_hz[1], self.zetas[1]])
+        return _basis(w, p) @ self.coefficients
 
     @property
     def q_factors(self) -> tuple[float, float]:
@@ -173,18 +183,13 @@ def fit_doublet(freqs_hz: np.ndarray, responses: np.ndarray) -> DoubletFit:
         vals, vecs = np.linalg.eigh(M)
         v = vecs[:, int(np.argmax(vals))]
         orient.append(float(math.atan2(v[1], v[0]) % math.pi))
-    modes = sorted([(q[0], q[1], sig[0], sig[1], orient[0]),
-                    (q[2], q[3], sig[2], sig[3], orient[1])])
+    modes = sorted([(q[0], q[1], sig[0], sig[1], orient[0], 0),
+                    (q[2], q[3], sig[2], sig[3], orient[1], 1)])
+    order_m = [modes[0][5], modes[1][5]]
+    coefficients = np.vstack([coef[order_m[0]], coef[order_m[1]], coef[2]]) * scale
     return DoubletFit(freqs_hz=(modes[0][0], modes[1][0]), zetas=(modes[0][1], modes[1][1]),
                       freqs_sigma_hz=(modes[0][2], modes[1][2]),
                       zetas_sigma=(modes[0][3], modes[1][3]),
-                      orientation_rad=(modes[0][4], modes[1][4]), residual_rel=rel)
+                      orientation_rad=(modes[0][4], modes[1][4]), residual_rel=rel,
+                      coefficients=coefficients)
 
-
-def doublet_response(freqs_hz: np.ndarray, fit_freqs: tuple[float, float],
-                     zetas: tuple[float, float], residues: np.ndarray) -> np.ndarray:
-    """Evaluate the model (for plots and tests): residues (2, P) complex, no constant."""
-    w = 2 * np.pi * np.asarray(freqs_hz, float)
-    p = np.array([2 * np.pi * fit_freqs[0], zetas[0], 2 * np.pi * fit_freqs[1], zetas[1]])
-    B = _basis(w, p)[:, :2]
-    return B @ np.asarray(residues, complex)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from labctl.errors import InputError
-from labctl.wavemap import Line, ideal_twr, minima_from_coefficients, wave_sums
+from labctl.wavemap import Line, ideal_twr
 
 TWO_PI = 2.0 * math.pi
 
@@ -100,82 +100,177 @@ def fit_influence(drives: np.ndarray, a_f: np.ndarray, a_b: np.ndarray) -> Influ
 
 
 @dataclass(frozen=True)
-class WavePoint:
-    """A travelling-wave point: phases (rad) where the unwanted wave vanishes."""
+class DrivePoint:
+    """A travelling-wave drive: per-channel amplitudes (fraction of full scale) and phases (rad).
 
-    phi2: float
-    phi3: float
-    direction: int  # +1: A_b = 0 (wave toward +theta); -1: A_f = 0
-    amplitude: float  # predicted |A| of the wanted wave (m) at unit drive
-    strong: bool
-
-
-def travelling_points(infl: Influence) -> list[WavePoint]:
-    """Every TWR = 0 point of the identified bench at equal unit drive amplitudes.
-
-    Uses the closed-form triangle solution of :func:`labctl.wavemap.minima_from_coefficients`
-    on the identified coefficients (strong points first).
+    ``direction`` +1 cancels A_b (a wave toward +theta), -1 cancels A_f. ``wanted`` is the
+    predicted magnitude (m) of the remaining wave.
     """
-    out = []
-    for m in minima_from_coefficients(infl.bf, infl.bb):
-        out.append(WavePoint(m.phi2, m.phi3, m.direction, m.amplitude, m.strong))
-    return out
+
+    amplitudes: tuple[float, float, float]
+    phases: tuple[float, float, float]
+    direction: int
+    wanted: float
+
+    @property
+    def drive(self) -> np.ndarray:
+        return drive_vector(self.amplitudes, self.phases)
+
+    @classmethod
+    def from_drive(cls, d: np.ndarray, direction: int, wanted: float) -> DrivePoint:
+        d = np.asarray(d, complex) * np.exp(-1j * np.angle(d[0]))  # actuator 1: phase 0
+        amps = tuple(float(v) for v in np.abs(d))
+        phases = tuple(float((-np.angle(v)) % TWO_PI) if abs(v) > 0 else 0.0 for v in d)
+        return cls(amps, (0.0, phases[1], phases[2]), direction, wanted)  # type: ignore[arg-type]
 
 
-def newton_step(infl: Influence, phases: tuple[float, float], unwanted: complex,
-                direction: int, amplitude: float) -> tuple[float, float]:
-    """One Newton step of (phi2, phi3) that drives the measured unwanted wave to zero.
+def _coeffs(infl: Influence, direction: int) -> tuple[np.ndarray, np.ndarray]:
+    """(unwanted, wanted) coefficients for a direction."""
+    return (infl.bb, infl.bf) if direction > 0 else (infl.bf, infl.bb)
 
-    The Jacobian comes from the identified coefficients; the residual is the *measured*
-    complex amplitude of the wave that should vanish (A_b for direction +1, A_f for -1).
+
+def _best_at(u: np.ndarray, w: np.ndarray, a1: float, a_cap: float, samples: int
+             ) -> tuple[float, np.ndarray] | None:
+    """Strongest wanted wave with actuator 1 at ``a1`` and channels 2, 3 within ``a_cap``."""
+    alpha = a1 * (w[0] - w[2] * u[0] / u[2])
+    beta = w[1] - w[2] * u[1] / u[2]
+    c_centre = -u[0] * a1 / u[1]          # |z3| <= cap  <=>  |z2 - c_centre| <= c_radius
+    c_radius = a_cap * abs(u[2]) / abs(u[1])
+    t = np.linspace(0.0, TWO_PI, samples, endpoint=False)
+    cand = np.concatenate([a_cap * np.exp(1j * t), c_centre + c_radius * np.exp(1j * t)])
+    z3 = -(u[0] * a1 + u[1] * cand) / u[2]
+    ok = (np.abs(cand) <= a_cap * (1 + 1e-9)) & (np.abs(z3) <= a_cap * (1 + 1e-9))
+    if not np.any(ok):
+        return None
+    cand, z3 = cand[ok], z3[ok]
+    mag = np.abs(alpha + beta * cand)
+    i = int(np.argmax(mag))
+    return float(mag[i]), np.array([a1, cand[i], z3[i]])
+
+
+def best_point(infl: Influence, direction: int, a_max: float, samples: int = 1440
+               ) -> DrivePoint:
+    """The strongest drive that cancels the unwanted wave with every channel within ``a_max``.
+
+    For a given amplitude a1 of actuator 1 (phase 0, the reference), the unwanted wave
+    ``u1 a1 + u2 z2 + u3 z3 = 0`` leaves one complex freedom: ``z3 = -(u1 a1 + u2 z2)/u3``.
+    The wanted wave is then ``alpha + beta z2``, and its magnitude is largest on the boundary
+    of the feasible set ``|z2| <= a_max``, ``|z3| <= a_max`` (an intersection of two disks in
+    the z2 plane), which is sampled densely; a1 itself is scanned over (0, a_max]. The
+    phase-only solutions of Fig. 8 (all amplitudes equal) are the special case where every
+    constraint is active; when the actuators' influences violate the triangle inequality
+    there is none, but this solution exists, with the strong actuator driven below the others.
     """
-    b = infl.bb if direction > 0 else infl.bf
-    t2 = amplitude * b[1] * np.exp(-1j * phases[0])
-    t3 = amplitude * b[2] * np.exp(-1j * phases[1])
-    J = np.array([[(-1j * t2).real, (-1j * t3).real], [(-1j * t2).imag, (-1j * t3).imag]])
-    step = np.linalg.solve(J, [unwanted.real, unwanted.imag])
-    return float(phases[0] - step[0]), float(phases[1] - step[1])
+    u, w = _coeffs(infl, direction)
+    if abs(u[2]) == 0 or abs(u[1]) == 0:
+        raise InputError("an actuator has no influence on the unwanted wave: cannot cancel it")
+    best: tuple[float, np.ndarray] | None = None
+    grid = np.linspace(a_max / 40, a_max, 40)
+    for a1 in grid:
+        got = _best_at(u, w, float(a1), a_max, samples)
+        if got is not None and (best is None or got[0] > best[0]):
+            best = got
+    if best is None:
+        raise InputError(f"no drive within {a_max:g} of full scale cancels the "
+                         f"{'backward' if direction > 0 else 'forward'} wave",
+                         hint="check the actuators' influence (labctl calibrate reports it)")
+    step = grid[1] - grid[0]
+    for a1 in np.linspace(max(best[1][0].real - step, step / 10), min(best[1][0].real + step,
+                                                                      a_max), 41):
+        got = _best_at(u, w, float(a1), a_max, samples)
+        if got is not None and got[0] > best[0]:
+            best = got
+    return DrivePoint.from_drive(best[1], direction, best[0])
 
 
-def phase_sigma(infl: Influence, phases: tuple[float, float], direction: int,
-                amplitude: float, sigma_a: float) -> tuple[float, float]:
-    """Standard errors (rad) of a point's phases from the noise ``sigma_a`` (m) of its residual."""
-    b = infl.bb if direction > 0 else infl.bf
-    t2 = amplitude * b[1] * np.exp(-1j * phases[0])
-    t3 = amplitude * b[2] * np.exp(-1j * phases[1])
-    J = np.array([[(-1j * t2).real, (-1j * t3).real], [(-1j * t2).imag, (-1j * t3).imag]])
-    Ji = np.linalg.inv(J)
-    cov = (sigma_a**2 / 2.0) * (Ji @ Ji.T)  # complex sigma splits evenly over re and im
-    return float(math.sqrt(cov[0, 0])), float(math.sqrt(cov[1, 1]))
+def correct_point(infl: Influence, point: DrivePoint, unwanted: complex, a_cap: float
+                  ) -> DrivePoint:
+    """Cancel a *measured* unwanted wave by the smallest change of channels 2 and 3.
+
+    The unwanted wave is linear in the complex drives, so the minimum-norm change
+    ``dz = -r conj(u_23) / |u_23|^2`` removes the residual r exactly if the identified
+    coefficients are right, and shrinks it by their relative error otherwise. Amplitudes stay
+    within ``a_cap``: a channel the step would push past it is held at the cap.
+    """
+    u, w = _coeffs(infl, point.direction)
+    d = point.drive.astype(complex)
+    r = complex(unwanted)
+    new = d.copy()
+    new[1:] += -r * np.conj(u[1:]) / float(np.sum(np.abs(u[1:]) ** 2))
+    # A channel pushed past the cap stays at the cap (its phase still moves) and the other
+    # one cancels the rest: predicted residual r + u . (new - d) = 0.
+    for i, j in ((1, 2), (2, 1)):
+        if abs(new[i]) > a_cap:
+            new[i] *= a_cap / abs(new[i])
+            new[j] = d[j] - (r + u[i] * (new[i] - d[i])) / u[j]
+    if np.all(np.abs(new) <= a_cap * (1 + 1e-9)):
+        return DrivePoint.from_drive(new, point.direction, float(abs(w @ new)))
+    return point  # no admissible correction: keep the point (its TWR is reported as measured)
 
 
-def line_through(plus: tuple[float, float], minus: tuple[float, float],
-                 infl: Influence, samples: int = 201) -> Line:
+def point_sigma(infl: Influence, point: DrivePoint, sigma_a: float) -> dict[str, float]:
+    """Standard errors of a point's drive (phase rad, amplitude fraction) from a residual noise
+    ``sigma_a`` (m): the minimum-norm correction maps it through ``1/|u_23|``."""
+    u, _ = _coeffs(infl, point.direction)
+    sz = sigma_a / math.sqrt(float(np.sum(np.abs(u[1:]) ** 2)))
+    amps = np.asarray(point.amplitudes)
+    return {"phi2": sz / max(amps[1], 1e-12) / math.sqrt(2),
+            "phi3": sz / max(amps[2], 1e-12) / math.sqrt(2),
+            "a2": sz / math.sqrt(2), "a3": sz / math.sqrt(2)}
+
+
+@dataclass(frozen=True)
+class ControlLine:
+    """The calibrated path: phases on an Eq. 28 line, amplitudes linear in u between the ends."""
+
+    line: Line
+    amp_plus: tuple[float, float, float]
+    amp_minus: tuple[float, float, float]
+
+    def drive(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Amplitudes and phases (each (N, 3)) at line parameters ``v`` in [-1, 1]."""
+        v = np.atleast_1d(np.asarray(v, float))
+        p2, p3 = self.line.phases(v)
+        phases = np.stack([np.zeros_like(v), p2, p3], axis=1)
+        t = ((v + 1) / 2)[:, None]
+        amps = (1 - t) * np.asarray(self.amp_minus) + t * np.asarray(self.amp_plus)
+        return amps, phases
+
+    def waves(self, infl: Influence, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        amps, phases = self.drive(v)
+        d = amps * np.exp(-1j * phases)
+        return d @ infl.bf, d @ infl.bb
+
+
+def line_through(plus: DrivePoint, minus: DrivePoint, infl: Influence,
+                 samples: int = 201) -> ControlLine:
     """The Eq. 28 line with u = +1 at ``plus`` and u = -1 at ``minus``.
 
-    Phases are defined modulo 2 pi, so four straight lines join the two points on the torus.
-    The one chosen keeps the largest minimum predicted RMS amplitude along the way: it crosses
-    the strong standing-wave region and never the weak all-in-phase corner, where the ring
-    (and with it the levitation) would collapse.
+    Phases are defined modulo 2 pi, so several straight lines join the two points on the
+    torus. The one chosen keeps the largest minimum predicted RMS amplitude along the way: it
+    crosses the strong standing-wave region and never the weak all-in-phase corner, where the
+    ring (and with it the levitation) would collapse. Among lines within 1 % of the best
+    (symmetric benches have several; the ideal bench three) the shortest is taken, which on
+    the ideal bench is Eq. 27.
     """
-    candidates: list[tuple[float, float, Line]] = []
+    candidates: list[tuple[float, float, ControlLine]] = []
     u = np.linspace(-1.0, 1.0, samples)
+    pp, pm = plus.phases[1:], minus.phases[1:]
     for d2 in (-TWO_PI, 0.0, TWO_PI):
         for d3 in (-TWO_PI, 0.0, TWO_PI):
-            m2, m3 = minus[0] + d2, minus[1] + d3
-            if abs(plus[0] - m2) > TWO_PI or abs(plus[1] - m3) > TWO_PI:
+            m2, m3 = pm[0] + d2, pm[1] + d3
+            if abs(pp[0] - m2) > TWO_PI or abs(pp[1] - m3) > TWO_PI:
                 continue
-            line = Line(s2=(plus[0] - m2) / TWO_PI, c2=(plus[0] + m2) / TWO_PI,
-                        s3=-(plus[1] - m3) / TWO_PI, c3=(plus[1] + m3) / TWO_PI)
-            p2, p3 = line.phases(u)
-            af, ab = wave_sums(infl.bf, infl.bb, p2, p3)
+            line = Line(s2=(pp[0] - m2) / TWO_PI, c2=(pp[0] + m2) / TWO_PI,
+                        s3=-(pp[1] - m3) / TWO_PI, c3=(pp[1] + m3) / TWO_PI)
+            cl = ControlLine(line, plus.amplitudes, minus.amplitudes)
+            af, ab = cl.waves(infl, u)
             worst = float(np.min(np.sqrt(np.abs(af) ** 2 + np.abs(ab) ** 2)))
-            candidates.append((worst, math.hypot(line.s2, line.s3), line))
+            candidates.append((worst, math.hypot(line.s2, line.s3), cl))
     best = max(c[0] for c in candidates)
-    # Symmetric benches have equivalent lines (the ideal bench has three); among those within
-    # 1% of the best, take the shortest, which on the ideal bench is Eq. 27.
     near = [c for c in candidates if c[0] >= 0.99 * best]
-    return _normalised(min(near, key=lambda c: c[1])[2])
+    chosen = min(near, key=lambda c: c[1])[2]
+    return ControlLine(_normalised(chosen.line), chosen.amp_plus, chosen.amp_minus)
 
 
 def _normalised(line: Line) -> Line:
@@ -203,10 +298,9 @@ def ideal_swr(u: np.ndarray, k: int = 11) -> np.ndarray:
     return np.sign(u) * (1 - t) / (1 + t)
 
 
-def line_swr(infl: Influence, line: Line, v: np.ndarray) -> np.ndarray:
+def line_swr(infl: Influence, line: ControlLine, v: np.ndarray) -> np.ndarray:
     """Predicted signed SWR^-1 along ``line`` at parameter values ``v``."""
-    p2, p3 = line.phases(np.asarray(v, float))
-    af, ab = wave_sums(infl.bf, infl.bb, p2, p3)
+    af, ab = line.waves(infl, v)
     fa, fb = np.abs(af), np.abs(ab)
     return (fa - fb) / (fa + fb)
 

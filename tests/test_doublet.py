@@ -56,3 +56,11 @@ def test_refuses_too_few_points_and_nonsense() -> None:
     junk = rng.normal(size=(30, 4)) + 1j * rng.normal(size=(30, 4))
     with pytest.raises(CriterionNotMet):
         fit_doublet(f, junk)
+
+
+def test_prediction_reproduces_the_data() -> None:
+    rng = np.random.default_rng(3)
+    f = np.linspace(27850, 28150, 41)
+    Y = synth(f, 27990, 28010, 1 / 1600, 1 / 1500, 0.4, 0.0, rng)
+    fit = fit_doublet(f, Y)
+    assert np.max(np.abs(fit.predict(f) - Y)) < 1e-6 * np.max(np.abs(Y))

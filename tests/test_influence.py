@@ -9,15 +9,15 @@ import pytest
 
 from labctl.wavemap import EQ27, find_minima, path_profile
 from procedures.influence import (
+    best_point,
+    correct_point,
     drive_vector,
     fit_influence,
     ideal_swr,
     line_swr,
     line_through,
-    newton_step,
     remap,
     symmetric_fit,
-    travelling_points,
 )
 
 K = 11
@@ -63,65 +63,75 @@ def test_exact_fit_has_no_noise_estimate() -> None:
         fit_influence(np.vstack([IDENT[0]] * 3), np.zeros(3), np.zeros(3))
 
 
-def test_travelling_points_match_the_model_minima() -> None:
+def test_best_point_is_the_phase_only_triangle_when_it_exists() -> None:
     bf, bb = truth((1, 0.8, 0.6), (0, 0, 0), scale=1.0)
     infl = fit_influence(IDENT, IDENT @ bf, IDENT @ bb)
-    pts = travelling_points(infl)
     ref = find_minima(K, gains=(1, 0.8, 0.6))
-    strong = [p for p in pts if p.strong]
-    assert len(strong) == 2
-    for p in strong:
-        m = next(m for m in ref if m.strong and m.direction == p.direction)
-        assert p.phi2 == pytest.approx(m.phi2, abs=1e-9)
-        assert p.phi3 == pytest.approx(m.phi3, abs=1e-9)
+    for d in (1, -1):
+        p = best_point(infl, d, 1.0)
+        m = next(m for m in ref if m.strong and m.direction == d)
+        assert p.amplitudes == pytest.approx((1, 1, 1), abs=2e-3)
+        assert abs(math.remainder(p.phases[1] - m.phi2, 2 * math.pi)) < 0.01
+        assert abs(math.remainder(p.phases[2] - m.phi3, 2 * math.pi)) < 0.01
+        unwanted = (bb if d > 0 else bf) @ p.drive
+        assert abs(unwanted) < 1e-12
+        assert p.wanted == pytest.approx(abs((bf if d > 0 else bb) @ p.drive), rel=1e-9)
 
 
-def test_newton_converges_on_a_model_error() -> None:
-    # The identified model is off (10% gain error on actuator 3); Newton on the measured
-    # residual still converges to the true point (linearly, at a rate of about 0.1 a step).
+def test_best_point_exists_where_the_triangle_does_not() -> None:
+    # gains 1, 0.3, 0.3 violate the triangle inequality: no phase-only TWR = 0 point
+    bf, bb = truth((1, 0.3, 0.3), (0, 0, 0), scale=1.0)
+    infl = fit_influence(IDENT, IDENT @ bf, IDENT @ bb)
+    for d in (1, -1):
+        p = best_point(infl, d, 1.0)
+        assert max(p.amplitudes) <= 1.0 + 1e-9 and p.amplitudes[0] < 0.9
+        unwanted = (bb if d > 0 else bf) @ p.drive
+        assert abs(unwanted) < 1e-12 * p.wanted
+
+
+def test_correction_converges_on_a_model_error() -> None:
+    # The identified model is off (10% error on actuator 3); corrections from the measured
+    # residual still converge to the true point (linearly, at a rate of about 0.1 a step).
     bf, bb = truth((1, 0.8, 0.6), (0.0, 0.4, -0.3))
     wrong = fit_influence(IDENT, IDENT @ bf, IDENT @ (bb * np.array([1, 1, 1.1])))
-    p = next(q for q in travelling_points(wrong) if q.strong and q.direction == 1)
-    phases = (p.phi2, p.phi3)
-    for _ in range(12):
-        d = drive_vector((1, 1, 1), (0, *phases))
-        phases = newton_step(wrong, phases, complex(bb @ d), +1, 1.0)
-    d = drive_vector((1, 1, 1), (0, *phases))
-    assert abs(bb @ d) / abs(bf @ d) < 1e-9
+    p = best_point(wrong, +1, 0.6)
+    first = abs(bb @ p.drive) / abs(bf @ p.drive)
+    for _ in range(8):
+        p = correct_point(wrong, p, complex(bb @ p.drive), 0.6)
+    assert first > 1e-3
+    assert abs(bb @ p.drive) / abs(bf @ p.drive) < 1e-8
+    assert max(p.amplitudes) <= 0.6 + 1e-9
+
+
+def _line(gains, lags=(0, 0, 0)):
+    bf, bb = truth(gains, lags, scale=1.0)
+    infl = fit_influence(IDENT, IDENT @ bf, IDENT @ bb)
+    line = line_through(best_point(infl, 1, 1.0), best_point(infl, -1, 1.0), infl)
+    return infl, line
 
 
 def test_line_avoids_the_weak_corner_and_symmetric_fit() -> None:
-    bf, bb = truth((1, 0.8, 0.6), (0, 0, 0), scale=1.0)
-    infl = fit_influence(IDENT, IDENT @ bf, IDENT @ bb)
-    pts = {p.direction: p for p in travelling_points(infl) if p.strong}
-    line = line_through((pts[1].phi2, pts[1].phi3), (pts[-1].phi2, pts[-1].phi3), infl)
-    # through the strong standing region near (pi, pi), as Eq. 27
-    p2, p3 = line.phases(0.0)
+    infl, cl = _line((1, 0.8, 0.6))
+    p2, p3 = cl.line.phases(0.0)  # through the strong standing region near (pi, pi)
     assert abs(math.remainder(p2 - math.pi, 2 * math.pi)) < 0.2
     assert abs(math.remainder(p3 - math.pi, 2 * math.pi)) < 0.2
-    for u, pt in ((1.0, pts[1]), (-1.0, pts[-1])):
-        q2, q3 = line.phases(u)
-        assert abs(math.remainder(q2 - pt.phi2, 2 * math.pi)) < 1e-9
-        assert abs(math.remainder(q3 - pt.phi3, 2 * math.pi)) < 1e-9
-    s, c = symmetric_fit(line)
+    for v in (1.0, -1.0):
+        af, ab = cl.waves(infl, np.array([v]))
+        assert min(abs(af[0]), abs(ab[0])) < 1e-9 * max(abs(af[0]), abs(ab[0]))
+    s, c = symmetric_fit(cl.line)
     assert 0.35 < s < 0.5 and c == pytest.approx(1.0, abs=0.05)
     # equal gains: the line through the exact points is Eq. 27 itself
-    bf1, bb1 = truth((1, 1, 1), (0, 0, 0), scale=1.0)
-    infl1 = fit_influence(IDENT, IDENT @ bf1, IDENT @ bb1)
-    p1 = {p.direction: p for p in travelling_points(infl1) if p.strong}
-    l1 = line_through((p1[1].phi2, p1[1].phi3), (p1[-1].phi2, p1[-1].phi3), infl1)
-    assert (l1.s2, l1.c2, l1.s3, l1.c3) == pytest.approx((EQ27.s2, EQ27.c2, EQ27.s3, EQ27.c3))
+    _, l1 = _line((1, 1, 1))
+    assert (l1.line.s2, l1.line.c2, l1.line.s3, l1.line.c3) == pytest.approx(
+        (EQ27.s2, EQ27.c2, EQ27.s3, EQ27.c3), abs=1e-3)
 
 
 def test_remap_makes_swr_follow_the_ideal_curve() -> None:
-    bf, bb = truth((1, 0.8, 0.6), (0.0, 0.5, -0.4), scale=1.0)
-    infl = fit_influence(IDENT, IDENT @ bf, IDENT @ bb)
-    pts = {p.direction: p for p in travelling_points(infl) if p.strong}
-    line = line_through((pts[1].phi2, pts[1].phi3), (pts[-1].phi2, pts[-1].phi3), infl)
+    infl, cl = _line((1, 0.8, 0.6), (0.0, 0.5, -0.4))
     v = np.linspace(-1, 1, 401)
     u = np.linspace(-1, 1, 81)
-    vu = remap(line_swr(infl, line, v), v, u)
-    got = line_swr(infl, line, vu)
+    vu = remap(line_swr(infl, cl, v), v, u)
+    got = line_swr(infl, cl, vu)
     assert np.max(np.abs(got - ideal_swr(u))) < 1e-3
     # and the ideal curve is the one of the ideal bench along Eq. 27 (+1 forward for k = 11)
     ref = path_profile(K, line=EQ27, u=u)

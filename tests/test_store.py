@@ -559,7 +559,11 @@ def test_bench_ids() -> None:
 def test_emulated_bench_id_agrees_with_config() -> None:
     config = pytest.importorskip("labctl.config")
     params = {"seed": 3, "actuators": {"gains": [1.0, 0.8, 0.6]}}
-    assert config.EmulatorSpec(params).bench_id == emulated_bench_id(params, 3)
+    assert config.EmulatorSpec(params, params).bench_id == emulated_bench_id(params, 3)
+    # the id names the section as written: filled-in defaults do not change it
+    loaded = config.parse_bench("[emulator]\nseed = 3\n[emulator.actuators]\n"
+                                "gains = [1.0, 0.8, 0.6]\n", "x.toml")
+    assert loaded.emulator.bench_id == emulated_bench_id(params, 3)
 
 
 # --------------------------------------------------------------------------------------------

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
-from labctl.commands.common import JSON_OPTION
+from labctl.commands.common import BENCH_OPTION, JSON_OPTION, OUT_OPTION
 from labctl.commands.guard import guarded
 
 app = typer.Typer(no_args_is_help=True)
@@ -48,3 +49,92 @@ def check(
     for r in rows:
         table.add_row(r["key"], str(r["value"]), r["origin"], r["units"], r["meaning"])
     err.print(table)
+
+
+@app.command("info")
+@guarded
+def info(
+    bench: Path | None = BENCH_OPTION,
+    out: Path = OUT_OPTION,
+    json_out: bool = JSON_OPTION,
+) -> None:
+    """Identify every device of the bench: FPGA (serial number = bench id), protocol,
+    amplifier channels and faults, encoder position, the calibration in use.
+
+    A device that does not answer is named with its port (exit code 3).
+    """
+    from labctl.benchctx import open_bench
+    from labctl.config import resolve_bench
+    from labctl.console import emit_json, err
+
+    loaded = resolve_bench(bench)
+    with open_bench(loaded, out=out) as (b, how):
+        data = b.info()
+    data["ports"] = how["ports"]
+    if json_out:
+        emit_json(data)
+        return
+    _print_info(data, err)
+
+
+def _print_info(data: dict, err: Any) -> None:
+    from rich.table import Table
+
+    f, a, e = data["fpga"], data["amplifiers"], data["encoder"]
+    kind = "emulated" if data["emulated"] else "real"
+    err.print(f"[bold]{data['bench'] or data['source']}[/bold] ({kind} bench), "
+              f"bench id [bold]{data['bench_id']}[/bold]")
+    err.print(f"FPGA on {f['port']}: {f['model']} serial {f['serial']}, firmware "
+              f"{f['firmware']}, protocol {f['protocol']}; {f['n_channels']} channels, "
+              f"{f['n_sensors']} sensors, encoder {f['encoder_cpr']} counts/rev; "
+              f"capabilities: {', '.join(f['capabilities'])}")
+    st = f["status"]
+    err.print(f"  outputs {'ON' if st['outputs_enabled'] else 'off'}, drive "
+              f"{st['freq_hz']:g} Hz, watchdog {st['watchdog_s']:g} s"
+              + (" (tripped)" if st["watchdog_tripped"] else ""))
+    where = "on the FPGA board" if a["shared_with_fpga"] else f"on {a['port']}"
+    err.print(f"Amplifier rack {where}: {'enabled' if a['enabled'] else 'disabled'}, "
+              f"{a['gain_v']:g} V at full scale, rated {a['v_max']:g} V")
+    table = Table(show_lines=False)
+    for col in ("channel", "enabled", "faults", "voltage V", "current A"):
+        table.add_column(col)
+    for c in a["channels"]:
+        table.add_row(str(c["channel"]), "yes" if c["enabled"] else "no",
+                      ", ".join(c["faults"]) or "-", f"{c['voltage_v']:.4g}",
+                      f"{c['current_a']:.4g}")
+    err.print(table)
+    if e.get("present"):
+        err.print(f"Encoder: {e['counts']} counts = {e['angle_rad']:.5f} rad, signal "
+                  + ("ok" if e["encoder_ok"] else "[red]LOST[/red]"))
+    cal = data["calibration"]
+    if cal:
+        ln = cal["line"]
+        err.print(f"Calibration in use: {cal['source']} (line s2={ln['s2']:.4g} "
+                  f"c2={ln['c2']:.4g} s3={ln['s3']:.4g} c3={ln['c3']:.4g}; path CRC "
+                  f"{cal['path_crc']})")
+    else:
+        err.print("Calibration in use: none (no control path loaded)")
+    for note in data["notes"]:
+        err.print(f"  note: {note}")
+
+
+@app.command("off")
+@guarded
+def off(bench: Path | None = BENCH_OPTION, json_out: bool = JSON_OPTION) -> None:
+    """Emergency stop: drive outputs off and amplifiers disabled at once (no ramp)."""
+    from drivers.bench import emergency_off
+    from labctl.benchctx import emulated_or_real, wire_log_option
+    from labctl.config import resolve_bench
+    from labctl.console import emit_json, err
+
+    loaded = resolve_bench(bench)
+    with emulated_or_real(loaded) as (fpga_url, amp_url, _handle):
+        result = emergency_off(fpga_url, amp_url, wire_log=wire_log_option())
+    fo, ao = result.get("fpga", {}), result.get("amplifiers", {})
+    if json_out:
+        emit_json({"off": True, **result})
+        return
+    err.print(f"[green]bench off[/green]: FPGA outputs "
+              f"{'ON (!)' if fo.get('outputs_enabled') else 'off'} ({fo.get('port')}), "
+              f"amplifiers {'ENABLED (!)' if ao.get('enabled') else 'disabled'} "
+              f"({ao.get('port')})")

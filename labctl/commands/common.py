@@ -49,7 +49,7 @@ def parse_floats(text: str, option: str, count: int | None = None) -> list[float
 
 
 def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | None = None,
-              links: dict | None = None):  # -> labctl.store.Run
+              links: dict | None = None, bench_id: str | None = None):  # -> store.Run
     """Create the run's HDF5 file under ``out`` and say where it is (stderr)."""
     import sys
 
@@ -57,7 +57,8 @@ def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | 
     from labctl.store import RunStore
 
     run = RunStore(out).create(procedure, params=params, bench=bench,
-                               command_line=list(sys.argv), seed=seed, links=links)
+                               command_line=list(sys.argv), seed=seed, links=links,
+                               bench_id=bench_id)
     err.print(f"run file: {run.path}")
     return run
 

@@ -1,0 +1,732 @@
+"""The FPGA board: drive, control path, modulation, sensor and encoder captures, position loop.
+
+Every FPGA command of docs/protocol.md has one method or property here. Simple settings are
+declared in one line each (:func:`drivers.limits.control` / ``measurement`` / ``action``);
+the rest are short methods that add what the wire cannot check: the bench's safety limits
+(:class:`drivers.limits.Limits`: refused, never clipped), units (radians and seconds on the
+host, counts on the wire), chunked reads of bulk data and the control-path CRC check.
+
+Conventions (NOTES.md): channel r outputs ``amplitude_r cos(w t - phase_r)``, amplitudes are
+fractions of full scale, ``phase_1 = 0`` is the reference; a sensor capture returns
+``X = (2/N) sum_j x(t_j) e^{-i w t_j}`` in metres, phase referenced to actuator 1's drive;
+u in [-1, 1], its sign is the sign of the commanded torque.
+
+Long operations (modulate, run_loop, capture_encoder, capture_sensors) block until the
+device's ``op_done`` (the transport reads the port; nothing here sleeps to time anything),
+then fetch their data. They end with :class:`~drivers.protocol.DeviceError` (``ABORTED``,
+Ctrl-C) or :class:`~labctl.errors.HardwareError` (encoder lost, amplifier fault: the message
+names the channel).
+
+Slew (see :mod:`drivers.limits`): amplitude changes are ramped by the device with
+``set_drive.ramp_s``; the driver picks the shortest legal ramp and, by default, waits until
+``status.ramping`` clears (polling ``status``; the device times the ramp).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from drivers import protocol as P
+from drivers.limits import (
+    Device,
+    Limits,
+    action,
+    as_pairs,
+    control,
+    measurement,
+    record,
+)
+from labctl.errors import HardwareError, InputError
+
+CAPABILITY_NAMES = {P.CAP_DRIVE: "drive", P.CAP_SENSORS: "sensors", P.CAP_ENCODER: "encoder",
+                    P.CAP_LOOP: "position loop", P.CAP_AMPLIFIER: "amplifier"}
+#: Amplitude of the control path when a calibration names none (fraction of full scale;
+#: lowered to the bench's limit if that is smaller).
+DEFAULT_PATH_AMPLITUDE = 0.5
+#: Grid points of a control path built from a calibration line.
+DEFAULT_PATH_POINTS = 201
+
+
+@dataclass(frozen=True)
+class Identity:
+    """Reply of ``identify``: who is on the port."""
+
+    model: str
+    serial: str
+    firmware: str
+    proto_major: int
+    proto_minor: int
+    capabilities: int
+    n_channels: int
+    n_sensors: int
+    encoder_cpr: int
+    clock_s: float = 0.0
+
+    def has(self, cap: int) -> bool:
+        return bool(self.capabilities & cap)
+
+    @property
+    def capability_names(self) -> list[str]:
+        return [name for bit, name in CAPABILITY_NAMES.items() if self.capabilities & bit]
+
+    @property
+    def protocol(self) -> str:
+        return f"{self.proto_major}.{self.proto_minor}"
+
+
+@dataclass(frozen=True)
+class FpgaStatus:
+    """Reply of ``status`` (see docs/protocol.md, 0x02), plus the device clock, s."""
+
+    outputs_enabled: bool
+    drive_mode: int
+    ramping: bool
+    freq_hz: float
+    u: float
+    path_points: int
+    path_crc: int
+    encoder_ok: bool
+    watchdog_s: float
+    watchdog_tripped: bool
+    op_state: int
+    op_cmd: int
+    op_id: int
+    op_seq: int
+    op_status: int
+    op_records: int
+    op_t_start_ns: int
+    clock_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["drive_mode"] = P.DriveMode(self.drive_mode).name.lower()
+        d["op_state"] = P.OpState(self.op_state).name.lower() \
+            if self.op_state in P.OpState._value2member_map_ else self.op_state
+        return d
+
+
+@dataclass(frozen=True)
+class SensorCapture:
+    """Result of ``capture_sensors``.
+
+    Attributes
+    ----------
+    x : ndarray, complex, shape (repeats, n_sensors)
+        Complex amplitudes X at the drive frequency, m (x(t) = Re(X e^{iwt}), phase
+        referenced to actuator 1's drive).
+    freq_hz : float
+        Drive frequency, Hz.
+    n_periods : int
+        Drive periods integrated per capture.
+    t_start_s, t_end_s : float
+        Device clock at start and end, s.
+    """
+
+    x: np.ndarray
+    freq_hz: float
+    n_periods: int
+    t_start_s: float
+    t_end_s: float
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Mean over the repeats, complex per sensor, m."""
+        return self.x.mean(axis=0)
+
+
+@dataclass(frozen=True)
+class LoopLog:
+    """Log of ``run_loop`` or ``modulate``: device times, reference and position, applied u."""
+
+    t_s: np.ndarray
+    ref_counts: np.ndarray
+    counts: np.ndarray
+    u: np.ndarray
+    cpr: int
+
+    @property
+    def theta_rad(self) -> np.ndarray:
+        return self.counts * (2 * math.pi / self.cpr)
+
+    @property
+    def ref_rad(self) -> np.ndarray:
+        return self.ref_counts * (2 * math.pi / self.cpr)
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """Position-loop settings (``configure_loop``; units as in docs/protocol.md 0x20)."""
+
+    rate_hz: float = 1000.0
+    kp: float = 0.0
+    ki: float = 0.0
+    kd: float = 0.0
+    d_filter_hz: float = 50.0
+    antiwindup: int = int(P.AntiWindup.CLAMP)
+    kaw: float = 0.0
+    u_min: float = -1.0
+    u_max: float = 1.0
+    deadzone: float = 0.0
+    dz_band: float = 0.05
+    kff_v: float = 0.0
+    u_bias: float = 0.0
+
+    @classmethod
+    def from_controller(cls, controller: Mapping[str, Any], **overrides: Any) -> LoopSettings:
+        """Defaults from a bench's ``[controller]`` section, then ``overrides``."""
+        c = dict(controller)
+        lim = float(c.get("u_limit", 1.0))
+        base = dict(rate_hz=c.get("loop_rate_Hz", 1000.0), kp=c.get("kp", 0.0),
+                    ki=c.get("ki", 0.0), kd=c.get("kd", 0.0),
+                    d_filter_hz=c.get("derivative_filter_Hz", 50.0), u_min=-lim, u_max=lim)
+        base.update(overrides)
+        return cls(**{k: v for k, v in base.items() if k in {f.name for f in fields(cls)}})
+
+
+@dataclass(frozen=True)
+class ControlPath:
+    """A control path: per-channel amplitude and phase on a uniform grid of u.
+
+    Attributes
+    ----------
+    u_min, u_max : float
+        Grid ends (the FPGA holds the end values outside).
+    amplitudes, phases_rad : ndarray, shape (n_points, n_channels)
+        Fractions of full scale, and phases (rad, unwrapped along u: the FPGA interpolates
+        linearly as given).
+    source : str
+        Where it came from (a calibration run file), for messages.
+    """
+
+    u_min: float
+    u_max: float
+    amplitudes: np.ndarray
+    phases_rad: np.ndarray
+    source: str = ""
+
+    @property
+    def n_points(self) -> int:
+        return int(self.amplitudes.shape[0])
+
+    @property
+    def n_channels(self) -> int:
+        return int(self.amplitudes.shape[1])
+
+    @property
+    def u(self) -> np.ndarray:
+        return np.linspace(self.u_min, self.u_max, self.n_points)
+
+    def at(self, u: float) -> tuple[np.ndarray, np.ndarray]:
+        """Amplitudes and phases at ``u``, interpolated as the FPGA does (ends held)."""
+        grid = self.u
+        a = np.array([np.interp(u, grid, self.amplitudes[:, r]) for r in range(self.n_channels)])
+        p = np.array([np.interp(u, grid, self.phases_rad[:, r]) for r in range(self.n_channels)])
+        return a, p
+
+    def max_slope(self, lo: float = -1.0, hi: float = 1.0) -> float:
+        """Steepest |d amplitude / du| on [lo, hi], per unit u (fraction of full scale)."""
+        grid = self.u
+        slope = np.abs(np.diff(self.amplitudes, axis=0)) / np.diff(grid)[:, None]
+        seg_lo, seg_hi = grid[:-1], grid[1:]
+        inside = (seg_hi >= lo) & (seg_lo <= hi)
+        return float(np.max(slope[inside], initial=0.0))
+
+    def request_fields(self) -> dict[str, Any]:
+        """The ``load_path`` request fields (records point-major, channel-minor)."""
+        return dict(u_min=self.u_min, u_max=self.u_max, n_points=self.n_points,
+                    n_channels=self.n_channels,
+                    points={"amplitude": self.amplitudes.reshape(-1),
+                            "phase_rad": self.phases_rad.reshape(-1)})
+
+    def crc(self) -> int:
+        """CRC-32 of the ``load_path`` body: what the device reports as ``path_crc``."""
+        return P.path_crc(P.encode_request("load_path", 1, **self.request_fields()))
+
+    @classmethod
+    def from_calibration(cls, cal: Mapping[str, Any], n_channels: int, *,
+                         default_amplitude: float = DEFAULT_PATH_AMPLITUDE,
+                         n_points: int = DEFAULT_PATH_POINTS, source: str = ""
+                         ) -> ControlPath:
+        """The path of a calibration: the line ``phi_2 = (s2 u + c2) pi``,
+        ``phi_3 = (-s3 u + c3) pi``, ``phi_1 = 0`` (NOTES.md, the general form of Eq. 28).
+
+        Parameters
+        ----------
+        cal : mapping
+            ``{"table": {"u_min", "u_max", "amplitudes", "phases_rad"}}`` (the calibrated
+            path as the FPGA holds it; takes precedence), or
+            ``{"line": {"s2", "c2", "s3", "c3"}, "amplitudes": ...}``. ``amplitudes`` is
+            optional: one number (every channel), one per channel, or one row per point of
+            a grid ``"u"`` (a list of increasing u; interpolated onto this path's grid).
+            Without it every channel runs at ``default_amplitude``.
+        n_channels : int
+            The FPGA's drive channels; the line is defined for 3.
+
+        Raises
+        ------
+        InputError
+            A calibration without a line, with missing or non-finite coefficients, for
+            another number of actuators, or with amplitudes of the wrong shape.
+        """
+        where = f"calibration{f' from {source}' if source else ''}"
+        table = cal.get("table") if isinstance(cal, Mapping) else None
+        if table is not None:  # a calibrated path table (remapped u, levelled amplitudes)
+            try:
+                amps = np.asarray(table["amplitudes"], float)
+                phases = np.asarray(table["phases_rad"], float)
+                u_lo, u_hi = float(table["u_min"]), float(table["u_max"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise InputError(f"{where}: bad control-path table ({exc})") from None
+            if amps.ndim != 2 or amps.shape != phases.shape or amps.shape[1] != n_channels \
+                    or not (np.all(np.isfinite(amps)) and np.all(np.isfinite(phases))):
+                raise InputError(f"{where}: the control-path table must hold finite "
+                                 f"(points, {n_channels}) amplitudes and phases")
+            return cls(u_lo, u_hi, amps, phases, source)
+        line = cal.get("line") if isinstance(cal, Mapping) else None
+        if not isinstance(line, Mapping):
+            raise InputError(f"{where}: no 'line' entry (s2, c2, s3, c3)",
+                             hint="run the calibration procedure again, or pass another "
+                                  "calibration run")
+        try:
+            s2, c2, s3, c3 = (float(line[k]) for k in ("s2", "c2", "s3", "c3"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{where}: line needs numbers s2, c2, s3, c3 ({exc})") from None
+        if not all(math.isfinite(v) for v in (s2, c2, s3, c3)):
+            raise InputError(f"{where}: line coefficients must be finite")
+        if n_channels != 3:
+            raise InputError(f"{where}: the calibration line (phi_2, phi_3) is defined for 3 "
+                             f"actuators; this FPGA drives {n_channels}")
+        u = np.linspace(-1.0, 1.0, n_points)
+        phases = np.stack([np.zeros_like(u), (s2 * u + c2) * math.pi,
+                           (-s3 * u + c3) * math.pi], axis=1)
+        if cal.get("u") is not None and cal.get("amplitudes") is not None:
+            amps = _grid_amplitudes(cal, u, n_channels, where)
+        else:
+            amps = _path_amplitudes(cal.get("amplitudes"), u, n_channels, default_amplitude,
+                                    where)
+        return cls(-1.0, 1.0, amps, phases, source)
+
+
+def _path_amplitudes(spec: Any, u: np.ndarray, n: int, default: float, where: str
+                     ) -> np.ndarray:
+    if spec is None:
+        return np.full((u.size, n), float(default))
+    a = np.asarray(spec, dtype=float)
+    if a.ndim == 0:
+        return np.full((u.size, n), float(a))
+    if a.ndim == 1 and a.size == n:
+        return np.tile(a, (u.size, 1))
+    if a.ndim == 2 and a.shape[1] == n:
+        raise InputError(f"{where}: per-point amplitudes need their own grid 'u'")
+    raise InputError(f"{where}: 'amplitudes' must be one number, {n} numbers (one per "
+                     f"channel) or rows of {n} on a grid 'u'; got shape {a.shape}")
+
+
+def _grid_amplitudes(cal: Mapping[str, Any], u: np.ndarray, n: int, where: str) -> np.ndarray:
+    grid = np.asarray(cal["u"], dtype=float)
+    a = np.asarray(cal["amplitudes"], dtype=float)
+    if a.shape != (grid.size, n) or np.any(np.diff(grid) <= 0):
+        raise InputError(f"{where}: 'amplitudes' on a grid 'u' must be {grid.size} rows of "
+                         f"{n} with u increasing")
+    return np.stack([np.interp(u, grid, a[:, r]) for r in range(n)], axis=1)
+
+
+class Fpga(Device):
+    """The FPGA board (every FPGA command of protocol 1.0).
+
+    Parameters
+    ----------
+    transport : drivers.transport.Transport
+        Its link.
+    limits : Limits
+        The bench's safety limits.
+    identity : Identity, optional
+        Its ``identify`` reply, if already known (else asked now).
+
+    Notes
+    -----
+    The driver tracks what the device outputs (outputs on/off, the drive it ramps towards,
+    the loaded path) to apply the slew limit; :meth:`sync` re-reads it from ``status``.
+    """
+
+    # ---- one line per command (PyMeasure style) -------------------------------------------
+    status_record = measurement("status", FpgaStatus, "Snapshot: outputs, watchdog, last op.")
+    frequency_hz = control("set_frequency", "freq_hz", readback="freq_hz",
+                           doc="Drive frequency of all channels, Hz (phase-continuous).")
+    watchdog_s = control("set_watchdog", "timeout_s", readback="watchdog_s",
+                         doc="Watchdog time, s: outputs off after this long without traffic.")
+    abort = action("abort", "End the running long operation at once (outputs keep values).")
+
+    def __init__(self, transport: Any, *, limits: Limits | None = None,
+                 identity: Identity | None = None) -> None:
+        super().__init__(transport, limits=limits, name="FPGA")
+        self.identity = identity or self.identify()
+        self.path: ControlPath | None = None
+        self.path_crc = 0
+        n = self.identity.n_channels
+        self._outputs_on = False
+        self._drive = np.zeros(n)        # amplitudes the device outputs (after its ramp)
+        self._ramp_from = np.zeros(n)    # where the last ramp started (worst case mid-ramp)
+        self._mode = P.DriveMode.DIRECT
+        self._u = 0.0
+        #: Called with the device's text on an AMP_FAULT; returns the channels' description.
+        self.describe_amp_fault: Callable[[], str] | None = None
+
+    # ---- identity and state ----------------------------------------------------------------
+    @property
+    def n_channels(self) -> int:
+        return self.identity.n_channels
+
+    @property
+    def n_sensors(self) -> int:
+        return self.identity.n_sensors
+
+    @property
+    def encoder_cpr(self) -> int:
+        return self.identity.encoder_cpr
+
+    @property
+    def serial(self) -> str:
+        return self.identity.serial
+
+    def identify(self) -> Identity:
+        """Who is on the port; refuses a device of another protocol major version."""
+        ident = record(Identity, self.transport.request("identify"))
+        if ident.proto_major != P.PROTOCOL_MAJOR:
+            raise HardwareError(
+                f"the device on {self.port} speaks protocol {ident.protocol}; labctl speaks "
+                f"{P.PROTOCOL_MAJOR}.{P.PROTOCOL_MINOR}",
+                hint="update labctl or the device firmware")
+        return ident
+
+    def status(self) -> FpgaStatus:
+        """Snapshot of the device (``status``)."""
+        return self.status_record()
+
+    def sync(self) -> FpgaStatus:
+        """Re-read the outputs state from the device (after an open, a trip, a watchdog)."""
+        st = self.status()
+        self._outputs_on = bool(st.outputs_enabled)
+        self._mode = P.DriveMode(st.drive_mode) if st.drive_mode in (0, 1) else self._mode
+        self._u = st.u
+        if not st.path_points:
+            self.path, self.path_crc = None, 0
+        elif st.path_crc != self.path_crc:
+            self.path = None      # the device holds a path this driver did not load
+            self.path_crc = st.path_crc
+        return st
+
+    @property
+    def outputs_enabled(self) -> bool:
+        """Drive outputs on (from the device's ``status``)."""
+        return bool(self.status().outputs_enabled)
+
+    @outputs_enabled.setter
+    def outputs_enabled(self, on: bool) -> None:
+        self.output_enable(on)
+
+    def outputs_off(self) -> None:
+        """Drive outputs off at once (the emergency stop; always accepted)."""
+        self._request("output_enable", enable=False)
+        self._outputs_on = False
+
+    def output_enable(self, on: bool) -> None:
+        """Outputs on or off. On applies the latched drive at once, so it is refused if that
+        drive is larger than one slew step: enable at zero, then ramp with :meth:`set_drive`.
+        """
+        if not on:
+            self.outputs_off()
+            return
+        if not self._outputs_on:
+            self.limits.check_step(np.zeros_like(self._drive), self._drive, "output_enable(1)")
+        self._request("output_enable", enable=True)
+        self._outputs_on = True
+        self._ramp_from = self._drive.copy()
+
+    # ---- direct drive ------------------------------------------------------------------------
+    def set_drive(self, amplitudes: Sequence[float], phases_rad: Sequence[float], *,
+                  ramp_s: float | None = None, wait: bool = True) -> float:
+        """Set every channel's amplitude and phase atomically (device-ramped).
+
+        Parameters
+        ----------
+        amplitudes : sequence of float
+            Per channel, fraction of full scale, each within the bench's limit.
+        phases_rad : sequence of float
+            Per channel, rad (channel r outputs a_r cos(w t - phi_r)); phase_1 = 0 is the
+            reference by convention (not enforced).
+        ramp_s : float, optional
+            Ramp time, s. Default: the shortest the slew limit allows (0 with outputs off).
+            A shorter one is refused.
+        wait : bool
+            Wait until the device reports the ramp finished.
+
+        Returns
+        -------
+        float
+            The ramp time used, s.
+
+        Raises
+        ------
+        InputError
+            Wrong number of channels, an amplitude above the limit, a ramp too fast.
+        """
+        n = self.n_channels
+        a = as_pairs(amplitudes, n, "set_drive amplitudes")
+        ph = as_pairs(phases_rad, n, "set_drive phases_rad")
+        self.limits.check_amplitudes(a, "set_drive")
+        if self._outputs_on:
+            # mid-ramp the device may be anywhere between the last start and target
+            worst = np.maximum(np.abs(a - self._drive), np.abs(a - self._ramp_from))
+            need = float(np.max(worst, initial=0.0)) / self.limits.max_slew_per_s
+            if ramp_s is None:
+                ramp_s = need
+            else:
+                self.limits.check_ramp(np.zeros(n), worst, float(ramp_s), "set_drive")
+        ramp_s = float(ramp_s or 0.0)
+        if ramp_s > 60.0:
+            raise InputError(f"set_drive: a {ramp_s:.3g} s ramp exceeds the protocol's 60 s",
+                             hint="change the amplitude in smaller steps")
+        self._request("set_drive", ramp_s=ramp_s, channels={"amplitude": a, "phase_rad": ph})
+        self._ramp_from = self._drive.copy() if self._outputs_on else a.copy()
+        self._drive = a.copy()
+        self._mode = P.DriveMode.DIRECT
+        if wait and ramp_s > 0 and self._outputs_on:
+            self.wait_ramp(ramp_s)
+        return ramp_s
+
+    def wait_ramp(self, ramp_s: float) -> None:
+        """Poll ``status`` until the device's ramp has ended (bounded wall time)."""
+        t_end = time.monotonic() + 1.25 * ramp_s + 5 * getattr(self.transport, "timeout", 1.0)
+        pause = min(0.02, max(ramp_s / 20, 0.001))
+        while self.transport.request("status")["ramping"]:
+            if time.monotonic() > t_end:
+                raise HardwareError(f"the FPGA on {self.port} still ramps after "
+                                    f"{1.25 * ramp_s:.3g} s (ramp of {ramp_s:.3g} s)")
+            time.sleep(pause)   # a poll interval; the device times the ramp itself
+        self._ramp_from = self._drive.copy()
+
+    def ramp_to_zero(self, wait: bool = True) -> float:
+        """Ramp every amplitude to zero at the slew limit (phases kept where known)."""
+        n = self.n_channels
+        phases = self.path.at(self._u)[1] if (self._mode == P.DriveMode.PATH and self.path) \
+            else np.zeros(n)
+        return self.set_drive(np.zeros(n), phases, wait=wait)
+
+    # ---- control path ------------------------------------------------------------------------
+    def load_path(self, path: ControlPath) -> int:
+        """Load a control path; check the device's CRC of it. Returns the CRC.
+
+        Raises
+        ------
+        InputError
+            An amplitude of the path above the bench's limit, or a channel count other
+            than the FPGA's.
+        HardwareError
+            The device reports another CRC than the one of the path sent.
+        """
+        if path.n_channels != self.n_channels:
+            raise InputError(f"load_path: the path has {path.n_channels} channels, the FPGA "
+                             f"on {self.port} drives {self.n_channels}")
+        self.limits.check_amplitudes(path.amplitudes, "load_path")
+        want = path.crc()
+        got = self._request("load_path", **path.request_fields())["path_crc"]
+        if got != want:
+            raise HardwareError(f"the FPGA on {self.port} reports path CRC {got:08x} for a "
+                                f"path with CRC {want:08x}: the path was corrupted on load",
+                                hint="load it again; if it persists the firmware is faulty")
+        self.path, self.path_crc = path, want
+        return want
+
+    def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
+        """Build the control path of a calibration (:meth:`ControlPath.from_calibration`)
+        and load it."""
+        path = ControlPath.from_calibration(
+            cal, self.n_channels, source=source,
+            default_amplitude=min(DEFAULT_PATH_AMPLITUDE, self.limits.max_amplitude))
+        self.load_path(path)
+        return path
+
+    def _check_u(self, u: float) -> None:
+        if self.path is None:
+            raise InputError("set_u: no control path loaded on this FPGA",
+                             hint="load a calibration (Fpga.load_calibration) first; the "
+                                  "Bench loads the bench's current calibration on opening")
+        a, _ = self.path.at(float(u))
+        if self._outputs_on:
+            self.limits.check_step(self._drive, a, f"set_u({u:g})")
+
+    def set_u(self, u: float) -> None:
+        """Drive from the control path at ``u`` (atomic; a step larger than the slew limit
+        allows is refused: use :meth:`ramp_to_u`)."""
+        self._check_u(u)
+        self._request("set_u", u=float(u))
+        a, _ = self.path.at(float(u))   # type: ignore[union-attr]
+        self._ramp_from = self._drive.copy()
+        self._drive, self._mode, self._u = a, P.DriveMode.PATH, float(u)
+
+    def ramp_to_u(self, u: float) -> None:
+        """Ramp (direct drive, at the slew limit) to the path's drive at ``u``, then switch
+        to the path there: the slew-safe way to enter path mode with outputs on."""
+        if self.path is None:
+            self._check_u(u)
+        a, p = self.path.at(float(u))   # type: ignore[union-attr]
+        self.set_drive(a, p)
+        self.set_u(u)
+
+    # ---- long operations ---------------------------------------------------------------------
+    def _run(self, cmd: str, **fields_: Any) -> tuple[P.Message, P.Message]:
+        self._check_guard(cmd, fields_)
+        t = self.transport
+        ack = t.start(cmd, **fields_)
+        done = t.wait_done(ack, check=False)
+        st = done.status
+        if st != P.Status.OK:
+            name = st.name if isinstance(st, P.Status) else f"code {st}"
+            if st in (P.Status.ENCODER_LOST, P.Status.AMP_FAULT):
+                self._outputs_on = False
+            if st == P.Status.AMP_FAULT:
+                which = self.describe_amp_fault() if self.describe_amp_fault else ""
+                raise HardwareError(f"{cmd} on {self.port} ended by an amplifier fault"
+                                    + (f": {which}" if which else ""),
+                                    hint="`labctl bench info` shows the amplifier status")
+            if st == P.Status.ENCODER_LOST:
+                raise HardwareError(f"{cmd} on {self.port}: the encoder signal was lost; the "
+                                    "device switched the outputs off",
+                                    hint="check the encoder magnet and cable")
+            raise P.DeviceError(cmd, st, f"op {ack['op_id']} ended {name} after "
+                                f"{done['records']} records", port=self.port)
+        return ack, done
+
+    def _read_all(self, read_cmd: str, op_id: int, total: int, block: str) -> list[Any]:
+        chunk = P.max_records(read_cmd)
+        parts: list[Any] = []
+        got = 0
+        first: P.Message | None = None
+        while got < total:
+            r = self.transport.request(read_cmd, op_id=op_id, offset=got,
+                                       count=min(chunk, total - got))
+            first = first or r
+            n = len(r[block])
+            if n == 0:
+                raise HardwareError(f"{read_cmd} on {self.port}: no records at offset {got} "
+                                    f"of {total}")
+            parts.append(r[block])
+            got += n
+        self._last_read = first
+        return parts
+
+    def capture_sensors(self, n_periods: int, repeats: int = 1) -> SensorCapture:
+        """Capture ``repeats`` x ``n_periods`` drive periods of every vibration sensor.
+
+        Returns
+        -------
+        SensorCapture
+            ``x[repeat, sensor]`` complex amplitudes, m, phase referenced to actuator 1.
+        """
+        ack, done = self._run("capture_sensors", n_periods=int(n_periods), repeats=int(repeats))
+        parts = self._read_all("read_sensors", ack["op_id"], done["records"], "x")
+        head = self._last_read
+        x = np.concatenate(parts) if parts else np.zeros(0, complex)
+        ns = int(head["n_sensors"]) if head is not None else self.n_sensors
+        return SensorCapture(x.reshape(-1, ns), float(head["freq_hz"]) if head else 0.0,
+                             int(n_periods), done["t_start_ns"] * 1e-9, done.clock_s)
+
+    def capture_encoder(self, rate_hz: float, duration_s: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """Log the encoder (device-timed). Returns ``(t_ns, counts)`` arrays (raw; see
+        :class:`drivers.encoder.Encoder` for radians and velocity)."""
+        ack, done = self._run("capture_encoder", rate_hz=float(rate_hz),
+                              duration_s=float(duration_s))
+        parts = self._read_all("read_encoder_log", ack["op_id"], done["records"], "records")
+        rec = np.concatenate(parts) if parts else np.zeros(0, P.COMMANDS[
+            "read_encoder_log"].reply.dtype)
+        return rec["t_ns"].astype(np.uint64), rec["counts"].astype(np.int64)
+
+    def _loop_log(self, ack: P.Message, done: P.Message) -> LoopLog:
+        parts = self._read_all("read_loop_log", ack["op_id"], done["records"], "records")
+        rec = np.concatenate(parts) if parts else np.zeros(0, P.COMMANDS[
+            "read_loop_log"].reply.dtype)
+        return LoopLog(rec["t_ns"] * 1e-9, rec["ref_counts"].astype(np.int64),
+                       rec["counts"].astype(np.int64), rec["u"].astype(float),
+                       self.encoder_cpr)
+
+    def configure_loop(self, settings: LoopSettings | None = None, **overrides: Any
+                       ) -> LoopSettings:
+        """Send the position-loop settings (``settings`` with ``overrides`` applied)."""
+        s = settings or LoopSettings()
+        if overrides:
+            s = LoopSettings(**{**asdict(s), **overrides})
+        self._request("configure_loop", **asdict(s))
+        self.loop_settings = s
+        return s
+
+    def modulate(self, u0: float, amp_u: float, freq_hz: float, duration_s: float, *,
+                 closed_loop: bool = False, log_every: int = 1) -> LoopLog:
+        """Drive u(t) = u0 + amp_u sin(2 pi freq_hz t) through the path (device-timed).
+
+        Refused if the path's amplitude would change faster than the slew limit
+        (steepest |da/du| on the swept range x 2 pi f amp_u).
+        """
+        if self.path is not None:
+            rate = self.path.max_slope(u0 - amp_u, u0 + amp_u) * 2 * math.pi * freq_hz * amp_u
+            if rate > self.limits.max_slew_per_s:
+                raise InputError(
+                    f"modulate: the path's amplitude would change at {rate:.3g}/s, above "
+                    f"limits.max_slew_per_s = {self.limits.max_slew_per_s:g}/s; refused",
+                    hint="lower amp_u or freq_hz")
+        ack, done = self._run("modulate", u0=float(u0), amp_u=float(amp_u),
+                              freq_hz=float(freq_hz), closed_loop=bool(closed_loop),
+                              duration_s=float(duration_s), log_every=int(log_every))
+        return self._loop_log(ack, done)
+
+    def run_loop(self, reference: Sequence[tuple[float, float]], duration_s: float, *,
+                 relative: bool = True, log_every: int = 1) -> LoopLog:
+        """Run the configured position loop on a reference sequence (device-timed).
+
+        Parameters
+        ----------
+        reference : sequence of (t_s, ref_rad)
+            Points joined linearly; equal times make a step; the last value holds.
+        duration_s : float
+            Length of the run, s (device time).
+        relative : bool
+            The reference is an offset from the position at the start.
+
+        Raises
+        ------
+        InputError
+            A reference ramp faster than ``limits.max_speed_rad_s`` (steps are allowed:
+            the loop's own limits bound them).
+        """
+        ref = np.asarray(reference, dtype=float)
+        if ref.ndim != 2 or ref.shape[1] != 2 or len(ref) == 0:
+            raise InputError("run_loop: reference must be a list of (t_s, ref_rad) points")
+        dt, dr = np.diff(ref[:, 0]), np.diff(ref[:, 1])
+        ramps = dt > 0
+        if np.any(ramps):
+            self.limits.check_speed(float(np.max(np.abs(dr[ramps] / dt[ramps]))),
+                                    "run_loop reference")
+        counts = np.rint(ref[:, 1] * self.encoder_cpr / (2 * math.pi))
+        if np.any(np.abs(counts) > 2**31 - 1):
+            raise InputError("run_loop: reference beyond the encoder's i32 count range")
+        ack, done = self._run("run_loop", duration_s=float(duration_s),
+                              log_every=int(log_every), relative=bool(relative),
+                              reference={"t_s": ref[:, 0], "ref_counts": counts.astype(np.int32)})
+        return self._loop_log(ack, done)
+
+    # ---- summary -------------------------------------------------------------------------
+    def describe(self) -> dict[str, Any]:
+        """Identity and status as a JSON-able dict (for ``labctl bench info``)."""
+        i = self.identity
+        st = self.status()
+        return {"port": self.port, "model": i.model, "serial": i.serial, "firmware": i.firmware,
+                "protocol": i.protocol, "capabilities": i.capability_names,
+                "n_channels": i.n_channels, "n_sensors": i.n_sensors,
+                "encoder_cpr": i.encoder_cpr, "status": st.as_dict()}

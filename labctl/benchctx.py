@@ -1,0 +1,98 @@
+"""How a command gets its bench: start the emulator for an emulated bench, then the drivers.
+
+This is the only place (with ``labctl emulate``) where the CLI layer touches ``sim``: for an
+emulated bench it starts the emulator on a pseudo-terminal and hands its URL to the
+:class:`drivers.bench.SerialBench` exactly as a real port, so a procedure runs through the
+same driver path on both. ``sim``, the drivers and numpy are imported inside the function, so
+importing this module is cheap.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # pragma: no cover
+    from drivers.bench import SerialBench
+    from labctl.config import LoadedBench
+
+_FROM_CLI: Any = object()
+
+
+def wire_log_option() -> Path | None:
+    """The global ``--wire-log PATH`` of the command line (None if not given)."""
+    from labctl.commands.guard import state
+
+    value = state.get("wire_log")
+    return Path(value) if value else None
+
+
+@contextlib.contextmanager
+def emulated_or_real(loaded: LoadedBench, *, quiet: bool = False
+                     ) -> Iterator[tuple[str, str | None, Any]]:
+    """Yield ``(fpga_url, amplifiers_url, emulator_handle_or_None)`` for a bench.
+
+    For an emulated bench the emulator is started on a pty (and said so on stderr) and
+    stopped afterwards; for a real bench the URLs are the ``[ports]`` of its TOML.
+    """
+    if loaded.emulator is None:
+        ports = loaded.config.ports
+        yield ports["fpga"], ports.get("amplifiers"), None
+        return
+    from sim.emulator import start_emulator
+
+    from labctl.console import err
+
+    handle = start_emulator(loaded.emulator, loaded.config.stator, port="pty")
+    try:
+        if not quiet:
+            err.print(f"[cyan]emulated bench[/cyan] ({loaded.config.source}): emulator on "
+                      f"{handle.url}, bench id {handle.serial_number}; no hardware is driven")
+        yield handle.url, None, handle
+    finally:
+        handle.stop()
+
+
+@contextlib.contextmanager
+def open_bench(loaded: LoadedBench, *, out: Path | None, wire_log: Path | None = _FROM_CLI,
+               **bench_options: Any) -> Iterator[tuple[SerialBench, dict[str, Any]]]:
+    """Open the bench a command runs on, as a context manager yielding ``(bench, info)``.
+
+    Parameters
+    ----------
+    loaded : LoadedBench
+        From :func:`labctl.config.resolve_bench`.
+    out : Path or None
+        The run directory: the bench's current calibration is read from its bench state.
+    wire_log : Path or None
+        Frame log file; default: the global ``--wire-log`` option.
+    **bench_options
+        Passed to :class:`drivers.bench.SerialBench` (timeout, retries, watchdog_s, ...).
+
+    Yields
+    ------
+    (SerialBench, dict)
+        The open bench, and how it was opened: ``emulated``, ``ports``, ``bench_id``,
+        ``calibration`` (its source run file or None), ``notes``.
+
+    On leaving (also by an exception or Ctrl-C) the bench ramps its outputs to zero and
+    disables the amplifiers, then the emulator (if any) stops.
+    """
+    from drivers.bench import SerialBench
+
+    if wire_log is _FROM_CLI:
+        wire_log = wire_log_option()
+    with emulated_or_real(loaded) as (fpga_url, amp_url, handle):
+        bench = SerialBench(loaded.config, fpga_url=fpga_url, amplifiers_url=amp_url,
+                            out_dir=out, wire_log=wire_log, **bench_options)
+        with bench:
+            info = {
+                "emulated": handle is not None,
+                "ports": {"fpga": fpga_url, "amplifiers": amp_url or fpga_url},
+                "bench_id": bench.bench_id,
+                "calibration": (bench.calibration or {}).get("source"),
+                "notes": list(bench.notes),
+            }
+            yield bench, info

@@ -1,0 +1,80 @@
+"""``labctl emulate``: serve the emulated bench on a pty or a local TCP port until Ctrl-C."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from labctl.commands.common import BENCH_OPTION
+from labctl.commands.guard import guarded
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``emulate`` command to the labctl app."""
+    app.command("emulate")(emulate)
+
+
+@guarded
+def emulate(
+    bench: Path = BENCH_OPTION,
+    port: str = typer.Option("pty", "--port", help="pty: a pseudo-terminal (prints its "
+                             "/dev/pts path); tcp: 127.0.0.1 only (prints a socket:// URL)."),
+    realtime: bool = typer.Option(False, "--realtime", help="Pace long operations to the wall "
+                                  "clock (default: emulated time, as fast as possible)."),
+    tcp_port: int = typer.Option(0, "--tcp-port", help="TCP port for --port tcp (0: any free "
+                                 "port)."),
+) -> None:
+    """Serve the bench's emulator (the planted physics of its emulator section) until Ctrl-C.
+
+    The port's URL is the one line on stdout; everything else goes to stderr. Give the URL
+    to any command as the FPGA port of a bench file. Exit code 130 after Ctrl-C.
+    """
+    import signal
+    import sys
+    import time
+
+    from labctl.config import resolve_bench
+    from labctl.console import err
+    from labctl.errors import EXIT_INTERRUPTED, InputError
+
+    if port not in ("pty", "tcp"):
+        raise InputError(f"--port {port!r}: expected pty or tcp",
+                         hint="labctl emulate --port tcp")
+    if not 0 <= tcp_port <= 65535:
+        raise InputError(f"--tcp-port {tcp_port}: expected 0..65535")
+    loaded = resolve_bench(bench)
+    if loaded.emulator is None:
+        raise InputError(f"{loaded.config.source} describes a real bench ([ports]); it has no "
+                         "[emulator] section to emulate",
+                         hint="give an emulated bench file, or leave --bench out for the "
+                         "built-in one")
+    from sim.emulator import start_emulator
+
+    try:
+        handle = start_emulator(loaded.emulator, loaded.config.stator, port=port,
+                                realtime=realtime, tcp_port=tcp_port)
+    except OSError as exc:
+        raise InputError(f"cannot open the emulator's {port} port: {exc}",
+                         hint="pick another --tcp-port, or leave it at 0") from None
+
+    def _terminate(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _terminate)
+    sys.stdout.write(handle.url + "\n")
+    sys.stdout.flush()
+    mode = "real time" if realtime else "emulated time (as fast as possible)"
+    err.print(f"emulating {loaded.config.source} (bench id {handle.serial_number}) on "
+              f"{handle.url}, {mode}; Ctrl-C stops")
+    try:
+        while handle.running:
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        handle.stop()
+        err.print("emulator stopped")
+        raise typer.Exit(EXIT_INTERRUPTED) from None
+    finally:
+        handle.stop()
+    err.print("[red]emulator stopped serving[/red] (its port hung up)")
+    raise typer.Exit(3)

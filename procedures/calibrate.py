@@ -1,0 +1,349 @@
+"""The online TWR = 0 calibration (sections 3.2, 4.2.1): find the travelling-wave points on the
+bench, put the Eq. 28 line through them, remap u, verify.
+
+Method (docs/calibration.md has the reasoning and the measured capture counts):
+
+1. **Identify** each actuator's influence on (A_f, A_b): four captures at known drives
+   (each actuator alone, then all three) give the six complex coefficients of the linear ring
+   by least squares (:mod:`procedures.influence`), and the noise level from the residual. A
+   dead actuator shows as an influence far below the others: a bench fault.
+2. **Predict** the travelling-wave points from the coefficients (closed-form triangle: the
+   three drive phasors close a triangle that cancels the unwanted wave) and take the strong
+   one of each direction.
+3. **Refine** each point by Newton steps on the *measured complex amplitude* of the unwanted
+   wave (its magnitude has a noise floor; the complex value does not), refitting the influence
+   with every new capture, until the sensor TWR is below ``refine_twr`` or the noise floor.
+4. **Line**: phi2 = (s2 u + c2) pi, phi3 = (-s3 u + c3) pi through the two points, the
+   representative on the torus that keeps the ring's RMS amplitude largest (never across the
+   weak all-in-phase corner). Three captures along it join the influence fit.
+5. **Remap** u so that the predicted SWR^-1 (and with it TWR) along the line follows the ideal
+   curve of Fig. 7a, and optionally level the drive amplitude so the RMS amplitude (and the
+   levitation) stays constant along the path. The result is a control-path table loaded into
+   the FPGA.
+6. **Verify**: sweep u in [-1, 1] through the FPGA's control path, before (Eq. 27) and after
+   (the calibration), counting those captures apart.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from labctl.errors import HardwareError, InputError
+from labctl.wavemap import EQ27, Line, ideal_twr
+from procedures.capture import (
+    CAPTURE_COLUMNS,
+    MAX_PERIODS,
+    WaveCapture,
+    capture_current,
+    capture_row,
+    capture_waves,
+    energise,
+)
+from procedures.influence import (
+    ControlLine,
+    DrivePoint,
+    Influence,
+    best_point,
+    correct_point,
+    drive_vector,
+    fit_influence,
+    line_swr,
+    line_through,
+    point_sigma,
+    remap,
+    symmetric_fit,
+)
+
+STAGES = {"identify": 0, "refine+": 1, "refine-": 2, "line": 3, "verify-before": 4,
+          "verify-after": 5, "check": 6}
+
+
+@dataclass(frozen=True)
+class CalibrateParams:
+    """Settings of one calibration (SI; amplitudes as fractions of full scale)."""
+
+    k: int = 11
+    freq_hz: float = 28000.0
+    drive: float = 0.5
+    settle_s: float = 0.05
+    n_periods: int = MAX_PERIODS
+    refine_twr: float = 0.004
+    max_newton: int = 4
+    line_checks: int = 3
+    verify_points: int = 21
+    target_twr_ends: float = 0.02
+    target_twr_error: float = 0.05
+    level_amplitude: bool = True
+    dead_ratio: float = 0.2
+    path_points: int = 101
+
+    def validate(self, max_drive: float) -> None:
+        if not 0 < self.drive <= max_drive:
+            raise InputError(f"--drive {self.drive:g} must be in (0, {max_drive:g}] (the "
+                             "bench's [limits] max_drive)")
+        if not 1 <= self.n_periods <= MAX_PERIODS:
+            raise InputError(f"--periods {self.n_periods}: a capture integrates 1.."
+                             f"{MAX_PERIODS} drive periods")
+        if self.settle_s < 0 or not math.isfinite(self.settle_s):
+            raise InputError(f"settle time {self.settle_s!r} s must be >= 0")
+        if self.verify_points < 3:
+            raise InputError(f"--verify-points {self.verify_points}: need at least 3")
+
+
+@dataclass
+class CalibrationResult:
+    line: Line
+    control: ControlLine
+    symmetric: tuple[float, float]
+    line_sigma: dict[str, float]
+    points: dict[str, dict[str, float]]
+    remap_u: np.ndarray
+    remap_v: np.ndarray
+    amplitudes: np.ndarray  # (path_points, 3)
+    path_phases: np.ndarray  # (path_points, 3), rad, unwrapped along u
+    influence: Influence
+    measurements: int
+    verification_captures: int
+    before: dict[str, np.ndarray] = field(default_factory=dict)
+    after: dict[str, np.ndarray] = field(default_factory=dict)
+    rms_change_pct: float = math.nan
+    twr_floor: float = math.nan
+
+    def twr_at(self) -> dict[str, float]:
+        u, t = self.after["u"], self.after["twr"]
+        return {"-1": float(t[np.argmin(u)]), "1": float(t[np.argmax(u)])}
+
+    def max_twr_error(self) -> float:
+        return float(np.max(np.abs(self.after["twr"] - ideal_twr(self.after["u"]))))
+
+    def calibration_entry(self) -> dict[str, Any]:
+        """What the bench state keeps and the FPGA's control path is built from."""
+        return {
+            "line": {"s2": self.line.s2, "c2": self.line.c2, "s3": self.line.s3,
+                     "c3": self.line.c3},
+            "symmetric": {"s": self.symmetric[0], "c": self.symmetric[1]},
+            "remap": {"u": self.remap_u.tolist(), "v": self.remap_v.tolist()},
+            # the control path itself, as the FPGA interpolates it (u grid uniform in [-1, 1])
+            "table": {"u_min": -1.0, "u_max": 1.0, "amplitudes": self.amplitudes.tolist(),
+                      "phases_rad": self.path_phases.tolist()},
+        }
+
+
+class _Recorder:
+    """Counts and records every capture (flushed to the run file as it arrives)."""
+
+    def __init__(self, run: Any, progress: Callable[[str], None] | None) -> None:
+        self.stream = run.stream("captures", {"stage": ("1", "int32"),
+                                              "amplitude": ("1", "float64", (3,)),
+                                              "phase": ("rad", "float64", (3,)),
+                                              "u": "1", **CAPTURE_COLUMNS})
+        self.counts: dict[str, int] = {}
+        self.progress = progress or (lambda _msg: None)
+
+    def add(self, stage: str, cap: WaveCapture, amplitudes: Any = (math.nan,) * 3,
+            phases: Any = (math.nan,) * 3, u: float = math.nan) -> WaveCapture:
+        self.stream.append(stage=STAGES[stage], amplitude=np.asarray(amplitudes, float),
+                           phase=np.asarray(phases, float), u=u, **capture_row(cap))
+        self.counts[stage] = self.counts.get(stage, 0) + 1
+        self.progress(f"{stage}: TWR {cap.twr:.4f}")
+        return cap
+
+    def total(self, *stages: str) -> int:
+        return sum(self.counts.get(s, 0) for s in stages)
+
+
+def _sweep(bench: Any, rec: _Recorder, params: CalibrateParams, stage: str,
+           u_values: np.ndarray) -> dict[str, np.ndarray]:
+    twr, swr, rms, af, ab = [], [], [], [], []
+    for u in u_values:
+        bench.fpga.ramp_to_u(float(u))
+        cap = rec.add(stage, capture_current(bench, params.k, settle_s=params.settle_s,
+                                             n_periods=params.n_periods), u=float(u))
+        twr.append(cap.twr)
+        swr.append(cap.swr_inv)
+        rms.append(cap.rms)
+        af.append(cap.A_f)
+        ab.append(cap.A_b)
+    return {"u": np.asarray(u_values, float), "twr": np.asarray(twr), "swr_inv": np.asarray(swr),
+            "rms": np.asarray(rms), "A_f": np.asarray(af), "A_b": np.asarray(ab)}
+
+
+def _check_channels(infl: Influence, ratio: float) -> None:
+    strength = infl.strength
+    ref = float(np.median(strength))
+    dead = [r + 1 for r, s in enumerate(strength) if s < ratio * ref]
+    if dead:
+        text = ", ".join(f"actuator {r} ({strength[r - 1] / ref:.1%} of the median influence)"
+                         for r in dead)
+        raise HardwareError(f"bench fault: {text}: the channel drives (almost) nothing",
+                            hint="check the amplifier channel, the cable and the actuator; "
+                            "two live actuators can still make a travelling wave, but a "
+                            "bench with a dead channel must not be used unknowingly")
+
+
+def calibrate(bench: Any, run: Any, params: CalibrateParams,
+              progress: Callable[[str], None] | None = None) -> CalibrationResult:
+    """Run the calibration on ``bench``, recording into ``run`` (a :class:`labctl.store.Run`).
+
+    Raises
+    ------
+    HardwareError
+        A dead actuator or an amplifier fault (exit code 3); nothing is stored as current.
+    CriterionNotMet
+        The verification misses a target (exit code 4); the result is in the run file.
+    """
+    from drivers.fpga import ControlPath
+
+    params.validate(bench.limits.max_amplitude)
+    rec = _Recorder(run, progress)
+    a0 = params.drive
+    bench.fpga.frequency_hz = params.freq_hz
+    energise(bench)
+
+    # 1. identification: each actuator alone, then all together (redundancy -> noise level)
+    drives = [((a0, 0, 0), (0, 0, 0)), ((0, a0, 0), (0, 0, 0)), ((0, 0, a0), (0, 0, 0)),
+              ((a0, a0, a0), (0, 2 * math.pi / 3, 4 * math.pi / 3))]
+    D, Af, Ab = [], [], []
+    for amps, ph in drives:
+        cap = rec.add("identify", capture_waves(bench, params.k, amps, ph,
+                                                settle_s=params.settle_s,
+                                                n_periods=params.n_periods), amps, ph)
+        D.append(drive_vector(amps, ph))
+        Af.append(cap.A_f)
+        Ab.append(cap.A_b)
+    infl = fit_influence(np.array(D), np.array(Af), np.array(Ab))
+    _check_channels(infl, params.dead_ratio)
+
+    # 2.-3. predict and refine the strongest travelling-wave drive of each direction
+    cap = params.drive  # the largest amplitude any channel gets at the travelling points
+    points: dict[str, dict[str, float]] = {}
+    refined: dict[int, DrivePoint] = {}
+    for d in (1, -1):
+        stage = "refine+" if d > 0 else "refine-"
+        pt = best_point(infl, d, cap)
+        for it in range(params.max_newton + 1):
+            cap_ = rec.add(stage, capture_waves(bench, params.k, pt.amplitudes, pt.phases,
+                                                settle_s=params.settle_s,
+                                                n_periods=params.n_periods),
+                           pt.amplitudes, pt.phases)
+            D.append(pt.drive)
+            Af.append(cap_.A_f)
+            Ab.append(cap_.A_b)
+            infl = fit_influence(np.array(D), np.array(Af), np.array(Ab))
+            floor = 2.0 * infl.sigma / max(abs(cap_.A_f), abs(cap_.A_b)) \
+                if math.isfinite(infl.sigma) else 0.0
+            if cap_.twr <= max(params.refine_twr, floor) or it == params.max_newton:
+                break
+            pt = correct_point(infl, pt, cap_.A_b if d > 0 else cap_.A_f, cap)
+        refined[d] = pt
+        sig = point_sigma(infl, pt, infl.sigma if math.isfinite(infl.sigma) else 0.0)
+        points["+1" if d > 0 else "-1"] = {
+            "phi2": pt.phases[1], "phi3": pt.phases[2], "a1": pt.amplitudes[0],
+            "a2": pt.amplitudes[1], "a3": pt.amplitudes[2], "phi2_sigma": sig["phi2"],
+            "phi3_sigma": sig["phi3"], "a2_sigma": sig["a2"], "a3_sigma": sig["a3"],
+            "twr": cap_.twr, "captures": rec.counts[stage]}
+
+    # 4. the line, checked along the way (the captures join the fit)
+    cline = line_through(refined[1], refined[-1], infl)
+    checks = np.linspace(-0.5, 0.5, params.line_checks) if params.line_checks else []
+    for v in checks:
+        amps, phs = cline.drive(np.array([v]))
+        cap_ = rec.add("line", capture_waves(bench, params.k, amps[0], phs[0],
+                                             settle_s=params.settle_s,
+                                             n_periods=params.n_periods), amps[0], phs[0])
+        D.append(drive_vector(amps[0], phs[0]))
+        Af.append(cap_.A_f)
+        Ab.append(cap_.A_b)
+    infl = fit_influence(np.array(D), np.array(Af), np.array(Ab))
+
+    # 5. remap u and level the amplitude along the path (model-based, no captures)
+    u = np.linspace(-1.0, 1.0, params.path_points)
+    vgrid = np.linspace(-1.0, 1.0, 2001)
+    v_of_u = remap(line_swr(infl, cline, vgrid), vgrid, u, params.k)
+    amps, rms_change = _levelled_amplitudes(infl, cline, v_of_u, bench.limits.max_amplitude,
+                                            params.level_amplitude)
+    _, phases = cline.drive(v_of_u)
+    path = ControlPath(-1.0, 1.0, amps, phases, source=str(run.path))
+    measurements = rec.total("identify", "refine+", "refine-", "line")
+
+    # 6. verification before (Eq. 27, the uncalibrated bench) and after
+    uv = np.linspace(-1.0, 1.0, params.verify_points)
+    bench.fpga.load_path(ControlPath.from_calibration(
+        {"line": {"s2": EQ27.s2, "c2": EQ27.c2, "s3": EQ27.s3, "c3": EQ27.c3},
+         "amplitudes": a0}, 3, n_points=params.path_points, source="Eq. 27"))
+    before = _sweep(bench, rec, params, "verify-before", uv)
+    bench.fpga.load_path(path)
+    after = _sweep(bench, rec, params, "verify-after", uv)
+
+    dline = {"s2": math.hypot(points["+1"]["phi2_sigma"], points["-1"]["phi2_sigma"])
+             / (2 * math.pi),
+             "s3": math.hypot(points["+1"]["phi3_sigma"], points["-1"]["phi3_sigma"])
+             / (2 * math.pi)}
+    dline["c2"], dline["c3"] = dline["s2"], dline["s3"]
+    typical = float(np.median(np.abs(np.concatenate([after["A_f"], after["A_b"]]))))
+    result = CalibrationResult(
+        line=cline.line, control=cline, symmetric=symmetric_fit(cline.line),
+        line_sigma=dline, points=points,
+        remap_u=u, remap_v=v_of_u, amplitudes=amps, path_phases=phases, influence=infl,
+        measurements=measurements,
+        verification_captures=rec.total("verify-before", "verify-after"),
+        before=before, after=after, rms_change_pct=rms_change,
+        twr_floor=0.886 * infl.sigma / max(typical, 1e-30) if math.isfinite(infl.sigma)
+        else math.nan)
+    return result
+
+
+def _levelled_amplitudes(infl: Influence, cline: ControlLine, v: np.ndarray, a_max: float,
+                         level: bool) -> tuple[np.ndarray, float]:
+    """The path's drive amplitudes at ``v`` (linear between the two ends), scaled so the RMS
+    amplitude stays at its mean value at the two ends when ``level`` and the limits allow;
+    returns the amplitudes and the remaining RMS change (%, (max - min)/max) along the path."""
+    amps, _ = cline.drive(v)
+    af, ab = cline.waves(infl, v)
+    rms = np.sqrt(np.abs(af) ** 2 + np.abs(ab) ** 2)
+    scale = np.ones_like(v)
+    if level:
+        ends = 0.5 * (rms[0] + rms[-1])
+        scale = np.minimum(ends / rms, a_max / np.max(amps, axis=1))
+    final = rms * scale
+    return amps * scale[:, None], float(100 * (final.max() - final.min()) / final.max())
+
+
+def summary(result: CalibrationResult) -> dict[str, Any]:
+    """The JSON summary of a calibration (radians; line coefficients in units of pi)."""
+    ln = result.line
+    return {
+        "line": {"s2": ln.s2, "c2": ln.c2, "s3": ln.s3, "c3": ln.c3},
+        "line_sigma": result.line_sigma,
+        "symmetric": {"s": result.symmetric[0], "c": result.symmetric[1]},
+        "points": result.points,
+        "twr_at": result.twr_at(),
+        "max_twr_error": result.max_twr_error(),
+        "twr_before_at": {"-1": float(result.before["twr"][0]),
+                          "1": float(result.before["twr"][-1])},
+        "rms_change_pct": result.rms_change_pct,
+        "twr_noise_floor": result.twr_floor,
+        "measurements": result.measurements,
+        "verification_captures": result.verification_captures,
+        "influence": {"forward": result.influence.bf, "backward": result.influence.bb,
+                      "noise_m": result.influence.sigma},
+    }
+
+
+def check_targets(result: CalibrationResult, params: CalibrateParams) -> list[str]:
+    """The targets the verification missed (empty when the calibration is good)."""
+    missed = []
+    for end, t in result.twr_at().items():
+        if not t <= params.target_twr_ends:
+            missed.append(f"TWR at u = {end} is {t:.4f} (target <= {params.target_twr_ends})")
+    err = result.max_twr_error()
+    if not err <= params.target_twr_error:
+        missed.append(f"max |TWR(u) - ideal| is {err:.4f} (target <= "
+                      f"{params.target_twr_error})")
+    return missed
+

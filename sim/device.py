@@ -1,0 +1,893 @@
+"""The emulated FPGA board (with its amplifier rack): protocol commands -> the plant.
+
+:class:`Device` is the device side of docs/protocol.md, independent of any byte stream:
+:meth:`Device.handle` takes one request message (a frame payload that passed its CRC) and
+returns the messages to send back; :meth:`Device.poll` advances a running long operation by
+a slice of computation and checks the watchdog. :mod:`sim.emulator` moves the bytes.
+
+Time. The device clock is the plant's emulated time. Idle time (no long operation running)
+passes at the wall-clock rate: every request first brings the plant up to date with the
+wall time elapsed since the last one (``idle="frozen"`` skips that, for deterministic
+tests). A long operation runs in emulated time: as fast as the computer allows
+(``realtime=False``), or paced to the wall clock (``realtime=True``). Its wall-clock
+computing time is not added to the clock afterwards. The watchdog counts wall-clock time
+since the last request frame and is held while a long operation runs.
+
+Long operations are generators stepping the plant; :meth:`Device.poll` resumes the running
+one for at most a time budget, so the serving loop keeps answering ``status``/``abort``
+between slices. One operation at a time; the state machine of protocol section 5.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Generator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drivers import protocol as P
+from sim.plant import IDLE_DT, MAX_DT, Plant, PlantParams, plant_params
+
+ST = P.Status
+MODEL = "labctl-emu"
+FIRMWARE = "sim-1.0"
+CAPABILITIES = P.CAP_DRIVE | P.CAP_SENSORS | P.CAP_ENCODER | P.CAP_LOOP | P.CAP_AMPLIFIER
+#: longest long operation, device time, s
+MAX_OP_S = 3600.0
+#: fine grid of the control path used inside the loop (interpolated modal forces)
+FINE_PER_INTERVAL = 16
+
+LOOP_DEFAULTS: dict[str, Any] = dict(
+    rate_hz=1000.0, kp=0.0, ki=0.0, kd=0.0, d_filter_hz=100.0, antiwindup=1, kaw=0.0,
+    u_min=-1.0, u_max=1.0, deadzone=0.0, dz_band=0.05, kff_v=0.0, u_bias=0.0)
+
+
+class Refused(Exception):
+    """A request the device answers with an error status (internal control flow)."""
+
+    def __init__(self, status: ST, detail: str) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+
+
+@dataclass
+class Path:
+    """A loaded control path: amplitude and phase per channel on a uniform grid of u."""
+
+    u_min: float
+    u_max: float
+    amp: np.ndarray        # (n_points, n_channels)
+    phase: np.ndarray      # (n_points, n_channels), rad
+    crc: int
+
+    @property
+    def n_points(self) -> int:
+        return self.amp.shape[0]
+
+    def at(self, u: float) -> tuple[np.ndarray, np.ndarray]:
+        """Amplitudes and phases at u (linear interpolation; the end points hold outside)."""
+        n = self.n_points
+        x = (min(max(u, self.u_min), self.u_max) - self.u_min) / (self.u_max - self.u_min)
+        x *= n - 1
+        j = min(int(x), n - 2)
+        w = x - j
+        return ((1 - w) * self.amp[j] + w * self.amp[j + 1],
+                (1 - w) * self.phase[j] + w * self.phase[j + 1])
+
+
+@dataclass
+class Operation:
+    """A long operation and the data it keeps until the next one starts."""
+
+    op_id: int
+    cmd: P.Command
+    seq: int
+    t_start: float
+    duration: float
+    records: int
+    gen: Generator[None, None, None] | None = None
+    state: P.OpState = P.OpState.RUNNING
+    status: ST = ST.OK
+    data: list = field(default_factory=list)
+    wall_start: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def running(self) -> bool:
+        return self.state == P.OpState.RUNNING
+
+
+def _ns(t: float) -> int:
+    return max(0, int(round(t * 1e9)))
+
+
+class Device:
+    """The emulated FPGA board and amplifier rack on one port.
+
+    Parameters
+    ----------
+    params : dict
+        ``EmulatorSpec.params`` (the ``[emulator]`` section, defaults filled).
+    stator : dict
+        The bench's ``[stator]`` table.
+    serial : str
+        Serial number reported by ``identify`` (the bench id), at most 16 ASCII bytes.
+    realtime : bool
+        Pace long operations to the wall clock.
+    idle : {"wall", "frozen"}
+        Whether idle time passes (at the wall-clock rate) or stands still.
+    clock : callable
+        Wall clock, s (monotonic); injectable for tests.
+    """
+
+    def __init__(self, params: dict[str, Any], stator: dict[str, Any], serial: str, *,
+                 realtime: bool = False, idle: str = "wall",
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if idle not in ("wall", "frozen"):
+            raise ValueError(f"idle must be 'wall' or 'frozen', got {idle!r}")
+        self.prm: PlantParams = plant_params(params, stator)
+        self.plant = Plant(self.prm)
+        self.serial = serial[:16]
+        self.realtime = realtime
+        self.idle = idle
+        self.clock = clock
+        n = self.prm.n
+        self.n = n
+        # drive
+        self.freq = 0.0
+        self.outputs = False
+        self.drive_mode = P.DriveMode.DIRECT
+        self.amp_cmd = np.zeros(n)
+        self.phase_cmd = np.zeros(n)
+        self.ramp: tuple[float, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None \
+            = None
+        self.path: Path | None = None
+        self.u = 0.0
+        self._fine: tuple | None = None
+        self.loop = dict(LOOP_DEFAULTS)
+        # watchdog
+        self.watchdog_s = 2.0
+        self.watchdog_tripped = False
+        now = clock()
+        self.last_rx = now
+        self.wall_sync = now
+        # amplifier rack
+        self.amp_enabled = False
+        self.over_current = [False] * n
+        self.tripped = [False] * n
+        self.dead = [False] * n
+        dead = int(params.get("faults", {}).get("dead_channel", 0))
+        if 1 <= dead <= n:
+            self.dead[dead - 1] = True
+        self.plant.encoder_ok = not bool(params.get("faults", {}).get("encoder_lost", False))
+        # long operations
+        self.op: Operation | None = None
+        self._op_counter = 0
+        self._events: list[bytes] = []
+        self._in_gen = False
+        self._last_counts = self.plant.encoder_counts()
+        self.stats: dict[str, int] = {"requests": 0, "errors": 0, "ops": 0}
+
+    # ================================================================== time
+
+    @property
+    def now_ns(self) -> int:
+        return _ns(self.plant.t)
+
+    @property
+    def op_running(self) -> bool:
+        return self.op is not None and self.op.running
+
+    def sync(self, wall: float | None = None) -> None:
+        """Bring idle time up to ``wall`` (no-op while an operation runs or when frozen)."""
+        wall = self.clock() if wall is None else wall
+        if self.op_running:
+            return
+        dt = wall - self.wall_sync
+        self.wall_sync = max(self.wall_sync, wall)
+        if dt <= 0 or self.idle == "frozen":
+            return
+        self._advance_idle(dt)
+
+    def _advance_idle(self, duration: float) -> None:
+        plant = self.plant
+        while self.ramp is not None and duration > 1e-12:
+            dt = min(MAX_DT, duration)
+            self._apply_drive()
+            plant.step(dt)
+            duration -= dt
+            self._end_ramp_if_done()
+        if duration > 1e-12:
+            self._apply_drive()
+            plant.advance(duration, IDLE_DT if duration > 1.0 else MAX_DT)
+
+    # ================================================================== drive
+
+    def _commanded(self) -> tuple[np.ndarray, np.ndarray]:
+        """Amplitudes and phases the FPGA outputs now (before outputs/amplifiers)."""
+        if self.drive_mode == P.DriveMode.PATH and self.path is not None:
+            return self.path.at(self.u)
+        if self.ramp is not None:
+            t0, dur, a0, p0, a1, p1 = self.ramp
+            w = min(1.0, max(0.0, (self.plant.t - t0) / dur))
+            # phases along the shorter arc
+            dp = (p1 - p0 + np.pi) % (2 * np.pi) - np.pi
+            return a0 + w * (a1 - a0), p0 + w * dp
+        return self.amp_cmd, self.phase_cmd
+
+    def _end_ramp_if_done(self) -> None:
+        if self.ramp is not None and self.plant.t >= self.ramp[0] + self.ramp[1] - 1e-12:
+            self.ramp = None
+
+    def channel_mask(self) -> np.ndarray:
+        """1 for channels whose force reaches the ring (outputs on, rack on, no fault)."""
+        on = self.outputs and self.amp_enabled
+        return np.array([1.0 if on and not (self.over_current[r] or self.tripped[r]
+                                            or self.dead[r]) else 0.0 for r in range(self.n)])
+
+    def _voltages(self, amp: np.ndarray) -> np.ndarray:
+        on = self.outputs and self.amp_enabled
+        return np.array([amp[r] * self.prm.amp_gain_v if on and not (
+            self.over_current[r] or self.tripped[r]) else 0.0 for r in range(self.n)])
+
+    def _currents(self, volts: np.ndarray) -> np.ndarray:
+        return np.array([0.0 if self.dead[r] else volts[r] * self.prm.amp_a_per_v
+                         for r in range(self.n)])
+
+    def _apply_drive(self) -> None:
+        """Evaluate the drive now and hand the actuator inputs to the plant."""
+        amp, ph = self._commanded()
+        self._check_current(amp)
+        inputs = self.channel_mask() * amp * np.exp(-1j * ph)
+        self.plant.set_inputs(inputs)
+
+    def _check_current(self, amp: np.ndarray) -> None:
+        cur = self._currents(self._voltages(amp))
+        hit = [r for r in range(self.n) if cur[r] > self.prm.overcurrent_a]
+        if hit:
+            for r in hit:
+                self.over_current[r] = True
+            self._fine = None
+            self._amp_fault_event()
+
+    def _amp_fault_event(self) -> None:
+        """A fault appeared: the channel stopped; an operation that drives ends AMP_FAULT."""
+        op = self.op
+        if op is not None and op.running and op.cmd.name in ("modulate", "run_loop"):
+            self._finish(ST.AMP_FAULT)
+        amp, ph = self._commanded()
+        self.plant.set_inputs(self.channel_mask() * amp * np.exp(-1j * ph))
+
+    def outputs_off(self) -> None:
+        """Drive outputs off (the emergency stop)."""
+        self.outputs = False
+        self._fine = None
+        self._apply_drive()
+
+    def _fine_table(self) -> tuple:
+        """Modal forces of the path on a fine grid of u, with the present channel mask."""
+        if self._fine is not None:
+            return self._fine
+        path = self.path
+        assert path is not None
+        nf = (path.n_points - 1) * FINE_PER_INTERVAL + 1
+        us = np.linspace(path.u_min, path.u_max, nf)
+        x = np.linspace(0.0, path.n_points - 1, nf)
+        j = np.minimum(x.astype(int), path.n_points - 2)
+        w = (x - j)[:, None]
+        amp = (1 - w) * path.amp[j] + w * path.amp[j + 1]
+        ph = (1 - w) * path.phase[j] + w * path.phase[j + 1]
+        inputs = self.channel_mask()[None, :] * amp * np.exp(-1j * ph)
+        q = inputs @ self.plant.force_matrix[:3].T
+        cur = np.array([self._currents(self._voltages(a)) for a in amp])
+        risky = bool(np.any(cur > self.prm.overcurrent_a))
+        self._fine = (q[:, 0].tolist(), q[:, 1].tolist(), q[:, 2].tolist(), float(us[0]),
+                      (nf - 1) / (path.u_max - path.u_min), nf, risky)
+        return self._fine
+
+    # ================================================================== requests
+
+    def handle(self, payload: bytes, wall: float | None = None) -> list[bytes]:
+        """Process one request message; return the messages to send (reply, events)."""
+        wall = self.clock() if wall is None else wall
+        self.last_rx = wall      # every frame that passed its CRC restarts the watchdog
+        self.sync(wall)
+        self.stats["requests"] += 1
+        out: list[bytes] = []
+        try:
+            req = P.decode_request(payload)
+        except P.RequestError as exc:
+            self.stats["errors"] += 1
+            if exc.seq is not None and exc.command_id is not None:
+                out.append(P.encode_error(exc.command_id, exc.seq, self.now_ns, exc.status,
+                                          exc.detail))
+            return out
+        name = req.name
+        try:
+            fields = getattr(self, "_cmd_" + name)(req, payload)
+            out.append(P.encode_reply(name, req.seq, self.now_ns, **(fields or {})))
+        except Refused as exc:
+            self.stats["errors"] += 1
+            out.append(P.encode_reply(name, req.seq, self.now_ns, exc.status,
+                                      f"{name}: {exc.detail}"))
+        except Exception as exc:  # a bug in the emulator must not kill the link
+            self.stats["errors"] += 1
+            out.append(P.encode_reply(name, req.seq, self.now_ns, ST.INTERNAL,
+                                      f"{name}: {type(exc).__name__}: {exc}"))
+        out.extend(self.take_events())
+        return out
+
+    def take_events(self) -> list[bytes]:
+        ev, self._events = self._events, []
+        return ev
+
+    def _not_busy(self) -> None:
+        if self.op_running:
+            assert self.op is not None
+            raise Refused(ST.BUSY, f"{self.op.cmd.name} (op {self.op.op_id}) is running")
+
+    # ---------------------------------------------------------------- general
+
+    def _cmd_identify(self, req: P.Message, payload: bytes) -> dict:
+        return dict(model=MODEL, serial=self.serial, firmware=FIRMWARE,
+                    proto_major=P.PROTOCOL_MAJOR, proto_minor=P.PROTOCOL_MINOR,
+                    capabilities=CAPABILITIES, n_channels=self.n, n_sensors=self.n,
+                    encoder_cpr=self.prm.cpr)
+
+    def _cmd_status(self, req: P.Message, payload: bytes) -> dict:
+        op = self.op
+        return dict(
+            outputs_enabled=self.outputs, drive_mode=int(self.drive_mode),
+            ramping=self.ramp is not None, freq_hz=self.freq, u=float(self.u),
+            path_points=self.path.n_points if self.path else 0,
+            path_crc=self.path.crc if self.path else 0, encoder_ok=self.plant.encoder_ok,
+            watchdog_s=self.watchdog_s, watchdog_tripped=self.watchdog_tripped,
+            op_state=int(op.state) if op else 0, op_cmd=op.cmd.id if op else 0,
+            op_id=op.op_id if op else 0, op_seq=op.seq if op else 0,
+            op_status=int(op.status) if op else 0,
+            op_records=len(op.data) if op else 0,
+            op_t_start_ns=_ns(op.t_start) if op else 0)
+
+    def _cmd_set_watchdog(self, req: P.Message, payload: bytes) -> None:
+        self.watchdog_s = float(req["timeout_s"])
+
+    def _cmd_abort(self, req: P.Message, payload: bytes) -> dict:
+        op = self.op
+        running = self.op_running
+        if running:
+            self._finish(ST.ABORTED)
+        return dict(op_id=op.op_id if op else 0, was_running=running)
+
+    # ---------------------------------------------------------------- drive
+
+    def _cmd_set_frequency(self, req: P.Message, payload: bytes) -> None:
+        self._not_busy()
+        self.freq = float(req["freq_hz"])
+        self.plant.set_frequency(self.freq)
+
+    def _cmd_set_drive(self, req: P.Message, payload: bytes) -> None:
+        self._not_busy()
+        ch = req["channels"]
+        if len(ch) != self.n:
+            raise Refused(ST.BAD_VALUE, f"{len(ch)} channel records, the device has {self.n}")
+        amp = np.asarray(ch["amplitude"], float).copy()
+        ph = np.asarray(ch["phase_rad"], float).copy()
+        ramp = float(req["ramp_s"])
+        if ramp > 0:
+            a0, p0 = self._commanded()
+            self.ramp = (self.plant.t, ramp, np.array(a0, float), np.array(p0, float), amp, ph)
+        else:
+            self.ramp = None
+        self.amp_cmd, self.phase_cmd = amp, ph
+        self.drive_mode = P.DriveMode.DIRECT
+        self._apply_drive()
+
+    def _cmd_output_enable(self, req: P.Message, payload: bytes) -> None:
+        if not req["enable"]:
+            if self.op_running:
+                self._finish(ST.ABORTED)
+            self.outputs_off()
+            return
+        self._not_busy()
+        if self.freq <= 0:
+            raise Refused(ST.NOT_READY, "no drive frequency (send set_frequency first)")
+        self.outputs = True
+        self.watchdog_tripped = False
+        self._fine = None
+        self._apply_drive()
+
+    def _cmd_load_path(self, req: P.Message, payload: bytes) -> dict:
+        self._not_busy()
+        if req["n_channels"] != self.n:
+            raise Refused(ST.BAD_VALUE, f"n_channels = {req['n_channels']}, the device has "
+                                        f"{self.n}")
+        pts = req["points"]
+        npnt = int(req["n_points"])
+        amp = np.asarray(pts["amplitude"], float).reshape(npnt, self.n).copy()
+        ph = np.asarray(pts["phase_rad"], float).reshape(npnt, self.n).copy()
+        self.path = Path(float(req["u_min"]), float(req["u_max"]), amp, ph, P.path_crc(payload))
+        self._fine = None
+        if self.drive_mode == P.DriveMode.PATH:
+            self._apply_drive()
+        return dict(path_crc=self.path.crc)
+
+    def _cmd_set_u(self, req: P.Message, payload: bytes) -> None:
+        self._not_busy()
+        if self.path is None:
+            raise Refused(ST.NOT_READY, "no control path loaded (send load_path first)")
+        self.u = float(req["u"])
+        self.drive_mode = P.DriveMode.PATH
+        self.ramp = None
+        self._apply_drive()
+
+    # ---------------------------------------------------------------- loop
+
+    def _cmd_configure_loop(self, req: P.Message, payload: bytes) -> None:
+        self._not_busy()
+        self.loop = {k: req[k] for k in LOOP_DEFAULTS}
+
+    def _cmd_get_position(self, req: P.Message, payload: bytes) -> dict:
+        return dict(counts=self._counts(), encoder_ok=self.plant.encoder_ok)
+
+    def _counts(self) -> int:
+        """Encoder counts (frozen at the last reading while the signal is lost)."""
+        if self.plant.encoder_ok:
+            self._last_counts = self.plant.encoder_counts()
+        return self._last_counts
+
+    # ---------------------------------------------------------------- amplifiers
+
+    def _cmd_amp_enable(self, req: P.Message, payload: bytes) -> None:
+        if not req["enable"]:
+            if self.op_running:
+                self._finish(ST.ABORTED)
+            self.amp_enabled = False
+            self._fine = None
+            self._apply_drive()
+            return
+        self._not_busy()
+        latched = [r + 1 for r in range(self.n) if self.over_current[r] or self.tripped[r]]
+        if latched:
+            raise Refused(ST.AMP_FAULT, f"fault latched on channel(s) "
+                                        f"{', '.join(map(str, latched))}; amp_clear_faults")
+        self.amp_enabled = True
+        self._fine = None
+        self._apply_drive()
+
+    def _cmd_amp_status(self, req: P.Message, payload: bytes) -> dict:
+        amp, _ = self._commanded()
+        volts = self._voltages(amp)
+        cur = self._currents(volts)
+        chans = [(self.amp_enabled and not (self.over_current[r] or self.tripped[r]),
+                  self.over_current[r], self.dead[r], self.tripped[r], float(volts[r]),
+                  float(cur[r])) for r in range(self.n)]
+        return dict(enabled=self.amp_enabled, gain_v=self.prm.amp_gain_v,
+                    v_max=self.prm.amp_v_max, channels=chans)
+
+    def _cmd_amp_clear_faults(self, req: P.Message, payload: bytes) -> dict:
+        self._not_busy()
+        self.over_current = [False] * self.n
+        self.tripped = [False] * self.n
+        self.amp_enabled = False
+        self._fine = None
+        self._apply_drive()
+        return dict(faults_left=any(self.dead))
+
+    def inject_amp_fault(self, channel: int, kind: str) -> None:
+        """Fault injection: ``overcurrent``, ``dead`` or ``trip`` on channel 1..n."""
+        if not 1 <= channel <= self.n:
+            raise ValueError(f"channel {channel} outside 1..{self.n}")
+        r = channel - 1
+        if kind == "overcurrent":
+            self.over_current[r] = True
+        elif kind == "dead":
+            self.dead[r] = True
+        elif kind == "trip":
+            self.tripped[r] = True
+        else:
+            raise ValueError(f"amplifier fault {kind!r}: overcurrent, dead or trip")
+        self._fine = None
+        self._amp_fault_event()
+
+    def set_encoder_lost(self, lost: bool) -> None:
+        """Fault injection: the encoder signal goes (True) or comes back (False)."""
+        if lost:
+            self._counts()           # remember the last good reading
+        self.plant.encoder_ok = not lost
+
+    # ---------------------------------------------------------------- long operations
+
+    def _start(self, req: P.Message, duration: float, records: int,
+               gen_factory: Callable[[Operation], Generator[None, None, None]],
+               **extra: Any) -> dict:
+        self._op_counter = self._op_counter % 0xFFFF + 1
+        op = Operation(self._op_counter, req.command, req.seq, self.plant.t, duration, records,
+                       wall_start=self.clock(), extra=extra)
+        self.op = op
+        op.gen = gen_factory(op)
+        self.stats["ops"] += 1
+        return dict(op_id=op.op_id, duration_s=duration, records=records)
+
+    def _finish(self, status: ST) -> None:
+        op = self.op
+        assert op is not None
+        if not op.running:
+            return
+        if op.gen is not None and not self._in_gen:
+            op.gen.close()
+        op.gen = None
+        op.status = status
+        op.state = {ST.OK: P.OpState.DONE, ST.ABORTED: P.OpState.ABORTED}.get(
+            status, P.OpState.FAILED)
+        if op.cmd.name in ("modulate", "run_loop"):
+            self._fine = None
+            self._apply_drive()          # the exact path at the last u
+        self._end_ramp_if_done()
+        self.wall_sync = self.clock()     # computing time is not device time
+        self.last_rx = self.wall_sync     # the watchdog count restarts at the end
+        self._events.append(P.encode_event(
+            "op_done", op.seq, self.now_ns, status, op_id=op.op_id, op_cmd=op.cmd.id,
+            records=len(op.data), t_start_ns=_ns(op.t_start)))
+
+    def poll(self, wall: float | None = None, budget_s: float = 0.005) -> list[bytes]:
+        """Run the long operation for up to ``budget_s`` of computing; check the watchdog.
+
+        Returns events (``op_done``) to send.
+        """
+        wall = self.clock() if wall is None else wall
+        op = self.op
+        if op is not None and op.running and op.gen is not None:
+            target = op.t_start + (wall - op.wall_start) if self.realtime else math.inf
+            deadline = time.perf_counter() + budget_s
+            plant = self.plant
+            gen = op.gen
+            finished = True
+            self._in_gen = True
+            try:
+                for _ in gen:
+                    if not op.running:
+                        break
+                    if plant.t >= target or time.perf_counter() >= deadline:
+                        finished = False
+                        break
+            except Exception as exc:  # an emulator bug: end the op, keep serving
+                op.extra["error"] = f"{type(exc).__name__}: {exc}"
+                op.gen = None
+                self._in_gen = False
+                self._finish(ST.INTERNAL)
+                finished = False
+            finally:
+                self._in_gen = False
+            if finished and op.running:
+                op.gen = None
+                self._finish(op.extra.get("end_status", ST.OK))
+        elif not self.op_running:
+            self._watchdog(wall)
+        return self.take_events()
+
+    def _watchdog(self, wall: float) -> None:
+        expiry = self.last_rx + self.watchdog_s
+        if wall < expiry:
+            return
+        if self.outputs or self.amp_enabled:
+            self.sync(expiry)
+            self.outputs = False
+            self.amp_enabled = False
+            self.amp_cmd = np.zeros(self.n)
+            self.ramp = None
+            self.watchdog_tripped = True
+            self._fine = None
+            self._apply_drive()
+
+    def next_deadline(self, wall: float) -> float:
+        """Wall seconds until the device needs :meth:`poll` (watchdog), for the serve loop."""
+        if self.op_running:
+            return 0.0
+        if self.outputs or self.amp_enabled:
+            return max(0.0, self.last_rx + self.watchdog_s - wall)
+        return math.inf
+
+    def _needs_outputs(self) -> None:
+        if self.path is None:
+            raise Refused(ST.NOT_READY, "no control path loaded (send load_path first)")
+        if not self.outputs:
+            if self.watchdog_tripped:
+                raise Refused(ST.WATCHDOG, "the watchdog turned the outputs off; "
+                                           "output_enable(1) first")
+            raise Refused(ST.NOT_READY, "outputs are off (output_enable(1) first)")
+
+    def _cmd_capture_sensors(self, req: P.Message, payload: bytes) -> dict:
+        self._not_busy()
+        if self.freq <= 0:
+            raise Refused(ST.NOT_READY, "no drive frequency (send set_frequency first)")
+        n_per, reps = int(req["n_periods"]), int(req["repeats"])
+        duration = n_per * reps / self.freq
+        if duration > MAX_OP_S:
+            raise Refused(ST.TOO_LARGE, f"{reps} x {n_per} periods = {duration:.4g} s exceeds "
+                                        f"{MAX_OP_S:g} s")
+
+        def gen(op: Operation) -> Generator[None, None, None]:
+            for _ in range(reps):
+                x = yield from self.plant.capture_iter(n_per, before_step=self._ramp_step)
+                op.data.extend(complex(v) for v in x)
+
+        return self._start(req, duration, reps * self.n, gen, n_periods=n_per,
+                           freq=self.freq)
+
+    def _ramp_step(self) -> None:
+        if self.ramp is not None:
+            self._apply_drive()
+            self._end_ramp_if_done()
+
+    def _cmd_capture_encoder(self, req: P.Message, payload: bytes) -> dict:
+        self._not_busy()
+        rate, dur = float(req["rate_hz"]), float(req["duration_s"])
+        n = int(round(rate * dur))
+        if n > P.MAX_LOG_RECORDS:
+            raise Refused(ST.TOO_LARGE, f"{n} records exceed the log memory "
+                                        f"({P.MAX_LOG_RECORDS})")
+        if n < 1:
+            raise Refused(ST.BAD_VALUE, f"rate_hz * duration_s = {rate * dur:g} < 1 record")
+        if not self.plant.encoder_ok:
+            raise Refused(ST.NOT_READY, "no encoder signal")
+
+        def gen(op: Operation) -> Generator[None, None, None]:
+            plant = self.plant
+            cpr2pi = self.prm.cpr / (2.0 * math.pi)
+            beta = self.prm.beta
+            t0 = plant.t
+            per = math.ceil(rate * MAX_DT - 1e-9)     # samples per physics step
+            j = 0
+            while j < n:
+                if not plant.encoder_ok:
+                    self._lost(op)
+                    return
+                t_a = plant.t
+                th_a = (1.0 - beta) * plant.th1 + beta * plant.th2
+                if per <= 1:
+                    # one sample, then the interval to the next in steps <= MAX_DT
+                    op.data.append((_ns(t_a), math.floor(th_a * cpr2pi)))
+                    j += 1
+                    t_next = t0 + j / rate
+                    while t_next - plant.t > 1e-12:
+                        self._ramp_step()
+                        plant.step(min(MAX_DT, t_next - plant.t))
+                        yield
+                    continue
+                # several samples per step: the integrator's own trajectory is linear in
+                # time within a step (theta += omega_new dt), so interpolate on it
+                m = min(per, n - j)
+                t_b = t0 + (j + per) / rate
+                self._ramp_step()
+                plant.step(t_b - t_a)
+                th_b = (1.0 - beta) * plant.th1 + beta * plant.th2
+                ts = t0 + (j + np.arange(m)) / rate
+                th = th_a + (th_b - th_a) / (t_b - t_a) * (ts - t_a)
+                op.data.extend(zip(np.rint(ts * 1e9).astype(np.int64).tolist(),
+                                   np.floor(th * cpr2pi).astype(np.int64).tolist(),
+                                   strict=True))
+                j += m
+                yield
+
+        return self._start(req, dur, n, gen)
+
+    def _lost(self, op: Operation) -> None:
+        self.outputs_off()
+        op.extra["end_status"] = ST.ENCODER_LOST
+
+    def _loop_records(self, duration: float, log_every: int) -> tuple[int, int]:
+        ticks = max(1, int(round(duration * self.loop["rate_hz"])))
+        records = -(-ticks // log_every)
+        if records > P.MAX_LOG_RECORDS:
+            raise Refused(ST.TOO_LARGE, f"{records} log records exceed the log memory "
+                                        f"({P.MAX_LOG_RECORDS}); raise log_every")
+        return ticks, records
+
+    def _cmd_run_loop(self, req: P.Message, payload: bytes) -> dict:
+        self._not_busy()
+        self._needs_outputs()
+        if not self.plant.encoder_ok:
+            raise Refused(ST.NOT_READY, "no encoder signal")
+        dur, every = float(req["duration_s"]), int(req["log_every"])
+        ticks, records = self._loop_records(dur, every)
+        ref = req["reference"]
+        t_ref = np.asarray(ref["t_s"], float)
+        c_ref = np.asarray(ref["ref_counts"], float)
+        base = float(self._counts()) if req["relative"] else 0.0
+
+        def gen(op: Operation) -> Generator[None, None, None]:
+            yield from self._loop(op, ticks, every, t_ref, c_ref + base, None)
+
+        return self._start(req, dur, records, gen)
+
+    def _cmd_modulate(self, req: P.Message, payload: bytes) -> dict:
+        self._not_busy()
+        self._needs_outputs()
+        closed = bool(req["closed_loop"])
+        if closed and not self.plant.encoder_ok:
+            raise Refused(ST.NOT_READY, "no encoder signal (closed-loop modulation)")
+        dur, every = float(req["duration_s"]), int(req["log_every"])
+        ticks, records = self._loop_records(dur, every)
+        mod = (float(req["u0"]), float(req["amp_u"]), float(req["freq_hz"]), closed)
+        hold = np.array([float(self._counts())])
+
+        def gen(op: Operation) -> Generator[None, None, None]:
+            yield from self._loop(op, ticks, every, np.array([0.0]), hold, mod)
+
+        return self._start(req, dur, records, gen)
+
+    def _loop(self, op: Operation, ticks: int, every: int, t_ref: np.ndarray,
+              c_ref: np.ndarray, mod: tuple[float, float, float, bool] | None
+              ) -> Generator[None, None, None]:
+        """The position loop (protocol ``configure_loop``), or open/closed modulation.
+
+        Each tick: read the encoder, compute u, drive the path at u for one tick, log.
+        """
+        plant, prm, cfg = self.plant, self.prm, self.loop
+        self.drive_mode = P.DriveMode.PATH
+        self.ramp = None
+        self._fine = None
+        q1t, q2t, q0t, uf0, inv_du, nf, risky = self._fine_table()
+        rate = cfg["rate_hz"]
+        T = 1.0 / rate
+        nsub = max(1, math.ceil(T / MAX_DT - 1e-9))
+        dts = T / nsub
+        cpr = prm.cpr
+        to_rad = 2.0 * math.pi / cpr
+        cpr2pi = cpr / (2.0 * math.pi)
+        b = prm.beta
+        kp, ki, kd, kaw = cfg["kp"], cfg["ki"], cfg["kd"], cfg["kaw"]
+        aw = cfg["antiwindup"]
+        a = math.exp(-2.0 * math.pi * cfg["d_filter_hz"] * T)
+        u_lo, u_hi = cfg["u_min"], cfg["u_max"]
+        dzd, dzb = cfg["deadzone"], cfg["dz_band"]
+        kff, bias = cfg["kff_v"], cfg["u_bias"]
+        closed = mod is None or mod[3]
+        u0 = mod[0] if mod else 0.0
+        um = mod[1] if mod else 0.0
+        wm = 2.0 * math.pi * mod[2] if mod else 0.0
+        tr = t_ref.tolist()
+        cr = c_ref.tolist()
+        nref = len(tr)
+        seg = 0
+        integ = 0.0
+        deriv = 0.0
+        theta_prev = math.floor(((1.0 - b) * plant.th1 + b * plant.th2) * cpr2pi) * to_rad
+        last_u = last_udz = 0.0
+        t0 = plant.t
+        data = op.data
+        for i in range(ticks):
+            t = i * T
+            enc_ok = plant.encoder_ok
+            if enc_ok:
+                counts = math.floor(((1.0 - b) * plant.th1 + b * plant.th2) * cpr2pi)
+                self._last_counts = counts
+            else:
+                counts = self._last_counts
+                if closed:
+                    self._lost(op)
+                    return
+            if mod is not None and not closed:
+                u = u0 + um * math.sin(wm * t)
+                u = -1.0 if u < -1.0 else (1.0 if u > 1.0 else u)
+                ref_c = 0.0
+            else:
+                # piecewise-linear reference: segment containing t (steps: equal times)
+                while seg + 1 < nref and tr[seg + 1] <= t:
+                    seg += 1
+                if seg + 1 < nref:
+                    ta, tb = tr[seg], tr[seg + 1]
+                    slope = (cr[seg + 1] - cr[seg]) / (tb - ta)
+                    ref_c = cr[seg] + slope * (t - ta)
+                else:
+                    slope = 0.0
+                    ref_c = cr[seg]
+                theta = counts * to_rad
+                e = ref_c * to_rad - theta
+                if aw == 1:
+                    if not ((last_u >= u_hi and last_udz > u_hi and e > 0)
+                            or (last_u <= u_lo and last_udz < u_lo and e < 0)):
+                        integ += ki * e * T
+                else:
+                    integ += ki * e * T
+                    if aw == 2:
+                        integ += kaw * (last_u - last_udz) * T
+                deriv = a * deriv - (1.0 - a) * kd * (theta - theta_prev) / T
+                theta_prev = theta
+                u_raw = kp * e + integ + deriv + kff * slope * to_rad + bias
+                if mod is not None:
+                    u_raw += u0 + um * math.sin(wm * t)
+                c = u_raw / dzb
+                u_dz = u_raw + dzd * (-1.0 if c < -1.0 else (1.0 if c > 1.0 else c))
+                u = u_lo if u_dz < u_lo else (u_hi if u_dz > u_hi else u_dz)
+                last_u, last_udz = u, u_dz
+            self.u = u
+            x = (u - uf0) * inv_du
+            j = int(x)
+            if j < 0:
+                j, w = 0, 0.0
+            elif j >= nf - 1:
+                j, w = nf - 2, 1.0
+            else:
+                w = x - j
+            plant.q = (q1t[j] + w * (q1t[j + 1] - q1t[j]), q2t[j] + w * (q2t[j + 1] - q2t[j]),
+                       q0t[j] + w * (q0t[j + 1] - q0t[j]))
+            if risky:
+                self._apply_drive()      # evaluates currents; may end the op AMP_FAULT
+                if not op.running:
+                    return
+            if i % every == 0:
+                data.append((_ns(t0 + t), int(round(ref_c)), counts, u))
+            for _ in range(nsub):
+                plant.step(dts)
+            yield
+
+    # ---------------------------------------------------------------- reads
+
+    def _readable(self, req: P.Message, kind: str) -> Operation:
+        op = self.op
+        if op is None or req["op_id"] != op.op_id:
+            raise Refused(ST.NO_DATA, f"op {req['op_id']} is not the last operation"
+                          + (f" (op {op.op_id})" if op else " (none yet)"))
+        if op.cmd.name not in kind.split("|"):
+            raise Refused(ST.NO_DATA, f"op {op.op_id} was {op.cmd.name}, not {kind}")
+        if op.running:
+            raise Refused(ST.NO_DATA, f"op {op.op_id} is still running")
+        if req["offset"] > len(op.data):
+            raise Refused(ST.NO_DATA, f"offset {req['offset']} past the end ({len(op.data)} "
+                                      "records)")
+        return op
+
+    def _slice(self, req: P.Message, op: Operation, name: str) -> tuple[int, int]:
+        lo = int(req["offset"])
+        hi = min(lo + int(req["count"]), len(op.data), lo + P.max_records(name))
+        return lo, hi
+
+    def _cmd_read_sensors(self, req: P.Message, payload: bytes) -> dict:
+        op = self._readable(req, "capture_sensors")
+        lo, hi = self._slice(req, op, "read_sensors")
+        return dict(op_id=op.op_id, offset=lo, total=len(op.data), n_sensors=self.n,
+                    n_periods=op.extra["n_periods"], freq_hz=op.extra["freq"],
+                    x=np.asarray(op.data[lo:hi], complex))
+
+    def _cmd_read_encoder_log(self, req: P.Message, payload: bytes) -> dict:
+        op = self._readable(req, "capture_encoder")
+        lo, hi = self._slice(req, op, "read_encoder_log")
+        rec = op.data[lo:hi]
+        return dict(op_id=op.op_id, offset=lo, total=len(op.data),
+                    records={"t_ns": [r[0] for r in rec], "counts": [r[1] for r in rec]})
+
+    def _cmd_read_loop_log(self, req: P.Message, payload: bytes) -> dict:
+        op = self._readable(req, "run_loop|modulate")
+        lo, hi = self._slice(req, op, "read_loop_log")
+        rec = op.data[lo:hi]
+        return dict(op_id=op.op_id, offset=lo, total=len(op.data),
+                    records={"t_ns": [r[0] for r in rec], "ref_counts": [r[1] for r in rec],
+                             "counts": [r[2] for r in rec], "u": [r[3] for r in rec]})
+
+    # ================================================================== truth
+
+    def truth(self) -> dict[str, Any]:
+        """Plant truth plus the device's own state (what the hardware really does)."""
+        out = self.plant.truth()
+        amp, ph = self._commanded()
+        out.update({
+            "outputs_enabled": self.outputs,
+            "amplifiers_enabled": self.amp_enabled,
+            "drive": {"amplitude": [float(a) for a in amp], "phase_rad": [float(p) for p in ph],
+                      "mode": self.drive_mode.name.lower(), "u": float(self.u)},
+            "channel_mask": self.channel_mask().tolist(),
+            "amp_faults": {"over_current": list(self.over_current), "dead": list(self.dead),
+                           "tripped": list(self.tripped)},
+            "watchdog_tripped": self.watchdog_tripped,
+            "op": None if self.op is None else {
+                "op_id": self.op.op_id, "cmd": self.op.cmd.name,
+                "state": self.op.state.name.lower(), "status": self.op.status.name,
+                "records": len(self.op.data), **{k: v for k, v in self.op.extra.items()
+                                                 if isinstance(v, (int, float, str))}},
+        })
+        return out

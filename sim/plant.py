@@ -1,0 +1,658 @@
+"""The emulated bench's physics: ring doublet, actuators, sensors, film, rotor, encoder.
+
+Everything is planted from the ``[emulator]`` section of the bench TOML (docs/bench.md,
+"The emulator's physics", explains each choice and default). Conventions are NOTES.md's:
+``x(t) = Re(X e^{iwt})``, actuator r at ``theta_r = 2 pi (r-1)/n`` drives
+``g_r F_r cos(w t - phi_r - lag_r)`` (phasor ``g_r F_r e^{-i(phi_r + lag_r)}``),
+``w(theta) = Re{A_f e^{i(wt - k theta)} + A_b e^{i(wt + k theta)}}`` in physical metres,
+angles and torques positive toward +theta.
+
+Model, in the order a drive signal travels:
+
+* **Ring** (slow-phasor / envelope dynamics). The working doublet's two modes have shapes
+  ``cos k(theta - psi)`` and ``sin k(theta - psi)`` (orientation psi), natural frequencies
+  ``f_1 = f_0 - split/2``, ``f_2 = f_0 + split/2`` (plus an optional linear drift) and one Q.
+  Mode j obeys ``x'' + 2 zeta w_j x' + w_j^2 x = b Re(Q_j e^{iwt})``; with
+  ``x = Re(X e^{iwt})`` and X slow, ``X' = -lambda_j (X - X_ss)``,
+  ``lambda_j = (w_j^2 - w^2 + 2 i zeta w_j w)/(2 i w + 2 zeta w_j)`` (~ ``zeta w_j - i(w_j - w)``
+  near resonance: the modal time constant ``1/(zeta w_j)``) and
+  ``X_ss = G_j Q_j``, ``G_j = g_m 2 zeta w_j^2/(w_j^2 - w^2 + 2 i zeta w_j w)`` (``-i g_m`` at
+  resonance). It is discretised exactly for a drive held over each step:
+  ``X(t + dt) = X_ss + (X - X_ss) e^{-lambda dt}``. ``Q_j`` is the T-normalised projection of
+  the applied force phasors on the mode shape (``sqrt(2/n) sum_r cos k(theta_r - psi) p_r``),
+  so with psi = 0, no split, at resonance ``(C, S) = -i g_m (T p)_{c,s}``: the plain modal
+  model of :mod:`labctl.waves` times ``-i g_m`` (``g_m`` = ``ring.modal_gain_m``).
+  The uniform mode (k = 0, own frequency and Q) follows the same envelope law with
+  ``Q_0 = sqrt(1/n) sum p_r``. The k-1 and k+1 doublets are far from resonance, so they
+  respond quasi-statically: ``(C_m, S_m) = c_m g_m (T_m p)``, ``c_m`` = ``ring.contamination``.
+* **Sensors** above the actuators read the surface (all modes above) with a fixed per-sensor
+  gain error and complex Gaussian noise of rms ``noise_m / sqrt(N)`` for an N-period capture
+  (white noise: ``E|X_noise|^2 = 4 sigma^2 / M`` for M samples). The capture's signal part is
+  the exact time average of the envelope over the capture window.
+* **Film** (:func:`sim.film.film_forces`) and **levitation**: quasi-static gap
+  ``F_L(h) = m g``. The film's vertical stiffness ``-dF_L/dh ~ 2 m g / h`` makes the rotor's
+  heave mode ``sqrt(2 g / h)/(2 pi)`` ~ 70-160 Hz for h = 20-100 um, far above the 3.7 Hz
+  torsional mode and the rotation, so the gap follows the wave amplitude at once. Below
+  ``rotor.touchdown_gap_m`` the rotor rests on the stator: contact friction
+  ``mu_c (m g - F_L) r_eff`` (Coulomb with sticking) acts on the disk.
+* **Rotor**: two inertias. J1 (the disk, where the film's torque M, the viscous drag c1
+  and the aerodynamic drag c2 act) is joined by a compliant hub (stiffness k_t, damping
+  c_t) to J2 (bearing inner race, axle, encoder magnet), which carries the bearing's
+  Coulomb friction c0 and breakaway torque (stiction). At steady speed w this is Eq. 29:
+  ``c0 sign(w) + c1 w + c2 sign(w) w^2 = M``. The encoder reads the angle at the fraction
+  beta along the (massless) hub compliance, ``theta_enc = (1 - beta) theta1 + beta theta2``:
+  ``theta_enc/M = ((1-beta) J2 s^2 + c_t s + k_t) / (s^2 (J1 J2 s^2 + c_t J s + k_t J))``,
+  a double integrator, the pole pair ``w_p^2 = k_t J/(J1 J2)`` and the zero pair
+  ``w_z^2 = k_t/((1 - beta) J2)``: beta = 0 (collocated, encoder on the disk) puts the zeros
+  below the poles (a notch then a peak), beta -> 1 (encoder on the hub) removes them, and
+  in between they lie above the poles (peak, then attenuation, then the zeros). The
+  default puts them above (8 Hz vs 3.7 Hz): the paper's "attenuated ... adding some phase
+  delay" (docs/bench.md). ``torsion.*`` keys give the frequencies; J1, J2, k_t, c_t and beta
+  follow. Integration: the linear part (k_t, c_t, c1) is discretised exactly for inputs held
+  over each step (<= 1 ms, the loop's own zero-order hold); the film torque, c2 drag and
+  the Coulomb frictions are inputs held over the step; sticking by the zero-crossing rule.
+* **Encoder**: ``floor(theta_enc 2^bits / 2 pi)`` counts, multi-turn.
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from labctl.errors import InputError
+from labctl.waves import actuator_angles, check_wavenumber
+
+G_ACCEL = 9.80665
+#: largest physics step, s (the loop rate sets smaller ones)
+MAX_DT = 1e-3
+#: largest step while fast-forwarding idle time, s
+IDLE_DT = 5e-3
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Every planted number of the plant, in SI units (built by :func:`plant_params`)."""
+
+    n: int
+    k: int
+    r_in: float
+    r_out: float
+    nominal_freq: float
+    gains: tuple[float, ...]
+    lags: tuple[float, ...]                 # rad
+    f1: float                               # Hz, first doublet mode at t = 0
+    f2: float
+    zeta: float
+    psi: float                              # rad (mechanical)
+    modal_gain: float                       # m
+    fu: float
+    zeta_u: float
+    contamination: tuple[float, float]
+    drift: float                            # Hz/s
+    sensor_gains: tuple[float, ...]
+    noise_m: float
+    cpr: int
+    amp_gain_v: float
+    amp_v_max: float
+    amp_a_per_v: float
+    overcurrent_a: float
+    mass: float
+    inertia: float
+    c0: float
+    stiction: float
+    c1: float
+    c2: float
+    theta0: float
+    touchdown_gap: float
+    contact_mu: float
+    j1: float
+    j2: float
+    k_t: float
+    c_t: float
+    beta: float
+    pole_freq: float
+    pole_damping: float
+    zero_freq: float
+    mu_air: float
+    p_a: float
+    seed: int
+    stator: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def zero_damping(self) -> float:
+        """Damping ratio of the complex zero pair (0 if there is none)."""
+        if self.beta >= 1.0:
+            return 0.0
+        return self.c_t / (2.0 * math.sqrt(self.k_t * (1.0 - self.beta) * self.j2))
+
+    def describe(self) -> dict[str, Any]:
+        """The planted parameters as plain JSON-able values."""
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "stator"}
+        out["zero_damping"] = self.zero_damping
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+
+
+def plant_params(params: dict[str, Any], stator: dict[str, Any]) -> PlantParams:
+    """Planted parameters from an ``EmulatorSpec.params`` dict (defaults filled by the
+    schema) and the bench's ``[stator]`` table.
+
+    Raises
+    ------
+    InputError
+        A combination the schema cannot check alone (e.g. a zero frequency the two-inertia
+        model cannot produce, stiction below Coulomb friction).
+    """
+    from labctl.config import SCHEMA
+
+    def section(name: str) -> dict[str, Any]:
+        defaults = {k: v.default for k, v in SCHEMA["emulator"][name].items()}  # type: ignore
+        return {**defaults, **params.get(name, {})}
+
+    n = int(stator.get("n", 3))
+    k = int(stator.get("k", 11))
+    check_wavenumber(n, k)
+    act = params.get("actuators", {})
+    gains = tuple(float(g) for g in act.get("gains", [1.0] * n))
+    lags = tuple(math.radians(float(x)) for x in act.get("phase_lags_deg", [0.0] * n))
+    if len(gains) != n or len(lags) != n:
+        raise InputError(f"emulator.actuators: {len(gains)} gains and {len(lags)} phase lags "
+                         f"for n = {n} actuators", hint="give one value per actuator")
+    ring, sens, amp = section("ring"), section("sensors"), section("amplifiers")
+    rot, tor, film, = section("rotor"), section("torsion"), section("film")
+    seed = int(params.get("seed", 0))
+    f0 = float(stator.get("nominal_freq_Hz", 28000.0)) + ring["freq_offset_Hz"]
+    f1, f2 = f0 - ring["split_Hz"] / 2.0, f0 + ring["split_Hz"] / 2.0
+    if min(f1, f2) <= 0:
+        raise InputError(f"emulator.ring: doublet frequencies {f1:g}, {f2:g} Hz must be > 0")
+    rng = np.random.default_rng([seed, 1])
+    sensor_gains = tuple(float(x) for x in 1.0 + ring_draw(rng, n) * sens["gain_error"])
+    if rot["stiction_Nm"] < rot["c0_Nm"]:
+        raise InputError(f"emulator.rotor.stiction_Nm = {rot['stiction_Nm']:g} N m is below "
+                         f"c0_Nm = {rot['c0_Nm']:g} N m",
+                         hint="the breakaway torque is at least the Coulomb friction")
+    J = float(rot["inertia_kg_m2"])
+    ratio = float(tor["inertia_ratio"])
+    j1, j2 = J * (1.0 - ratio), J * ratio
+    wp = 2.0 * math.pi * tor["pole_freq_Hz"]
+    k_t = wp * wp * j1 * j2 / J
+    c_t = 2.0 * tor["pole_damping"] * math.sqrt(k_t * j1 * j2 / J)
+    fz = float(tor["zero_freq_Hz"])
+    if fz == 0.0:
+        beta = 1.0
+    else:
+        wz = 2.0 * math.pi * fz
+        beta = 1.0 - k_t / (wz * wz * j2)
+        if beta < 0.0:
+            fz_min = tor["pole_freq_Hz"] * math.sqrt(1.0 - ratio)
+            raise InputError(
+                f"emulator.torsion.zero_freq_Hz = {fz:g} Hz is below {fz_min:.4g} Hz, the "
+                "lowest zero of the two-inertia model (encoder on the disk) for this "
+                "pole_freq_Hz and inertia_ratio",
+                hint="raise zero_freq_Hz, or set it to 0 for an encoder on the hub (no zero)")
+    return PlantParams(
+        n=n, k=k, r_in=float(stator.get("r_in_m", 0.05)), r_out=float(stator.get("r_out_m", 0.075)),
+        nominal_freq=float(stator.get("nominal_freq_Hz", 28000.0)), gains=gains, lags=lags,
+        f1=f1, f2=f2, zeta=0.5 / ring["q_factor"], psi=math.radians(ring["orientation_deg"]),
+        modal_gain=float(ring["modal_gain_m"]), fu=float(ring["uniform_freq_Hz"]),
+        zeta_u=0.5 / ring["uniform_q"],
+        contamination=(float(ring["contamination"][0]), float(ring["contamination"][1])),
+        drift=float(ring["drift_Hz_per_s"]), sensor_gains=sensor_gains,
+        noise_m=float(sens["noise_m"]), cpr=1 << int(sens["encoder_bits"]),
+        amp_gain_v=float(amp["gain_V"]), amp_v_max=float(amp["v_max_V"]),
+        amp_a_per_v=float(amp["current_A_per_V"]), overcurrent_a=float(amp["overcurrent_A"]),
+        mass=float(rot["mass_kg"]), inertia=J, c0=float(rot["c0_Nm"]),
+        stiction=float(rot["stiction_Nm"]), c1=float(rot["c1_Nms"]), c2=float(rot["c2_Nms2"]),
+        theta0=float(rot["initial_angle_rad"]), touchdown_gap=float(rot["touchdown_gap_m"]),
+        contact_mu=float(rot["contact_friction"]), j1=j1, j2=j2, k_t=k_t, c_t=c_t, beta=beta,
+        pole_freq=float(tor["pole_freq_Hz"]), pole_damping=float(tor["pole_damping"]),
+        zero_freq=fz, mu_air=float(film["viscosity_Pa_s"]), p_a=float(film["ambient_Pa"]),
+        seed=seed, stator=dict(stator))
+
+
+def ring_draw(rng: np.random.Generator, n: int) -> np.ndarray:
+    """n standard normal draws (one per sensor), the planted gain errors' shape."""
+    return rng.standard_normal(n)
+
+
+class FilmTable:
+    """Quasi-static gap and film torque as functions of the wave's squared amplitudes.
+
+    Built from :func:`sim.film.film_forces` (so a replacement of that function changes the
+    plant) on a grid of ``P = |A_f|^2 + |A_b|^2`` (log-spaced) and gaps, for one drive
+    frequency: for each P the equilibrium gap ``F_L(h, P) = m g`` (or touch-down), the
+    torque per unit ``D = |A_f|^2 - |A_b|^2`` there, and the contact normal force.
+    Forward and backward waves are assumed to add in the torque as ``D/P`` times the
+    pure-forward torque at the same P: exact for the second-order surrogate and for pure
+    travelling waves of either direction.
+    """
+
+    N_P = 481
+    LOG_P_MIN = math.log(1e-20)      # A_rms = 0.01 nm
+    LOG_P_MAX = math.log(1e-8)       # A_rms = 100 um
+
+    def __init__(self, prm: PlantParams, freq_hz: float) -> None:
+        from sim.film import film_forces
+
+        self.freq = float(freq_hz)
+        logp = np.linspace(self.LOG_P_MIN, self.LOG_P_MAX, self.N_P)
+        amp = np.exp(logp / 2.0)
+        gaps = np.geomspace(prm.touchdown_gap, 5e-3, 260)
+        lift, torque = film_forces(amp[:, None], 0.0, gaps[None, :], prm.stator,
+                                   freq_hz=self.freq, mu=prm.mu_air, p_a=prm.p_a)
+        lift = np.asarray(lift, float)
+        torque = np.asarray(torque, float)
+        weight = prm.mass * G_ACCEL
+        above = lift >= weight          # (P, h): lift enough at this gap (lift falls with h)
+        h_eq = np.empty(self.N_P)
+        t_eq = np.empty(self.N_P)
+        normal = np.zeros(self.N_P)
+        for i in range(self.N_P):
+            row = above[i]
+            if not row[0]:                        # touch-down: not enough lift even at contact
+                h_eq[i] = gaps[0]
+                t_eq[i] = torque[i, 0]
+                normal[i] = weight - lift[i, 0]
+                continue
+            j = int(np.argmin(row)) if not row.all() else len(gaps) - 1
+            if row.all():
+                h_eq[i], t_eq[i] = gaps[-1], torque[i, -1]
+                continue
+            # log-linear interpolation of the crossing between gaps j-1 and j
+            l0, l1 = math.log(lift[i, j - 1]), math.log(max(lift[i, j], 1e-300))
+            w = (math.log(weight) - l0) / (l1 - l0)
+            h_eq[i] = math.exp((1 - w) * math.log(gaps[j - 1]) + w * math.log(gaps[j]))
+            t_eq[i] = (1 - w) * torque[i, j - 1] + w * torque[i, j]
+        self.logp = logp
+        self.dlogp = float(logp[1] - logp[0])
+        self.gap = h_eq.tolist()
+        self.torque_per_p = (t_eq / np.exp(logp)).tolist()   # torque = this * D
+        r_eff = 2.0 / 3.0 * (prm.r_out ** 3 - prm.r_in ** 3) / (prm.r_out ** 2 - prm.r_in ** 2)
+        self.contact = (prm.contact_mu * r_eff * normal).tolist()  # friction torque, N m
+        self.r_eff = r_eff
+
+    def lookup(self, p: float) -> tuple[float, float, float]:
+        """``(gap_m, torque per unit D (N m / m^2), contact friction torque N m)`` at P."""
+        if p <= 1e-20:
+            return self.gap[0], self.torque_per_p[0], self.contact[0]
+        x = (math.log(p) - self.LOG_P_MIN) / self.dlogp
+        if x >= self.N_P - 1:
+            return self.gap[-1], self.torque_per_p[-1], self.contact[-1]
+        i = int(x)
+        w = x - i
+        g, t, c = self.gap, self.torque_per_p, self.contact
+        return (g[i] + w * (g[i + 1] - g[i]), t[i] + w * (t[i + 1] - t[i]),
+                c[i] + w * (c[i + 1] - c[i]))
+
+
+class Plant:
+    """State and time stepping of the emulated bench's physics (not thread-safe).
+
+    The device (:mod:`sim.device`) sets the actuator inputs with :meth:`set_inputs` (or
+    interpolated modal forces with :meth:`set_modal_forces`) and the drive frequency with
+    :meth:`set_frequency`, then advances time with :meth:`step` / :meth:`advance`, reads
+    the encoder with :meth:`encoder_counts` and integrates sensor captures with
+    :meth:`capture`. :meth:`truth` is the ground truth for tests.
+
+    Parameters
+    ----------
+    prm : PlantParams
+        The planted parameters.
+    """
+
+    def __init__(self, prm: PlantParams) -> None:
+        self.prm = prm
+        n, k = prm.n, prm.k
+        th = actuator_angles(n)
+        a, b = math.sqrt(2.0 / n), math.sqrt(1.0 / n)
+        kp = k * prm.psi
+        rows = [a * np.cos(k * th - kp), a * np.sin(k * th - kp), np.full(n, b)]
+        for m in (k - 1, k + 1):
+            rows += [a * np.cos(m * th), a * np.sin(m * th)]
+        applied = np.asarray(prm.gains) * np.exp(-1j * np.asarray(prm.lags))
+        #: actuator inputs -> modal forces (mode 1, mode 2, uniform, c/s of k-1, c/s of k+1)
+        self.force_matrix = np.vstack(rows) * applied[None, :]
+        self._cos_kpsi, self._sin_kpsi = math.cos(kp), math.sin(kp)
+        self._th = th
+        self.rng = np.random.default_rng([prm.seed, 2])
+        self.t = 0.0
+        self.freq = 0.0
+        self.inputs = np.zeros(n, complex)    # actuator input phasors (after amplifiers)
+        self.q = (0j, 0j, 0j)                 # modal forces of modes 1, 2, uniform
+        self.x = [0j, 0j, 0j]                 # envelopes of modes 1, 2, uniform (m)
+        self.th1 = self.th2 = prm.theta0
+        self.w1 = self.w2 = 0.0
+        self.stuck1 = False                   # disk held by contact friction
+        self.stuck2 = True                    # bearing stuck (starts at rest)
+        self.encoder_ok = True
+        self._film: FilmTable | None = None
+        self._coef: tuple | None = None       # per-frequency envelope coefficients
+        self._coef_key: tuple[float, float] | None = None
+        self._rotor_dt = -1.0
+        self._rotor_mats: tuple = ()
+        self.gap = prm.touchdown_gap
+        self.torque = 0.0
+        self.contact_torque = 0.0
+        self._update_film()
+
+    # ------------------------------------------------------------------ inputs
+
+    def set_frequency(self, freq_hz: float) -> None:
+        """Drive frequency (phase-continuous: the envelopes carry over), Hz."""
+        self.freq = float(freq_hz)
+        self._coef_key = None
+        if self._film is None or abs(self._film.freq - self.freq) > 1e-3 * self.freq:
+            self._film = FilmTable(self.prm, self.freq)
+
+    def modal_forces(self, inputs: Any) -> np.ndarray:
+        """Modal forces (7 complex: modes 1, 2, uniform, k-1 c/s, k+1 c/s) of actuator
+        input phasors (fractions of full scale, after the amplifiers)."""
+        return self.force_matrix @ np.asarray(inputs, complex)
+
+    def set_inputs(self, inputs: Any) -> None:
+        """Actuator input phasors ``a_r e^{-i phi_r}`` actually reaching the actuators."""
+        self.inputs = np.asarray(inputs, complex).copy()
+        q = self.force_matrix[:3] @ self.inputs
+        self.q = (complex(q[0]), complex(q[1]), complex(q[2]))
+
+    def set_modal_forces(self, q1: complex, q2: complex, q0: complex, inputs: Any = None
+                         ) -> None:
+        """Fast path for the loop: modal forces already interpolated (``inputs`` for the
+        contamination modes, if known)."""
+        self.q = (q1, q2, q0)
+        if inputs is not None:
+            self.inputs = inputs
+
+    # ------------------------------------------------------------------ dynamics
+
+    def _coefficients(self, dt: float) -> tuple:
+        """(G_j, exp(-lambda_j dt)) for the three envelope modes at the present frequency."""
+        prm = self.prm
+        if not prm.drift and self._coef_key is not None and self._coef_key[0] == dt:
+            return self._coef  # type: ignore[return-value]
+        shift = prm.drift * self.t
+        key = (dt, round(shift, 6) if prm.drift else 0.0)
+        if key == self._coef_key:
+            return self._coef  # type: ignore[return-value]
+        w = 2.0 * math.pi * self.freq
+        out = []
+        for f, z in ((prm.f1 + shift, prm.zeta), (prm.f2 + shift, prm.zeta),
+                     (prm.fu + shift, prm.zeta_u)):
+            wj = 2.0 * math.pi * f
+            den = wj * wj - w * w + 2j * z * wj * w
+            g = prm.modal_gain * 2.0 * z * wj * wj / den
+            lam = den / (2j * w + 2.0 * z * wj)
+            out.append((g, cmath.exp(-lam * dt), lam))
+        self._coef = tuple(out)
+        self._coef_key = key
+        return self._coef
+
+    def _update_film(self) -> None:
+        x1, x2 = self.x[0], self.x[1]
+        p = 0.5 * (x1.real * x1.real + x1.imag * x1.imag + x2.real * x2.real
+                   + x2.imag * x2.imag)
+        d = (x1 * x2.conjugate()).imag
+        if self._film is None:
+            self.gap, self.torque, self.contact_torque = self.prm.touchdown_gap, 0.0, 0.0
+            if p > 0:
+                self._film = FilmTable(self.prm, self.freq or self.prm.nominal_freq)
+            else:
+                # no wave at all: resting on the stator with the full weight
+                r_eff = 2.0 / 3.0 * (self.prm.r_out ** 3 - self.prm.r_in ** 3) / (
+                    self.prm.r_out ** 2 - self.prm.r_in ** 2)
+                self.contact_torque = self.prm.contact_mu * self.prm.mass * G_ACCEL * r_eff
+                return
+        ft = self._film
+        if p <= 1e-20:
+            self.gap, self.torque, self.contact_torque = ft.gap[0], 0.0, ft.contact[0]
+            return
+        x = (math.log(p) - ft.LOG_P_MIN) / ft.dlogp
+        if x >= ft.N_P - 1:
+            gap, tp, contact = ft.lookup(p)
+            self.gap, self.torque, self.contact_torque = gap, tp * d, contact
+            return
+        i = int(x)
+        w = x - i
+        g, t, c = ft.gap, ft.torque_per_p, ft.contact
+        self.gap = g[i] + w * (g[i + 1] - g[i])
+        self.torque = (t[i] + w * (t[i + 1] - t[i])) * d
+        self.contact_torque = c[i] + w * (c[i + 1] - c[i])
+
+    def step(self, dt: float) -> None:
+        """Advance everything by ``dt`` (<= :data:`MAX_DT`, or <= :data:`IDLE_DT` when the
+        drive is constant) with the inputs held."""
+        if self.freq > 0.0:
+            (g1, e1, _), (g2, e2, _), (g0, e0, _) = self._coefficients(dt)
+            q1, q2, q0 = self.q
+            x = self.x
+            s1, s2, s0 = g1 * q1, g2 * q2, g0 * q0
+            x[0] = s1 + (x[0] - s1) * e1
+            x[1] = s2 + (x[1] - s2) * e2
+            x[2] = s0 + (x[2] - s0) * e0
+            self._update_film()
+        self._rotor(dt, self.torque, self.contact_torque)
+        self.t += dt
+
+    def _rotor_matrices(self, dt: float) -> tuple:
+        """Exact zero-order-hold discretisation of the linear two-inertia rotor for ``dt``.
+
+        State ``(theta1, w1, theta2, w2)``; the linear part holds the hub spring k_t, its
+        damping c_t and the disk's viscous drag c1; inputs are the torques on the disk
+        (film, c2 drag, contact friction) and on the hub (bearing friction), held over the
+        step. Returns the 16 entries of Phi and the 8 of Gamma as flat float tuples.
+        """
+        if dt == self._rotor_dt:
+            return self._rotor_mats
+        cache = self.__dict__.setdefault("_rotor_cache", {})
+        if dt in cache:
+            self._rotor_dt, self._rotor_mats = dt, cache[dt]
+            return cache[dt]
+        from scipy.linalg import expm
+
+        prm = self.prm
+        j1, j2, k, c = prm.j1, prm.j2, prm.k_t, prm.c_t
+        m = np.zeros((6, 6))
+        m[0, 1] = m[2, 3] = 1.0
+        m[1, :4] = [-k / j1, -(c + prm.c1) / j1, k / j1, c / j1]
+        m[3, :4] = [k / j2, c / j2, -k / j2, -c / j2]
+        m[1, 4] = 1.0 / j1
+        m[3, 5] = 1.0 / j2
+        e = expm(m * dt)
+        out = (tuple(float(v) for v in e[:4, :4].ravel()),
+               tuple(float(v) for v in e[:4, 4:].ravel()))
+        if len(cache) > 16:
+            cache.clear()
+        cache[dt] = out
+        self._rotor_dt, self._rotor_mats = dt, out
+        return out
+
+    def _rotor(self, dt: float, m: float, contact: float) -> None:
+        """One step of the rotor: film torque ``m`` on the disk, contact friction torque
+        ``contact`` (> 0 when touched down), bearing friction on the hub.
+
+        Sticking (Coulomb friction with breakaway): a held inertia gets the input that
+        cancels its acceleration at the start of the step and is put back in place after
+        it; a moving one whose speed changes sign within the step stops there.
+        """
+        prm = self.prm
+        phi, gam = self._rotor_matrices(dt)
+        th1, w1, th2, w2 = self.th1, self.w1, self.th2, self.w2
+        spring = prm.k_t * (th1 - th2) + prm.c_t * (w1 - w2)
+        # disk: film torque and c2 drag as held inputs (c1 and the hub are in Phi)
+        u1 = m - prm.c2 * w1 * abs(w1)
+        hold1 = False
+        if contact > 0.0:
+            if self.stuck1 or w1 == 0.0:
+                net = u1 - spring - prm.c1 * w1
+                if abs(net) <= contact:
+                    hold1 = True
+                    u1 = spring + prm.c1 * w1
+                else:
+                    self.stuck1 = False
+                    u1 -= math.copysign(contact, net)
+            else:
+                u1 -= math.copysign(contact, w1)
+        else:
+            self.stuck1 = False
+        # hub: bearing Coulomb friction, breakaway torque
+        hold2 = False
+        if self.stuck2 or w2 == 0.0:
+            if abs(spring) <= prm.stiction:
+                hold2 = True
+                u2 = -spring
+            else:
+                self.stuck2 = False
+                u2 = -math.copysign(prm.c0, spring)
+        else:
+            u2 = -math.copysign(prm.c0, w2)
+        n1 = phi[0] * th1 + phi[1] * w1 + phi[2] * th2 + phi[3] * w2 + gam[0] * u1 + gam[1] * u2
+        v1 = phi[4] * th1 + phi[5] * w1 + phi[6] * th2 + phi[7] * w2 + gam[2] * u1 + gam[3] * u2
+        n2 = phi[8] * th1 + phi[9] * w1 + phi[10] * th2 + phi[11] * w2 + gam[4] * u1 + gam[5] * u2
+        v2 = (phi[12] * th1 + phi[13] * w1 + phi[14] * th2 + phi[15] * w2 + gam[6] * u1
+              + gam[7] * u2)
+        if hold1:
+            n1, v1 = th1, 0.0
+            self.stuck1 = True
+        elif contact > 0.0 and w1 != 0.0 and v1 * w1 < 0.0 and abs(
+                m - prm.k_t * (n1 - n2) - prm.c_t * (v1 - v2)) <= contact:
+            v1 = 0.0
+            self.stuck1 = True
+        if hold2:
+            n2, v2 = th2, 0.0
+            self.stuck2 = True
+        elif w2 != 0.0 and v2 * w2 < 0.0 and abs(
+                prm.k_t * (n1 - n2) + prm.c_t * v1) <= prm.stiction:
+            v2 = 0.0                  # friction stopped it within the step and holds it
+            self.stuck2 = True
+        else:
+            self.stuck2 = False
+        self.th1, self.w1, self.th2, self.w2 = n1, v1, n2, v2
+
+    def advance(self, duration: float, max_dt: float = MAX_DT) -> None:
+        """Advance by ``duration`` s with the inputs held, in steps of at most ``max_dt``."""
+        if duration <= 0:
+            return
+        n = max(1, math.ceil(duration / max_dt - 1e-9))
+        dt = duration / n
+        for _ in range(n):
+            self.step(dt)
+
+    # ------------------------------------------------------------------ readings
+
+    @property
+    def encoder_angle(self) -> float:
+        """Angle the encoder reads (rad, +theta positive): ``(1-beta) theta1 + beta theta2``."""
+        b = self.prm.beta
+        return (1.0 - b) * self.th1 + b * self.th2
+
+    def encoder_counts(self) -> int:
+        """Encoder reading, multi-turn counts: ``floor(theta_enc cpr / 2 pi)``."""
+        return math.floor(self.encoder_angle * self.prm.cpr / (2.0 * math.pi))
+
+    def surface(self, x: tuple[complex, complex, complex] | None = None,
+                inputs: Any = None) -> tuple[complex, complex, complex, np.ndarray]:
+        """Physical (C, S) of the k doublet, the uniform amplitude and the contamination
+        (C, S) of k-1 and k+1 (array of 4), for envelopes ``x`` and actuator ``inputs``."""
+        x1, x2, x0 = self.x if x is None else x
+        c, s = self._cos_kpsi, self._sin_kpsi
+        C = x1 * c - x2 * s
+        S = x1 * s + x2 * c
+        q = self.modal_forces(self.inputs if inputs is None else inputs)
+        cm = self.prm.contamination
+        cont = self.prm.modal_gain * np.array([cm[0] * q[3], cm[0] * q[4], cm[1] * q[5],
+                                               cm[1] * q[6]])
+        return C, S, x0, cont
+
+    def sensor_phasors(self, C: complex, S: complex, x0: complex, cont: np.ndarray
+                       ) -> np.ndarray:
+        """Noise-free surface phasors at the sensors (above the actuators), m."""
+        k, th = self.prm.k, self._th
+        w = (C * np.cos(k * th) + S * np.sin(k * th) + x0
+             + cont[0] * np.cos((k - 1) * th) + cont[1] * np.sin((k - 1) * th)
+             + cont[2] * np.cos((k + 1) * th) + cont[3] * np.sin((k + 1) * th))
+        return w
+
+    def capture(self, n_periods: int, max_dt: float = MAX_DT) -> np.ndarray:
+        """Integrate one sensor capture of ``n_periods`` drive periods (advancing time).
+
+        Returns the complex amplitudes ``X_r = (2/M) sum_j x_r(t_j) e^{-i w t_j}`` of the n
+        sensors (m): the exact time average of the envelope over the window (a drive held
+        over each step), through the sensor gains, plus complex Gaussian noise with
+        ``E|X_noise|^2 = noise_m^2 / n_periods`` (white sensor noise).
+        """
+        it = self.capture_iter(n_periods, max_dt)
+        while True:
+            try:
+                next(it)
+            except StopIteration as stop:
+                return stop.value
+
+    def capture_iter(self, n_periods: int, max_dt: float = MAX_DT, before_step: Any = None):
+        """Generator form of :meth:`capture`: yields after every physics step, returns the
+        sensor phasors. ``before_step()`` is called before each step (the device's ramps)."""
+        if self.freq <= 0:
+            raise InputError("sensor capture without a drive frequency")
+        duration = n_periods / self.freq
+        n = max(1, math.ceil(duration / max_dt - 1e-9))
+        dt = duration / n
+        a1 = a2 = a0 = 0j
+        acc_in = np.zeros(self.prm.n, complex)
+        for _ in range(n):
+            if before_step is not None:
+                before_step()
+            (g1, e1, l1), (g2, e2, l2), (g0, e0, l0) = self._coefficients(dt)
+            q1, q2, q0 = self.q
+            x1, x2, x0 = self.x
+            # int_0^dt (s + (x - s) e^{-lam t}) dt = s dt + (x - s)(1 - e^{-lam dt})/lam
+            s1, s2, s0 = g1 * q1, g2 * q2, g0 * q0
+            a1 += s1 * dt + (x1 - s1) * (1.0 - e1) / l1
+            a2 += s2 * dt + (x2 - s2) * (1.0 - e2) / l2
+            a0 += s0 * dt + (x0 - s0) * (1.0 - e0) / l0
+            acc_in += self.inputs * dt
+            self.step(dt)
+            yield
+        mean = (a1 / duration, a2 / duration, a0 / duration)
+        C, S, x0m, cont = self.surface(mean, acc_in / duration)
+        clean = self.sensor_phasors(C, S, x0m, cont) * np.asarray(self.prm.sensor_gains)
+        sigma = self.prm.noise_m / math.sqrt(2.0 * n_periods)
+        noise = sigma * (self.rng.standard_normal(self.prm.n)
+                         + 1j * self.rng.standard_normal(self.prm.n))
+        return clean + noise
+
+    def waves(self) -> tuple[complex, complex]:
+        """True ``(A_f, A_b)`` of the k wave now, physical metres."""
+        C, S, _, _ = self.surface()
+        return (C + 1j * S) / 2.0, (C - 1j * S) / 2.0
+
+    def truth(self) -> dict[str, Any]:
+        """Ground truth: the true state now and the planted parameters."""
+        prm = self.prm
+        C, S, x0, cont = self.surface()
+        a_f, a_b = (C + 1j * S) / 2.0, (C - 1j * S) / 2.0
+        shift = prm.drift * self.t
+        return {
+            "time_s": self.t,
+            "freq_hz": self.freq,
+            "A_f": complex(a_f), "A_b": complex(a_b),
+            "C": complex(C), "S": complex(S), "uniform": complex(x0),
+            "contamination": [complex(c) for c in cont],
+            "sensor_phasors_clean": [complex(v) for v in self.sensor_phasors(C, S, x0, cont)],
+            "modal_freqs_hz": [prm.f1 + shift, prm.f2 + shift],
+            "uniform_freq_hz": prm.fu + shift,
+            "gap_m": self.gap,
+            "touched_down": self.gap <= prm.touchdown_gap * (1 + 1e-9),
+            "film_torque_Nm": self.torque,
+            "contact_friction_Nm": self.contact_torque,
+            "angle_rad": self.encoder_angle,
+            "disk_angle_rad": self.th1, "hub_angle_rad": self.th2,
+            "speed_rad_s": (1.0 - prm.beta) * self.w1 + prm.beta * self.w2,
+            "disk_speed_rad_s": self.w1, "hub_speed_rad_s": self.w2,
+            "bearing_stuck": self.stuck2,
+            "encoder_counts": self.encoder_counts(),
+            "encoder_ok": self.encoder_ok,
+            "actuator_inputs": [complex(v) for v in self.inputs],
+            "params": prm.describe(),
+        }

@@ -1,0 +1,103 @@
+"""The Bench on the emulator from the outside: a subprocess running a long capture receives
+SIGINT / SIGTERM and the emulator (started here, in the test process) then shows outputs off
+and amplifiers disabled; `labctl bench info --json` and `bench off` on the built-in
+emulated bench.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from labctl.config import BUILTIN_BENCH, load_bench_file
+
+from .conftest import ROOT, run_labctl
+
+emulator = pytest.importorskip("sim.emulator")
+
+CHILD = r"""
+import sys
+from pathlib import Path
+from labctl.benchctx import open_bench
+from labctl.config import resolve_bench
+
+loaded = resolve_bench(Path(sys.argv[1]))
+try:
+    with open_bench(loaded, out=Path(sys.argv[2]), wire_log=None) as (bench, info):
+        bench.amplifiers.enable()
+        bench.fpga.frequency_hz = 28000.0
+        bench.fpga.output_enable(True)
+        bench.fpga.set_drive([0.5, 0.4, 0.3], [0.0, 2.0, 4.0])
+        print("capturing", flush=True)
+        bench.fpga.capture_sensors(n_periods=28000 * 60)      # 60 s of device time
+    print("finished", flush=True)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.exit(130)
+"""
+
+
+@pytest.mark.parametrize(("port", "sig", "code"), [("tcp", signal.SIGINT, 130),
+                                                   ("pty", signal.SIGTERM, 143)])
+def test_signal_during_a_long_capture_leaves_the_emulator_safe(tmp_path, port, sig, code
+                                                               ) -> None:
+    loaded = load_bench_file(BUILTIN_BENCH)
+    h = emulator.start_emulator(loaded.emulator, loaded.config.stator, port=port,
+                                realtime=True)
+    try:
+        toml = tmp_path / "bench.toml"
+        toml.write_text(f'name = "via the emulator"\n[ports]\nfpga = "{h.url}"\n')
+        env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        p = subprocess.Popen([sys.executable, "-c", CHILD, str(toml), str(tmp_path / "runs")],
+                             cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+        try:
+            line = p.stdout.readline()
+            assert line.strip() == "capturing", line + p.stderr.read()
+            tr = h.truth()
+            assert tr["outputs_enabled"] and tr["amplifiers_enabled"]
+            time.sleep(0.3)                      # inside the capture's wait
+            p.send_signal(sig)
+            out, errs = p.communicate(timeout=20)
+        finally:
+            if p.poll() is None:
+                p.kill()
+        assert p.returncode == code, out + errs
+        tr = h.truth()
+        assert not tr["outputs_enabled"] and not tr["amplifiers_enabled"]
+        assert max(d["amplitude"] if isinstance(d, dict) else d for d in _amps(tr)) == 0.0
+    finally:
+        h.stop()
+
+
+def _amps(truth: dict) -> list:
+    """Per-channel drive amplitudes from the truth's ``drive`` entry (any reasonable form)."""
+    d = truth.get("drive")
+    if isinstance(d, dict):
+        a = d.get("amplitude", d.get("amplitudes", [0.0]))
+        return list(a)
+    if isinstance(d, (list, tuple)):
+        return [x.get("amplitude", 0.0) if isinstance(x, dict) else x for x in d]
+    return [0.0]
+
+
+def test_bench_info_json_and_off_on_the_builtin_emulated_bench(tmp_path) -> None:
+    r = run_labctl("bench", "info", "--json", "--out", str(tmp_path / "runs"), cwd=tmp_path,
+                   timeout=60)
+    assert r.returncode == 0, r.stderr
+    data = json.loads(r.stdout)
+    bench_id = load_bench_file(BUILTIN_BENCH).emulator.bench_id
+    assert data["bench_id"] == bench_id == data["fpga"]["serial"]
+    assert data["emulated"] and data["fpga"]["protocol"] == "1.0"
+    assert len(data["amplifiers"]["channels"]) == 3 and data["encoder"]["encoder_ok"]
+    assert data["calibration"] is None
+    assert "emulated bench" in r.stderr
+    r = run_labctl("bench", "off", cwd=tmp_path, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "outputs off" in r.stderr and "amplifiers disabled" in r.stderr

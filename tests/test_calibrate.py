@@ -1,0 +1,162 @@
+"""Calibration on the emulator, through the drivers only; judged by the emulator's ground truth.
+
+The procedure sees a Bench (drivers over a pty); the test alone reads ``handle.truth()``, the
+true A_f, A_b of the k = 11 wave, which the three sensors can only alias-estimate.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.bench import SerialBench
+from labctl.benchctx import emulated_or_real
+from labctl.config import parse_bench
+from labctl.errors import HardwareError
+from labctl.store import BenchState, RunStore
+from labctl.wavemap import ideal_twr
+from procedures.calibrate import CalibrateParams, calibrate, check_targets
+from procedures.capture import capture_current
+from procedures.resonance import ResonanceParams, find_resonance, settle_time
+
+from .conftest import run_labctl
+
+IDEAL_RING = """
+[emulator]
+seed = 2
+[emulator.actuators]
+gains = [1.0, 0.8, 0.6]
+phase_lags_deg = [0.0, 0.0, 0.0]
+[emulator.ring]
+freq_offset_Hz = 0.0
+split_Hz = 0.0
+orientation_deg = 0.0
+contamination = [0.0, 0.0]
+[emulator.sensors]
+gain_error = 0.0
+"""
+
+HARD_RING = """
+[emulator]
+seed = 5
+[emulator.actuators]
+gains = [1.0, 0.8, 0.6]
+phase_lags_deg = [0.0, 30.0, -40.0]
+[emulator.ring]
+freq_offset_Hz = 35.0
+split_Hz = 20.0
+orientation_deg = 2.0
+contamination = [0.01, -0.01]
+[emulator.sensors]
+gain_error = 0.01
+"""
+
+
+@contextlib.contextmanager
+def emulated(text: str, out: Path):
+    loaded = parse_bench(text, "test-bench.toml")
+    with emulated_or_real(loaded, quiet=True) as (url, _amp, handle), \
+            SerialBench(loaded.config, fpga_url=url, out_dir=out, handle_signals=False) as bench:
+        yield bench, handle
+
+
+def true_twr(bench, handle, u: float, settle_s: float) -> float:
+    """Drive u through the FPGA's control path, let the ring settle, read the truth."""
+    bench.fpga.ramp_to_u(u)
+    capture_current(bench, 11, settle_s=settle_s)  # device-timed settling
+    t = handle.truth()
+    fa, fb = abs(t["A_f"]), abs(t["A_b"])
+    return min(fa, fb) / max(fa, fb)
+
+
+def run_calibration(bench, out: Path, freq: float, settle: float):
+    run = RunStore(out).create("calibrate", params={}, bench={}, bench_id=bench.bench_id)
+    with run:
+        params = CalibrateParams(freq_hz=freq, settle_s=settle, verify_points=11)
+        result = calibrate(bench, run, params)
+    return result, params
+
+
+def test_ideal_ring_detuned_gains(tmp_path: Path) -> None:
+    with emulated(IDEAL_RING, tmp_path) as (bench, handle):
+        result, params = run_calibration(bench, tmp_path, 28000.0, 0.05)
+        # before: Eq. 27 misses TWR = 0 by the paper's 0.14 (Fig. 9)
+        assert result.before["twr"][0] == pytest.approx(0.144, abs=0.01)
+        assert result.before["twr"][-1] == pytest.approx(0.144, abs=0.01)
+        assert check_targets(result, params) == []
+        assert result.measurements <= 40
+        for u in (-1.0, 1.0):
+            assert true_twr(bench, handle, u, 0.05) <= 0.02
+        us = np.linspace(-1, 1, 9)
+        err = [abs(true_twr(bench, handle, u, 0.05) - ideal_twr(u)) for u in us]
+        assert max(err) <= 0.05
+        # u = +1 commands the wave toward +theta (NOTES sign convention)
+        bench.fpga.ramp_to_u(1.0)
+        capture_current(bench, 11, settle_s=0.05)
+        t = handle.truth()
+        assert abs(t["A_f"]) > 10 * abs(t["A_b"])
+
+
+def test_hard_ring_with_lags_split_noise_contamination(tmp_path: Path) -> None:
+    with emulated(HARD_RING, tmp_path) as (bench, handle):
+        run = RunStore(tmp_path).create("resonance", params={}, bench={})
+        with run:
+            res = find_resonance(bench, run, ResonanceParams(coarse_points=14, fine_points=14))
+        settle = settle_time(res.entry())
+        result, params = run_calibration(bench, tmp_path, res.fit.operating_hz, settle)
+        assert check_targets(result, params) == []
+        assert result.measurements <= 40
+        truths = {u: true_twr(bench, handle, u, settle) for u in np.linspace(-1, 1, 9)}
+        assert truths[-1.0] <= 0.02 and truths[1.0] <= 0.02, truths
+        assert max(abs(t - ideal_twr(u)) for u, t in truths.items()) <= 0.05, truths
+
+
+def test_dead_amplifier_channel_is_a_bench_fault(tmp_path: Path) -> None:
+    text = IDEAL_RING + "[emulator.faults]\ndead_channel = 3\n"
+    with emulated(text, tmp_path) as (bench, _handle):
+        with pytest.raises(HardwareError, match="channel 3"):
+            run_calibration(bench, tmp_path, 28000.0, 0.05)
+
+
+def test_dead_actuator_seen_by_its_influence(tmp_path: Path) -> None:
+    # the amplifier reports nothing wrong, but actuator 2 barely moves the ring
+    text = IDEAL_RING.replace("gains = [1.0, 0.8, 0.6]", "gains = [1.0, 0.02, 0.6]")
+    with emulated(text, tmp_path) as (bench, _handle):
+        with pytest.raises(HardwareError, match="actuator 2"):
+            run_calibration(bench, tmp_path, 28000.0, 0.05)
+
+
+def test_cli_calibrate_stores_and_checks(tmp_path: Path) -> None:
+    bench = tmp_path / "b.toml"
+    bench.write_text(IDEAL_RING)
+    out = tmp_path / "runs"
+    res = run_labctl("calibrate", "--bench", str(bench), "--out", str(out), "--json",
+                     "--verify-points", "11")
+    assert res.returncode == 0, res.stderr
+    data = json.loads(res.stdout)
+    assert set(data["line"]) == {"s2", "c2", "s3", "c3"}
+    assert set(data["symmetric"]) == {"s", "c"}
+    assert data["twr_at"]["-1"] <= 0.02 and data["twr_at"]["1"] <= 0.02
+    assert data["max_twr_error"] <= 0.05
+    assert data["measurements"] <= 40 and data["verification_captures"] == 22
+    assert Path(data["calibration"]).exists()
+    state = json.loads(next((out / "bench-state").glob("*.json")).read_text())
+    assert Path(state["entries"]["calibration"]["source"]).name == Path(data["run_file"]).name
+    chk = run_labctl("calibrate", "--check", "--bench", str(bench), "--out", str(out), "--json")
+    assert chk.returncode == 0, chk.stderr
+    assert json.loads(chk.stdout)["drifted"] is False
+
+
+def test_cli_dead_channel_exits_3_and_stores_nothing(tmp_path: Path) -> None:
+    bench = tmp_path / "b.toml"
+    bench.write_text(IDEAL_RING + "[emulator.faults]\ndead_channel = 2\n")
+    out = tmp_path / "runs"
+    res = run_labctl("calibrate", "--bench", str(bench), "--out", str(out))
+    assert res.returncode == 3, res.stderr
+    assert "channel 2" in res.stderr and "Traceback" not in res.stderr
+    loaded = parse_bench(bench.read_text(), "b")
+    assert BenchState(out, loaded.emulator.bench_id).get("calibration") is None
