@@ -15,9 +15,10 @@ $(STAMP): $(SOURCES)
 
 venv: $(STAMP)
 
-# The main job, on the built-in emulated bench.
+# The main job, on the built-in emulated bench: find the operating frequency, then calibrate.
 run: $(STAMP)
-	$(BIN)/labctl map --k 11 --gains 1,0.8,0.6
+	$(BIN)/labctl resonance
+	$(BIN)/labctl calibrate
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -99,7 +99,7 @@ class CalibrateParams:
 class CalibrationResult:
     line: Line
     control: ControlLine
-    symmetric: tuple[float, float]
+    symmetric: tuple[float, float, float]  # s, c, rms residual (rad)
     line_sigma: dict[str, float]
     points: dict[str, dict[str, float]]
     remap_u: np.ndarray
@@ -126,7 +126,8 @@ class CalibrationResult:
         return {
             "line": {"s2": self.line.s2, "c2": self.line.c2, "s3": self.line.s3,
                      "c3": self.line.c3},
-            "symmetric": {"s": self.symmetric[0], "c": self.symmetric[1]},
+            "symmetric": {"s": self.symmetric[0], "c": self.symmetric[1],
+                          "rms_rad": self.symmetric[2]},
             "remap": {"u": self.remap_u.tolist(), "v": self.remap_v.tolist()},
             # the control path itself, as the FPGA interpolates it (u grid uniform in [-1, 1])
             "table": {"u_min": -1.0, "u_max": 1.0, "amplitudes": self.amplitudes.tolist(),
@@ -320,7 +321,8 @@ def summary(result: CalibrationResult) -> dict[str, Any]:
     return {
         "line": {"s2": ln.s2, "c2": ln.c2, "s3": ln.s3, "c3": ln.c3},
         "line_sigma": result.line_sigma,
-        "symmetric": {"s": result.symmetric[0], "c": result.symmetric[1]},
+        "symmetric": {"s": result.symmetric[0], "c": result.symmetric[1],
+                      "rms_rad": result.symmetric[2]},
         "points": result.points,
         "twr_at": result.twr_at(),
         "max_twr_error": result.max_twr_error(),

@@ -249,7 +249,7 @@ def line_through(plus: DrivePoint, minus: DrivePoint, infl: Influence,
     Phases are defined modulo 2 pi, so several straight lines join the two points on the
     torus. The one chosen keeps the largest minimum predicted RMS amplitude along the way: it
     crosses the strong standing-wave region and never the weak all-in-phase corner, where the
-    ring (and with it the levitation) would collapse. Among lines within 1 % of the best
+    ring (and with it the levitation) would collapse. Among lines within 10 % of the best
     (symmetric benches have several; the ideal bench three) the shortest is taken, which on
     the ideal bench is Eq. 27.
     """
@@ -268,7 +268,7 @@ def line_through(plus: DrivePoint, minus: DrivePoint, infl: Influence,
             worst = float(np.min(np.sqrt(np.abs(af) ** 2 + np.abs(ab) ** 2)))
             candidates.append((worst, math.hypot(line.s2, line.s3), cl))
     best = max(c[0] for c in candidates)
-    near = [c for c in candidates if c[0] >= 0.99 * best]
+    near = [c for c in candidates if c[0] >= 0.9 * best]
     chosen = min(near, key=lambda c: c[1])[2]
     return ControlLine(_normalised(chosen.line), chosen.amp_plus, chosen.amp_minus)
 
@@ -280,16 +280,34 @@ def _normalised(line: Line) -> Line:
     return Line(s2=line.s2, c2=c2, s3=line.s3, c3=c3)
 
 
-def symmetric_fit(line: Line) -> tuple[float, float]:
+def symmetric_fit(line: Line) -> tuple[float, float, float]:
     """Least-squares (s, c) of the paper's symmetric form through the line's end points.
 
-    phi2 = (s u + c) pi, phi3 = (-s u + c) pi fitted to phi2(+-1), phi3(+-1) of ``line``.
+    phi2 = (s u + c) pi, phi3 = (-s u + c) pi fitted to phi2(+-1), phi3(+-1) of ``line``,
+    each end point taken modulo 2 pi in whichever representative fits best (the symmetric form
+    is for comparison with the paper's Eq. 28, whatever torus line the calibration uses).
+
+    Returns
+    -------
+    (s, c, rms) : rms residual of the four phases, rad.
     """
     p2p, p3p = line.phases(1.0)
     p2m, p3m = line.phases(-1.0)
-    c = (p2p + p3p + p2m + p3m) / (4 * math.pi)
-    s = (p2p - p3p - p2m + p3m) / (4 * math.pi)
-    return float(s), float(c)
+    best: tuple[float, float, float, float] | None = None
+    shifts = (-TWO_PI, 0.0, TWO_PI)
+    for a in shifts:
+        for b in shifts:
+            for c_ in shifts:
+                q2p, q3p, q2m, q3m = p2p, p3p + a, p2m + b, p3m + c_
+                c = (q2p + q3p + q2m + q3m) / (4 * math.pi)
+                s = (q2p - q3p - q2m + q3m) / (4 * math.pi)
+                pred = np.array([s + c, -s + c, -s + c, s + c]) * math.pi
+                rms = float(np.sqrt(np.mean((pred - [q2p, q3p, q2m, q3m]) ** 2)))
+                key = (round(rms, 9), abs(s))
+                if best is None or key < (round(best[2], 9), abs(best[0])):
+                    best = (s, c % 2.0, rms, 0.0)
+    assert best is not None
+    return float(best[0]), float(best[1]), float(best[2])
 
 
 def ideal_swr(u: np.ndarray, k: int = 11) -> np.ndarray:

@@ -139,7 +139,7 @@ def test_cli_calibrate_stores_and_checks(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr
     data = json.loads(res.stdout)
     assert set(data["line"]) == {"s2", "c2", "s3", "c3"}
-    assert set(data["symmetric"]) == {"s", "c"}
+    assert set(data["symmetric"]) >= {"s", "c"}
     assert data["twr_at"]["-1"] <= 0.02 and data["twr_at"]["1"] <= 0.02
     assert data["max_twr_error"] <= 0.05
     assert data["measurements"] <= 40 and data["verification_captures"] == 22

@@ -118,8 +118,13 @@ def test_line_avoids_the_weak_corner_and_symmetric_fit() -> None:
     for v in (1.0, -1.0):
         af, ab = cl.waves(infl, np.array([v]))
         assert min(abs(af[0]), abs(ab[0])) < 1e-9 * max(abs(af[0]), abs(ab[0]))
-    s, c = symmetric_fit(cl.line)
-    assert 0.35 < s < 0.5 and c == pytest.approx(1.0, abs=0.05)
+    s, c, rms = symmetric_fit(cl.line)
+    assert 0.35 < s < 0.5 and c == pytest.approx(1.0, abs=0.05) and 0 < rms < 0.2
+    # Eq. 27 is its own symmetric fit, whatever torus representative a line uses
+    assert symmetric_fit(EQ27)[:2] == pytest.approx((1 / 3, 1.0))
+    shifted = type(EQ27)(s2=EQ27.s2, c2=EQ27.c2, s3=EQ27.s3 - 1.0, c3=EQ27.c3 + 1.0)
+    assert symmetric_fit(shifted)[0] == pytest.approx(1 / 3)
+    assert symmetric_fit(shifted)[2] == pytest.approx(0, abs=1e-12)
     # equal gains: the line through the exact points is Eq. 27 itself
     _, l1 = _line((1, 1, 1))
     assert (l1.line.s2, l1.line.c2, l1.line.s3, l1.line.c3) == pytest.approx(

@@ -213,11 +213,10 @@ def calibrate_command(
               f" {result.points['+1']['phi3'] / np.pi:.4f}), -1 at "
               f"({result.points['-1']['phi2'] / np.pi:.4f}, "
               f"{result.points['-1']['phi3'] / np.pi:.4f})")
-    err.print(f"[bold]Eq. 28 (calibrated): phi2(u) = ({ln.s2:.4f} u + {ln.c2:.4f}) pi, "
-              f"phi3(u) = (-{ln.s3:.4f} u + {ln.c3:.4f}) pi[/bold]")
-    err.print(f"symmetric fit: phi2 = ({summ['symmetric']['s']:.4f} u + "
-              f"{summ['symmetric']['c']:.4f}) pi, phi3 = (-{summ['symmetric']['s']:.4f} u + "
-              f"{summ['symmetric']['c']:.4f}) pi   (paper: 3/10 = 0.3, 31/30 = 1.0333)")
+    sym = summ["symmetric"]
+    err.print(f"[bold]Eq. 28 (calibrated): {eq28(ln.s2, ln.c2, ln.s3, ln.c3)}[/bold]")
+    err.print(f"symmetric fit: {eq28(sym['s'], sym['c'], sym['s'], sym['c'])} (residual "
+              f"{sym['rms_rad']:.3f} rad; the paper's: s = 3/10, c = 31/30)")
     err.print(f"TWR at u = -1: {summ['twr_at']['-1']:.4f}, u = +1: {summ['twr_at']['1']:.4f} "
               f"(Eq. 27 before: {summ['twr_before_at']['-1']:.4f}, "
               f"{summ['twr_before_at']['1']:.4f}); max |TWR - ideal| "
@@ -226,6 +225,13 @@ def calibrate_command(
               f"{summ['verification_captures']} for verification")
     for f in files:
         err.print(f"figure: {f}")
+
+
+def eq28(s2: float, c2: float, s3: float, c3: float) -> str:
+    """The line in the paper's Eq. 28 form, signs written out."""
+    def term(s: float, c: float) -> str:
+        return f"({s:+.4f} u {'+' if c >= 0 else '-'} {abs(c):.4f}) pi"
+    return f"phi2(u) = {term(s2, c2)}, phi3(u) = {term(-s3, c3)}"
 
 
 def _check(bench_file: Path | None, calibration: Path | None, out: Path,
