@@ -17,7 +17,7 @@ from drivers.bench import SerialBench
 from labctl.benchctx import emulated_or_real
 from labctl.config import parse_bench
 from labctl.errors import HardwareError
-from labctl.store import BenchState, RunStore
+from labctl.store import BenchState, RunStore, open_run
 from labctl.wavemap import ideal_twr
 from procedures.calibrate import CalibrateParams, calibrate, check_targets
 from procedures.capture import capture_current
@@ -134,10 +134,15 @@ def test_cli_calibrate_stores_and_checks(tmp_path: Path) -> None:
     bench = tmp_path / "b.toml"
     bench.write_text(IDEAL_RING)
     out = tmp_path / "runs"
-    res = run_labctl("calibrate", "--bench", str(bench), "--out", str(out), "--json",
-                     "--verify-points", "11")
+    wire = tmp_path / "wire.log"
+    res = run_labctl("--wire-log", str(wire), "calibrate", "--bench", str(bench), "--out",
+                     str(out), "--json", "--verify-points", "11")
     assert res.returncode == 0, res.stderr
     data = json.loads(res.stdout)
+    # the frame log is kept with the run
+    assert wire.stat().st_size > 0
+    assert any(f.role == "wire-log" and f.path.name == "wire.log"
+               for f in open_run(data["run_file"]).files)
     assert set(data["line"]) == {"s2", "c2", "s3", "c3"}
     assert set(data["symmetric"]) >= {"s", "c"}
     assert data["twr_at"]["-1"] <= 0.02 and data["twr_at"]["1"] <= 0.02

@@ -56,9 +56,13 @@ def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | 
     from labctl.console import err
     from labctl.store import RunStore
 
+    from labctl.commands.guard import state
+
     run = RunStore(out).create(procedure, params=params, bench=bench,
                                command_line=list(sys.argv), seed=seed, links=links,
                                bench_id=bench_id)
+    if state.get("wire_log"):  # --wire-log: the frame log belongs with the run
+        run.add_file(Path(state["wire_log"]), role="wire-log")
     err.print(f"run file: {run.path}")
     return run
 
