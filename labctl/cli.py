@@ -48,10 +48,11 @@ def _root(
 
 
 def _register() -> None:
-    from labctl.commands import bench, calibrate, emulate, model, runs, scan, sim
+    from labctl.commands import bench, calibrate, control, emulate, model, runs, scan, sim
 
     model.register(app)
     calibrate.register(app)
+    control.register(app)
     scan.register(app)
     emulate.register(app)
     app.add_typer(runs.app, name="runs", help="List and inspect run files.")

@@ -1,0 +1,184 @@
+"""Closed-loop position steps on the FPGA's loop (section 4.4, Fig. 17) and their metrics.
+
+The loop runs on the device at its own rate (default 1 kHz); the host loads the gains, sends
+a reference sequence and reads back the log (reference, position, u). Metrics are computed on
+``theta - theta(t_step)`` against the commanded step, with the definitions of
+python-control's ``step_info`` (10-90 % rise, 2 % settling band, overshoot in % of the step)
+but with the commanded step as the final value instead of the last sample (``step_info``
+takes the last sample and assumes y(0) = 0); :func:`step_metrics` with ``final="last"``
+reproduces ``step_info`` exactly (tested).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from labctl.errors import InputError
+
+
+@dataclass(frozen=True)
+class StepMetrics:
+    """Step-response figures (SI: s, rad); NaN where undefined (e.g. never settles)."""
+
+    rise_time_s: float
+    overshoot_pct: float
+    settling_time_s: float
+    steady_state_error_rad: float
+    steady_state_error_counts: float
+    iae_rad_s: float
+    peak_abs_u: float
+    peak_time_s: float
+
+
+def step_metrics(t: np.ndarray, y: np.ndarray, step: float, *, u: np.ndarray | None = None,
+                 cpr: int = 16384, final: str = "command", settle_band: float = 0.02,
+                 rise: tuple[float, float] = (0.1, 0.9), tail_s: float | None = None
+                 ) -> StepMetrics:
+    """Metrics of a step response.
+
+    Parameters
+    ----------
+    t : array
+        Time since the step, s (t[0] = 0 at the step).
+    y : array
+        Response relative to its value at the step, ``theta - theta(t_step)``, rad.
+    step : float
+        Commanded step, rad (nonzero).
+    u : array, optional
+        Loop output, for ``peak_abs_u``.
+    cpr : int
+        Encoder counts per revolution (steady-state error in counts).
+    final : {"command", "last"}
+        Final value used for rise, overshoot and settling: the commanded step (what a user
+        asked for), or the last sample (python-control's ``step_info`` convention).
+    settle_band, rise
+        The 2 % band and the 10-90 % rise limits, as fractions of the final value.
+    tail_s : float, optional
+        Steady-state error = mean over the last ``tail_s`` s (default: last 10 % of the log).
+
+    Returns
+    -------
+    StepMetrics
+    """
+    t = np.asarray(t, float)
+    y = np.asarray(y, float)
+    if t.shape != y.shape or t.size < 3:
+        raise InputError("step metrics need matching time and response arrays (>= 3 samples)")
+    if step == 0 or not math.isfinite(step):
+        raise InputError(f"step metrics need a nonzero finite step, got {step!r}")
+    yf = float(y[-1]) if final == "last" else float(step)
+    if yf == 0:
+        nan = math.nan
+        return StepMetrics(nan, nan, nan, nan, nan, nan, nan, nan)
+    s = math.copysign(1.0, yf)
+    yn = y * s  # positive-going
+    yfa = abs(yf)
+    lo, hi = rise[0] * yfa, rise[1] * yfa
+    i_lo = np.flatnonzero(yn >= lo)
+    i_hi = np.flatnonzero(yn >= hi)
+    rise_t = float(t[i_hi[0]] - t[i_lo[0]]) if i_lo.size and i_hi.size else math.nan
+    peak_i = int(np.argmax(yn))
+    over = max(0.0, (yn[peak_i] - yfa) / yfa * 100.0)
+    outside = np.flatnonzero(np.abs(yn / yfa - 1) >= settle_band)
+    if outside.size == 0:
+        settle = float(t[0])
+    elif outside[-1] == t.size - 1:
+        settle = math.nan  # still outside the band at the end of the log
+    else:
+        settle = float(t[outside[-1] + 1])
+    n_tail = max(1, int(0.1 * t.size)) if tail_s is None else max(
+        1, int(np.sum(t >= t[-1] - tail_s)))
+    ss = float(step - np.mean(y[-n_tail:]))
+    err = np.abs(step - y)
+    iae = float(np.sum(0.5 * (err[1:] + err[:-1]) * np.diff(t)))  # trapezoid rule
+    peak_u = float(np.max(np.abs(u))) if u is not None and len(u) else math.nan
+    return StepMetrics(rise_time_s=rise_t, overshoot_pct=float(over), settling_time_s=settle,
+                       steady_state_error_rad=ss,
+                       steady_state_error_counts=ss * cpr / (2 * math.pi), iae_rad_s=iae,
+                       peak_abs_u=peak_u, peak_time_s=float(t[peak_i]))
+
+
+@dataclass(frozen=True)
+class StepParams:
+    """One step test: the step, the timing and the loop settings (SI, rad)."""
+
+    steps_rad: tuple[float, ...] = (math.pi / 2,)
+    pre_s: float = 0.2
+    hold_s: float = 3.0
+    loop: dict[str, Any] = field(default_factory=dict)  # drivers.fpga.LoopSettings fields
+
+    def validate(self) -> None:
+        if not self.steps_rad or not all(math.isfinite(s) and s != 0 for s in self.steps_rad):
+            raise InputError("--step-deg: give one or more nonzero finite steps")
+        if self.pre_s < 0 or self.hold_s <= 0:
+            raise InputError("step timing: --pre must be >= 0 s and --hold > 0 s")
+        total = self.pre_s + self.hold_s * len(self.steps_rad)
+        if total > 3600:
+            raise InputError(f"a step test of {total:.0f} s exceeds the FPGA's 3600 s limit")
+
+
+@dataclass
+class StepResult:
+    t: np.ndarray
+    ref: np.ndarray
+    theta: np.ndarray
+    u: np.ndarray
+    metrics: list[StepMetrics]
+    step_times: list[float]
+
+
+def reference(params: StepParams) -> list[tuple[float, float]]:
+    """Piecewise-linear reference: hold 0 for ``pre_s``, then each step held ``hold_s``."""
+    ref = [(0.0, 0.0)]
+    level, t = 0.0, params.pre_s
+    for s in params.steps_rad:
+        ref.append((t, level))
+        level += s
+        ref.append((t, level))
+        t += params.hold_s
+    return ref
+
+
+def run_steps(bench: Any, run: Any, params: StepParams,
+              progress: Callable[[str], None] | None = None) -> StepResult:
+    """Load the loop, run the reference on the FPGA, log and compute the metrics.
+
+    The position loop, its logging and its timing are the device's; outputs must be on and a
+    control path (the calibration) loaded.
+    """
+    from drivers.fpga import LoopSettings
+
+    params.validate()
+    say = progress or (lambda _m: None)
+    settings = LoopSettings(**{**LoopSettings.from_controller(
+        bench.config.controller).__dict__, **params.loop})
+    bench.fpga.configure_loop(settings)
+    bench.fpga.ramp_to_u(0.0)
+    duration = params.pre_s + params.hold_s * len(params.steps_rad)
+    say(f"running {duration:.1f} s on the FPGA")
+    log = bench.fpga.run_loop(reference(params), duration, relative=True)
+    bench.check()
+    t = np.asarray(log.t_s, float)
+    t = t - t[0]
+    theta = log.theta_rad - log.theta_rad[0]
+    ref = log.ref_rad - log.ref_rad[0]
+    stream = run.stream("loop_log", {"t": "s", "reference": "rad", "position": "rad", "u": "1"})
+    stream.append_many({"t": t, "reference": ref, "position": theta, "u": np.asarray(log.u)})
+    metrics, times = [], []
+    for i, s in enumerate(params.steps_rad):
+        t0 = params.pre_s + i * params.hold_s
+        sel = (t >= t0) & (t < t0 + params.hold_s)
+        if np.sum(sel) < 3:
+            raise InputError("the loop log is too short for the step's hold time",
+                             hint="increase --hold or the loop's log rate")
+        y0 = float(np.interp(t0, t, theta))
+        metrics.append(step_metrics(t[sel] - t0, theta[sel] - y0, s, u=np.asarray(log.u)[sel],
+                                    cpr=log.cpr))
+        times.append(t0)
+    return StepResult(t=t, ref=ref, theta=theta, u=np.asarray(log.u), metrics=metrics,
+                      step_times=times)

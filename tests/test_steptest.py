@@ -1,0 +1,104 @@
+"""Step metrics: analytic cases, and agreement with python-control's step_info."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from labctl.errors import InputError
+from procedures.steptest import StepParams, reference, step_metrics
+
+
+def second_order(t, zeta, wn):
+    wd = wn * math.sqrt(1 - zeta**2)
+    return 1 - np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta / math.sqrt(1 - zeta**2)
+                                         * np.sin(wd * t))
+
+
+def test_second_order_overshoot_matches_the_formula() -> None:
+    t = np.linspace(0, 10, 20001)
+    zeta = 0.3
+    m = step_metrics(t, 2.0 * second_order(t, zeta, 4.0), 2.0)
+    expected = 100 * math.exp(-zeta * math.pi / math.sqrt(1 - zeta**2))
+    assert m.overshoot_pct == pytest.approx(expected, rel=1e-3)
+    assert m.peak_time_s == pytest.approx(math.pi / (4.0 * math.sqrt(1 - zeta**2)), rel=1e-3)
+    assert abs(m.steady_state_error_rad) < 1e-3
+
+
+def test_agrees_with_python_control_step_info_on_the_same_data() -> None:
+    control = pytest.importorskip("control")
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 6, 6001)
+    for zeta, wn, gain in ((0.3, 4.0, 1.0), (0.7, 2.0, 1.5), (1.2, 3.0, -0.8)):
+        if zeta < 1:
+            y = gain * second_order(t, zeta, wn)
+        else:
+            sys = control.tf([wn**2], [1, 2 * zeta * wn, wn**2])
+            y = gain * control.step_response(sys, T=t).outputs
+        y = y + 1e-4 * rng.normal(size=t.size)
+        ref = control.step_info(y, T=t)
+        mine = step_metrics(t, y, gain, final="last")
+        assert mine.rise_time_s == pytest.approx(ref["RiseTime"], abs=1e-12)
+        assert mine.settling_time_s == pytest.approx(ref["SettlingTime"], abs=1e-12)
+        assert mine.overshoot_pct == pytest.approx(ref["Overshoot"], abs=1e-9)
+        assert mine.peak_time_s == pytest.approx(ref["PeakTime"], abs=1e-12)
+
+
+def test_steady_state_error_from_a_stuck_response() -> None:
+    # friction stops the rotor 5 counts short: the commanded step is the reference
+    t = np.linspace(0, 2, 2001)
+    step = math.pi / 2
+    short = 5 * 2 * math.pi / 16384
+    y = (step - short) * (1 - np.exp(-t / 0.1))
+    m = step_metrics(t, y, step)
+    assert m.steady_state_error_counts == pytest.approx(5, abs=0.01)
+    assert m.overshoot_pct == 0
+    never = step_metrics(t, 0.5 * y, step)
+    assert math.isnan(never.settling_time_s)
+
+
+def test_reference_sequence_and_validation() -> None:
+    p = StepParams(steps_rad=(1.0, -0.5), pre_s=0.2, hold_s=1.0)
+    assert reference(p) == [(0.0, 0.0), (0.2, 0.0), (0.2, 1.0), (1.2, 1.0), (1.2, 0.5)]
+    with pytest.raises(InputError):
+        StepParams(steps_rad=(0.0,)).validate()
+    with pytest.raises(InputError):
+        step_metrics(np.arange(3.0), np.arange(3.0), 0.0)
+
+
+def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
+    import json
+    from pathlib import Path
+
+    from labctl.store import open_run
+
+    from .conftest import run_labctl
+    from .test_calibrate import IDEAL_RING
+
+    bench = tmp_path / "b.toml"
+    bench.write_text(IDEAL_RING)
+    out = tmp_path / "runs"
+    res = run_labctl("step-test", "--bench", str(bench), "--out", str(out))
+    assert res.returncode == 2 and "labctl calibrate" in res.stderr  # no calibration yet
+    cal = run_labctl("calibrate", "--bench", str(bench), "--out", str(out), "--verify-points",
+                     "5")
+    assert cal.returncode == 0, cal.stderr
+    res = run_labctl("step-test", "--bench", str(bench), "--out", str(out), "--json",
+                     "--step-deg", "45", "--hold", "4", "--kp", "3")
+    assert res.returncode == 0, res.stderr
+    data = json.loads(res.stdout)
+    for key in ("rise_time_s", "overshoot_pct", "settling_time_s", "steady_state_error_rad"):
+        assert key in data
+    assert data["gains"]["kp"] == 3.0 and "kp from the command line" in data["gains_from"]
+    rec = open_run(data["run_file"])
+    log = rec.data("loop_log")
+    assert {"t", "reference", "position", "u"} <= set(log)
+    assert log["reference"][-1] == pytest.approx(math.radians(45), abs=1e-3)
+    assert Path(data["figures"][0]).exists()
+    mv = run_labctl("move", "--to-deg", "20", "--bench", str(bench), "--out", str(out),
+                    "--json", "--tolerance-deg", "5")
+    assert mv.returncode in (0, 4), mv.stderr
+    moved = json.loads(mv.stdout)
+    assert math.degrees(moved["final_rad"]) == pytest.approx(20, abs=10)
