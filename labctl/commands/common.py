@@ -53,10 +53,9 @@ def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | 
     """Create the run's HDF5 file under ``out`` and say where it is (stderr)."""
     import sys
 
+    from labctl.commands.guard import state
     from labctl.console import err
     from labctl.store import RunStore
-
-    from labctl.commands.guard import state
 
     run = RunStore(out).create(procedure, params=params, bench=bench,
                                command_line=list(sys.argv), seed=seed, links=links,
