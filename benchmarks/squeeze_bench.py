@@ -1,6 +1,6 @@
 """Squeeze-film solver benchmark: writes the "squeeze-film-solver" section of docs/benchmarks.md.
 
-Run: ``.venv/bin/python benchmarks/squeeze_bench.py`` (about 2 minutes on 2 cores).
+Run: ``.venv/bin/python benchmarks/squeeze_bench.py`` (about 3-4 minutes on 2 cores).
 Everything compared is measured side by side in this one run.
 """
 
@@ -27,6 +27,109 @@ def _per_period(prob, kernel: str, periods: int) -> float:
     t = time.perf_counter()
     period_map(prob, q, periods, -1.0, 6, kernel=kernel)  # fixed 6 corrections per step
     return (time.perf_counter() - t) / periods
+
+
+def _mol_to_one_percent(case: dict, ref_lift: float, ref_torque: float, nth: int,
+                        chunk: int, max_periods: int) -> dict:
+    """Method of lines on the solver's clustered radial grid, from ambient, chunk by chunk.
+
+    Stops at the first period whose averaged lift and torque are both within 1 % of the
+    grid-converged reference (an oracle no real run has: generous to the MOL). The wall time
+    counts the finished chunks and the used fraction of the last one (one BDF restart per
+    chunk of 25 periods costs ~1 %). Returns the wall time, the periods used and the
+    right-hand-side evaluations per period of the last chunk.
+    """
+    from test_squeeze_mol import mol_forces
+
+    from sim.squeeze import radial_grid
+
+    sigma = 12 * 1.81e-5 * 2 * np.pi * case["freq"] * case["r_out"]**2 / (101325.0
+                                                                          * case["h0"]**2)
+    rho = radial_grid(case["r_in"] / case["r_out"], 32, sigma)
+    state, done, wall = None, 0, 0.0
+    while done < max_periods:
+        t = time.perf_counter()
+        m = mol_forces(**case, nth=nth, periods=chunk, rtol=1e-6, rho=rho, all_periods=True,
+                       y0=state, samples=32)
+        dt = time.perf_counter() - t
+        state = m["state"]
+        el = m["lift_per_period"] / ref_lift - 1
+        et = m["torque_per_period"] / ref_torque - 1
+        ok = np.nonzero((np.abs(el) <= 0.01) & (np.abs(et) <= 0.01))[0]
+        if ok.size:
+            i = int(ok[0])
+            return {"wall": wall + dt * (i + 1) / chunk, "periods": done + i + 1,
+                    "lift_err": float(el[i]), "torque_err": float(et[i]), "reached": True,
+                    "nfev_per_period": m["nfev"] / chunk}
+        wall += dt
+        done += chunk
+    return {"wall": wall, "periods": done, "lift_err": float(el[-1]),
+            "torque_err": float(et[-1]), "reached": False, "nfev_per_period": m["nfev"] / chunk}
+
+
+def _mol_section(r_default, fine) -> list[str]:
+    """MOL / BDF against this solver at equal accuracy (both within 1 % of a fine grid)."""
+    rows = []
+    cases = [(REF, fine, 25, 200)]
+    for h0 in (10e-6, 5e-6):
+        case = {**REF, "h0": h0}
+        ref = solve(**case, nr=64, nth=48, nsteps=96, error_estimate=False, tol=1e-10)
+        cases.append((case, ref, 25, 1500))
+    for case, ref, chunk, max_periods in cases:
+        ours = min((solve(**case, error_estimate=False) for _ in range(3)),
+                   key=lambda r: r.wall_s)
+        loose = min((solve(**case, error_estimate=False, tol=1e-5) for _ in range(3)),
+                    key=lambda r: r.wall_s)
+        mol = _mol_to_one_percent(case, ref.lift_N, ref.torque_Nm, 24, chunk, max_periods)
+        rows.append((case, ref, ours, loose, mol))
+    out = ["Method of lines (independent code, tests/test_squeeze_mol.py: P-form finite "
+           "volumes on the **same edge-clustered 32-interval radial grid** and 24 theta nodes "
+           "per wavelength, scipy `solve_ivp` BDF with the sparse Jacobian pattern, rtol 1e-6, "
+           "integrated period after period from ambient) against this solver at **equal "
+           "accuracy**: both within 1 % on lift and torque of a grid-converged solve (64 x 64 "
+           "x 128 at 20 um, 64 x 48 x 96 below). The MOL is stopped at the first period "
+           "inside 1 % of that reference (an oracle a real run would not have: generous to "
+           "the MOL); A_f = 2 um, A_b = 0.", "",
+           "| h0 | sigma | MOL periods | MOL wall | this solver (tol 1e-9, default) | ratio "
+           "| this solver, tol 1e-5 (still < 1 %) | ratio |",
+           "|---|---|---|---|---|---|---|---|"]
+    for case, ref, ours, loose, mol in rows:
+        reached = "" if mol["reached"] else " (not reached)"
+        out.append(
+            f"| {case['h0'] * 1e6:.0f} um | {ours.sigma:.3g} | {mol['periods']}{reached} | "
+            f"{mol['wall']:.2f} s | {ours.wall_s * 1e3:.0f} ms ({ours.periods} periods; lift "
+            f"{ours.lift_N / ref.lift_N - 1:+.2%}, torque "
+            f"{ours.torque_Nm / ref.torque_Nm - 1:+.2%}) | **{mol['wall'] / ours.wall_s:.0f}x** | "
+            f"{loose.wall_s * 1e3:.0f} ms "
+            f"({loose.periods} periods; {loose.lift_N / ref.lift_N - 1:+.2%}, "
+            f"{loose.torque_Nm / ref.torque_Nm - 1:+.2%}) | {mol['wall'] / loose.wall_s:.0f}x |")
+    ref_row = rows[0]
+    per_period_mol = ref_row[4]["wall"] / ref_row[4]["periods"]
+    per_period_ours = ref_row[2].wall_s / ref_row[2].periods
+    out += ["",
+            ("Why the ratio is below the 100x target at the reference case"
+             if ref_row[4]["wall"] / ref_row[2].wall_s < 100 else
+             "Where the ratio comes from at the reference case")
+            + ": the MOL is not slow per period. BDF takes large adaptive steps on the smooth "
+            "periodic solution ("
+            f"{ref_row[4]['nfev_per_period']:.0f} right-hand sides per period) and its sparse LU "
+            f"(SuperLU, compiled) on 744 unknowns is "
+            f"cheap: {per_period_mol * 1e3:.0f} ms per period against "
+            f"{per_period_ours * 1e3:.1f} ms for the C kernel "
+            f"({per_period_mol / per_period_ours:.0f}x). The rest of the gain is periods: "
+            f"{ref_row[4]['periods']} periods of plain integration to reach 1 % against "
+            f"{ref_row[2].periods} Anderson-accelerated ones. At sigma ~5e3 the slowest mode "
+            "(the mean pressure diffusing in from the open edges) still decays by ~10 % per "
+            "period, so period-after-period integration is not yet hopeless. It becomes so as "
+            "the gap shrinks: the decay time grows ~ sigma (MOL periods to 1 %: "
+            + ", ".join(str(r[4]["periods"]) for r in rows) + " for sigma "
+            + ", ".join(f"{r[2].sigma:.2g}" for r in rows) + ") while the Anderson-accelerated "
+            "periods grow more slowly ("
+            + ", ".join(str(r[2].periods) for r in rows) + "), so the ratio passes 100x at "
+            "the small gaps of the bench's range, as the table shows. (Both run on the same "
+            "clustered grid, so the grid's own advantage over a uniform one is not counted in "
+            "the ratio.)", ""]
+    return out
 
 
 def main() -> None:
@@ -77,25 +180,8 @@ def main() -> None:
               f"{r_noerr.wall_s * 1e3:.0f} ms |",
               f"| plain integration period after period | {plain.periods} | "
               f"{plain.wall_s * 1e3:.0f} ms |", ""]
-    # 4. method of lines (scipy BDF) on the same small uniform grid
-    from test_squeeze_mol import mol_forces
-
-    small = dict(r_in=0.05, r_out=0.075, h0=60e-6, af=12e-6, ab=3.6e-6, k=11, freq=28000.0)
-    t = time.perf_counter()
-    mol = mol_forces(**small, nr=16, nth=16, periods=12)
-    t_mol = time.perf_counter() - t
-    ours = solve(**small, nr=16, nth=16, nsteps=128, edge_fraction=0.0, error_estimate=False,
-                 tol=1e-10)
-    lines += ["Method of lines (finite differences + scipy `solve_ivp` BDF, sparse Jacobian, "
-              "12 periods from ambient) against this solver on the same 16 x 16 uniform grid, "
-              "h0 = 60 um (sigma = 589), A_f = 12 um, A_b = 3.6 um:", "",
-              "| method | wall | lift | torque |", "|---|---|---|---|",
-              f"| MOL / BDF | {t_mol:.2f} s | {mol['lift_N']:.4f} N | {mol['torque_Nm']:.4e} |",
-              f"| this solver (nsteps 128) | {ours.wall_s * 1e3:.0f} ms | {ours.lift_N:.4f} N |"
-              f" {ours.torque_Nm:.4e} |",
-              f"| ratio | {t_mol / ours.wall_s:.0f}x | "
-              f"{mol['lift_N'] / ours.lift_N - 1:+.2%} | "
-              f"{mol['torque_Nm'] / ours.torque_Nm - 1:+.2%} |", ""]
+    # 4. method of lines (scipy BDF) at equal accuracy: the reference case and smaller gaps
+    lines += _mol_section(r_noerr, fine)
     # 5. Fig. 4 curve, 21 points (11 solved, mirrored), 2 worker processes
     from labctl.commands.sim import _map_points, swr_amplitudes
 

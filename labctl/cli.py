@@ -48,10 +48,24 @@ def _root(
 
 
 def _register() -> None:
-    from labctl.commands import bench, calibrate, control, emulate, model, runs, scan, sim
+    from labctl.commands import (
+        bench,
+        calibrate,
+        control,
+        emulate,
+        model,
+        runs,
+        scan,
+        sim,
+        sweep,
+        tf,
+    )
 
+    # top-level commands in the order of a bench session
     model.register(app)
     calibrate.register(app)
+    sweep.register(app)
+    tf.register(app)
     control.register(app)
     scan.register(app)
     emulate.register(app)

@@ -1,7 +1,8 @@
 """``labctl sim``: the squeeze-film simulator (paper Eqs. 19-21, Fig. 4).
 
 ``solve`` one operating point; ``torque-curve`` torque against SWR^-1 (Fig. 4);
-``lift-curve`` lift against gap and the levitation height of a rotor of given mass.
+``lift-curve`` lift against gap and the levitation height of a rotor of given mass;
+``table`` the HDF5 lift/torque table the emulated bench interpolates (sim/table.py).
 Physics and validation: docs/simulator.md. Heavy imports stay inside the command bodies.
 """
 
@@ -347,3 +348,87 @@ def lift_curve_command(
         err.print(f"[yellow]no equilibrium in range:[/yellow] {note}")
     for f in files:
         err.print(f"figure: {f}")
+
+
+@app.command("table")
+@guarded
+def table_command(
+    out: Path = typer.Option(Path("film_table.h5"), "--out",
+                             help="HDF5 file to write (replaced atomically if it exists)."),
+    h0_points: int = typer.Option(15, "--h0-points", help="Gaps, log-spaced from --h0-min to "
+                                  "--h0-max."),
+    amp_points: int = typer.Option(8, "--amp-points", help="Nodes in the peak gap closure "
+                                   "(|A_f| + |A_b|)/h0, up to --closure-max."),
+    swr_points: int = typer.Option(6, "--swr-points", help="Nodes in SWR^-1 = (|A_f| - |A_b|)/"
+                                   "(|A_f| + |A_b|) in (0, 1] (negative by symmetry)."),
+    h0_min: float = typer.Option(5e-6, "--h0-min", help="Smallest gap, m."),
+    h0_max: float = typer.Option(200e-6, "--h0-max", help="Largest gap, m."),
+    closure_max: float = typer.Option(0.9, "--closure-max", help="Largest peak closure "
+                                      "(|A_f| + |A_b|)/h0 (< 1: the gap must not close)."),
+    workers: int = typer.Option(0, "--workers", help="Local worker processes (0 = one per "
+                                "core, 1 = serial); ignored with --scheduler."),
+    scheduler: str | None = typer.Option(None, "--scheduler", help="Run the points on a Dask "
+                                         "cluster: scheduler address tcp://HOST:PORT (needs "
+                                         "dask[distributed], and labctl on the workers).",
+                                         show_default=False),
+    r_in: float = R_IN, r_out: float = R_OUT, k: int = K, freq: float = FREQ,
+    mu: float = MU, pa: float = PA,
+    nr: int = typer.Option(32, "--nr", help="Solver radial intervals (edge-clustered)."),
+    nth: int = typer.Option(32, "--nth", help="Solver theta nodes per wavelength."),
+    nsteps: int = typer.Option(64, "--nsteps", help="Solver time steps per period."),
+    json_out: bool = JSON_OPTION,
+) -> None:
+    """Lift/torque table on (h0, peak closure, SWR^-1) in HDF5: the emulated bench's film.
+
+    Every node is one solver call (with its error estimate); the nodes are independent and
+    run in parallel on local cores, or on a Dask cluster with --scheduler. The file records
+    the geometry, fluid, solver grid and version and its own axes (docs/simulator.md).
+    """
+    import sys
+    import time
+
+    from labctl.console import emit_json, err
+    from labctl.errors import InputError
+    from sim import table as film_table
+
+    if scheduler is not None:
+        if "://" not in scheduler or scheduler.split("://", 1)[1] in ("", ":"):
+            raise InputError(f"--scheduler {scheduler!r}: expected a Dask scheduler address "
+                             "like tcp://HOST:PORT", hint="e.g. --scheduler tcp://10.0.0.5:8786")
+        try:
+            import dask.distributed  # noqa: F401
+        except ImportError:
+            raise film_table.dask_missing_error() from None
+    if out.exists() and out.is_dir():
+        raise InputError(f"--out {out}: is a directory; give the HDF5 file to write",
+                         hint="e.g. --out film_table.h5")
+    spec = film_table.TableSpec(
+        r_in=r_in, r_out=r_out, k=k, freq=freq, mu=mu, pa=pa, nr=nr, nth=nth, nsteps=nsteps,
+        h0_min=h0_min, h0_max=h0_max, h0_points=h0_points, amp_points=amp_points,
+        swr_points=swr_points, closure_max=closure_max)
+    spec.validate()
+    total = h0_points * amp_points * swr_points
+    where = f"Dask cluster {scheduler}" if scheduler else "local processes"
+    err.print(f"film table: {total} solves ({h0_points} gaps x {amp_points} closures x "
+              f"{swr_points} SWR^-1) on {where}")
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    t0 = time.perf_counter()
+    with Progress("[progress.description]{task.description}", BarColumn(),
+                  MofNCompleteColumn(), TimeRemainingColumn(), console=err,
+                  transient=True) as bar:
+        task = bar.add_task("film table", total=total)
+        data = film_table.compute_table(spec, workers=workers, scheduler=scheduler,
+                                        progress=lambda n: bar.advance(task, n))
+    command = " ".join(["labctl", *sys.argv[1:]])
+    path = film_table.write_table(data, out, command=command)
+    table = film_table.FilmTable.load(path)
+    summary = {"procedure": "sim-table", **table.summary(), "solves": total,
+               "wall_s": time.perf_counter() - t0, "file_bytes": path.stat().st_size}
+    if json_out:
+        emit_json(summary)
+        return
+    err.print(f"wrote {path} ({summary['file_bytes'] / 1024:.0f} KiB) in "
+              f"{summary['wall_s']:.1f} s; solver error estimates <= "
+              f"{summary['max_error_lift']:.2%} (lift), {summary['max_error_torque']:.2%} "
+              "(torque)")

@@ -1,0 +1,356 @@
+"""``labctl sweep``: steady-speed sweep over u, the dead zone and the Eq. 29 fits (Figs. 14-15).
+
+The procedure is :mod:`procedures.sweep` (grid, steady-state criterion, raw logs) and the
+fits :mod:`procedures.friction`. This module adds what only the CLI layer may: the bench,
+the calibration (or ``--nominal`` Eq. 27), the squeeze-film model ``sim.film.film_forces``
+handed to the physical fit as a callable (nominal air constants, the bench file's rotor
+mass), figures, the run's results and the bench state's ``friction`` entry. Top level
+imports only typer and the standard library (CLI start-up).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from labctl.commands.common import (
+    BENCH_OPTION,
+    FIGURE_FORMAT_OPTION,
+    JSON_OPTION,
+    OUT_OPTION,
+    figure_stem,
+    start_run,
+)
+from labctl.commands.guard import guarded
+
+NOMINAL_SOURCE = "Eq. 27 (--nominal, uncalibrated)"
+
+
+def _progress(total: int, done: int):
+    """A rich progress bar with the remaining-time estimate, and its per-point callback."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from labctl.console import err
+
+    bar = Progress(TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                   TextColumn("{task.description}"), console=err, transient=True)
+    task = bar.add_task("", total=total, completed=done)
+
+    def step(msg: str) -> None:
+        bar.update(task, advance=1, description=msg)
+
+    return bar, step
+
+
+def sweep_command(
+    bench_file: Path | None = BENCH_OPTION,
+    u_min: float = typer.Option(-1.0, "--u-min", help="First u of the grid (>= -1)."),
+    u_max: float = typer.Option(1.0, "--u-max", help="Last u of the grid (<= 1)."),
+    points: int = typer.Option(41, "--points", help="u values per pass."),
+    order: str = typer.Option("up", "--order", help="Order of the first pass: up, down or "
+                              "random (--seed)."),
+    up_down: bool = typer.Option(False, "--up-down", help="Add the reverse pass (hysteresis "
+                                 "of the dead zone)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of --order random."),
+    window_s: float = typer.Option(1.0, "--window", help="Encoder window, s (device time); "
+                                   "steady state compares consecutive windows."),
+    rate_hz: float = typer.Option(200.0, "--rate", help="Encoder sample rate, Hz."),
+    drift_tol: float = typer.Option(0.0005, "--drift-tol", help="Steady when the speed change "
+                                    "still expected is below this, rad/s ..."),
+    drift_rel: float = typer.Option(0.001, "--drift-rel", help="... or below this fraction "
+                                    "of the speed."),
+    timeout_s: float = typer.Option(60.0, "--timeout", help="Give up waiting at one u after "
+                                    "this device time, s (the point is kept, flagged)."),
+    stop_speed: float = typer.Option(0.002, "--stop-speed", help="|speed| at or below this "
+                                     "is 'not rotating' (the dead zone), rad/s."),
+    calibration: Path | None = typer.Option(None, "--calibration", help="Sweep the control "
+                                            "path of this calibration run instead of the "
+                                            "bench's current one."),
+    nominal: bool = typer.Option(False, "--nominal", help="Sweep the uncalibrated Eq. 27 "
+                                 "path (no calibration needed)."),
+    resume: Path | None = typer.Option(None, "--resume", help="Continue this interrupted "
+                                       "sweep run from its last completed point (its grid "
+                                       "and settings; the grid options are ignored)."),
+    out: Path = OUT_OPTION,
+    figure_format: str = FIGURE_FORMAT_OPTION,
+    json_out: bool = JSON_OPTION,
+) -> None:
+    """Steady speed over a u grid: dead zone, Eq. 29 fits (proxy and N m), Figs. 14-15."""
+    from dataclasses import replace
+
+    from labctl import plots
+    from labctl.benchctx import open_bench
+    from labctl.config import resolve_bench
+    from labctl.console import emit_json, err
+    from labctl.errors import InputError
+    from labctl.store import BenchState, open_run
+    from procedures.sweep import SweepParams, resume_state
+
+    fmt = plots.check_format(figure_format)
+    if calibration is not None and nominal:
+        raise InputError("--calibration and --nominal exclude each other",
+                         hint="--nominal sweeps the uncalibrated Eq. 27 path")
+    record = None
+    if resume is not None:
+        record = open_run(resume)
+        params, _ = resume_state(record)       # refuse a bad --resume before the bench opens
+        nominal = bool(record.params.get("nominal", False))
+        if calibration is None and not nominal and "calibration" in record.links:
+            calibration = record.links["calibration"]
+    else:
+        params = SweepParams(u_min=u_min, u_max=u_max, points=points, order=order,
+                             up_down=up_down, seed=seed, window_s=window_s, rate_hz=rate_hz,
+                             drift_abs_rad_s=drift_tol, drift_rel=drift_rel,
+                             timeout_s=timeout_s, stop_speed_rad_s=stop_speed)
+        params.validate()                      # u beyond [-1, 1] etc.: exit 2, no bench opened
+    loaded = resolve_bench(bench_file)
+    st = loaded.config.stator
+    mass = float(loaded.config.rotor["mass_kg"])
+    with open_bench(loaded, out=out) as (bench, _info):
+        state = BenchState(out, bench.bench_id)
+        completed: dict[str, Any] = {}
+        if record is not None:
+            params, completed = resume_state(record, bench.bench_id)
+        if not nominal and calibration is None and state.get("calibration") is None:
+            raise InputError(
+                f"bench {bench.bench_id} has no calibration (bench state {state.path})",
+                hint="run `labctl calibrate` first, or pass --nominal to sweep the "
+                     "uncalibrated Eq. 27 path knowingly")
+        current = None if nominal else (state.get("calibration") if calibration is None
+                                        else None)
+        if record is None:
+            res_entry = state.get("resonance") or {}
+            freq = float((current or {}).get("freq_hz") or res_entry.get("operating_hz")
+                         or st["nominal_freq_Hz"])
+            params = replace(params, k=int(st["k"]), freq_hz=freq)
+        run_params = {**params.as_dict(), "nominal": nominal, "rotor_mass_kg": mass,
+                      "resumed_from": str(resume) if resume else None}
+        run = start_run(out, "sweep", run_params, loaded.config.describe(),
+                        bench_id=bench.bench_id)
+        try:
+            with run:
+                if resume is not None:
+                    run.link("resumed_from", resume)
+                summ = _run(bench, run, state, params, completed, calibration, nominal,
+                            mass, st, fmt)
+        except KeyboardInterrupt:
+            err.print(f"[yellow]sweep interrupted[/yellow]: {run.path} keeps the completed "
+                      f"points; continue with `labctl sweep --resume {run.path}`")
+            raise
+    if json_out:
+        emit_json(summ)
+        return
+    _print(summ)
+
+
+def _run(bench: Any, run: Any, state: Any, params: Any, completed: dict[str, Any],
+         calibration: Path | None, nominal: bool, mass: float, stator: dict[str, Any],
+         fmt: str) -> dict[str, Any]:
+    """Inside the run: path, sweep, fits, figures, results, bench state."""
+    import functools
+
+    import numpy as np
+
+    from labctl.console import err
+    from labctl.wavemap import EQ27
+    from procedures.friction import fit_sweep
+    from procedures.sweep import sweep
+    from sim.film import film_forces
+
+    if nominal:
+        bench.fpga.load_calibration({"line": {"s2": EQ27.s2, "c2": EQ27.c2, "s3": EQ27.s3,
+                                              "c3": EQ27.c3}}, source=NOMINAL_SOURCE)
+        source = NOMINAL_SOURCE
+        err.print("[yellow]--nominal[/yellow]: sweeping the uncalibrated Eq. 27 path")
+    else:
+        cal = run.use("calibration", state, calibration, required=True)
+        source = str(cal.get("source"))
+        bench.fpga.load_calibration(cal, source=source)
+    sched = params.schedule()
+    bar, step = _progress(len(sched), len(completed.get("u", ())))
+    with bar:
+        data = sweep(bench, run, params, progress=step, completed=completed or None)
+    # the squeeze-film model with nominal air constants, at the drive frequency swept
+    film = functools.partial(film_forces, stator=dict(stator), freq_hz=params.freq_hz)
+    res = fit_sweep(data, params.stop_speed_rad_s, film=film, mass_kg=mass)
+    lev = res.levitation
+    model = (res.physical.speed(lev.torque_nm) if res.physical is not None and lev is not None
+             else np.full(data["u"].size, np.nan))
+    run.write_nxdata(
+        "speed_curve", signal=("speed", data["speed"], "rad/s"),
+        axes=[("u", data["u"], "1")],
+        extra=[("spread", data["spread"], "rad/s"), ("swr_inv", data["swr_inv"], "1"),
+               ("pass_index", data["pass_index"], "1"), ("steady", data["steady"], "1"),
+               ("torque_model", lev.torque_nm if lev else np.full(model.shape, np.nan),
+                "N m"),
+               ("gap_model", lev.gap_m if lev else np.full(model.shape, np.nan), "m"),
+               ("speed_fit", model, "rad/s"), ("used_in_fit", res.used, "1")],
+        default=True, attrs={"figure": "Fig. 14"})
+    files = _figures(run, fmt, data, res, model)
+    for f in files:
+        run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
+    summ = {**res.summary(), "points": int(data["u"].size),
+            "resumed_points": int(np.sum(data["resumed"])),
+            "not_steady": int(np.sum(~data["steady"])), "calibration": source,
+            "freq_hz": params.freq_hz, "rotor_mass_kg": mass, "run_file": str(run.path),
+            "figures": [str(f) for f in files]}
+    run.set_results(summ, key=["physical.c0_Nm", "physical.c1_Nms", "physical.c2_Nms2",
+                               "points"])
+    entry = res.entry(rotor_mass_kg=mass, freq_hz=params.freq_hz, calibration=source)
+    if entry is not None:
+        run.provide("friction", entry, state=state)
+        summ["friction_stored"] = True
+    else:
+        summ["friction_stored"] = False
+    return summ
+
+
+def _figures(run: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> list[Path]:
+    """Fig. 14 (speed against u), Fig. 15 (speed against SWR^-1, proxy fits, drag only) and
+    the physical Eq. 29 fit (torque against speed), each with the CSV of what it plots."""
+    import numpy as np
+
+    from labctl import plots
+
+    plt = plots.pyplot()
+    files: list[Path] = []
+    u, w, sp = data["u"], data["speed"], data["spread"]
+    passes = data["pass_index"]
+    dz = res.dead_zone
+
+    # Fig. 14
+    fig, ax = plt.subplots(figsize=(5.6, 4.0), dpi=150)
+    if dz.u is not None:
+        ax.axvspan(dz.u[0], dz.u[1], color="0.85", label="dead zone")
+    for p, (mk, name) in enumerate((("o", "first pass"), ("s", "return pass"))):
+        sel = passes == p
+        if np.any(sel):
+            ax.errorbar(u[sel], w[sel], yerr=sp[sel], fmt=mk, ms=4, capsize=2, mfc="none",
+                        label=f"measured, {name}")
+    if np.any(np.isfinite(model)):
+        order = np.argsort(u[passes == 0])
+        ax.plot(u[passes == 0][order], model[passes == 0][order], "k-", lw=1,
+                label="Eq. 29 fit (film torque)")
+    ax.set_xlabel("u (1)")
+    ax.set_ylabel(r"steady speed $\dot\theta$ (rad/s)")
+    ax.set_title("Steady rotation speed against u (Fig. 14)", fontsize=9)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    stem = figure_stem(run, "speed-u")
+    fig.savefig(plots.with_ext(stem, fmt))
+    plt.close(fig)
+    files += [plots.with_ext(stem, fmt),
+              plots.write_csv(plots.with_ext(stem, "csv"),
+                              ["u", "pass", "speed_rad_s", "spread_rad_s", "steady",
+                               "fit_speed_rad_s"],
+                              [u, passes, w, sp, data["steady"].astype(int), model],
+                              comment="Fig. 14: steady speed against u")]
+
+    # Fig. 15: speed against SWR^-1, proxy fits per direction, drag-only dashed
+    fig, ax = plt.subplots(figsize=(5.6, 4.0), dpi=150)
+    used = res.used
+    s = data["swr_inv"]
+    ax.plot(s[used], w[used], "o", ms=4, mfc="none", label="measured (rotating)")
+    if np.any(~used):
+        ax.plot(s[~used], w[~used], "x", ms=4, color="0.5", label="not rotating / not steady")
+    kinds, xs, ys = ["point"] * int(used.sum()), list(s[used]), list(w[used])
+    for d, fit in res.proxy.items():
+        if fit is None:
+            continue
+        ws = d * np.linspace(0.0, fit.speed_range[1], 60)
+        label = "+" if d > 0 else "-"
+        ax.plot(fit(ws), ws, "-", color="C1", lw=1.2,
+                label="fit " + r"$\alpha_0 + \alpha_1\dot\theta + \alpha_2$ sign $\dot\theta^2$"
+                if d > 0 else None)
+        from procedures.friction import drag_only
+
+        ax.plot(drag_only(fit, ws), ws, "--", color="C2", lw=1.2,
+                label=r"drag only, $\alpha_2$ sign $\dot\theta^2$" if d > 0 else None)
+        kinds += [f"fit{label}"] * ws.size + [f"drag_only{label}"] * ws.size
+        xs += list(fit(ws)) + list(drag_only(fit, ws))
+        ys += list(ws) * 2
+    ax.set_xlabel(r"SWR$^{-1}$ (1)")
+    ax.set_ylabel(r"steady speed $\dot\theta$ (rad/s)")
+    ax.set_title(r"Steady speed against SWR$^{-1}$, Eq. 29 proxy per direction (Fig. 15)",
+                 fontsize=9)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    stem = figure_stem(run, "speed-swr")
+    fig.savefig(plots.with_ext(stem, fmt))
+    plt.close(fig)
+    files += [plots.with_ext(stem, fmt),
+              plots.write_csv(plots.with_ext(stem, "csv"), ["kind", "swr_inv", "speed_rad_s"],
+                              [np.array(kinds), np.array(xs), np.array(ys)],
+                              comment="Fig. 15: measured points, proxy fits, drag-only curves")]
+
+    # Eq. 29 in physical units
+    lev, phys = res.levitation, res.physical
+    if lev is not None and phys is not None:
+        fig, ax = plt.subplots(figsize=(5.6, 4.0), dpi=150)
+        ok = used & np.isfinite(lev.torque_nm)
+        ax.plot(w[ok], lev.torque_nm[ok], "o", ms=4, mfc="none",
+                label="film torque at the levitation gap")
+        wmax = float(np.max(np.abs(w[ok]))) if np.any(ok) else 1.0
+        grid = np.linspace(-wmax, wmax, 201)
+        grid = grid[grid != 0]
+        ax.plot(grid, phys.torque(grid), "k-", lw=1,
+                label=f"c0 = {phys.c0:.3g} N m, c1 = {phys.c1:.3g} N m s, "
+                      f"c2 = {phys.c2:.3g} N m s$^2$")
+        ax.set_xlabel(r"steady speed $\dot\theta$ (rad/s)")
+        ax.set_ylabel("torque M (N m)")
+        ax.set_title("Eq. 29 in physical units", fontsize=9)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        stem = figure_stem(run, "torque-speed")
+        fig.savefig(plots.with_ext(stem, fmt))
+        plt.close(fig)
+        files += [plots.with_ext(stem, fmt),
+                  plots.write_csv(plots.with_ext(stem, "csv"),
+                                  ["speed_rad_s", "torque_Nm", "gap_m", "fit_torque_Nm"],
+                                  [w[ok], lev.torque_nm[ok], lev.gap_m[ok],
+                                   phys.torque(w[ok])],
+                                  comment="Eq. 29: film torque against steady speed")]
+    return files
+
+
+def _print(summ: dict[str, Any]) -> None:
+    from labctl.console import err
+
+    dz = summ.get("dead_zone_u")
+    err.print("dead zone: " + (f"u in [{dz[0]:+.3f}, {dz[1]:+.3f}] (+- "
+                               f"{summ['dead_zone']['resolution_u']:.3f})" if dz else "none "
+                               "found on this grid"))
+    for d, f in summ["proxy"].items():
+        if f:
+            err.print(f"SWR^-1 fit, direction {d}: alpha0 = {f['alpha0']:.4g} +- "
+                      f"{f['alpha0_sigma']:.2g}, alpha1 = {f['alpha1']:.4g} +- "
+                      f"{f['alpha1_sigma']:.2g} s, alpha2 = {f['alpha2']:.4g} +- "
+                      f"{f['alpha2_sigma']:.2g} s^2 ({f['points']} points)")
+    p = summ.get("physical")
+    if p:
+        err.print(f"[bold]Eq. 29: c0 = {p['c0_Nm']:.4g} +- {p['c0_sigma_Nm']:.2g} N m, "
+                  f"c1 = {p['c1_Nms']:.4g} +- {p['c1_sigma_Nms']:.2g} N m s, "
+                  f"c2 = {p['c2_Nms2']:.4g} +- {p['c2_sigma_Nms2']:.2g} N m s^2[/bold]"
+                  + (" (stored as the bench's friction)" if summ.get("friction_stored")
+                     else ""))
+    for note in summ.get("notes", []):
+        err.print(f"[yellow]note[/yellow]: {note}")
+    for f in summ.get("figures", []):
+        err.print(f"figure: {f}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sweep")(guarded(sweep_command))

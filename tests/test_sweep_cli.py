@@ -1,0 +1,110 @@
+"""``labctl sweep`` on the command line: refusals, the --nominal run, its outputs, --resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from labctl.config import parse_bench
+from labctl.store import BenchState, RunStore, open_run
+from labctl.wavemap import EQ27
+from procedures.sweep import SweepParams, sweep
+
+from .conftest import run_labctl
+from .test_calibrate import emulated
+from .test_sweep import BENCH, SETS
+
+FAST = ["--points", "9", "--window", "0.5"]
+
+
+def _bench(tmp_path: Path) -> Path:
+    path = tmp_path / "b.toml"
+    path.write_text(BENCH.format(**SETS["A"]))
+    return path
+
+
+def test_u_outside_range_is_refused_before_the_bench_opens(tmp_path: Path) -> None:
+    res = run_labctl("sweep", "--bench", str(_bench(tmp_path)), "--out", str(tmp_path / "r"),
+                     "--u-min", "-1.5", "--nominal")
+    assert res.returncode == 2, res.stderr
+    assert "--u-min -1.5 is outside [-1, 1]" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_no_calibration_says_what_to_do(tmp_path: Path) -> None:
+    out = tmp_path / "r"
+    res = run_labctl("sweep", "--bench", str(_bench(tmp_path)), "--out", str(out), *FAST)
+    assert res.returncode == 2, res.stderr
+    assert "no calibration" in res.stderr
+    assert "labctl calibrate" in res.stderr and "--nominal" in res.stderr
+    assert not list(out.glob("*.h5"))            # refused before a run file was made
+
+
+def test_nominal_sweep_outputs_and_bench_state(tmp_path: Path) -> None:
+    bench = _bench(tmp_path)
+    out = tmp_path / "r"
+    res = run_labctl("sweep", "--bench", str(bench), "--out", str(out), "--nominal", "--json",
+                     *FAST)
+    assert res.returncode == 0, res.stderr
+    data = json.loads(res.stdout)
+    lo, hi = data["dead_zone_u"]
+    assert lo < 0 < hi
+    for d in ("+1", "-1"):
+        fit = data["proxy"][d]
+        assert {"alpha0", "alpha1", "alpha2", "alpha0_sigma", "alpha1_sigma",
+                "alpha2_sigma"} <= set(fit)
+    phys = data["physical"]
+    assert {"c0_Nm", "c1_Nms", "c2_Nms2", "c0_sigma_Nm", "c1_sigma_Nms",
+            "c2_sigma_Nms2"} <= set(phys)
+    assert data["points"] == 9 and data["calibration"].startswith("Eq. 27")
+    assert all(Path(f).exists() for f in data["figures"])
+    # the friction model is where a controller design reads it, naming this run
+    bench_id = parse_bench(bench.read_text(), "b").emulator.bench_id
+    entry = BenchState(out, bench_id).get("friction")
+    assert entry["c1"] == phys["c1_Nms"] and entry["dead_zone_u"] == [lo, hi]
+    assert Path(entry["source"]).name == Path(data["run_file"]).name
+    # raw encoder logs in the run file, every point
+    with h5py.File(data["run_file"], "r") as f:
+        enc = f["entry/encoder"]
+        assert set(np.unique(enc["point"][:])) == set(range(9))
+        assert enc["counts"].attrs["units"] == b"1"
+        assert f["entry/points"].attrs["points"] == 9
+    again = run_labctl("sweep", "--bench", str(bench), "--out", str(out),
+                       "--resume", data["run_file"])
+    assert again.returncode == 2 and "nothing to resume" in again.stderr
+
+
+def test_cli_resumes_an_aborted_sweep(tmp_path: Path) -> None:
+    bench = _bench(tmp_path)
+    out = tmp_path / "r"
+    params = SweepParams(points=7, freq_hz=28000.0, window_s=0.5)
+    with emulated(bench.read_text(), out) as (b, _h):
+        b.fpga.load_calibration({"line": {"s2": EQ27.s2, "c2": EQ27.c2, "s3": EQ27.s3,
+                                          "c3": EQ27.c3}})
+        run = RunStore(out).create("sweep", params={**params.as_dict(), "nominal": True},
+                                   bench={}, bench_id=b.bench_id)
+        n = [0]
+
+        def fault(_msg: str) -> None:
+            n[0] += 1
+            if n[0] == 3:
+                raise KeyboardInterrupt
+
+        try:
+            with run:
+                sweep(b, run, params, progress=fault)
+        except KeyboardInterrupt:
+            pass
+    assert open_run(run.path).status == "aborted"
+    res = run_labctl("sweep", "--bench", str(bench), "--out", str(out), "--resume",
+                     str(run.path), "--json")
+    assert res.returncode == 0, res.stderr
+    data = json.loads(res.stdout)
+    assert data["points"] == 7 and data["resumed_points"] == 3
+    rec = open_run(data["run_file"])
+    assert rec.links["resumed_from"].name == run.path.name
+    pts = rec.data("points")
+    assert np.allclose(pts["u"], np.linspace(-1, 1, 7))

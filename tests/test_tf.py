@@ -1,0 +1,221 @@
+"""`labctl tf` on the emulator: sine dwell through the drivers, judged by the planted truth.
+
+The procedure sees a Bench; the test alone reads ``handle.truth()["params"]`` (planted
+torsional pole / zero frequencies, drag coefficients). Two planted plants: zeros above the
+poles (the emulator's default, 3.7 / 8 Hz) and below (a notch, then the peak: 4.5 / 3.3 Hz).
+A 20-bit encoder is planted so that most of the band can reach the count target; the
+default 14-bit encoder is exercised by the CLI test (frequencies flagged).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from drivers.bench import SerialBench
+from labctl.benchctx import emulated_or_real
+from labctl.config import parse_bench
+from labctl.errors import InputError
+from labctl.store import RunStore
+from procedures.calibrate import CalibrateParams, calibrate
+from procedures.tf import TfParams, demodulate, measure_tf
+
+from .conftest import run_labctl
+
+BASE = """
+[emulator]
+seed = 3
+[emulator.ring]
+freq_offset_Hz = 0.0
+split_Hz = 0.0
+[emulator.sensors]
+encoder_bits = 20
+"""
+ABOVE = BASE  # default torsion: poles 3.7 Hz, zeros 8 Hz (above)
+BELOW = BASE + """
+[emulator.torsion]
+pole_freq_Hz = 4.5
+zero_freq_Hz = 3.3
+inertia_ratio = 0.5
+"""
+FAST = dict(points=8, settle_tc=4.0, min_window_s=3.0)
+
+
+@contextlib.contextmanager
+def emulated(text: str, out: Path):
+    loaded = parse_bench(text, "test-bench.toml")
+    with emulated_or_real(loaded, quiet=True) as (url, _amp, handle), \
+            SerialBench(loaded.config, fpga_url=url, out_dir=out, handle_signals=False) as bench:
+        yield bench, handle
+
+
+def measure(text: str, out: Path, **kw):
+    with emulated(text, out) as (bench, handle):
+        run = RunStore(out).create("calibrate", params={}, bench={}, bench_id=bench.bench_id)
+        with run:
+            cal = calibrate(bench, run, CalibrateParams(freq_hz=28000.0, settle_s=0.05,
+                                                        verify_points=5))
+        bench.fpga.load_calibration(cal.calibration_entry())
+        bench.fpga.frequency_hz = 28000.0
+        run = RunStore(out).create("tf", params={}, bench={}, bench_id=bench.bench_id)
+        with run:
+            res = measure_tf(bench, run, TfParams(**{**FAST, **kw}))
+        return res, handle.truth()["params"], run.path
+
+
+@pytest.fixture(scope="module")
+def above(tmp_path_factory):
+    return measure(ABOVE, tmp_path_factory.mktemp("above"))
+
+
+@pytest.fixture(scope="module")
+def below(tmp_path_factory):
+    return measure(BELOW, tmp_path_factory.mktemp("below"))
+
+
+@pytest.mark.parametrize("case", ["above", "below"])
+def test_planted_resonance_and_antiresonance_within_3_percent(case, request) -> None:
+    res, truth, _ = request.getfixturevalue(case)
+    m = res.fit.model
+    assert m.pole_freq_hz == pytest.approx(truth["pole_freq"], rel=0.03)
+    assert m.zero_freq_hz == pytest.approx(truth["zero_freq"], rel=0.03)
+    assert (m.zero_freq_hz > m.pole_freq_hz) == (case == "above")
+    # the quoted uncertainties are honest to within the model's systematic error
+    assert abs(m.pole_freq_hz - truth["pole_freq"]) <= max(5 * res.fit.sigma["pole_freq_hz"],
+                                                           0.005 * truth["pole_freq"])
+    # zero damping set by the hub damping, within a fifth
+    assert m.zero_damping == pytest.approx(truth["zero_damping"], rel=0.2)
+
+
+@pytest.mark.parametrize("case", ["above", "below"])
+def test_bias_speed_real_pole_is_linearised_drag(case, request) -> None:
+    res, truth, _ = request.getfixturevalue(case)
+    w0 = res.bias_speed_rad_s
+    assert w0 > 0.2
+    a_true = (truth["c1"] + 2 * truth["c2"] * abs(w0)) / truth["inertia"]
+    assert res.fit.model.real_pole_rad_s == pytest.approx(a_true, rel=0.15)
+    # K = (dM/du)/J: the low-frequency asymptote the data follow
+    lo = res.points[0]
+    k_data = abs(lo.demod.g) * abs((2j * math.pi * lo.freq_hz)
+                                   * (2j * math.pi * lo.freq_hz + res.fit.model.real_pole_rad_s))
+    assert res.fit.model.gain == pytest.approx(k_data, rel=0.05)
+
+
+def test_amplitude_choice_and_flags(above) -> None:
+    res, _truth, _ = above
+    for p in res.points:
+        assert p.amp_u <= p.max_amp_u * (1 + 1e-9)
+        assert p.swing <= 0.5
+        if p.resolved:
+            assert p.span_counts >= 20
+        else:  # only allowed at the largest amplitude the limits give
+            assert p.amp_u == pytest.approx(p.max_amp_u, rel=1e-3)
+    # the low band is resolved without hitting any limit, near the aim (1.5 x 20 counts)
+    assert all(p.resolved and p.span_counts < 160 for p in res.points[:4])
+    # linear there: harmonics at the per-mille level
+    assert max(p.demod.h2 for p in res.points[:4]) < 0.02
+    s = res.summary()
+    assert s["unresolved_hz"] == [p.freq_hz for p in res.points if not p.resolved]
+
+
+def test_run_file_has_raw_logs_and_points(above) -> None:
+    res, _truth, path = above
+    with h5py.File(path, "r") as f:
+        e = f["entry"]
+        assert int(e["points"].attrs["points"]) == len(res.points)
+        log = e["loop_log"]
+        n = int(log.attrs["points"])
+        assert n > 10_000
+        assert set(np.unique(log["point"][:n])) == set(range(len(res.points)))
+        assert e["loop_log/counts"].attrs["units"] in (b"1", "1")
+        assert "spin_up" in e
+    entry = res.plant_entry()
+    assert entry["num"] == pytest.approx(res.fit.model.coefficients()[0])
+    assert entry["params"]["pole_freq_hz"] == res.fit.model.pole_freq_hz
+
+
+def test_demodulate_recovers_a_planted_phasor_with_drift_and_transient() -> None:
+    rng = np.random.default_rng(4)
+    f = 2.0
+    t = np.arange(0, 12, 1e-3)
+    x = 3e-4 * np.exp(-0.7j)
+    u = 0.05 * np.sin(2 * np.pi * f * t)
+    noise = 2e-6
+    theta = (0.3 + 1.1 * t + 0.02 * np.exp(-0.4 * t)
+             + (x * np.exp(2j * np.pi * f * t)).real + noise * rng.standard_normal(t.size))
+    d = demodulate(t, theta, u, f, discard_s=2.0)
+    assert d.decay_rate == pytest.approx(0.4, rel=0.05)
+    assert d.n_periods == 20
+    assert abs(d.u - (-0.05j)) < 1e-12          # sin = Re(-i e^{iwt})
+    g_true = x / (-0.05j)
+    assert abs(d.g - g_true) < 5 * d.sigma_g
+    # the quoted uncertainty is the white-noise one: sigma sqrt(2/N) / |U| per component
+    expect = noise * math.sqrt(2 / (10 / 1e-3)) / 0.05
+    assert d.sigma_g == pytest.approx(expect, rel=0.1)
+    # and it is the real scatter (Monte Carlo over the noise)
+    errs = []
+    for _ in range(40):
+        th = theta + noise * rng.standard_normal(t.size)
+        errs.append(demodulate(t, th, u, f, discard_s=2.0).g - g_true)
+    errs = np.array(errs)
+    scatter = math.sqrt((np.var(errs.real) + np.var(errs.imag)) / 2)
+    assert scatter == pytest.approx(expect, rel=0.3)   # the added noise alone scatters
+    with pytest.raises(InputError, match="whole periods"):
+        demodulate(t, theta, u, f, discard_s=11.5)
+
+
+def test_params_refused_with_clear_messages() -> None:
+    with pytest.raises(InputError, match="loop rate"):
+        TfParams(f_max_hz=80.0).validate(1000.0)
+    with pytest.raises(InputError, match="dead zone"):
+        TfParams(u0=0.0).validate(1000.0)
+    with pytest.raises(InputError, match="beyond"):
+        TfParams(u0=0.9, max_amp=0.3).validate(1000.0)
+    TfParams().validate(1000.0)
+
+
+BENCH_CLI = """
+[emulator]
+seed = 1
+[emulator.ring]
+freq_offset_Hz = 0.0
+split_Hz = 0.0
+"""
+
+
+def test_cli_no_calibration_and_out_of_range(tmp_path: Path) -> None:
+    bench = tmp_path / "b.toml"
+    bench.write_text(BENCH_CLI)
+    res = run_labctl("tf", "--bench", str(bench), "--out", str(tmp_path / "runs"))
+    assert res.returncode == 2, res.stderr
+    assert "labctl calibrate" in res.stderr and "--nominal" in res.stderr
+    res = run_labctl("tf", "--bench", str(bench), "--fmax", "200", "--nominal")
+    assert res.returncode == 2 and "loop rate" in res.stderr, res.stderr
+
+
+def test_cli_nominal_stores_plant_and_figure(tmp_path: Path) -> None:
+    bench = tmp_path / "b.toml"
+    bench.write_text(BENCH_CLI)
+    out = tmp_path / "runs"
+    res = run_labctl("tf", "--bench", str(bench), "--out", str(out), "--nominal", "--json",
+                     "--points", "6", "--fmax", "10", "--settle", "4")
+    assert res.returncode == 0, res.stderr
+    data = json.loads(res.stdout)
+    assert data["fit"]["pole_freq_hz"] == pytest.approx(3.7, rel=0.03)
+    assert data["bias_speed_rad_s"] > 0.2
+    # the default 14-bit encoder cannot resolve the anti-resonance region: flagged
+    assert data["unresolved_hz"]
+    assert len(data["transfer_function"]["den"]) == 6    # s (s + a)(pole pair)(lag)
+    for fig in data["figures"]:
+        assert Path(fig).exists()
+    state = json.loads(next((out / "bench-state").glob("*.json")).read_text())
+    plant = state["entries"]["plant"]
+    assert Path(plant["source"]).name == Path(data["run_file"]).name
+    assert plant["num"] == pytest.approx(data["transfer_function"]["num"])
+    assert plant["params"]["pole_freq_hz"] == pytest.approx(data["fit"]["pole_freq_hz"])
