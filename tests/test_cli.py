@@ -102,3 +102,12 @@ def test_path_json_fields(tmp_path: Path) -> None:
     assert data["peak_change_pct"]["min"] == pytest.approx(-25.0, abs=0.1)
     assert abs(data["rms_change_pct"]["min"]) < 10
     assert all(f.endswith((".svg", ".csv")) for f in data["figures"])
+
+
+def test_error_messages_keep_square_brackets(tmp_path: Path) -> None:
+    f = tmp_path / "b.toml"
+    f.write_text("name = 'nothing'\n")
+    res = run_labctl("bench", "check", str(f))
+    assert res.returncode == 2
+    # rich must not eat "[ports]" and "[emulator]" as markup
+    assert "no [ports]" in res.stderr and "no [emulator] section" in res.stderr

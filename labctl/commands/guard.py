@@ -24,6 +24,8 @@ def guarded(func: F) -> F:
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from rich.markup import escape
+
         from labctl.console import err
 
         try:
@@ -31,7 +33,8 @@ def guarded(func: F) -> F:
         except LabctlError as exc:
             if state["debug"]:
                 err.print_exception()
-            err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False, soft_wrap=True)
+            # messages name keys like [emulator.ring]: never let rich read them as markup
+            err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
             raise typer.Exit(exc.exit_code) from None
         except KeyboardInterrupt:
             err.print("[yellow]interrupted[/yellow]: outputs off, completed points kept.")
@@ -42,7 +45,7 @@ def guarded(func: F) -> F:
             if state["debug"]:
                 err.print_exception()
             err.print(
-                f"[red]internal error:[/red] {type(exc).__name__}: {exc}\n"
+                f"[red]internal error:[/red] {type(exc).__name__}: {escape(str(exc))}\n"
                 "  This is a bug in labctl; run again with --debug for the traceback.",
                 soft_wrap=True,
             )
