@@ -1,8 +1,9 @@
-"""Squeeze-film lift and torque for the emulator: a documented analytic surrogate.
+"""Squeeze-film lift and torque for the emulator: the solver's table, and an analytic surrogate.
 
 The emulator's plant asks one function, :func:`film_forces`, for the period-averaged lift
-and torque of the stator's k wave on the rotor. Until the Reynolds solver's table
-(``sim/squeeze.py``) replaces it, that function is this surrogate: the isothermal Reynolds
+and torque of the stator's k wave on the rotor. Within the range of the Reynolds solver's
+shipped table (``sim/table.py``) the answer is the solver's; outside it, it is this
+module's surrogate: the isothermal Reynolds
 equation (paper Eq. 19) expanded to second order in the wave amplitude, with the radial
 edge layers resolved exactly by a 1-D boundary-value problem (no strip approximation), and
 the pressure-rise limit of infinite squeeze number for the finite-amplitude correction of
@@ -161,7 +162,14 @@ def amplitude_factor(eps2: Any) -> np.ndarray:
 def film_forces(af_m: Any, ab_m: Any, gap_m: Any, stator: dict[str, Any], *,
                 freq_hz: float | None = None, mu: float = MU_AIR, p_a: float = P_AMBIENT
                 ) -> tuple[Any, Any]:
-    """Period-averaged squeeze-film lift and torque on the rotor (the surrogate).
+    """Period-averaged squeeze-film lift and torque on the rotor.
+
+    Inside the range of the Reynolds solver's table shipped for this geometry and fluid
+    (``sim/data/film_table_default.h5``: gaps 5-200 um, peak closure (|A_f|+|A_b|)/h0 <= 0.9;
+    interpolation within 0.5 % of direct solves, docs/simulator.md) the values are the
+    solver's; elsewhere (other geometries, gaps or amplitudes outside the table) they are the
+    second-order surrogate of this module, which agrees with the solver to a few % at small
+    amplitude and is the only model at very large gaps.
 
     Parameters
     ----------
@@ -185,6 +193,44 @@ def film_forces(af_m: Any, ab_m: Any, gap_m: Any, stator: dict[str, Any], *,
         Eq. 21 on a stationary rotor, N m, positive toward +theta (a forward wave gives
         positive torque; a standing wave none).
     """
+    lift, torque = surrogate_forces(af_m, ab_m, gap_m, stator, freq_hz=freq_hz, mu=mu,
+                                    p_a=p_a)
+    table = _matching_table(stator, mu, p_a)
+    if table is not None:
+        f = float(freq_hz if freq_hz is not None else stator["nominal_freq_Hz"])
+        lt, tt = table.forces(af_m, ab_m, gap_m, freq_hz=f, outside="nan")
+        lift = np.where(np.isnan(lt), lift, lt)
+        torque = np.where(np.isnan(tt), torque, tt)
+    if np.ndim(lift) == 0:
+        return float(lift), float(torque)
+    return lift, torque
+
+
+_TABLES: dict[tuple, Any] = {}
+
+
+def _matching_table(stator: dict[str, Any], mu: float, p_a: float) -> Any:
+    """The shipped solver table if it was computed for this geometry and fluid, else None."""
+    key = (float(stator["r_in_m"]), float(stator["r_out_m"]), int(stator["k"]), float(mu),
+           float(p_a))
+    if key not in _TABLES:
+        from labctl.errors import InputError
+        from sim.table import default_table
+
+        table = default_table()
+        try:
+            table.check_matches({"r_in": key[0], "r_out": key[1], "k": key[2]},
+                                {"mu": key[3], "pa": key[4]})
+        except InputError:
+            table = None  # another geometry or fluid: the surrogate holds everywhere
+        _TABLES[key] = table
+    return _TABLES[key]
+
+
+def surrogate_forces(af_m: Any, ab_m: Any, gap_m: Any, stator: dict[str, Any], *,
+                     freq_hz: float | None = None, mu: float = MU_AIR, p_a: float = P_AMBIENT
+                     ) -> tuple[Any, Any]:
+    """The analytic surrogate alone (same arguments and returns as :func:`film_forces`)."""
     af2 = np.abs(np.asarray(af_m)) ** 2
     ab2 = np.abs(np.asarray(ab_m)) ** 2
     gaps = np.asarray(gap_m, dtype=float)

@@ -160,7 +160,25 @@ def test_film_torque_sign_and_standing_wave() -> None:
     lift_b, tq_b = film_forces(0.0, 1e-6, 30e-6, STATOR)
     lift_s, tq_s = film_forces(1e-6 / math.sqrt(2), 1e-6j / math.sqrt(2), 30e-6, STATOR)
     assert tq_f > 0 and tq_b == pytest.approx(-tq_f) and tq_s == pytest.approx(0, abs=1e-20)
-    assert lift_f > 0 and lift_b == pytest.approx(lift_f) and lift_s == pytest.approx(lift_f)
+    # the second-order film depends on |A_f|^2 + |A_b|^2 only; the solver's table (used in its
+    # range) differs from that by the finite-amplitude terms, here 0.02 %
+    assert lift_f > 0 and lift_b == pytest.approx(lift_f) and lift_s == pytest.approx(lift_f,
+                                                                                      rel=2e-3)
+
+
+def test_film_uses_the_solver_table_in_its_range_and_the_surrogate_outside() -> None:
+    from sim.film import surrogate_forces
+    from sim.table import default_table
+
+    table = default_table()
+    inside = film_forces(2e-6, 0.3e-6, 20e-6, STATOR)
+    assert inside == pytest.approx(table.forces(2e-6, 0.3e-6, 20e-6), rel=1e-12)
+    # the surrogate agrees with the solver to < 1 % at this amplitude
+    assert inside == pytest.approx(surrogate_forces(2e-6, 0.3e-6, 20e-6, STATOR), rel=1e-2)
+    outside = film_forces(2e-6, 0.0, 1e-3, STATOR)  # a 1 mm gap: beyond the table
+    assert outside == pytest.approx(surrogate_forces(2e-6, 0.0, 1e-3, STATOR), rel=1e-12)
+    other = dict(STATOR, r_in_m=0.04)  # another geometry: the table does not apply
+    assert film_forces(2e-6, 0.0, 20e-6, other) == surrogate_forces(2e-6, 0.0, 20e-6, other)
 
 
 def test_film_anchors_on_a_wide_annulus() -> None:
