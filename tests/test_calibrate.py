@@ -153,7 +153,17 @@ def test_cli_calibrate_stores_and_checks(tmp_path: Path) -> None:
     assert Path(state["entries"]["calibration"]["source"]).name == Path(data["run_file"]).name
     chk = run_labctl("calibrate", "--check", "--bench", str(bench), "--out", str(out), "--json")
     assert chk.returncode == 0, chk.stderr
-    assert json.loads(chk.stdout)["drifted"] is False
+    report = json.loads(chk.stdout)
+    assert report["drifted"] is False
+    assert abs(report["drift"]["1"]["amplitude_change_pct"]) < 2
+    assert report["drift"]["-1"]["twr_then"] == pytest.approx(data["twr_at"]["-1"])
+    # the ring's resonance moved by 10 Hz (thermal drift): the same calibration no longer holds
+    moved = tmp_path / "moved.toml"
+    moved.write_text(IDEAL_RING.replace("freq_offset_Hz = 0.0", "freq_offset_Hz = 10.0"))
+    chk = run_labctl("calibrate", "--check", "--bench", str(moved), "--out", str(out),
+                     "--calibration", data["run_file"], "--json")
+    assert chk.returncode == 4, chk.stderr
+    assert json.loads(chk.stdout)["drifted"] is True and "drifted" in chk.stderr
 
 
 def test_cli_dead_channel_exits_3_and_stores_nothing(tmp_path: Path) -> None:

@@ -123,6 +123,11 @@ def calibrate_command(
                                "(TWR at u = +-1, amplitude) and report its drift."),
     calibration: Path | None = typer.Option(None, "--calibration", help="With --check: the "
                                             "calibration run to verify."),
+    check_twr: float = typer.Option(0.03, "--check-twr", help="With --check: largest TWR "
+                                    "accepted at u = +-1."),
+    check_amplitude: float = typer.Option(10.0, "--check-amplitude", help="With --check: "
+                                          "largest change of the wave amplitude since the "
+                                          "calibration, %."),
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
@@ -140,7 +145,7 @@ def calibrate_command(
     from procedures.resonance import settle_time
 
     if check:
-        return _check(bench_file, calibration, out, json_out)
+        return _check(bench_file, calibration, out, json_out, check_twr, check_amplitude)
     fmt = plots.check_format(figure_format)
     loaded = resolve_bench(bench_file)
     st = loaded.config.stator
@@ -202,9 +207,14 @@ def calibrate_command(
                 raise CriterionNotMet("calibration missed its targets: " + "; ".join(missed),
                                       hint="nothing was stored as the bench's calibration; "
                                       "see the run file's verification data")
+            after = result.after
+            ends = {"-1": float(after["rms"][0]), "1": float(after["rms"][-1])}
             run.provide("calibration", {**result.calibration_entry(),
                                         "freq_hz": params.freq_hz,
-                                        "settle_s": params.settle_s}, state=state)
+                                        "settle_s": params.settle_s,
+                                        # what --check compares against
+                                        "twr_at": result.twr_at(), "rms_at_m": ends},
+                        state=state)
     if json_out:
         emit_json(summ)
         return
@@ -235,7 +245,7 @@ def eq28(s2: float, c2: float, s3: float, c3: float) -> str:
 
 
 def _check(bench_file: Path | None, calibration: Path | None, out: Path,
-           json_out: bool) -> None:
+           json_out: bool, twr_tol: float, amp_tol: float) -> None:
     """A few captures verifying the current calibration; exit 4 when it has drifted."""
     import numpy as np
 
@@ -262,24 +272,43 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
                 bench.fpga.ramp_to_u(u)
                 cap = capture_current(bench, loaded.config.stator["k"],
                                       settle_s=float(cal.get("settle_s", 0.1)))
-                rows[f"{u:+.0f}"] = {"twr": cap.twr, "swr_inv": cap.swr_inv, "rms_m": cap.rms}
-            tol = 0.03
+                rows[f"{u:+.0f}".replace("+", "")] = {"twr": cap.twr, "swr_inv": cap.swr_inv,
+                                                      "rms_m": cap.rms}
+            then_twr = cal.get("twr_at") or {}
+            then_rms = cal.get("rms_at_m") or {}
+            drift = {}
+            for end, r in rows.items():
+                d = {"twr_then": then_twr.get(end), "twr_now": r["twr"]}
+                if then_rms.get(end):
+                    d["amplitude_change_pct"] = 100 * (r["rms_m"] / then_rms[end] - 1)
+                drift[end] = d
             worst = max(r["twr"] for r in rows.values())
-            summ = {"calibration": cal.get("source"), "twr_at": {k: v["twr"] for k, v in
-                                                                rows.items()},
-                    "rms_m": {k: v["rms_m"] for k, v in rows.items()},
-                    "tolerance": tol, "drifted": bool(not worst <= tol),
-                    "run_file": str(run.path), "captures": 2}
+            amp = [abs(d["amplitude_change_pct"]) for d in drift.values()
+                   if "amplitude_change_pct" in d]
+            missed = []
+            if not worst <= twr_tol:
+                missed.append(f"TWR {worst:.4f} at the travelling-wave ends exceeds {twr_tol}")
+            if amp and not max(amp) <= amp_tol:
+                missed.append(f"the wave amplitude changed by {max(amp):.1f}% since the "
+                              f"calibration (tolerance {amp_tol:g}%)")
+            source = str(Path(cal.get("source", "")).resolve()) if cal.get("source") else None
+            summ = {"calibration": source, "twr_at": {k: v["twr"] for k, v in rows.items()},
+                    "rms_m": {k: v["rms_m"] for k, v in rows.items()}, "drift": drift,
+                    "twr_tolerance": twr_tol, "amplitude_tolerance_pct": amp_tol,
+                    "drifted": bool(missed), "run_file": str(run.path), "captures": 2}
             run.set_results(summ, key=["twr_at.-1", "twr_at.1", "drifted"])
     if json_out:
         emit_json(summ)
     else:
-        err.print(f"calibration {cal.get('source')}: TWR at u = -1: {rows['-1']['twr']:.4f}, "
-                  f"u = +1: {rows['+1']['twr']:.4f} (tolerance {tol}); RMS amplitude "
-                  f"{np.mean([r['rms_m'] for r in rows.values()]) * 1e6:.3f} um")
-    if summ["drifted"]:
-        raise CriterionNotMet(f"the calibration has drifted: TWR {worst:.4f} at the "
-                              f"travelling-wave ends exceeds {tol}",
+        for end, d in drift.items():
+            then = f"{d['twr_then']:.4f}" if d["twr_then"] is not None else "?"
+            amp_txt = (f", amplitude {d['amplitude_change_pct']:+.1f}%"
+                       if "amplitude_change_pct" in d else "")
+            err.print(f"u = {end}: TWR {d['twr_now']:.4f} (at calibration {then}){amp_txt}")
+        err.print(f"calibration {source}: {'DRIFTED: ' + '; '.join(missed) if missed else 'ok'}"
+                  f" (RMS amplitude {np.mean([r['rms_m'] for r in rows.values()]) * 1e6:.3f} um)")
+    if missed:
+        raise CriterionNotMet("the calibration has drifted: " + "; ".join(missed),
                               hint="run `labctl calibrate` again")
 
 
