@@ -111,7 +111,7 @@ SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
             "orientation_deg": Key("float", 2.0, "mechanical angle of the first doublet mode's "
                                    "antinode (mode shape cos k(theta - psi))", "deg",
                                    min=-180, max=180),
-            "modal_gain_m": Key("float", 3.3e-6, "physical modal amplitude at resonance per "
+            "modal_gain_m": Key("float", 8e-6, "physical modal amplitude at resonance per "
                                 "unit generalised force (T normalisation, drive amplitudes in "
                                 "full-scale units, gain 1)", "m", min=0, open_min=True),
             "uniform_freq_Hz": Key("float", 24000.0, "natural frequency of the uniform (k = 0) "

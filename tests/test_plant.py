@@ -244,7 +244,7 @@ def test_dead_zone_below_breakaway_torque() -> None:
     """A torque between zero and the bearing's breakaway torque does not turn the rotor."""
     p = plant()
     p.set_frequency(28035.0)
-    for scale in np.linspace(0.02, 1.0, 50):
+    for scale in np.geomspace(0.005, 1.0, 120):  # torque steps of ~9 %: stops below stiction
         p.set_inputs(0.5 * scale * np.exp(-1j * FORWARD))
         p.advance(0.05)
         if p.truth()["film_torque_Nm"] > 0.8 * p.prm.stiction:

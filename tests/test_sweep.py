@@ -213,6 +213,10 @@ c0_Nm = {c0}
 stiction_Nm = {stiction}
 c1_Nms = {c1}
 c2_Nms2 = {c2}
+[emulator.ring]
+# the weaker ring these sets were designed for (3 x less torque than the default): speeds stay
+# where the short test grids resolve the dead zone and the Coulomb term
+modal_gain_m = 3.3e-6
 """
 
 SETS = {
