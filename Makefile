@@ -15,10 +15,16 @@ $(STAMP): $(SOURCES)
 
 venv: $(STAMP)
 
-# The main job, on the built-in emulated bench: find the operating frequency, then calibrate.
+# The main job, on the built-in emulated bench: the whole bench session (~40 s), then one
+# HTML page of it. The sweep uses a reduced grid (21 points instead of 41) to keep it short.
 run: $(STAMP)
 	$(BIN)/labctl resonance
 	$(BIN)/labctl calibrate
+	$(BIN)/labctl sweep --points 21
+	$(BIN)/labctl tf
+	$(BIN)/labctl tune --verify --choose measured
+	$(BIN)/labctl step-test --hold 15
+	$(BIN)/labctl report runs
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -54,11 +54,13 @@ def _register() -> None:
         control,
         emulate,
         model,
+        report,
         runs,
         scan,
         sim,
         sweep,
         tf,
+        tune,
     )
 
     # top-level commands in the order of a bench session
@@ -66,9 +68,11 @@ def _register() -> None:
     calibrate.register(app)
     sweep.register(app)
     tf.register(app)
+    tune.register(app)
     control.register(app)
     scan.register(app)
     emulate.register(app)
+    report.register(app)
     app.add_typer(runs.app, name="runs", help="List and inspect run files.")
     app.add_typer(bench.app, name="bench", help="Bench description files and devices.")
     app.add_typer(sim.app, name="sim", help="Squeeze-film simulator: lift and torque "

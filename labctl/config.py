@@ -81,9 +81,11 @@ SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
                              "kg m^2", min=0, open_min=True),
     },
     "controller": {
+        # defaults: the paper-like hand-tuned PID of docs/control.md (overshoot and a friction
+        # steady-state error, as in the paper's Fig. 17); `labctl tune` designs a better one
         "kp": Key("float", 2.0, "proportional gain", "1/rad", min=0),
         "ki": Key("float", 0.5, "integral gain", "1/(rad s)", min=0),
-        "kd": Key("float", 0.2, "derivative gain", "s/rad", min=0),
+        "kd": Key("float", 1.5, "derivative gain", "s/rad", min=0),
         "derivative_filter_Hz": Key("float", 50.0, "derivative low-pass corner", "Hz", min=0,
                                     open_min=True),
         "loop_rate_Hz": Key("float", 1000.0, "position-loop rate on the FPGA", "Hz", min=10,

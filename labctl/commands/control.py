@@ -21,24 +21,24 @@ GAIN_HELP = "(default: the latest `labctl tune` design, else the bench's [contro
 
 def _loop_settings(bench, state, run, kp, ki, kd, d_filter, rate) -> tuple[dict, str]:
     """Gains from the options, else the bench's current controller, else its TOML."""
-    entry = run.use("controller", state)
-    base = dict(bench.config.controller)
-    loop: dict = {}
-    source = f"the controller section of {bench.config.source}"
-    if entry is not None:
-        loop.update({k: entry[k] for k in ("kp", "ki", "kd", "d_filter_hz", "rate_hz",
-                                           "deadzone", "dz_band", "kff_v", "antiwindup",
-                                           "kaw") if k in entry})
-        source = f"controller from {entry.get('source')}"
-    else:
-        loop.update(kp=base["kp"], ki=base["ki"], kd=base["kd"],
-                    d_filter_hz=base["derivative_filter_Hz"], rate_hz=base["loop_rate_Hz"])
     given = {k: float(v) for k, v in (("kp", kp), ("ki", ki), ("kd", kd),
                                       ("d_filter_hz", d_filter), ("rate_hz", rate))
              if v is not None}
+    base = dict(bench.config.controller)
+    toml = dict(kp=base["kp"], ki=base["ki"], kd=base["kd"],
+                d_filter_hz=base["derivative_filter_Hz"], rate_hz=base["loop_rate_Hz"])
+    source = f"the controller section of {bench.config.source}"
     if given:
-        loop.update(given)
+        # gains on the command line: a plain PID on the bench file's settings, never mixed
+        # with a tuned design's compensations
+        loop = {**toml, **given}
         source = f"{', '.join(given)} from the command line, the rest from {source}"
+    elif (entry := run.use("controller", state)) is not None:
+        loop = {k: entry[k] for k in ("kp", "ki", "kd", "d_filter_hz", "rate_hz", "deadzone",
+                                      "dz_band", "kff_v", "antiwindup", "kaw") if k in entry}
+        source = f"controller from {entry.get('source')}"
+    else:
+        loop = toml
     lim = float(base["u_limit"])
     loop.setdefault("u_min", -lim)
     loop.setdefault("u_max", lim)

@@ -1,0 +1,852 @@
+"""Controller design from the identified plant and friction (``labctl tune``, issue 8).
+
+What goes in (the bench state, no new measurement):
+
+* role ``plant`` (``labctl tf``): the 4th-order model ``G(s) = theta/u`` in rad per unit u,
+  identified around a bias speed w0 (so its real pole ``a = (c1 + 2 c2 |w0|)/J`` and its gain
+  ``K = (dM/du)/J`` are those of u0);
+* role ``friction`` (``labctl sweep``): c0, c1, c2 in N m units (Eq. 29), the dead zone in u,
+  and, through its source run, the steady speed at every swept u.
+
+From those, :func:`plant_model` builds the model the design and the prediction use, in the
+plant's own units (rad, s, u): the inertia ``J = (c1 + 2 c2 |w0|)/a`` ties the two
+measurements together, the swept speeds give the static torque curve ``M(u) = c0 sign(w) +
+c1 w + c2 w|w|`` (Eq. 29 read backwards), so ``A(u) = M(u)/J`` is the rigid-body acceleration
+per u over the whole range, and ``c0/J`` the Coulomb deceleration. Near u = 0, where the loop
+ends every step, the torque curve is steeper than at u0 (on the emulator 0.5 against 0.29
+rad/s^2 per u): the design uses that small-signal gain and checks the margins over the range.
+
+The design (:func:`design`):
+
+1. **PID for a crossover and a phase margin**: at ``w_c`` the loop ``L = C G e^{-s T/2}``
+   (the zero-order hold of the FPGA's loop as half a tick of delay) must be
+   ``e^{i(-pi + PM)}``. With ``C = kp + ki/s + kd s/(1 + s/w_f)`` (the device's filtered
+   derivative), ``w_f`` a fixed multiple of ``w_c`` and ``ki = kp w_c / beta`` (or 0) this is
+   linear in (kp, kd): solved exactly (:func:`pid_for_crossover`). Gain and phase margins come
+   from python-control's ``margin`` (:func:`loop_margins`) for the design plant and for the
+   robustness set (torsional resonance shifted by +-20 %, gain from K(u0) to the small-signal
+   gain).
+2. **Friction compensation**, three candidates: none (PD), dead-zone inversion (the loop's
+   ``deadzone``/``dz_band``: ``u + d clip(u/band, -1, 1)``, d the u whose torque equals the
+   Coulomb friction times a margin, band the u of ``dz_counts`` counts of error), and integral
+   action (PID with the clamping anti-windup). They are compared on predicted step responses;
+   ``labctl tune --choose measured`` compares them on the bench instead.
+3. **Prediction** (:func:`simulate_step`): the device's discrete loop law (docs/protocol.md,
+   0x20) tick by tick, the encoder's quantisation, the output limits, and the plant as a
+   nonlinear rigid body (``A(u)``, drag, Coulomb friction with sticking) behind the drive lag,
+   whose angle passes through the identified torsional dynamics
+   ``F(s) = (wp^2/wz^2)(s^2 + 2 zz wz s + wz^2)/(s^2 + 2 zp wp s + wp^2)`` (unit DC gain):
+   for small motion this is exactly the identified ``G(s)``.
+
+The crossover is chosen (unless stated) as the one with the shortest predicted settling time
+whose predicted overshoot and steady-state error meet the targets, among those with the
+required margins over the whole robustness set.
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+from bisect import bisect_right
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from labctl.errors import InputError
+from procedures.frf_fit import FrfModel
+from procedures.steptest import StepMetrics, step_metrics
+
+TWO_PI = 2.0 * math.pi
+#: The paper-like hand-tuned PID of docs/control.md (kp 1/rad, ki 1/(rad s), kd s/rad, Hz):
+#: picked by hand on the emulator to look like Fig. 17 (overshoot, friction-limited error).
+HAND_TUNED = {"kp": 2.0, "ki": 0.5, "kd": 1.5, "d_filter_hz": 50.0}
+#: The loop settings a controller entry stores (drivers.fpga.LoopSettings fields).
+LOOP_FIELDS = ("rate_hz", "kp", "ki", "kd", "d_filter_hz", "antiwindup", "kaw", "u_min",
+               "u_max", "deadzone", "dz_band", "kff_v", "u_bias")
+COMPENSATIONS = ("none", "deadzone", "integral")
+#: |w| at or below this is "stopped" in the sweep's points (its own default --stop-speed)
+STOP_SPEED = 0.002
+
+
+@dataclass(frozen=True)
+class PlantModel:
+    """The plant as the design and the prediction see it (rad, s, u; accelerations rad/s^2).
+
+    Attributes
+    ----------
+    model : FrfModel
+        The identified linear model (``labctl tf``), around the bias speed ``bias_speed``.
+    bias_speed : float
+        w0 of the identification, rad/s.
+    inertia : float
+        J estimate, kg m^2 (NaN without a friction fit).
+    accel_u, accel : tuple of float
+        Static curve A(u) = M(u)/J on an increasing grid of u (rad/s^2); linear ``K u``
+        without swept points.
+    drag1 : float
+        c1/J, 1/s (linear drag).
+    drag2 : float
+        c2/J, 1/rad (quadratic drag).
+    coulomb : float
+        c0/J, rad/s^2.
+    stiction : float
+        Breakaway deceleration, rad/s^2 (>= coulomb).
+    dead_zone_u : tuple of float
+        The sweep's dead zone, u.
+    cpr : int
+        Encoder counts per revolution.
+    notes : tuple of str
+        How the model was built (fallbacks taken).
+    """
+
+    model: FrfModel
+    bias_speed: float
+    inertia: float
+    accel_u: tuple[float, ...]
+    accel: tuple[float, ...]
+    drag1: float
+    drag2: float
+    coulomb: float
+    stiction: float
+    dead_zone_u: tuple[float, float] = (0.0, 0.0)
+    cpr: int = 16384
+    notes: tuple[str, ...] = ()
+
+    def accel_at(self, u: float) -> float:
+        """A(u), rad/s^2 (linear beyond the grid ends' secant is not used: ends held)."""
+        return float(np.interp(u, self.accel_u, self.accel))
+
+    @property
+    def small_signal_gain(self) -> float:
+        """Largest secant slope A(u)/u over 0 < |u| <= 0.3 (rad/s^2 per u): the gain the loop
+        sees where it ends a step; K of the model when the curve is linear."""
+        u = np.asarray(self.accel_u)
+        a = np.asarray(self.accel)
+        sel = (np.abs(u) > 1e-9) & (np.abs(u) <= 0.3)
+        if not np.any(sel):
+            return float(self.model.gain)
+        return float(max(np.max(a[sel] / u[sel]), self.model.gain))
+
+    def coulomb_u(self) -> float:
+        """The u whose torque equals the Coulomb friction (mean of both directions)."""
+        u = np.asarray(self.accel_u)
+        a = np.asarray(self.accel)
+        pos = u >= 0
+        up = float(np.interp(self.coulomb, a[pos], u[pos])) if np.sum(pos) > 1 else math.nan
+        neg = u <= 0
+        un = float(np.interp(-self.coulomb, a[neg], u[neg])) if np.sum(neg) > 1 else math.nan
+        vals = [abs(v) for v in (up, un) if math.isfinite(v)]
+        return float(np.mean(vals)) if vals else self.coulomb / self.model.gain
+
+    def design_model(self, gain_scale: float = 1.0, resonance_scale: float = 1.0) -> FrfModel:
+        """The linear model at rest: small-signal gain, zero-speed drag pole ``c1/J``, the
+        torsional pole and zero pair scaled by ``resonance_scale``."""
+        m = self.model
+        a0 = self.drag1 if math.isfinite(self.drag1) and self.drag1 > 0 else m.real_pole_rad_s
+        return replace(m, gain=self.small_signal_gain * gain_scale, real_pole_rad_s=a0,
+                       pole_freq_hz=m.pole_freq_hz * resonance_scale,
+                       zero_freq_hz=m.zero_freq_hz * resonance_scale)
+
+    def scaled(self, *, resonance: float = 1.0, friction: float = 1.0,
+               gain: float = 1.0) -> PlantModel:
+        """A perturbed copy (robustness checks): resonance frequencies, friction (c0, stiction),
+        torque gain scaled."""
+        m = replace(self.model, pole_freq_hz=self.model.pole_freq_hz * resonance,
+                    zero_freq_hz=self.model.zero_freq_hz * resonance,
+                    gain=self.model.gain * gain)
+        return replace(self, model=m, coulomb=self.coulomb * friction,
+                       stiction=self.stiction * friction,
+                       accel=tuple(float(v) * gain for v in self.accel))
+
+    def describe(self) -> dict[str, Any]:
+        return {"model": self.model.as_dict(), "bias_speed_rad_s": self.bias_speed,
+                "inertia_kg_m2": self.inertia, "drag1_per_s": self.drag1,
+                "drag2_per_rad": self.drag2, "coulomb_rad_s2": self.coulomb,
+                "stiction_rad_s2": self.stiction, "coulomb_u": self.coulomb_u(),
+                "small_signal_gain": self.small_signal_gain, "dead_zone_u": self.dead_zone_u,
+                "accel_u": list(self.accel_u), "accel_rad_s2": list(self.accel),
+                "notes": list(self.notes)}
+
+
+def plant_model(plant: Mapping[str, Any], friction: Mapping[str, Any] | None = None,
+                sweep: Mapping[str, Any] | None = None, *, cpr: int = 16384) -> PlantModel:
+    """Build the design/prediction model from the bench-state entries.
+
+    Parameters
+    ----------
+    plant : mapping
+        Role ``plant`` (``params``: the FrfModel fields; ``bias_speed_rad_s``).
+    friction : mapping, optional
+        Role ``friction`` (``c0``, ``c1``, ``c2`` in N m units, ``dead_zone_u``).
+    sweep : mapping, optional
+        The friction's sweep points: arrays ``u`` and ``speed`` (rad/s), optionally
+        ``steady`` (bool).
+    cpr : int
+        Encoder counts per revolution.
+
+    Raises
+    ------
+    InputError
+        A plant entry without a usable model.
+    """
+    try:
+        prm = plant["params"]
+        model = FrfModel(**{k: float(prm.get(k, 0.0)) for k in FrfModel.__dataclass_fields__})
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"the plant entry has no usable 4th-order model ({exc})",
+                         hint="run `labctl tf` again (it stores the model as role 'plant')"
+                         ) from None
+    if not (model.gain > 0 and model.pole_freq_hz > 0):
+        raise InputError(f"the plant's gain {model.gain:g} and pole frequency "
+                         f"{model.pole_freq_hz:g} Hz must be positive")
+    w0 = abs(float(plant.get("bias_speed_rad_s") or 0.0))
+    notes: list[str] = []
+    K = model.gain
+    dz = (0.0, 0.0)
+    if friction is None:
+        notes.append("no friction fit: friction left out of the prediction")
+        return PlantModel(model, w0, math.nan, (-1.0, 1.0), (-K, K), model.real_pole_rad_s,
+                          0.0, 0.0, 0.0, dz, cpr, tuple(notes))
+    c0, c1, c2 = (float(friction[k]) for k in ("c0", "c1", "c2"))
+    dz_raw = friction.get("dead_zone_u") or (0.0, 0.0)
+    dz = (float(dz_raw[0]), float(dz_raw[1]))
+    a = model.real_pole_rad_s
+    J = (c1 + 2.0 * c2 * w0) / a if a > 0 and w0 > 0 else math.nan
+    if not (math.isfinite(J) and J > 0):
+        # without the drag pole J is unknown: the torque scale comes from K at u0 alone
+        notes.append("no drag pole in the plant: J unknown, friction scaled by the dead zone")
+        f0 = K * max(abs(dz[0]), abs(dz[1]))
+        return PlantModel(model, w0, math.nan, (-1.0, 1.0), (-K, K), model.real_pole_rad_s,
+                          0.0, f0, f0, dz, cpr, tuple(notes))
+    grid_u: list[float] = []
+    grid_a: list[float] = []
+    if sweep is not None and len(sweep.get("u", ())) >= 3:
+        u = np.asarray(sweep["u"], float)
+        w = np.asarray(sweep["speed"], float)
+        ok = np.isfinite(u) & np.isfinite(w) & (np.abs(w) > STOP_SPEED)
+        if "steady" in sweep and len(sweep["steady"]) == len(u):
+            ok &= np.asarray(sweep["steady"], bool)
+        m = c0 * np.sign(w) + c1 * w + c2 * w * np.abs(w)
+        # the stopped band has no torque reading: A = 0 at u = 0 closes it (linear through)
+        pts = sorted(set(zip(u[ok].round(9), m[ok] / J, strict=True)) | {(0.0, 0.0)})
+        grid_u = [p[0] for p in pts]
+        grid_a = [float(p[1]) for p in pts]
+        # passes up and down repeat u: average the duplicates
+        uu, inv = np.unique(np.asarray(grid_u), return_inverse=True)
+        aa = np.bincount(inv, weights=np.asarray(grid_a)) / np.bincount(inv)
+        grid_u, grid_a = [float(v) for v in uu], [float(v) for v in aa]
+        slope = np.gradient(aa, uu) if uu.size > 2 else np.array([K])
+        k_u0 = float(np.interp(float(plant.get("u0") or 0.5), uu, slope))
+        if not 0.5 < k_u0 / K < 2.0:
+            notes.append(f"the swept torque curve's slope at u0 ({k_u0:.3g} rad/s^2) and the "
+                         f"plant's gain K ({K:.3g}) disagree by more than 2x")
+    if len(grid_u) < 3:
+        notes.append("no swept points: A(u) = K u assumed")
+        grid_u, grid_a = [-1.0, 1.0], [-K, K]
+    f0 = c0 / J
+    # breakaway = Coulomb: the sweep's dead zone only brackets the breakaway torque between
+    # c0 and the torque of the first rotating point (a grid step, here often 2-3 x c0), too
+    # coarse to be used; the emulated hand-tuned PID is predicted right with this choice
+    fs = f0
+    return PlantModel(model, w0, J, tuple(grid_u), tuple(grid_a), c1 / J, c2 / J, f0, fs, dz,
+                      cpr, tuple(notes))
+
+
+# ---------------------------------------------------------------------------- linear design
+
+def pid_response(kp: float, ki: float, kd: float, wf: float, w: Any) -> np.ndarray:
+    """C(i w) of ``kp + ki/s + kd s/(1 + s/w_f)`` (w in rad/s)."""
+    s = 1j * np.asarray(w, float)
+    return kp + ki / s + kd * s / (1.0 + s / wf)
+
+
+def pid_for_crossover(g_wc: complex, wc: float, pm_deg: float, *, d_filter: float,
+                      integral_ratio: float | None = None) -> tuple[float, float, float] | None:
+    """PID gains putting the loop's crossover at ``wc`` with phase margin ``pm_deg``.
+
+    Solves ``C(i wc) G(i wc) = exp(i(-pi + PM))`` for (kp, kd) with ``ki = kp wc /
+    integral_ratio`` (0 if None) and the derivative filter ``d_filter`` (rad/s) fixed: two
+    real linear equations.
+
+    Parameters
+    ----------
+    g_wc : complex
+        The plant (with any loop delay) at ``i wc``, rad per u.
+    wc : float
+        Crossover, rad/s.
+    pm_deg : float
+        Phase margin, degrees.
+
+    Returns
+    -------
+    (kp, ki, kd) or None
+        None if the solution needs a negative gain (the plant's phase at wc cannot be lifted
+        to the target by this PID).
+    """
+    need = cmath.exp(1j * (-math.pi + math.radians(pm_deg))) / g_wc
+    r2 = (wc / d_filter) ** 2
+    beta = (wc / integral_ratio) if integral_ratio else 0.0
+    # kp + kd wc^2/wf/(1+r2) = Re; -ki/wc + kd wc/(1+r2) = Im, ki = kp beta
+    a = np.array([[1.0, wc * wc / d_filter / (1 + r2)], [-beta / wc, wc / (1 + r2)]])
+    kp, kd = np.linalg.solve(a, [need.real, need.imag])
+    ki = kp * beta
+    if kp <= 0 or kd < 0:
+        return None
+    return float(kp), float(ki), float(kd)
+
+
+def loop_ss(model: FrfModel, kp: float, ki: float, kd: float, wf: float, rate_hz: float
+            ) -> Any:
+    """The open loop ``C G e^{-s T/2}`` as a python-control state-space system, built as a
+    series of first- and second-order factors (one polynomial of the whole loop spans ~20
+    decades of coefficients: its roots and its canonical realisation are unreliable here);
+    the hold's delay as a first-order Pade approximant."""
+    import control
+
+    def tf(num: Sequence[float], den: Sequence[float]) -> Any:
+        return control.ss(control.tf(list(num), list(den)))
+
+    # PID: (kd' s^2 + b1 s + b0) / (s (1 + s/wf)) with the filtered derivative
+    if ki > 0:
+        c = tf([kp / wf + kd, kp + ki / wf, ki], [1.0 / wf, 1.0, 0.0])
+    else:
+        c = tf([kp / wf + kd, kp], [1.0 / wf, 1.0])
+    wp = TWO_PI * model.pole_freq_hz
+    parts = [c, tf([model.gain], [1.0, 0.0]), tf([1.0], [1.0, model.real_pole_rad_s])]
+    if model.has_zeros:
+        wz = TWO_PI * model.zero_freq_hz
+        parts.append(tf([wp * wp / (wz * wz), 2 * model.zero_damping * wz * wp * wp / (wz * wz),
+                         wp * wp], [1.0, 2 * model.pole_damping * wp, wp * wp]))
+    else:
+        parts.append(tf([wp * wp], [1.0, 2 * model.pole_damping * wp, wp * wp]))
+    if model.lag_rad_s > 0:
+        parts.append(tf([model.lag_rad_s], [1.0, model.lag_rad_s]))
+    delay = 0.5 / rate_hz + model.delay_s
+    pn, pd = control.pade(delay, 1)
+    parts.append(tf(pn, pd))
+    sys = parts[0]
+    for p_ in parts[1:]:
+        sys = control.series(sys, p_)
+    return sys
+
+
+def loop_response(model: FrfModel, kp: float, ki: float, kd: float, wf: float, rate_hz: float,
+                  w: Any) -> np.ndarray:
+    """L(i w) = C G e^{-i w T/2}, exact (no Pade), w in rad/s."""
+    w = np.asarray(w, float)
+    return (pid_response(kp, ki, kd, wf, w) * model.response(w / TWO_PI)
+            * np.exp(-0.5j * w / rate_hz))
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Stability margins of one loop (python-control ``margin``) and its closed-loop poles."""
+
+    gain_margin_db: float
+    phase_margin_deg: float
+    phase_crossover_rad_s: float
+    gain_crossover_rad_s: float
+    stable: bool
+
+
+def _grid() -> np.ndarray:
+    return np.logspace(math.log10(1e-3 * TWO_PI), math.log10(TWO_PI * 500.0), 800)
+
+
+def loop_margins(model: FrfModel, kp: float, ki: float, kd: float, wf: float,
+                 rate_hz: float, *, fast: bool = False) -> Margins:
+    """Margins of ``C G`` with python-control's ``margin`` on the loop's frequency response
+    (800 log-spaced points, 1 mHz to 500 Hz, interpolated by ``margin``), or with
+    :func:`grid_margins` (``fast``: the screening of candidates; same numbers to ~0.1 dB,
+    tested); ``stable`` from the eigenvalues of the closed loop (:func:`loop_ss`)."""
+    import control
+
+    w = _grid()
+    w = w[w < math.pi * rate_hz]
+    h = loop_response(model, kp, ki, kd, wf, rate_hz, w)
+    if fast:
+        gm, pm, wcg, wcp = grid_margins(h, w)
+    else:
+        gm, pm, wcg, wcp = control.margin(control.frd(h, w))
+    poles = np.linalg.eigvals(control.feedback(loop_ss(model, kp, ki, kd, wf, rate_hz), 1).A)
+    stable = bool(np.all(poles.real < 0))
+    gm_db = 20 * math.log10(gm) if gm and math.isfinite(gm) and gm > 0 else math.inf
+    return Margins(float(gm_db), float(pm), float(wcg), float(wcp), stable)
+
+
+def grid_margins(h: np.ndarray, w: np.ndarray) -> tuple[float, float, float, float]:
+    """``(gm, pm_deg, w_phase_crossover, w_gain_crossover)`` of a loop response sampled at
+    ``w`` (rad/s), by linear interpolation in log w between samples: the smallest gain
+    margin over the -180 deg crossings (absolute, as python-control) and the smallest phase
+    margin over the unity-gain crossings; inf/NaN where there is no crossing."""
+    lw = np.log(w)
+    mag = np.log(np.abs(h))
+    ph = np.unwrap(np.angle(h))
+    gm, wpc = math.inf, math.nan
+    q = (ph + math.pi) / (2 * math.pi)       # integer at every -180 + k 360 deg
+    k = np.floor(q)
+    for i in np.flatnonzero(k[1:] != k[:-1]):
+        level = max(k[i], k[i + 1])
+        f = (level - q[i]) / (q[i + 1] - q[i])
+        g = math.exp(-(mag[i] + f * (mag[i + 1] - mag[i])))
+        if abs(math.log(g)) < abs(math.log(gm)) if math.isfinite(gm) else True:
+            gm, wpc = g, math.exp(lw[i] + f * (lw[i + 1] - lw[i]))
+    pm, wgc = math.inf, math.nan
+    for i in np.flatnonzero(np.sign(mag[1:]) != np.sign(mag[:-1])):
+        f = -mag[i] / (mag[i + 1] - mag[i])
+        phase = ph[i] + f * (ph[i + 1] - ph[i])
+        m = (math.degrees(phase) + 180.0 + 180.0) % 360.0 - 180.0
+        if m < pm:
+            pm, wgc = m, math.exp(lw[i] + f * (lw[i + 1] - lw[i]))
+    return gm, pm, wpc, wgc
+
+
+# ---------------------------------------------------------------------------- prediction
+
+@dataclass
+class Prediction:
+    """A predicted step response on the device's loop (t from the start of the run)."""
+
+    t: np.ndarray
+    ref: np.ndarray
+    theta: np.ndarray
+    u: np.ndarray
+    metrics: StepMetrics
+    step_time_s: float
+
+
+def _torsion_discrete(model: FrfModel, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                            float]:
+    """ZOH state space of the unit-DC-gain torsional filter F(s) for a step T."""
+    from scipy.linalg import expm
+
+    wp = TWO_PI * model.pole_freq_hz
+    zp = model.pole_damping
+    if model.zero_freq_hz > 0:
+        wz = TWO_PI * model.zero_freq_hz
+        zz = model.zero_damping
+        d0 = wp * wp / (wz * wz)
+        # F = d0 + (b1 s + b0)/(s^2 + 2 zp wp s + wp^2)
+        b1 = d0 * (2 * zz * wz - 2 * zp * wp)
+        b0 = d0 * wz * wz - d0 * wp * wp
+    else:
+        d0, b1, b0 = 0.0, 0.0, wp * wp
+    a = np.array([[0.0, 1.0], [-wp * wp, -2 * zp * wp]])
+    b = np.array([[0.0], [1.0]])
+    m = np.zeros((3, 3))
+    m[:2, :2] = a
+    m[:2, 2:] = b
+    e = expm(m * T)
+    return e[:2, :2], e[:2, 2], np.array([b0, b1]), d0
+
+
+def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
+                  pre_s: float = 0.5, hold_s: float = 10.0, theta0_counts: float = 0.5
+                  ) -> Prediction:
+    """Predict one step on the FPGA's loop: the device law tick by tick (docs/protocol.md,
+    0x20: P on the error, clamped or back-calculated integral, filtered derivative on the
+    measurement, dead-zone compensation, output limits), the encoder's floor quantisation,
+    and the nonlinear rigid body with friction behind the drive lag and the torsional filter.
+
+    Parameters
+    ----------
+    pm : PlantModel
+    loop : mapping
+        LoopSettings fields (missing ones take the device's power-up defaults).
+    step_rad : float
+        The step, rad, applied at ``pre_s``.
+    theta0_counts : float
+        Starting angle in counts (fraction: where within a count the rotor rests).
+
+    Returns
+    -------
+    Prediction
+    """
+    from drivers.fpga import LoopSettings
+
+    cfg = asdict(LoopSettings(**{k: v for k, v in loop.items() if k in LOOP_FIELDS}))
+    rate = float(cfg["rate_hz"])
+    T = 1.0 / rate
+    ticks = int(round((pre_s + hold_s) * rate))
+    cpr = pm.cpr
+    to_rad = TWO_PI / cpr
+    kp, ki, kd, kaw = cfg["kp"], cfg["ki"], cfg["kd"], cfg["kaw"]
+    aw = int(cfg["antiwindup"])
+    a_d = math.exp(-TWO_PI * cfg["d_filter_hz"] * T)
+    u_lo, u_hi = cfg["u_min"], cfg["u_max"]
+    dzd, dzb = cfg["deadzone"], cfg["dz_band"]
+    bias = cfg["u_bias"]
+    # plant pieces
+    m = pm.model
+    lag = math.exp(-m.lag_rad_s * T) if m.lag_rad_s > 0 else 0.0
+    ad, bd, cvec, d0 = _torsion_discrete(m, T)
+    au, aa = list(pm.accel_u), list(pm.accel)
+    n_a = len(au)
+    b1, b2, f0, fs = pm.drag1, pm.drag2, pm.coulomb, pm.stiction
+    theta_r = theta0_counts * to_rad      # rigid-body angle
+    w = 0.0
+    stuck = True
+    # torsional filter at rest at theta_r: x = -A^-1 B theta_r
+    xs = -np.linalg.solve(np.array([[0.0, 1.0], [-(TWO_PI * m.pole_freq_hz) ** 2,
+                                                   -2 * m.pole_damping * TWO_PI
+                                                   * m.pole_freq_hz]]),
+                          np.array([0.0, 1.0])) * theta_r
+    x1, x2 = float(xs[0]), float(xs[1])
+    a11, a12, a21, a22 = (float(v) for v in ad.ravel())
+    g1, g2 = float(bd[0]), float(bd[1])
+    c_0, c_1 = float(cvec[0]), float(cvec[1])
+    acc = 0.0
+    y0 = c_0 * x1 + c_1 * x2 + d0 * theta_r
+    counts0 = math.floor(y0 / to_rad)
+    step_c = round(step_rad / to_rad)
+    integ = deriv = 0.0
+    theta_prev = counts0 * to_rad
+    last_u = last_udz = 0.0
+    t_out = np.empty(ticks)
+    ref_out = np.empty(ticks)
+    th_out = np.empty(ticks)
+    u_out = np.empty(ticks)
+    n_pre = int(round(pre_s * rate))
+    for i in range(ticks):
+        y = c_0 * x1 + c_1 * x2 + d0 * theta_r
+        counts = math.floor(y / to_rad)
+        ref = (counts0 + (step_c if i >= n_pre else 0)) * to_rad
+        theta = counts * to_rad
+        e = ref - theta
+        if aw == 1:
+            if not ((last_u >= u_hi and last_udz > u_hi and e > 0)
+                    or (last_u <= u_lo and last_udz < u_lo and e < 0)):
+                integ += ki * e * T
+        else:
+            integ += ki * e * T
+            if aw == 2:
+                integ += kaw * (last_u - last_udz) * T
+        deriv = a_d * deriv - (1.0 - a_d) * kd * (theta - theta_prev) / T
+        theta_prev = theta
+        u_raw = kp * e + integ + deriv + bias
+        c = u_raw / dzb
+        u_dz = u_raw + dzd * (-1.0 if c < -1.0 else (1.0 if c > 1.0 else c))
+        u = u_lo if u_dz < u_lo else (u_hi if u_dz > u_hi else u_dz)
+        last_u, last_udz = u, u_dz
+        t_out[i], ref_out[i], th_out[i], u_out[i] = i * T, ref, theta, u
+        # plant over one tick, u held: lag, rigid body with friction, torsional filter
+        j = bisect_right(au, u) - 1
+        if j < 0:
+            target = aa[0]
+        elif j >= n_a - 1:
+            target = aa[-1]
+        else:
+            target = aa[j] + (aa[j + 1] - aa[j]) * (u - au[j]) / (au[j + 1] - au[j])
+        acc = target + (acc - target) * lag
+        net = acc - b1 * w - b2 * w * abs(w)
+        if stuck:
+            if abs(net) > fs:
+                stuck = False
+                w = (net - math.copysign(f0, net)) * T
+        else:
+            w_new = w + (net - math.copysign(f0, w)) * T
+            if w_new * w < 0 or w_new == 0.0:
+                w_new = 0.0
+                stuck = abs(net) <= fs
+            w = w_new
+        theta_r += w * T
+        n1 = a11 * x1 + a12 * x2 + g1 * theta_r
+        x2 = a21 * x1 + a22 * x2 + g2 * theta_r
+        x1 = n1
+    t0 = n_pre * T
+    sel = t_out >= t0
+    th = th_out - th_out[0]
+    ref_rel = ref_out - ref_out[0]
+    y0 = float(np.interp(t0, t_out, th))
+    met = step_metrics(t_out[sel] - t0, th[sel] - y0, step_c * to_rad, u=u_out[sel], cpr=cpr)
+    return Prediction(t_out, ref_rel, th, u_out, met, t0)
+
+
+# ---------------------------------------------------------------------------- the design
+
+@dataclass(frozen=True)
+class TuneParams:
+    """What the design aims at (SI units, rad; u in units of u).
+
+    Attributes
+    ----------
+    crossover_hz : float, optional
+        Stated crossover; None: chosen by predicted settling from ``crossover_grid``
+        (fractions of the torsional pole frequency).
+    phase_margin_deg : float
+        Phase margin at the crossover (design plant).
+    min_gain_margin_db, min_phase_margin_deg : float
+        Required over the whole robustness set.
+    d_filter_ratio : float
+        Derivative filter corner = this times the crossover.
+    integral_ratio : float
+        ki = kp w_c / this (integral candidate).
+    resonance_shift : float
+        Robustness set: torsional frequencies scaled by 1 -+ this.
+    friction_margin : float
+        Dead-zone compensation d = this times the Coulomb u.
+    dz_counts : float
+        Dead-zone blend band = the u of this many counts of error through kp.
+    compensation : str
+        "auto" (by prediction), or one of COMPENSATIONS.
+    step_rad, pre_s, hold_s : float
+        The step the prediction (and --verify) uses.
+    friction_check : float
+        Candidates are ranked on the predicted step with the friction as measured and with
+        it scaled by this (a bearing that wears; 1: nominal only).
+    max_overshoot_pct, max_error_counts : float
+        Targets of the predicted response.
+    rate_hz, u_limit : float
+        Loop rate and output limit |u|.
+    """
+
+    crossover_hz: float | None = None
+    phase_margin_deg: float = 60.0
+    min_gain_margin_db: float = 6.0
+    min_phase_margin_deg: float = 30.0
+    d_filter_ratio: float = 6.0
+    integral_ratio: float = 8.0
+    resonance_shift: float = 0.2
+    friction_margin: float = 3.0
+    dz_counts: float = 1.0
+    compensation: str = "auto"
+    step_rad: float = math.pi / 2
+    pre_s: float = 0.5
+    hold_s: float = 15.0
+    friction_check: float = 2.0
+    max_overshoot_pct: float = 10.0
+    max_error_counts: float = 2.0
+    rate_hz: float = 1000.0
+    u_limit: float = 1.0
+    crossover_grid: tuple[float, ...] = (0.03, 0.04, 0.05, 0.065, 0.08, 0.1, 0.13, 0.16)
+
+    def validate(self) -> None:
+        if self.compensation not in ("auto", *COMPENSATIONS):
+            raise InputError(f"--compensation {self.compensation!r}: use auto, "
+                             + ", ".join(COMPENSATIONS))
+        if self.crossover_hz is not None and not (0 < self.crossover_hz < self.rate_hz / 20):
+            raise InputError(f"--crossover {self.crossover_hz:g} Hz must be in (0, "
+                             f"{self.rate_hz / 20:g}) Hz (20 loop ticks per period)")
+        if not 10 <= self.phase_margin_deg <= 85:
+            raise InputError(f"--phase-margin {self.phase_margin_deg:g} deg must be in "
+                             "[10, 85] deg")
+        if not (0 < self.u_limit <= 1):
+            raise InputError(f"u limit {self.u_limit:g} must be in (0, 1]")
+        if self.step_rad == 0 or not math.isfinite(self.step_rad):
+            raise InputError("--step-deg must be a nonzero finite angle")
+        if self.hold_s <= 0 or self.pre_s < 0:
+            raise InputError("--hold must be > 0 s and --pre >= 0 s")
+
+
+@dataclass
+class Candidate:
+    """One design: loop settings, margins over the robustness set, predicted response."""
+
+    compensation: str
+    crossover_hz: float
+    loop: dict[str, Any]
+    margins: Margins
+    worst_gain_margin_db: float
+    worst_phase_margin_deg: float
+    robust_stable: bool
+    prediction: Prediction | None = None
+    robust_margins: list[dict[str, Any]] = field(default_factory=list)
+    friction_check: StepMetrics | None = None
+
+    def rank(self, params: TuneParams) -> tuple[int, int, float]:
+        """Targets missed by the nominal prediction, then by the one with the friction scaled
+        by ``params.friction_check`` (the tie-break), then the nominal settling time."""
+        if self.prediction is None:
+            return (99, 99, math.inf)
+        a = score(self.prediction.metrics, params)
+        b = score(self.friction_check, params) if self.friction_check else (0, 0.0)
+        return (a[0], b[0], a[1])
+
+    @property
+    def meets_margins(self) -> bool:
+        return self.robust_stable
+
+    def summary(self) -> dict[str, Any]:
+        out = {"compensation": self.compensation, "crossover_hz": self.crossover_hz,
+               "loop": dict(self.loop), "gain_margin_db": self.margins.gain_margin_db,
+               "phase_margin_deg": self.margins.phase_margin_deg,
+               "phase_crossover_rad_s": self.margins.phase_crossover_rad_s,
+               "gain_crossover_rad_s": self.margins.gain_crossover_rad_s,
+               "worst_gain_margin_db": self.worst_gain_margin_db,
+               "worst_phase_margin_deg": self.worst_phase_margin_deg,
+               "robust_stable": self.robust_stable, "robust_margins": self.robust_margins}
+        if self.prediction is not None:
+            out["predicted"] = asdict(self.prediction.metrics)
+        if self.friction_check is not None:
+            out["predicted_friction_check"] = asdict(self.friction_check)
+        return out
+
+
+def score(m: StepMetrics, params: TuneParams) -> tuple[int, float]:
+    """Ranking of a step response: (targets missed, settling time or a penalty)."""
+    missed = int(not (m.overshoot_pct <= params.max_overshoot_pct))
+    missed += int(not (abs(m.steady_state_error_counts) <= params.max_error_counts))
+    settle = m.settling_time_s if math.isfinite(m.settling_time_s) else 1e3
+    missed += int(not math.isfinite(m.settling_time_s))
+    return missed, settle
+
+
+def candidate(pm: PlantModel, params: TuneParams, wc_hz: float, compensation: str, *,
+              fast: bool = False) -> Candidate | None:
+    """Design one candidate at crossover ``wc_hz``; None if the PID cannot reach it.
+    ``fast``: margins by :func:`grid_margins` (screening) instead of python-control."""
+    wc = TWO_PI * wc_hz
+    wf = params.d_filter_ratio * wc
+    model = pm.design_model()
+    g = complex(model.response(wc_hz)[()]) * cmath.exp(-1j * wc * 0.5 / params.rate_hz)
+    ratio = params.integral_ratio if compensation == "integral" else None
+    gains = pid_for_crossover(g, wc, params.phase_margin_deg, d_filter=wf,
+                              integral_ratio=ratio)
+    if gains is None:
+        return None
+    kp, ki, kd = gains
+    loop = {"rate_hz": params.rate_hz, "kp": kp, "ki": ki, "kd": kd,
+            "d_filter_hz": wf / TWO_PI, "antiwindup": 1, "kaw": 0.0,
+            "u_min": -params.u_limit, "u_max": params.u_limit, "deadzone": 0.0,
+            "dz_band": 0.05, "kff_v": 0.0, "u_bias": 0.0}
+    if compensation == "deadzone":
+        d = min(0.5, params.friction_margin * pm.coulomb_u())
+        band = min(0.5, max(1e-6, kp * params.dz_counts * TWO_PI / pm.cpr))
+        loop.update(deadzone=d, dz_band=band)
+    nominal = loop_margins(model, kp, ki, kd, wf, params.rate_hz, fast=fast)
+    robust: list[dict[str, Any]] = []
+    if not (nominal.stable and nominal.gain_margin_db >= params.min_gain_margin_db):
+        return Candidate(compensation, wc_hz, loop, nominal, nominal.gain_margin_db,
+                         nominal.phase_margin_deg, False)
+    k_lo = pm.model.gain / pm.small_signal_gain
+    for gs in sorted({k_lo, 1.0}):
+        for rs in (1 - params.resonance_shift, 1.0, 1 + params.resonance_shift):
+            mg = nominal if (gs, rs) == (1.0, 1.0) else loop_margins(
+                pm.design_model(gs, rs), kp, ki, kd, wf, params.rate_hz, fast=fast)
+            robust.append({"gain_scale": gs, "resonance_scale": rs, **asdict(mg)})
+    worst_gm = min(r["gain_margin_db"] for r in robust)
+    worst_pm = min(r["phase_margin_deg"] for r in robust)
+    ok = all(r["stable"] for r in robust) and worst_gm >= params.min_gain_margin_db \
+        and worst_pm >= params.min_phase_margin_deg
+    return Candidate(compensation, wc_hz, loop, nominal, worst_gm, worst_pm, ok,
+                     robust_margins=robust)
+
+
+@dataclass
+class Design:
+    """Result of :func:`design`: the chosen candidate and every one considered."""
+
+    chosen: Candidate
+    candidates: list[Candidate]
+    plant: PlantModel
+    params: TuneParams
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def loop(self) -> dict[str, Any]:
+        return dict(self.chosen.loop)
+
+    def controller_entry(self) -> dict[str, Any]:
+        """The bench-state role ``controller``: the LoopSettings fields and the design."""
+        c = self.chosen
+        return {**{k: c.loop[k] for k in LOOP_FIELDS}, "method": "labctl tune",
+                "compensation": c.compensation, "crossover_hz": c.crossover_hz,
+                "gain_margin_db": c.margins.gain_margin_db,
+                "phase_margin_deg": c.margins.phase_margin_deg,
+                "worst_gain_margin_db": c.worst_gain_margin_db,
+                "worst_phase_margin_deg": c.worst_phase_margin_deg,
+                "predicted": asdict(c.prediction.metrics) if c.prediction else None}
+
+    def summary(self) -> dict[str, Any]:
+        return {"chosen": self.chosen.summary(),
+                "candidates": [{k: v for k, v in c.summary().items() if k != "robust_margins"}
+                               for c in self.candidates],
+                "plant_model": self.plant.describe(), "params": asdict(self.params),
+                "notes": list(self.notes)}
+
+
+def design(pm: PlantModel, params: TuneParams,
+           progress: Callable[[str], None] | None = None) -> Design:
+    """Design the controller: candidates over crossovers and compensations, margins over the
+    robustness set, predicted steps; the best by :func:`score` among those with margins.
+
+    Raises
+    ------
+    InputError
+        No crossover gives the required margins (the message says what limits it).
+    """
+    params.validate()
+    say = progress or (lambda _m: None)
+    fp = pm.model.pole_freq_hz
+    grid = (params.crossover_hz,) if params.crossover_hz else tuple(
+        round(r * fp, 4) for r in params.crossover_grid)
+    comps = COMPENSATIONS if params.compensation == "auto" else (params.compensation,)
+    cands: list[Candidate] = []
+    for comp in comps:
+        for wc in grid:
+            c = candidate(pm, params, wc, comp, fast=True)
+            if c is None:
+                continue
+            if c.meets_margins:
+                c.prediction = simulate_step(pm, c.loop, params.step_rad, pre_s=params.pre_s,
+                                             hold_s=params.hold_s)
+                if params.friction_check > 1:
+                    c.friction_check = simulate_step(
+                        pm.scaled(friction=params.friction_check), c.loop, params.step_rad,
+                        pre_s=params.pre_s, hold_s=params.hold_s).metrics
+                m = c.prediction.metrics
+                say(f"{comp} at {wc:g} Hz: predicted overshoot {m.overshoot_pct:.1f} %, "
+                    f"settling {m.settling_time_s:.2f} s, error "
+                    f"{m.steady_state_error_counts:.1f} counts")
+            cands.append(c)
+    usable = [c for c in cands if c.meets_margins and c.prediction is not None]
+    if not usable:
+        worst = max(cands, key=lambda c: c.worst_gain_margin_db, default=None)
+        detail = (f"; best worst-case gain margin {worst.worst_gain_margin_db:.1f} dB at "
+                  f"{worst.crossover_hz:g} Hz" if worst else "")
+        raise InputError("no crossover meets the margins over the robustness set"
+                         + detail, hint="lower --crossover or --phase-margin, or relax "
+                         "--min-gain-margin")
+    best = min(usable, key=lambda c: c.rank(params))
+    # the reported margins of the chosen design: python-control's margin
+    final = candidate(pm, params, best.crossover_hz, best.compensation)
+    if final is not None:
+        final.prediction, final.friction_check = best.prediction, best.friction_check
+        cands[cands.index(best)] = best = final
+    notes = list(pm.notes)
+    if score(best.prediction.metrics, params)[0]:   # type: ignore[union-attr]
+        notes.append("no candidate is predicted to meet every target; the closest is stored")
+    elif best.rank(params)[0]:
+        notes.append(f"the design is predicted to miss a target with the friction x "
+                     f"{params.friction_check:g}")
+    return Design(best, cands, pm, params, notes)
+
+
+def best_per_compensation(d: Design) -> dict[str, Candidate]:
+    """The best predicted candidate of each compensation (what ``--choose measured`` runs)."""
+    out: dict[str, Candidate] = {}
+    for c in d.candidates:
+        if c.prediction is None:
+            continue
+        cur = out.get(c.compensation)
+        if cur is None or c.rank(d.params) < cur.rank(d.params):
+            out[c.compensation] = c
+    return out
+
+
+def sweep_points_of(run_record: Any) -> dict[str, np.ndarray] | None:
+    """The ``points`` stream (u, speed, steady) of a sweep run record, or None."""
+    try:
+        pts = run_record.data("points")
+    except Exception:   # noqa: BLE001 - any unreadable sweep: the fallback A = K u
+        return None
+    if "u" not in pts or "speed" not in pts:
+        return None
+    return {k: np.asarray(pts[k]) for k in ("u", "speed", "steady") if k in pts}
+
+
+def measured_rows(labels: Sequence[str], metrics: Sequence[StepMetrics]) -> list[dict[str, Any]]:
+    """Rows of a comparison table (JSON-able)."""
+    return [{"controller": lab, **asdict(m)} for lab, m in zip(labels, metrics, strict=True)]
