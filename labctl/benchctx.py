@@ -41,9 +41,8 @@ def emulated_or_real(loaded: LoadedBench, *, quiet: bool = False
         ports = loaded.config.ports
         yield ports["fpga"], ports.get("amplifiers"), None
         return
-    from sim.emulator import start_emulator
-
     from labctl.console import err
+    from sim.emulator import start_emulator
 
     handle = start_emulator(loaded.emulator, loaded.config.stator, port="pty")
     try:
