@@ -12,25 +12,10 @@ from labctl.commands.common import (
     JSON_OPTION,
     OUT_OPTION,
     figure_stem,
+    progress_bar,
     start_run,
 )
 from labctl.commands.guard import guarded
-
-
-def _progress(total: int, label: str):
-    """A rich progress bar on stderr and the callback procedures advance it with."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-
-    from labctl.console import err
-
-    bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.description}"), console=err, transient=True)
-    task = bar.add_task("", total=total)
-
-    def step(msg: str) -> None:
-        bar.update(task, advance=1, description=msg)
-
-    return bar, step
 
 
 def resonance_command(
@@ -64,7 +49,7 @@ def resonance_command(
         params.validate(bench.limits.max_amplitude)
         run = start_run(out, "resonance", params.__dict__, loaded.config.describe(),
                         bench_id=bench.bench_id)
-        bar, step = _progress(2 * (params.coarse_points + params.fine_points), "resonance")
+        bar, step = progress_bar(2 * (params.coarse_points + params.fine_points), "resonance")
         with run, bar:
             res = find_resonance(bench, run, params, progress=step)
             fit = res.fit
@@ -164,7 +149,7 @@ def calibrate_command(
                                      verify_points=verify_points, level_amplitude=level)
             params.validate(bench.limits.max_amplitude)
             run.set_results({"params": params.__dict__})
-            bar, step = _progress(14 + 2 * params.verify_points, "calibrate")
+            bar, step = progress_bar(14 + 2 * params.verify_points, "calibrate")
             with bar:
                 result = calibrate(bench, run, params, progress=step)
             summ = summary(result)

@@ -69,3 +69,37 @@ def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | 
 def figure_stem(run, name: str) -> Path:
     """Figures sit next to the run file and share its name: ``<run>-<name>.<fmt>``."""
     return Path(run.path).with_name(f"{Path(run.path).stem}-{name}")
+
+
+def progress_bar(total: int, label: str, *, done: int = 0, untimed_first: bool = False):
+    """A rich progress bar on stderr with elapsed time and ETA, and the callback that steps it.
+
+    Procedures call the callback with a short message after every measured point; with
+    ``untimed_first`` the first message only sets the description (a preparation step, e.g.
+    the spin-up before a sine dwell, which is not one of the ``total`` points).
+    """
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from labctl.console import err
+
+    bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                   TextColumn("{task.description}"), console=err, transient=True)
+    task = bar.add_task("", total=total, completed=done)
+    first = [untimed_first]
+
+    def step(msg: str) -> None:
+        if first[0]:
+            first[0] = False
+            bar.update(task, description=msg)
+            return
+        bar.update(task, advance=1, description=msg)
+
+    return bar, step

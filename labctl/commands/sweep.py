@@ -21,35 +21,12 @@ from labctl.commands.common import (
     JSON_OPTION,
     OUT_OPTION,
     figure_stem,
+    progress_bar,
     start_run,
 )
 from labctl.commands.guard import guarded
 
 NOMINAL_SOURCE = "Eq. 27 (--nominal, uncalibrated)"
-
-
-def _progress(total: int, done: int):
-    """A rich progress bar with the remaining-time estimate, and its per-point callback."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    from labctl.console import err
-
-    bar = Progress(TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(),
-                   TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                   TextColumn("{task.description}"), console=err, transient=True)
-    task = bar.add_task("", total=total, completed=done)
-
-    def step(msg: str) -> None:
-        bar.update(task, advance=1, description=msg)
-
-    return bar, step
 
 
 def sweep_command(
@@ -177,7 +154,7 @@ def _run(bench: Any, run: Any, state: Any, params: Any, completed: dict[str, Any
         source = str(cal.get("source"))
         bench.fpga.load_calibration(cal, source=source)
     sched = params.schedule()
-    bar, step = _progress(len(sched), len(completed.get("u", ())))
+    bar, step = progress_bar(len(sched), "sweep", done=len(completed.get("u", ())))
     with bar:
         data = sweep(bench, run, params, progress=step, completed=completed or None)
     # the squeeze-film model with nominal air constants, at the drive frequency swept

@@ -14,6 +14,7 @@ from labctl.commands.common import (
     OUT_OPTION,
     figure_stem,
     parse_floats,
+    progress_bar,
     start_run,
 )
 from labctl.commands.guard import guarded
@@ -23,36 +24,6 @@ MAX_RMS_DB = 6.0
 MAX_RMS_DEG = 20.0
 #: The paper's Eq. 27 control line, as a calibration entry (``--nominal``).
 NOMINAL_CALIBRATION = {"line": {"s2": 1 / 3, "c2": 1.0, "s3": 1 / 3, "c3": 1.0}}
-
-
-def _progress(total: int, label: str):
-    """A rich progress bar with the estimated time remaining (stderr)."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    from labctl.console import err
-
-    bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
-                   TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                   TextColumn("{task.description}"), console=err, transient=True)
-    task = bar.add_task("", total=total)
-    state = {"first": True}
-
-    def step(msg: str) -> None:
-        # the first message is the bias speed, not a frequency
-        if state["first"]:
-            state["first"] = False
-            bar.update(task, description=msg)
-            return
-        bar.update(task, advance=1, description=msg)
-
-    return bar, step
 
 
 def bode_figure(stem: Path, fmt: str, freqs: Any, g: Any, sigma: Any, model: Any,
@@ -193,7 +164,7 @@ def tf_command(
                     bench.fpga.load_calibration(cal, source=str(calibration))
                 drive_hz = cal.get("freq_hz") or st["nominal_freq_Hz"]
             bench.fpga.frequency_hz = float(drive_hz)
-            bar, step = _progress(len(params.frequencies()), "tf")
+            bar, step = progress_bar(len(params.frequencies()), "tf", untimed_first=True)
             with bar:
                 result = measure_tf(bench, run, params, progress=step)
             fit = result.fit
