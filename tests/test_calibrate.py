@@ -175,3 +175,40 @@ def test_cli_dead_channel_exits_3_and_stores_nothing(tmp_path: Path) -> None:
     assert "channel 2" in res.stderr and "Traceback" not in res.stderr
     loaded = parse_bench(bench.read_text(), "b")
     assert BenchState(out, loaded.emulator.bench_id).get("calibration") is None
+
+
+def test_ctrl_c_during_calibration_keeps_the_points_and_stores_nothing(tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from .conftest import ROOT
+
+    bench = tmp_path / "b.toml"
+    bench.write_text(IDEAL_RING)
+    out = tmp_path / "runs"
+    proc = subprocess.Popen([sys.executable, "-m", "labctl", "calibrate", "--bench", str(bench),
+                             "--out", str(out)], cwd=tmp_path, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    deadline = time.monotonic() + 60
+    points = 0
+    while time.monotonic() < deadline and points < 3:  # wait for a few captures on disk
+        time.sleep(0.2)
+        runs = list(out.glob("*-calibrate-*.h5"))
+        if runs:
+            try:
+                points = open_run(runs[0]).points("captures")
+            except Exception:
+                points = 0
+    assert points >= 3, "the calibration never started"
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    rec = open_run(next(out.glob("*-calibrate-*.h5")))
+    assert rec.status == "aborted"
+    assert rec.points("captures") >= points  # every completed capture is on disk
+    loaded = parse_bench(IDEAL_RING, "b")
+    assert BenchState(out, loaded.emulator.bench_id).get("calibration") is None
