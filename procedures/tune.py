@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.looplaw import LoopLaw
 from labctl.errors import InputError
 from procedures.frf_fit import FrfModel
 from procedures.steptest import StepMetrics, step_metrics
@@ -472,12 +473,6 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
     ticks = int(round((pre_s + hold_s) * rate))
     cpr = pm.cpr
     to_rad = TWO_PI / cpr
-    kp, ki, kd, kaw = cfg["kp"], cfg["ki"], cfg["kd"], cfg["kaw"]
-    aw = int(cfg["antiwindup"])
-    a_d = math.exp(-TWO_PI * cfg["d_filter_hz"] * T)
-    u_lo, u_hi = cfg["u_min"], cfg["u_max"]
-    dzd, dzb = cfg["deadzone"], cfg["dz_band"]
-    bias = cfg["u_bias"]
     # plant pieces
     m = pm.model
     lag = math.exp(-m.lag_rad_s * T) if m.lag_rad_s > 0 else 0.0
@@ -501,9 +496,8 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
     y0 = c_0 * x1 + c_1 * x2 + d0 * theta_r
     counts0 = math.floor(y0 / to_rad)
     step_c = round(step_rad / to_rad)
-    integ = deriv = 0.0
-    theta_prev = counts0 * to_rad
-    last_u = last_udz = 0.0
+    # the device's own law, state at rest on counts0 (the reference steps have no slope)
+    tick = LoopLaw({**cfg, "kff_v": 0.0}, counts0 * to_rad).tick
     t_out = np.empty(ticks)
     ref_out = np.empty(ticks)
     th_out = np.empty(ticks)
@@ -514,22 +508,7 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
         counts = math.floor(y / to_rad)
         ref = (counts0 + (step_c if i >= n_pre else 0)) * to_rad
         theta = counts * to_rad
-        e = ref - theta
-        if aw == 1:
-            if not ((last_u >= u_hi and last_udz > u_hi and e > 0)
-                    or (last_u <= u_lo and last_udz < u_lo and e < 0)):
-                integ += ki * e * T
-        else:
-            integ += ki * e * T
-            if aw == 2:
-                integ += kaw * (last_u - last_udz) * T
-        deriv = a_d * deriv - (1.0 - a_d) * kd * (theta - theta_prev) / T
-        theta_prev = theta
-        u_raw = kp * e + integ + deriv + bias
-        c = u_raw / dzb
-        u_dz = u_raw + dzd * (-1.0 if c < -1.0 else (1.0 if c > 1.0 else c))
-        u = u_lo if u_dz < u_lo else (u_hi if u_dz > u_hi else u_dz)
-        last_u, last_udz = u, u_dz
+        u = tick(ref - theta, theta)
         t_out[i], ref_out[i], th_out[i], u_out[i] = i * T, ref, theta, u
         # plant over one tick, u held: lag, rigid body with friction, torsional filter
         j = bisect_right(au, u) - 1

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from drivers import protocol as P
+from drivers.looplaw import LoopLaw
 from sim.plant import IDLE_DT, MAX_DT, Plant, PlantParams, plant_params
 
 ST = P.Status
@@ -740,12 +741,6 @@ class Device:
         to_rad = 2.0 * math.pi / cpr
         cpr2pi = cpr / (2.0 * math.pi)
         b = prm.beta
-        kp, ki, kd, kaw = cfg["kp"], cfg["ki"], cfg["kd"], cfg["kaw"]
-        aw = cfg["antiwindup"]
-        a = math.exp(-2.0 * math.pi * cfg["d_filter_hz"] * T)
-        u_lo, u_hi = cfg["u_min"], cfg["u_max"]
-        dzd, dzb = cfg["deadzone"], cfg["dz_band"]
-        kff, bias = cfg["kff_v"], cfg["u_bias"]
         closed = mod is None or mod[3]
         u0 = mod[0] if mod else 0.0
         um = mod[1] if mod else 0.0
@@ -754,10 +749,9 @@ class Device:
         cr = c_ref.tolist()
         nref = len(tr)
         seg = 0
-        integ = 0.0
-        deriv = 0.0
-        theta_prev = math.floor(((1.0 - b) * plant.th1 + b * plant.th2) * cpr2pi) * to_rad
-        last_u = last_udz = 0.0
+        law = LoopLaw(cfg, math.floor(((1.0 - b) * plant.th1 + b * plant.th2) * cpr2pi)
+                      * to_rad)
+        tick = law.tick
         t0 = plant.t
         data = op.data
         for i in range(ticks):
@@ -787,24 +781,8 @@ class Device:
                     slope = 0.0
                     ref_c = cr[seg]
                 theta = counts * to_rad
-                e = ref_c * to_rad - theta
-                if aw == 1:
-                    if not ((last_u >= u_hi and last_udz > u_hi and e > 0)
-                            or (last_u <= u_lo and last_udz < u_lo and e < 0)):
-                        integ += ki * e * T
-                else:
-                    integ += ki * e * T
-                    if aw == 2:
-                        integ += kaw * (last_u - last_udz) * T
-                deriv = a * deriv - (1.0 - a) * kd * (theta - theta_prev) / T
-                theta_prev = theta
-                u_raw = kp * e + integ + deriv + kff * slope * to_rad + bias
-                if mod is not None:
-                    u_raw += u0 + um * math.sin(wm * t)
-                c = u_raw / dzb
-                u_dz = u_raw + dzd * (-1.0 if c < -1.0 else (1.0 if c > 1.0 else c))
-                u = u_lo if u_dz < u_lo else (u_hi if u_dz > u_hi else u_dz)
-                last_u, last_udz = u, u_dz
+                u = tick(ref_c * to_rad - theta, theta, slope * to_rad,
+                         u0 + um * math.sin(wm * t) if mod is not None else 0.0)
             self.u = u
             x = (u - uf0) * inv_du
             j = int(x)
