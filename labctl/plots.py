@@ -55,6 +55,18 @@ def write_csv(path: Path, header: Sequence[str], columns: Sequence[np.ndarray],
     return path
 
 
+def save(fig: Any, stem: Path, fmt: str, header: Sequence[str],
+         columns: Sequence[np.ndarray], comment: str = "") -> list[Path]:
+    """Lay out, write and close ``fig`` as ``<stem>.<fmt>``, with the plotted data as
+    ``<stem>.csv`` beside it; returns both paths."""
+    plt = pyplot()
+    fig.tight_layout()
+    out = with_ext(stem, fmt)
+    fig.savefig(out)
+    plt.close(fig)
+    return [out, write_csv(with_ext(stem, "csv"), header, columns, comment=comment)]
+
+
 def phase_map(stem: Path, fmt: str, phi2: np.ndarray, phi3: np.ndarray, values: np.ndarray,
               *, label: str, title: str, paths: Sequence[tuple[np.ndarray, np.ndarray, str]] = (),
               points: Sequence[tuple[float, float, str]] = (), cmap: str = "viridis",
@@ -87,14 +99,9 @@ def phase_map(stem: Path, fmt: str, phi2: np.ndarray, phi3: np.ndarray, values: 
     ax.set_title(title, fontsize=9)
     if paths:
         ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
-    fig.tight_layout()
-    out = with_ext(stem, fmt)
-    fig.savefig(out)
-    plt.close(fig)
     g2, g3 = np.meshgrid(phi2, phi3, indexing="ij")
-    csv_path = write_csv(with_ext(stem, "csv"), ["phi2_rad", "phi3_rad", label],
-                         [g2, g3, np.asarray(values)], comment=title)
-    return [out, csv_path]
+    return save(fig, stem, fmt, ["phi2_rad", "phi3_rad", label], [g2, g3, np.asarray(values)],
+                comment=title)
 
 
 def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarray, str]],
@@ -120,13 +127,8 @@ def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarra
         ax.legend(fontsize=7)
     axes[-1, 0].set_xlabel(xlabel)
     axes[0, 0].set_title(title, fontsize=9)
-    fig.tight_layout()
-    out = with_ext(stem, fmt)
-    fig.savefig(out)
-    plt.close(fig)
-    csv_path = write_csv(with_ext(stem, "csv"), [xlabel] + [name for _, name in series],
-                         [x] + [y for y, _ in series], comment=title)
-    return [out, csv_path]
+    return save(fig, stem, fmt, [xlabel] + [name for _, name in series],
+                [x] + [y for y, _ in series], comment=title)
 
 
 def response_figure(stem: Path, fmt: str, freqs: np.ndarray, data: np.ndarray,
@@ -152,13 +154,9 @@ def response_figure(stem: Path, fmt: str, freqs: np.ndarray, data: np.ndarray,
     ax_m.legend(fontsize=7)
     for ax in (ax_m, ax_p):
         ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    out = with_ext(stem, fmt)
-    fig.savefig(out)
-    plt.close(fig)
     cols = [freqs]
     header = ["freq_Hz"]
     for j, name in enumerate(names):
         cols += [data[:, j].real, data[:, j].imag]
         header += [f"Re {name} (m)", f"Im {name} (m)"]
-    return [out, write_csv(with_ext(stem, "csv"), header, cols, comment=title)]
+    return save(fig, stem, fmt, header, cols, comment=title)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.plots import pyplot, with_ext, write_csv
+from labctl.plots import pyplot, save
 
 __all__ = ["MAX_PANELS", "circumference_figure", "complex_plane_figure", "twr_u_figure"]
 
@@ -80,14 +80,8 @@ def circumference_figure(stem: Path, fmt: str, settings: Sequence[Any], units: s
         ax.legend(fontsize=6, loc="upper right")
     fig.suptitle("Vibration along the circumference\n(points: Re W; lines: fit; dashed: |W|)",
                  fontsize=9)
-    fig.tight_layout()
-    out = with_ext(stem, fmt)
-    fig.savefig(out)
-    plt.close(fig)
-    csv_path = write_csv(with_ext(stem, "csv"), list(rows),
-                         [np.asarray(v) for v in rows.values()],
-                         comment=f"Fig. 11 data; value in {units} (SI), theta in rad")
-    return [out, csv_path]
+    return save(fig, stem, fmt, list(rows), [np.asarray(v) for v in rows.values()],
+                comment=f"Fig. 11 data; value in {units} (SI), theta in rad")
 
 
 def _ellipse_xy(e: Any, n: int = 361) -> tuple[np.ndarray, np.ndarray]:
@@ -137,14 +131,8 @@ def complex_plane_figure(stem: Path, fmt: str, settings: Sequence[Any], units: s
         ax.legend(fontsize=6, loc="upper right")
     fig.suptitle("Complex amplitude along the ring\nellipse fit (solid), LS doublet (dashed)",
                  fontsize=9)
-    fig.tight_layout()
-    out = with_ext(stem, fmt)
-    fig.savefig(out)
-    plt.close(fig)
-    csv_path = write_csv(with_ext(stem, "csv"), list(rows),
-                         [np.asarray(v) for v in rows.values()],
-                         comment=f"Fig. 12 data; re, im in {units} (SI)")
-    return [out, csv_path]
+    return save(fig, stem, fmt, list(rows), [np.asarray(v) for v in rows.values()],
+                comment=f"Fig. 12 data; re, im in {units} (SI)")
 
 
 def twr_u_figure(stem: Path, fmt: str, settings: Sequence[Any], model: dict[str, Any] | None,
@@ -182,10 +170,5 @@ def twr_u_figure(stem: Path, fmt: str, settings: Sequence[Any], model: dict[str,
         ax.legend(fontsize=7)
     a1.set_title(title, fontsize=9)
     a2.set_xlabel("u (1)")
-    fig.tight_layout()
-    out = with_ext(stem, fmt)
-    fig.savefig(out)
-    plt.close(fig)
-    csv_path = write_csv(with_ext(stem, "csv"), list(rows),
-                         [np.asarray(v) for v in rows.values()], comment=title)
-    return [out, csv_path]
+    return save(fig, stem, fmt, list(rows), [np.asarray(v) for v in rows.values()],
+                comment=title)

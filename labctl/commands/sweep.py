@@ -223,16 +223,11 @@ def _figures(run: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> 
     ax.set_title("Steady rotation speed against u (Fig. 14)", fontsize=9)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    stem = figure_stem(run, "speed-u")
-    fig.savefig(plots.with_ext(stem, fmt))
-    plt.close(fig)
-    files += [plots.with_ext(stem, fmt),
-              plots.write_csv(plots.with_ext(stem, "csv"),
-                              ["u", "pass", "speed_rad_s", "spread_rad_s", "steady",
-                               "fit_speed_rad_s"],
-                              [u, passes, w, sp, data["steady"].astype(int), model],
-                              comment="Fig. 14: steady speed against u")]
+    files += plots.save(fig, figure_stem(run, "speed-u"), fmt,
+                        ["u", "pass", "speed_rad_s", "spread_rad_s", "steady",
+                         "fit_speed_rad_s"],
+                        [u, passes, w, sp, data["steady"].astype(int), model],
+                        comment="Fig. 14: steady speed against u")
 
     # Fig. 15: speed against SWR^-1, proxy fits per direction, drag-only dashed
     fig, ax = plt.subplots(figsize=(5.6, 4.0), dpi=150)
@@ -263,14 +258,9 @@ def _figures(run: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> 
                  fontsize=9)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    stem = figure_stem(run, "speed-swr")
-    fig.savefig(plots.with_ext(stem, fmt))
-    plt.close(fig)
-    files += [plots.with_ext(stem, fmt),
-              plots.write_csv(plots.with_ext(stem, "csv"), ["kind", "swr_inv", "speed_rad_s"],
-                              [np.array(kinds), np.array(xs), np.array(ys)],
-                              comment="Fig. 15: measured points, proxy fits, drag-only curves")]
+    files += plots.save(fig, figure_stem(run, "speed-swr"), fmt, ["kind", "swr_inv", "speed_rad_s"],
+                        [np.array(kinds), np.array(xs), np.array(ys)],
+                        comment="Fig. 15: measured points, proxy fits, drag-only curves")
 
     # Eq. 29 in physical units
     lev, phys = res.levitation, res.physical
@@ -290,16 +280,11 @@ def _figures(run: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> 
         ax.set_title("Eq. 29 in physical units", fontsize=9)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        stem = figure_stem(run, "torque-speed")
-        fig.savefig(plots.with_ext(stem, fmt))
-        plt.close(fig)
-        files += [plots.with_ext(stem, fmt),
-                  plots.write_csv(plots.with_ext(stem, "csv"),
-                                  ["speed_rad_s", "torque_Nm", "gap_m", "fit_torque_Nm"],
-                                  [w[ok], lev.torque_nm[ok], lev.gap_m[ok],
-                                   phys.torque(w[ok])],
-                                  comment="Eq. 29: film torque against steady speed")]
+        files += plots.save(fig, figure_stem(run, "torque-speed"), fmt,
+                            ["speed_rad_s", "torque_Nm", "gap_m", "fit_torque_Nm"],
+                            [w[ok], lev.torque_nm[ok], lev.gap_m[ok],
+                             phys.torque(w[ok])],
+                            comment="Eq. 29: film torque against steady speed")
     return files
 
 

@@ -68,18 +68,13 @@ def bode_figure(stem: Path, fmt: str, freqs: Any, g: Any, sigma: Any, model: Any
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     ax1.set_title(title, fontsize=9)
-    fig.tight_layout()
-    out = plots.with_ext(stem, fmt)
-    fig.savefig(out)
-    plt.close(fig)
     model_at = model.response(f) if model is not None else np.full(f.size, np.nan)
-    csv_path = plots.write_csv(
-        plots.with_ext(stem, "csv"),
+    return plots.save(
+        fig, stem, fmt,
         ["freq_Hz", "mag_rad", "mag_dB", "phase_rad", "sigma_rad", "below_target",
          "model_mag_rad", "model_phase_rad"],
         [f, np.abs(g), mag_db, ph, sig, flagged.astype(int), np.abs(model_at),
          np.angle(model_at)], comment=title)
-    return [out, csv_path]
 
 
 def tf_command(
