@@ -145,7 +145,10 @@ class FrfFit:
         Weighted residual sum of squares per degree of freedom (about 1 when the
         uncertainties are right and the model fits).
     rms_mag_db, rms_phase_rad : float
-        Unweighted rms misfit of the log magnitude (dB) and the phase (rad).
+        Rms misfit of the log magnitude (dB) and the phase (rad), each point weighted by
+        its inverse relative variance ``(|G|/sigma)^2``: a point the encoder barely resolves
+        (a fraction of a count, flagged by the measurement) counts as little here as in the
+        fit; with equal uncertainties it is the plain rms.
     residual : ndarray, complex
         ``log(G_meas / G_model)`` per point.
     sk_iterations : int
@@ -467,11 +470,13 @@ def fit_frf(freq_hz: Any, g: Any, sigma: Any = None, *, zeros: bool = True,
     if lag:
         sig["lag_rad_s"] = model.lag_rad_s * v["ln_wl"]
     z = np.log(gm / model.response(f))
+    wz = 1.0 / rel ** 2
     back = np.argsort(order)
     return FrfFit(model=model, initial=start, sigma={k: float(x) for k, x in sig.items()},
                   names=names, covariance=cov, chi2_red=chi2_red,
-                  rms_mag_db=float(20 / math.log(10) * np.sqrt(np.mean(z.real ** 2))),
-                  rms_phase_rad=float(np.sqrt(np.mean(z.imag ** 2))),
+                  rms_mag_db=float(20 / math.log(10)
+                                   * np.sqrt(np.sum(wz * z.real ** 2) / np.sum(wz))),
+                  rms_phase_rad=float(np.sqrt(np.sum(wz * z.imag ** 2) / np.sum(wz))),
                   residual=z[back], sk_iterations=its, n_points=int(f.size),
                   options={"zeros": zeros, "real_pole": real_pole, "delay": delay,
                            "lag": lag})
