@@ -61,11 +61,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _report import write_section  # noqa: E402
 
 from drivers.bench import SerialBench  # noqa: E402
-from labctl.benchctx import emulated_or_real  # noqa: E402
-from labctl.config import parse_bench  # noqa: E402
-from labctl.errors import LabctlError  # noqa: E402
-from labctl.store import RunStore  # noqa: E402
-from labctl.wavemap import ideal_twr  # noqa: E402
+from labctl.cli.benchctx import emulated_or_real  # noqa: E402
+from labctl.core.config import parse_bench  # noqa: E402
+from labctl.core.errors import LabctlError  # noqa: E402
+from labctl.core.store import RunStore  # noqa: E402
+from labctl.core.wavemap import ideal_twr  # noqa: E402
 from procedures.calibrate import CalibrateParams, calibrate, check_targets  # noqa: E402
 from procedures.capture import capture_current  # noqa: E402
 from procedures.resonance import ResonanceParams, find_resonance, settle_time  # noqa: E402

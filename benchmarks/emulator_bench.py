@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _report import write_section  # noqa: E402
 
 from drivers.transport import Transport  # noqa: E402
-from labctl.config import resolve_bench  # noqa: E402
+from labctl.core.config import resolve_bench  # noqa: E402
 from sim.emulator import start_emulator  # noqa: E402
 
 REPEATS = 3

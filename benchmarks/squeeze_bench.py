@@ -183,7 +183,7 @@ def main() -> None:
     # 4. method of lines (scipy BDF) at equal accuracy: the reference case and smaller gaps
     lines += _mol_section(r_noerr, fine)
     # 5. Fig. 4 curve, 21 points (11 solved, mirrored), 2 worker processes
-    from labctl.commands.sim import _map_points, swr_amplitudes
+    from labctl.cli.commands.sim import _map_points, swr_amplitudes
 
     jobs = []
     for v in np.linspace(0, 1, 11):

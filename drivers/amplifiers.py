@@ -6,7 +6,7 @@ The rack is either its own device (``[ports] amplifiers``, ``identify.model`` e.
 from 1, like the actuators.
 
 A fault (over-current, dead channel, trip) raises :class:`AmplifierFault`, a
-:class:`~labctl.errors.HardwareError` whose message names every faulty channel and its kind.
+:class:`~labctl.core.errors.HardwareError` whose message names every faulty channel and its kind.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any
 
 from drivers import protocol as P
 from drivers.limits import Device, Limits, action, measurement, record
-from labctl.errors import HardwareError
+from labctl.core.errors import HardwareError
 
 #: Reading above the voltage limit by more than this (relative) is a fault.
 VOLTAGE_TOLERANCE = 0.05

@@ -49,11 +49,11 @@ from drivers.encoder import Encoder
 from drivers.fpga import Fpga, Identity
 from drivers.limits import Limits, record
 from drivers.transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT, LinkError, Transport
-from labctl.benchstate import BenchState, fpga_bench_id
-from labctl.errors import HardwareError, InputError, LabctlError
+from labctl.core.benchstate import BenchState, fpga_bench_id
+from labctl.core.errors import HardwareError, InputError, LabctlError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from labctl.config import BenchConfig
+    from labctl.core.config import BenchConfig
 
 log = logging.getLogger("labctl.bench")
 

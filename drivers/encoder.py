@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.limits import Device, Limits
-from labctl.errors import HardwareError, InputError
+from labctl.core.errors import HardwareError, InputError
 
 if TYPE_CHECKING:  # pragma: no cover
     from drivers.fpga import Fpga

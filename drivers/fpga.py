@@ -14,7 +14,7 @@ u in [-1, 1], its sign is the sign of the commanded torque.
 Long operations (modulate, run_loop, capture_encoder, capture_sensors) block until the
 device's ``op_done`` (the transport reads the port; nothing here sleeps to time anything),
 then fetch their data. They end with :class:`~drivers.protocol.DeviceError` (``ABORTED``,
-Ctrl-C) or :class:`~labctl.errors.HardwareError` (encoder lost, amplifier fault: the message
+Ctrl-C) or :class:`~labctl.core.errors.HardwareError` (encoder lost, amplifier fault: the message
 names the channel).
 
 Slew (see :mod:`drivers.limits`): amplitude changes are ramped by the device with
@@ -42,7 +42,7 @@ from drivers.limits import (
     measurement,
     record,
 )
-from labctl.errors import HardwareError, InputError
+from labctl.core.errors import HardwareError, InputError
 
 CAPABILITY_NAMES = {P.CAP_DRIVE: "drive", P.CAP_SENSORS: "sensors", P.CAP_ENCODER: "encoder",
                     P.CAP_LOOP: "position loop", P.CAP_AMPLIFIER: "amplifier"}

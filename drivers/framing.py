@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import zlib
 
-from labctl.errors import HardwareError
+from labctl.core.errors import HardwareError
 
 DELIMITER = b"\x00"
 CRC_SIZE = 4

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from drivers import protocol as P
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 
 #: A change the device applies in one step is allowed up to max_slew_per_s times this, s.
 STEP_WINDOW_S = 0.01

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import HardwareError, InputError
+from labctl.core.errors import HardwareError, InputError
 
 PROTOCOL_MAJOR = 1
 PROTOCOL_MINOR = 0

@@ -30,7 +30,7 @@ from typing import Any, TextIO
 
 from drivers import protocol as P
 from drivers.framing import FrameDecoder, encode_frame
-from labctl.errors import HardwareError, InputError
+from labctl.core.errors import HardwareError, InputError
 
 log = logging.getLogger("labctl.wire")
 

@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import HardwareError, InputError
-from labctl.wavemap import EQ27, Line, ideal_twr
+from labctl.core.errors import HardwareError, InputError
+from labctl.core.wavemap import EQ27, Line, ideal_twr
 from procedures.capture import (
     CAPTURE_COLUMNS,
     MAX_PERIODS,
@@ -189,7 +189,7 @@ def _check_channels(infl: Influence, ratio: float) -> None:
 
 def calibrate(bench: Any, run: Any, params: CalibrateParams,
               progress: Callable[[str], None] | None = None) -> CalibrationResult:
-    """Run the calibration on ``bench``, recording into ``run`` (a :class:`labctl.store.Run`).
+    """Run the calibration on ``bench``, recording into ``run`` (a :class:`labctl.core.store.Run`).
 
     Raises
     ------

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.waves import physical_modal_from_sensors, wave_amplitudes
+from labctl.core.waves import physical_modal_from_sensors, wave_amplitudes
 
 #: Longest capture a calibration measurement may use (the issue's definition of "a capture").
 MAX_PERIODS = 64

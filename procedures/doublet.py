@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labctl.errors import CriterionNotMet, InputError
+from labctl.core.errors import CriterionNotMet, InputError
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 
 TWO_PI = 2.0 * math.pi
 

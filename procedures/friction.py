@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 
 G_ACCEL = 9.80665
 #: Gap search range for the levitation equilibrium, m.

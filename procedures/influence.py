@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labctl.errors import InputError
-from labctl.wavemap import Line, ideal_twr
+from labctl.core.errors import InputError
+from labctl.core.wavemap import Line, ideal_twr
 
 TWO_PI = 2.0 * math.pi
 

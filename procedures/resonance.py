@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 from procedures.capture import MAX_PERIODS, capture_row, capture_waves, energise
 from procedures.doublet import DoubletFit, fit_doublet
 

@@ -4,7 +4,7 @@ Pipeline, per actuator-phase setting (one file, or one labelled group of a file)
 
 1. **Per point** the complex displacement amplitude ``W_j`` at the drive frequency, in the
    phasor convention of ``docs/waves.md`` (``w(t) = Re(W e^{iwt})``), with its standard error
-   ``sigma_j = sqrt(E|dW|^2)``: a least-squares sine fit (:func:`labctl.waves.phasor_fit`) on
+   ``sigma_j = sqrt(E|dW|^2)``: a least-squares sine fit (:func:`labctl.core.waves.phasor_fit`) on
    time data, the window-corrected spectral line on spectra, the interpolated line on FRF /
    cross spectra. Velocity and acceleration are integrated (``W = V/(i w)``, ``-A/w^2``).
 2. **Geometry**: ``theta = atan2(y - yc, x - xc) - theta0`` (counter-clockwise about +z, 0 at
@@ -15,17 +15,17 @@ Pipeline, per actuator-phase setting (one file, or one labelled group of a file)
    m < 0: toward -theta). It is the wavenumber spectrum for unequally spaced points and gaps,
    and its covariance carries the cost of the gaps. ``A_f = B_k``, ``A_b = B_{-k}``,
    ``C = A_f + A_b``, ``S = -i (A_f - A_b)`` (the projection onto cos k theta, sin k theta),
-   then TWR, signed SWR^-1 and direction from :mod:`labctl.waves`. ``M`` is chosen so that the
+   then TWR, signed SWR^-1 and direction from :mod:`labctl.core.waves`. ``M`` is chosen so that the
    neighbours k +- 1 are always in the model (they must be separated from k, not absorbed
    into it) and the variance inflation of A_f, A_b by the gaps stays small; a scan that cannot
    separate k from k +- 1 (VIF > ``VIF_MAX``) is refused.
-4. **Cross-check**: the direct ellipse fit (Halir-Flusser, :func:`labctl.waves.fit_ellipse`) of
+4. **Cross-check**: the direct ellipse fit (Halir-Flusser, :func:`labctl.core.waves.fit_ellipse`) of
    the points ``(Re W_j, Im W_j)`` (Fig. 12). For display only: it is biased at low SNR and
    degenerate for a standing wave; the reported numbers come from step 3.
 5. **Across settings** with control values u: TWR(u), SWR^-1(u) against the wave model's
-   prediction along the control line (:func:`labctl.wavemap.path_profile`, Fig. 13).
+   prediction along the control line (:func:`labctl.core.wavemap.path_profile`, Fig. 13).
 
-This module never imports ``sim`` (layering rule); file reading is in :mod:`labctl.scanio`.
+This module never imports ``sim`` (layering rule); file reading is in :mod:`labctl.core.scanio`.
 """
 
 from __future__ import annotations
@@ -37,9 +37,9 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import InputError
-from labctl.scanio import NO_PHASE, PHASE_KINDS, ScanFile, ScanRecord
-from labctl.waves import (
+from labctl.core.errors import InputError
+from labctl.core.scanio import NO_PHASE, PHASE_KINDS, ScanFile, ScanRecord
+from labctl.core.waves import (
     EllipseFit,
     direction,
     fit_ellipse,
@@ -878,7 +878,7 @@ def process_scan(files: Sequence[ScanFile], *, k: int, geometry: Geometry,
         Ignore points off the annulus (with a warning) instead of refusing the scan.
     window : str, optional
         Window of spectrum data when the file does not name it.
-    line : labctl.wavemap.Line, optional
+    line : labctl.core.wavemap.Line, optional
         Control line of the model comparison (default Eq. 27).
     gains, phase_lags : sequence of float
         Actuator gains and lags (rad) of the model comparison.
@@ -908,7 +908,7 @@ def process_scan(files: Sequence[ScanFile], *, k: int, geometry: Geometry,
     warnings = [w for s in settings for w in s.warnings]
     model = None
     if all(s.u is not None for s in settings):
-        from labctl.wavemap import EQ27, path_profile
+        from labctl.core.wavemap import EQ27, path_profile
 
         ln = line if line is not None else EQ27
         uv = np.array([s.u for s in settings], dtype=float)

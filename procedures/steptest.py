@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 
 
 @dataclass(frozen=True)

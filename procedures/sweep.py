@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 from procedures.capture import capture_current, energise
 
 ORDERS = ("up", "down", "random")
@@ -254,7 +254,7 @@ def resume_state(record: Any, bench_id: str | None = None
 
     Parameters
     ----------
-    record : labctl.store.RunRecord
+    record : labctl.core.store.RunRecord
         The earlier run (``open_run(path)``).
     bench_id : str, optional
         The bench now open: the earlier run must have been made on it.
@@ -298,7 +298,7 @@ def resume_state(record: Any, bench_id: str | None = None
 def sweep(bench: Any, run: Any, params: SweepParams,
           progress: Callable[[str], None] | None = None, *,
           completed: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
-    """Run the sweep on ``bench``, recording into ``run`` (a :class:`labctl.store.Run`).
+    """Run the sweep on ``bench``, recording into ``run`` (a :class:`labctl.core.store.Run`).
 
     Parameters
     ----------

@@ -45,7 +45,7 @@ import numpy as np
 
 from drivers.encoder import unwrap_counts
 from drivers.fpga import LoopSettings
-from labctl.errors import HardwareError, InputError
+from labctl.core.errors import HardwareError, InputError
 from procedures.capture import energise
 from procedures.frf_fit import FrfFit, fit_frf
 

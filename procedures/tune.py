@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from drivers.looplaw import LoopLaw
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 from procedures.frf_fit import FrfModel
 from procedures.steptest import StepMetrics, step_metrics
 

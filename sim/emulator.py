@@ -36,7 +36,7 @@ import numpy as np
 
 from drivers import protocol as P
 from drivers.framing import FrameDecoder, encode_frame
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 from sim.device import Device
 
 #: computing slice between two looks at the port while an operation runs, s
@@ -381,7 +381,7 @@ def start_emulator(spec: Any, stator: dict[str, Any], port: str = "pty", realtim
 
     Parameters
     ----------
-    spec : labctl.config.EmulatorSpec
+    spec : labctl.core.config.EmulatorSpec
         The bench's ``[emulator]`` section (planted physics, seed).
     stator : dict
         ``BenchConfig.stator`` (k, n, radii, nominal frequency).

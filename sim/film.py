@@ -214,7 +214,7 @@ def _matching_table(stator: dict[str, Any], mu: float, p_a: float) -> Any:
     key = (float(stator["r_in_m"]), float(stator["r_out_m"]), int(stator["k"]), float(mu),
            float(p_a))
     if key not in _TABLES:
-        from labctl.errors import InputError
+        from labctl.core.errors import InputError
         from sim.table import default_table
 
         table = default_table()

@@ -21,7 +21,7 @@ Model, in the order a drive signal travels:
   ``X(t + dt) = X_ss + (X - X_ss) e^{-lambda dt}``. ``Q_j`` is the T-normalised projection of
   the applied force phasors on the mode shape (``sqrt(2/n) sum_r cos k(theta_r - psi) p_r``),
   so with psi = 0, no split, at resonance ``(C, S) = -i g_m (T p)_{c,s}``: the plain modal
-  model of :mod:`labctl.waves` times ``-i g_m`` (``g_m`` = ``ring.modal_gain_m``).
+  model of :mod:`labctl.core.waves` times ``-i g_m`` (``g_m`` = ``ring.modal_gain_m``).
   The uniform mode (k = 0, own frequency and Q) follows the same envelope law with
   ``Q_0 = sqrt(1/n) sum p_r``. The k-1 and k+1 doublets are far from resonance, so they
   respond quasi-statically: ``(C_m, S_m) = c_m g_m (T_m p)``, ``c_m`` = ``ring.contamination``.
@@ -63,8 +63,8 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import InputError
-from labctl.waves import actuator_angles, check_wavenumber
+from labctl.core.errors import InputError
+from labctl.core.waves import actuator_angles, check_wavenumber
 
 G_ACCEL = 9.80665
 #: largest physics step, s (the loop rate sets smaller ones)
@@ -146,7 +146,7 @@ def plant_params(params: dict[str, Any], stator: dict[str, Any]) -> PlantParams:
         A combination the schema cannot check alone (e.g. a zero frequency the two-inertia
         model cannot produce, stiction below Coulomb friction).
     """
-    from labctl.config import SCHEMA
+    from labctl.core.config import SCHEMA
 
     def section(name: str) -> dict[str, Any]:
         defaults = {k: v.default for k, v in SCHEMA["emulator"][name].items()}  # type: ignore

@@ -1,6 +1,6 @@
 """Synthetic laser-vibrometer scans of the modelled ring, with planted truth.
 
-The ring responds in the plain modal model of :mod:`labctl.waves` (``modal_response``: equal
+The ring responds in the plain modal model of :mod:`labctl.core.waves` (``modal_response``: equal
 modal receptances, actuator gains and lags), scaled to metres by ``amplitude_m``; optional
 contamination adds other circumferential wavenumbers. Each scan point at (r, theta) then
 "measures" ``W(theta) = A_f e^{-ik theta} + A_b e^{ik theta} + sum_m c_m e^{-i m theta}`` the
@@ -34,13 +34,13 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import InputError
-from labctl.scanio import Node, ScanRecord, UnitInfo, parse_unit, write_csv, write_uff
-from labctl.wavemap import EQ27, Line
-from labctl.waves import ActuatorModel, check_wavenumber, modal_response, wave_amplitudes
-from labctl.waves import direction as wave_direction
-from labctl.waves import swr_inv as wave_swr_inv
-from labctl.waves import twr as wave_twr
+from labctl.core.errors import InputError
+from labctl.core.scanio import Node, ScanRecord, UnitInfo, parse_unit, write_csv, write_uff
+from labctl.core.wavemap import EQ27, Line
+from labctl.core.waves import ActuatorModel, check_wavenumber, modal_response, wave_amplitudes
+from labctl.core.waves import direction as wave_direction
+from labctl.core.waves import swr_inv as wave_swr_inv
+from labctl.core.waves import twr as wave_twr
 
 __all__ = ["SynthScan", "SynthSpec", "SettingTruth", "synthesize", "write_scan"]
 

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import CriterionNotMet, InputError
+from labctl.core.errors import CriterionNotMet, InputError
 from sim import squeeze_ref
 from sim.squeeze_ref import DiscreteProblem
 
@@ -605,7 +605,7 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
 
     Raises
     ------
-    labctl.errors.InputError
+    labctl.core.errors.InputError
         Invalid parameter (the message names it).
     SolverDidNotConverge
         Periodic steady state not reached (diagnostics attached).

@@ -74,7 +74,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import CriterionNotMet, InputError
+from labctl.core.errors import CriterionNotMet, InputError
 
 TABLE_FORMAT = "labctl-film-table"
 TABLE_FORMAT_VERSION = 1

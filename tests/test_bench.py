@@ -21,9 +21,9 @@ from drivers import protocol as P
 from drivers.amplifiers import AmplifierFault
 from drivers.bench import Bench, BenchTerminated, SerialBench, emergency_off
 from drivers.fpga import ControlPath
-from labctl.benchstate import BenchState
-from labctl.config import parse_bench
-from labctl.errors import HardwareError, InputError
+from labctl.core.benchstate import BenchState
+from labctl.core.config import parse_bench
+from labctl.core.errors import HardwareError, InputError
 
 from .conftest import run_labctl
 from .test_drivers import CPR, TcpBoard

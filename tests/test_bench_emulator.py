@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from labctl.config import BUILTIN_BENCH, load_bench_file
+from labctl.core.config import BUILTIN_BENCH, load_bench_file
 
 from .conftest import ROOT, run_labctl
 
@@ -24,8 +24,8 @@ emulator = pytest.importorskip("sim.emulator")
 CHILD = r"""
 import sys
 from pathlib import Path
-from labctl.benchctx import open_bench
-from labctl.config import resolve_bench
+from labctl.cli.benchctx import open_bench
+from labctl.core.config import resolve_bench
 
 loaded = resolve_bench(Path(sys.argv[1]))
 try:

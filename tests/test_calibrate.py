@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from drivers.bench import SerialBench
-from labctl.benchctx import emulated_or_real
-from labctl.config import parse_bench
-from labctl.errors import HardwareError
-from labctl.store import BenchState, RunStore, open_run
-from labctl.wavemap import ideal_twr
+from labctl.cli.benchctx import emulated_or_real
+from labctl.core.config import parse_bench
+from labctl.core.errors import HardwareError
+from labctl.core.store import BenchState, RunStore, open_run
+from labctl.core.wavemap import ideal_twr
 from procedures.calibrate import CalibrateParams, calibrate, check_targets
 from procedures.capture import capture_current
 from procedures.resonance import ResonanceParams, find_resonance, settle_time

@@ -9,13 +9,13 @@ from pathlib import Path
 
 import pytest
 
-from labctl.config import BUILTIN_BENCH
+from labctl.core.config import BUILTIN_BENCH
 
 from .conftest import ROOT, run_labctl
 
 
 def test_startup_imports_no_heavy_modules() -> None:
-    code = ("import sys, labctl.cli; "
+    code = ("import sys, labctl.cli.app; "
             "print(','.join(m for m in ('numpy', 'scipy', 'h5py', 'matplotlib', 'serial') "
             "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

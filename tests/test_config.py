@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from labctl.config import (
+from labctl.core.config import (
     BUILTIN_BENCH,
     BenchConfig,
     explain,
@@ -14,7 +14,7 @@ from labctl.config import (
     parse_bench,
     resolve_bench,
 )
-from labctl.errors import ConfigError
+from labctl.core.errors import ConfigError
 
 EMU = """
 [emulator]
@@ -95,7 +95,7 @@ def test_resolve_prefers_local_labctl_toml(tmp_path: Path, monkeypatch) -> None:
 
 
 def test_docs_bench_md_lists_every_key() -> None:
-    from labctl.config import SCHEMA
+    from labctl.core.config import SCHEMA
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "bench.md").read_text()
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from labctl.errors import CriterionNotMet, InputError
+from labctl.core.errors import CriterionNotMet, InputError
 from procedures.doublet import fit_doublet
 
 

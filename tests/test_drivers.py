@@ -36,7 +36,7 @@ from drivers.fpga import ControlPath, Fpga, LoopSettings
 from drivers.framing import FrameDecoder, encode_frame
 from drivers.limits import STEP_WINDOW_S, Limits
 from drivers.transport import Transport
-from labctl.errors import HardwareError, InputError
+from labctl.core.errors import HardwareError, InputError
 
 FAST = 0.2
 CPR = 16384

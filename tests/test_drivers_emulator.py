@@ -18,9 +18,9 @@ from drivers.amplifiers import AmplifierFault
 from drivers.bench import SerialBench
 from drivers.encoder import Encoder
 from drivers.fpga import LoopSettings
-from labctl.benchstate import BenchState
-from labctl.config import BUILTIN_BENCH, load_bench_file
-from labctl.errors import HardwareError
+from labctl.core.benchstate import BenchState
+from labctl.core.config import BUILTIN_BENCH, load_bench_file
+from labctl.core.errors import HardwareError
 
 from .conftest import ROOT
 
@@ -72,7 +72,7 @@ def test_every_driver_command_against_the_emulator(emu, loaded, tmp_path) -> Non
         cap = f.capture_sensors(n_periods=280, repeats=4)
         assert cap.x.shape == (4, 3) and np.all(np.abs(cap.x) > 0)
         # sensors -> physical modal coordinates (Eq. 26, NOTES normalisation) vs truth
-        from labctl.waves import physical_modal_from_sensors, wave_amplitudes
+        from labctl.core.waves import physical_modal_from_sensors, wave_amplitudes
 
         C, S = physical_modal_from_sensors(cap.mean, 11)[:2]
         af, ab = wave_amplitudes(C, S)
@@ -153,7 +153,7 @@ def test_watchdog_trips_without_keepalive_and_not_with_it(loaded, tmp_path) -> N
 CHILD = """
 import sys
 from drivers.transport import Transport
-from labctl.errors import HardwareError
+from labctl.core.errors import HardwareError
 try:
     Transport(sys.argv[1])
 except HardwareError as exc:

@@ -17,7 +17,7 @@ import pytest
 from drivers import protocol as P
 from drivers.framing import encode_frame
 from drivers.transport import LinkError, Transport
-from labctl.config import parse_bench, resolve_bench
+from labctl.core.config import parse_bench, resolve_bench
 from sim.emulator import start_emulator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -339,7 +339,7 @@ def test_watchdog_turns_outputs_off_and_long_operations_hold_it(tmp_path) -> Non
 
 def test_sensor_capture_over_the_wire_matches_truth(tcp_emu, tmp_path) -> None:
     """Eq. 26 on the captured X, rescaled to physical metres, vs the true A_f, A_b."""
-    from labctl.waves import physical_modal_from_sensors, wave_amplitudes
+    from labctl.core.waves import physical_modal_from_sensors, wave_amplitudes
 
     with connect(tcp_emu, tmp_path) as t:
         t.request("set_watchdog", timeout_s=30.0)

@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from labctl.errors import CriterionNotMet, InputError
+from labctl.core.errors import CriterionNotMet, InputError
 from sim import table as ft
 from sim.squeeze import SOLVER_VERSION, solve
 
@@ -241,7 +241,7 @@ def test_cli_table_writes_the_file_and_json(labctl, tmp_path, small) -> None:
 def test_cli_defaults_are_the_table_spec_defaults() -> None:
     import inspect
 
-    from labctl.commands.sim import table_command
+    from labctl.cli.commands.sim import table_command
 
     spec = ft.TableSpec()
     params = inspect.signature(table_command.__wrapped__).parameters
@@ -326,7 +326,7 @@ def test_shipped_table_interpolation_against_direct_solves_off_grid(shipped) -> 
 
 
 def test_default_table_import_does_not_slow_the_cli() -> None:
-    # labctl/commands/sim.py imports sim.table only inside the command body
-    src = (ROOT / "labctl" / "commands" / "sim.py").read_text()
+    # labctl/cli/commands/sim.py imports sim.table only inside the command body
+    src = (ROOT / "labctl" / "cli" / "commands" / "sim.py").read_text()
     top = src.split("\n@app.command")[0]
     assert "sim.table" not in top and "import numpy" not in top

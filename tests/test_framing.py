@@ -18,7 +18,7 @@ from drivers.framing import (
     decode_frame,
     encode_frame,
 )
-from labctl.errors import HardwareError
+from labctl.core.errors import HardwareError
 
 R1 = bytes(range(1, 255))      # 01..FE, 254 bytes
 R2 = bytes(range(1, 256))      # 01..FF, 255 bytes

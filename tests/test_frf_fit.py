@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 from procedures.frf_fit import FrfModel, fit_frf, sk_init
 
 F = np.geomspace(0.3, 30, 20)

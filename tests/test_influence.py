@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from labctl.wavemap import EQ27, find_minima, path_profile
+from labctl.core.wavemap import EQ27, find_minima, path_profile
 from procedures.influence import (
     best_point,
     correct_point,

@@ -8,8 +8,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 FORBIDDEN = {
-    "drivers": {"sim", "procedures", "labctl.commands", "labctl.cli"},
-    "procedures": {"sim", "labctl.commands", "labctl.cli"},
+    "drivers": {"sim", "procedures", "labctl.cli.commands", "labctl.cli"},
+    "procedures": {"sim", "labctl.cli.commands", "labctl.cli"},
     "sim": {"procedures"},
 }
 

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from labctl.config import parse_bench
-from labctl.errors import InputError
-from labctl.waves import ActuatorModel, physical_modal_from_sensors, t_matrix, wave_amplitudes
+from labctl.core.config import parse_bench
+from labctl.core.errors import InputError
+from labctl.core.waves import ActuatorModel, physical_modal_from_sensors, t_matrix, wave_amplitudes
 from sim.film import film_coefficients, film_forces
 from sim.plant import Plant, plant_params
 

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from drivers import protocol as P
 from drivers.framing import encode_frame
-from labctl.errors import HardwareError, InputError
+from labctl.core.errors import HardwareError, InputError
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 

@@ -6,7 +6,7 @@ import base64
 import json
 import re
 
-from labctl.store import RunStore
+from labctl.core.store import RunStore
 
 from .conftest import run_labctl
 
@@ -15,7 +15,7 @@ def make_run(out, procedure, results, figure=True, key=None):
     run = RunStore(out).create(procedure, params={}, bench={}, bench_id="emu-test")
     with run:
         if figure:
-            from labctl import plots
+            from labctl.cli import plots
 
             stem = run.path.with_name(run.path.stem + "-fig")
             for f in plots.curves(stem, "png", [0.0, 1.0], [([0.0, 1.0], "y")],

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from labctl.commands.runs import app
-from labctl.store import RunStore
+from labctl.cli.commands.runs import app
+from labctl.core.store import RunStore
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -150,7 +150,7 @@ def test_killed_run_through_real_cli(tmp_path: Path) -> None:
 
 
 def test_runs_module_imports_no_heavy_modules() -> None:
-    code = ("import sys, labctl.commands.runs; "
+    code = ("import sys, labctl.cli.commands.runs; "
             "print(','.join(m for m in ('numpy', 'h5py', 'scipy', 'matplotlib') "
             "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

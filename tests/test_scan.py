@@ -11,10 +11,10 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from labctl.errors import InputError
-from labctl.scanio import Node, ScanFile, ScanRecord, parse_unit, read_scan, write_uff
-from labctl.wavemap import EQ27, ideal_twr
-from labctl.waves import phasor_fit
+from labctl.core.errors import InputError
+from labctl.core.scanio import Node, ScanFile, ScanRecord, parse_unit, read_scan, write_uff
+from labctl.core.wavemap import EQ27, ideal_twr
+from labctl.core.waves import phasor_fit
 from procedures.scan import Geometry, fit_ring, group_radii, point_amplitude, process_scan
 from sim.scan_synth import SynthSpec, synthesize, write_scan
 

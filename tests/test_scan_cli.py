@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from labctl.cli import app
-from labctl.scanio import Node, ScanRecord, parse_unit, write_uff
-from labctl.store import open_run
+from labctl.cli.app import app
+from labctl.core.scanio import Node, ScanRecord, parse_unit, write_uff
+from labctl.core.store import open_run
 
 from .conftest import ROOT, run_labctl
 

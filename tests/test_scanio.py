@@ -1,4 +1,4 @@
-"""labctl.scanio: the UFF / CSV adapter (pyuff kept behind it) and its refusal of bad files."""
+"""labctl.core.scanio: the UFF / CSV adapter (pyuff kept behind it) and its refusal of bad files."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labctl.errors import InputError
-from labctl.scanio import (
+from labctl.core.errors import InputError
+from labctl.core.scanio import (
     Node,
     ScanRecord,
     parse_unit,

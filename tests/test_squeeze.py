@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from labctl.errors import InputError, LabctlError
+from labctl.core.errors import InputError, LabctlError
 from sim import squeeze_ref
 from sim.squeeze import (
     SolverDidNotConverge,

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 from procedures.steptest import StepParams, reference, step_metrics
 
 
@@ -72,7 +72,7 @@ def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
     import json
     from pathlib import Path
 
-    from labctl.store import open_run
+    from labctl.core.store import open_run
 
     from .conftest import run_labctl
     from .test_calibrate import IDEAL_RING

@@ -21,9 +21,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from labctl import __version__
-from labctl.benchstate import emulated_bench_id, fpga_bench_id, to_jsonable
-from labctl.errors import InputError
-from labctl.store import (
+from labctl.core.benchstate import emulated_bench_id, fpga_bench_id, to_jsonable
+from labctl.core.errors import InputError
+from labctl.core.store import (
     SCHEMA_VERSION,
     BenchState,
     RunAborted,
@@ -557,7 +557,7 @@ def test_bench_ids() -> None:
 
 
 def test_emulated_bench_id_agrees_with_config() -> None:
-    config = pytest.importorskip("labctl.config")
+    config = pytest.importorskip("labctl.core.config")
     params = {"seed": 3, "actuators": {"gains": [1.0, 0.8, 0.6]}}
     assert config.EmulatorSpec(params, params).bench_id == emulated_bench_id(params, 3)
     # the id names the section as written: filled-in defaults do not change it

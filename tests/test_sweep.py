@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from drivers.encoder import EncoderLog
-from labctl.errors import InputError
-from labctl.store import RunStore, open_run
-from labctl.wavemap import EQ27
+from labctl.core.errors import InputError
+from labctl.core.store import RunStore, open_run
+from labctl.core.wavemap import EQ27
 from procedures.friction import (
     dead_zone,
     drag_only,

@@ -8,9 +8,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from labctl.config import parse_bench
-from labctl.store import BenchState, RunStore, open_run
-from labctl.wavemap import EQ27
+from labctl.core.config import parse_bench
+from labctl.core.store import BenchState, RunStore, open_run
+from labctl.core.wavemap import EQ27
 from procedures.sweep import SweepParams, sweep
 
 from .conftest import run_labctl

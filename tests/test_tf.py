@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 
 from drivers.bench import SerialBench
-from labctl.benchctx import emulated_or_real
-from labctl.config import parse_bench
-from labctl.errors import InputError
-from labctl.store import RunStore
+from labctl.cli.benchctx import emulated_or_real
+from labctl.core.config import parse_bench
+from labctl.core.errors import InputError
+from labctl.core.store import RunStore
 from procedures.calibrate import CalibrateParams, calibrate
 from procedures.tf import TfParams, demodulate, measure_tf
 

@@ -21,7 +21,7 @@ import pytest
 from drivers import protocol as P
 from drivers.framing import FrameDecoder, encode_frame
 from drivers.transport import LinkError, PortBusyError, Transport, lock_path
-from labctl.errors import HardwareError, InputError
+from labctl.core.errors import HardwareError, InputError
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = 0.15   # transport timeout in these tests, s
@@ -481,7 +481,7 @@ def test_events_arriving_during_other_requests_are_kept(link, dev) -> None:
 CHILD = """
 import sys
 from drivers.transport import Transport
-from labctl.errors import HardwareError
+from labctl.core.errors import HardwareError
 try:
     Transport(sys.argv[1], lock_dir=sys.argv[2])
 except HardwareError as exc:

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from drivers.bench import SerialBench
-from labctl.config import BUILTIN_BENCH, parse_bench
-from labctl.errors import HardwareError
-from labctl.store import RunStore
+from labctl.core.config import BUILTIN_BENCH, parse_bench
+from labctl.core.errors import HardwareError
+from labctl.core.store import RunStore
 from procedures.calibrate import CalibrateParams, calibrate
 from procedures.capture import capture_current, energise
 from procedures.frf_fit import FrfModel
@@ -209,7 +209,7 @@ def test_losing_the_link_during_a_step_stops_the_outputs(tuned) -> None:
 
 def test_cli_tune_stores_the_controller_and_verifies(tmp_path, tuned) -> None:
     """`labctl tune --verify` from plant and friction roles; step-test then uses it."""
-    from labctl.store import BenchState
+    from labctl.core.store import BenchState
 
     bench = tmp_path / "b.toml"
     bench.write_text(IDEAL_RING)

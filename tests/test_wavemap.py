@@ -1,4 +1,4 @@
-"""Tests of TWR maps, minima and control paths (labctl.wavemap) against the paper and NOTES."""
+"""Tests of TWR maps, minima and control paths (labctl.core.wavemap) against the paper and NOTES."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from labctl import wavemap as M
-from labctl import waves as W
-from labctl.errors import InputError
+from labctl.core import wavemap as M
+from labctl.core import waves as W
+from labctl.core.errors import InputError
 
 PI = np.pi
 TWO_PI = 2 * np.pi
@@ -20,7 +20,7 @@ DETUNED = (1.0, 0.8, 0.6)
 
 
 def _independent(k, phi2, phi3, gains=(1, 1, 1), lags=(0, 0, 0)):
-    """The same quantities through labctl.waves (T matrix path), point by point."""
+    """The same quantities through labctl.core.waves (T matrix path), point by point."""
     act = W.ActuatorModel(tuple(gains), tuple(lags))
     C, S = W.modal_response([0.0, phi2, phi3], k, actuators=act)
     return W.WaveState.from_modal(C, S)

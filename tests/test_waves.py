@@ -1,4 +1,4 @@
-"""Tests of the modal wave model (labctl.waves): analytic values, independent numerics."""
+"""Tests of the modal wave model (labctl.core.waves): analytic values, independent numerics."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from labctl import waves as W
-from labctl.errors import InputError
+from labctl.core import waves as W
+from labctl.core.errors import InputError
 
 TWO_PI = 2 * np.pi
 finite = st.floats(-10, 10, allow_nan=False, allow_infinity=False)

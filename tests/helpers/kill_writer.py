@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from labctl.store import RunStore
+from labctl.core.store import RunStore
 
 
 def main() -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 import typer
 
 from labctl import __version__
-from labctl.commands.guard import state as _state
+from labctl.cli.commands.guard import state as _state
 
 app = typer.Typer(
     name="labctl",
@@ -48,7 +48,7 @@ def _root(
 
 
 def _register() -> None:
-    from labctl.commands import (
+    from labctl.cli.commands import (
         bench,
         calibrate,
         control,

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import typer
 
-from labctl.commands.common import BENCH_OPTION
-from labctl.commands.guard import guarded
+from labctl.cli.commands.common import BENCH_OPTION
+from labctl.cli.commands.guard import guarded
 
 
 def register(app: typer.Typer) -> None:
@@ -34,9 +34,9 @@ def emulate(
     import sys
     import time
 
-    from labctl.config import resolve_bench
-    from labctl.console import err
-    from labctl.errors import EXIT_INTERRUPTED, InputError
+    from labctl.cli.console import err
+    from labctl.core.config import resolve_bench
+    from labctl.core.errors import EXIT_INTERRUPTED, InputError
 
     if port not in ("pty", "tcp"):
         raise InputError(f"--port {port!r}: expected pty or tcp",

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import typer
 
-from labctl.commands.common import JSON_OPTION
-from labctl.commands.guard import guarded
+from labctl.cli.commands.common import JSON_OPTION
+from labctl.cli.commands.guard import guarded
 
 #: the order of a bench session (unknown procedures follow, by start time)
 SESSION_ORDER = ("resonance", "calibrate", "sweep", "tf", "tune", "step-test", "move")
@@ -60,8 +60,8 @@ def select_runs(paths: list[Path]) -> list:
     InputError
         A path that is neither a run file nor a directory holding one.
     """
-    from labctl.errors import InputError
-    from labctl.store import list_runs, open_run
+    from labctl.core.errors import InputError
+    from labctl.core.store import list_runs, open_run
 
     out = []
     for p in paths:
@@ -155,7 +155,7 @@ def report_command(
     """Assemble a session's figures and key numbers into one self-contained HTML page."""
     import datetime as dt
 
-    from labctl.console import emit_json, err
+    from labctl.cli.console import emit_json, err
 
     recs = select_runs(list(runs))
     sections = [run_section(r) for r in recs]

@@ -1,7 +1,7 @@
 """TWR and amplitude maps, minima and control paths over the actuator phases (n = 3).
 
 Numerics behind ``labctl map`` and ``labctl path`` (paper section 3.1-3.2, Figs. 5-9, Eq. 27).
-The model is the plain, normalised modal model of :mod:`labctl.waves`: unit commanded force
+The model is the plain, normalised modal model of :mod:`labctl.core.waves`: unit commanded force
 amplitudes on all three actuators, actuator r applying ``g_r cos(w t - phi_r - lag_r)``, equal
 modal receptances, ``(C, S) = (Q_c, Q_s)``. With ``c = sqrt(2/3)/2`` the wave amplitudes are::
 
@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from labctl.errors import InputError
-from labctl.waves import (
+from labctl.core.errors import InputError
+from labctl.core.waves import (
     ActuatorModel,
     actuator_angles,
     check_wavenumber,
@@ -211,7 +211,7 @@ class TwrMap:
     rms : ndarray (R, R)
         ``sqrt(|A_f|^2 + |A_b|^2)``, normalised.
     direction : ndarray (R, R) of int8
-        +1 / -1 / 0 (see :func:`labctl.waves.direction`).
+        +1 / -1 / 0 (see :func:`labctl.core.waves.direction`).
 
     Rounding-level results are snapped (``STANDING_TOL`` = 1e-12): points that excite nothing
     (``a < 1e-12 c sum g``, e.g. the all-in-phase null) get TWR = SWR^-1 = NaN, direction 0;

@@ -12,8 +12,8 @@ from typing import Any
 
 import typer
 
-from labctl.commands.common import JSON_OPTION
-from labctl.commands.guard import guarded
+from labctl.cli.commands.common import JSON_OPTION
+from labctl.cli.commands.guard import guarded
 
 app = typer.Typer(no_args_is_help=True, help="List and inspect run files.")
 
@@ -112,8 +112,8 @@ def list_(
     json_out: bool = JSON_OPTION,
 ) -> None:
     """List the runs in DIR: procedure, start time, status, duration, key results."""
-    from labctl.console import emit_json, err
-    from labctl.store import list_runs
+    from labctl.cli.console import emit_json, err
+    from labctl.core.store import list_runs
 
     if directory is None and not Path("runs").exists():
         records = []  # no run yet in the default place: an empty list, not an error
@@ -163,8 +163,8 @@ def show(
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Show everything about one run: provenance, parameters, results, links, datasets."""
-    from labctl.console import emit_json, err
-    from labctl.store import open_run
+    from labctl.cli.console import emit_json, err
+    from labctl.core.store import open_run
 
     rec = open_run(run)
     if json_out:

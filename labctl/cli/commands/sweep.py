@@ -15,7 +15,7 @@ from typing import Any
 
 import typer
 
-from labctl.commands.common import (
+from labctl.cli.commands.common import (
     BENCH_OPTION,
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
@@ -24,7 +24,7 @@ from labctl.commands.common import (
     progress_bar,
     start_run,
 )
-from labctl.commands.guard import guarded
+from labctl.cli.commands.guard import guarded
 
 NOMINAL_SOURCE = "Eq. 27 (--nominal, uncalibrated)"
 
@@ -65,12 +65,12 @@ def sweep_command(
     """Steady speed over a u grid: dead zone, Eq. 29 fits (proxy and N m), Figs. 14-15."""
     from dataclasses import replace
 
-    from labctl import plots
-    from labctl.benchctx import open_bench
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
-    from labctl.errors import InputError
-    from labctl.store import BenchState, open_run
+    from labctl.cli import plots
+    from labctl.cli.benchctx import open_bench
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
+    from labctl.core.errors import InputError
+    from labctl.core.store import BenchState, open_run
     from procedures.sweep import SweepParams, resume_state
 
     fmt = plots.check_format(figure_format)
@@ -138,8 +138,8 @@ def _run(bench: Any, run: Any, state: Any, params: Any, completed: dict[str, Any
 
     import numpy as np
 
-    from labctl.console import err
-    from labctl.wavemap import EQ27
+    from labctl.cli.console import err
+    from labctl.core.wavemap import EQ27
     from procedures.friction import fit_sweep
     from procedures.sweep import sweep
     from sim.film import film_forces
@@ -197,7 +197,7 @@ def _figures(run: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> 
     the physical Eq. 29 fit (torque against speed), each with the CSV of what it plots."""
     import numpy as np
 
-    from labctl import plots
+    from labctl.cli import plots
 
     plt = plots.pyplot()
     files: list[Path] = []
@@ -289,7 +289,7 @@ def _figures(run: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> 
 
 
 def _print(summ: dict[str, Any]) -> None:
-    from labctl.console import err
+    from labctl.cli.console import err
 
     dz = summ.get("dead_zone_u")
     err.print("dead zone: " + (f"u in [{dz[0]:+.3f}, {dz[1]:+.3f}] (+- "

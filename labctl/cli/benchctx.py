@@ -16,14 +16,14 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # pragma: no cover
     from drivers.bench import SerialBench
-    from labctl.config import LoadedBench
+    from labctl.core.config import LoadedBench
 
 _FROM_CLI: Any = object()
 
 
 def wire_log_option() -> Path | None:
     """The global ``--wire-log PATH`` of the command line (None if not given)."""
-    from labctl.commands.guard import state
+    from labctl.cli.commands.guard import state
 
     value = state.get("wire_log")
     return Path(value) if value else None
@@ -41,7 +41,7 @@ def emulated_or_real(loaded: LoadedBench, *, quiet: bool = False
         ports = loaded.config.ports
         yield ports["fpga"], ports.get("amplifiers"), None
         return
-    from labctl.console import err
+    from labctl.cli.console import err
     from sim.emulator import start_emulator
 
     handle = start_emulator(loaded.emulator, loaded.config.stator, port="pty")
@@ -62,7 +62,7 @@ def open_bench(loaded: LoadedBench, *, out: Path | None, wire_log: Path | None =
     Parameters
     ----------
     loaded : LoadedBench
-        From :func:`labctl.config.resolve_bench`.
+        From :func:`labctl.core.config.resolve_bench`.
     out : Path or None
         The run directory: the bench's current calibration is read from its bench state.
     wire_log : Path or None

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from labctl.commands.common import (
+from labctl.cli.commands.common import (
     BENCH_OPTION,
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
@@ -14,7 +14,7 @@ from labctl.commands.common import (
     figure_stem,
     start_run,
 )
-from labctl.commands.guard import guarded
+from labctl.cli.commands.guard import guarded
 
 
 class _Prefixed:
@@ -76,14 +76,14 @@ def tune_command(
 
     import numpy as np
 
-    from labctl import plots
-    from labctl.benchctx import open_bench
-    from labctl.commands.common import parse_floats
-    from labctl.commands.control import _energised
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
-    from labctl.errors import CriterionNotMet, InputError
-    from labctl.store import BenchState, open_run
+    from labctl.cli import plots
+    from labctl.cli.benchctx import open_bench
+    from labctl.cli.commands.common import parse_floats
+    from labctl.cli.commands.control import _energised
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
+    from labctl.core.errors import CriterionNotMet, InputError
+    from labctl.core.store import BenchState, open_run
     from procedures.tune import (
         HAND_TUNED,
         TuneParams,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from labctl.commands.common import (
+from labctl.cli.commands.common import (
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
     OUT_OPTION,
@@ -14,7 +14,7 @@ from labctl.commands.common import (
     parse_floats,
     start_run,
 )
-from labctl.commands.guard import guarded
+from labctl.cli.commands.guard import guarded
 
 MODEL_BENCH = {
     "model": "plain modal model: equal modal receptances, (C, S) = (Q_c, Q_s) of unit forces",
@@ -35,14 +35,14 @@ LINE_OPTION = typer.Option(None, "--line", help="Control line s2,c2,s3,c3 of the
 def _model_inputs(k: int, n: int, gains: str | None, lags: str | None):
     import numpy as np
 
-    from labctl.errors import InputError
-    from labctl.waves import check_wavenumber
+    from labctl.core.errors import InputError
+    from labctl.core.waves import check_wavenumber
 
     check_wavenumber(n, k)
     if n != 3:
         raise InputError(f"--n {n}: phase maps and control lines are defined over the phases "
                          "(phi2, phi3) of exactly three actuators",
-                         hint="the wave model itself (labctl.waves) supports any n >= 3")
+                         hint="the wave model itself (labctl.core.waves) supports any n >= 3")
     g = parse_floats(gains, "--gains", n) if gains else [1.0] * n
     if any(v <= 0 for v in g):
         raise InputError(f"--gains {gains!r}: every gain must be > 0",
@@ -53,7 +53,7 @@ def _model_inputs(k: int, n: int, gains: str | None, lags: str | None):
 
 
 def _line(text: str | None):
-    from labctl.wavemap import EQ27, Line
+    from labctl.core.wavemap import EQ27, Line
 
     return Line.parse(text) if text else EQ27
 
@@ -63,7 +63,7 @@ def _line_dict(line) -> dict:
 
 
 def _line_label(line) -> str:
-    from labctl.wavemap import EQ27
+    from labctl.core.wavemap import EQ27
 
     if line == EQ27:
         return "Eq. 27 path"
@@ -96,9 +96,9 @@ def map_command(
     import numpy as np
     from rich.table import Table
 
-    from labctl import plots
-    from labctl.console import emit_json, err
-    from labctl.wavemap import compute_map, find_minima, path_profile
+    from labctl.cli import plots
+    from labctl.cli.console import emit_json, err
+    from labctl.core.wavemap import compute_map, find_minima, path_profile
 
     fmt = plots.check_format(figure_format)
     g, lags, lag_deg = _model_inputs(k, n, gains, phase_lags_deg)
@@ -179,10 +179,10 @@ def path_command(
     import numpy as np
     from rich.table import Table
 
-    from labctl import plots
-    from labctl.console import emit_json, err
-    from labctl.errors import InputError
-    from labctl.wavemap import EQ27, path_profile
+    from labctl.cli import plots
+    from labctl.cli.console import emit_json, err
+    from labctl.core.errors import InputError
+    from labctl.core.wavemap import EQ27, path_profile
 
     fmt = plots.check_format(figure_format)
     if not 3 <= points <= 100001:

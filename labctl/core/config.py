@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labctl.errors import ConfigError
+from labctl.core.errors import ConfigError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -32,7 +32,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 DEFAULT_BENCH_FILE = Path("labctl.toml")
-BUILTIN_BENCH = Path(__file__).parent / "data" / "emulated-bench.toml"
+BUILTIN_BENCH = Path(__file__).resolve().parents[1] / "data" / "emulated-bench.toml"
 
 
 @dataclass(frozen=True)
@@ -246,7 +246,7 @@ class EmulatorSpec:
         The section as written (not the filled-in defaults), so that a new default in a later
         labctl does not orphan a bench's stored calibration.
         """
-        from labctl.benchstate import emulated_bench_id
+        from labctl.core.benchstate import emulated_bench_id
 
         return emulated_bench_id(self.written, self.seed)
 
@@ -374,7 +374,7 @@ def parse_bench(text: str, source: str) -> LoadedBench:
     if st["r_in_m"] >= st["r_out_m"]:
         raise ConfigError(f"r_in_m = {st['r_in_m']} m must be smaller than r_out_m = "
                           f"{st['r_out_m']} m", path=source, key="stator.r_in_m")
-    from labctl.waves import check_wavenumber  # light: numpy only
+    from labctl.core.waves import check_wavenumber  # light: numpy only
 
     try:
         check_wavenumber(n, st["k"])

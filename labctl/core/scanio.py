@@ -23,7 +23,7 @@ Function types (record 6 field 1) and what they mean for wave decomposition:
 
 Units: ordinate unit labels are parsed into a quantity (displacement, velocity, acceleration)
 and a factor to SI; coordinates are metres unless dataset 164 (or the CSV ``coord_units``) says
-otherwise. Every problem with a file raises :class:`~labctl.errors.InputError` naming the file
+otherwise. Every problem with a file raises :class:`~labctl.core.errors.InputError` naming the file
 and, where it applies, the point (node) and the data set.
 
 pyuff and numpy are imported inside the functions (this module may be imported cheaply).
@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 
 __all__ = [
     "FUNC_KINDS",

@@ -32,7 +32,7 @@ def with_ext(stem: Path, ext: str) -> Path:
 
 def check_format(fmt: str) -> str:
     """Validate a ``--figure-format`` value."""
-    from labctl.errors import InputError
+    from labctl.core.errors import InputError
 
     fmt = fmt.lower().lstrip(".")
     if fmt not in FORMATS:

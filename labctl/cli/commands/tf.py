@@ -7,7 +7,7 @@ from typing import Any
 
 import typer
 
-from labctl.commands.common import (
+from labctl.cli.commands.common import (
     BENCH_OPTION,
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
@@ -17,7 +17,7 @@ from labctl.commands.common import (
     progress_bar,
     start_run,
 )
-from labctl.commands.guard import guarded
+from labctl.cli.commands.guard import guarded
 
 #: Largest rms misfit of the fit for the model to be stored as the bench's plant.
 MAX_RMS_DB = 6.0
@@ -32,7 +32,7 @@ def bode_figure(stem: Path, fmt: str, freqs: Any, g: Any, sigma: Any, model: Any
     a CSV of the plotted data. Magnitude in dB of rad per unit u, phase in degrees."""
     import numpy as np
 
-    from labctl import plots
+    from labctl.cli import plots
 
     f = np.asarray(freqs, float)
     g = np.asarray(g, complex)
@@ -118,12 +118,12 @@ def tf_command(
 
     import numpy as np
 
-    from labctl import plots
-    from labctl.benchctx import open_bench
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
-    from labctl.errors import CriterionNotMet, InputError
-    from labctl.store import BenchState
+    from labctl.cli import plots
+    from labctl.cli.benchctx import open_bench
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
+    from labctl.core.errors import CriterionNotMet, InputError
+    from labctl.core.store import BenchState
     from procedures.tf import TfParams, measure_tf
 
     fmt = plots.check_format(figure_format)

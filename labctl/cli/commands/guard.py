@@ -9,7 +9,7 @@ from typing import Any, TypeVar
 
 import typer
 
-from labctl.errors import EXIT_INTERRUPTED, LabctlError
+from labctl.core.errors import EXIT_INTERRUPTED, LabctlError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -26,7 +26,7 @@ def guarded(func: F) -> F:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         from rich.markup import escape
 
-        from labctl.console import err
+        from labctl.cli.console import err
 
         try:
             return func(*args, **kwargs)

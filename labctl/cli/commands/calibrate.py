@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from labctl.commands.common import (
+from labctl.cli.commands.common import (
     BENCH_OPTION,
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
@@ -15,7 +15,7 @@ from labctl.commands.common import (
     progress_bar,
     start_run,
 )
-from labctl.commands.guard import guarded
+from labctl.cli.commands.guard import guarded
 
 
 def resonance_command(
@@ -33,10 +33,10 @@ def resonance_command(
     """Find the working doublet: modal frequencies, Q, split, and the operating frequency."""
     import numpy as np
 
-    from labctl import plots
-    from labctl.benchctx import open_bench
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
+    from labctl.cli import plots
+    from labctl.cli.benchctx import open_bench
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
     from procedures.resonance import ResonanceParams, find_resonance, summary
 
     fmt = plots.check_format(figure_format)
@@ -87,7 +87,7 @@ def resonance_command(
 
 
 def run_state(out: Path, bench_id: str):
-    from labctl.store import BenchState
+    from labctl.core.store import BenchState
 
     return BenchState(out, bench_id)
 
@@ -120,12 +120,12 @@ def calibrate_command(
     """Online TWR = 0 search: the travelling-wave points, the Eq. 28 line, the remap of u."""
     import numpy as np
 
-    from labctl import plots
-    from labctl.benchctx import open_bench
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
-    from labctl.errors import CriterionNotMet
-    from labctl.wavemap import ideal_twr
+    from labctl.cli import plots
+    from labctl.cli.benchctx import open_bench
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
+    from labctl.core.errors import CriterionNotMet
+    from labctl.core.wavemap import ideal_twr
     from procedures.calibrate import CalibrateParams, calibrate, check_targets, summary
     from procedures.resonance import settle_time
 
@@ -234,10 +234,10 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
     """A few captures verifying the current calibration; exit 4 when it has drifted."""
     import numpy as np
 
-    from labctl.benchctx import open_bench
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
-    from labctl.errors import CriterionNotMet
+    from labctl.cli.benchctx import open_bench
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
+    from labctl.core.errors import CriterionNotMet
     from procedures.capture import capture_current, energise
 
     loaded = resolve_bench(bench_file)

@@ -34,7 +34,7 @@ def parse_floats(text: str, option: str, count: int | None = None) -> list[float
     """Parse ``"1,0.8,0.6"`` for ``option``; InputError names the option on bad text."""
     import math
 
-    from labctl.errors import InputError
+    from labctl.core.errors import InputError
 
     try:
         values = [float(v) for v in text.replace(" ", "").split(",") if v != ""]
@@ -53,9 +53,9 @@ def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | 
     """Create the run's HDF5 file under ``out`` and say where it is (stderr)."""
     import sys
 
-    from labctl.commands.guard import state
-    from labctl.console import err
-    from labctl.store import RunStore
+    from labctl.cli.commands.guard import state
+    from labctl.cli.console import err
+    from labctl.core.store import RunStore
 
     run = RunStore(out).create(procedure, params=params, bench=bench,
                                command_line=list(sys.argv), seed=seed, links=links,
@@ -87,7 +87,7 @@ def progress_bar(total: int, label: str, *, done: int = 0, untimed_first: bool =
         TimeRemainingColumn,
     )
 
-    from labctl.console import err
+    from labctl.cli.console import err
 
     bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),

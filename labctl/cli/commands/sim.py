@@ -14,8 +14,8 @@ from typing import Any
 
 import typer
 
-from labctl.commands.common import FIGURE_FORMAT_OPTION, JSON_OPTION, OUT_OPTION
-from labctl.commands.guard import guarded
+from labctl.cli.commands.common import FIGURE_FORMAT_OPTION, JSON_OPTION, OUT_OPTION
+from labctl.cli.commands.guard import guarded
 
 app = typer.Typer(no_args_is_help=True, add_completion=False,
                   help="Squeeze-film simulator: lift and torque of the stator wave.")
@@ -60,7 +60,7 @@ def _map_points(points: list[dict[str, Any]], workers: int, label: str) -> list[
 
     from rich.progress import Progress
 
-    from labctl.console import err
+    from labctl.cli.console import err
 
     if workers <= 0:
         workers = max(1, min(4, os.cpu_count() or 1))
@@ -106,7 +106,7 @@ def solve_command(
 
     Torque is positive toward +theta; a forward wave (A_f) pushes the rotor along the wave.
     """
-    from labctl.console import emit_json, err
+    from labctl.cli.console import emit_json, err
     from sim.squeeze import solve
 
     res = solve(r_in, r_out, h0, af, ab, k, freq, mu=mu, pa=pa, nr=nr, nth=nth,
@@ -170,10 +170,10 @@ def torque_curve_command(
     """
     import numpy as np
 
-    from labctl import plots
-    from labctl.commands.common import figure_stem, start_run
-    from labctl.console import emit_json, err
-    from labctl.errors import InputError
+    from labctl.cli import plots
+    from labctl.cli.commands.common import figure_stem, start_run
+    from labctl.cli.console import emit_json, err
+    from labctl.core.errors import InputError
 
     fmt = plots.check_format(figure_format)
     if not 2 <= points <= 401:
@@ -264,10 +264,10 @@ def lift_curve_command(
     """Lift against gap at a fixed wave, and the equilibrium levitation height for --mass."""
     import numpy as np
 
-    from labctl import plots
-    from labctl.commands.common import figure_stem, start_run
-    from labctl.console import emit_json, err
-    from labctl.errors import InputError
+    from labctl.cli import plots
+    from labctl.cli.commands.common import figure_stem, start_run
+    from labctl.cli.console import emit_json, err
+    from labctl.core.errors import InputError
     from sim.squeeze import solve
 
     fmt = plots.check_format(figure_format)
@@ -387,8 +387,8 @@ def table_command(
     import sys
     import time
 
-    from labctl.console import emit_json, err
-    from labctl.errors import InputError
+    from labctl.cli.console import emit_json, err
+    from labctl.core.errors import InputError
     from sim import table as film_table
 
     if scheduler is not None:

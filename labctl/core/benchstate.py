@@ -38,7 +38,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from labctl.errors import InputError
+from labctl.core.errors import InputError
 
 STATE_SCHEMA_VERSION = 1
 STATE_DIR = "bench-state"
@@ -343,7 +343,7 @@ def entry_from_run(path: str | os.PathLike[str], role: str) -> dict[str, Any]:
         If ``path`` is not a readable run file, did not finish successfully, or does not
         provide ``role`` (the message names the option ``--<role>`` and the file).
     """
-    from labctl.store import open_run
+    from labctl.core.store import open_run
 
     check_role(role)
     rec = open_run(path)

@@ -2,7 +2,7 @@
 plane with the fitted ellipse) and Fig. 13 (TWR(u), SWR^-1(u) against the model).
 
 Each figure is written with a CSV of exactly the plotted data in long form
-(``series, ..., x, y``), like :mod:`labctl.plots`. Angles are plotted in units of pi;
+(``series, ..., x, y``), like :mod:`labctl.cli.plots`. Angles are plotted in units of pi;
 amplitudes in micrometres (the CSVs keep SI metres).
 """
 
@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.plots import pyplot, save
+from labctl.cli.plots import pyplot, save
 
 __all__ = ["MAX_PANELS", "circumference_figure", "complex_plane_figure", "twr_u_figure"]
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from labctl.commands.common import (
+from labctl.cli.commands.common import (
     BENCH_OPTION,
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
@@ -14,7 +14,7 @@ from labctl.commands.common import (
     figure_stem,
     start_run,
 )
-from labctl.commands.guard import guarded
+from labctl.cli.commands.guard import guarded
 
 GAIN_HELP = "(default: the latest `labctl tune` design, else the bench's [controller])"
 
@@ -46,7 +46,7 @@ def _loop_settings(bench, state, run, kp, ki, kd, d_filter, rate) -> tuple[dict,
 
 
 def _energised(bench, state) -> None:
-    from labctl.errors import InputError
+    from labctl.core.errors import InputError
     from procedures.capture import energise
 
     if bench.fpga.path is None:
@@ -76,12 +76,12 @@ def step_test_command(
     """Closed-loop position step(s) on the FPGA's PID (section 4.4, Fig. 17) and their metrics."""
     import math
 
-    from labctl import plots
-    from labctl.benchctx import open_bench
-    from labctl.commands.common import parse_floats
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
-    from labctl.store import BenchState
+    from labctl.cli import plots
+    from labctl.cli.benchctx import open_bench
+    from labctl.cli.commands.common import parse_floats
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
+    from labctl.core.store import BenchState
     from procedures.steptest import StepParams, run_steps
 
     fmt = plots.check_format(figure_format)
@@ -146,11 +146,11 @@ def move_command(
 
     import numpy as np
 
-    from labctl.benchctx import open_bench
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
-    from labctl.errors import CriterionNotMet, InputError
-    from labctl.store import BenchState
+    from labctl.cli.benchctx import open_bench
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
+    from labctl.core.errors import CriterionNotMet, InputError
+    from labctl.core.store import BenchState
 
     if not math.isfinite(to_deg):
         raise InputError(f"--to-deg {to_deg!r} must be finite")

@@ -7,8 +7,8 @@ from typing import Any
 
 import typer
 
-from labctl.commands.common import BENCH_OPTION, JSON_OPTION, OUT_OPTION
-from labctl.commands.guard import guarded
+from labctl.cli.commands.common import BENCH_OPTION, JSON_OPTION, OUT_OPTION
+from labctl.cli.commands.guard import guarded
 
 app = typer.Typer(no_args_is_help=True)
 
@@ -22,8 +22,8 @@ def check(
     """Validate a bench file and explain every key: value, where it came from, unit, meaning."""
     from rich.table import Table
 
-    from labctl.config import explain, load_bench_file
-    from labctl.console import emit_json, err
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import explain, load_bench_file
 
     loaded = load_bench_file(file)
     rows = explain(loaded)
@@ -63,9 +63,9 @@ def info(
 
     A device that does not answer is named with its port (exit code 3).
     """
-    from labctl.benchctx import open_bench
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
+    from labctl.cli.benchctx import open_bench
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
 
     loaded = resolve_bench(bench)
     with open_bench(loaded, out=out) as (b, how):
@@ -123,9 +123,9 @@ def _print_info(data: dict, err: Any) -> None:
 def off(bench: Path | None = BENCH_OPTION, json_out: bool = JSON_OPTION) -> None:
     """Emergency stop: drive outputs off and amplifiers disabled at once (no ramp)."""
     from drivers.bench import emergency_off
-    from labctl.benchctx import emulated_or_real, wire_log_option
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
+    from labctl.cli.benchctx import emulated_or_real, wire_log_option
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
 
     loaded = resolve_bench(bench)
     with emulated_or_real(loaded) as (fpga_url, amp_url, _handle):

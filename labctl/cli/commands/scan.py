@@ -13,7 +13,7 @@ from typing import Any
 import typer
 from typer.core import TyperGroup
 
-from labctl.commands.common import (
+from labctl.cli.commands.common import (
     BENCH_OPTION,
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
@@ -22,7 +22,7 @@ from labctl.commands.common import (
     parse_floats,
     start_run,
 )
-from labctl.commands.guard import guarded
+from labctl.cli.commands.guard import guarded
 
 _DEFAULT = "process"
 
@@ -128,13 +128,13 @@ def process_command(
     import numpy as np
     from rich.table import Table
 
-    from labctl import plots, scanplots
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err, warn
-    from labctl.errors import InputError
-    from labctl.scanio import read_scan
-    from labctl.wavemap import EQ27, Line
-    from labctl.waves import check_wavenumber
+    from labctl.cli import plots, scanplots
+    from labctl.cli.console import emit_json, err, warn
+    from labctl.core.config import resolve_bench
+    from labctl.core.errors import InputError
+    from labctl.core.scanio import read_scan
+    from labctl.core.wavemap import EQ27, Line
+    from labctl.core.waves import check_wavenumber
     from procedures.scan import process_scan, summary
 
     fmt = plots.check_format(figure_format)
@@ -348,10 +348,10 @@ def synth_command(
     """Write a synthetic scan of the modelled ring with planted truth (UFF 58 or CSV)."""
     import math
 
-    from labctl.config import resolve_bench
-    from labctl.console import emit_json, err
-    from labctl.errors import InputError
-    from labctl.wavemap import EQ27, Line
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
+    from labctl.core.errors import InputError
+    from labctl.core.wavemap import EQ27, Line
     from sim.scan_synth import SynthSpec, synthesize, write_scan
 
     loaded = resolve_bench(bench)
