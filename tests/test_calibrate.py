@@ -15,9 +15,10 @@ import pytest
 
 from drivers.bench import SerialBench
 from labctl.cli.benchctx import emulated_or_real
+from labctl.core.benchstate import BenchState
 from labctl.core.config import parse_bench
 from labctl.core.errors import HardwareError
-from labctl.core.store import BenchState, RunStore, open_run
+from labctl.core.store import RunStore, open_run
 from labctl.core.wavemap import ideal_twr
 from procedures.calibrate import CalibrateParams, calibrate, check_targets
 from procedures.capture import capture_current

@@ -21,14 +21,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from labctl import __version__
-from labctl.core.benchstate import emulated_bench_id, fpga_bench_id, to_jsonable
+from labctl.core.benchstate import BenchState, emulated_bench_id, fpga_bench_id
 from labctl.core.errors import InputError
+from labctl.core.jsonable import to_jsonable
 from labctl.core.store import (
     SCHEMA_VERSION,
-    BenchState,
     RunAborted,
     RunStore,
     check_units,
+    entry_from_run,
     list_runs,
     open_run,
 )
@@ -542,7 +543,7 @@ def test_provide_updates_state_only_on_success_and_override(tmp_path: Path) -> N
     rec = open_run(sweep.path)
     assert rec.links["calibration"] == cal.path  # the last use() of the role wins
     assert open_run(cal.path).provides == {"calibration": {"c2": 0.5}}
-    assert state.resolve("calibration", override=cal2.path)["source"] == str(cal2.path)
+    assert entry_from_run(cal2.path, "calibration")["source"] == str(cal2.path)
 
 
 def test_bench_ids() -> None:

@@ -8,8 +8,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from labctl.core.benchstate import BenchState
 from labctl.core.config import parse_bench
-from labctl.core.store import BenchState, RunStore, open_run
+from labctl.core.store import RunStore, open_run
 from labctl.core.wavemap import EQ27
 from procedures.sweep import SweepParams, sweep
 

@@ -209,7 +209,7 @@ def test_losing_the_link_during_a_step_stops_the_outputs(tuned) -> None:
 
 def test_cli_tune_stores_the_controller_and_verifies(tmp_path, tuned) -> None:
     """`labctl tune --verify` from plant and friction roles; step-test then uses it."""
-    from labctl.core.store import BenchState
+    from labctl.core.benchstate import BenchState
 
     bench = tmp_path / "b.toml"
     bench.write_text(IDEAL_RING)

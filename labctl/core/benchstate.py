@@ -14,23 +14,20 @@ Each entry (role) is the value a run produced plus the run file it came from::
     }
 
 Later procedures read an entry with :meth:`BenchState.get`; a ``--calibration RUN`` style option
-overrides it through :meth:`BenchState.resolve`, which reads the value the given run file
-*provides* (``/entry/provides/<role>``). Writes are atomic (temporary file + ``os.replace``) and
+overrides it with the value the given run file *provides* (``/entry/provides/<role>``), which
+the run store's ``Run.use`` reads. Writes are atomic (temporary file + ``os.replace``) and
 serialised between processes with an advisory lock, so a killed or concurrent writer never
 leaves a half-written state file.
 
-This module imports only the standard library (numpy values are converted by duck typing), so
-config code can compute bench ids cheaply.
+This module imports only the standard library, so config code can compute bench ids cheaply.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import datetime as _dt
 import hashlib
 import json
-import math
 import os
 import re
 import tempfile
@@ -39,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from labctl.core.errors import InputError
+from labctl.core.jsonable import to_jsonable
 
 STATE_SCHEMA_VERSION = 1
 STATE_DIR = "bench-state"
@@ -47,54 +45,6 @@ RESERVED_KEYS = ("source", "source_relative", "time")
 
 _BENCH_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 _ROLE_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
-
-
-def to_jsonable(obj: Any, where: str = "value") -> Any:
-    """Convert ``obj`` into strict-JSON values (the form run files and state files store).
-
-    Conventions (documented in docs/runfile.md): numpy scalars and arrays become Python numbers
-    and nested lists; NaN and +-inf become ``null`` (strict JSON has no NaN; null means
-    "undefined"); complex numbers become ``{"re": x, "im": y}``; paths, dates and dataclasses
-    become strings / ISO 8601 strings / dicts; tuples and sets become lists.
-
-    Parameters
-    ----------
-    obj
-        The value to convert.
-    where
-        Where the value sits (for the error message), e.g. ``"results['minima']"``.
-
-    Raises
-    ------
-    TypeError
-        For a value with no JSON form (the message names ``where``).
-    """
-    if obj is None or isinstance(obj, (bool, str)):
-        return obj
-    if isinstance(obj, int):
-        return obj
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, complex):
-        return {"re": to_jsonable(obj.real), "im": to_jsonable(obj.imag)}
-    if isinstance(obj, Mapping):
-        return {str(k): to_jsonable(v, f"{where}[{k!r}]") for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, set, frozenset)):
-        items = sorted(obj, key=repr) if isinstance(obj, (set, frozenset)) else obj
-        return [to_jsonable(v, f"{where}[{i}]") for i, v in enumerate(items)]
-    if isinstance(obj, os.PathLike):
-        return os.fspath(obj)
-    if isinstance(obj, (_dt.datetime, _dt.date)):
-        return obj.isoformat()
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return to_jsonable(dataclasses.asdict(obj), where)
-    if isinstance(obj, bytes):
-        return obj.decode("utf-8", errors="replace")
-    if hasattr(obj, "tolist") and hasattr(obj, "dtype"):  # numpy scalar or array
-        if getattr(obj.dtype, "kind", "") == "V":
-            raise TypeError(f"{where}: numpy dtype {obj.dtype} has no JSON form")
-        return to_jsonable(obj.tolist(), where)
-    raise TypeError(f"{where}: {type(obj).__name__} has no JSON form (value {obj!r:.80})")
 
 
 def _utc_now() -> str:
@@ -314,51 +264,3 @@ class BenchState:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
             raise
-
-    # -- overrides ----------------------------------------------------------------------------
-    def resolve(self, role: str, override: str | os.PathLike[str] | None = None
-                ) -> dict[str, Any] | None:
-        """The entry to use for ``role``: from run file ``override`` if given, else current.
-
-        This is what a ``--calibration RUN`` (``--plant-model RUN``, ...) option calls.
-
-        Raises
-        ------
-        InputError
-            If ``override`` is not a readable run file, did not finish successfully, or
-            does not provide ``role``.
-        """
-        check_role(role)
-        if override is None:
-            return self.get(role)
-        return entry_from_run(override, role)
-
-
-def entry_from_run(path: str | os.PathLike[str], role: str) -> dict[str, Any]:
-    """The value run file ``path`` provides for ``role``, as a bench-state style entry.
-
-    Raises
-    ------
-    InputError
-        If ``path`` is not a readable run file, did not finish successfully, or does not
-        provide ``role`` (the message names the option ``--<role>`` and the file).
-    """
-    from labctl.core.store import open_run
-
-    check_role(role)
-    rec = open_run(path)
-    option = "--" + role.replace("_", "-")
-    if rec.status != "success":
-        raise InputError(
-            f"{option} {path}: that run's status is '{rec.status}', not 'success'",
-            hint=f"pass a run that finished successfully (labctl runs list {rec.path.parent})",
-        )
-    if role not in rec.provides:
-        offers = ", ".join(sorted(rec.provides)) or "nothing"
-        raise InputError(f"{option} {path}: that '{rec.procedure}' run provides no '{role}'",
-                         hint=f"it provides: {offers}")
-    entry = dict(rec.provides[role])
-    when = rec.end_utc or rec.start_utc
-    entry["source"] = str(rec.path)
-    entry["time"] = when.isoformat() if when else None
-    return entry

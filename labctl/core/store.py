@@ -56,15 +56,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from labctl import __version__
-from labctl.core.benchstate import (
-    BenchState,
-    check_role,
-    emulated_bench_id,
-    entry_from_run,
-    fpga_bench_id,
-    to_jsonable,
-)
+from labctl.core.benchstate import BenchState, check_role
 from labctl.core.errors import InputError, LabctlError
+from labctl.core.jsonable import to_jsonable
 
 if TYPE_CHECKING:  # pragma: no cover
     import h5py
@@ -73,7 +67,6 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = [
     "SCHEMA_VERSION",
     "AttachedFile",
-    "BenchState",
     "DatasetInfo",
     "GroupInfo",
     "Run",
@@ -81,11 +74,9 @@ __all__ = [
     "RunRecord",
     "RunStore",
     "Stream",
-    "emulated_bench_id",
-    "fpga_bench_id",
+    "entry_from_run",
     "list_runs",
     "open_run",
-    "to_jsonable",
 ]
 
 #: Version of the file layout described in docs/runfile.md. Bump it (and document the change)
@@ -1584,3 +1575,31 @@ def list_runs(directory: str | os.PathLike[str]) -> list[RunRecord]:
         return (t.timestamp(), r.path.name)
 
     return sorted(records, key=key)
+
+
+def entry_from_run(path: str | os.PathLike[str], role: str) -> dict[str, Any]:
+    """The value run file ``path`` provides for ``role``, as a bench-state style entry.
+
+    Raises
+    ------
+    InputError
+        If ``path`` is not a readable run file, did not finish successfully, or does not
+        provide ``role`` (the message names the option ``--<role>`` and the file).
+    """
+    check_role(role)
+    rec = open_run(path)
+    option = "--" + role.replace("_", "-")
+    if rec.status != "success":
+        raise InputError(
+            f"{option} {path}: that run's status is '{rec.status}', not 'success'",
+            hint=f"pass a run that finished successfully (labctl runs list {rec.path.parent})",
+        )
+    if role not in rec.provides:
+        offers = ", ".join(sorted(rec.provides)) or "nothing"
+        raise InputError(f"{option} {path}: that '{rec.procedure}' run provides no '{role}'",
+                         hint=f"it provides: {offers}")
+    entry = dict(rec.provides[role])
+    when = rec.end_utc or rec.start_utc
+    entry["source"] = str(rec.path)
+    entry["time"] = when.isoformat() if when else None
+    return entry

@@ -87,7 +87,7 @@ def resonance_command(
 
 
 def run_state(out: Path, bench_id: str):
-    from labctl.core.store import BenchState
+    from labctl.core.benchstate import BenchState
 
     return BenchState(out, bench_id)
 

@@ -80,8 +80,8 @@ def step_test_command(
     from labctl.cli.benchctx import open_bench
     from labctl.cli.commands.common import parse_floats
     from labctl.cli.console import emit_json, err
+    from labctl.core.benchstate import BenchState
     from labctl.core.config import resolve_bench
-    from labctl.core.store import BenchState
     from procedures.steptest import StepParams, run_steps
 
     fmt = plots.check_format(figure_format)
@@ -148,9 +148,9 @@ def move_command(
 
     from labctl.cli.benchctx import open_bench
     from labctl.cli.console import emit_json, err
+    from labctl.core.benchstate import BenchState
     from labctl.core.config import resolve_bench
     from labctl.core.errors import CriterionNotMet, InputError
-    from labctl.core.store import BenchState
 
     if not math.isfinite(to_deg):
         raise InputError(f"--to-deg {to_deg!r} must be finite")

@@ -68,9 +68,10 @@ def sweep_command(
     from labctl.cli import plots
     from labctl.cli.benchctx import open_bench
     from labctl.cli.console import emit_json, err
+    from labctl.core.benchstate import BenchState
     from labctl.core.config import resolve_bench
     from labctl.core.errors import InputError
-    from labctl.core.store import BenchState, open_run
+    from labctl.core.store import open_run
     from procedures.sweep import SweepParams, resume_state
 
     fmt = plots.check_format(figure_format)

@@ -121,9 +121,9 @@ def tf_command(
     from labctl.cli import plots
     from labctl.cli.benchctx import open_bench
     from labctl.cli.console import emit_json, err
+    from labctl.core.benchstate import BenchState
     from labctl.core.config import resolve_bench
     from labctl.core.errors import CriterionNotMet, InputError
-    from labctl.core.store import BenchState
     from procedures.tf import TfParams, measure_tf
 
     fmt = plots.check_format(figure_format)

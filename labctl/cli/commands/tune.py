@@ -81,9 +81,10 @@ def tune_command(
     from labctl.cli.commands.common import parse_floats
     from labctl.cli.commands.control import _energised
     from labctl.cli.console import emit_json, err
+    from labctl.core.benchstate import BenchState
     from labctl.core.config import resolve_bench
     from labctl.core.errors import CriterionNotMet, InputError
-    from labctl.core.store import BenchState, open_run
+    from labctl.core.store import open_run
     from procedures.tune import (
         HAND_TUNED,
         TuneParams,
