@@ -64,7 +64,7 @@ from drivers.bench import SerialBench  # noqa: E402
 from labctl.cli.benchctx import emulated_or_real  # noqa: E402
 from labctl.core.config import parse_bench  # noqa: E402
 from labctl.core.errors import LabctlError  # noqa: E402
-from labctl.core.store import RunStore  # noqa: E402
+from labctl.core.store.writer import RunStore  # noqa: E402
 from labctl.core.wavemap import ideal_twr  # noqa: E402
 from procedures.calibrate import CalibrateParams, calibrate, check_targets  # noqa: E402
 from procedures.capture import capture_current  # noqa: E402

@@ -18,7 +18,8 @@ from labctl.cli.benchctx import emulated_or_real
 from labctl.core.benchstate import BenchState
 from labctl.core.config import parse_bench
 from labctl.core.errors import HardwareError
-from labctl.core.store import RunStore, open_run
+from labctl.core.store.reader import open_run
+from labctl.core.store.writer import RunStore
 from labctl.core.wavemap import ideal_twr
 from procedures.calibrate import CalibrateParams, calibrate, check_targets
 from procedures.capture import capture_current

@@ -6,7 +6,7 @@ import base64
 import json
 import re
 
-from labctl.core.store import RunStore
+from labctl.core.store.writer import RunStore
 
 from .conftest import run_labctl
 

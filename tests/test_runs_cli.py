@@ -14,7 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from labctl.cli.commands.runs import app
-from labctl.core.store import RunStore
+from labctl.core.store.writer import RunStore
 
 ROOT = Path(__file__).resolve().parents[1]
 

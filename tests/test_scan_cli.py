@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from labctl.cli.app import app
 from labctl.core.scanio import Node, ScanRecord, parse_unit, write_uff
-from labctl.core.store import open_run
+from labctl.core.store.reader import open_run
 
 from .conftest import ROOT, run_labctl
 

@@ -72,7 +72,7 @@ def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
     import json
     from pathlib import Path
 
-    from labctl.core.store import open_run
+    from labctl.core.store.reader import open_run
 
     from .conftest import run_labctl
     from .test_calibrate import IDEAL_RING

@@ -24,15 +24,9 @@ from labctl import __version__
 from labctl.core.benchstate import BenchState, emulated_bench_id, fpga_bench_id
 from labctl.core.errors import InputError
 from labctl.core.jsonable import to_jsonable
-from labctl.core.store import (
-    SCHEMA_VERSION,
-    RunAborted,
-    RunStore,
-    check_units,
-    entry_from_run,
-    list_runs,
-    open_run,
-)
+from labctl.core.store.hdf5 import SCHEMA_VERSION, check_units
+from labctl.core.store.reader import entry_from_run, list_runs, open_run
+from labctl.core.store.writer import RunAborted, RunStore
 
 ROOT = Path(__file__).resolve().parents[1]
 WRITER = ROOT / "tests" / "helpers" / "kill_writer.py"

@@ -15,7 +15,8 @@ import pytest
 
 from drivers.encoder import EncoderLog
 from labctl.core.errors import InputError
-from labctl.core.store import RunStore, open_run
+from labctl.core.store.reader import open_run
+from labctl.core.store.writer import RunStore
 from labctl.core.wavemap import EQ27
 from procedures.friction import (
     dead_zone,

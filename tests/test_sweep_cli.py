@@ -10,7 +10,8 @@ import numpy as np
 
 from labctl.core.benchstate import BenchState
 from labctl.core.config import parse_bench
-from labctl.core.store import RunStore, open_run
+from labctl.core.store.reader import open_run
+from labctl.core.store.writer import RunStore
 from labctl.core.wavemap import EQ27
 from procedures.sweep import SweepParams, sweep
 

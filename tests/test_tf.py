@@ -22,7 +22,7 @@ from drivers.bench import SerialBench
 from labctl.cli.benchctx import emulated_or_real
 from labctl.core.config import parse_bench
 from labctl.core.errors import InputError
-from labctl.core.store import RunStore
+from labctl.core.store.writer import RunStore
 from procedures.calibrate import CalibrateParams, calibrate
 from procedures.tf import TfParams, demodulate, measure_tf
 

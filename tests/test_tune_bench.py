@@ -21,7 +21,7 @@ import pytest
 from drivers.bench import SerialBench
 from labctl.core.config import BUILTIN_BENCH, parse_bench
 from labctl.core.errors import HardwareError
-from labctl.core.store import RunStore
+from labctl.core.store.writer import RunStore
 from procedures.calibrate import CalibrateParams, calibrate
 from procedures.capture import capture_current, energise
 from procedures.frf_fit import FrfModel

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from labctl.core.store import RunStore
+from labctl.core.store.writer import RunStore
 
 
 def main() -> None:

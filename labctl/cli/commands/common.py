@@ -55,7 +55,7 @@ def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | 
 
     from labctl.cli.commands.guard import state
     from labctl.cli.console import err
-    from labctl.core.store import RunStore
+    from labctl.core.store.writer import RunStore
 
     run = RunStore(out).create(procedure, params=params, bench=bench,
                                command_line=list(sys.argv), seed=seed, links=links,

@@ -61,7 +61,7 @@ def select_runs(paths: list[Path]) -> list:
         A path that is neither a run file nor a directory holding one.
     """
     from labctl.core.errors import InputError
-    from labctl.core.store import list_runs, open_run
+    from labctl.core.store.reader import list_runs, open_run
 
     out = []
     for p in paths:

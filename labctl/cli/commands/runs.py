@@ -113,7 +113,7 @@ def list_(
 ) -> None:
     """List the runs in DIR: procedure, start time, status, duration, key results."""
     from labctl.cli.console import emit_json, err
-    from labctl.core.store import list_runs
+    from labctl.core.store.reader import list_runs
 
     if directory is None and not Path("runs").exists():
         records = []  # no run yet in the default place: an empty list, not an error
@@ -164,7 +164,7 @@ def show(
 ) -> None:
     """Show everything about one run: provenance, parameters, results, links, datasets."""
     from labctl.cli.console import emit_json, err
-    from labctl.core.store import open_run
+    from labctl.core.store.reader import open_run
 
     rec = open_run(run)
     if json_out:

@@ -71,7 +71,7 @@ def sweep_command(
     from labctl.core.benchstate import BenchState
     from labctl.core.config import resolve_bench
     from labctl.core.errors import InputError
-    from labctl.core.store import open_run
+    from labctl.core.store.reader import open_run
     from procedures.sweep import SweepParams, resume_state
 
     fmt = plots.check_format(figure_format)

@@ -84,7 +84,7 @@ def tune_command(
     from labctl.core.benchstate import BenchState
     from labctl.core.config import resolve_bench
     from labctl.core.errors import CriterionNotMet, InputError
-    from labctl.core.store import open_run
+    from labctl.core.store.reader import open_run
     from procedures.tune import (
         HAND_TUNED,
         TuneParams,
