@@ -63,8 +63,9 @@ from typing import Any
 
 import numpy as np
 
+from labctl.core.config import check_emulator
 from labctl.core.errors import InputError
-from labctl.core.waves import actuator_angles, check_wavenumber
+from labctl.core.waves import actuator_angles
 
 G_ACCEL = 9.80665
 #: largest physics step, s (the loop rate sets smaller ones)
@@ -143,37 +144,23 @@ def plant_params(params: dict[str, Any], stator: dict[str, Any]) -> PlantParams:
     Raises
     ------
     InputError
-        A combination the schema cannot check alone (e.g. a zero frequency the two-inertia
+        From :func:`labctl.core.config.check_emulator`, the bench file's validator: a
+        combination the schema cannot check key by key (e.g. a zero frequency the two-inertia
         model cannot produce, stiction below Coulomb friction).
     """
-    from labctl.core.config import SCHEMA
-
-    def section(name: str) -> dict[str, Any]:
-        defaults = {k: v.default for k, v in SCHEMA["emulator"][name].items()}  # type: ignore
-        return {**defaults, **params.get(name, {})}
-
+    check_emulator(params, stator)
+    ring, sens, amp = params["ring"], params["sensors"], params["amplifiers"]
+    rot, tor, film = params["rotor"], params["torsion"], params["film"]
     n = int(stator.get("n", 3))
     k = int(stator.get("k", 11))
-    check_wavenumber(n, k)
     act = params.get("actuators", {})
     gains = tuple(float(g) for g in act.get("gains", [1.0] * n))
     lags = tuple(math.radians(float(x)) for x in act.get("phase_lags_deg", [0.0] * n))
-    if len(gains) != n or len(lags) != n:
-        raise InputError(f"emulator.actuators: {len(gains)} gains and {len(lags)} phase lags "
-                         f"for n = {n} actuators", hint="give one value per actuator")
-    ring, sens, amp = section("ring"), section("sensors"), section("amplifiers")
-    rot, tor, film, = section("rotor"), section("torsion"), section("film")
     seed = int(params.get("seed", 0))
     f0 = float(stator.get("nominal_freq_Hz", 28000.0)) + ring["freq_offset_Hz"]
     f1, f2 = f0 - ring["split_Hz"] / 2.0, f0 + ring["split_Hz"] / 2.0
-    if min(f1, f2) <= 0:
-        raise InputError(f"emulator.ring: doublet frequencies {f1:g}, {f2:g} Hz must be > 0")
     rng = np.random.default_rng([seed, 1])
     sensor_gains = tuple(float(x) for x in 1.0 + ring_draw(rng, n) * sens["gain_error"])
-    if rot["stiction_Nm"] < rot["c0_Nm"]:
-        raise InputError(f"emulator.rotor.stiction_Nm = {rot['stiction_Nm']:g} N m is below "
-                         f"c0_Nm = {rot['c0_Nm']:g} N m",
-                         hint="the breakaway torque is at least the Coulomb friction")
     J = float(rot["inertia_kg_m2"])
     ratio = float(tor["inertia_ratio"])
     j1, j2 = J * (1.0 - ratio), J * ratio
@@ -183,16 +170,9 @@ def plant_params(params: dict[str, Any], stator: dict[str, Any]) -> PlantParams:
     fz = float(tor["zero_freq_Hz"])
     if fz == 0.0:
         beta = 1.0
-    else:
+    else:  # >= 0: check_emulator refused a zero the two-inertia model cannot produce
         wz = 2.0 * math.pi * fz
         beta = 1.0 - k_t / (wz * wz * j2)
-        if beta < 0.0:
-            fz_min = tor["pole_freq_Hz"] * math.sqrt(1.0 - ratio)
-            raise InputError(
-                f"emulator.torsion.zero_freq_Hz = {fz:g} Hz is below {fz_min:.4g} Hz, the "
-                "lowest zero of the two-inertia model (encoder on the disk) for this "
-                "pole_freq_Hz and inertia_ratio",
-                hint="raise zero_freq_Hz, or set it to 0 for an encoder on the hub (no zero)")
     return PlantParams(
         n=n, k=k, r_in=float(stator.get("r_in_m", 0.05)), r_out=float(stator.get("r_out_m", 0.075)),
         nominal_freq=float(stator.get("nominal_freq_Hz", 28000.0)), gains=gains, lags=lags,

@@ -12,7 +12,9 @@ A bench file has these sections (every key optional unless marked required):
 
 A file with ``[emulator]`` and no ``[ports]`` is an emulated bench; one with ``[ports]`` is a
 real bench; both at once is an error. Unknown keys, wrong types and out-of-range values are
-errors naming the file and the key.
+errors naming the file and the key. This module is the one validator of a bench file: the
+ranges of the FPGA's documented limits (:mod:`labctl.core.fpgalimits`) and the checks of the
+``[emulator]`` section that need several keys at once (:func:`check_emulator`) included.
 """
 
 from __future__ import annotations
@@ -20,11 +22,13 @@ from __future__ import annotations
 import difflib
 import math
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labctl.core.errors import ConfigError
+from labctl.core.errors import ConfigError, InputError
+from labctl.core.fpgalimits import D_FILTER_HZ, DRIVE_FREQ_HZ, LOOP_GAIN_MAX, LOOP_RATE_HZ
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -58,8 +62,8 @@ SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
         "r_in_m": Key("float", 0.050, "inner radius of the annulus", "m", min=0, open_min=True),
         "r_out_m": Key("float", 0.075, "outer radius of the annulus", "m", min=0, open_min=True),
         "thickness_m": Key("float", 0.005, "annulus thickness", "m", min=0, open_min=True),
-        "nominal_freq_Hz": Key("float", 28000.0, "nominal drive frequency", "Hz", min=1000,
-                               max=200000),
+        "nominal_freq_Hz": Key("float", 28000.0, "nominal drive frequency", "Hz",
+                               min=DRIVE_FREQ_HZ[0], max=DRIVE_FREQ_HZ[1]),
     },
     "ports": {
         "fpga": Key("str", None, "pyserial URL of the FPGA board (required on a real bench)"),
@@ -83,13 +87,14 @@ SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
     "controller": {
         # defaults: the paper-like hand-tuned PID of docs/control.md (overshoot and a friction
         # steady-state error, as in the paper's Fig. 17); `labctl tune` designs a better one
-        "kp": Key("float", 2.0, "proportional gain", "1/rad", min=0),
-        "ki": Key("float", 0.5, "integral gain", "1/(rad s)", min=0),
-        "kd": Key("float", 1.5, "derivative gain", "s/rad", min=0),
-        "derivative_filter_Hz": Key("float", 50.0, "derivative low-pass corner", "Hz", min=0,
-                                    open_min=True),
-        "loop_rate_Hz": Key("float", 1000.0, "position-loop rate on the FPGA", "Hz", min=10,
-                            max=20000),
+        "kp": Key("float", 2.0, "proportional gain", "1/rad", min=0, max=LOOP_GAIN_MAX),
+        "ki": Key("float", 0.5, "integral gain", "1/(rad s)", min=0, max=LOOP_GAIN_MAX),
+        "kd": Key("float", 1.5, "derivative gain", "s/rad", min=0, max=LOOP_GAIN_MAX),
+        "derivative_filter_Hz": Key("float", 50.0, "derivative low-pass corner (below "
+                                    "loop_rate_Hz / 2)", "Hz", min=D_FILTER_HZ[0],
+                                    max=D_FILTER_HZ[1]),
+        "loop_rate_Hz": Key("float", 1000.0, "position-loop rate on the FPGA", "Hz",
+                            min=LOOP_RATE_HZ[0], max=LOOP_RATE_HZ[1]),
         "u_limit": Key("float", 1.0, "output limit |u|", "1", min=0, max=1, open_min=True),
     },
     "emulator": {
@@ -380,6 +385,17 @@ def parse_bench(text: str, source: str) -> LoadedBench:
         check_wavenumber(n, st["k"])
     except Exception as exc:
         raise ConfigError(str(exc), path=source, key="stator.k") from None
+    ctl = sections["controller"]
+    if ctl["derivative_filter_Hz"] >= ctl["loop_rate_Hz"] / 2:
+        raise ConfigError(f"{ctl['derivative_filter_Hz']!r} is out of range: must be below "
+                          f"loop_rate_Hz / 2 = {ctl['loop_rate_Hz'] / 2:g} Hz (the FPGA's "
+                          "Nyquist frequency)", path=source,
+                          key="controller.derivative_filter_Hz")
+    if has_emu:
+        try:
+            check_emulator(sections["emulator"], st)
+        except InputError as exc:
+            raise ConfigError(exc.message, path=source, hint=exc.hint) from None
     if has_ports and not sections["ports"].get("fpga"):
         raise ConfigError("a real bench needs the FPGA's port", path=source, key="ports.fpga",
                           hint='e.g. fpga = "/dev/ttyUSB0" or "socket://127.0.0.1:5025"')
@@ -389,6 +405,57 @@ def parse_bench(text: str, source: str) -> LoadedBench:
     )
     emulator = EmulatorSpec(sections["emulator"], dict(raw["emulator"])) if has_emu else None
     return LoadedBench(config, emulator, explicit)
+
+
+def check_emulator(params: Mapping[str, Any], stator: Mapping[str, Any]) -> None:
+    """The checks of an ``[emulator]`` section that need several keys (and the stator) at once.
+
+    ``params`` is the section with defaults filled (``EmulatorSpec.params``), ``stator`` the
+    bench's ``[stator]`` table. :func:`parse_bench` runs them on every bench file; the
+    emulator's plant (``sim.plant.plant_params``) builds only from a section they accept.
+
+    Raises
+    ------
+    InputError
+        A combination the plant cannot build: actuator lists of the wrong length, a doublet
+        frequency <= 0 Hz, stiction below Coulomb friction, or a zero frequency the two-inertia
+        model cannot produce.
+    """
+    from labctl.core.waves import check_wavenumber  # light: numpy only
+
+    n = int(stator.get("n", 3))
+    check_wavenumber(n, int(stator.get("k", 11)))
+    act = params.get("actuators", {})
+    gains, lags = act.get("gains", [1.0] * n), act.get("phase_lags_deg", [0.0] * n)
+    if len(gains) != n or len(lags) != n:
+        raise InputError(f"emulator.actuators: {len(gains)} gains and {len(lags)} phase lags "
+                         f"for n = {n} actuators", hint="give one value per actuator")
+    ring, rot, tor = params["ring"], params["rotor"], params["torsion"]
+    f0 = float(stator.get("nominal_freq_Hz", 28000.0)) + ring["freq_offset_Hz"]
+    f1, f2 = f0 - ring["split_Hz"] / 2.0, f0 + ring["split_Hz"] / 2.0
+    if min(f1, f2) <= 0:
+        raise InputError(f"emulator.ring: doublet frequencies {f1:g}, {f2:g} Hz must be > 0")
+    if rot["stiction_Nm"] < rot["c0_Nm"]:
+        raise InputError(f"emulator.rotor.stiction_Nm = {rot['stiction_Nm']:g} N m is below "
+                         f"c0_Nm = {rot['c0_Nm']:g} N m",
+                         hint="the breakaway torque is at least the Coulomb friction")
+    fz = float(tor["zero_freq_Hz"])
+    if fz == 0.0:
+        return
+    # the plant's own formulas (sim/plant.py), so both agree at the boundary to the last bit
+    J = float(rot["inertia_kg_m2"])
+    ratio = float(tor["inertia_ratio"])
+    j1, j2 = J * (1.0 - ratio), J * ratio
+    wp = 2.0 * math.pi * tor["pole_freq_Hz"]
+    k_t = wp * wp * j1 * j2 / J
+    wz = 2.0 * math.pi * fz
+    if 1.0 - k_t / (wz * wz * j2) < 0.0:
+        fz_min = tor["pole_freq_Hz"] * math.sqrt(1.0 - ratio)
+        raise InputError(
+            f"emulator.torsion.zero_freq_Hz = {fz:g} Hz is below {fz_min:.4g} Hz, the "
+            "lowest zero of the two-inertia model (encoder on the disk) for this "
+            "pole_freq_Hz and inertia_ratio",
+            hint="raise zero_freq_Hz, or set it to 0 for an encoder on the hub (no zero)")
 
 
 def load_bench_file(path: Path) -> LoadedBench:
