@@ -507,5 +507,5 @@ def explain(loaded: LoadedBench) -> list[dict[str, Any]]:
     for sec, vals in values.items():
         if sec == "ports" and loaded.emulator is not None:
             continue
-        walk(sec, SCHEMA[sec], vals)  # type: ignore[arg-type]
+        walk(sec, SCHEMA[sec], vals)
     return rows

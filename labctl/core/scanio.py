@@ -488,7 +488,7 @@ def read_csv(path: str | Path) -> ScanFile:
         for c in ("re", "im"):
             if c not in idx:
                 raise InputError(f"{p}: phasor CSV needs columns 're' and 'im'")
-        dt = None
+        dt = t0 = math.nan  # a phasor CSV has no time axis
     else:
         sample_cols = [j for j, c in enumerate(header) if re.fullmatch(r"s\d+", c)]
         if len(sample_cols) < 4:
@@ -640,7 +640,7 @@ def write_uff(path: str | Path, nodes: list[Node], records: list[ScanRecord], *,
         sets.append(d)
     # pyuff re-scans the whole file after every data set it writes (quadratic in the number
     # of points); skip that while writing and refresh once at the end.
-    uff.refresh = lambda: True  # type: ignore[method-assign]
+    uff.refresh = lambda: True
     try:
         uff.write_sets(sets, mode="overwrite")
     except Exception as exc:  # pragma: no cover - pyuff's bare Exception

@@ -88,9 +88,13 @@ def check_name(name: str, what: str) -> str:
 def fixed_text(items: str | Sequence[str]) -> Any:
     import numpy as np
 
-    encoded = ([s.encode("utf-8") for s in items] if not isinstance(items, str)
-               else items.encode("utf-8"))
-    longest = max([len(b) for b in encoded] or [1]) if not isinstance(items, str) else len(encoded)
+    encoded: bytes | list[bytes]
+    if isinstance(items, str):
+        encoded = items.encode("utf-8")
+        longest = len(encoded)
+    else:
+        encoded = [s.encode("utf-8") for s in items]
+        longest = max([len(b) for b in encoded] or [1])
     return np.array(encoded, dtype=h5py_module().string_dtype("utf-8", max(longest, 1)))
 
 

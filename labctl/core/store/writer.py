@@ -19,7 +19,7 @@ import weakref
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from labctl import __version__
 from labctl.core.benchstate import BenchState, check_role
@@ -305,7 +305,7 @@ class Run:
                     self._sigterm_installed = True
         return self
 
-    def __exit__(self, exc_type: Any, exc: BaseException | None, tb: Any) -> bool:
+    def __exit__(self, exc_type: Any, exc: BaseException | None, tb: Any) -> Literal[False]:
         status, message = _classify(exc)
         try:
             self.close(status, message)
@@ -510,9 +510,10 @@ class Run:
                 cols[-1].shape = ()
         signal = signal or cols[0].name
         names = [c.name for c in cols]
-        for col in [signal, *axes]:
-            if col not in names:
-                raise ValueError(f"stream '{name}': '{col}' is not one of its columns {names}")
+        for wanted in [signal, *axes]:
+            if wanted not in names:
+                raise ValueError(f"stream '{name}': '{wanted}' is not one of its columns "
+                                 f"{names}")
         self._used_name(name, overwrite=False)
         g = self._entry.create_group(name, track_order=True)
         set_attr(g, "NX_class", "NXdata")
@@ -649,6 +650,7 @@ class Run:
             If ``required`` and there is none, or ``override`` is not a usable run file.
         """
         self._check_open()
+        entry: dict[str, Any] | None
         if override is not None:
             entry = entry_from_run(override, role)
         else:
