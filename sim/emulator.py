@@ -1,4 +1,4 @@
-"""Serve the emulated bench (:mod:`sim.device`) on a pseudo-terminal or a local TCP port.
+"""Serve the emulated bench (:mod:`sim.fpga_device`) on a pseudo-terminal or a local TCP port.
 
 >>> from sim.emulator import start_emulator
 >>> with start_emulator(spec, stator, port="tcp") as h:     # doctest: +SKIP
@@ -37,7 +37,7 @@ import numpy as np
 from drivers import protocol as P
 from drivers.framing import FrameDecoder, encode_frame
 from labctl.core.errors import InputError
-from sim.device import Device
+from sim.fpga_device import Device
 
 #: computing slice between two looks at the port while an operation runs, s
 SLICE_S = 0.004

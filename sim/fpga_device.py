@@ -1,4 +1,4 @@
-"""The emulated FPGA board (with its amplifier rack): protocol commands -> the plant.
+"""The emulated FPGA board: the protocol's state machine, driving the plant.
 
 :class:`Device` is the device side of docs/protocol.md, independent of any byte stream:
 :meth:`Device.handle` takes one request message (a frame payload that passed its CRC) and
@@ -13,23 +13,26 @@ tests). A long operation runs in emulated time: as fast as the computer allows
 computing time is not added to the clock afterwards. The watchdog counts wall-clock time
 since the last request frame and is held while a long operation runs.
 
-Long operations are generators stepping the plant; :meth:`Device.poll` resumes the running
-one for at most a time budget, so the serving loop keeps answering ``status``/``abort``
-between slices. One operation at a time; the state machine of protocol section 5.
+Long operations (:mod:`sim.operations`) are generators stepping the plant;
+:meth:`Device.poll` resumes the running one for at most a time budget, so the serving loop
+keeps answering ``status``/``abort`` between slices. One operation at a time; the state
+machine of protocol section 5. The amplifiers are :mod:`sim.amplifier_rack`, the loaded
+control path :mod:`sim.control_path`.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Generator
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from drivers import protocol as P
-from drivers.looplaw import LoopLaw
+from sim.amplifier_rack import AmplifierRack
+from sim.control_path import Path, PathForces, path_forces
+from sim.operations import OpBody, Operation, encoder_capture, loop_run, ns, sensor_capture
 from sim.plant import IDLE_DT, MAX_DT, Plant, PlantParams, plant_params
 
 ST = P.Status
@@ -38,8 +41,6 @@ FIRMWARE = "sim-1.0"
 CAPABILITIES = P.CAP_DRIVE | P.CAP_SENSORS | P.CAP_ENCODER | P.CAP_LOOP | P.CAP_AMPLIFIER
 #: longest long operation, device time, s
 MAX_OP_S = 3600.0
-#: fine grid of the control path used inside the loop (interpolated modal forces)
-FINE_PER_INTERVAL = 16
 
 LOOP_DEFAULTS: dict[str, Any] = dict(
     rate_hz=1000.0, kp=0.0, ki=0.0, kd=0.0, d_filter_hz=100.0, antiwindup=1, kaw=0.0,
@@ -55,59 +56,8 @@ class Refused(Exception):
         self.detail = detail
 
 
-@dataclass
-class Path:
-    """A loaded control path: amplitude and phase per channel on a uniform grid of u."""
-
-    u_min: float
-    u_max: float
-    amp: np.ndarray        # (n_points, n_channels)
-    phase: np.ndarray      # (n_points, n_channels), rad
-    crc: int
-
-    @property
-    def n_points(self) -> int:
-        return self.amp.shape[0]
-
-    def at(self, u: float) -> tuple[np.ndarray, np.ndarray]:
-        """Amplitudes and phases at u (linear interpolation; the end points hold outside)."""
-        n = self.n_points
-        x = (min(max(u, self.u_min), self.u_max) - self.u_min) / (self.u_max - self.u_min)
-        x *= n - 1
-        j = min(int(x), n - 2)
-        w = x - j
-        return ((1 - w) * self.amp[j] + w * self.amp[j + 1],
-                (1 - w) * self.phase[j] + w * self.phase[j + 1])
-
-
-@dataclass
-class Operation:
-    """A long operation and the data it keeps until the next one starts."""
-
-    op_id: int
-    cmd: P.Command
-    seq: int
-    t_start: float
-    duration: float
-    records: int
-    gen: Generator[None, None, None] | None = None
-    state: P.OpState = P.OpState.RUNNING
-    status: ST = ST.OK
-    data: list = field(default_factory=list)
-    wall_start: float = 0.0
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def running(self) -> bool:
-        return self.state == P.OpState.RUNNING
-
-
-def _ns(t: float) -> int:
-    return max(0, int(round(t * 1e9)))
-
-
 class Device:
-    """The emulated FPGA board and amplifier rack on one port.
+    """The emulated FPGA board (and its amplifier rack) on one port.
 
     Parameters
     ----------
@@ -148,7 +98,7 @@ class Device:
             = None
         self.path: Path | None = None
         self.u = 0.0
-        self._fine: tuple | None = None
+        self._fine: PathForces | None = None
         self.loop = dict(LOOP_DEFAULTS)
         # watchdog
         self.watchdog_s = 2.0
@@ -156,28 +106,20 @@ class Device:
         now = clock()
         self.last_rx = now
         self.wall_sync = now
-        # amplifier rack
-        self.amp_enabled = False
-        self.over_current = [False] * n
-        self.tripped = [False] * n
-        self.dead = [False] * n
-        dead = int(params.get("faults", {}).get("dead_channel", 0))
-        if 1 <= dead <= n:
-            self.dead[dead - 1] = True
+        self.rack = AmplifierRack.from_params(self.prm, params.get("faults", {}))
         self.plant.encoder_ok = not bool(params.get("faults", {}).get("encoder_lost", False))
         # long operations
         self.op: Operation | None = None
         self._op_counter = 0
         self._events: list[bytes] = []
-        self._in_gen = False
-        self._last_counts = self.plant.encoder_counts()
+        self.last_counts = self.plant.encoder_counts()
         self.stats: dict[str, int] = {"requests": 0, "errors": 0, "ops": 0}
 
     # ================================================================== time
 
     @property
     def now_ns(self) -> int:
-        return _ns(self.plant.t)
+        return ns(self.plant.t)
 
     @property
     def op_running(self) -> bool:
@@ -198,12 +140,12 @@ class Device:
         plant = self.plant
         while self.ramp is not None and duration > 1e-12:
             dt = min(MAX_DT, duration)
-            self._apply_drive()
+            self.apply_drive()
             plant.step(dt)
             duration -= dt
             self._end_ramp_if_done()
         if duration > 1e-12:
-            self._apply_drive()
+            self.apply_drive()
             plant.advance(duration, IDLE_DT if duration > 1.0 else MAX_DT)
 
     # ================================================================== drive
@@ -226,20 +168,9 @@ class Device:
 
     def channel_mask(self) -> np.ndarray:
         """1 for channels whose force reaches the ring (outputs on, rack on, no fault)."""
-        on = self.outputs and self.amp_enabled
-        return np.array([1.0 if on and not (self.over_current[r] or self.tripped[r]
-                                            or self.dead[r]) else 0.0 for r in range(self.n)])
+        return self.rack.mask(self.outputs)
 
-    def _voltages(self, amp: np.ndarray) -> np.ndarray:
-        on = self.outputs and self.amp_enabled
-        return np.array([amp[r] * self.prm.amp_gain_v if on and not (
-            self.over_current[r] or self.tripped[r]) else 0.0 for r in range(self.n)])
-
-    def _currents(self, volts: np.ndarray) -> np.ndarray:
-        return np.array([0.0 if self.dead[r] else volts[r] * self.prm.amp_a_per_v
-                         for r in range(self.n)])
-
-    def _apply_drive(self) -> None:
+    def apply_drive(self) -> None:
         """Evaluate the drive now and hand the actuator inputs to the plant."""
         amp, ph = self._commanded()
         self._check_current(amp)
@@ -247,11 +178,10 @@ class Device:
         self.plant.set_inputs(inputs)
 
     def _check_current(self, amp: np.ndarray) -> None:
-        cur = self._currents(self._voltages(amp))
-        hit = [r for r in range(self.n) if cur[r] > self.prm.overcurrent_a]
+        hit = self.rack.over_limit(amp, self.outputs)
         if hit:
             for r in hit:
-                self.over_current[r] = True
+                self.rack.over_current[r] = True
             self._fine = None
             self._amp_fault_event()
 
@@ -267,28 +197,29 @@ class Device:
         """Drive outputs off (the emergency stop)."""
         self.outputs = False
         self._fine = None
-        self._apply_drive()
+        self.apply_drive()
 
-    def _fine_table(self) -> tuple:
+    def _path_forces(self) -> PathForces:
         """Modal forces of the path on a fine grid of u, with the present channel mask."""
         if self._fine is not None:
             return self._fine
-        path = self.path
-        assert path is not None
-        nf = (path.n_points - 1) * FINE_PER_INTERVAL + 1
-        us = np.linspace(path.u_min, path.u_max, nf)
-        x = np.linspace(0.0, path.n_points - 1, nf)
-        j = np.minimum(x.astype(int), path.n_points - 2)
-        w = (x - j)[:, None]
-        amp = (1 - w) * path.amp[j] + w * path.amp[j + 1]
-        ph = (1 - w) * path.phase[j] + w * path.phase[j + 1]
-        inputs = self.channel_mask()[None, :] * amp * np.exp(-1j * ph)
-        q = inputs @ self.plant.force_matrix[:3].T
-        cur = np.array([self._currents(self._voltages(a)) for a in amp])
-        risky = bool(np.any(cur > self.prm.overcurrent_a))
-        self._fine = (q[:, 0].tolist(), q[:, 1].tolist(), q[:, 2].tolist(), float(us[0]),
-                      (nf - 1) / (path.u_max - path.u_min), nf, risky)
+        assert self.path is not None
+        self._fine = path_forces(self.path, self.channel_mask(), self.plant.force_matrix,
+                                 lambda amp: bool(self.rack.over_limit(amp, self.outputs)))
         return self._fine
+
+    def enter_path_drive(self) -> PathForces:
+        """Drive the path at u from now on (a loop starts); the path's modal forces."""
+        self.drive_mode = P.DriveMode.PATH
+        self.ramp = None
+        self._fine = None
+        return self._path_forces()
+
+    def ramp_step(self) -> None:
+        """Advance a running ``set_drive`` ramp to the present time."""
+        if self.ramp is not None:
+            self.apply_drive()
+            self._end_ramp_if_done()
 
     # ================================================================== requests
 
@@ -351,7 +282,7 @@ class Device:
             op_id=op.op_id if op else 0, op_seq=op.seq if op else 0,
             op_status=int(op.status) if op else 0,
             op_records=len(op.data) if op else 0,
-            op_t_start_ns=_ns(op.t_start) if op else 0)
+            op_t_start_ns=ns(op.t_start) if op else 0)
 
     def _cmd_set_watchdog(self, req: P.Message, payload: bytes) -> None:
         self.watchdog_s = float(req["timeout_s"])
@@ -385,7 +316,7 @@ class Device:
             self.ramp = None
         self.amp_cmd, self.phase_cmd = amp, ph
         self.drive_mode = P.DriveMode.DIRECT
-        self._apply_drive()
+        self.apply_drive()
 
     def _cmd_output_enable(self, req: P.Message, payload: bytes) -> None:
         if not req["enable"]:
@@ -399,7 +330,7 @@ class Device:
         self.outputs = True
         self.watchdog_tripped = False
         self._fine = None
-        self._apply_drive()
+        self.apply_drive()
 
     def _cmd_load_path(self, req: P.Message, payload: bytes) -> dict:
         self._not_busy()
@@ -413,7 +344,7 @@ class Device:
         self.path = Path(float(req["u_min"]), float(req["u_max"]), amp, ph, P.path_crc(payload))
         self._fine = None
         if self.drive_mode == P.DriveMode.PATH:
-            self._apply_drive()
+            self.apply_drive()
         return dict(path_crc=self.path.crc)
 
     def _cmd_set_u(self, req: P.Message, payload: bytes) -> None:
@@ -423,7 +354,7 @@ class Device:
         self.u = float(req["u"])
         self.drive_mode = P.DriveMode.PATH
         self.ramp = None
-        self._apply_drive()
+        self.apply_drive()
 
     # ---------------------------------------------------------------- loop
 
@@ -437,8 +368,8 @@ class Device:
     def _counts(self) -> int:
         """Encoder counts (frozen at the last reading while the signal is lost)."""
         if self.plant.encoder_ok:
-            self._last_counts = self.plant.encoder_counts()
-        return self._last_counts
+            self.last_counts = self.plant.encoder_counts()
+        return self.last_counts
 
     # ---------------------------------------------------------------- amplifiers
 
@@ -446,51 +377,33 @@ class Device:
         if not req["enable"]:
             if self.op_running:
                 self._finish(ST.ABORTED)
-            self.amp_enabled = False
+            self.rack.enabled = False
             self._fine = None
-            self._apply_drive()
+            self.apply_drive()
             return
         self._not_busy()
-        latched = [r + 1 for r in range(self.n) if self.over_current[r] or self.tripped[r]]
+        latched = self.rack.latched_channels()
         if latched:
             raise Refused(ST.AMP_FAULT, f"fault latched on channel(s) "
                                         f"{', '.join(map(str, latched))}; amp_clear_faults")
-        self.amp_enabled = True
+        self.rack.enabled = True
         self._fine = None
-        self._apply_drive()
+        self.apply_drive()
 
     def _cmd_amp_status(self, req: P.Message, payload: bytes) -> dict:
         amp, _ = self._commanded()
-        volts = self._voltages(amp)
-        cur = self._currents(volts)
-        chans = [(self.amp_enabled and not (self.over_current[r] or self.tripped[r]),
-                  self.over_current[r], self.dead[r], self.tripped[r], float(volts[r]),
-                  float(cur[r])) for r in range(self.n)]
-        return dict(enabled=self.amp_enabled, gain_v=self.prm.amp_gain_v,
-                    v_max=self.prm.amp_v_max, channels=chans)
+        return self.rack.status(amp, self.outputs)
 
     def _cmd_amp_clear_faults(self, req: P.Message, payload: bytes) -> dict:
         self._not_busy()
-        self.over_current = [False] * self.n
-        self.tripped = [False] * self.n
-        self.amp_enabled = False
+        self.rack.clear_faults()
         self._fine = None
-        self._apply_drive()
-        return dict(faults_left=any(self.dead))
+        self.apply_drive()
+        return dict(faults_left=any(self.rack.dead))
 
     def inject_amp_fault(self, channel: int, kind: str) -> None:
         """Fault injection: ``overcurrent``, ``dead`` or ``trip`` on channel 1..n."""
-        if not 1 <= channel <= self.n:
-            raise ValueError(f"channel {channel} outside 1..{self.n}")
-        r = channel - 1
-        if kind == "overcurrent":
-            self.over_current[r] = True
-        elif kind == "dead":
-            self.dead[r] = True
-        elif kind == "trip":
-            self.tripped[r] = True
-        else:
-            raise ValueError(f"amplifier fault {kind!r}: overcurrent, dead or trip")
+        self.rack.inject(channel, kind)
         self._fine = None
         self._amp_fault_event()
 
@@ -503,7 +416,7 @@ class Device:
     # ---------------------------------------------------------------- long operations
 
     def _start(self, req: P.Message, duration: float, records: int,
-               gen_factory: Callable[[Operation], Generator[None, None, None]],
+               gen_factory: Callable[[Operation], OpBody],
                **extra: Any) -> dict:
         self._op_counter = self._op_counter % 0xFFFF + 1
         op = Operation(self._op_counter, req.command, req.seq, self.plant.t, duration, records,
@@ -518,21 +431,16 @@ class Device:
         assert op is not None
         if not op.running:
             return
-        if op.gen is not None and not self._in_gen:
-            op.gen.close()
-        op.gen = None
-        op.status = status
-        op.state = {ST.OK: P.OpState.DONE, ST.ABORTED: P.OpState.ABORTED}.get(
-            status, P.OpState.FAILED)
+        op.end(status)
         if op.cmd.name in ("modulate", "run_loop"):
             self._fine = None
-            self._apply_drive()          # the exact path at the last u
+            self.apply_drive()          # the exact path at the last u
         self._end_ramp_if_done()
         self.wall_sync = self.clock()     # computing time is not device time
         self.last_rx = self.wall_sync     # the watchdog count restarts at the end
         self._events.append(P.encode_event(
             "op_done", op.seq, self.now_ns, status, op_id=op.op_id, op_cmd=op.cmd.id,
-            records=len(op.data), t_start_ns=_ns(op.t_start)))
+            records=len(op.data), t_start_ns=ns(op.t_start)))
 
     def poll(self, wall: float | None = None, budget_s: float = 0.005) -> list[bytes]:
         """Run the long operation for up to ``budget_s`` of computing; check the watchdog.
@@ -544,28 +452,9 @@ class Device:
         if op is not None and op.running and op.gen is not None:
             target = op.t_start + (wall - op.wall_start) if self.realtime else math.inf
             deadline = time.perf_counter() + budget_s
-            plant = self.plant
-            gen = op.gen
-            finished = True
-            self._in_gen = True
-            try:
-                for _ in gen:
-                    if not op.running:
-                        break
-                    if plant.t >= target or time.perf_counter() >= deadline:
-                        finished = False
-                        break
-            except Exception as exc:  # an emulator bug: end the op, keep serving
-                op.extra["error"] = f"{type(exc).__name__}: {exc}"
-                op.gen = None
-                self._in_gen = False
-                self._finish(ST.INTERNAL)
-                finished = False
-            finally:
-                self._in_gen = False
-            if finished and op.running:
-                op.gen = None
-                self._finish(op.extra.get("end_status", ST.OK))
+            end = op.run_slice(lambda: self.plant.t, target, deadline)
+            if end is not None:
+                self._finish(end)
         elif not self.op_running:
             self._watchdog(wall)
         return self.take_events()
@@ -574,21 +463,21 @@ class Device:
         expiry = self.last_rx + self.watchdog_s
         if wall < expiry:
             return
-        if self.outputs or self.amp_enabled:
+        if self.outputs or self.rack.enabled:
             self.sync(expiry)
             self.outputs = False
-            self.amp_enabled = False
+            self.rack.enabled = False
             self.amp_cmd = np.zeros(self.n)
             self.ramp = None
             self.watchdog_tripped = True
             self._fine = None
-            self._apply_drive()
+            self.apply_drive()
 
     def next_deadline(self, wall: float) -> float:
         """Wall seconds until the device needs :meth:`poll` (watchdog), for the serve loop."""
         if self.op_running:
             return 0.0
-        if self.outputs or self.amp_enabled:
+        if self.outputs or self.rack.enabled:
             return max(0.0, self.last_rx + self.watchdog_s - wall)
         return math.inf
 
@@ -611,18 +500,9 @@ class Device:
             raise Refused(ST.TOO_LARGE, f"{reps} x {n_per} periods = {duration:.4g} s exceeds "
                                         f"{MAX_OP_S:g} s")
 
-        def gen(op: Operation) -> Generator[None, None, None]:
-            for _ in range(reps):
-                x = yield from self.plant.capture_iter(n_per, before_step=self._ramp_step)
-                op.data.extend(complex(v) for v in x)
-
-        return self._start(req, duration, reps * self.n, gen, n_periods=n_per,
+        return self._start(req, duration, reps * self.n,
+                           lambda op: sensor_capture(self, op, n_per, reps), n_periods=n_per,
                            freq=self.freq)
-
-    def _ramp_step(self) -> None:
-        if self.ramp is not None:
-            self._apply_drive()
-            self._end_ramp_if_done()
 
     def _cmd_capture_encoder(self, req: P.Message, payload: bytes) -> dict:
         self._not_busy()
@@ -636,47 +516,10 @@ class Device:
         if not self.plant.encoder_ok:
             raise Refused(ST.NOT_READY, "no encoder signal")
 
-        def gen(op: Operation) -> Generator[None, None, None]:
-            plant = self.plant
-            cpr2pi = self.prm.cpr / (2.0 * math.pi)
-            beta = self.prm.beta
-            t0 = plant.t
-            per = math.ceil(rate * MAX_DT - 1e-9)     # samples per physics step
-            j = 0
-            while j < n:
-                if not plant.encoder_ok:
-                    self._lost(op)
-                    return
-                t_a = plant.t
-                th_a = (1.0 - beta) * plant.th1 + beta * plant.th2
-                if per <= 1:
-                    # one sample, then the interval to the next in steps <= MAX_DT
-                    op.data.append((_ns(t_a), math.floor(th_a * cpr2pi)))
-                    j += 1
-                    t_next = t0 + j / rate
-                    while t_next - plant.t > 1e-12:
-                        self._ramp_step()
-                        plant.step(min(MAX_DT, t_next - plant.t))
-                        yield
-                    continue
-                # several samples per step: the integrator's own trajectory is linear in
-                # time within a step (theta += omega_new dt), so interpolate on it
-                m = min(per, n - j)
-                t_b = t0 + (j + per) / rate
-                self._ramp_step()
-                plant.step(t_b - t_a)
-                th_b = (1.0 - beta) * plant.th1 + beta * plant.th2
-                ts = t0 + (j + np.arange(m)) / rate
-                th = th_a + (th_b - th_a) / (t_b - t_a) * (ts - t_a)
-                op.data.extend(zip(np.rint(ts * 1e9).astype(np.int64).tolist(),
-                                   np.floor(th * cpr2pi).astype(np.int64).tolist(),
-                                   strict=True))
-                j += m
-                yield
+        return self._start(req, dur, n, lambda op: encoder_capture(self, op, rate, n))
 
-        return self._start(req, dur, n, gen)
-
-    def _lost(self, op: Operation) -> None:
+    def encoder_lost(self, op: Operation) -> None:
+        """The encoder signal went: outputs off, ``op`` ends ``ENCODER_LOST``."""
         self.outputs_off()
         op.extra["end_status"] = ST.ENCODER_LOST
 
@@ -700,10 +543,9 @@ class Device:
         c_ref = np.asarray(ref["ref_counts"], float)
         base = float(self._counts()) if req["relative"] else 0.0
 
-        def gen(op: Operation) -> Generator[None, None, None]:
-            yield from self._loop(op, ticks, every, t_ref, c_ref + base, None)
-
-        return self._start(req, dur, records, gen)
+        return self._start(req, dur, records,
+                           lambda op: loop_run(self, op, ticks, every, t_ref, c_ref + base,
+                                               None))
 
     def _cmd_modulate(self, req: P.Message, payload: bytes) -> dict:
         self._not_busy()
@@ -716,93 +558,9 @@ class Device:
         mod = (float(req["u0"]), float(req["amp_u"]), float(req["freq_hz"]), closed)
         hold = np.array([float(self._counts())])
 
-        def gen(op: Operation) -> Generator[None, None, None]:
-            yield from self._loop(op, ticks, every, np.array([0.0]), hold, mod)
-
-        return self._start(req, dur, records, gen)
-
-    def _loop(self, op: Operation, ticks: int, every: int, t_ref: np.ndarray,
-              c_ref: np.ndarray, mod: tuple[float, float, float, bool] | None
-              ) -> Generator[None, None, None]:
-        """The position loop (protocol ``configure_loop``), or open/closed modulation.
-
-        Each tick: read the encoder, compute u, drive the path at u for one tick, log.
-        """
-        plant, prm, cfg = self.plant, self.prm, self.loop
-        self.drive_mode = P.DriveMode.PATH
-        self.ramp = None
-        self._fine = None
-        q1t, q2t, q0t, uf0, inv_du, nf, risky = self._fine_table()
-        rate = cfg["rate_hz"]
-        T = 1.0 / rate
-        nsub = max(1, math.ceil(T / MAX_DT - 1e-9))
-        dts = T / nsub
-        cpr = prm.cpr
-        to_rad = 2.0 * math.pi / cpr
-        cpr2pi = cpr / (2.0 * math.pi)
-        b = prm.beta
-        closed = mod is None or mod[3]
-        u0 = mod[0] if mod else 0.0
-        um = mod[1] if mod else 0.0
-        wm = 2.0 * math.pi * mod[2] if mod else 0.0
-        tr = t_ref.tolist()
-        cr = c_ref.tolist()
-        nref = len(tr)
-        seg = 0
-        law = LoopLaw(cfg, math.floor(((1.0 - b) * plant.th1 + b * plant.th2) * cpr2pi)
-                      * to_rad)
-        tick = law.tick
-        t0 = plant.t
-        data = op.data
-        for i in range(ticks):
-            t = i * T
-            enc_ok = plant.encoder_ok
-            if enc_ok:
-                counts = math.floor(((1.0 - b) * plant.th1 + b * plant.th2) * cpr2pi)
-                self._last_counts = counts
-            else:
-                counts = self._last_counts
-                if closed:
-                    self._lost(op)
-                    return
-            if mod is not None and not closed:
-                u = u0 + um * math.sin(wm * t)
-                u = -1.0 if u < -1.0 else (1.0 if u > 1.0 else u)
-                ref_c = 0.0
-            else:
-                # piecewise-linear reference: segment containing t (steps: equal times)
-                while seg + 1 < nref and tr[seg + 1] <= t:
-                    seg += 1
-                if seg + 1 < nref:
-                    ta, tb = tr[seg], tr[seg + 1]
-                    slope = (cr[seg + 1] - cr[seg]) / (tb - ta)
-                    ref_c = cr[seg] + slope * (t - ta)
-                else:
-                    slope = 0.0
-                    ref_c = cr[seg]
-                theta = counts * to_rad
-                u = tick(ref_c * to_rad - theta, theta, slope * to_rad,
-                         u0 + um * math.sin(wm * t) if mod is not None else 0.0)
-            self.u = u
-            x = (u - uf0) * inv_du
-            j = int(x)
-            if j < 0:
-                j, w = 0, 0.0
-            elif j >= nf - 1:
-                j, w = nf - 2, 1.0
-            else:
-                w = x - j
-            plant.q = (q1t[j] + w * (q1t[j + 1] - q1t[j]), q2t[j] + w * (q2t[j + 1] - q2t[j]),
-                       q0t[j] + w * (q0t[j + 1] - q0t[j]))
-            if risky:
-                self._apply_drive()      # evaluates currents; may end the op AMP_FAULT
-                if not op.running:
-                    return
-            if i % every == 0:
-                data.append((_ns(t0 + t), int(round(ref_c)), counts, u))
-            for _ in range(nsub):
-                plant.step(dts)
-            yield
+        return self._start(req, dur, records,
+                           lambda op: loop_run(self, op, ticks, every, np.array([0.0]), hold,
+                                               mod))
 
     # ---------------------------------------------------------------- reads
 
@@ -855,12 +613,11 @@ class Device:
         amp, ph = self._commanded()
         out.update({
             "outputs_enabled": self.outputs,
-            "amplifiers_enabled": self.amp_enabled,
+            "amplifiers_enabled": self.rack.enabled,
             "drive": {"amplitude": [float(a) for a in amp], "phase_rad": [float(p) for p in ph],
                       "mode": self.drive_mode.name.lower(), "u": float(self.u)},
             "channel_mask": self.channel_mask().tolist(),
-            "amp_faults": {"over_current": list(self.over_current), "dead": list(self.dead),
-                           "tripped": list(self.tripped)},
+            "amp_faults": self.rack.faults_truth(),
             "watchdog_tripped": self.watchdog_tripped,
             "op": None if self.op is None else {
                 "op_id": self.op.op_id, "cmd": self.op.cmd.name,
