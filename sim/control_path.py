@@ -18,7 +18,7 @@ FINE_PER_INTERVAL = 16
 
 
 @dataclass
-class Path:
+class LoadedPath:
     """A loaded control path: amplitude and phase per channel on a uniform grid of u."""
 
     u_min: float
@@ -72,13 +72,13 @@ class PathForces:
     risky: bool
 
 
-def path_forces(path: Path, mask: np.ndarray, force_matrix: np.ndarray,
+def path_forces(path: LoadedPath, mask: np.ndarray, force_matrix: np.ndarray,
                 trips: Callable[[np.ndarray], bool]) -> PathForces:
     """The path's modal forces on the fine grid.
 
     Parameters
     ----------
-    path : Path
+    path : LoadedPath
         The loaded path.
     mask : ndarray, shape (n_channels,)
         1 for the channels whose force reaches the ring, else 0.

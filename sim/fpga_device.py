@@ -31,7 +31,7 @@ import numpy as np
 
 from drivers import protocol as P
 from sim.amplifier_rack import AmplifierRack
-from sim.control_path import Path, PathForces, path_forces
+from sim.control_path import LoadedPath, PathForces, path_forces
 from sim.operations import OpBody, Operation, encoder_capture, loop_run, ns, sensor_capture
 from sim.plant import IDLE_DT, MAX_DT, Plant, PlantParams, plant_params
 
@@ -96,7 +96,7 @@ class Device:
         self.phase_cmd = np.zeros(n)
         self.ramp: tuple[float, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None \
             = None
-        self.path: Path | None = None
+        self.path: LoadedPath | None = None
         self.u = 0.0
         self._fine: PathForces | None = None
         self.loop = dict(LOOP_DEFAULTS)
@@ -341,7 +341,8 @@ class Device:
         npnt = int(req["n_points"])
         amp = np.asarray(pts["amplitude"], float).reshape(npnt, self.n).copy()
         ph = np.asarray(pts["phase_rad"], float).reshape(npnt, self.n).copy()
-        self.path = Path(float(req["u_min"]), float(req["u_max"]), amp, ph, P.path_crc(payload))
+        self.path = LoadedPath(float(req["u_min"]), float(req["u_max"]), amp, ph,
+                               P.path_crc(payload))
         self._fine = None
         if self.drive_mode == P.DriveMode.PATH:
             self.apply_drive()
