@@ -18,7 +18,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any
+
+#: The ``configure_loop`` fields and the device's settings at power-up (docs/protocol.md
+#: 0x20), also the defaults of the driver's ``LoopSettings``: an unconfigured loop and one
+#: configured with no arguments run the same law. Gains 0, so u = u_bias = 0 until configured.
+POWER_UP: Mapping[str, Any] = MappingProxyType(dict(
+    rate_hz=1000.0, kp=0.0, ki=0.0, kd=0.0, d_filter_hz=50.0, antiwindup=1, kaw=0.0,
+    u_min=-1.0, u_max=1.0, deadzone=0.0, dz_band=0.05, kff_v=0.0, u_bias=0.0))
 
 
 class LoopLaw:

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from drivers import protocol as P
+from drivers.looplaw import POWER_UP
 from sim.amplifier_rack import AmplifierRack
 from sim.control_path import LoadedPath, PathForces, path_forces
 from sim.operations import OpBody, Operation, encoder_capture, loop_run, ns, sensor_capture
@@ -41,10 +42,6 @@ FIRMWARE = "sim-1.0"
 CAPABILITIES = P.CAP_DRIVE | P.CAP_SENSORS | P.CAP_ENCODER | P.CAP_LOOP | P.CAP_AMPLIFIER
 #: longest long operation, device time, s
 MAX_OP_S = 3600.0
-
-LOOP_DEFAULTS: dict[str, Any] = dict(
-    rate_hz=1000.0, kp=0.0, ki=0.0, kd=0.0, d_filter_hz=100.0, antiwindup=1, kaw=0.0,
-    u_min=-1.0, u_max=1.0, deadzone=0.0, dz_band=0.05, kff_v=0.0, u_bias=0.0)
 
 
 class Refused(Exception):
@@ -99,7 +96,7 @@ class Device:
         self.path: LoadedPath | None = None
         self.u = 0.0
         self._fine: PathForces | None = None
-        self.loop = dict(LOOP_DEFAULTS)
+        self.loop = dict(POWER_UP)
         # watchdog
         self.watchdog_s = 2.0
         self.watchdog_tripped = False
@@ -361,7 +358,7 @@ class Device:
 
     def _cmd_configure_loop(self, req: P.Message, payload: bytes) -> None:
         self._not_busy()
-        self.loop = {k: req[k] for k in LOOP_DEFAULTS}
+        self.loop = {k: req[k] for k in POWER_UP}
 
     def _cmd_get_position(self, req: P.Message, payload: bytes) -> dict:
         return dict(counts=self._counts(), encoder_ok=self.plant.encoder_ok)

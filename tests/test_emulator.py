@@ -417,3 +417,17 @@ def test_planted_spec_reaches_the_device() -> None:
         tr = h.truth()
         assert tr["params"]["c1"] == 2e-5 and tr["amp_faults"]["dead"] == [False, False, True]
         assert h.serial_number == b.emulator.bench_id
+
+
+def test_power_up_loop_settings_are_the_drivers_defaults(tcp_emu) -> None:
+    """One source for the loop's defaults: the device powers up with looplaw.POWER_UP, the
+    driver's LoopSettings() sends the same, and they are exactly the configure_loop fields."""
+    from dataclasses import asdict
+
+    from drivers.fpga import LoopSettings
+    from drivers.looplaw import POWER_UP
+
+    assert asdict(LoopSettings()) == dict(POWER_UP)
+    assert tuple(POWER_UP) == P.command("configure_loop").request.names
+    P.encode_request("configure_loop", 1, **POWER_UP)         # valid on the wire
+    assert tcp_emu.call(lambda d: d.loop) == dict(POWER_UP)
