@@ -15,19 +15,17 @@ requests, so they never see a half-updated plant.
 * ``port="tcp"``: ``socket://127.0.0.1:PORT`` bound to 127.0.0.1 only (``tcp_port=0``
   picks a free port); one client at a time, the next one is accepted when it hangs up.
   The device state survives reconnections (the hardware is not reset by a cable).
+
+Opening the port and moving bytes is :mod:`sim.port`; this module serves the protocol on it
+and carries the test API.
 """
 
 from __future__ import annotations
 
 import collections
-import os
-import pty
 import queue
-import select
-import socket
 import threading
 import time
-import tty
 from collections.abc import Callable
 from concurrent.futures import Future
 from typing import Any
@@ -36,55 +34,11 @@ import numpy as np
 
 from drivers import protocol as P
 from drivers.framing import FrameDecoder, encode_frame
-from labctl.core.errors import InputError
 from sim.fpga_device import Device
+from sim.port import Link, Port
 
 #: computing slice between two looks at the port while an operation runs, s
 SLICE_S = 0.004
-
-
-class _Link:
-    """A connected byte stream: a TCP connection or the pty master."""
-
-    def __init__(self, fd: int, sock: socket.socket | None = None) -> None:
-        self.fd = fd
-        self.sock = sock
-
-    def read(self) -> bytes | None:
-        """Available bytes; None if there were none after all, b"" if the peer hung up."""
-        try:
-            if self.sock is not None:
-                return self.sock.recv(1 << 16)
-            return os.read(self.fd, 1 << 16)
-        except BlockingIOError:
-            return None
-        except OSError:
-            return b""
-
-    def write(self, data: bytes) -> bool:
-        view = memoryview(data)
-        try:
-            while view:
-                if self.sock is not None:
-                    sent = self.sock.send(view)
-                else:
-                    try:
-                        sent = os.write(self.fd, view)
-                    except BlockingIOError:
-                        select.select([], [self.fd], [], 0.05)
-                        continue
-                view = view[sent:]
-        except OSError:
-            return False
-        return True
-
-    def close(self) -> None:
-        if self.sock is not None:
-            try:
-                self.sock.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            self.sock.close()
 
 
 class Faults:
@@ -146,6 +100,8 @@ class Emulator:
     ----------
     url : str
         ``/dev/pts/N`` or ``socket://127.0.0.1:PORT``.
+    port : sim.port.Port
+        The opened port (closed by :meth:`stop`).
     serial_number : str
         The FPGA's serial number, ``spec.bench_id``.
     faults : Faults
@@ -156,34 +112,19 @@ class Emulator:
 
     def __init__(self, device: Device, serial_number: str, port: str = "pty",
                  tcp_port: int = 0, corrupt_rate: float = 0.0) -> None:
-        if port not in ("pty", "tcp"):
-            raise InputError(f"emulator port {port!r}: expected 'pty' or 'tcp'")
+        self.port = Port(port, tcp_port)
+        self.url = self.port.url
         self.device = device
         self.serial_number = serial_number
         self.faults = Faults(self, corrupt_rate)
-        self.port_kind = port
         self._rng = np.random.default_rng([device.prm.seed, 3])
         self._stop = threading.Event()
         self._calls: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
-        self._server: socket.socket | None = None
-        self._fds: tuple[int, int] | None = None
         self.frames_in = 0
         self.frames_out = 0
         self.bad_frames = 0
         self.log: collections.deque[str] = collections.deque(maxlen=200)
-        if port == "tcp":
-            srv = socket.create_server(("127.0.0.1", int(tcp_port)))
-            srv.setblocking(False)
-            self._server = srv
-            self.url = f"socket://127.0.0.1:{srv.getsockname()[1]}"
-        else:
-            master, slave = pty.openpty()
-            tty.setraw(master)
-            tty.setraw(slave)
-            os.set_blocking(master, False)
-            self._fds = (master, slave)
-            self.url = os.ttyname(slave)
 
     # ------------------------------------------------------------------ lifetime
 
@@ -198,19 +139,7 @@ class Emulator:
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(5)
-        self._close_port()
-
-    def _close_port(self) -> None:
-        if self._server is not None:
-            self._server.close()
-            self._server = None
-        if self._fds is not None:
-            for fd in self._fds:
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-            self._fds = None
+        self.port.close()
 
     @property
     def running(self) -> bool:
@@ -269,31 +198,23 @@ class Emulator:
                 if not self._serve_link(link):
                     break
         finally:
-            if self._fds is not None and self._stop.is_set():
-                self._close_port()
+            if self.port.kind == "pty" and self._stop.is_set():
+                self.port.close()
 
-    def _accept(self) -> _Link | None:
-        if self._fds is not None:
-            return _Link(self._fds[0])
-        srv = self._server
-        if srv is None:
+    def _accept(self) -> Link | None:
+        port = self.port
+        if not port.is_open:
             self._stop.set()
             return None
+        if port.kind == "pty":
+            return port.pty_link()
         # no client: keep the device alive (watchdog, a running operation)
-        ready, _, _ = select.select([srv], [], [], self._idle_wait())
+        ready = port.wait_client(self._idle_wait())
         self._run_calls()
         for ev in self.device.poll(budget_s=SLICE_S):
             self.log.append("event dropped: no client")
             del ev
-        if not ready:
-            return None
-        try:
-            conn, _ = srv.accept()
-        except OSError:
-            return None
-        conn.setblocking(False)
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return _Link(conn.fileno(), conn)
+        return port.accept() if ready else None
 
     def _idle_wait(self) -> float:
         d = self.device
@@ -301,18 +222,18 @@ class Emulator:
             return 0.0 if not d.realtime else 0.001
         return min(0.02, d.next_deadline(d.clock()))
 
-    def _serve_link(self, link: _Link) -> bool:
+    def _serve_link(self, link: Link) -> bool:
         """Serve one connection; False if the emulator must stop serving (pty hung up)."""
         dec = FrameDecoder(P.MAX_MESSAGE)
         dev = self.device
         try:
             while not self._stop.is_set():
-                ready, _, _ = select.select([link.fd], [], [], self._idle_wait())
+                ready = link.readable(self._idle_wait())
                 self._run_calls()
                 if ready:
                     data = link.read()
                     if data == b"":
-                        if link.sock is not None:
+                        if link.is_tcp:
                             return True          # TCP client hung up: accept the next one
                         time.sleep(0.01)         # pty: EIO while nobody has the slave open
                         continue
@@ -333,22 +254,21 @@ class Emulator:
                     if not self._send(link, msg):
                         return self._hangup(link)
         finally:
-            if link.sock is not None:
-                link.close()
+            link.close()
         return False
 
-    def _hangup(self, link: _Link) -> bool:
+    def _hangup(self, link: Link) -> bool:
         self.faults._disconnect_after = None
         self.log.append("hang-up")
-        if link.sock is not None:
+        if link.is_tcp:
             link.close()
             return True
         # a pty cannot be unplugged and replugged under the same name: stop serving
         self._stop.set()
-        self._close_port()
+        self.port.close()
         return False
 
-    def _send(self, link: _Link, msg: bytes) -> bool:
+    def _send(self, link: Link, msg: bytes) -> bool:
         f = self.faults
         kind = msg[1]
         if kind == P.Kind.REPLY and f._drop_replies > 0:
