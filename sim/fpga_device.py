@@ -95,7 +95,6 @@ class Device:
             = None
         self.path: LoadedPath | None = None
         self.u = 0.0
-        self._fine: PathForces | None = None
         self.loop = dict(POWER_UP)
         # watchdog
         self.watchdog_s = 2.0
@@ -103,6 +102,7 @@ class Device:
         now = clock()
         self.last_rx = now
         self.wall_sync = now
+        # amplifier rack, encoder
         self.rack = AmplifierRack.from_params(self.prm, params.get("faults", {}))
         self.plant.encoder_ok = not bool(params.get("faults", {}).get("encoder_lost", False))
         # long operations
@@ -179,7 +179,6 @@ class Device:
         if hit:
             for r in hit:
                 self.rack.over_current[r] = True
-            self._fine = None
             self._amp_fault_event()
 
     def _amp_fault_event(self) -> None:
@@ -193,24 +192,17 @@ class Device:
     def outputs_off(self) -> None:
         """Drive outputs off (the emergency stop)."""
         self.outputs = False
-        self._fine = None
         self.apply_drive()
 
-    def _path_forces(self) -> PathForces:
-        """Modal forces of the path on a fine grid of u, with the present channel mask."""
-        if self._fine is not None:
-            return self._fine
-        assert self.path is not None
-        self._fine = path_forces(self.path, self.channel_mask(), self.plant.force_matrix,
-                                 lambda amp: bool(self.rack.over_limit(amp, self.outputs)))
-        return self._fine
-
     def enter_path_drive(self) -> PathForces:
-        """Drive the path at u from now on (a loop starts); the path's modal forces."""
+        """Drive the path at u from now on (a loop starts); the path's modal forces on a fine
+        grid of u with the present channel mask (a fault later ends the loop, so they hold
+        for the whole run)."""
+        assert self.path is not None
         self.drive_mode = P.DriveMode.PATH
         self.ramp = None
-        self._fine = None
-        return self._path_forces()
+        return path_forces(self.path, self.channel_mask(), self.plant.force_matrix,
+                           lambda amp: bool(self.rack.over_limit(amp, self.outputs)))
 
     def ramp_step(self) -> None:
         """Advance a running ``set_drive`` ramp to the present time."""
@@ -326,7 +318,6 @@ class Device:
             raise Refused(ST.NOT_READY, "no drive frequency (send set_frequency first)")
         self.outputs = True
         self.watchdog_tripped = False
-        self._fine = None
         self.apply_drive()
 
     def _cmd_load_path(self, req: P.Message, payload: bytes) -> dict:
@@ -340,7 +331,6 @@ class Device:
         ph = np.asarray(pts["phase_rad"], float).reshape(npnt, self.n).copy()
         self.path = LoadedPath(float(req["u_min"]), float(req["u_max"]), amp, ph,
                                P.path_crc(payload))
-        self._fine = None
         if self.drive_mode == P.DriveMode.PATH:
             self.apply_drive()
         return dict(path_crc=self.path.crc)
@@ -376,7 +366,6 @@ class Device:
             if self.op_running:
                 self._finish(ST.ABORTED)
             self.rack.enabled = False
-            self._fine = None
             self.apply_drive()
             return
         self._not_busy()
@@ -385,7 +374,6 @@ class Device:
             raise Refused(ST.AMP_FAULT, f"fault latched on channel(s) "
                                         f"{', '.join(map(str, latched))}; amp_clear_faults")
         self.rack.enabled = True
-        self._fine = None
         self.apply_drive()
 
     def _cmd_amp_status(self, req: P.Message, payload: bytes) -> dict:
@@ -395,14 +383,12 @@ class Device:
     def _cmd_amp_clear_faults(self, req: P.Message, payload: bytes) -> dict:
         self._not_busy()
         self.rack.clear_faults()
-        self._fine = None
         self.apply_drive()
         return dict(faults_left=any(self.rack.dead))
 
     def inject_amp_fault(self, channel: int, kind: str) -> None:
         """Fault injection: ``overcurrent``, ``dead`` or ``trip`` on channel 1..n."""
         self.rack.inject(channel, kind)
-        self._fine = None
         self._amp_fault_event()
 
     def set_encoder_lost(self, lost: bool) -> None:
@@ -431,7 +417,6 @@ class Device:
             return
         op.end(status)
         if op.cmd.name in ("modulate", "run_loop"):
-            self._fine = None
             self.apply_drive()          # the exact path at the last u
         self._end_ramp_if_done()
         self.wall_sync = self.clock()     # computing time is not device time
@@ -468,7 +453,6 @@ class Device:
             self.amp_cmd = np.zeros(self.n)
             self.ramp = None
             self.watchdog_tripped = True
-            self._fine = None
             self.apply_drive()
 
     def next_deadline(self, wall: float) -> float:
