@@ -10,20 +10,20 @@ the pressure-rise limit of infinite squeeze number for the finite-amplitude corr
 the lift. docs/bench.md ("Squeeze film") carries the derivation; the short form:
 
 * Gap ``h = h0 - w``, ``w = Re{A_f e^{i(wt - k theta)} + A_b e^{i(wt + k theta)}}``
-  (NOTES.md), radial mode shape ``R(r) = 1``. Write ``p = p_a (1 + p1 + p2)`` and, for one
+  (docs/waves.md), radial mode shape ``R(r) = 1``. Write ``p = p_a (1 + p1 + p2)`` and, for one
   wave of amplitude ``|A| = eps h0``, ``p1 = eps Re{Pi(r) e^{i(wt -+ k theta)}}``. Linearising
   Eq. 19 gives, with ``beta^2 = 12 mu w / (p_a h0^2)``,
 
       Pi'' + Pi'/r - (k^2/r^2 + i beta^2) Pi = -i beta^2,     Pi(r_in) = Pi(r_out) = 0.
 
   Away from the edges ``Pi = i s/(1 + i s)``, ``s = 12 mu w/(p_a h0^2 kappa^2)``,
-  ``kappa = k/r`` (NOTES strip theory); the edge layers are ~ ``1/(kappa sqrt(1 + i s))``
+  ``kappa = k/r`` (strip theory, docs/simulator.md "Theory anchors"); the edge layers are ~ ``1/(kappa sqrt(1 + i s))``
   wide.
 * Period and theta average of Eq. 19 (R = 1, so h does not depend on r) is exactly
   ``d/dr(r d/dr <<h^3 p^2>>) = 0`` with ``p = p_a`` at both edges, hence
   ``<<H^3 P^2>> = <<H^3>>`` at every radius. At second order this fixes the mean pressure
   rise ``<<p2>> = eps^2 (3 Re Pi - |Pi|^2 / 2) / 2`` (-> 1.25 eps^2 in the interior at large
-  s, the NOTES anchor), and forward and backward waves add (cross terms vary as
+  s, the anchor of docs/simulator.md), and forward and backward waves add (cross terms vary as
   ``e^{2ik theta}`` and integrate to zero over the annulus).
 * Lift (Eq. 20) ``F_L = c_L(h0) (|A_f|^2 + |A_b|^2) f(eps)``, with
   ``c_L = (pi p_a / h0^2) int (3 Re Pi - |Pi|^2/2) r dr`` and the finite-amplitude factor
@@ -33,7 +33,7 @@ the lift. docs/bench.md ("Squeeze film") carries the derivation; the short form:
   the wave crest approaches the rotor.
 * Torque (Eq. 21) ``M = c_T(h0) (|A_f|^2 - |A_b|^2)``,
   ``c_T = (pi k p_a / (2 h0)) int Im(Pi) r dr`` (> 0: a forward wave pushes the rotor toward
-  +theta). In the interior this is the NOTES shear ``tau = p_a h0 kappa eps^2 s/(4(1+s^2))``
+  +theta). In the interior this is the strip-theory shear (docs/simulator.md) ``tau = p_a h0 kappa eps^2 s/(4(1+s^2))``
   integrated as ``int tau r dA``; with kappa = k/r_mean and no edges it is
   ``tau * area * r_mean``. The rotor's own Couette drag is the plant's c1, not here.
 

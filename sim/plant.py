@@ -1,7 +1,7 @@
 """The emulated bench's physics: ring doublet, actuators, sensors, film, rotor, encoder.
 
 Everything is planted from the ``[emulator]`` section of the bench TOML (docs/bench.md,
-"The emulator's physics", explains each choice and default). Conventions are NOTES.md's:
+"The emulator's physics", explains each choice and default). Conventions are those of docs/waves.md:
 ``x(t) = Re(X e^{iwt})``, actuator r at ``theta_r = 2 pi (r-1)/n`` drives
 ``g_r F_r cos(w t - phi_r - lag_r)`` (phasor ``g_r F_r e^{-i(phi_r + lag_r)}``),
 ``w(theta) = Re{A_f e^{i(wt - k theta)} + A_b e^{i(wt + k theta)}}`` in physical metres,
@@ -271,7 +271,7 @@ class FilmTable:
 class Plant:
     """State and time stepping of the emulated bench's physics (not thread-safe).
 
-    The device (:mod:`sim.device`) sets the actuator inputs with :meth:`set_inputs` (or
+    The device (:mod:`sim.fpga_device`) sets the actuator inputs with :meth:`set_inputs` (or
     interpolated modal forces with :meth:`set_modal_forces`) and the drive frequency with
     :meth:`set_frequency`, then advances time with :meth:`step` / :meth:`advance`, reads
     the encoder with :meth:`encoder_counts` and integrates sensor captures with

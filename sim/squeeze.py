@@ -7,7 +7,7 @@ Public API
 
 Model (details and validation in ``docs/simulator.md``): isothermal compressible Reynolds
 equation on the annulus ``r_in <= r <= r_out``, ``p = p_a`` at both edges, periodic in theta, gap
-``h = h0 - w(theta, t) R(r)`` with (shared NOTES.md convention)
+``h = h0 - w(theta, t) R(r)`` with (the convention of docs/waves.md)
 ``w = Re{A_f e^{i(wt - k theta)} + A_b e^{i(wt + k theta)}}`` (A_f travels toward +theta).
 ``k = 0`` is uniform piston motion ``w = Re{(A_f + A_b) e^{iwt}}``.
 

@@ -11,7 +11,7 @@ shipped for the default bench (``sim/data/film_table_default.h5``).
 The grid
 --------
 Three axes: the mean gap ``h0`` (log-spaced), the peak gap closure ``c = (|A_f| + |A_b|) / h0``
-and the signed inverse standing-wave ratio ``s = (|A_f| - |A_b|) / (|A_f| + |A_b|)`` (NOTES.md),
+and the signed inverse standing-wave ratio ``s = (|A_f| - |A_b|) / (|A_f| + |A_b|)`` (docs/waves.md),
 i.e. ``A_f / h0 = c (1 + s) / 2`` and ``A_b / h0 = c (1 - s) / 2`` (both stored too). In the
 ``(A_f/h0, A_b/h0)`` plane this is the triangle ``A_f + A_b <= c_max h0`` mapped onto a
 rectangle, so no node sits where the gap closes: the excluded corner is ``A_f + A_b > c_max h0``
@@ -37,7 +37,7 @@ Tensor-product cubic splines (not-a-knot) of two normalised, slowly varying func
   dependence on the strip squeeze number ``s_k = 12 mu omega / (p_a h0^2 kappa^2)``,
   ``kappa = k / r_mean``. ``F_inf`` takes out the blow-up as the crest nears the rotor.
 * ``torque = p_a A r_mean (h0 kappa / 4) (a^2 - b^2) S_T(h0) * T_hat``, ``S_T = s_k/(1 + s_k^2)``
-  (NOTES strip shear). Torque is odd under the swap and even in each amplitude, so it is
+  (the strip shear of docs/simulator.md). Torque is odd under the swap and even in each amplitude, so it is
   divisible by ``a^2 - b^2``; ``T_hat`` is smooth and even in ``s``.
 
 ``L_hat`` and ``T_hat`` are even in ``c`` (the forces depend on ``|A|^2``) and in ``s`` (the
@@ -422,7 +422,7 @@ def infinite_sigma_gauge(a: Any, b: Any) -> np.ndarray:
 
     ``sqrt(1 + 1.5 (a^2 + b^2)) (2/pi) K(m) / sqrt(1 - (a - b)^2) - 1``,
     ``m = 4ab / (1 - (a - b)^2)`` (module docstring); ``= sqrt((1 + 1.5 e^2)/(1 - e^2)) - 1``
-    for one travelling wave (NOTES.md). Requires ``a + b < 1``.
+    for one travelling wave (docs/simulator.md, "Theory anchors"). Requires ``a + b < 1``.
     """
     from scipy.special import ellipk
 

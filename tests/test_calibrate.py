@@ -96,7 +96,7 @@ def test_ideal_ring_detuned_gains(tmp_path: Path) -> None:
         us = np.linspace(-1, 1, 9)
         err = [abs(true_twr(bench, handle, u, 0.05) - ideal_twr(u)) for u in us]
         assert max(err) <= 0.05
-        # u = +1 commands the wave toward +theta (NOTES sign convention)
+        # u = +1 commands the wave toward +theta (sign convention of docs/waves.md)
         bench.fpga.ramp_to_u(1.0)
         capture_current(bench, 11, settle_s=0.05)
         t = handle.truth()

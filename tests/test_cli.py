@@ -98,7 +98,7 @@ def test_path_json_fields(tmp_path: Path) -> None:
     assert data["twr_at"]["1"] == pytest.approx(0, abs=1e-9)
     assert data["twr_at"]["-1"] == pytest.approx(0, abs=1e-9)
     assert data["twr_at"]["0"] == pytest.approx(1, abs=1e-9)
-    # NOTES.md: peak amplitude falls from 1.633 to 1.225 (-25%) along Eq. 27; RMS ~6%.
+    # docs/waves.md: peak amplitude falls from 1.633 to 1.225 (-25%) along Eq. 27; RMS ~6%.
     assert data["peak_change_pct"]["min"] == pytest.approx(-25.0, abs=0.1)
     assert abs(data["rms_change_pct"]["min"]) < 10
     assert all(f.endswith((".svg", ".csv")) for f in data["figures"])

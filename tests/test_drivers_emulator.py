@@ -71,7 +71,7 @@ def test_every_driver_command_against_the_emulator(emu, loaded, tmp_path) -> Non
         f.set_drive([0.5, 0.4, 0.3], [0.0, 2.0, 4.0])
         cap = f.capture_sensors(n_periods=280, repeats=4)
         assert cap.x.shape == (4, 3) and np.all(np.abs(cap.x) > 0)
-        # sensors -> physical modal coordinates (Eq. 26, NOTES normalisation) vs truth
+        # sensors -> physical modal coordinates (Eq. 26, normalisation of docs/waves.md) vs truth
         from labctl.core.waves import physical_modal_from_sensors, wave_amplitudes
 
         C, S = physical_modal_from_sensors(cap.mean, 11)[:2]

@@ -53,7 +53,7 @@ def test_axes_mirror_to_uniform_grids_and_end_exactly() -> None:
 
 
 def test_infinite_sigma_gauge_matches_notes_and_quadrature() -> None:
-    # one travelling wave: NOTES' gauge 0.01255, 0.0508, 0.1168, 0.3540 p_a
+    # one travelling wave: the gauge of docs/simulator.md 0.01255, 0.0508, 0.1168, 0.3540 p_a
     got = ft.infinite_sigma_gauge(np.array([0.1, 0.2, 0.3, 0.5]), 0.0)
     assert np.allclose(got, [0.01255, 0.0508, 0.1168, 0.3540], atol=6e-5)
     assert ft.infinite_sigma_gauge(0.0, 0.3) == pytest.approx(float(got[2]), rel=1e-14)

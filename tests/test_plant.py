@@ -26,7 +26,7 @@ gains = [1.0, 0.8, 0.6]
 phase_lags_deg = [0.0, 10.0, -15.0]
 """
 STATOR = dict(k=11, n=3, r_in_m=0.05, r_out_m=0.075, nominal_freq_Hz=28000.0)
-# forward-wave phases for gains 1, 0.8, 0.6 at k = 11 (NOTES.md), with the lags undone
+# forward-wave phases for gains 1, 0.8, 0.6 at k = 11 (docs/paper.md, Figs. 8-9), with the lags undone
 FORWARD = np.array([0.0, 1.462 * np.pi - math.radians(10.0), 0.629 * np.pi + math.radians(15.0)])
 
 
@@ -98,7 +98,7 @@ def test_plain_model_limit_is_minus_i_modal_gain_times_T_p() -> None:
 
 @pytest.mark.parametrize("imperfect", [False, True])
 def test_sensor_modal_coordinates_match_truth(imperfect: bool) -> None:
-    """Eq. 26 rescaled to physical metres (NOTES) gives the true A_f, A_b.
+    """Eq. 26 rescaled to physical metres (docs/waves.md) gives the true A_f, A_b.
 
     Without contamination, gain error and noise: exact (the ring is settled, so the capture's
     window average equals the state). With the defaults (0.5 % contamination aliasing onto
@@ -183,7 +183,7 @@ def test_film_uses_the_solver_table_in_its_range_and_the_surrogate_outside() -> 
 
 def test_film_anchors_on_a_wide_annulus() -> None:
     """Edges negligible (annulus 200 mm wide, edge layers < 1 mm): the second-order film
-    tends to the NOTES strip theory, lift 1.25 p_a eps^2 s^2/(1+s^2), torque int tau r dA."""
+    tends to the strip theory of docs/simulator.md, lift 1.25 p_a eps^2 s^2/(1+s^2), torque int tau r dA."""
     st = dict(k=2000, r_in_m=1.0, r_out_m=1.2, nominal_freq_Hz=28000.0)
     mu, pa, w = 1.81e-5, 101325.0, 2 * math.pi * 28000.0
     r = np.linspace(1.0, 1.2, 20001)
@@ -203,7 +203,7 @@ def test_film_anchors_on_a_wide_annulus() -> None:
 
 def test_film_infinite_squeeze_number_lift_limit() -> None:
     """Large-amplitude factor: at eps = 0.3 the interior gauge is the exact infinite-sigma
-    travelling-wave value sqrt((1+1.5 eps^2)/(1-eps^2)) - 1 = 0.1168 p_a (NOTES)."""
+    travelling-wave value sqrt((1+1.5 eps^2)/(1-eps^2)) - 1 = 0.1168 p_a (docs/simulator.md)."""
     st = dict(k=2000, r_in_m=1.0, r_out_m=1.2, nominal_freq_Hz=28000.0)
     h = 2e-6                                         # s ~ 1e3
     area = math.pi * (1.2 ** 2 - 1.0 ** 2)

@@ -1,4 +1,4 @@
-"""Tests of TWR maps, minima and control paths (labctl.core.wavemap) against the paper and NOTES."""
+"""Tests of TWR maps, minima and control paths (labctl.core.wavemap) against the paper and docs/paper.md."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The modal wave model of the stator ring (paper sections 2.2 and 3.1, Eqs. 2-18, 25-26).
 
-Conventions (fixed for the whole tool; see ``docs/waves.md`` and ``/work/shared/NOTES.md``):
+Conventions (fixed for the whole tool; see ``docs/waves.md``; the paper's errata: ``docs/paper.md``):
 
 * ``n`` equally spaced actuators at ``theta_r = 2 pi (r - 1) / n`` (actuator 1 at 0), theta
   counter-clockwise seen from the rotor side. Sensors sit above the actuators.
@@ -263,7 +263,7 @@ def physical_modal_from_sensors(s: Any, k: int) -> np.ndarray:
     s : array_like, shape (..., n)
         Sensor readings (m), complex phasors or real samples.
     k : int
-        Wavenumber. Only ``k mod n`` is observable: other orders alias (NOTES.md).
+        Wavenumber. Only ``k mod n`` is observable: other orders alias (docs/waves.md).
 
     Returns
     -------
