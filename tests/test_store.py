@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from labctl import __version__
@@ -578,6 +578,7 @@ _FIXTURE_OK = [HealthCheck.function_scoped_fixture]  # tmp_path is shared; files
 
 @settings(max_examples=25, deadline=None, suppress_health_check=_FIXTURE_OK)
 @given(results=st.dictionaries(st.text(min_size=1, max_size=10), _json_values, max_size=6))
+@example(results={"\x00": 0, "a\x00b": "x\x00y"})   # HDF5 names are C strings: JSON only
 def test_results_round_trip_property(tmp_path: Path, results: dict) -> None:
     with RunStore(tmp_path).create("prop") as run:
         run.set_results(results)

@@ -152,9 +152,10 @@ def flat_scalars(mapping: Mapping[str, Any], prefix: str = "", depth: int = 3
                 yield from flat_scalars(value, name + ".", depth - 1)
             continue
         attr = scalar_attr(value)
-        # long text stays in the JSON only: attributes live in the object header (64 KiB)
-        if attr is not None and "/" not in name and not (isinstance(attr, str)
-                                                          and len(attr) > 1024):
+        # long text stays in the JSON only: attributes live in the object header (64 KiB);
+        # HDF5 names and strings are C strings, so NUL-bearing ones stay in the JSON too
+        if attr is not None and "/" not in name and "\x00" not in name and not (
+                isinstance(attr, str) and (len(attr) > 1024 or "\x00" in attr)):
             yield name, attr
 
 
