@@ -17,8 +17,8 @@ the lift. docs/bench.md ("Squeeze film") carries the derivation; the short form:
       Pi'' + Pi'/r - (k^2/r^2 + i beta^2) Pi = -i beta^2,     Pi(r_in) = Pi(r_out) = 0.
 
   Away from the edges ``Pi = i s/(1 + i s)``, ``s = 12 mu w/(p_a h0^2 kappa^2)``,
-  ``kappa = k/r`` (strip theory, docs/simulator.md "Theory anchors"); the edge layers are ~ ``1/(kappa sqrt(1 + i s))``
-  wide.
+  ``kappa = k/r`` (strip theory, docs/simulator.md "Theory anchors"); the edge layers are
+  ~ ``1/(kappa sqrt(1 + i s))`` wide.
 * Period and theta average of Eq. 19 (R = 1, so h does not depend on r) is exactly
   ``d/dr(r d/dr <<h^3 p^2>>) = 0`` with ``p = p_a`` at both edges, hence
   ``<<H^3 P^2>> = <<H^3>>`` at every radius. At second order this fixes the mean pressure
@@ -33,9 +33,9 @@ the lift. docs/bench.md ("Squeeze film") carries the derivation; the short form:
   the wave crest approaches the rotor.
 * Torque (Eq. 21) ``M = c_T(h0) (|A_f|^2 - |A_b|^2)``,
   ``c_T = (pi k p_a / (2 h0)) int Im(Pi) r dr`` (> 0: a forward wave pushes the rotor toward
-  +theta). In the interior this is the strip-theory shear (docs/simulator.md) ``tau = p_a h0 kappa eps^2 s/(4(1+s^2))``
-  integrated as ``int tau r dA``; with kappa = k/r_mean and no edges it is
-  ``tau * area * r_mean``. The rotor's own Couette drag is the plant's c1, not here.
+  +theta). In the interior this is the strip-theory shear (docs/simulator.md)
+  ``tau = p_a h0 kappa eps^2 s/(4(1+s^2))`` integrated as ``int tau r dA``; with
+  kappa = k/r_mean and no edges it is ``tau * area * r_mean``. The rotor's own Couette drag is the plant's c1, not here.
 
 Only numpy at module level.
 """

@@ -11,7 +11,8 @@ shipped for the default bench (``sim/data/film_table_default.h5``).
 The grid
 --------
 Three axes: the mean gap ``h0`` (log-spaced), the peak gap closure ``c = (|A_f| + |A_b|) / h0``
-and the signed inverse standing-wave ratio ``s = (|A_f| - |A_b|) / (|A_f| + |A_b|)`` (docs/waves.md),
+and the signed inverse standing-wave ratio ``s = (|A_f| - |A_b|) / (|A_f| + |A_b|)``
+(docs/waves.md),
 i.e. ``A_f / h0 = c (1 + s) / 2`` and ``A_b / h0 = c (1 - s) / 2`` (both stored too). In the
 ``(A_f/h0, A_b/h0)`` plane this is the triangle ``A_f + A_b <= c_max h0`` mapped onto a
 rectangle, so no node sits where the gap closes: the excluded corner is ``A_f + A_b > c_max h0``
@@ -37,8 +38,8 @@ Tensor-product cubic splines (not-a-knot) of two normalised, slowly varying func
   dependence on the strip squeeze number ``s_k = 12 mu omega / (p_a h0^2 kappa^2)``,
   ``kappa = k / r_mean``. ``F_inf`` takes out the blow-up as the crest nears the rotor.
 * ``torque = p_a A r_mean (h0 kappa / 4) (a^2 - b^2) S_T(h0) * T_hat``, ``S_T = s_k/(1 + s_k^2)``
-  (the strip shear of docs/simulator.md). Torque is odd under the swap and even in each amplitude, so it is
-  divisible by ``a^2 - b^2``; ``T_hat`` is smooth and even in ``s``.
+  (the strip shear of docs/simulator.md). Torque is odd under the swap and even in each
+  amplitude, so it is divisible by ``a^2 - b^2``; ``T_hat`` is smooth and even in ``s``.
 
 ``L_hat`` and ``T_hat`` are even in ``c`` (the forces depend on ``|A|^2``) and in ``s`` (the
 swap), so their splines in ``c`` and ``s`` are built on the nodes mirrored about 0: the

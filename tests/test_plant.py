@@ -26,7 +26,7 @@ gains = [1.0, 0.8, 0.6]
 phase_lags_deg = [0.0, 10.0, -15.0]
 """
 STATOR = dict(k=11, n=3, r_in_m=0.05, r_out_m=0.075, nominal_freq_Hz=28000.0)
-# forward-wave phases for gains 1, 0.8, 0.6 at k = 11 (docs/paper.md, Figs. 8-9), with the lags undone
+# forward-wave phases for gains 1, 0.8, 0.6 at k = 11 (docs/paper.md, Figs. 8-9), lags undone
 FORWARD = np.array([0.0, 1.462 * np.pi - math.radians(10.0), 0.629 * np.pi + math.radians(15.0)])
 
 
@@ -183,7 +183,8 @@ def test_film_uses_the_solver_table_in_its_range_and_the_surrogate_outside() -> 
 
 def test_film_anchors_on_a_wide_annulus() -> None:
     """Edges negligible (annulus 200 mm wide, edge layers < 1 mm): the second-order film
-    tends to the strip theory of docs/simulator.md, lift 1.25 p_a eps^2 s^2/(1+s^2), torque int tau r dA."""
+    tends to the strip theory of docs/simulator.md, lift 1.25 p_a eps^2 s^2/(1+s^2), torque
+    int tau r dA."""
     st = dict(k=2000, r_in_m=1.0, r_out_m=1.2, nominal_freq_Hz=28000.0)
     mu, pa, w = 1.81e-5, 101325.0, 2 * math.pi * 28000.0
     r = np.linspace(1.0, 1.2, 20001)

@@ -1,4 +1,5 @@
-"""Tests of TWR maps, minima and control paths (labctl.core.wavemap) against the paper and docs/paper.md."""
+"""Tests of TWR maps, minima and control paths (labctl.core.wavemap) against the paper
+(and its errata, docs/paper.md)."""
 
 from __future__ import annotations
 

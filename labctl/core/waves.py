@@ -1,6 +1,7 @@
 """The modal wave model of the stator ring (paper sections 2.2 and 3.1, Eqs. 2-18, 25-26).
 
-Conventions (fixed for the whole tool; see ``docs/waves.md``; the paper's errata: ``docs/paper.md``):
+Conventions (fixed for the whole tool; see ``docs/waves.md``, the paper's errata in
+``docs/paper.md``):
 
 * ``n`` equally spaced actuators at ``theta_r = 2 pi (r - 1) / n`` (actuator 1 at 0), theta
   counter-clockwise seen from the rotor side. Sensors sit above the actuators.
