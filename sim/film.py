@@ -35,7 +35,8 @@ the lift. docs/bench.md ("Squeeze film") carries the derivation; the short form:
   ``c_T = (pi k p_a / (2 h0)) int Im(Pi) r dr`` (> 0: a forward wave pushes the rotor toward
   +theta). In the interior this is the strip-theory shear (docs/simulator.md)
   ``tau = p_a h0 kappa eps^2 s/(4(1+s^2))`` integrated as ``int tau r dA``; with
-  kappa = k/r_mean and no edges it is ``tau * area * r_mean``. The rotor's own Couette drag is the plant's c1, not here.
+  kappa = k/r_mean and no edges it is ``tau * area * r_mean``. The rotor's own Couette drag
+  is the plant's c1, not here.
 
 Only numpy at module level.
 """
