@@ -8,7 +8,11 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -69,6 +73,67 @@ def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | 
 def figure_stem(run, name: str) -> Path:
     """Figures sit next to the run file and share its name: ``<run>-<name>.<fmt>``."""
     return Path(run.path).with_name(f"{Path(run.path).stem}-{name}")
+
+
+def add_figures(run: Any, files: Iterable[Path]) -> list[Path]:
+    """Record figure files in the run (a CSV is the data of a figure); returns them."""
+    files = list(files)
+    for f in files:
+        run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
+    return files
+
+
+@dataclass
+class Session:
+    """A command's open bench and the run recording what is done on it."""
+
+    loaded: Any   # labctl.core.config.LoadedBench
+    bench: Any    # drivers.bench.SerialBench
+    info: dict[str, Any]
+    state: Any    # labctl.core.store.BenchState of this bench
+    run: Any      # the open run
+
+    def stem(self, name: str) -> Path:
+        """Where the run's figure ``name`` goes (without the format's suffix)."""
+        return figure_stem(self.run, name)
+
+    def figures(self, files: Iterable[Path]) -> list[Path]:
+        """Record figure files in the run; returns them."""
+        return add_figures(self.run, files)
+
+
+@contextlib.contextmanager
+def bench_run(loaded: Any, out: Path, procedure: str,
+              params: dict[str, Any] | Callable[[Any, Any], dict[str, Any]],
+              **run_options: Any) -> Iterator[Session]:
+    """Open the bench of ``loaded``, its bench state under ``out``, and a new run in it.
+
+    Parameters
+    ----------
+    loaded : LoadedBench
+        From :func:`labctl.core.config.resolve_bench`.
+    out : Path
+        The run directory (and the bench state's).
+    procedure : str
+        The run's procedure name.
+    params : dict or callable
+        The run's parameters, or a function of the open bench and its bench state returning
+        them: what it refuses (raises) leaves no run file.
+    **run_options
+        ``seed``, ``links`` of :func:`start_run`.
+
+    The run is closed (its status written) before the bench ramps down and closes.
+    """
+    from labctl.cli.benchctx import open_bench
+    from labctl.core.store import BenchState
+
+    with open_bench(loaded, out=out) as (bench, info):
+        state = BenchState(out, bench.bench_id)
+        values = params(bench, state) if callable(params) else params
+        run = start_run(out, procedure, values, loaded.config.describe(),
+                        bench_id=bench.bench_id, **run_options)
+        with run:
+            yield Session(loaded, bench, info, state, run)
 
 
 def progress_bar(total: int, label: str, *, done: int = 0, untimed_first: bool = False):
