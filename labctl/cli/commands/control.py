@@ -11,8 +11,6 @@ from labctl.cli.commands.common import (
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
     OUT_OPTION,
-    figure_stem,
-    start_run,
 )
 from labctl.cli.commands.guard import guarded
 
@@ -45,19 +43,6 @@ def _loop_settings(bench, state, run, kp, ki, kd, d_filter, rate) -> tuple[dict,
     return loop, source
 
 
-def _energised(bench, state) -> None:
-    from labctl.core.errors import InputError
-    from procedures.capture import energise
-
-    if bench.fpga.path is None:
-        raise InputError("no calibration loaded on this bench: the loop drives u through the "
-                         "calibrated control path", hint="run `labctl calibrate` first")
-    cal = state.get("calibration") or {}
-    bench.fpga.frequency_hz = float(cal.get("freq_hz") or
-                                    bench.config.stator["nominal_freq_Hz"])
-    energise(bench)
-
-
 def step_test_command(
     bench_file: Path | None = BENCH_OPTION,
     step_deg: str = typer.Option("90", "--step-deg", help="Step size in degrees, or a "
@@ -77,50 +62,50 @@ def step_test_command(
     import math
 
     from labctl.cli import plots
-    from labctl.cli.benchctx import open_bench
-    from labctl.cli.commands.common import parse_floats
+    from labctl.cli.commands.common import bench_run, parse_floats
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
-    from labctl.core.store import BenchState
+    from procedures.closedloop import energise_calibrated
     from procedures.steptest import StepParams, run_steps
 
     fmt = plots.check_format(figure_format)
     steps = tuple(math.radians(v) for v in parse_floats(step_deg, "--step-deg"))
-    loaded = resolve_bench(bench_file)
-    with open_bench(loaded, out=out) as (bench, info):
-        state = BenchState(out, bench.bench_id)
-        run = start_run(out, "step-test", {}, loaded.config.describe(),
-                        bench_id=bench.bench_id)
-        with run:
-            loop, source = _loop_settings(bench, state, run, kp, ki, kd, d_filter, rate)
-            params = StepParams(steps_rad=steps, pre_s=pre_s, hold_s=hold_s, loop=loop)
-            params.validate()
-            run.set_results({"params": params.__dict__, "gains_from": source})
-            if info.get("calibration"):
-                run.link("calibration", info["calibration"])
-            _energised(bench, state)
-            res = run_steps(bench, run, params, progress=lambda m: err.print(m))
-            run.write_nxdata("response", signal=("position", res.theta, "rad"),
-                             axes=[("t", res.t, "s")],
-                             extra=[("reference", res.ref, "rad"), ("u", res.u, "1")],
-                             default=True)
-            files = plots.curves(figure_stem(run, "step"), fmt, res.t,
-                                 [(res.ref, "reference"), (res.theta, "position"),
-                                  (res.u, "u")], xlabel="time (s)", ylabel="",
-                                 panels=[0, 0, 1], styles=["k--", "-", "-"],
-                                 panel_labels=["angle (rad)", "u (1)"],
-                                 title=f"Closed-loop step response ({source})")
-            for f in files:
-                run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
-            per_step = [m.__dict__ for m in res.metrics]
-            summary = {**per_step[0], "steps": per_step, "gains": loop, "gains_from": source,
-                       "run_file": str(run.path), "figures": [str(f) for f in files]}
-            run.set_results(summary, key=["overshoot_pct", "settling_time_s",
-                                          "steady_state_error_counts"])
+    with bench_run(resolve_bench(bench_file), out, "step-test", {}) as s:
+        run = s.run
+        loop, source = _loop_settings(s.bench, s.state, run, kp, ki, kd, d_filter, rate)
+        params = StepParams(steps_rad=steps, pre_s=pre_s, hold_s=hold_s, loop=loop)
+        params.validate()
+        run.set_results({"params": params.__dict__, "gains_from": source})
+        if s.info.get("calibration"):
+            run.link("calibration", s.info["calibration"])
+        energise_calibrated(s.bench, s.state)
+        res = run_steps(s.bench, run, params, progress=lambda m: err.print(m))
+        run.write_nxdata("response", signal=("position", res.theta, "rad"),
+                         axes=[("t", res.t, "s")],
+                         extra=[("reference", res.ref, "rad"), ("u", res.u, "1")],
+                         default=True)
+        files = s.figures(plots.curves(
+            s.stem("step"), fmt, res.t, [(res.ref, "reference"), (res.theta, "position"),
+                                         (res.u, "u")], xlabel="time (s)", ylabel="",
+            panels=[0, 0, 1], styles=["k--", "-", "-"], panel_labels=["angle (rad)", "u (1)"],
+            title=f"Closed-loop step response ({source})"))
+        per_step = [m.__dict__ for m in res.metrics]
+        summary = {**per_step[0], "steps": per_step, "gains": loop, "gains_from": source,
+                   "run_file": str(run.path), "figures": [str(f) for f in files]}
+        run.set_results(summary, key=["overshoot_pct", "settling_time_s",
+                                      "steady_state_error_counts"])
     if json_out:
         emit_json(summary)
-        return
-    for i, m in enumerate(res.metrics):
+    else:
+        _print_steps(res.metrics, steps, loop, source, files)
+
+
+def _print_steps(metrics, steps, loop: dict, source: str, files: list[Path]) -> None:
+    import math
+
+    from labctl.cli.console import err
+
+    for i, m in enumerate(metrics):
         err.print(f"step {i + 1} ({math.degrees(steps[i]):+g} deg): rise {m.rise_time_s:.3f} s, "
                   f"overshoot {m.overshoot_pct:.1f}%, settling (2%) {m.settling_time_s:.3f} s, "
                   f"steady-state error {m.steady_state_error_rad:.2e} rad "
@@ -144,13 +129,10 @@ def move_command(
     """Position the rotor with the current controller (the everyday use of the motor)."""
     import math
 
-    import numpy as np
-
-    from labctl.cli.benchctx import open_bench
+    from labctl.cli.commands.common import bench_run
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
     from labctl.core.errors import CriterionNotMet, InputError
-    from labctl.core.store import BenchState
 
     if not math.isfinite(to_deg):
         raise InputError(f"--to-deg {to_deg!r} must be finite")
@@ -158,38 +140,14 @@ def move_command(
         raise InputError(f"--timeout {timeout_s:g} s must be in (0, 3600]")
     loaded = resolve_bench(bench_file)
     target = math.radians(to_deg)
-    with open_bench(loaded, out=out) as (bench, _info):
-        state = BenchState(out, bench.bench_id)
-        run = start_run(out, "move", {"to_rad": target, "hold": hold},
-                        loaded.config.describe(), bench_id=bench.bench_id)
-        with run:
-            loop, source = _loop_settings(bench, state, run, None, None, None, None, None)
-            from drivers.fpga import LoopSettings
-
-            bench.fpga.configure_loop(LoopSettings(**{**LoopSettings.from_controller(
-                bench.config.controller).__dict__, **loop}))
-            _energised(bench, state)
-            stream = run.stream("loop_log", {"t": "s", "reference": "rad", "position": "rad",
-                                             "u": "1"})
-            start = bench.encoder.read().theta_rad
-            err.print(f"moving from {math.degrees(start):.2f} deg to {to_deg:.2f} deg "
-                      f"({source}){'; holding until Ctrl-C' if hold else ''}")
-            t_off = 0.0
-            while True:
-                log = bench.fpga.run_loop([(0.0, target)], 60.0 if hold else timeout_s,
-                                          relative=False)
-                bench.check()
-                stream.append_many({"t": log.t_s - log.t_s[0] + t_off, "reference": log.ref_rad,
-                                    "position": log.theta_rad, "u": np.asarray(log.u)})
-                t_off += float(log.t_s[-1] - log.t_s[0])
-                if not hold:
-                    break
-            final = float(log.theta_rad[-1])
-            err_counts = (target - final) * log.cpr / (2 * math.pi)
-            summary = {"target_rad": target, "final_rad": final,
-                       "error_counts": err_counts, "gains_from": source,
-                       "run_file": str(run.path)}
-            run.set_results(summary, key=["final_rad", "error_counts"])
+    with bench_run(loaded, out, "move", {"to_rad": target, "hold": hold}) as s:
+        loop, source = _loop_settings(s.bench, s.state, s.run, None, None, None, None, None)
+        final, cpr = _move(s, loop, source, target, to_deg, hold, timeout_s)
+        err_counts = (target - final) * cpr / (2 * math.pi)
+        summary = {"target_rad": target, "final_rad": final,
+                   "error_counts": err_counts, "gains_from": source,
+                   "run_file": str(s.run.path)}
+        s.run.set_results(summary, key=["final_rad", "error_counts"])
     if json_out:
         emit_json(summary)
     else:
@@ -198,6 +156,38 @@ def move_command(
         raise CriterionNotMet(f"the rotor stopped {math.degrees(target - final):.3f} deg from "
                               f"the target (tolerance {tolerance_deg:g} deg)",
                               hint="tune the controller (`labctl tune`) or raise --timeout")
+
+
+def _move(s, loop: dict, source: str, target: float, to_deg: float, hold: bool,
+          timeout_s: float) -> tuple[float, int]:
+    """Run the loop to ``target`` (rad), logging it; returns the final angle (rad) and cpr."""
+    import math
+
+    import numpy as np
+
+    from drivers.fpga import LoopSettings
+    from labctl.cli.console import err
+    from procedures.closedloop import energise_calibrated
+
+    bench = s.bench
+    bench.fpga.configure_loop(LoopSettings(**{**LoopSettings.from_controller(
+        bench.config.controller).__dict__, **loop}))
+    energise_calibrated(bench, s.state)
+    stream = s.run.stream("loop_log", {"t": "s", "reference": "rad", "position": "rad",
+                                       "u": "1"})
+    start = bench.encoder.read().theta_rad
+    err.print(f"moving from {math.degrees(start):.2f} deg to {to_deg:.2f} deg "
+              f"({source}){'; holding until Ctrl-C' if hold else ''}")
+    t_off = 0.0
+    while True:
+        log = bench.fpga.run_loop([(0.0, target)], 60.0 if hold else timeout_s,
+                                  relative=False)
+        bench.check()
+        stream.append_many({"t": log.t_s - log.t_s[0] + t_off, "reference": log.ref_rad,
+                            "position": log.theta_rad, "u": np.asarray(log.u)})
+        t_off += float(log.t_s[-1] - log.t_s[0])
+        if not hold:
+            return float(log.theta_rad[-1]), log.cpr
 
 
 def register(app: typer.Typer) -> None:

@@ -11,34 +11,8 @@ from labctl.cli.commands.common import (
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
     OUT_OPTION,
-    figure_stem,
-    start_run,
 )
 from labctl.cli.commands.guard import guarded
-
-
-class _Prefixed:
-    """A run whose streams get a prefix: several step tests in one run file."""
-
-    def __init__(self, run, prefix: str) -> None:
-        self._run, self._prefix = run, prefix
-
-    def stream(self, name: str, columns, **kw):
-        return self._run.stream(f"{self._prefix}_{name}", columns, **kw)
-
-
-def _measure(bench, run, loop: dict, params, prefix: str):
-    """One step test of ``loop`` on the bench (streams ``<prefix>_loop_log``)."""
-    from procedures.steptest import StepParams, run_steps
-
-    sp = StepParams(steps_rad=(params.step_rad,), pre_s=params.pre_s, hold_s=params.hold_s,
-                    loop=loop)
-    return run_steps(bench, _Prefixed(run, prefix), sp)
-
-
-def _fmt(m) -> str:
-    return (f"overshoot {m.overshoot_pct:5.1f} %, settling {m.settling_time_s:6.2f} s, "
-            f"error {m.steady_state_error_counts:+6.1f} counts, rise {m.rise_time_s:.2f} s")
 
 
 def tune_command(
@@ -71,183 +45,133 @@ def tune_command(
     json_out: bool = JSON_OPTION,
 ) -> None:
     """PID + friction compensation from the plant (`labctl tf`) and friction (`labctl sweep`)."""
-    import math
     from dataclasses import asdict
 
-    import numpy as np
-
     from labctl.cli import plots
-    from labctl.cli.benchctx import open_bench
-    from labctl.cli.commands.common import parse_floats
-    from labctl.cli.commands.control import _energised
+    from labctl.cli.commands.common import bench_run, parse_floats
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
     from labctl.core.errors import CriterionNotMet, InputError
-    from labctl.core.store import BenchState, open_run
-    from procedures.tune import (
-        HAND_TUNED,
-        TuneParams,
-        best_per_compensation,
-        design,
-        plant_model,
-        score,
-        simulate_step,
-        sweep_points_of,
-    )
+    from procedures.tuning import tune
 
     fmt = plots.check_format(figure_format)
     if choose not in ("predicted", "measured"):
         raise InputError(f"--choose {choose!r}: use predicted or measured")
     base_gains = parse_floats(baseline, "--baseline", count=3)
     loaded = resolve_bench(bench_file)
-    ctl = loaded.config.controller
+    params = _params(loaded.config.controller, crossover, phase_margin, min_gain_margin,
+                     compensation, step_deg, hold_s)
+    with bench_run(loaded, out, "tune", asdict(params)) as s:
+        result = tune(s.bench, s.run, s.state, params, plant_run=plant_run,
+                      friction_run=friction_run, choose=choose, verify=verify,
+                      baseline=base_gains, report=err.print)
+        files, summary = _write(s, fmt, result)
+    if json_out:
+        emit_json(summary)
+    else:
+        _print(result, files)
+    if missed := result.missed_targets():
+        raise CriterionNotMet(missed, hint="try --choose measured, or another --crossover")
+
+
+def _params(ctl: dict, crossover: float | None, phase_margin: float, min_gain_margin: float,
+            compensation: str, step_deg: float, hold_s: float):  # -> TuneParams
+    """The design targets, validated: refused before the bench is opened (exit 2)."""
+    import math
+
+    from procedures.tune import TuneParams
+
     params = TuneParams(crossover_hz=crossover, phase_margin_deg=phase_margin,
                         min_gain_margin_db=min_gain_margin, compensation=compensation,
                         step_rad=math.radians(step_deg), hold_s=hold_s,
                         rate_hz=float(ctl.get("loop_rate_Hz", 1000.0)),
                         u_limit=float(ctl.get("u_limit", 1.0)))
-    params.validate()  # refused before the bench is opened (exit 2)
-    with open_bench(loaded, out=out) as (bench, info):
-        state = BenchState(out, bench.bench_id)
-        run = start_run(out, "tune", {k: v for k, v in asdict(params).items()},
-                        loaded.config.describe(), bench_id=bench.bench_id)
-        with run:
-            plant = run.use("plant", state, plant_run, required=True)
-            friction = run.use("friction", state, friction_run)
-            sweep = None
-            if friction is not None and friction.get("source"):
-                try:
-                    sweep = sweep_points_of(open_run(friction["source"]))
-                except InputError:
-                    sweep = None
-            pm = plant_model(plant, friction, sweep, cpr=bench.fpga.encoder_cpr)
-            err.print(f"plant: K {pm.model.gain:.4g} rad/s^2 per u at u0, small-signal "
-                      f"{pm.small_signal_gain:.4g}; poles {pm.model.pole_freq_hz:.3f} Hz, "
-                      f"zeros {pm.model.zero_freq_hz:.3f} Hz; Coulomb friction at u = "
-                      f"{pm.coulomb_u():.4f}")
-            d = design(pm, params)
-            chosen = d.chosen
-            measured: dict[str, object] = {}
-            base_loop = {**HAND_TUNED, "kp": base_gains[0], "ki": base_gains[1],
-                         "kd": base_gains[2], "deadzone": 0.0, "antiwindup": 1,
-                         "u_min": -params.u_limit, "u_max": params.u_limit,
-                         "rate_hz": params.rate_hz}
-            if choose == "measured" or verify:
-                _energised(bench, state)
-            if choose == "measured":
-                best = best_per_compensation(d)
-                for comp, cand in best.items():
-                    res = _measure(bench, run, cand.loop, params, f"choose_{comp}")
-                    measured[comp] = res
-                    err.print(f"measured {comp:8s} at {cand.crossover_hz:g} Hz: "
-                              f"{_fmt(res.metrics[0])}")
-                comp = min(measured, key=lambda c: score(measured[c].metrics[0], params))
-                from procedures.tune import candidate
+    params.validate()
+    return params
 
-                chosen = candidate(pm, params, best[comp].crossover_hz, comp) or best[comp]
-                chosen.prediction = best[comp].prediction
-                d.chosen = chosen
-            entry = d.controller_entry()
-            entry["chosen_by"] = choose
-            run.provide("controller", entry, state=state)
-            # robustness of the stored design, predicted (tests plant the same on emulators)
-            robust = {}
-            for name, kw in (("resonance -20%", {"resonance": 0.8}),
-                             ("resonance +20%", {"resonance": 1.2}),
-                             ("friction x2", {"friction": 2.0})):
-                p = simulate_step(pm.scaled(**kw), chosen.loop, params.step_rad,
-                                  pre_s=params.pre_s, hold_s=params.hold_s)
-                robust[name] = asdict(p.metrics)
-            pred = chosen.prediction
-            series = [(pred.ref, "reference"), (pred.theta, "predicted"), (pred.u, "u predicted")]
-            panels, styles = [0, 0, 1], ["k--", "-", "-"]
-            x = pred.t
-            table = [{"controller": "tune (predicted)", **asdict(pred.metrics)}]
-            if verify:
-                res = measured.get(chosen.compensation) if choose == "measured" else None
-                if res is None:
-                    res = _measure(bench, run, chosen.loop, params, "verify")
-                hand = _measure(bench, run, base_loop, params, "baseline")
-                n = min(len(x), len(res.t), len(hand.t))
-                x = x[:n]
-                series = [(pred.ref[:n], "reference"), (pred.theta[:n], "tune, predicted"),
-                          (res.theta[:n], "tune, measured"),
-                          (hand.theta[:n], "hand-tuned, measured"),
-                          (pred.u[:n], "u tune, predicted"), (res.u[:n], "u tune, measured"),
-                          (hand.u[:n], "u hand-tuned, measured")]
-                panels, styles = [0, 0, 0, 0, 1, 1, 1], ["k--", "-", "-", ":", "-", "-", ":"]
-                table += [{"controller": "tune (measured)", **asdict(res.metrics[0])},
-                          {"controller": "hand-tuned (measured)", **asdict(hand.metrics[0])}]
-                run.write_nxdata("verify", signal=("position", res.theta[:n], "rad"),
-                                 axes=[("t", x, "s")],
-                                 extra=[("predicted", pred.theta[:n], "rad"),
-                                        ("baseline", hand.theta[:n], "rad"),
-                                        ("u", res.u[:n], "1"),
-                                        ("u_predicted", pred.u[:n], "1"),
-                                        ("u_baseline", hand.u[:n], "1")], default=True)
-            else:
-                run.write_nxdata("prediction", signal=("position", pred.theta, "rad"),
-                                 axes=[("t", pred.t, "s")],
-                                 extra=[("reference", pred.ref, "rad"), ("u", pred.u, "1")],
-                                 default=True)
-            c = chosen
-            title = (f"{math.degrees(params.step_rad):g} deg step: {c.compensation} at "
-                     f"{c.crossover_hz:.3g} Hz (GM {c.margins.gain_margin_db:.1f} dB, "
-                     f"PM {c.margins.phase_margin_deg:.0f} deg)")
-            files = plots.curves(figure_stem(run, "step"), fmt, np.asarray(x), series,
-                                 xlabel="time (s)", ylabel="", panels=panels, styles=styles,
-                                 panel_labels=["angle (rad)", "u (1)"], title=title)
-            for f in files:
-                run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
-            summary = {**d.summary(), "controller": entry, "robustness_predicted": robust,
-                       "comparison": table, "choose": choose, "verified": verify,
-                       "run_file": str(run.path), "figures": [str(f) for f in files],
-                       "plant_from": plant.get("source"),
-                       "friction_from": (friction or {}).get("source")}
-            if measured:
-                summary["measured_candidates"] = {k: asdict(v.metrics[0])
-                                                  for k, v in measured.items()}
-            summary["kp"], summary["ki"], summary["kd"] = (c.loop["kp"], c.loop["ki"],
-                                                           c.loop["kd"])
-            summary["gain_margin_db"] = c.margins.gain_margin_db
-            summary["phase_margin_deg"] = c.margins.phase_margin_deg
-            summary["crossover_hz"] = c.crossover_hz
-            summary["compensation"] = c.compensation
-            run.set_results(summary, key=["compensation", "crossover_hz", "gain_margin_db",
-                                          "phase_margin_deg"])
-    if json_out:
-        emit_json(summary)
-    else:
-        lp = c.loop
-        err.print(f"design: {c.compensation} at crossover {c.crossover_hz:.3g} Hz: kp "
-                  f"{lp['kp']:.4g}, ki {lp['ki']:.4g}, kd {lp['kd']:.4g}, d-filter "
-                  f"{lp['d_filter_hz']:.3g} Hz, deadzone {lp['deadzone']:.3g} (band "
-                  f"{lp['dz_band']:.2g})")
-        err.print(f"margins: gain {c.margins.gain_margin_db:.1f} dB, phase "
-                  f"{c.margins.phase_margin_deg:.1f} deg; worst over resonance +-20 % and the "
-                  f"gain range: {c.worst_gain_margin_db:.1f} dB, "
-                  f"{c.worst_phase_margin_deg:.1f} deg")
-        for row in table:
-            from procedures.steptest import StepMetrics
 
-            m = StepMetrics(**{k: v for k, v in row.items() if k != "controller"})
-            err.print(f"{row['controller']:24s} {_fmt(m)}")
-        for note in d.notes:
-            err.print(f"[yellow]note:[/yellow] {note}")
-        err.print("stored as the bench's controller: `labctl step-test` and `labctl move` use "
-                  "it")
-        for f in files:
-            err.print(f"figure: {f}")
-    if verify:
-        m = table[1]
-        if not (m["overshoot_pct"] <= params.max_overshoot_pct
-                and abs(m["steady_state_error_counts"]) <= params.max_error_counts):
-            raise CriterionNotMet(
-                f"the measured step misses a target: overshoot {m['overshoot_pct']:.1f} % "
-                f"(<= {params.max_overshoot_pct:g}), error "
-                f"{m['steady_state_error_counts']:.1f} counts (<= "
-                f"{params.max_error_counts:g}); the design is stored",
-                hint="try --choose measured, or another --crossover")
+def _write(s, fmt: str, result) -> tuple[list[Path], dict]:
+    """Data, figure and results of the run; returns the figure files and the summary."""
+    _write_nxdata(s.run, result)
+    files = s.figures(_step_figure(s.stem("step"), fmt, result))
+    summary = result.summary(str(s.run.path), [str(f) for f in files])
+    s.run.set_results(summary, key=["compensation", "crossover_hz", "gain_margin_db",
+                                    "phase_margin_deg"])
+    return files, summary
+
+
+def _write_nxdata(run, result) -> None:
+    """The run's default NXdata: the measured verification, else the predicted step."""
+    pred, v = result.prediction, result.verification
+    if v is None:
+        run.write_nxdata("prediction", signal=("position", pred.theta, "rad"),
+                         axes=[("t", pred.t, "s")],
+                         extra=[("reference", pred.ref, "rad"), ("u", pred.u, "1")],
+                         default=True)
+        return
+    n, res, hand = v.n, v.design, v.baseline
+    run.write_nxdata("verify", signal=("position", res.theta[:n], "rad"),
+                     axes=[("t", pred.t[:n], "s")],
+                     extra=[("predicted", pred.theta[:n], "rad"),
+                            ("baseline", hand.theta[:n], "rad"),
+                            ("u", res.u[:n], "1"),
+                            ("u_predicted", pred.u[:n], "1"),
+                            ("u_baseline", hand.u[:n], "1")], default=True)
+
+
+def _step_figure(stem: Path, fmt: str, result) -> list[Path]:
+    """Predicted (and with --verify measured) step of the design, with u below."""
+    import math
+
+    import numpy as np
+
+    from labctl.cli import plots
+
+    pred, v, c = result.prediction, result.verification, result.chosen
+    series = [(pred.ref, "reference"), (pred.theta, "predicted"), (pred.u, "u predicted")]
+    panels, styles = [0, 0, 1], ["k--", "-", "-"]
+    x = pred.t
+    if v is not None:
+        n, res, hand = v.n, v.design, v.baseline
+        x = x[:n]
+        series = [(pred.ref[:n], "reference"), (pred.theta[:n], "tune, predicted"),
+                  (res.theta[:n], "tune, measured"),
+                  (hand.theta[:n], "hand-tuned, measured"),
+                  (pred.u[:n], "u tune, predicted"), (res.u[:n], "u tune, measured"),
+                  (hand.u[:n], "u hand-tuned, measured")]
+        panels, styles = [0, 0, 0, 0, 1, 1, 1], ["k--", "-", "-", ":", "-", "-", ":"]
+    title = (f"{math.degrees(result.params.step_rad):g} deg step: {c.compensation} at "
+             f"{c.crossover_hz:.3g} Hz (GM {c.margins.gain_margin_db:.1f} dB, "
+             f"PM {c.margins.phase_margin_deg:.0f} deg)")
+    return plots.curves(stem, fmt, np.asarray(x), series, xlabel="time (s)", ylabel="",
+                        panels=panels, styles=styles, panel_labels=["angle (rad)", "u (1)"],
+                        title=title)
+
+
+def _print(result, files: list[Path]) -> None:
+    from labctl.cli.console import err
+    from procedures.steptest import StepMetrics
+    from procedures.tuning import format_metrics
+
+    c = result.chosen
+    lp = c.loop
+    err.print(f"design: {c.compensation} at crossover {c.crossover_hz:.3g} Hz: kp "
+              f"{lp['kp']:.4g}, ki {lp['ki']:.4g}, kd {lp['kd']:.4g}, d-filter "
+              f"{lp['d_filter_hz']:.3g} Hz, deadzone {lp['deadzone']:.3g} (band "
+              f"{lp['dz_band']:.2g})")
+    err.print(f"margins: gain {c.margins.gain_margin_db:.1f} dB, phase "
+              f"{c.margins.phase_margin_deg:.1f} deg; worst over resonance +-20 % and the "
+              f"gain range: {c.worst_gain_margin_db:.1f} dB, "
+              f"{c.worst_phase_margin_deg:.1f} deg")
+    for row in result.comparison():
+        m = StepMetrics(**{k: v for k, v in row.items() if k != "controller"})
+        err.print(f"{row['controller']:24s} {format_metrics(m)}")
+    for note in result.design.notes:
+        err.print(f"[yellow]note:[/yellow] {note}")
+    err.print("stored as the bench's controller: `labctl step-test` and `labctl move` use "
+              "it")
+    for f in files:
+        err.print(f"figure: {f}")
 
 
 def register(app: typer.Typer) -> None:
