@@ -12,18 +12,10 @@ from labctl.cli.commands.common import (
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
     OUT_OPTION,
-    figure_stem,
     parse_floats,
     progress_bar,
-    start_run,
 )
 from labctl.cli.commands.guard import guarded
-
-#: Largest rms misfit of the fit for the model to be stored as the bench's plant.
-MAX_RMS_DB = 6.0
-MAX_RMS_DEG = 20.0
-#: The paper's Eq. 27 control line, as a calibration entry (``--nominal``).
-NOMINAL_CALIBRATION = {"line": {"s2": 1 / 3, "c2": 1.0, "s3": 1 / 3, "c3": 1.0}}
 
 
 def bode_figure(stem: Path, fmt: str, freqs: Any, g: Any, sigma: Any, model: Any,
@@ -77,54 +69,64 @@ def bode_figure(stem: Path, fmt: str, freqs: Any, g: Any, sigma: Any, model: Any
          np.angle(model_at)], comment=title)
 
 
+TF_FMAX = typer.Option(30.0, "--fmax", help="Highest frequency, Hz (at most the loop "
+                       "rate / 20).")
+TF_FREQS = typer.Option(None, "--freqs", help="Explicit frequencies, Hz, comma "
+                        "separated (instead of --fmin/--fmax/--points).",
+                        show_default=False)
+TF_U0 = typer.Option(0.5, "--u0", help="Bias of u: sets the bias speed that keeps the "
+                     "rotor out of the bearing's stiction (open loop).")
+TF_MAX_AMP = typer.Option(0.3, "--max-amp", help="Largest modulation amplitude U0 "
+                          "(units of u).")
+TF_COUNTS = typer.Option(20.0, "--counts", help="Peak-to-peak response wanted, "
+                         "encoder counts.")
+TF_CLOSED_LOOP = typer.Option(False, "--closed-loop/--open-loop", help="Measure inside "
+                              "a low-gain position loop (indirect estimate theta/u).")
+TF_POLE_FREQ = typer.Option(3.7, "--pole-freq", help="Prior torsional pole "
+                            "frequency, Hz (sets the discarded transient).")
+TF_POLE_DAMPING = typer.Option(0.03, "--pole-damping", help="Prior torsional damping "
+                               "ratio (sets the discarded transient).")
+TF_SETTLE = typer.Option(6.0, "--settle", help="Time constants of the torsional pair "
+                         "discarded at each frequency.")
+TF_LAG = typer.Option(True, "--lag/--no-lag", help="Fit a first-order drive lag (the "
+                      "ring's envelope).")
+TF_NOMINAL = typer.Option(False, "--nominal", help="No calibration: drive the paper's "
+                          "Eq. 27 path, knowingly.")
+TF_CALIBRATION = typer.Option(None, "--calibration", help="Use this calibration "
+                              "run instead of the bench's current one.")
+
+
 def tf_command(
     bench_file: Path | None = BENCH_OPTION,
     fmin: float = typer.Option(0.3, "--fmin", help="Lowest frequency, Hz."),
-    fmax: float = typer.Option(30.0, "--fmax", help="Highest frequency, Hz (at most the loop "
-                               "rate / 20)."),
+    fmax: float = TF_FMAX,
     points: int = typer.Option(20, "--points", help="Log-spaced frequencies."),
-    freqs: str | None = typer.Option(None, "--freqs", help="Explicit frequencies, Hz, comma "
-                                     "separated (instead of --fmin/--fmax/--points).",
-                                     show_default=False),
-    u0: float = typer.Option(0.5, "--u0", help="Bias of u: sets the bias speed that keeps the "
-                             "rotor out of the bearing's stiction (open loop)."),
-    max_amp: float = typer.Option(0.3, "--max-amp", help="Largest modulation amplitude U0 "
-                                  "(units of u)."),
-    counts: float = typer.Option(20.0, "--counts", help="Peak-to-peak response wanted, "
-                                 "encoder counts."),
-    closed_loop: bool = typer.Option(False, "--closed-loop/--open-loop", help="Measure inside "
-                                     "a low-gain position loop (indirect estimate theta/u)."),
+    freqs: str | None = TF_FREQS,
+    u0: float = TF_U0,
+    max_amp: float = TF_MAX_AMP,
+    counts: float = TF_COUNTS,
+    closed_loop: bool = TF_CLOSED_LOOP,
     kp: float = typer.Option(0.5, "--kp", help="Closed loop: proportional gain, 1/rad."),
     kd: float = typer.Option(0.05, "--kd", help="Closed loop: derivative gain, s/rad."),
-    pole_freq: float = typer.Option(3.7, "--pole-freq", help="Prior torsional pole "
-                                    "frequency, Hz (sets the discarded transient)."),
-    pole_damping: float = typer.Option(0.03, "--pole-damping", help="Prior torsional damping "
-                                       "ratio (sets the discarded transient)."),
-    settle: float = typer.Option(6.0, "--settle", help="Time constants of the torsional pair "
-                                 "discarded at each frequency."),
+    pole_freq: float = TF_POLE_FREQ,
+    pole_damping: float = TF_POLE_DAMPING,
+    settle: float = TF_SETTLE,
     delay: bool = typer.Option(True, "--delay/--no-delay", help="Fit a pure delay."),
-    lag: bool = typer.Option(True, "--lag/--no-lag", help="Fit a first-order drive lag (the "
-                             "ring's envelope)."),
-    nominal: bool = typer.Option(False, "--nominal", help="No calibration: drive the paper's "
-                                 "Eq. 27 path, knowingly."),
-    calibration: Path | None = typer.Option(None, "--calibration", help="Use this calibration "
-                                            "run instead of the bench's current one."),
+    lag: bool = TF_LAG,
+    nominal: bool = TF_NOMINAL,
+    calibration: Path | None = TF_CALIBRATION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Transfer function u -> theta by sine dwell; 4th-order fit; stored as the bench's plant."""
-    import math
-
-    import numpy as np
-
     from labctl.cli import plots
-    from labctl.cli.benchctx import open_bench
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.commands.common import bench_run
+    from labctl.cli.console import emit_json
     from labctl.core.config import resolve_bench
-    from labctl.core.errors import CriterionNotMet, InputError
-    from labctl.core.store import BenchState
-    from procedures.tf import TfParams, measure_tf
+    from labctl.core.errors import InputError
+    from procedures.identify import require_calibration
+    from procedures.tf import TfParams
 
     fmt = plots.check_format(figure_format)
     loaded = resolve_bench(bench_file)
@@ -137,79 +139,75 @@ def tf_command(
     params.validate(float(loaded.config.controller.get("loop_rate_Hz", 1000.0)))
     if nominal and calibration is not None:
         raise InputError("--nominal and --calibration exclude each other")
-    st = loaded.config.stator
-    with open_bench(loaded, out=out) as (bench, _info):
-        state = BenchState(out, bench.bench_id)
-        if not nominal and calibration is None and state.get("calibration") is None:
-            raise InputError(f"bench {bench.bench_id} has no calibration in {out}",
-                             hint="run `labctl calibrate` first, or pass --nominal to drive "
-                                  "the paper's Eq. 27 path knowingly")
-        run = start_run(out, "tf", {k: v for k, v in params.__dict__.items()},
-                        loaded.config.describe(), bench_id=bench.bench_id)
-        with run:
-            if nominal:
-                bench.fpga.load_calibration(NOMINAL_CALIBRATION, source="Eq. 27 (--nominal)")
-                res_entry = state.get("resonance")
-                drive_hz = (res_entry or {}).get("operating_hz") or st["nominal_freq_Hz"]
-                err.print("[yellow]--nominal[/yellow]: driving the paper's Eq. 27 path "
-                          "(uncalibrated)")
-            else:
-                cal = run.use("calibration", state, calibration, required=True)
-                if calibration is not None:
-                    bench.fpga.load_calibration(cal, source=str(calibration))
-                drive_hz = cal.get("freq_hz") or st["nominal_freq_Hz"]
-            bench.fpga.frequency_hz = float(drive_hz)
-            bar, step = progress_bar(len(params.frequencies()), "tf", untimed_first=True)
-            with bar:
-                result = measure_tf(bench, run, params, progress=step)
-            fit = result.fit
-            f = result.freqs_hz
-            g = result.g
-            extra = [("phase", np.angle(g), "rad"), ("G_real", g.real, "rad"),
-                     ("G_imag", g.imag, "rad"), ("sigma", result.sigma_g, "rad")]
-            if fit is not None:
-                h = fit.model.response(f)
-                extra += [("model_magnitude", np.abs(h), "rad"),
-                          ("model_phase", np.angle(h), "rad")]
-            run.write_nxdata("frf", signal=("magnitude", np.abs(g), "rad"),
-                             axes=[("freq", f, "Hz")], extra=extra, default=True,
-                             attrs={"convention": "theta/u, x(t) = Re(X exp(i 2 pi f t))"})
-            m = fit.model if fit is not None else None
-            title = "theta/u (Fig. 16)"
-            if m is not None:
-                title = (f"theta/u: poles {m.pole_freq_hz:.3f} Hz (zeta {m.pole_damping:.3f}), "
-                         f"zeros {m.zero_freq_hz:.3f} Hz (zeta {m.zero_damping:.3f})")
-            files = bode_figure(figure_stem(run, "bode"), fmt, f, g, result.sigma_g, m, title,
-                                flagged=[not p.resolved for p in result.points])
-            for fp in files:
-                run.add_file(fp, role="figure" if fp.suffix != ".csv" else "figure-data")
-            summ = {**result.summary(), "run_file": str(run.path),
-                    "figures": [str(x) for x in files], "drive_hz": float(drive_hz),
-                    "calibration": "Eq. 27 (--nominal)" if nominal else
-                    (bench.calibration or {}).get("source", str(calibration))}
-            if fit is not None:
-                summ["transfer_function"] = {"num": fit.summary()["num"],
-                                             "den": fit.summary()["den"],
-                                             "delay_s": m.delay_s, "lag_rad_s": m.lag_rad_s}
-            bad = fit is None or not (fit.rms_mag_db <= MAX_RMS_DB
-                                      and math.degrees(fit.rms_phase_rad) <= MAX_RMS_DEG)
-            summ["plant_stored"] = not bad
-            run.set_results(summ, key=["fit.pole_freq_hz", "fit.zero_freq_hz",
-                                       "fit.pole_damping", "bias_speed_rad_s"])
-            if bad:
-                if json_out:
-                    emit_json(summ)
-                raise CriterionNotMet(
-                    "the 4th-order model does not fit the measured response (rms misfit "
-                    f"{fit.rms_mag_db:.3g} dB / {math.degrees(fit.rms_phase_rad):.3g} deg, "
-                    f"limits {MAX_RMS_DB:g} dB / {MAX_RMS_DEG:g} deg): no plant stored"
-                    if fit is not None else "no model fitted: no plant stored",
-                    hint="see the Bode figure and the points' h2/h3 (nonlinearity) and "
-                         "resolved flags; in closed loop at rest the bearing sticks")
-            run.provide("plant", result.plant_entry(), state=state)
+
+    def run_params(bench, state) -> dict:
+        require_calibration(state, nominal, calibration)
+        return dict(params.__dict__)
+
+    with bench_run(loaded, out, "tf", run_params) as s:
+        ident, files, summ = _identify(s, fmt, params, nominal, calibration, json_out)
     if json_out:
         emit_json(summ)
-        return
+    else:
+        _print(ident, files)
+
+
+def _identify(s, fmt: str, params, nominal: bool, calibration: Path | None, json_out: bool):
+    """Inside the run: dwell, fit, data, figure, results; the plant stored if it fits."""
+    from labctl.cli.console import emit_json, err
+    from labctl.core.errors import CriterionNotMet
+    from procedures.identify import identify_plant
+
+    if nominal:
+        err.print("[yellow]--nominal[/yellow]: driving the paper's Eq. 27 path "
+                  "(uncalibrated)")
+    bar, step = progress_bar(len(params.frequencies()), "tf", untimed_first=True)
+    with bar:
+        ident = identify_plant(s.bench, s.run, s.state, params, nominal=nominal,
+                               calibration=calibration, progress=step)
+    files = _write(s, fmt, ident)
+    summ = ident.summary(str(s.run.path), [str(x) for x in files])
+    s.run.set_results(summ, key=["fit.pole_freq_hz", "fit.zero_freq_hz",
+                                 "fit.pole_damping", "bias_speed_rad_s"])
+    if (missed := ident.misfit()) is not None:
+        if json_out:
+            emit_json(summ)
+        raise CriterionNotMet(
+            missed, hint="see the Bode figure and the points' h2/h3 (nonlinearity) and "
+                         "resolved flags; in closed loop at rest the bearing sticks")
+    s.run.provide("plant", ident.result.plant_entry(), state=s.state)
+    return ident, files, summ
+
+
+def _write(s, fmt: str, ident) -> list[Path]:
+    """The response (and model) as the run's default NXdata, and the Bode figure."""
+    import numpy as np
+
+    result, m = ident.result, ident.model
+    f, g = result.freqs_hz, result.g
+    extra = [("phase", np.angle(g), "rad"), ("G_real", g.real, "rad"),
+             ("G_imag", g.imag, "rad"), ("sigma", result.sigma_g, "rad")]
+    if m is not None:
+        h = m.response(f)
+        extra += [("model_magnitude", np.abs(h), "rad"),
+                  ("model_phase", np.angle(h), "rad")]
+    s.run.write_nxdata("frf", signal=("magnitude", np.abs(g), "rad"),
+                       axes=[("freq", f, "Hz")], extra=extra, default=True,
+                       attrs={"convention": "theta/u, x(t) = Re(X exp(i 2 pi f t))"})
+    title = "theta/u (Fig. 16)"
+    if m is not None:
+        title = (f"theta/u: poles {m.pole_freq_hz:.3f} Hz (zeta {m.pole_damping:.3f}), "
+                 f"zeros {m.zero_freq_hz:.3f} Hz (zeta {m.zero_damping:.3f})")
+    return s.figures(bode_figure(s.stem("bode"), fmt, f, g, result.sigma_g, m, title,
+                                 flagged=[not p.resolved for p in result.points]))
+
+
+def _print(ident, files: list[Path]) -> None:
+    import math
+
+    from labctl.cli.console import err
+
+    result, m, fit = ident.result, ident.model, ident.result.fit
     err.print(f"bias u0 = {result.u0:g}, speed {result.bias_speed_rad_s:.4g} rad/s; "
               f"{len(result.points)} frequencies, {result.discard_s:.3g} s discarded each")
     if m is not None and fit is not None:
