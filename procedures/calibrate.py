@@ -349,3 +349,12 @@ def check_targets(result: CalibrationResult, params: CalibrateParams) -> list[st
                       f"{params.target_twr_error})")
     return missed
 
+
+
+def stored_entry(result: CalibrationResult, params: CalibrateParams) -> dict[str, Any]:
+    """The bench state's ``calibration`` entry: the control path, its drive, and what
+    ``labctl calibrate --check`` compares against (TWR and RMS amplitude, m, at u = +-1)."""
+    after = result.after
+    ends = {"-1": float(after["rms"][0]), "1": float(after["rms"][-1])}
+    return {**result.calibration_entry(), "freq_hz": params.freq_hz,
+            "settle_s": params.settle_s, "twr_at": result.twr_at(), "rms_at_m": ends}

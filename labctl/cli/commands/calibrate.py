@@ -11,9 +11,7 @@ from labctl.cli.commands.common import (
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
     OUT_OPTION,
-    figure_stem,
     progress_bar,
-    start_run,
 )
 from labctl.cli.commands.guard import guarded
 
@@ -31,11 +29,9 @@ def resonance_command(
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Find the working doublet: modal frequencies, Q, split, and the operating frequency."""
-    import numpy as np
-
     from labctl.cli import plots
-    from labctl.cli.benchctx import open_bench
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.commands.common import bench_run
+    from labctl.cli.console import emit_json
     from labctl.core.config import resolve_bench
     from procedures.resonance import ResonanceParams, find_resonance, summary
 
@@ -45,37 +41,49 @@ def resonance_command(
     params = ResonanceParams(k=st["k"], centre_hz=centre_hz or st["nominal_freq_Hz"],
                              span_hz=span_hz, coarse_points=coarse_points,
                              fine_points=fine_points, drive=drive)
-    with open_bench(loaded, out=out) as (bench, _info):
+
+    def run_params(bench, state) -> dict:
         params.validate(bench.limits.max_amplitude)
-        run = start_run(out, "resonance", params.__dict__, loaded.config.describe(),
-                        bench_id=bench.bench_id)
+        return params.__dict__
+
+    with bench_run(loaded, out, "resonance", run_params) as s:
         bar, step = progress_bar(2 * (params.coarse_points + params.fine_points), "resonance")
-        with run, bar:
-            res = find_resonance(bench, run, params, progress=step)
-            fit = res.fit
-            y = res.responses
-            run.write_nxdata("response", signal=("magnitude", np.abs(y), "m"),
-                             axes=[("freq", res.freqs_hz, "Hz")],
-                             extra=[("response", y, "m")], default=True,
-                             attrs={"columns": "C, S of actuator 1 alone; C, S of actuator "
-                                    "2 alone; per unit drive"})
-            dense = np.linspace(res.freqs_hz.min(), res.freqs_hz.max(), 400)
-            model = fit.predict(dense)
-            names = ["C (act. 1)", "S (act. 1)", "C (act. 2)", "S (act. 2)"]
-            files = plots.response_figure(figure_stem(run, "response"), fmt, res.freqs_hz, y,
-                                          dense, model, names, fit.freqs_hz,
-                                          title=f"Doublet: {fit.freqs_hz[0]:.1f} / "
-                                          f"{fit.freqs_hz[1]:.1f} Hz, Q {fit.q_factors[0]:.0f}"
-                                          f" / {fit.q_factors[1]:.0f}")
-            for f in files:
-                run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
-            out_summary = {**summary(res), "run_file": str(run.path),
-                           "figures": [str(f) for f in files]}
-            run.set_results(out_summary, key=["operating_hz", "split_hz", "q_factors"])
-            run.provide("resonance", res.entry(), state=run_state(out, bench.bench_id))
+        with bar:
+            res = find_resonance(s.bench, s.run, params, progress=step)
+        files = _write_resonance(s, fmt, res)
+        out_summary = {**summary(res), "run_file": str(s.run.path),
+                       "figures": [str(f) for f in files]}
+        s.run.set_results(out_summary, key=["operating_hz", "split_hz", "q_factors"])
+        s.run.provide("resonance", res.entry(), state=s.state)
     if json_out:
         emit_json(out_summary)
-        return
+    else:
+        _print_resonance(res.fit, files)
+
+
+def _write_resonance(s, fmt: str, res) -> list[Path]:
+    """The responses as the run's default NXdata, and the figure of them with the fit."""
+    import numpy as np
+
+    from labctl.cli import plots
+
+    fit, y = res.fit, res.responses
+    s.run.write_nxdata("response", signal=("magnitude", np.abs(y), "m"),
+                       axes=[("freq", res.freqs_hz, "Hz")],
+                       extra=[("response", y, "m")], default=True,
+                       attrs={"columns": "C, S of actuator 1 alone; C, S of actuator "
+                              "2 alone; per unit drive"})
+    dense = np.linspace(res.freqs_hz.min(), res.freqs_hz.max(), 400)
+    names = ["C (act. 1)", "S (act. 1)", "C (act. 2)", "S (act. 2)"]
+    return s.figures(plots.response_figure(
+        s.stem("response"), fmt, res.freqs_hz, y, dense, fit.predict(dense), names,
+        fit.freqs_hz, title=f"Doublet: {fit.freqs_hz[0]:.1f} / {fit.freqs_hz[1]:.1f} Hz, "
+        f"Q {fit.q_factors[0]:.0f} / {fit.q_factors[1]:.0f}"))
+
+
+def _print_resonance(fit, files: list[Path]) -> None:
+    from labctl.cli.console import err
+
     err.print(f"modal frequencies {fit.freqs_hz[0]:.2f} Hz and {fit.freqs_hz[1]:.2f} Hz "
               f"(+- {fit.freqs_sigma_hz[0]:.2f}, {fit.freqs_sigma_hz[1]:.2f}); split "
               f"{fit.split_hz:.2f} Hz; Q {fit.q_factors[0]:.0f}, {fit.q_factors[1]:.0f}; "
@@ -84,12 +92,6 @@ def resonance_command(
               "bench's current resonance)")
     for f in files:
         err.print(f"figure: {f}")
-
-
-def run_state(out: Path, bench_id: str):
-    from labctl.core.store import BenchState
-
-    return BenchState(out, bench_id)
 
 
 def calibrate_command(
@@ -118,91 +120,110 @@ def calibrate_command(
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Online TWR = 0 search: the travelling-wave points, the Eq. 28 line, the remap of u."""
-    import numpy as np
-
     from labctl.cli import plots
-    from labctl.cli.benchctx import open_bench
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.commands.common import bench_run
+    from labctl.cli.console import emit_json
     from labctl.core.config import resolve_bench
-    from labctl.core.errors import CriterionNotMet
-    from labctl.core.wavemap import ideal_twr
-    from procedures.calibrate import CalibrateParams, calibrate, check_targets, summary
-    from procedures.resonance import settle_time
 
     if check:
         return _check(bench_file, calibration, out, json_out, check_twr, check_amplitude)
     fmt = plots.check_format(figure_format)
-    loaded = resolve_bench(bench_file)
-    st = loaded.config.stator
-    with open_bench(loaded, out=out) as (bench, _info):
-        state = run_state(out, bench.bench_id)
-        run = start_run(out, "calibrate", {}, loaded.config.describe(),
-                        bench_id=bench.bench_id)
-        with run:
-            res_entry = run.use("resonance", state, resonance)
-            freq = freq_hz or (res_entry or {}).get("operating_hz") or st["nominal_freq_Hz"]
-            if res_entry is None and freq_hz is None:
-                err.print("[yellow]no resonance measured for this bench[/yellow]: using the "
-                          f"nominal {freq:g} Hz and a 0.1 s settle (run `labctl resonance`)")
-            params = CalibrateParams(k=st["k"], freq_hz=float(freq), drive=drive,
-                                     settle_s=settle_time(res_entry),
-                                     verify_points=verify_points, level_amplitude=level)
-            params.validate(bench.limits.max_amplitude)
-            run.set_results({"params": params.__dict__})
-            bar, step = progress_bar(14 + 2 * params.verify_points, "calibrate")
-            with bar:
-                result = calibrate(bench, run, params, progress=step)
-            summ = summary(result)
-            uu = result.after["u"]
-            run.write_nxdata("verification", signal=("twr_after", result.after["twr"], "1"),
-                             axes=[("u", uu, "1")],
-                             extra=[("twr_before", result.before["twr"], "1"),
-                                    ("twr_ideal", ideal_twr(uu), "1"),
-                                    ("swr_inv_after", result.after["swr_inv"], "1"),
-                                    ("swr_inv_before", result.before["swr_inv"], "1"),
-                                    ("rms_after", result.after["rms"], "m"),
-                                    ("rms_before", result.before["rms"], "m")], default=True)
-            run.write_nxdata("control_path", signal=("v", result.remap_v, "1"),
-                             axes=[("u", result.remap_u, "1")],
-                             extra=[("amplitude", result.amplitudes, "1")])
-            files = plots.curves(
-                figure_stem(run, "twr-u"), fmt, uu,
-                [(result.before["twr"], "measured, Eq. 27"),
-                 (result.after["twr"], "calibrated"),
-                 (ideal_twr(uu), "simulated (ideal bench, Eq. 27)"),
-                 (result.before["swr_inv"], "measured, Eq. 27"),
-                 (result.after["swr_inv"], "calibrated"),
-                 (np.sign(uu) * (1 - ideal_twr(uu)) / (1 + ideal_twr(uu)), "simulated")],
-                xlabel="u (1)", ylabel="ratio (1)", panels=[0, 0, 0, 1, 1, 1],
-                styles=["o-", "s-", "k--", "o-", "s-", "k--"],
-                panel_labels=["TWR (1)", "SWR$^{-1}$ (1)"],
-                title="TWR and SWR$^{-1}$ along u: simulated, measured, calibrated (Fig. 13)")
-            for f in files:
-                run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
-            missed = check_targets(result, params)
-            summ.update({"run_file": str(run.path), "figures": [str(f) for f in files],
-                         "calibration": str(run.path), "targets_met": not missed,
-                         "freq_hz": params.freq_hz})
-            run.set_results(summ, key=["line.s2", "line.c2", "line.s3", "line.c3",
-                                       "twr_at.-1", "twr_at.1", "measurements"])
-            if missed:
-                summ["calibration"] = None
-                if json_out:
-                    emit_json(summ)
-                raise CriterionNotMet("calibration missed its targets: " + "; ".join(missed),
-                                      hint="nothing was stored as the bench's calibration; "
-                                      "see the run file's verification data")
-            after = result.after
-            ends = {"-1": float(after["rms"][0]), "1": float(after["rms"][-1])}
-            run.provide("calibration", {**result.calibration_entry(),
-                                        "freq_hz": params.freq_hz,
-                                        "settle_s": params.settle_s,
-                                        # what --check compares against
-                                        "twr_at": result.twr_at(), "rms_at_m": ends},
-                        state=state)
+    with bench_run(resolve_bench(bench_file), out, "calibrate", {}) as s:
+        params = _calibrate_params(s, resonance, freq_hz, drive, verify_points, level)
+        result, summ = _calibrate(s, fmt, params, json_out)
     if json_out:
         emit_json(summ)
-        return
+    else:
+        _print_calibration(result, summ)
+
+
+def _calibrate_params(s, resonance: Path | None, freq_hz: float | None, drive: float,
+                      verify_points: int, level: bool):  # -> CalibrateParams
+    """The search's parameters at the resonance's operating frequency (else the nominal)."""
+    from labctl.cli.console import err
+    from procedures.calibrate import CalibrateParams
+    from procedures.resonance import settle_time
+
+    st = s.loaded.config.stator
+    res_entry = s.run.use("resonance", s.state, resonance)
+    freq = freq_hz or (res_entry or {}).get("operating_hz") or st["nominal_freq_Hz"]
+    if res_entry is None and freq_hz is None:
+        err.print("[yellow]no resonance measured for this bench[/yellow]: using the "
+                  f"nominal {freq:g} Hz and a 0.1 s settle (run `labctl resonance`)")
+    params = CalibrateParams(k=st["k"], freq_hz=float(freq), drive=drive,
+                             settle_s=settle_time(res_entry),
+                             verify_points=verify_points, level_amplitude=level)
+    params.validate(s.bench.limits.max_amplitude)
+    s.run.set_results({"params": params.__dict__})
+    return params
+
+
+def _calibrate(s, fmt: str, params, json_out: bool):
+    """Search, write, judge; the calibration stored if it meets its targets."""
+    from labctl.cli.console import emit_json
+    from labctl.core.errors import CriterionNotMet
+    from procedures.calibrate import calibrate, check_targets, stored_entry, summary
+
+    bar, step = progress_bar(14 + 2 * params.verify_points, "calibrate")
+    with bar:
+        result = calibrate(s.bench, s.run, params, progress=step)
+    summ = summary(result)
+    files = _write_calibration(s, fmt, result)
+    missed = check_targets(result, params)
+    summ.update({"run_file": str(s.run.path), "figures": [str(f) for f in files],
+                 "calibration": str(s.run.path), "targets_met": not missed,
+                 "freq_hz": params.freq_hz})
+    s.run.set_results(summ, key=["line.s2", "line.c2", "line.s3", "line.c3",
+                                 "twr_at.-1", "twr_at.1", "measurements"])
+    if missed:
+        summ["calibration"] = None
+        if json_out:
+            emit_json(summ)
+        raise CriterionNotMet("calibration missed its targets: " + "; ".join(missed),
+                              hint="nothing was stored as the bench's calibration; "
+                              "see the run file's verification data")
+    s.run.provide("calibration", stored_entry(result, params), state=s.state)
+    return result, summ
+
+
+def _write_calibration(s, fmt: str, result) -> list[Path]:
+    """Verification and control path as NXdata; the TWR / SWR^-1 figure (Fig. 13)."""
+    import numpy as np
+
+    from labctl.cli import plots
+    from labctl.core.wavemap import ideal_twr
+
+    uu = result.after["u"]
+    s.run.write_nxdata("verification", signal=("twr_after", result.after["twr"], "1"),
+                       axes=[("u", uu, "1")],
+                       extra=[("twr_before", result.before["twr"], "1"),
+                              ("twr_ideal", ideal_twr(uu), "1"),
+                              ("swr_inv_after", result.after["swr_inv"], "1"),
+                              ("swr_inv_before", result.before["swr_inv"], "1"),
+                              ("rms_after", result.after["rms"], "m"),
+                              ("rms_before", result.before["rms"], "m")], default=True)
+    s.run.write_nxdata("control_path", signal=("v", result.remap_v, "1"),
+                       axes=[("u", result.remap_u, "1")],
+                       extra=[("amplitude", result.amplitudes, "1")])
+    return s.figures(plots.curves(
+        s.stem("twr-u"), fmt, uu,
+        [(result.before["twr"], "measured, Eq. 27"),
+         (result.after["twr"], "calibrated"),
+         (ideal_twr(uu), "simulated (ideal bench, Eq. 27)"),
+         (result.before["swr_inv"], "measured, Eq. 27"),
+         (result.after["swr_inv"], "calibrated"),
+         (np.sign(uu) * (1 - ideal_twr(uu)) / (1 + ideal_twr(uu)), "simulated")],
+        xlabel="u (1)", ylabel="ratio (1)", panels=[0, 0, 0, 1, 1, 1],
+        styles=["o-", "s-", "k--", "o-", "s-", "k--"],
+        panel_labels=["TWR (1)", "SWR$^{-1}$ (1)"],
+        title="TWR and SWR$^{-1}$ along u: simulated, measured, calibrated (Fig. 13)"))
+
+
+def _print_calibration(result, summ: dict) -> None:
+    import numpy as np
+
+    from labctl.cli.console import err
+
     ln = result.line
     err.print(f"travelling-wave points (rad/pi): +1 at ({result.points['+1']['phi2'] / np.pi:.4f},"
               f" {result.points['+1']['phi3'] / np.pi:.4f}), -1 at "
@@ -218,7 +239,7 @@ def calibrate_command(
               f"{summ['max_twr_error']:.4f}; RMS amplitude within {summ['rms_change_pct']:.1f}%")
     err.print(f"captures: {summ['measurements']} for the calibration, "
               f"{summ['verification_captures']} for verification")
-    for f in files:
+    for f in summ["figures"]:
         err.print(f"figure: {f}")
 
 
@@ -232,68 +253,30 @@ def eq28(s2: float, c2: float, s3: float, c3: float) -> str:
 def _check(bench_file: Path | None, calibration: Path | None, out: Path,
            json_out: bool, twr_tol: float, amp_tol: float) -> None:
     """A few captures verifying the current calibration; exit 4 when it has drifted."""
-    import numpy as np
-
-    from labctl.cli.benchctx import open_bench
+    from labctl.cli.commands.common import bench_run
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
     from labctl.core.errors import CriterionNotMet
-    from procedures.capture import capture_current, energise
+    from procedures.drift import check_calibration
 
-    loaded = resolve_bench(bench_file)
-    with open_bench(loaded, out=out) as (bench, _info):
-        state = run_state(out, bench.bench_id)
-        run = start_run(out, "calibrate-check", {}, loaded.config.describe(),
-                        bench_id=bench.bench_id)
-        with run:
-            cal = run.use("calibration", state, calibration, required=True)
-            if calibration is not None:
-                bench.fpga.load_calibration(cal, source=str(calibration))
-            bench.fpga.frequency_hz = float(cal.get("freq_hz", loaded.config.stator[
-                "nominal_freq_Hz"]))
-            energise(bench)
-            rows = {}
-            for u in (-1.0, 1.0):
-                bench.fpga.ramp_to_u(u)
-                cap = capture_current(bench, loaded.config.stator["k"],
-                                      settle_s=float(cal.get("settle_s", 0.1)))
-                rows[f"{u:+.0f}".replace("+", "")] = {"twr": cap.twr, "swr_inv": cap.swr_inv,
-                                                      "rms_m": cap.rms}
-            then_twr = cal.get("twr_at") or {}
-            then_rms = cal.get("rms_at_m") or {}
-            drift = {}
-            for end, r in rows.items():
-                d = {"twr_then": then_twr.get(end), "twr_now": r["twr"]}
-                if then_rms.get(end):
-                    d["amplitude_change_pct"] = 100 * (r["rms_m"] / then_rms[end] - 1)
-                drift[end] = d
-            worst = max(r["twr"] for r in rows.values())
-            amp = [abs(d["amplitude_change_pct"]) for d in drift.values()
-                   if "amplitude_change_pct" in d]
-            missed = []
-            if not worst <= twr_tol:
-                missed.append(f"TWR {worst:.4f} at the travelling-wave ends exceeds {twr_tol}")
-            if amp and not max(amp) <= amp_tol:
-                missed.append(f"the wave amplitude changed by {max(amp):.1f}% since the "
-                              f"calibration (tolerance {amp_tol:g}%)")
-            source = str(Path(cal.get("source", "")).resolve()) if cal.get("source") else None
-            summ = {"calibration": source, "twr_at": {k: v["twr"] for k, v in rows.items()},
-                    "rms_m": {k: v["rms_m"] for k, v in rows.items()}, "drift": drift,
-                    "twr_tolerance": twr_tol, "amplitude_tolerance_pct": amp_tol,
-                    "drifted": bool(missed), "run_file": str(run.path), "captures": 2}
-            run.set_results(summ, key=["twr_at.-1", "twr_at.1", "drifted"])
+    with bench_run(resolve_bench(bench_file), out, "calibrate-check", {}) as s:
+        res = check_calibration(s.bench, s.run, s.state, calibration, twr_tol=twr_tol,
+                                amp_tol=amp_tol)
+        summ = res.summary(str(s.run.path))
+        s.run.set_results(summ, key=["twr_at.-1", "twr_at.1", "drifted"])
     if json_out:
         emit_json(summ)
     else:
-        for end, d in drift.items():
+        for end, d in res.drift.items():
             then = f"{d['twr_then']:.4f}" if d["twr_then"] is not None else "?"
             amp_txt = (f", amplitude {d['amplitude_change_pct']:+.1f}%"
                        if "amplitude_change_pct" in d else "")
             err.print(f"u = {end}: TWR {d['twr_now']:.4f} (at calibration {then}){amp_txt}")
-        err.print(f"calibration {source}: {'DRIFTED: ' + '; '.join(missed) if missed else 'ok'}"
-                  f" (RMS amplitude {np.mean([r['rms_m'] for r in rows.values()]) * 1e6:.3f} um)")
-    if missed:
-        raise CriterionNotMet("the calibration has drifted: " + "; ".join(missed),
+        verdict = "DRIFTED: " + "; ".join(res.missed) if res.missed else "ok"
+        err.print(f"calibration {res.source}: {verdict}"
+                  f" (RMS amplitude {res.mean_rms_m * 1e6:.3f} um)")
+    if res.missed:
+        raise CriterionNotMet("the calibration has drifted: " + "; ".join(res.missed),
                               hint="run `labctl calibrate` again")
 
 

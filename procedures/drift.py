@@ -1,0 +1,119 @@
+"""``labctl calibrate --check``: has the current calibration drifted?
+
+Two captures, at the travelling-wave ends u = -1 and u = +1 of the calibrated control path,
+compared with what the calibration measured there: the TWR must stay below a tolerance and
+the RMS wave amplitude must not have changed by more than a tolerance (%).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from procedures.capture import capture_current, energise
+
+if TYPE_CHECKING:  # pragma: no cover
+    from drivers import Bench
+    from labctl.core.benchstate import BenchState
+    from labctl.core.sink import RunSink
+
+
+@dataclass
+class DriftResult:
+    """The ends of the control path now, against the calibration.
+
+    Attributes
+    ----------
+    source : str or None
+        The calibration's run file (resolved), if known.
+    rows : dict
+        Per end (``"-1"``, ``"1"``): ``twr``, ``swr_inv`` (1) and ``rms_m`` (m) now.
+    drift : dict
+        Per end: ``twr_then``, ``twr_now`` and, if the calibration recorded the amplitude,
+        ``amplitude_change_pct`` (%).
+    twr_tol, amp_tol
+        The tolerances: largest TWR (1), largest amplitude change (%).
+    missed : list of str
+        The tolerances exceeded, in words (empty: no drift).
+    """
+
+    source: str | None
+    rows: dict[str, dict[str, float]]
+    drift: dict[str, dict[str, Any]]
+    twr_tol: float
+    amp_tol: float
+    missed: list[str] = field(default_factory=list)
+
+    @property
+    def drifted(self) -> bool:
+        return bool(self.missed)
+
+    @property
+    def mean_rms_m(self) -> float:
+        """Mean RMS wave amplitude of the ends, m."""
+        return float(np.mean([r["rms_m"] for r in self.rows.values()]))
+
+    def summary(self, run_file: str) -> dict[str, Any]:
+        """The run's results (JSON-able)."""
+        rows = self.rows
+        return {"calibration": self.source, "twr_at": {k: v["twr"] for k, v in rows.items()},
+                "rms_m": {k: v["rms_m"] for k, v in rows.items()}, "drift": self.drift,
+                "twr_tolerance": self.twr_tol, "amplitude_tolerance_pct": self.amp_tol,
+                "drifted": self.drifted, "run_file": run_file, "captures": 2}
+
+
+def compare(rows: dict[str, dict[str, float]], cal: dict[str, Any], twr_tol: float,
+            amp_tol: float) -> DriftResult:
+    """Judge the ends measured now (``rows``) against the calibration entry ``cal``."""
+    then_twr = cal.get("twr_at") or {}
+    then_rms = cal.get("rms_at_m") or {}
+    drift = {}
+    for end, r in rows.items():
+        d = {"twr_then": then_twr.get(end), "twr_now": r["twr"]}
+        if then_rms.get(end):
+            d["amplitude_change_pct"] = 100 * (r["rms_m"] / then_rms[end] - 1)
+        drift[end] = d
+    worst = max(r["twr"] for r in rows.values())
+    amp = [abs(d["amplitude_change_pct"]) for d in drift.values()
+           if "amplitude_change_pct" in d]
+    missed = []
+    if not worst <= twr_tol:
+        missed.append(f"TWR {worst:.4f} at the travelling-wave ends exceeds {twr_tol}")
+    if amp and not max(amp) <= amp_tol:
+        missed.append(f"the wave amplitude changed by {max(amp):.1f}% since the "
+                      f"calibration (tolerance {amp_tol:g}%)")
+    source = str(Path(cal.get("source", "")).resolve()) if cal.get("source") else None
+    return DriftResult(source, rows, drift, twr_tol, amp_tol, missed)
+
+
+def check_calibration(bench: Bench, run: RunSink, state: BenchState, calibration: Any = None,
+                      *, twr_tol: float = 0.03, amp_tol: float = 10.0) -> DriftResult:
+    """Capture the waves at u = -1 and u = +1 and compare them with the calibration's.
+
+    Parameters
+    ----------
+    bench, run, state
+        The open bench, its run, its bench state (the current calibration).
+    calibration : path, optional
+        Check this calibration run instead of the bench state's (it is loaded).
+    twr_tol : float
+        Largest TWR accepted at the ends (1).
+    amp_tol : float
+        Largest change of the RMS wave amplitude since the calibration, %.
+    """
+    cal = run.use("calibration", state, calibration, required=True)
+    if calibration is not None:
+        bench.fpga.load_calibration(cal, source=str(calibration))
+    stator = bench.config.stator
+    bench.fpga.frequency_hz = float(cal.get("freq_hz", stator["nominal_freq_Hz"]))
+    energise(bench)
+    rows = {}
+    for u in (-1.0, 1.0):
+        bench.fpga.ramp_to_u(u)
+        cap = capture_current(bench, stator["k"], settle_s=float(cal.get("settle_s", 0.1)))
+        rows[f"{u:+.0f}".replace("+", "")] = {"twr": cap.twr, "swr_inv": cap.swr_inv,
+                                              "rms_m": cap.rms}
+    return compare(rows, cal, twr_tol, amp_tol)
