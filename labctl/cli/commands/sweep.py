@@ -1,10 +1,10 @@
 """``labctl sweep``: steady-speed sweep over u, the dead zone and the Eq. 29 fits (Figs. 14-15).
 
-The procedure is :mod:`procedures.sweep` (grid, steady-state criterion, raw logs) and the
-fits :mod:`procedures.friction`. This module adds what only the CLI layer may: the bench,
-the calibration (or ``--nominal`` Eq. 27), the squeeze-film model ``sim.film.film_forces``
-handed to the physical fit as a callable (nominal air constants, the bench file's rotor
-mass), figures, the run's results and the bench state's ``friction`` entry. Top level
+The procedure is :mod:`procedures.friction_sweep` (control path, sweep and fits, on
+:mod:`procedures.sweep` and :mod:`procedures.friction`). This module adds what only the CLI
+layer may: the bench, the squeeze-film model ``sim.film.film_forces`` handed to the physical
+fit as a callable (nominal air constants, the bench file's rotor mass), figures, the run's
+results and the bench state's ``friction`` entry. Top level
 imports only typer and the standard library (CLI start-up).
 """
 
@@ -20,13 +20,32 @@ from labctl.cli.commands.common import (
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
     OUT_OPTION,
-    figure_stem,
     progress_bar,
-    start_run,
 )
 from labctl.cli.commands.guard import guarded
 
-NOMINAL_SOURCE = "Eq. 27 (--nominal, uncalibrated)"
+SWEEP_ORDER = typer.Option("up", "--order", help="Order of the first pass: up, down or "
+                           "random (--seed).")
+SWEEP_UP_DOWN = typer.Option(False, "--up-down", help="Add the reverse pass (hysteresis "
+                             "of the dead zone).")
+SWEEP_WINDOW_S = typer.Option(1.0, "--window", help="Encoder window, s (device time); "
+                              "steady state compares consecutive windows.")
+SWEEP_DRIFT_TOL = typer.Option(0.0005, "--drift-tol", help="Steady when the speed change "
+                               "still expected is below this, rad/s ...")
+SWEEP_DRIFT_REL = typer.Option(0.001, "--drift-rel", help="... or below this fraction "
+                               "of the speed.")
+SWEEP_TIMEOUT_S = typer.Option(60.0, "--timeout", help="Give up waiting at one u after "
+                               "this device time, s (the point is kept, flagged).")
+SWEEP_STOP_SPEED = typer.Option(0.002, "--stop-speed", help="|speed| at or below this "
+                                "is 'not rotating' (the dead zone), rad/s.")
+SWEEP_CALIBRATION = typer.Option(None, "--calibration", help="Sweep the control "
+                                 "path of this calibration run instead of the "
+                                 "bench's current one.")
+SWEEP_NOMINAL = typer.Option(False, "--nominal", help="Sweep the uncalibrated Eq. 27 "
+                             "path (no calibration needed).")
+SWEEP_RESUME = typer.Option(None, "--resume", help="Continue this interrupted "
+                            "sweep run from its last completed point (its grid "
+                            "and settings; the grid options are ignored).")
 
 
 def sweep_command(
@@ -34,136 +53,114 @@ def sweep_command(
     u_min: float = typer.Option(-1.0, "--u-min", help="First u of the grid (>= -1)."),
     u_max: float = typer.Option(1.0, "--u-max", help="Last u of the grid (<= 1)."),
     points: int = typer.Option(41, "--points", help="u values per pass."),
-    order: str = typer.Option("up", "--order", help="Order of the first pass: up, down or "
-                              "random (--seed)."),
-    up_down: bool = typer.Option(False, "--up-down", help="Add the reverse pass (hysteresis "
-                                 "of the dead zone)."),
+    order: str = SWEEP_ORDER,
+    up_down: bool = SWEEP_UP_DOWN,
     seed: int = typer.Option(0, "--seed", help="Seed of --order random."),
-    window_s: float = typer.Option(1.0, "--window", help="Encoder window, s (device time); "
-                                   "steady state compares consecutive windows."),
+    window_s: float = SWEEP_WINDOW_S,
     rate_hz: float = typer.Option(200.0, "--rate", help="Encoder sample rate, Hz."),
-    drift_tol: float = typer.Option(0.0005, "--drift-tol", help="Steady when the speed change "
-                                    "still expected is below this, rad/s ..."),
-    drift_rel: float = typer.Option(0.001, "--drift-rel", help="... or below this fraction "
-                                    "of the speed."),
-    timeout_s: float = typer.Option(60.0, "--timeout", help="Give up waiting at one u after "
-                                    "this device time, s (the point is kept, flagged)."),
-    stop_speed: float = typer.Option(0.002, "--stop-speed", help="|speed| at or below this "
-                                     "is 'not rotating' (the dead zone), rad/s."),
-    calibration: Path | None = typer.Option(None, "--calibration", help="Sweep the control "
-                                            "path of this calibration run instead of the "
-                                            "bench's current one."),
-    nominal: bool = typer.Option(False, "--nominal", help="Sweep the uncalibrated Eq. 27 "
-                                 "path (no calibration needed)."),
-    resume: Path | None = typer.Option(None, "--resume", help="Continue this interrupted "
-                                       "sweep run from its last completed point (its grid "
-                                       "and settings; the grid options are ignored)."),
+    drift_tol: float = SWEEP_DRIFT_TOL,
+    drift_rel: float = SWEEP_DRIFT_REL,
+    timeout_s: float = SWEEP_TIMEOUT_S,
+    stop_speed: float = SWEEP_STOP_SPEED,
+    calibration: Path | None = SWEEP_CALIBRATION,
+    nominal: bool = SWEEP_NOMINAL,
+    resume: Path | None = SWEEP_RESUME,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Steady speed over a u grid: dead zone, Eq. 29 fits (proxy and N m), Figs. 14-15."""
-    from dataclasses import replace
-
     from labctl.cli import plots
-    from labctl.cli.benchctx import open_bench
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.commands.common import bench_run
+    from labctl.cli.console import emit_json
     from labctl.core.config import resolve_bench
     from labctl.core.errors import InputError
-    from labctl.core.store import BenchState, open_run
-    from procedures.sweep import SweepParams, resume_state
+    from procedures.friction_sweep import prepare_sweep
+    from procedures.sweep import SweepParams
 
     fmt = plots.check_format(figure_format)
     if calibration is not None and nominal:
         raise InputError("--calibration and --nominal exclude each other",
                          hint="--nominal sweeps the uncalibrated Eq. 27 path")
-    record = None
     if resume is not None:
-        record = open_run(resume)
-        params, _ = resume_state(record)       # refuse a bad --resume before the bench opens
-        nominal = bool(record.params.get("nominal", False))
-        if calibration is None and not nominal and "calibration" in record.links:
-            calibration = record.links["calibration"]
+        record, params, nominal, calibration = _resumed(resume, nominal, calibration)
     else:
-        params = SweepParams(u_min=u_min, u_max=u_max, points=points, order=order,
-                             up_down=up_down, seed=seed, window_s=window_s, rate_hz=rate_hz,
-                             drift_abs_rad_s=drift_tol, drift_rel=drift_rel,
-                             timeout_s=timeout_s, stop_speed_rad_s=stop_speed)
+        record, params = None, SweepParams(
+            u_min=u_min, u_max=u_max, points=points, order=order, up_down=up_down, seed=seed,
+            window_s=window_s, rate_hz=rate_hz, drift_abs_rad_s=drift_tol, drift_rel=drift_rel,
+            timeout_s=timeout_s, stop_speed_rad_s=stop_speed)
         params.validate()                      # u beyond [-1, 1] etc.: exit 2, no bench opened
     loaded = resolve_bench(bench_file)
-    st = loaded.config.stator
     mass = float(loaded.config.rotor["mass_kg"])
-    with open_bench(loaded, out=out) as (bench, _info):
-        state = BenchState(out, bench.bench_id)
-        completed: dict[str, Any] = {}
-        if record is not None:
-            params, completed = resume_state(record, bench.bench_id)
-        if not nominal and calibration is None and state.get("calibration") is None:
-            raise InputError(
-                f"bench {bench.bench_id} has no calibration (bench state {state.path})",
-                hint="run `labctl calibrate` first, or pass --nominal to sweep the "
-                     "uncalibrated Eq. 27 path knowingly")
-        current = None if nominal else (state.get("calibration") if calibration is None
-                                        else None)
-        if record is None:
-            res_entry = state.get("resonance") or {}
-            freq = float((current or {}).get("freq_hz") or res_entry.get("operating_hz")
-                         or st["nominal_freq_Hz"])
-            params = replace(params, k=int(st["k"]), freq_hz=freq)
-        run_params = {**params.as_dict(), "nominal": nominal, "rotor_mass_kg": mass,
-                      "resumed_from": str(resume) if resume else None}
-        run = start_run(out, "sweep", run_params, loaded.config.describe(),
-                        bench_id=bench.bench_id)
-        try:
-            with run:
-                if resume is not None:
-                    run.link("resumed_from", resume)
-                summ = _run(bench, run, state, params, completed, calibration, nominal,
-                            mass, st, fmt)
-        except KeyboardInterrupt:
-            err.print(f"[yellow]sweep interrupted[/yellow]: {run.path} keeps the completed "
-                      f"points; continue with `labctl sweep --resume {run.path}`")
-            raise
+    prepared: list = []
+
+    def run_params(bench, state) -> dict:
+        prepared[:] = prepare_sweep(bench, state, params, record, nominal=nominal,
+                                    calibration=calibration)
+        return {**prepared[0].as_dict(), "nominal": nominal, "rotor_mass_kg": mass,
+                "resumed_from": str(resume) if resume else None}
+
+    with bench_run(loaded, out, "sweep", run_params) as s:
+        if resume is not None:
+            s.run.link("resumed_from", resume)
+        summ = _interruptible(s, *prepared, calibration, nominal, mass, fmt)
     if json_out:
         emit_json(summ)
-        return
-    _print(summ)
+    else:
+        _print(summ)
 
 
-def _run(bench: Any, run: Any, state: Any, params: Any, completed: dict[str, Any],
-         calibration: Path | None, nominal: bool, mass: float, stator: dict[str, Any],
-         fmt: str) -> dict[str, Any]:
+def _interruptible(s: Any, *args: Any) -> dict[str, Any]:
+    """:func:`_run`, saying how to continue the sweep on Ctrl-C."""
+    from labctl.cli.console import err
+
+    try:
+        return _run(s, *args)
+    except KeyboardInterrupt:
+        err.print(f"[yellow]sweep interrupted[/yellow]: {s.run.path} keeps the completed "
+                  f"points; continue with `labctl sweep --resume {s.run.path}`")
+        raise
+
+
+def _resumed(resume: Path, nominal: bool, calibration: Path | None) -> tuple[Any, Any, bool,
+                                                                         Path | None]:
+    """The run to resume, its parameters, whether it swept --nominal, its calibration."""
+    from labctl.core.store import open_run
+    from procedures.sweep import resume_state
+
+    record = open_run(resume)
+    params, _ = resume_state(record)       # refuse a bad --resume before the bench opens
+    nominal = bool(record.params.get("nominal", False))
+    if calibration is None and not nominal and "calibration" in record.links:
+        calibration = record.links["calibration"]
+    return record, params, nominal, calibration
+
+
+def _run(s: Any, params: Any, completed: dict[str, Any], calibration: Path | None,
+         nominal: bool, mass: float, fmt: str) -> dict[str, Any]:
     """Inside the run: path, sweep, fits, figures, results, bench state."""
     import functools
 
     import numpy as np
 
     from labctl.cli.console import err
-    from labctl.core.wavemap import EQ27
-    from procedures.friction import fit_sweep
-    from procedures.sweep import sweep
+    from procedures.friction_sweep import measure_friction
     from sim.film import film_forces
 
     if nominal:
-        bench.fpga.load_calibration({"line": {"s2": EQ27.s2, "c2": EQ27.c2, "s3": EQ27.s3,
-                                              "c3": EQ27.c3}}, source=NOMINAL_SOURCE)
-        source = NOMINAL_SOURCE
         err.print("[yellow]--nominal[/yellow]: sweeping the uncalibrated Eq. 27 path")
-    else:
-        cal = run.use("calibration", state, calibration, required=True)
-        source = str(cal.get("source"))
-        bench.fpga.load_calibration(cal, source=source)
-    sched = params.schedule()
-    bar, step = progress_bar(len(sched), "sweep", done=len(completed.get("u", ())))
-    with bar:
-        data = sweep(bench, run, params, progress=step, completed=completed or None)
     # the squeeze-film model with nominal air constants, at the drive frequency swept
-    film = functools.partial(film_forces, stator=dict(stator), freq_hz=params.freq_hz)
-    res = fit_sweep(data, params.stop_speed_rad_s, film=film, mass_kg=mass)
+    film = functools.partial(film_forces, stator=dict(s.loaded.config.stator),
+                             freq_hz=params.freq_hz)
+    bar, step = progress_bar(len(params.schedule()), "sweep",
+                             done=len(completed.get("u", ())))
+    with bar:
+        fs = measure_friction(s.bench, s.run, s.state, params, completed, nominal=nominal,
+                              calibration=calibration, film=film, mass_kg=mass,
+                              progress=step)
+    data, res, model = fs.data, fs.fit, fs.speed_model
     lev = res.levitation
-    model = (res.physical.speed(lev.torque_nm) if res.physical is not None and lev is not None
-             else np.full(data["u"].size, np.nan))
-    run.write_nxdata(
+    s.run.write_nxdata(
         "speed_curve", signal=("speed", data["speed"], "rad/s"),
         axes=[("u", data["u"], "1")],
         extra=[("spread", data["spread"], "rad/s"), ("swr_inv", data["swr_inv"], "1"),
@@ -173,39 +170,37 @@ def _run(bench: Any, run: Any, state: Any, params: Any, completed: dict[str, Any
                ("gap_model", lev.gap_m if lev else np.full(model.shape, np.nan), "m"),
                ("speed_fit", model, "rad/s"), ("used_in_fit", res.used, "1")],
         default=True, attrs={"figure": "Fig. 14"})
-    files = _figures(run, fmt, data, res, model)
-    for f in files:
-        run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
-    summ = {**res.summary(), "points": int(data["u"].size),
-            "resumed_points": int(np.sum(data["resumed"])),
-            "not_steady": int(np.sum(~data["steady"])), "calibration": source,
-            "freq_hz": params.freq_hz, "rotor_mass_kg": mass, "run_file": str(run.path),
-            "figures": [str(f) for f in files]}
-    run.set_results(summ, key=["physical.c0_Nm", "physical.c1_Nms", "physical.c2_Nms2",
-                               "points"])
-    entry = res.entry(rotor_mass_kg=mass, freq_hz=params.freq_hz, calibration=source)
+    files = s.figures(_figures(s, fmt, data, res, model))
+    summ = fs.summary(str(s.run.path), [str(f) for f in files])
+    s.run.set_results(summ, key=["physical.c0_Nm", "physical.c1_Nms", "physical.c2_Nms2",
+                                 "points"])
+    entry = fs.entry()
     if entry is not None:
-        run.provide("friction", entry, state=state)
-        summ["friction_stored"] = True
-    else:
-        summ["friction_stored"] = False
+        s.run.provide("friction", entry, state=s.state)
+    summ["friction_stored"] = entry is not None
     return summ
 
 
-def _figures(run: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> list[Path]:
+def _figures(s: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> list[Path]:
     """Fig. 14 (speed against u), Fig. 15 (speed against SWR^-1, proxy fits, drag only) and
     the physical Eq. 29 fit (torque against speed), each with the CSV of what it plots."""
+    files = _speed_u(s.stem("speed-u"), fmt, data, res, model)
+    files += _speed_swr(s.stem("speed-swr"), fmt, data, res)
+    if res.levitation is not None and res.physical is not None:
+        files += _torque_speed(s.stem("torque-speed"), fmt, data, res)
+    return files
+
+
+def _speed_u(stem: Path, fmt: str, data: dict[str, Any], res: Any, model: Any) -> list[Path]:
+    """Fig. 14: steady speed against u, the dead zone, the Eq. 29 fit."""
     import numpy as np
 
     from labctl.cli import plots
 
     plt = plots.pyplot()
-    files: list[Path] = []
     u, w, sp = data["u"], data["speed"], data["spread"]
     passes = data["pass_index"]
     dz = res.dead_zone
-
-    # Fig. 14
     fig, ax = plt.subplots(figsize=(5.6, 4.0), dpi=150)
     if dz.u is not None:
         ax.axvspan(dz.u[0], dz.u[1], color="0.85", label="dead zone")
@@ -223,13 +218,22 @@ def _figures(run: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> 
     ax.set_title("Steady rotation speed against u (Fig. 14)", fontsize=9)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
-    files += plots.save(fig, figure_stem(run, "speed-u"), fmt,
-                        ["u", "pass", "speed_rad_s", "spread_rad_s", "steady",
-                         "fit_speed_rad_s"],
-                        [u, passes, w, sp, data["steady"].astype(int), model],
-                        comment="Fig. 14: steady speed against u")
+    return plots.save(fig, stem, fmt,
+                      ["u", "pass", "speed_rad_s", "spread_rad_s", "steady",
+                       "fit_speed_rad_s"],
+                      [u, passes, w, sp, data["steady"].astype(int), model],
+                      comment="Fig. 14: steady speed against u")
 
-    # Fig. 15: speed against SWR^-1, proxy fits per direction, drag-only dashed
+
+def _speed_swr(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[Path]:
+    """Fig. 15: speed against SWR^-1, proxy fits per direction, drag-only dashed."""
+    import numpy as np
+
+    from labctl.cli import plots
+    from procedures.friction import drag_only
+
+    plt = plots.pyplot()
+    w = data["speed"]
     fig, ax = plt.subplots(figsize=(5.6, 4.0), dpi=150)
     used = res.used
     s = data["swr_inv"]
@@ -245,8 +249,6 @@ def _figures(run: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> 
         ax.plot(fit(ws), ws, "-", color="C1", lw=1.2,
                 label="fit " + r"$\alpha_0 + \alpha_1\dot\theta + \alpha_2$ sign $\dot\theta^2$"
                 if d > 0 else None)
-        from procedures.friction import drag_only
-
         ax.plot(drag_only(fit, ws), ws, "--", color="C2", lw=1.2,
                 label=r"drag only, $\alpha_2$ sign $\dot\theta^2$" if d > 0 else None)
         kinds += [f"fit{label}"] * ws.size + [f"drag_only{label}"] * ws.size
@@ -258,34 +260,39 @@ def _figures(run: Any, fmt: str, data: dict[str, Any], res: Any, model: Any) -> 
                  fontsize=9)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
-    files += plots.save(fig, figure_stem(run, "speed-swr"), fmt, ["kind", "swr_inv", "speed_rad_s"],
-                        [np.array(kinds), np.array(xs), np.array(ys)],
-                        comment="Fig. 15: measured points, proxy fits, drag-only curves")
+    return plots.save(fig, stem, fmt, ["kind", "swr_inv", "speed_rad_s"],
+                      [np.array(kinds), np.array(xs), np.array(ys)],
+                      comment="Fig. 15: measured points, proxy fits, drag-only curves")
 
-    # Eq. 29 in physical units
+
+def _torque_speed(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[Path]:
+    """Eq. 29 in physical units: film torque against steady speed, and the fit."""
+    import numpy as np
+
+    from labctl.cli import plots
+
+    plt = plots.pyplot()
+    w = data["speed"]
     lev, phys = res.levitation, res.physical
-    if lev is not None and phys is not None:
-        fig, ax = plt.subplots(figsize=(5.6, 4.0), dpi=150)
-        ok = used & np.isfinite(lev.torque_nm)
-        ax.plot(w[ok], lev.torque_nm[ok], "o", ms=4, mfc="none",
-                label="film torque at the levitation gap")
-        wmax = float(np.max(np.abs(w[ok]))) if np.any(ok) else 1.0
-        grid = np.linspace(-wmax, wmax, 201)
-        grid = grid[grid != 0]
-        ax.plot(grid, phys.torque(grid), "k-", lw=1,
-                label=f"c0 = {phys.c0:.3g} N m, c1 = {phys.c1:.3g} N m s, "
-                      f"c2 = {phys.c2:.3g} N m s$^2$")
-        ax.set_xlabel(r"steady speed $\dot\theta$ (rad/s)")
-        ax.set_ylabel("torque M (N m)")
-        ax.set_title("Eq. 29 in physical units", fontsize=9)
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
-        files += plots.save(fig, figure_stem(run, "torque-speed"), fmt,
-                            ["speed_rad_s", "torque_Nm", "gap_m", "fit_torque_Nm"],
-                            [w[ok], lev.torque_nm[ok], lev.gap_m[ok],
-                             phys.torque(w[ok])],
-                            comment="Eq. 29: film torque against steady speed")
-    return files
+    fig, ax = plt.subplots(figsize=(5.6, 4.0), dpi=150)
+    ok = res.used & np.isfinite(lev.torque_nm)
+    ax.plot(w[ok], lev.torque_nm[ok], "o", ms=4, mfc="none",
+            label="film torque at the levitation gap")
+    wmax = float(np.max(np.abs(w[ok]))) if np.any(ok) else 1.0
+    grid = np.linspace(-wmax, wmax, 201)
+    grid = grid[grid != 0]
+    ax.plot(grid, phys.torque(grid), "k-", lw=1,
+            label=f"c0 = {phys.c0:.3g} N m, c1 = {phys.c1:.3g} N m s, "
+                  f"c2 = {phys.c2:.3g} N m s$^2$")
+    ax.set_xlabel(r"steady speed $\dot\theta$ (rad/s)")
+    ax.set_ylabel("torque M (N m)")
+    ax.set_title("Eq. 29 in physical units", fontsize=9)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    return plots.save(fig, stem, fmt,
+                      ["speed_rad_s", "torque_Nm", "gap_m", "fit_torque_Nm"],
+                      [w[ok], lev.torque_nm[ok], lev.gap_m[ok], phys.torque(w[ok])],
+                      comment="Eq. 29: film torque against steady speed")
 
 
 def _print(summ: dict[str, Any]) -> None:
