@@ -33,12 +33,12 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from labctl.core.errors import InputError
-from labctl.core.scanio import NO_PHASE, PHASE_KINDS, ScanFile, ScanRecord
+from labctl.core.scanio import NO_PHASE, PHASE_KINDS, ScanFile, ScanRecord, read_scan
 from labctl.core.waves import (
     EllipseFit,
     direction,
@@ -49,6 +49,9 @@ from labctl.core.waves import (
     swr_inv,
     twr,
 )
+
+if TYPE_CHECKING:  # pragma: no cover
+    from labctl.core.sink import RunSink
 
 __all__ = [
     "VIF_MAX",
@@ -63,7 +66,10 @@ __all__ = [
     "group_radii",
     "point_amplitude",
     "process_scan",
+    "data_unit",
+    "process_paths",
     "summary",
+    "write_result",
 ]
 
 #: Variance inflation of A_f / A_b (relative to a full, equally spaced ring of the same number
@@ -988,3 +994,117 @@ def summary(res: ScanResult) -> dict[str, Any]:
                                                     res.settings, strict=True)],
         }
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# files in, run file out (``labctl scan``)
+# --------------------------------------------------------------------------------------------
+
+
+def process_paths(paths: Sequence[Any], **options: Any) -> ScanResult:
+    """Read scan files (UFF 58 or CSV) and :func:`process_scan` them (same ``options``)."""
+    return process_scan([read_scan(f) for f in paths], **options)
+
+
+def data_unit(res: ScanResult) -> str:
+    """One unit for the run file's datasets: the settings' common unit, else ``"1"``.
+
+    Settings in different units (an FRF file next to a time file) are stored as they are,
+    labelled "1", with each setting's unit in the JSON summary.
+    """
+    units = {s.units for s in res.settings}
+    return units.pop() if len(units) == 1 else "1"
+
+
+def write_result(run: RunSink, res: ScanResult, unit: str) -> None:
+    """Raw amplitudes, wavenumber spectra, per-radius results and TWR(u) into the run file.
+
+    Parameters
+    ----------
+    run : RunSink
+        The open run.
+    res : ScanResult
+        From :func:`process_scan`.
+    unit : str
+        Unit of the amplitudes (:func:`data_unit`).
+    """
+    _write_points(run, res, unit)
+    rings = [(i, rf) for i, s in enumerate(res.settings) for rf in s.rings]
+    _write_spectra(run, rings, unit)
+    _write_rings(run, rings, unit, default=len(res.settings) == 1)
+    if all(s.u is not None for s in res.settings):
+        _write_twr_u(run, res)
+
+
+def _write_points(run: RunSink, res: ScanResult, unit: str) -> None:
+    pts = [s.points for s in res.settings]
+    setting = np.concatenate([np.full(p.point.size, i) for i, p in enumerate(pts)])
+    W = np.concatenate([p.W for p in pts])
+    run.write_nxdata(
+        "points", signal=("amplitude", np.abs(W), unit),
+        axes=[("index", np.arange(W.size), "1")],
+        extra=[("W", W, unit), ("sigma", np.concatenate([p.sigma for p in pts]), unit),
+               ("point", np.concatenate([p.point for p in pts]), "1"),
+               ("setting", setting, "1"), ("ring", np.concatenate([p.ring for p in pts]), "1"),
+               ("x", np.concatenate([p.x for p in pts]), "m"),
+               ("y", np.concatenate([p.y for p in pts]), "m"),
+               ("z", np.concatenate([p.z for p in pts]), "m"),
+               ("r", np.concatenate([p.r for p in pts]), "m"),
+               ("theta", np.concatenate([p.theta for p in pts]), "rad")],
+        attrs={"convention": "w(t) = Re(W e^{i w t}); theta counter-clockwise, 0 at "
+               "actuator 1"})
+
+
+def _write_spectra(run: RunSink, rings: list[tuple[int, RingFit]], unit: str) -> None:
+    M = max(int(rf.m.max()) for _, rf in rings)
+    m = np.arange(-M, M + 1)
+    B = np.full((len(rings), m.size), np.nan + 0j)
+    Bs = np.full((len(rings), m.size), np.nan)
+    for j, (_, rf) in enumerate(rings):
+        sl = slice(M - int(rf.m.max()), M + int(rf.m.max()) + 1)
+        B[j, sl] = rf.B
+        Bs[j, sl] = rf.B_sigma
+    run.write_nxdata(
+        "spectra", signal=("amplitude", np.abs(B), unit),
+        axes=[("ring_index", np.arange(len(rings)), "1"), ("m", m, "1")],
+        extra=[("B", B, unit), ("B_sigma", Bs, unit),
+               ("setting", np.array([i for i, _ in rings]), "1"),
+               ("radius", np.array([rf.radius for _, rf in rings]), "m")],
+        attrs={"convention": "W(theta) = sum_m B_m e^{-i m theta}; m > 0 toward +theta; "
+               "NaN outside each ring's fitted range"})
+
+
+def _write_rings(run: RunSink, rings: list[tuple[int, RingFit]], unit: str, *,
+                 default: bool) -> None:
+    col = {name: np.array([getattr(rf, name) for _, rf in rings]) for name in
+           ("twr", "twr_sigma", "twr_floor", "swr_inv", "swr_inv_sigma", "direction",
+            "k_dominant", "contamination_pct", "contamination_floor_pct", "A_f", "A_b",
+            "sigma_f", "sigma_b", "radius", "vif", "coverage_deg")}
+    run.write_nxdata(
+        "rings", signal=("twr", col["twr"], "1"),
+        axes=[("ring_index", np.arange(len(rings)), "1")],
+        extra=[("setting", np.array([i for i, _ in rings]), "1"),
+               ("radius", col["radius"], "m"), ("twr_sigma", col["twr_sigma"], "1"),
+               ("twr_floor", col["twr_floor"], "1"), ("swr_inv", col["swr_inv"], "1"),
+               ("swr_inv_sigma", col["swr_inv_sigma"], "1"),
+               ("direction", col["direction"], "1"), ("k_dominant", col["k_dominant"], "1"),
+               ("contamination", col["contamination_pct"] / 100.0, "1"),
+               ("contamination_floor", col["contamination_floor_pct"] / 100.0, "1"),
+               ("A_f", col["A_f"], unit), ("A_b", col["A_b"], unit),
+               ("sigma_f", col["sigma_f"], unit), ("sigma_b", col["sigma_b"], unit),
+               ("vif", col["vif"], "1"),
+               ("coverage", np.deg2rad(col["coverage_deg"]), "rad")],
+        default=default)
+
+
+def _write_twr_u(run: RunSink, res: ScanResult) -> None:
+    uv = np.array([s.u for s in res.settings], dtype=float)
+    extra = [("swr_inv", np.array([s.swr_inv for s in res.settings]), "1"),
+             ("twr_sigma", np.array([s.twr_sigma for s in res.settings]), "1"),
+             ("swr_inv_sigma", np.array([s.swr_inv_sigma for s in res.settings]), "1")]
+    if res.model is not None:
+        extra += [("twr_model", res.model["at_u"]["twr"], "1"),
+                  ("swr_inv_model", res.model["at_u"]["swr_inv"], "1")]
+    run.write_nxdata("twr_u", signal=("twr", np.array([s.twr for s in res.settings]), "1"),
+                     axes=[("u", uv, "1")], extra=extra,
+                     default=len(res.settings) > 1)

@@ -347,3 +347,28 @@ def _write_csv(scan: SynthScan, target: Path, recs: list[ScanRecord]) -> None:
     write_csv(target, nodes, vals, units=recs[0].unit.label, freq_hz=spec.freq_hz,
               comment=comment,
               time=(1.0 / spec.sample_rate_hz, samples) if spec.kind == "time" else None)
+
+
+def bench_actuators(emulator_params: dict[str, Any] | None) -> tuple[list[float], list[float]]:
+    """Actuator gains and phase lags (deg) of an emulated bench's ``[actuators]``, else the
+    ideal bench's (gains 1, no lags)."""
+    act = (emulator_params or {}).get("actuators", {})
+    return list(act.get("gains", [1.0] * 3)), list(act.get("phase_lags_deg", [0.0] * 3))
+
+
+def truth_rows(scan: SynthScan) -> list[dict[str, Any]]:
+    """The planted truth per setting (JSON-able): u, phases, A_f, A_b, TWR, SWR^-1,
+    direction, contamination (%)."""
+    return [{"u": t.u, "phi2": t.phi2, "phi3": t.phi3, "A_f": t.A_f, "A_b": t.A_b,
+             "twr": t.twr, "swr_inv": t.swr_inv, "direction": t.direction,
+             "contamination_pct": t.contamination_pct} for t in scan.truth]
+
+
+def synth_summary(scan: SynthScan, written: Sequence[Path], gains: Sequence[float],
+                  phase_lags_deg: Sequence[float]) -> dict[str, Any]:
+    """What ``labctl scan synth`` reports: the files written, the spec, the truth."""
+    spec = scan.spec
+    return {"procedure": "scan-synth", "files": [str(p) for p in written], "k": spec.k,
+            "kind": spec.kind, "quantity": spec.quantity, "noise": spec.noise,
+            "gains": gains, "phase_lags_deg": phase_lags_deg, "freq_Hz": spec.freq_hz,
+            "points": len(scan.nodes), "truth": truth_rows(scan)}

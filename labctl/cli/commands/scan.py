@@ -80,39 +80,52 @@ def _fmt(v: Any, spec: str) -> str:
         format(v, spec)
 
 
+PROCESS_U = typer.Option(None, "--u", help="Control value u of each setting, in file "
+                         "order, e.g. -1,-0.5,0,0.5,1 (default: the u the files "
+                         "state, e.g. 'u=0.5' in UFF ID line 4).", show_default=False)
+PROCESS_CENTRE = typer.Option(None, "--centre", help="Ring centre X,Y in the scan's "
+                              "coordinates (m). Default: origin.", show_default=False)
+PROCESS_THETA0_DEG = typer.Option(None, "--theta0-deg", help="Scan-coordinate "
+                                  "angle of actuator 1 (deg, counter-clockwise "
+                                  "from +x about +z). Default 0.",
+                                  show_default=False)
+PROCESS_CLOCKWISE = typer.Option(False, "--clockwise", help="The scan's +z points away "
+                                 "from the rotor side: theta runs clockwise in its "
+                                 "coordinates (mirrors every direction).")
+PROCESS_FREQ = typer.Option(None, "--freq", help="Drive frequency (Hz). Default: "
+                            "from the file or estimated from the data.",
+                            show_default=False)
+PROCESS_K = typer.Option(None, "--k", help="Working wavenumber (default: the "
+                         "bench's stator.k).", show_default=False)
+PROCESS_WINDOW = typer.Option(None, "--window", help="Window of spectrum data if the "
+                              "file does not name it: hann, flattop or rect.",
+                              show_default=False)
+PROCESS_RADIUS_TOL = typer.Option(0.5e-3, "--radius-tol", help="Radius jump (m) that "
+                                  "starts a new scan radius.")
+PROCESS_DROP_OFF_ANNULUS = typer.Option(False, "--drop-off-annulus", help="Ignore points "
+                                        "off the annulus (warning) instead of refusing.")
+PROCESS_LINE = typer.Option(None, "--line", help="Control line s2,c2,s3,c3 (units "
+                            "of pi) for the model comparison (default Eq. 27).",
+                            show_default=False)
+PROCESS_GAINS = typer.Option(None, "--gains", help="Actuator gains for the model "
+                             "comparison (default 1,1,1).", show_default=False)
+
+
 def process_command(
     files: list[Path] = typer.Argument(..., help="Scan files (UFF 58 or CSV), one per "
                                        "actuator-phase setting, or one holding several.",
                                        show_default=False),
-    u: str | None = typer.Option(None, "--u", help="Control value u of each setting, in file "
-                                 "order, e.g. -1,-0.5,0,0.5,1 (default: the u the files "
-                                 "state, e.g. 'u=0.5' in UFF ID line 4).", show_default=False),
-    centre: str | None = typer.Option(None, "--centre", help="Ring centre X,Y in the scan's "
-                                      "coordinates (m). Default: origin.", show_default=False),
-    theta0_deg: float | None = typer.Option(None, "--theta0-deg", help="Scan-coordinate "
-                                            "angle of actuator 1 (deg, counter-clockwise "
-                                            "from +x about +z). Default 0.",
-                                            show_default=False),
-    clockwise: bool = typer.Option(False, "--clockwise", help="The scan's +z points away "
-                                   "from the rotor side: theta runs clockwise in its "
-                                   "coordinates (mirrors every direction)."),
-    freq: float | None = typer.Option(None, "--freq", help="Drive frequency (Hz). Default: "
-                                      "from the file or estimated from the data.",
-                                      show_default=False),
-    k: int | None = typer.Option(None, "--k", help="Working wavenumber (default: the "
-                                 "bench's stator.k).", show_default=False),
-    window: str | None = typer.Option(None, "--window", help="Window of spectrum data if the "
-                                      "file does not name it: hann, flattop or rect.",
-                                      show_default=False),
-    radius_tol: float = typer.Option(0.5e-3, "--radius-tol", help="Radius jump (m) that "
-                                     "starts a new scan radius."),
-    drop_off_annulus: bool = typer.Option(False, "--drop-off-annulus", help="Ignore points "
-                                          "off the annulus (warning) instead of refusing."),
-    line: str | None = typer.Option(None, "--line", help="Control line s2,c2,s3,c3 (units "
-                                    "of pi) for the model comparison (default Eq. 27).",
-                                    show_default=False),
-    gains: str | None = typer.Option(None, "--gains", help="Actuator gains for the model "
-                                     "comparison (default 1,1,1).", show_default=False),
+    u: str | None = PROCESS_U,
+    centre: str | None = PROCESS_CENTRE,
+    theta0_deg: float | None = PROCESS_THETA0_DEG,
+    clockwise: bool = PROCESS_CLOCKWISE,
+    freq: float | None = PROCESS_FREQ,
+    k: int | None = PROCESS_K,
+    window: str | None = PROCESS_WINDOW,
+    radius_tol: float = PROCESS_RADIUS_TOL,
+    drop_off_annulus: bool = PROCESS_DROP_OFF_ANNULUS,
+    line: str | None = PROCESS_LINE,
+    gains: str | None = PROCESS_GAINS,
     bench: Path | None = BENCH_OPTION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
@@ -123,23 +136,51 @@ def process_command(
 
     `labctl scan FILE...` is the same command.
     """
-    import math
-
-    import numpy as np
-    from rich.table import Table
-
-    from labctl.cli import plots, scanplots
-    from labctl.cli.console import emit_json, err, warn
+    from labctl.cli import plots
+    from labctl.cli.console import emit_json, warn
     from labctl.core.config import resolve_bench
-    from labctl.core.errors import InputError
-    from labctl.core.scanio import read_scan
     from labctl.core.wavemap import EQ27, Line
-    from labctl.core.waves import check_wavenumber
-    from procedures.scan import process_scan, summary
+    from procedures.scan import data_unit, process_paths, summary
 
     fmt = plots.check_format(figure_format)
-    loaded = resolve_bench(bench)
-    cfg = loaded.config
+    cfg = resolve_bench(bench).config
+    kk = _check_process_options(cfg, k, window, freq, radius_tol)
+    geom = _geometry(cfg, centre, theta0_deg, clockwise)
+    uu = parse_floats(u, "--u") if u else None
+    ln = Line.parse(line) if line else EQ27
+    g = parse_floats(gains, "--gains", 3) if gains else [1.0, 1.0, 1.0]
+    res = process_paths(files, k=kk, geometry=geom, u=uu, freq_hz=freq,
+                        nominal_hz=float(cfg.stator["nominal_freq_Hz"]), radius_tol=radius_tol,
+                        drop_off_annulus=drop_off_annulus, window=window, line=ln, gains=g)
+    summ = summary(res)
+    params = {"files": [str(f) for f in files], "u": uu, "k": kk,
+              "centre_m": list(geom.centre), "theta0_rad": geom.theta0,
+              "clockwise": clockwise, "freq_Hz": freq, "window": window,
+              "radius_tol_m": radius_tol, "drop_off_annulus": drop_off_annulus,
+              "line": {"s2": ln.s2, "c2": ln.c2, "s3": ln.s3, "c3": ln.c3}, "gains": g}
+    unit = data_unit(res)
+    run = start_run(out, "scan", params, cfg.describe())
+    with run:
+        files_out = _write(run, fmt, res, unit, kk, ln, g)
+        summ["run_file"] = str(run.path)
+        summ["figures"] = [str(f) for f in files_out]
+        run.set_results(summ)
+    for w in res.warnings:
+        warn(w)
+    if json_out:
+        emit_json(summ)
+    else:
+        _print_process(res, summ, unit, kk, ln, g, files_out)
+
+
+def _check_process_options(cfg: Any, k: int | None, window: str | None, freq: float | None,
+                           radius_tol: float) -> int:
+    """Refuse bad options (InputError); returns the working wavenumber."""
+    import math
+
+    from labctl.core.errors import InputError
+    from labctl.core.waves import check_wavenumber
+
     kk = int(cfg.stator["k"]) if k is None else k
     check_wavenumber(int(cfg.stator["n"]), kk)
     if window is not None and window not in ("hann", "flattop", "rect"):
@@ -148,53 +189,62 @@ def process_command(
         raise InputError(f"--freq {freq}: must be a positive frequency in Hz")
     if not radius_tol > 0:
         raise InputError(f"--radius-tol {radius_tol}: must be > 0 (m)")
-    geom = _geometry(cfg, centre, theta0_deg, clockwise)
-    uu = parse_floats(u, "--u") if u else None
-    ln = Line.parse(line) if line else EQ27
-    g = parse_floats(gains, "--gains", 3) if gains else [1.0, 1.0, 1.0]
-    scans = [read_scan(f) for f in files]
-    res = process_scan(scans, k=kk, geometry=geom, u=uu, freq_hz=freq,
-                       nominal_hz=float(cfg.stator["nominal_freq_Hz"]), radius_tol=radius_tol,
-                       drop_off_annulus=drop_off_annulus, window=window, line=ln, gains=g)
-    summ = summary(res)
-    params = {"files": [str(f) for f in files], "u": uu, "k": kk,
-              "centre_m": list(geom.centre), "theta0_rad": geom.theta0,
-              "clockwise": clockwise, "freq_Hz": freq, "window": window,
-              "radius_tol_m": radius_tol, "drop_off_annulus": drop_off_annulus,
-              "line": {"s2": ln.s2, "c2": ln.c2, "s3": ln.s3, "c3": ln.c3}, "gains": g}
-    units = {s.units for s in res.settings}
-    # One unit for the run file's datasets; settings in different units (an FRF file next to
-    # a time file) are stored as they are, labelled "1", with each setting's unit in the JSON.
-    unit = units.pop() if len(units) == 1 else "1"
-    run = start_run(out, "scan", params, cfg.describe())
-    with run:
-        _write_data(run, res, unit, np)
-        files_out = scanplots.circumference_figure(figure_stem(run, "circumference"), fmt,
-                                                   res.settings, unit)
-        files_out += scanplots.complex_plane_figure(figure_stem(run, "complex-plane"), fmt,
-                                                    res.settings, unit)
-        if len(res.settings) > 1 and all(s.u is not None for s in res.settings):
-            files_out += scanplots.twr_u_figure(
-                figure_stem(run, "twr-u"), fmt, res.settings, res.model,
-                title=f"TWR(u), SWR$^{{-1}}$(u), k = {kk}; model on line "
-                f"{ln.s2:.3g},{ln.c2:.3g},{ln.s3:.3g},{ln.c3:.3g}, gains "
-                f"{','.join(f'{v:g}' for v in g)}")
-        for f in files_out:
-            run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
-        summ["run_file"] = str(run.path)
-        summ["figures"] = [str(f) for f in files_out]
-        run.set_results(summ)
-    for w in res.warnings:
-        warn(w)
-    if json_out:
-        emit_json(summ)
-        return
-    from rich import box
+    return kk
 
-    scale, alab = (1e6, "um") if unit == "m" else (1.0, unit)
+
+def _write(run: Any, fmt: str, res: Any, unit: str, kk: int, ln: Any, g: list[float]
+           ) -> list[Path]:
+    """The run's data and figures (circumference, complex plane, TWR(u) for several u)."""
+    from labctl.cli import scanplots
+    from labctl.cli.commands.common import add_figures
+    from procedures.scan import write_result
+
+    write_result(run, res, unit)
+    files_out = scanplots.circumference_figure(figure_stem(run, "circumference"), fmt,
+                                               res.settings, unit)
+    files_out += scanplots.complex_plane_figure(figure_stem(run, "complex-plane"), fmt,
+                                                res.settings, unit)
+    if len(res.settings) > 1 and all(s.u is not None for s in res.settings):
+        files_out += scanplots.twr_u_figure(
+            figure_stem(run, "twr-u"), fmt, res.settings, res.model,
+            title=f"TWR(u), SWR$^{{-1}}$(u), k = {kk}; model on line "
+            f"{ln.s2:.3g},{ln.c2:.3g},{ln.s3:.3g},{ln.c3:.3g}, gains "
+            f"{','.join(f'{v:g}' for v in g)}")
+    return add_figures(run, files_out)
+
+
+def _print_process(res: Any, summ: dict, unit: str, kk: int, ln: Any, g: list[float],
+                   files_out: list[Path]) -> None:
+    from labctl.cli.console import err
+
     for i, s in enumerate(res.settings):
         err.print(f"setting {i}: {s.file}" + (f" [{s.label}]" if s.label else "")
                   + f", {s.kind} data, f = {_fmt(s.freq_hz, '.2f')} Hz ({s.freq_source})")
+    err.print(_ring_table(res, unit, kk))
+    err.print("k* = dominant wavenumber; dir in () = not significant (standing within 3 "
+              "sigma); cont% = RMS share of the response outside |m| = k (noise floor in the "
+              "JSON); ellTWR = direct ellipse fit (cross-check only)")
+    if res.model is not None:
+        from rich.table import Table
+
+        mt = Table(title=f"Measured against the model (line {ln}, gains {g})")
+        for col in ("u", "TWR meas.", "TWR model", "SWR^-1 meas.", "SWR^-1 model"):
+            mt.add_column(col, justify="right")
+        for row in summ["model"]["comparison"]:
+            mt.add_row(f"{row['u']:+.3g}", _fmt(row["twr_measured"], ".4f"),
+                       _fmt(row["twr_model"], ".4f"), _fmt(row["swr_inv_measured"], "+.4f"),
+                       _fmt(row["swr_inv_model"], "+.4f"))
+        err.print(mt)
+    for f in files_out:
+        err.print(f"figure: {f}")
+
+
+def _ring_table(res: Any, unit: str, kk: int) -> Any:
+    """Per setting and radius: k*, |A_f|, |A_b|, TWR, SWR^-1, direction, contamination."""
+    from rich import box
+    from rich.table import Table
+
+    scale, alab = (1e6, "um") if unit == "m" else (1.0, unit)
     table = Table(title=f"Per radius, k = {kk} (TWR 0 = travelling, 1 = standing)",
                   box=box.SIMPLE_HEAD, padding=(0, 1), pad_edge=False,
                   collapse_padding=True)
@@ -214,133 +264,70 @@ def process_command(
         table.add_row(tag, "all", "", "", "", f"{s.twr:.4f}",
                       _fmt(s.twr_sigma, ".4f"), f"{s.swr_inv:+.3f}", f"{s.direction:+d}",
                       "", "", style="bold", end_section=True)
-    err.print(table)
-    err.print("k* = dominant wavenumber; dir in () = not significant (standing within 3 "
-              "sigma); cont% = RMS share of the response outside |m| = k (noise floor in the "
-              "JSON); ellTWR = direct ellipse fit (cross-check only)")
-    if res.model is not None:
-        mt = Table(title=f"Measured against the model (line {ln}, gains {g})")
-        for col in ("u", "TWR meas.", "TWR model", "SWR^-1 meas.", "SWR^-1 model"):
-            mt.add_column(col, justify="right")
-        for row in summ["model"]["comparison"]:
-            mt.add_row(f"{row['u']:+.3g}", _fmt(row["twr_measured"], ".4f"),
-                       _fmt(row["twr_model"], ".4f"), _fmt(row["swr_inv_measured"], "+.4f"),
-                       _fmt(row["swr_inv_model"], "+.4f"))
-        err.print(mt)
-    for f in files_out:
-        err.print(f"figure: {f}")
+    return table
 
 
-def _write_data(run: Any, res: Any, unit: str, np: Any) -> None:
-    """Raw amplitudes, wavenumber spectra and per-radius results into the run file."""
-    pts = [s.points for s in res.settings]
-    setting = np.concatenate([np.full(p.point.size, i) for i, p in enumerate(pts)])
-    W = np.concatenate([p.W for p in pts])
-    run.write_nxdata(
-        "points", signal=("amplitude", np.abs(W), unit),
-        axes=[("index", np.arange(W.size), "1")],
-        extra=[("W", W, unit), ("sigma", np.concatenate([p.sigma for p in pts]), unit),
-               ("point", np.concatenate([p.point for p in pts]), "1"),
-               ("setting", setting, "1"), ("ring", np.concatenate([p.ring for p in pts]), "1"),
-               ("x", np.concatenate([p.x for p in pts]), "m"),
-               ("y", np.concatenate([p.y for p in pts]), "m"),
-               ("z", np.concatenate([p.z for p in pts]), "m"),
-               ("r", np.concatenate([p.r for p in pts]), "m"),
-               ("theta", np.concatenate([p.theta for p in pts]), "rad")],
-        attrs={"convention": "w(t) = Re(W e^{i w t}); theta counter-clockwise, 0 at "
-               "actuator 1"})
-    rings = [(i, rf) for i, s in enumerate(res.settings) for rf in s.rings]
-    M = max(int(rf.m.max()) for _, rf in rings)
-    m = np.arange(-M, M + 1)
-    B = np.full((len(rings), m.size), np.nan + 0j)
-    Bs = np.full((len(rings), m.size), np.nan)
-    for j, (_, rf) in enumerate(rings):
-        sl = slice(M - int(rf.m.max()), M + int(rf.m.max()) + 1)
-        B[j, sl] = rf.B
-        Bs[j, sl] = rf.B_sigma
-    run.write_nxdata(
-        "spectra", signal=("amplitude", np.abs(B), unit),
-        axes=[("ring_index", np.arange(len(rings)), "1"), ("m", m, "1")],
-        extra=[("B", B, unit), ("B_sigma", Bs, unit),
-               ("setting", np.array([i for i, _ in rings]), "1"),
-               ("radius", np.array([rf.radius for _, rf in rings]), "m")],
-        attrs={"convention": "W(theta) = sum_m B_m e^{-i m theta}; m > 0 toward +theta; "
-               "NaN outside each ring's fitted range"})
-    col = {name: np.array([getattr(rf, name) for _, rf in rings]) for name in
-           ("twr", "twr_sigma", "twr_floor", "swr_inv", "swr_inv_sigma", "direction",
-            "k_dominant", "contamination_pct", "contamination_floor_pct", "A_f", "A_b",
-            "sigma_f", "sigma_b", "radius", "vif", "coverage_deg")}
-    run.write_nxdata(
-        "rings", signal=("twr", col["twr"], "1"),
-        axes=[("ring_index", np.arange(len(rings)), "1")],
-        extra=[("setting", np.array([i for i, _ in rings]), "1"),
-               ("radius", col["radius"], "m"), ("twr_sigma", col["twr_sigma"], "1"),
-               ("twr_floor", col["twr_floor"], "1"), ("swr_inv", col["swr_inv"], "1"),
-               ("swr_inv_sigma", col["swr_inv_sigma"], "1"),
-               ("direction", col["direction"], "1"), ("k_dominant", col["k_dominant"], "1"),
-               ("contamination", col["contamination_pct"] / 100.0, "1"),
-               ("contamination_floor", col["contamination_floor_pct"] / 100.0, "1"),
-               ("A_f", col["A_f"], unit), ("A_b", col["A_b"], unit),
-               ("sigma_f", col["sigma_f"], unit), ("sigma_b", col["sigma_b"], unit),
-               ("vif", col["vif"], "1"),
-               ("coverage", np.deg2rad(col["coverage_deg"]), "rad")],
-        default=len(res.settings) == 1)
-    if all(s.u is not None for s in res.settings):
-        uv = np.array([s.u for s in res.settings], dtype=float)
-        extra = [("swr_inv", np.array([s.swr_inv for s in res.settings]), "1"),
-                 ("twr_sigma", np.array([s.twr_sigma for s in res.settings]), "1"),
-                 ("swr_inv_sigma", np.array([s.swr_inv_sigma for s in res.settings]), "1")]
-        if res.model is not None:
-            extra += [("twr_model", res.model["at_u"]["twr"], "1"),
-                      ("swr_inv_model", res.model["at_u"]["swr_inv"], "1")]
-        run.write_nxdata("twr_u", signal=("twr", np.array([s.twr for s in res.settings]), "1"),
-                         axes=[("u", uv, "1")], extra=extra,
-                         default=len(res.settings) > 1)
+SYNTH_OUTPUT = typer.Option(..., "-o", "--output", help="Output file (.uff, or .csv for "
+                            "the CSV format).", show_default=False)
+SYNTH_U = typer.Option("0", "--u", help="Control values, one setting each, e.g. "
+                       "-1,-0.5,0,0.5,1 (phases from --line).")
+SYNTH_PHASES = typer.Option(None, "--phases", help="Drive phases phi2,phi3 in "
+                            "units of pi per setting, ';'-separated, instead of "
+                            "--u, e.g. '1.333,0.667;0.667,1.333'.",
+                            show_default=False)
+SYNTH_LINE = typer.Option(None, "--line", help="Control line s2,c2,s3,c3 (units "
+                          "of pi; default Eq. 27).", show_default=False)
+SYNTH_GAINS = typer.Option(None, "--gains", help="Actuator gains (default: the "
+                           "emulated bench's, else 1,1,1).", show_default=False)
+SYNTH_PHASE_LAGS_DEG = typer.Option(None, "--phase-lags-deg", help="Actuator phase "
+                                    "lags in deg (default: the emulated bench's).",
+                                    show_default=False)
+SYNTH_K = typer.Option(None, "--k", help="Wavenumber (default: the bench's).",
+                       show_default=False)
+SYNTH_NOISE = typer.Option(0.01, "--noise", help="Standard error of each point's "
+                           "complex amplitude relative to the peak amplitude.")
+SYNTH_CONTAMINATION = typer.Option(None, "--contamination", help="Other "
+                                   "wavenumbers m:relative amplitude, e.g. "
+                                   "'10:0.05,-12:0.03' (m > 0 toward +theta).",
+                                   show_default=False)
+SYNTH_KIND = typer.Option("time", "--kind", help="time, frf, cross, spectrum, auto or "
+                          "phasor (CSV).")
+SYNTH_QUANTITY = typer.Option("velocity", "--quantity", help="velocity, displacement or "
+                              "acceleration.")
+SYNTH_AMPLITUDE = typer.Option(1e-6, "--amplitude", help="Modal amplitude (m) per unit "
+                               "normalised force.")
+SYNTH_FREQ = typer.Option(None, "--freq", help="Drive frequency (Hz; default: "
+                          "the bench's nominal).", show_default=False)
+SYNTH_CENTRE = typer.Option("0,0", "--centre", help="Ring centre X,Y in scan coordinates "
+                            "(m).")
+SYNTH_SPLIT = typer.Option(False, "--split", help="One file per setting "
+                           "(<stem>-<i><ext>) instead of one holding all.")
+SYNTH_NODE_DATASET = typer.Option(15, "--node-dataset", help="UFF node dataset: 15 or "
+                                  "2411.")
 
 
 def synth_command(
-    output: Path = typer.Option(..., "-o", "--output", help="Output file (.uff, or .csv for "
-                                "the CSV format).", show_default=False),
-    u: str = typer.Option("0", "--u", help="Control values, one setting each, e.g. "
-                          "-1,-0.5,0,0.5,1 (phases from --line)."),
-    phases: str | None = typer.Option(None, "--phases", help="Drive phases phi2,phi3 in "
-                                      "units of pi per setting, ';'-separated, instead of "
-                                      "--u, e.g. '1.333,0.667;0.667,1.333'.",
-                                      show_default=False),
-    line: str | None = typer.Option(None, "--line", help="Control line s2,c2,s3,c3 (units "
-                                    "of pi; default Eq. 27).", show_default=False),
-    gains: str | None = typer.Option(None, "--gains", help="Actuator gains (default: the "
-                                     "emulated bench's, else 1,1,1).", show_default=False),
-    phase_lags_deg: str | None = typer.Option(None, "--phase-lags-deg", help="Actuator phase "
-                                              "lags in deg (default: the emulated bench's).",
-                                              show_default=False),
-    k: int | None = typer.Option(None, "--k", help="Wavenumber (default: the bench's).",
-                                 show_default=False),
+    output: Path = SYNTH_OUTPUT,
+    u: str = SYNTH_U,
+    phases: str | None = SYNTH_PHASES,
+    line: str | None = SYNTH_LINE,
+    gains: str | None = SYNTH_GAINS,
+    phase_lags_deg: str | None = SYNTH_PHASE_LAGS_DEG,
+    k: int | None = SYNTH_K,
     radii: str = typer.Option("0.055,0.0625,0.07", "--radii", help="Scan radii (m)."),
     points: int = typer.Option(48, "--points", help="Points per radius before dropping."),
     dropped: int = typer.Option(3, "--dropped", help="Points dropped at random per radius."),
     arc_deg: float = typer.Option(360.0, "--arc-deg", help="Angular extent of the scan."),
-    noise: float = typer.Option(0.01, "--noise", help="Standard error of each point's "
-                                "complex amplitude relative to the peak amplitude."),
-    contamination: str | None = typer.Option(None, "--contamination", help="Other "
-                                             "wavenumbers m:relative amplitude, e.g. "
-                                             "'10:0.05,-12:0.03' (m > 0 toward +theta).",
-                                             show_default=False),
-    kind: str = typer.Option("time", "--kind", help="time, frf, cross, spectrum, auto or "
-                             "phasor (CSV)."),
-    quantity: str = typer.Option("velocity", "--quantity", help="velocity, displacement or "
-                                 "acceleration."),
-    amplitude: float = typer.Option(1e-6, "--amplitude", help="Modal amplitude (m) per unit "
-                                    "normalised force."),
-    freq: float | None = typer.Option(None, "--freq", help="Drive frequency (Hz; default: "
-                                      "the bench's nominal).", show_default=False),
-    centre: str = typer.Option("0,0", "--centre", help="Ring centre X,Y in scan coordinates "
-                               "(m)."),
+    noise: float = SYNTH_NOISE,
+    contamination: str | None = SYNTH_CONTAMINATION,
+    kind: str = SYNTH_KIND,
+    quantity: str = SYNTH_QUANTITY,
+    amplitude: float = SYNTH_AMPLITUDE,
+    freq: float | None = SYNTH_FREQ,
+    centre: str = SYNTH_CENTRE,
     theta0_deg: float = typer.Option(0.0, "--theta0-deg", help="Scan angle of actuator 1."),
-    split: bool = typer.Option(False, "--split", help="One file per setting "
-                               "(<stem>-<i><ext>) instead of one holding all."),
-    node_dataset: int = typer.Option(15, "--node-dataset", help="UFF node dataset: 15 or "
-                                     "2411."),
+    split: bool = SYNTH_SPLIT,
+    node_dataset: int = SYNTH_NODE_DATASET,
     seed: int = typer.Option(0, "--seed", help="Random seed."),
     bench: Path | None = BENCH_OPTION,
     json_out: bool = JSON_OPTION,
@@ -348,33 +335,17 @@ def synth_command(
     """Write a synthetic scan of the modelled ring with planted truth (UFF 58 or CSV)."""
     import math
 
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.console import emit_json
     from labctl.core.config import resolve_bench
     from labctl.core.errors import InputError
     from labctl.core.wavemap import EQ27, Line
-    from sim.scan_synth import SynthSpec, synthesize, write_scan
+    from sim.scan_synth import SynthSpec, synth_summary, synthesize, write_scan
 
     loaded = resolve_bench(bench)
     st = loaded.config.stator
-    emu = loaded.emulator.params.get("actuators", {}) if loaded.emulator else {}
-    g = parse_floats(gains, "--gains", 3) if gains else list(emu.get("gains", [1.0] * 3))
-    lag = parse_floats(phase_lags_deg, "--phase-lags-deg", 3) if phase_lags_deg else \
-        list(emu.get("phase_lags_deg", [0.0] * 3))
-    ph = None
-    if phases:
-        ph = []
-        for part in phases.split(";"):
-            p2, p3 = parse_floats(part, "--phases", 2)
-            ph.append((p2 * math.pi, p3 * math.pi))
-    cont: dict[int, float] = {}
-    if contamination:
-        for item in contamination.split(","):
-            try:
-                m_s, a_s = item.split(":")
-                cont[int(m_s)] = float(a_s)
-            except ValueError:
-                raise InputError(f"--contamination {contamination!r}: expected m:amplitude "
-                                 "pairs", hint="e.g. --contamination 10:0.05,-12:0.03") from None
+    g, lag = _actuators(loaded, gains, phase_lags_deg)
+    ph = _phases(phases) if phases else None
+    cont = _contamination(contamination) if contamination else {}
     if node_dataset not in (15, 2411):
         raise InputError(f"--node-dataset {node_dataset}: use 15 or 2411")
     c = parse_floats(centre, "--centre", 2)
@@ -388,21 +359,58 @@ def synth_command(
         freq_hz=float(st["nominal_freq_Hz"]) if freq is None else freq, seed=seed)
     scan = synthesize(spec)
     written = write_scan(scan, output, split=split, node_dataset=node_dataset)
-    truth = [{"u": t.u, "phi2": t.phi2, "phi3": t.phi3, "A_f": t.A_f, "A_b": t.A_b,
-              "twr": t.twr, "swr_inv": t.swr_inv, "direction": t.direction,
-              "contamination_pct": t.contamination_pct} for t in scan.truth]
-    summ = {"procedure": "scan-synth", "files": [str(p) for p in written], "k": spec.k,
-            "kind": kind, "quantity": quantity, "noise": noise, "gains": g,
-            "phase_lags_deg": lag, "freq_Hz": spec.freq_hz, "points": len(scan.nodes),
-            "truth": truth}
+    summ = synth_summary(scan, written, g, lag)
     if json_out:
         emit_json(summ)
-        return
-    for p in written:
+    else:
+        _print_synth(summ)
+
+
+def _print_synth(summ: dict) -> None:
+    from labctl.cli.console import err
+
+    for p in summ["files"]:
         err.print(f"wrote {p}")
-    for t in truth:
+    for t in summ["truth"]:
         err.print(f"  u = {t['u']}: TWR {t['twr']:.4f}, SWR^-1 {t['swr_inv']:+.4f}, "
                   f"direction {t['direction']:+d}")
+
+
+def _actuators(loaded: Any, gains: str | None, lags: str | None
+               ) -> tuple[list[float], list[float]]:
+    """Actuator gains and lags (deg): the options, else the emulated bench's, else ideal."""
+    from sim.scan_synth import bench_actuators
+
+    emu_gains, emu_lags = bench_actuators(loaded.emulator.params if loaded.emulator else None)
+    g = parse_floats(gains, "--gains", 3) if gains else emu_gains
+    lag = parse_floats(lags, "--phase-lags-deg", 3) if lags else emu_lags
+    return g, lag
+
+
+def _phases(text: str) -> list[tuple[float, float]]:
+    """``--phases 'p2,p3;p2,p3'`` (units of pi) as (phi2, phi3) pairs in rad."""
+    import math
+
+    out = []
+    for part in text.split(";"):
+        p2, p3 = parse_floats(part, "--phases", 2)
+        out.append((p2 * math.pi, p3 * math.pi))
+    return out
+
+
+def _contamination(text: str) -> dict[int, float]:
+    """``--contamination '10:0.05,-12:0.03'`` as {m: relative amplitude}."""
+    from labctl.core.errors import InputError
+
+    cont: dict[int, float] = {}
+    for item in text.split(","):
+        try:
+            m_s, a_s = item.split(":")
+            cont[int(m_s)] = float(a_s)
+        except ValueError:
+            raise InputError(f"--contamination {text!r}: expected m:amplitude "
+                             "pairs", hint="e.g. --contamination 10:0.05,-12:0.03") from None
+    return cont
 
 
 app.command(_DEFAULT)(guarded(process_command))
