@@ -673,3 +673,58 @@ def _richardson(s: _Setup, nr: int, nth: int, ns: int, lift: float, torque: floa
     else:
         err_t = abs(torque - torque_c) / (3.0 * max(abs(torque), scale))
     return err_l, err_t
+
+
+@dataclass(frozen=True)
+class Equilibrium:
+    """Where the film's lift balances a rotor's weight (``labctl sim lift-curve``).
+
+    Attributes
+    ----------
+    h_m : float
+        Equilibrium gap, m (NaN if the weight is outside the lift curve's range).
+    stiffness_N_per_m : float
+        Film stiffness -dF_L/dh at the equilibrium, N/m (NaN without an equilibrium).
+    note : str
+        Why there is no equilibrium in range ("" when there is one).
+    """
+
+    h_m: float
+    stiffness_N_per_m: float
+    note: str = ""
+
+
+def levitation_equilibrium(gaps: Any, lift: Any, weight: float, **solver: Any) -> Equilibrium:
+    """The gap where the lift equals ``weight`` (N), from a lift curve and the solver.
+
+    Parameters
+    ----------
+    gaps, lift : array
+        Increasing gaps (m) and the lift at each (N), e.g. from :func:`solve`.
+    weight : float
+        The rotor's weight m g, N.
+    **solver
+        :func:`solve` arguments other than ``h0`` (geometry, wave, fluid, grid).
+    """
+    gaps = np.asarray(gaps, float)
+    lift = np.asarray(lift, float)
+    # lift falls with the gap: bracket m g, then refine with a root solve on the solver itself
+    above = np.nonzero(lift >= weight)[0]
+    if above.size == 0:
+        return Equilibrium(math.nan, math.nan,
+                           f"the weight {weight:.4g} N exceeds the largest lift {lift.max():.4g} N")
+    if above[-1] == gaps.size - 1:
+        return Equilibrium(math.nan, math.nan, f"the weight {weight:.4g} N is below the lift at "
+                           f"--h-max ({lift[-1]:.4g} N)")
+    from scipy.optimize import brentq
+
+    i = int(above[-1])
+
+    def excess(log_h: float) -> float:
+        return solve(h0=math.exp(log_h), error_estimate=False, **solver).lift_N - weight
+
+    h_eq = math.exp(brentq(excess, math.log(gaps[i]), math.log(gaps[i + 1]), xtol=1e-6))
+    d = 0.01 * h_eq
+    up = solve(h0=h_eq + d, error_estimate=False, **solver).lift_N
+    dn = solve(h0=h_eq - d, error_estimate=False, **solver).lift_N
+    return Equilibrium(h_eq, -(up - dn) / (2 * d))

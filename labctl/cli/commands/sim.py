@@ -168,11 +168,13 @@ def torque_curve_command(
     Only SWR^-1 >= 0 is solved: swapping A_f and A_b reverses the torque and keeps the lift
     (a mirror symmetry the discretisation keeps exactly), so the other half is mirrored.
     """
+    import time
+
     import numpy as np
 
     from labctl.cli import plots
-    from labctl.cli.commands.common import figure_stem, start_run
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.commands.common import start_run
+    from labctl.cli.console import emit_json
     from labctl.core.errors import InputError
 
     fmt = plots.check_format(figure_format)
@@ -184,44 +186,19 @@ def torque_curve_command(
     half = sorted({round(abs(v), 12) for v in s})
     geo = _geometry(r_in, r_out, k, freq, mu, pa, nr, nth, nsteps, tangential_velocity,
                     plate_thickness)
-    jobs = []
-    for v in half:
-        a_f, a_b = swr_amplitudes(v, amplitude, rms)
-        jobs.append({"r_in": r_in, "r_out": r_out, "h0": h0, "af": a_f, "ab": a_b, "k": k,
-                     "freq": freq, "mu": mu, "pa": pa, "nr": nr, "nth": nth, "nsteps": nsteps,
-                     "tangential_velocity": tangential_velocity,
-                     "plate_thickness": plate_thickness})
-    import time
-
+    amps = [swr_amplitudes(v, amplitude, rms) for v in half]
+    jobs = [{**geo, "h0": h0, "af": a_f, "ab": a_b} for a_f, a_b in amps]
     t0 = time.perf_counter()
     solved = dict(zip(half, _map_points(jobs, workers, "torque curve"), strict=True))
     wall = time.perf_counter() - t0
-    rows = []
-    for v in s:
-        r = solved[round(abs(v), 12)]
-        sign = 1.0 if v >= 0 else -1.0
-        a_f, a_b = swr_amplitudes(float(v), amplitude, rms)
-        rows.append({"swr_inv": float(v), "af": a_f, "ab": a_b, "torque_Nm": sign * r["torque_Nm"],
-                     "lift_N": r["lift_N"], "error_estimate": r["error_estimate"]})
-    torque = np.array([r["torque_Nm"] for r in rows])
-    lift = np.array([r["lift_N"] for r in rows])
+    rows = _mirrored(s, solved, amplitude, rms)
     params = {"h0": h0, "amplitude": amplitude, "amplitude_measure": "rms" if rms else "peak",
               "points": points, **geo}
     run = start_run(out, "sim-torque-curve", params, SIM_BENCH)
     with run:
-        run.write_nxdata("torque_curve", signal=("torque", torque, "N*m"),
-                         axes=[("swr_inv", s, "1")],
-                         extra=[("lift", lift, "N"),
-                                ("af", np.array([r["af"] for r in rows]), "m"),
-                                ("ab", np.array([r["ab"] for r in rows]), "m")], default=True)
-        files = plots.curves(figure_stem(run, "torque-curve"), fmt, s,
-                             [(torque * 1e3, "torque (mN m)")], xlabel="SWR^-1 (1)",
-                             ylabel="torque (mN m)",
-                             title=f"Squeeze-film torque, h0 = {h0 * 1e6:g} um, "
-                                   f"{'RMS' if rms else 'peak'} amplitude {amplitude * 1e6:g} um,"
-                                   f" k = {k}, {freq:g} Hz")
-        for f in files:
-            run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
+        title = (f"Squeeze-film torque, h0 = {h0 * 1e6:g} um, {'RMS' if rms else 'peak'} "
+                 f"amplitude {amplitude * 1e6:g} um, k = {k}, {freq:g} Hz")
+        files = _write_torque_curve(run, fmt, s, rows, title)
         summary = {"procedure": "sim-torque-curve", "curve": rows, "wall_s": wall,
                    "max_error_estimate": float(np.nanmax([r["error_estimate"] for r in rows])),
                    "torque_at_plus1_Nm": rows[-1]["torque_Nm"], "run_file": str(run.path),
@@ -229,8 +206,49 @@ def torque_curve_command(
         run.set_results(summary, key=["torque_at_plus1_Nm", "max_error_estimate"])
     if json_out:
         emit_json(summary)
-        return
+    else:
+        _print_torque_curve(rows, h0, amplitude, rms, len(half), wall, files)
+
+
+def _mirrored(s: Any, solved: dict[float, dict[str, Any]], amplitude: float, rms: bool
+              ) -> list[dict[str, Any]]:
+    """The curve at every SWR^-1 in ``s`` from the solves at |SWR^-1|: swapping A_f and A_b
+    reverses the torque and keeps the lift."""
+    rows = []
+    for v in s:
+        r = solved[round(abs(v), 12)]
+        sign = 1.0 if v >= 0 else -1.0
+        a_f, a_b = swr_amplitudes(float(v), amplitude, rms)
+        rows.append({"swr_inv": float(v), "af": a_f, "ab": a_b, "torque_Nm": sign * r["torque_Nm"],
+                     "lift_N": r["lift_N"], "error_estimate": r["error_estimate"]})
+    return rows
+
+
+def _write_torque_curve(run: Any, fmt: str, s: Any, rows: list[dict[str, Any]], title: str
+                        ) -> list[Path]:
+    import numpy as np
+
+    from labctl.cli import plots
+    from labctl.cli.commands.common import add_figures, figure_stem
+
+    torque = np.array([r["torque_Nm"] for r in rows])
+    lift = np.array([r["lift_N"] for r in rows])
+    run.write_nxdata("torque_curve", signal=("torque", torque, "N*m"),
+                     axes=[("swr_inv", s, "1")],
+                     extra=[("lift", lift, "N"),
+                            ("af", np.array([r["af"] for r in rows]), "m"),
+                            ("ab", np.array([r["ab"] for r in rows]), "m")], default=True)
+    return add_figures(run, plots.curves(figure_stem(run, "torque-curve"), fmt, s,
+                                         [(torque * 1e3, "torque (mN m)")],
+                                         xlabel="SWR^-1 (1)", ylabel="torque (mN m)",
+                                         title=title))
+
+
+def _print_torque_curve(rows: list[dict[str, Any]], h0: float, amplitude: float, rms: bool,
+                        solves: int, wall: float, files: list[Path]) -> None:
     from rich.table import Table
+
+    from labctl.cli.console import err
 
     table = Table(title=f"torque vs SWR^-1 (h0 = {h0 * 1e6:g} um, "
                         f"{'RMS' if rms else 'peak'} amplitude {amplitude * 1e6:g} um)")
@@ -240,7 +258,7 @@ def torque_curve_command(
         table.add_row(f"{r['swr_inv']:+.2f}", f"{r['af'] * 1e6:.3f}", f"{r['ab'] * 1e6:.3f}",
                       f"{r['torque_Nm']:.4e}", f"{r['lift_N']:.4g}", f"{r['error_estimate']:.1e}")
     err.print(table)
-    err.print(f"{len(half)} solves in {wall:.2f} s")
+    err.print(f"{solves} solves in {wall:.2f} s")
     for f in files:
         err.print(f"figure: {f}")
 
@@ -265,12 +283,42 @@ def lift_curve_command(
     import numpy as np
 
     from labctl.cli import plots
-    from labctl.cli.commands.common import figure_stem, start_run
-    from labctl.cli.console import emit_json, err
-    from labctl.core.errors import InputError
-    from sim.squeeze import solve
+    from labctl.cli.commands.common import start_run
+    from labctl.cli.console import emit_json
+    from sim.squeeze import levitation_equilibrium
 
     fmt = plots.check_format(figure_format)
+    _check_lift_options(mass, points, af, ab, k, h_min, h_max)
+    gaps = np.geomspace(h_min, h_max, points)
+    common = {"r_in": r_in, "r_out": r_out, "af": af, "ab": ab, "k": k, "freq": freq, "mu": mu,
+              "pa": pa, "nr": nr, "nth": nth, "nsteps": nsteps}
+    res = _map_points([{**common, "h0": float(h)} for h in gaps], workers, "lift curve")
+    lift = np.array([r["lift_N"] for r in res])
+    weight = mass * G
+    eq = levitation_equilibrium(gaps, lift, weight, **common)
+    rows = [{"h0": float(h), "lift_N": r["lift_N"], "torque_Nm": r["torque_Nm"],
+             "error_estimate": r["error_estimate"]} for h, r in zip(gaps, res, strict=True)]
+    params = {"mass": mass, "h_min": h_min, "h_max": h_max, "points": points, **common}
+    run = start_run(out, "sim-lift-curve", params, SIM_BENCH)
+    with run:
+        title = (f"Squeeze-film lift, |A_f| = {af * 1e6:g} um, |A_b| = {ab * 1e6:g} um, "
+                 f"m = {mass:g} kg")
+        files = _write_lift_curve(run, fmt, gaps, rows, weight, title)
+        summary = {"procedure": "sim-lift-curve", "curve": rows, "weight_N": weight,
+                   "h_equilibrium_m": eq.h_m, "stiffness_N_per_m": eq.stiffness_N_per_m,
+                   "note": eq.note, "run_file": str(run.path),
+                   "figures": [str(f) for f in files], **params}
+        run.set_results(summary, key=["h_equilibrium_m", "stiffness_N_per_m"])
+    if json_out:
+        emit_json(summary)
+    else:
+        _print_lift_curve(rows, eq, mass, weight, af, ab, files)
+
+
+def _check_lift_options(mass: float, points: int, af: float, ab: float, k: int, h_min: float,
+                        h_max: float) -> None:
+    from labctl.core.errors import InputError
+
     if not (mass > 0 and math.isfinite(mass)):
         raise InputError(f"--mass {mass!r}: must be a positive number of kg")
     if not 2 <= points <= 201:
@@ -281,58 +329,30 @@ def lift_curve_command(
     if h_min <= peak:
         raise InputError(f"--h-min {h_min:g} m: the gap closes at the wave's peak amplitude "
                          f"{peak:g} m", hint=f"use --h-min > {peak:g} (e.g. {1.5 * peak:g})")
-    gaps = np.geomspace(h_min, h_max, points)
-    common = {"r_in": r_in, "r_out": r_out, "af": af, "ab": ab, "k": k, "freq": freq, "mu": mu,
-              "pa": pa, "nr": nr, "nth": nth, "nsteps": nsteps}
-    res = _map_points([{**common, "h0": float(h)} for h in gaps], workers, "lift curve")
-    lift = np.array([r["lift_N"] for r in res])
-    weight = mass * G
-    h_eq = stiffness = float("nan")
-    note = ""
-    # lift falls with the gap: bracket m g, then refine with a root solve on the solver itself
-    above = np.nonzero(lift >= weight)[0]
-    if above.size == 0:
-        note = f"the weight {weight:.4g} N exceeds the largest lift {lift.max():.4g} N"
-    elif above[-1] == points - 1:
-        note = f"the weight {weight:.4g} N is below the lift at --h-max ({lift[-1]:.4g} N)"
-    else:
-        from scipy.optimize import brentq
 
-        i = int(above[-1])
-        kw = {key: v for key, v in common.items()}
 
-        def excess(log_h: float) -> float:
-            return solve(h0=math.exp(log_h), error_estimate=False, **kw).lift_N - weight
+def _write_lift_curve(run: Any, fmt: str, gaps: Any, rows: list[dict[str, Any]],
+                      weight: float, title: str) -> list[Path]:
+    import numpy as np
 
-        log_eq = brentq(excess, math.log(gaps[i]), math.log(gaps[i + 1]), xtol=1e-6)
-        h_eq = math.exp(log_eq)
-        d = 0.01 * h_eq
-        up = solve(h0=h_eq + d, error_estimate=False, **kw).lift_N
-        dn = solve(h0=h_eq - d, error_estimate=False, **kw).lift_N
-        stiffness = -(up - dn) / (2 * d)
-    rows = [{"h0": float(h), "lift_N": r["lift_N"], "torque_Nm": r["torque_Nm"],
-             "error_estimate": r["error_estimate"]} for h, r in zip(gaps, res, strict=True)]
-    params = {"mass": mass, "h_min": h_min, "h_max": h_max, "points": points, **common}
-    run = start_run(out, "sim-lift-curve", params, SIM_BENCH)
-    with run:
-        run.write_nxdata("lift_curve", signal=("lift", lift, "N"), axes=[("h0", gaps, "m")],
-                         extra=[("torque", np.array([r["torque_Nm"] for r in res]), "N*m")],
-                         default=True)
-        files = plots.curves(figure_stem(run, "lift-curve"), fmt, gaps * 1e6,
-                             [(lift, "lift (N)"), (np.full(points, weight), "weight m g (N)")],
-                             xlabel="gap h0 (um)", ylabel="force (N)", styles=["-o", "--"],
-                             title=f"Squeeze-film lift, |A_f| = {af * 1e6:g} um, "
-                                   f"|A_b| = {ab * 1e6:g} um, m = {mass:g} kg")
-        for f in files:
-            run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
-        summary = {"procedure": "sim-lift-curve", "curve": rows, "weight_N": weight,
-                   "h_equilibrium_m": h_eq, "stiffness_N_per_m": stiffness, "note": note,
-                   "run_file": str(run.path), "figures": [str(f) for f in files], **params}
-        run.set_results(summary, key=["h_equilibrium_m", "stiffness_N_per_m"])
-    if json_out:
-        emit_json(summary)
-        return
+    from labctl.cli import plots
+    from labctl.cli.commands.common import add_figures, figure_stem
+
+    lift = np.array([r["lift_N"] for r in rows])
+    run.write_nxdata("lift_curve", signal=("lift", lift, "N"), axes=[("h0", gaps, "m")],
+                     extra=[("torque", np.array([r["torque_Nm"] for r in rows]), "N*m")],
+                     default=True)
+    return add_figures(run, plots.curves(
+        figure_stem(run, "lift-curve"), fmt, gaps * 1e6,
+        [(lift, "lift (N)"), (np.full(gaps.size, weight), "weight m g (N)")],
+        xlabel="gap h0 (um)", ylabel="force (N)", styles=["-o", "--"], title=title))
+
+
+def _print_lift_curve(rows: list[dict[str, Any]], eq: Any, mass: float, weight: float,
+                      af: float, ab: float, files: list[Path]) -> None:
     from rich.table import Table
+
+    from labctl.cli.console import err
 
     table = Table(title=f"lift vs gap (|A_f| = {af * 1e6:g} um, |A_b| = {ab * 1e6:g} um)")
     for col in ("h0 (um)", "lift (N)", "torque (N m)", "error"):
@@ -341,36 +361,45 @@ def lift_curve_command(
         table.add_row(f"{r['h0'] * 1e6:.2f}", f"{r['lift_N']:.4g}", f"{r['torque_Nm']:.4e}",
                       f"{r['error_estimate']:.1e}")
     err.print(table)
-    if math.isfinite(h_eq):
+    if math.isfinite(eq.h_m):
         err.print(f"equilibrium gap for m = {mass:g} kg (m g = {weight:.4g} N): "
-                  f"{h_eq * 1e6:.3f} um, film stiffness {stiffness:.4g} N/m")
+                  f"{eq.h_m * 1e6:.3f} um, film stiffness {eq.stiffness_N_per_m:.4g} N/m")
     else:
-        err.print(f"[yellow]no equilibrium in range:[/yellow] {note}")
+        err.print(f"[yellow]no equilibrium in range:[/yellow] {eq.note}")
     for f in files:
         err.print(f"figure: {f}")
+
+
+TABLE_OUT = typer.Option(Path("film_table.h5"), "--out",
+                         help="HDF5 file to write (replaced atomically if it exists).")
+TABLE_H0_POINTS = typer.Option(15, "--h0-points", help="Gaps, log-spaced from --h0-min to "
+                               "--h0-max.")
+TABLE_AMP_POINTS = typer.Option(8, "--amp-points", help="Nodes in the peak gap closure "
+                                "(|A_f| + |A_b|)/h0, up to --closure-max.")
+TABLE_SWR_POINTS = typer.Option(6, "--swr-points", help="Nodes in SWR^-1 = (|A_f| - |A_b|)/"
+                                "(|A_f| + |A_b|) in (0, 1] (negative by symmetry).")
+TABLE_CLOSURE_MAX = typer.Option(0.9, "--closure-max", help="Largest peak closure "
+                                 "(|A_f| + |A_b|)/h0 (< 1: the gap must not close).")
+TABLE_WORKERS = typer.Option(0, "--workers", help="Local worker processes (0 = one per "
+                             "core, 1 = serial); ignored with --scheduler.")
+TABLE_SCHEDULER = typer.Option(None, "--scheduler", help="Run the points on a Dask "
+                               "cluster: scheduler address tcp://HOST:PORT (needs "
+                               "dask[distributed], and labctl on the workers).",
+                               show_default=False)
 
 
 @app.command("table")
 @guarded
 def table_command(
-    out: Path = typer.Option(Path("film_table.h5"), "--out",
-                             help="HDF5 file to write (replaced atomically if it exists)."),
-    h0_points: int = typer.Option(15, "--h0-points", help="Gaps, log-spaced from --h0-min to "
-                                  "--h0-max."),
-    amp_points: int = typer.Option(8, "--amp-points", help="Nodes in the peak gap closure "
-                                   "(|A_f| + |A_b|)/h0, up to --closure-max."),
-    swr_points: int = typer.Option(6, "--swr-points", help="Nodes in SWR^-1 = (|A_f| - |A_b|)/"
-                                   "(|A_f| + |A_b|) in (0, 1] (negative by symmetry)."),
+    out: Path = TABLE_OUT,
+    h0_points: int = TABLE_H0_POINTS,
+    amp_points: int = TABLE_AMP_POINTS,
+    swr_points: int = TABLE_SWR_POINTS,
     h0_min: float = typer.Option(5e-6, "--h0-min", help="Smallest gap, m."),
     h0_max: float = typer.Option(200e-6, "--h0-max", help="Largest gap, m."),
-    closure_max: float = typer.Option(0.9, "--closure-max", help="Largest peak closure "
-                                      "(|A_f| + |A_b|)/h0 (< 1: the gap must not close)."),
-    workers: int = typer.Option(0, "--workers", help="Local worker processes (0 = one per "
-                                "core, 1 = serial); ignored with --scheduler."),
-    scheduler: str | None = typer.Option(None, "--scheduler", help="Run the points on a Dask "
-                                         "cluster: scheduler address tcp://HOST:PORT (needs "
-                                         "dask[distributed], and labctl on the workers).",
-                                         show_default=False),
+    closure_max: float = TABLE_CLOSURE_MAX,
+    workers: int = TABLE_WORKERS,
+    scheduler: str | None = TABLE_SCHEDULER,
     r_in: float = R_IN, r_out: float = R_OUT, k: int = K, freq: float = FREQ,
     mu: float = MU, pa: float = PA,
     nr: int = typer.Option(32, "--nr", help="Solver radial intervals (edge-clustered)."),
@@ -388,20 +417,9 @@ def table_command(
     import time
 
     from labctl.cli.console import emit_json, err
-    from labctl.core.errors import InputError
     from sim import table as film_table
 
-    if scheduler is not None:
-        if "://" not in scheduler or scheduler.split("://", 1)[1] in ("", ":"):
-            raise InputError(f"--scheduler {scheduler!r}: expected a Dask scheduler address "
-                             "like tcp://HOST:PORT", hint="e.g. --scheduler tcp://10.0.0.5:8786")
-        try:
-            import dask.distributed  # noqa: F401
-        except ImportError:
-            raise film_table.dask_missing_error() from None
-    if out.exists() and out.is_dir():
-        raise InputError(f"--out {out}: is a directory; give the HDF5 file to write",
-                         hint="e.g. --out film_table.h5")
+    _check_table_options(scheduler, out)
     spec = film_table.TableSpec(
         r_in=r_in, r_out=r_out, k=k, freq=freq, mu=mu, pa=pa, nr=nr, nth=nth, nsteps=nsteps,
         h0_min=h0_min, h0_max=h0_max, h0_points=h0_points, amp_points=amp_points,
@@ -432,3 +450,21 @@ def table_command(
               f"{summary['wall_s']:.1f} s; solver error estimates <= "
               f"{summary['max_error_lift']:.2%} (lift), {summary['max_error_torque']:.2%} "
               "(torque)")
+
+
+def _check_table_options(scheduler: str | None, out: Path) -> None:
+    """Refuse a malformed --scheduler (or one without dask) and a directory as --out."""
+    from labctl.core.errors import InputError
+    from sim import table as film_table
+
+    if scheduler is not None:
+        if "://" not in scheduler or scheduler.split("://", 1)[1] in ("", ":"):
+            raise InputError(f"--scheduler {scheduler!r}: expected a Dask scheduler address "
+                             "like tcp://HOST:PORT", hint="e.g. --scheduler tcp://10.0.0.5:8786")
+        try:
+            import dask.distributed  # noqa: F401
+        except ImportError:
+            raise film_table.dask_missing_error() from None
+    if out.exists() and out.is_dir():
+        raise InputError(f"--out {out}: is a directory; give the HDF5 file to write",
+                         hint="e.g. --out film_table.h5")
