@@ -48,6 +48,7 @@ __all__ = [
     "find_minima",
     "ideal_twr",
     "path_profile",
+    "path_summary",
 ]
 
 _N = 3
@@ -639,3 +640,19 @@ def ideal_twr(u: Any, k: int = 11) -> Any:
     closed = np.cos(np.pi / 3 + np.pi * au / 6) / np.cos(np.pi / 3 - np.pi * au / 6)
     out = np.where(au <= 1.0, closed, np.minimum(f, b) / np.maximum(f, b))
     return out[()] if out.ndim == 0 else out
+
+
+def path_summary(prof: PathProfile) -> dict[str, Any]:
+    """Figures of merit of a path (JSON-able): TWR at u = -1, 0, +1, SWR^-1 at the ends, the
+    least TWR, and the range of the peak and RMS amplitude changes (% of their value at
+    u = 0)."""
+    return {
+        "twr_at": {"-1": float(prof.twr[0]), "0": float(np.interp(0, prof.u, prof.twr)),
+                   "1": float(prof.twr[-1])},
+        "swr_inv_at": {"-1": float(prof.swr_inv[0]), "1": float(prof.swr_inv[-1])},
+        "min_twr": float(np.nanmin(prof.twr)),
+        "peak_change_pct": {"min": float(np.nanmin(prof.peak_change_pct)),
+                            "max": float(np.nanmax(prof.peak_change_pct))},
+        "rms_change_pct": {"min": float(np.nanmin(prof.rms_change_pct)),
+                           "max": float(np.nanmax(prof.rms_change_pct))},
+    }

@@ -94,10 +94,9 @@ def map_command(
     The minima (TWR = 0 points) are located exactly, not as the best grid cell.
     """
     import numpy as np
-    from rich.table import Table
 
     from labctl.cli import plots
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.console import emit_json
     from labctl.core.wavemap import compute_map, find_minima, path_profile
 
     fmt = plots.check_format(figure_format)
@@ -111,27 +110,7 @@ def map_command(
     rows = _minima_rows(minima)
     run = start_run(out, "map", params, MODEL_BENCH)
     with run:
-        run.write_nxdata("twr_map", signal=("twr", tmap.twr, "1"),
-                         axes=[("phi2", tmap.phi2, "rad"), ("phi3", tmap.phi3, "rad")],
-                         extra=[("amplitude", tmap.amplitude, "1"),
-                                ("swr_inv", tmap.swr_inv, "1"), ("rms", tmap.rms, "1")],
-                         default=True, attrs={"index_order": "[i_phi2, i_phi3]"})
-        run.write_nxdata("path", signal=("twr", prof.twr, "1"), axes=[("u", prof.u, "1")],
-                         extra=[("phi2", prof.phi2, "rad"), ("phi3", prof.phi3, "rad"),
-                                ("amplitude", prof.peak, "1")])
-        pts = [(m.phi2, m.phi3, f"{m.direction:+d} {'strong' if m.strong else 'weak'}")
-               for m in minima]
-        dashed = [(prof.phi2, prof.phi3, _line_label(ctl))]
-        files = plots.phase_map(figure_stem(run, "twr-map"), fmt, tmap.phi2, tmap.phi3,
-                                tmap.twr, label="TWR (1)", vmin=0, vmax=1, paths=dashed,
-                                points=pts, title=f"TWR, k = {k}, gains {list(g)}, lags "
-                                f"{lag_deg} deg")
-        files += plots.phase_map(figure_stem(run, "amplitude-map"), fmt, tmap.phi2, tmap.phi3,
-                                 tmap.amplitude, label="peak amplitude a (normalised)",
-                                 paths=dashed, points=pts, cmap="magma",
-                                 title=f"Peak amplitude |A_f|+|A_b|, k = {k}, unit forces")
-        for f in files:
-            run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
+        files = _write_map(run, fmt, tmap, minima, prof, ctl, k, g, lag_deg)
         i_best = np.unravel_index(np.nanargmin(tmap.twr), tmap.twr.shape)
         summary = {
             "procedure": "map", "k": k, "n": n, "gains": list(g), "phase_lags_rad": list(lags),
@@ -145,7 +124,42 @@ def map_command(
         run.set_results(summary, key=["grid_min_twr", "line_twr_at.-1", "line_twr_at.1"])
     if json_out:
         emit_json(summary)
-        return
+    else:
+        _print_map(rows, prof, ctl, k, files)
+
+
+def _write_map(run, fmt: str, tmap, minima, prof, ctl, k: int, g, lag_deg) -> list[Path]:
+    """The TWR map and the path as NXdata; TWR and amplitude map figures (Figs. 5, 6, 8)."""
+    from labctl.cli import plots
+    from labctl.cli.commands.common import add_figures
+
+    run.write_nxdata("twr_map", signal=("twr", tmap.twr, "1"),
+                     axes=[("phi2", tmap.phi2, "rad"), ("phi3", tmap.phi3, "rad")],
+                     extra=[("amplitude", tmap.amplitude, "1"),
+                            ("swr_inv", tmap.swr_inv, "1"), ("rms", tmap.rms, "1")],
+                     default=True, attrs={"index_order": "[i_phi2, i_phi3]"})
+    run.write_nxdata("path", signal=("twr", prof.twr, "1"), axes=[("u", prof.u, "1")],
+                     extra=[("phi2", prof.phi2, "rad"), ("phi3", prof.phi3, "rad"),
+                            ("amplitude", prof.peak, "1")])
+    pts = [(m.phi2, m.phi3, f"{m.direction:+d} {'strong' if m.strong else 'weak'}")
+           for m in minima]
+    dashed = [(prof.phi2, prof.phi3, _line_label(ctl))]
+    files = plots.phase_map(figure_stem(run, "twr-map"), fmt, tmap.phi2, tmap.phi3,
+                            tmap.twr, label="TWR (1)", vmin=0, vmax=1, paths=dashed,
+                            points=pts, title=f"TWR, k = {k}, gains {list(g)}, lags "
+                            f"{lag_deg} deg")
+    files += plots.phase_map(figure_stem(run, "amplitude-map"), fmt, tmap.phi2, tmap.phi3,
+                             tmap.amplitude, label="peak amplitude a (normalised)",
+                             paths=dashed, points=pts, cmap="magma",
+                             title=f"Peak amplitude |A_f|+|A_b|, k = {k}, unit forces")
+    return add_figures(run, files)
+
+
+def _print_map(rows: list[dict], prof, ctl, k: int, files: list[Path]) -> None:
+    from rich.table import Table
+
+    from labctl.cli.console import err
+
     table = Table(title=f"Travelling-wave points (TWR minima), k = {k}")
     for col in ("phi2/pi", "phi3/pi", "TWR", "direction", "amplitude", ""):
         table.add_column(col, justify="right")
@@ -176,13 +190,10 @@ def path_command(
     Amplitudes: peak a = |A_f| + |A_b| (the ellipse's semi-major axis) and RMS
     sqrt(|A_f|^2 + |A_b|^2); changes are in % of their value at u = 0.
     """
-    import numpy as np
-    from rich.table import Table
-
     from labctl.cli import plots
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.console import emit_json
     from labctl.core.errors import InputError
-    from labctl.core.wavemap import EQ27, path_profile
+    from labctl.core.wavemap import path_profile, path_summary
 
     fmt = plots.check_format(figure_format)
     if not 3 <= points <= 100001:
@@ -194,40 +205,11 @@ def path_command(
               "line": _line_dict(ctl)}
     run = start_run(out, "path", params, MODEL_BENCH)
     with run:
-        run.write_nxdata("path", signal=("twr", prof.twr, "1"), axes=[("u", prof.u, "1")],
-                         extra=[("swr_inv", prof.swr_inv, "1"), ("phi2", prof.phi2, "rad"),
-                                ("phi3", prof.phi3, "rad"), ("peak", prof.peak, "1"),
-                                ("rms", prof.rms, "1"),
-                                # stored as fractions: SI has no percent
-                                ("peak_change", prof.peak_change_pct / 100, "1"),
-                                ("rms_change", prof.rms_change_pct / 100, "1")],
-                         default=True)
         title = f"{_line_label(ctl)}, k = {k}, gains {list(g)}, lags {lag_deg} deg"
-        ideal = path_profile(k, line=EQ27, u=prof.u)  # Fig. 7a, the ideal bench, to compare
-        files = plots.curves(figure_stem(run, "twr-swr"), fmt, prof.u,
-                             [(prof.twr, "TWR"), (ideal.twr, "TWR, ideal bench on Eq. 27"),
-                              (prof.swr_inv, "SWR^-1"),
-                              (ideal.swr_inv, "SWR^-1, ideal bench on Eq. 27")],
-                             xlabel="u (1)", ylabel="ratio (1)", title=title,
-                             panels=[0, 0, 1, 1], styles=["-", "--", "-", "--"],
-                             panel_labels=["TWR (1)", "SWR$^{-1}$ (1)"])
-        files += plots.curves(figure_stem(run, "amplitude"), fmt, prof.u,
-                              [(prof.peak_change_pct, "peak a"), (prof.rms_change_pct, "RMS")],
-                              xlabel="u (1)", ylabel="amplitude change vs u = 0 (%)",
-                              title=title, styles=["-", "--"])
-        for f in files:
-            run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
+        files = _write_path(run, fmt, prof, k, title)
         summary = {
             "procedure": "path", "k": k, "n": n, "gains": list(g),
-            "phase_lags_rad": list(lags), "line": _line_dict(ctl),
-            "twr_at": {"-1": float(prof.twr[0]), "0": float(np.interp(0, prof.u, prof.twr)),
-                       "1": float(prof.twr[-1])},
-            "swr_inv_at": {"-1": float(prof.swr_inv[0]), "1": float(prof.swr_inv[-1])},
-            "min_twr": float(np.nanmin(prof.twr)),
-            "peak_change_pct": {"min": float(np.nanmin(prof.peak_change_pct)),
-                                "max": float(np.nanmax(prof.peak_change_pct))},
-            "rms_change_pct": {"min": float(np.nanmin(prof.rms_change_pct)),
-                               "max": float(np.nanmax(prof.rms_change_pct))},
+            "phase_lags_rad": list(lags), "line": _line_dict(ctl), **path_summary(prof),
             "amplitude_measures": "peak a = |A_f|+|A_b|; rms = sqrt(|A_f|^2+|A_b|^2); "
                                   "change in % of the value at u = 0",
             "run_file": str(run.path), "figures": [str(f) for f in files],
@@ -235,7 +217,45 @@ def path_command(
         run.set_results(summary, key=["twr_at.-1", "twr_at.1", "min_twr"])
     if json_out:
         emit_json(summary)
-        return
+    else:
+        _print_path(prof, summary, ctl, k, files)
+
+
+def _write_path(run, fmt: str, prof, k: int, title: str) -> list[Path]:
+    """The path as the run's default NXdata; TWR / SWR^-1 and amplitude figures (Figs. 7, 9)."""
+    from labctl.cli import plots
+    from labctl.cli.commands.common import add_figures
+    from labctl.core.wavemap import EQ27, path_profile
+
+    run.write_nxdata("path", signal=("twr", prof.twr, "1"), axes=[("u", prof.u, "1")],
+                     extra=[("swr_inv", prof.swr_inv, "1"), ("phi2", prof.phi2, "rad"),
+                            ("phi3", prof.phi3, "rad"), ("peak", prof.peak, "1"),
+                            ("rms", prof.rms, "1"),
+                            # stored as fractions: SI has no percent
+                            ("peak_change", prof.peak_change_pct / 100, "1"),
+                            ("rms_change", prof.rms_change_pct / 100, "1")],
+                     default=True)
+    ideal = path_profile(k, line=EQ27, u=prof.u)  # Fig. 7a, the ideal bench, to compare
+    files = plots.curves(figure_stem(run, "twr-swr"), fmt, prof.u,
+                         [(prof.twr, "TWR"), (ideal.twr, "TWR, ideal bench on Eq. 27"),
+                          (prof.swr_inv, "SWR^-1"),
+                          (ideal.swr_inv, "SWR^-1, ideal bench on Eq. 27")],
+                         xlabel="u (1)", ylabel="ratio (1)", title=title,
+                         panels=[0, 0, 1, 1], styles=["-", "--", "-", "--"],
+                         panel_labels=["TWR (1)", "SWR$^{-1}$ (1)"])
+    files += plots.curves(figure_stem(run, "amplitude"), fmt, prof.u,
+                          [(prof.peak_change_pct, "peak a"), (prof.rms_change_pct, "RMS")],
+                          xlabel="u (1)", ylabel="amplitude change vs u = 0 (%)",
+                          title=title, styles=["-", "--"])
+    return add_figures(run, files)
+
+
+def _print_path(prof, summary: dict, ctl, k: int, files: list[Path]) -> None:
+    import numpy as np
+    from rich.table import Table
+
+    from labctl.cli.console import err
+
     table = Table(title=f"Along {_line_label(ctl)}, k = {k}")
     for col in ("u", "phi2/pi", "phi3/pi", "TWR", "SWR^-1", "peak a", "rms"):
         table.add_column(col, justify="right")
