@@ -30,13 +30,8 @@ def emulate(
     The port's URL is the one line on stdout; everything else goes to stderr. Give the URL
     to any command as the FPGA port of a bench file. Exit code 130 after Ctrl-C.
     """
-    import signal
-    import sys
-    import time
-
-    from labctl.cli.console import err
     from labctl.core.config import resolve_bench
-    from labctl.core.errors import EXIT_INTERRUPTED, InputError
+    from labctl.core.errors import InputError
 
     if port not in ("pty", "tcp"):
         raise InputError(f"--port {port!r}: expected pty or tcp",
@@ -58,6 +53,18 @@ def emulate(
         raise InputError(f"cannot open the emulator's {port} port: {exc}",
                          hint="pick another --tcp-port, or leave it at 0") from None
 
+    _serve(handle, loaded.config.source, realtime)
+
+
+def _serve(handle, source: str, realtime: bool) -> None:
+    """Print the URL, serve until Ctrl-C / SIGTERM (exit 130) or the port hangs up (exit 3)."""
+    import signal
+    import sys
+    import time
+
+    from labctl.cli.console import err
+    from labctl.core.errors import EXIT_INTERRUPTED
+
     def _terminate(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
@@ -65,7 +72,7 @@ def emulate(
     sys.stdout.write(handle.url + "\n")
     sys.stdout.flush()
     mode = "real time" if realtime else "emulated time (as fast as possible)"
-    err.print(f"emulating {loaded.config.source} (bench id {handle.serial_number}) on "
+    err.print(f"emulating {source} (bench id {handle.serial_number}) on "
               f"{handle.url}, {mode}; Ctrl-C stops")
     try:
         while handle.running:

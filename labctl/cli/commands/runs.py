@@ -170,25 +170,9 @@ def show(
     if json_out:
         emit_json({**rec.summary(), "incomplete": rec.incomplete})
         return
-    from rich.table import Table
-
     if rec.status in ("incomplete", "running", "failed", "aborted"):
         err.print(f"{_status(rec.status, upper=True)}: {_esc(rec.message, 300)}")
-    provenance = [
-        ("file", _esc(str(rec.path), 200)),
-        ("procedure", _esc(rec.procedure or "-")),
-        ("status", _status(rec.status) + (f" ({_esc(rec.message, 200)})" if rec.message else "")),
-        ("start (UTC)", rec.start_utc.isoformat() if rec.start_utc else "-"),
-        ("end (UTC)", rec.end_utc.isoformat() if rec.end_utc else "-"),
-        ("duration", _fmt_duration(rec.duration)),
-        ("seed", "-" if rec.seed is None else str(rec.seed)),
-        ("bench id", _esc(rec.bench_id or "-")),
-        ("labctl", _esc(f"{rec.labctl_version} (run file schema {rec.schema_version}, "
-                        f"h5py {rec.h5py_version}, HDF5 {rec.hdf5_version})", 200)),
-        ("command line", _esc(" ".join(rec.command_line) or "-", 500)),
-        ("default plot", _esc(rec.default or "-")),
-    ]
-    err.print(_kv_table("run", provenance))
+    err.print(_kv_table("run", _provenance(rec)))
     for title, mapping in (("parameters", rec.params), ("bench", rec.bench),
                            ("results", rec.results)):
         if mapping:
@@ -205,21 +189,45 @@ def show(
     if rec.files:
         err.print(_kv_table("files", [(f.role, where(f.path)) for f in rec.files]))
     if rec.nxdata:
-        table = Table(title="data (NXdata groups)", title_justify="left")
-        table.add_column("group / dataset", overflow="fold")
-        table.add_column("role")
-        table.add_column("shape", no_wrap=True)
-        table.add_column("dtype")
-        table.add_column("units")
-        table.add_column("points", justify="right")
-        for g in rec.nxdata.values():
-            kind = "stream" if g.stream else "NXdata"
-            table.add_row(f"[bold]{_esc(g.name)}[/]", kind, "", "", "", str(g.points))
-            for name, ds in g.columns.items():
-                role = ("signal" if name == g.signal else "axis" if name in g.axes
-                        else "auxiliary" if name in g.auxiliary else "")
-                table.add_row(f"  {_esc(name)}", role, "x".join(map(str, ds.shape)) or "scalar",
-                              ds.dtype, _esc(ds.units or "-"), "")
-        err.print(table)
+        err.print(_data_table(rec))
     for note in rec.notes:
         err.print(f"[yellow]note:[/] {_esc(note, 500)}")
+
+
+def _provenance(rec: Any) -> list[tuple[str, str]]:
+    return [
+        ("file", _esc(str(rec.path), 200)),
+        ("procedure", _esc(rec.procedure or "-")),
+        ("status", _status(rec.status) + (f" ({_esc(rec.message, 200)})" if rec.message else "")),
+        ("start (UTC)", rec.start_utc.isoformat() if rec.start_utc else "-"),
+        ("end (UTC)", rec.end_utc.isoformat() if rec.end_utc else "-"),
+        ("duration", _fmt_duration(rec.duration)),
+        ("seed", "-" if rec.seed is None else str(rec.seed)),
+        ("bench id", _esc(rec.bench_id or "-")),
+        ("labctl", _esc(f"{rec.labctl_version} (run file schema {rec.schema_version}, "
+                        f"h5py {rec.h5py_version}, HDF5 {rec.hdf5_version})", 200)),
+        ("command line", _esc(" ".join(rec.command_line) or "-", 500)),
+        ("default plot", _esc(rec.default or "-")),
+    ]
+
+
+def _data_table(rec: Any) -> Any:
+    """The run's NXdata groups and streams with their datasets."""
+    from rich.table import Table
+
+    table = Table(title="data (NXdata groups)", title_justify="left")
+    table.add_column("group / dataset", overflow="fold")
+    table.add_column("role")
+    table.add_column("shape", no_wrap=True)
+    table.add_column("dtype")
+    table.add_column("units")
+    table.add_column("points", justify="right")
+    for g in rec.nxdata.values():
+        kind = "stream" if g.stream else "NXdata"
+        table.add_row(f"[bold]{_esc(g.name)}[/]", kind, "", "", "", str(g.points))
+        for name, ds in g.columns.items():
+            role = ("signal" if name == g.signal else "axis" if name in g.axes
+                    else "auxiliary" if name in g.auxiliary else "")
+            table.add_row(f"  {_esc(name)}", role, "x".join(map(str, ds.shape)) or "scalar",
+                          ds.dtype, _esc(ds.units or "-"), "")
+    return table
