@@ -72,7 +72,7 @@ def compare(rows: dict[str, dict[str, float]], cal: dict[str, Any], twr_tol: flo
     then_rms = cal.get("rms_at_m") or {}
     drift = {}
     for end, r in rows.items():
-        d = {"twr_then": then_twr.get(end), "twr_now": r["twr"]}
+        d: dict[str, Any] = {"twr_then": then_twr.get(end), "twr_now": r["twr"]}
         if then_rms.get(end):
             d["amplitude_change_pct"] = 100 * (r["rms_m"] / then_rms[end] - 1)
         drift[end] = d
