@@ -1,0 +1,78 @@
+"""The bench drivers: what procedures (and the CLI) may use of them.
+
+Procedures import only these names (``from drivers import Bench, LoopSettings``), never a
+submodule. The names are resolved on first use (module ``__getattr__``), so ``import
+drivers`` — which every ``from drivers import protocol`` of the emulator runs — stays free
+of the bench, the transport and their imports.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # pragma: no cover - the same names, for the type checker
+    from drivers.amplifiers import AmplifierFault
+    from drivers.bench import Bench, BenchTerminated, SerialBench, emergency_off
+    from drivers.encoder import EncoderLog, Position, unwrap_counts
+    from drivers.fpga import ControlPath, Identity, LoopLog, LoopSettings, SensorCapture
+    from drivers.limits import Limits
+    from drivers.looplaw import LoopLaw
+    from drivers.protocol import DeviceError
+    from drivers.transport import LinkError, PortBusyError
+
+#: Public name -> the module that defines it.
+_HOME = {
+    "AmplifierFault": "drivers.amplifiers",
+    "Bench": "drivers.bench",
+    "BenchTerminated": "drivers.bench",
+    "ControlPath": "drivers.fpga",
+    "DeviceError": "drivers.protocol",
+    "EncoderLog": "drivers.encoder",
+    "Identity": "drivers.fpga",
+    "Limits": "drivers.limits",
+    "LinkError": "drivers.transport",
+    "LoopLaw": "drivers.looplaw",
+    "LoopLog": "drivers.fpga",
+    "LoopSettings": "drivers.fpga",
+    "PortBusyError": "drivers.transport",
+    "Position": "drivers.encoder",
+    "SensorCapture": "drivers.fpga",
+    "SerialBench": "drivers.bench",
+    "emergency_off": "drivers.bench",
+    "unwrap_counts": "drivers.encoder",
+}
+
+__all__ = [
+    "AmplifierFault",
+    "Bench",
+    "BenchTerminated",
+    "ControlPath",
+    "DeviceError",
+    "EncoderLog",
+    "Identity",
+    "Limits",
+    "LinkError",
+    "LoopLaw",
+    "LoopLog",
+    "LoopSettings",
+    "PortBusyError",
+    "Position",
+    "SensorCapture",
+    "SerialBench",
+    "emergency_off",
+    "unwrap_counts",
+]
+
+
+def __getattr__(name: str) -> Any:
+    home = _HOME.get(name)
+    if home is None:
+        raise AttributeError(f"module 'drivers' has no attribute {name!r}")
+    value = getattr(importlib.import_module(home), name)
+    globals()[name] = value      # resolved once
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -198,7 +198,7 @@ def calibrate(bench: Any, run: Any, params: CalibrateParams,
     CriterionNotMet
         The verification misses a target (exit code 4); the result is in the run file.
     """
-    from drivers.fpga import ControlPath
+    from drivers import ControlPath
 
     params.validate(bench.limits.max_amplitude)
     rec = _Recorder(run, progress)

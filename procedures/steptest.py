@@ -151,7 +151,7 @@ def run_steps(bench: Any, run: Any, params: StepParams,
     The position loop, its logging and its timing are the device's; outputs must be on and a
     control path (the calibration) loaded.
     """
-    from drivers.fpga import LoopSettings
+    from drivers import LoopSettings
 
     params.validate()
     say = progress or (lambda _m: None)

@@ -43,8 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.encoder import unwrap_counts
-from drivers.fpga import LoopSettings
+from drivers import LoopSettings, unwrap_counts
 from labctl.core.errors import HardwareError, InputError
 from procedures.capture import energise
 from procedures.frf_fit import FrfFit, fit_frf

@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.looplaw import LoopLaw
+from drivers import LoopLaw
 from labctl.core.errors import InputError
 from procedures.frf_fit import FrfModel
 from procedures.steptest import StepMetrics, step_metrics
@@ -465,7 +465,7 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
     -------
     Prediction
     """
-    from drivers.fpga import LoopSettings
+    from drivers import LoopSettings
 
     cfg = asdict(LoopSettings(**{k: v for k, v in loop.items() if k in LOOP_FIELDS}))
     rate = float(cfg["rate_hz"])
