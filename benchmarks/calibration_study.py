@@ -179,7 +179,7 @@ def emulated(text: str, out: Path) -> Iterator[tuple[Any, Any]]:
     """An emulated bench on a pty, opened through the drivers (tests/test_calibrate.py)."""
     loaded = parse_bench(text, "study-bench.toml")
     with emulated_or_real(loaded, quiet=True) as (url, _amp, handle), \
-            SerialBench(loaded.config, fpga_url=url, out_dir=out, handle_signals=False) as bench:
+            SerialBench(loaded.config, fpga_url=url, handle_signals=False) as bench:
         yield bench, handle
 
 

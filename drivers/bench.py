@@ -5,7 +5,8 @@ Procedures see the :class:`Bench` protocol (``bench.fpga``, ``bench.amplifiers``
 ``bench.calibration``) and never the emulator. :class:`SerialBench` is the implementation
 over pyserial URLs, a context manager::
 
-    with SerialBench(config, out_dir=Path("runs")) as bench:
+    with SerialBench(config) as bench:
+        bench.load_calibration(entry)          # the bench's current calibration, if any
         bench.amplifiers.enable()
         bench.fpga.frequency_hz = 28e3
         bench.fpga.output_enable(True)
@@ -15,12 +16,21 @@ over pyserial URLs, a context manager::
 Opening: every port is opened (a second process is refused by the transport's lock),
 every device identified (the FPGA's serial number is the bench id of the run store; a
 device that does not answer is named with its port), the amplifier rack's gain and rating
-read into the limits, the watchdogs set, a drive left on by someone else ramped down, and
-the bench's current calibration (``BenchState(out_dir, bench_id).get("calibration")``)
-loaded into the FPGA's control path, since the FPGA forgets it at power-up. A keep-alive
-thread per link sends ``get_position``/``status`` and ``amp_status`` every quarter watchdog
-period (a request restarts the device watchdog); it also watches the rotor speed and the
-amplifier faults and trips the bench (outputs and amplifiers off at once) on either.
+read into the limits, the watchdogs set and a drive left on by someone else ramped down.
+A keep-alive thread per link sends ``get_position``/``status`` and ``amp_status`` every
+quarter watchdog period (a request restarts the device watchdog); it also watches the rotor
+speed and the amplifier faults and trips the bench (outputs and amplifiers off at once) on
+either.
+
+Calibration: the FPGA forgets its control path at power-up, so the caller that knows the
+bench's current calibration (the CLI's bench context reads it from the run store's bench
+state, keyed by :attr:`SerialBench.bench_id`) hands it to :meth:`SerialBench.load_calibration`
+once the bench is open. The drivers never read the run store.
+
+Read-only (``read_only=True``, for ``labctl bench info``): the devices are identified and
+read (``identify``, ``status``, ``amp_status``, ``get_position``) and nothing else is sent:
+no watchdog, no ramp of a drive left on, no keep-alive, no shutdown on close; any request
+that could start something is refused.
 
 Closing (normal exit, exception, Ctrl-C/SIGINT, SIGTERM): abort any long operation, ramp
 the drive to zero at the slew limit, outputs off, amplifiers off. SIGINT raises
@@ -46,10 +56,10 @@ import numpy as np
 from drivers import protocol as P
 from drivers.amplifiers import AmplifierFault, Amplifiers
 from drivers.encoder import Encoder
-from drivers.fpga import Fpga, Identity
+from drivers.fpga import ControlPath, Fpga, Identity
 from drivers.limits import Limits, record
 from drivers.transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT, LinkError, Transport
-from labctl.core.benchstate import BenchState, fpga_bench_id
+from labctl.core.benchstate import fpga_bench_id
 from labctl.core.errors import HardwareError, InputError, LabctlError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -153,8 +163,8 @@ class SerialBench:
     fpga_url, amplifiers_url : str, optional
         Override ``config.ports`` (an emulated bench passes the emulator's URL). Without an
         amplifier URL the rack is the FPGA's (capability ``amplifier``).
-    out_dir : path, optional
-        The run directory whose bench state holds the current calibration; None loads none.
+    read_only : bool
+        Only identify and read the devices (see the module docstring).
     wire_log : path, optional
         Log every frame of every link to this file (``--wire-log``).
     timeout, retries : float, int
@@ -170,7 +180,7 @@ class SerialBench:
     """
 
     def __init__(self, config: BenchConfig, *, fpga_url: str | None = None,
-                 amplifiers_url: str | None = None, out_dir: str | Path | None = None,
+                 amplifiers_url: str | None = None, read_only: bool = False,
                  wire_log: str | Path | None = None, timeout: float = DEFAULT_TIMEOUT,
                  retries: int = DEFAULT_RETRIES, watchdog_s: float = DEFAULT_WATCHDOG_S,
                  keepalive: bool = True, handle_signals: bool = True,
@@ -183,10 +193,10 @@ class SerialBench:
         if not self.fpga_url:
             raise InputError(f"bench {config.source}: no FPGA port",
                              hint='add [ports] fpga = "/dev/ttyUSB0" to the bench TOML')
-        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.read_only = read_only
         self._tkw = dict(timeout=timeout, retries=retries, wire_log=wire_log, lock_dir=lock_dir)
         self.watchdog_s = float(watchdog_s)
-        self._keepalive_on = keepalive
+        self._keepalive_on = keepalive and not read_only
         self._handle_signals = handle_signals
         self.limits = Limits.from_config(config.limits or {})
         self.transports: list[Transport] = []
@@ -267,6 +277,10 @@ class SerialBench:
         for dev in (self.fpga, self.amplifiers, self.encoder):
             dev.guard = self._guard
         self.fpga.describe_amp_fault = lambda: self.amplifiers.status().describe_faults()
+        if self.read_only:
+            if self.fpga.sync().outputs_enabled:
+                self.notes.append("the FPGA's outputs are on (left as they are: read-only)")
+            return
         for t in self.transports:
             t.request("set_watchdog", timeout_s=self.watchdog_s)
         st = self.fpga.sync()
@@ -279,31 +293,53 @@ class SerialBench:
             self.fpga._ramp_from = self.fpga._drive.copy()
             self.fpga.ramp_to_zero()
             self.fpga.outputs_off()
-        self._load_calibration()
         if self._keepalive_on:
             self._start_keepalive()
 
-    def _load_calibration(self) -> None:
-        if self.out_dir is None:
-            self.notes.append("no run directory given: no calibration loaded")
-            return
-        state = BenchState(self.out_dir, self.bench_id)
-        cal = state.get("calibration")
-        if cal is None:
-            self.notes.append(f"bench {self.bench_id} has no calibration in {state.path}: "
-                              "no control path loaded")
-            return
-        if "line" not in cal:
-            self.notes.append(f"the current calibration ({cal.get('source')}) has no control "
-                              "line: no control path loaded")
-            return
-        source = str(cal.get("source", ""))
-        path = self.fpga.load_calibration(cal, source=source)
-        self.calibration = {"source": source, "time": cal.get("time"),
-                            "line": dict(cal["line"]), "path_crc": f"{path.crc():08x}",
-                            "path_points": path.n_points,
-                            "amplitude_range": [float(path.amplitudes.min()),
-                                                float(path.amplitudes.max())]}
+    # ------------------------------------------------------------------ calibration
+    def load_calibration(self, entry: Mapping[str, Any]) -> dict[str, Any] | None:
+        """Load a calibration into the FPGA's control path and keep its description.
+
+        Parameters
+        ----------
+        entry : mapping
+            The bench's current calibration as the bench state holds it (``line``,
+            optional ``amplitudes``/``table``, ``source`` run file, ``time``).
+
+        Returns
+        -------
+        dict or None
+            :attr:`calibration`: ``source``, ``time``, ``line``, ``path_crc`` (hex),
+            ``path_points``, ``amplitude_range``; None (and a note) for an entry without a
+            control line.
+        """
+        if "line" not in entry:
+            self.notes.append(f"the current calibration ({entry.get('source')}) has no "
+                              "control line: no control path loaded")
+            return None
+        source = str(entry.get("source", ""))
+        path = self.fpga.load_calibration(entry, source=source)
+        self.calibration = _calibration_summary(entry, path)
+        return self.calibration
+
+    def describe_calibration(self, entry: Mapping[str, Any]) -> dict[str, Any]:
+        """What :meth:`load_calibration` would load for ``entry``, and whether the FPGA holds
+        it now: its ``status.path_crc`` against the path's CRC (reads ``status`` only).
+
+        Returns
+        -------
+        dict
+            As :attr:`calibration` (``line`` None, no path, for an entry without a control
+            line), plus ``fpga_path_crc`` (hex, ``"00000000"``: no path) and ``loaded``.
+        """
+        held = self.fpga.status().path_crc
+        out: dict[str, Any] = {"source": str(entry.get("source", "")), "time": entry.get("time"),
+                               "line": None, "path_crc": None}
+        if "line" in entry:
+            out = _calibration_summary(entry, self.fpga.calibration_path(
+                entry, source=out["source"]))
+        out.update(fpga_path_crc=f"{held:08x}", loaded=out["path_crc"] == f"{held:08x}")
+        return out
 
     def close(self, exc: BaseException | None = None) -> None:
         """Shut down (abort, ramp to zero, outputs off, amplifiers off) and close the ports.
@@ -317,7 +353,8 @@ class SerialBench:
             for th in self._threads:
                 th.join(timeout=5 * float(self._tkw["timeout"]) + 1)
             self._threads.clear()
-            failed = self.safe_off() if getattr(self, "fpga", None) is not None else []
+            opened = getattr(self, "fpga", None) is not None
+            failed = self.safe_off() if opened and not self.read_only else []
         finally:
             for t in self.transports:
                 try:
@@ -369,6 +406,9 @@ class SerialBench:
 
     # ------------------------------------------------------------------ faults
     def _guard(self, cmd: str, fields: Mapping[str, Any]) -> None:
+        if self.read_only:
+            raise InputError(f"{cmd}: the bench is open read-only", hint="open it without "
+                             "read_only to drive it")
         # the shutdown itself (ramp to zero) must get through after a trip
         if self._fault is not None and not self._closing:
             raise self._fault
@@ -483,6 +523,13 @@ class SerialBench:
 
     def __repr__(self) -> str:
         return f"SerialBench({self.fpga_url!r}, bench_id={self.bench_id!r})"
+
+
+def _calibration_summary(entry: Mapping[str, Any], path: ControlPath) -> dict[str, Any]:
+    return {"source": str(entry.get("source", "")), "time": entry.get("time"),
+            "line": dict(entry["line"]), "path_crc": f"{path.crc():08x}",
+            "path_points": path.n_points,
+            "amplitude_range": [float(path.amplitudes.min()), float(path.amplitudes.max())]}
 
 
 def _ramp_down(fpga: Fpga) -> None:

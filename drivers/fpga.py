@@ -544,12 +544,16 @@ class Fpga(Device):
         self.path, self.path_crc = path, want
         return want
 
-    def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
-        """Build the control path of a calibration (:meth:`ControlPath.from_calibration`)
-        and load it."""
-        path = ControlPath.from_calibration(
+    def calibration_path(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
+        """The control path of a calibration on this FPGA (:meth:`ControlPath.from_calibration`
+        with its channels and the bench's amplitude limit); nothing is sent."""
+        return ControlPath.from_calibration(
             cal, self.n_channels, source=source,
             default_amplitude=min(DEFAULT_PATH_AMPLITUDE, self.limits.max_amplitude))
+
+    def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
+        """Build the control path of a calibration (:meth:`calibration_path`) and load it."""
+        path = self.calibration_path(cal, source=source)
         self.load_path(path)
         return path
 

@@ -21,6 +21,7 @@ from drivers import protocol as P
 from drivers.amplifiers import AmplifierFault
 from drivers.bench import Bench, BenchTerminated, SerialBench, emergency_off
 from drivers.fpga import ControlPath
+from labctl.cli.benchctx import current_calibration
 from labctl.core.benchstate import BenchState
 from labctl.core.config import parse_bench
 from labctl.core.errors import HardwareError, InputError
@@ -59,7 +60,7 @@ def open_bench(tmp_path: Path, srv: TcpBoard, **kw) -> SerialBench:
     cfg = config_for(tmp_path, srv.url)
     kw.setdefault("lock_dir", tmp_path)
     kw.setdefault("timeout", 0.3)
-    return SerialBench(cfg, out_dir=tmp_path / "runs", **kw)
+    return SerialBench(cfg, **kw)
 
 
 def drive_on(bench: SerialBench) -> None:
@@ -74,6 +75,7 @@ def test_open_identifies_loads_calibration_and_leaves_safe(tmp_path, srv) -> Non
     state.set("calibration", {"line": LINE, "amplitudes": [0.5, 0.4, 0.3]},
               source=tmp_path / "runs" / "cal.h5")
     with open_bench(tmp_path, srv, keepalive=False) as bench:
+        bench.load_calibration(current_calibration(bench, tmp_path / "runs"))
         assert isinstance(bench, Bench)
         assert bench.bench_id == "FAKE-0001"
         want = ControlPath.from_calibration({"line": LINE, "amplitudes": [0.5, 0.4, 0.3]}, 3)
@@ -102,10 +104,24 @@ def test_open_identifies_loads_calibration_and_leaves_safe(tmp_path, srv) -> Non
 
 def test_no_calibration_loads_nothing_and_says_so(tmp_path, srv) -> None:
     with open_bench(tmp_path, srv, keepalive=False) as bench:
+        assert current_calibration(bench, tmp_path / "runs") is None
         assert bench.calibration is None and srv.board.path is None
         assert any("no calibration" in n for n in bench.notes)
         with pytest.raises(InputError, match="no control path loaded"):
             bench.fpga.set_u(0.1)
+
+
+def test_read_only_bench_reads_and_refuses_the_rest(tmp_path, srv) -> None:
+    b = srv.board
+    b.freq, b.outputs, b.amps = 28e3, True, np.array([0.2, 0.2, 0.2])
+    with open_bench(tmp_path, srv, read_only=True) as bench:
+        info = bench.info()
+        assert info["fpga"]["status"]["outputs_enabled"]
+        assert any("left as they are" in n for n in bench.notes)
+        with pytest.raises(InputError, match="read-only"):
+            bench.fpga.set_drive([0.1, 0.1, 0.1], [0, 0, 0])
+    assert b.outputs                        # nothing ramped or switched off on close
+    assert {r.name for r in b.requests} <= {"identify", "status", "amp_status", "get_position"}
 
 
 def test_exception_inside_the_block_still_switches_off(tmp_path, srv) -> None:

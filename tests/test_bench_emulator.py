@@ -101,3 +101,40 @@ def test_bench_info_json_and_off_on_the_builtin_emulated_bench(tmp_path) -> None
     r = run_labctl("bench", "off", cwd=tmp_path, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "outputs off" in r.stderr and "amplifiers disabled" in r.stderr
+
+
+#: Requests that only read a device: all `labctl bench info` may send.
+READ_ONLY = {"identify", "status", "amp_status", "get_position", "read_sensors",
+             "read_encoder_log", "read_loop_log"}
+
+
+def requests_sent(wire_log) -> list[str]:
+    """Names of the requests a ``--wire-log`` file shows sent (TX lines)."""
+    return [ln.split("| request ", 1)[1].split()[0] for ln in wire_log.read_text().splitlines()
+            if " TX " in ln and "| request " in ln]
+
+
+def test_bench_info_is_read_only_and_compares_the_calibration(tmp_path) -> None:
+    from labctl.cli.benchctx import open_bench
+    from labctl.core.benchstate import BenchState
+
+    loaded = load_bench_file(BUILTIN_BENCH)
+    line = {"s2": 0.4, "c2": 1.0, "s3": 0.4, "c3": 1.0}
+    BenchState(tmp_path / "runs", loaded.emulator.bench_id).set(
+        "calibration", {"line": line}, source=tmp_path / "cal.h5")
+    wl = tmp_path / "info.log"
+    r = run_labctl("--wire-log", str(wl), "bench", "info", "--json", "--out",
+                   str(tmp_path / "runs"), cwd=tmp_path, timeout=60)
+    assert r.returncode == 0, r.stderr
+    sent = requests_sent(wl)
+    assert "identify" in sent and "status" in sent
+    assert set(sent) <= READ_ONLY, sent
+    cal = json.loads(r.stdout)["calibration"]
+    assert cal["line"] == line and cal["source"].endswith("cal.h5")
+    assert cal["fpga_path_crc"] == "00000000" and cal["loaded"] is False
+    # the same bench opened to drive it loads the calibration and writes: the check sees it
+    wl2 = tmp_path / "drive.log"
+    with open_bench(loaded, out=tmp_path / "runs", wire_log=wl2) as (bench, info):
+        held = bench.describe_calibration(info["calibration_entry"])
+    assert held["loaded"] and held["path_crc"] == cal["path_crc"]
+    assert {"set_watchdog", "load_path"} <= set(requests_sent(wl2)) - READ_ONLY

@@ -60,7 +60,7 @@ gain_error = 0.01
 def emulated(text: str, out: Path):
     loaded = parse_bench(text, "test-bench.toml")
     with emulated_or_real(loaded, quiet=True) as (url, _amp, handle), \
-            SerialBench(loaded.config, fpga_url=url, out_dir=out, handle_signals=False) as bench:
+            SerialBench(loaded.config, fpga_url=url, handle_signals=False) as bench:
         yield bench, handle
 
 

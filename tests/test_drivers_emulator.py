@@ -18,6 +18,7 @@ from drivers.amplifiers import AmplifierFault
 from drivers.bench import SerialBench
 from drivers.encoder import Encoder
 from drivers.fpga import LoopSettings
+from labctl.cli.benchctx import current_calibration
 from labctl.core.benchstate import BenchState
 from labctl.core.config import BUILTIN_BENCH, load_bench_file
 from labctl.core.errors import HardwareError
@@ -44,7 +45,7 @@ def emu(request, loaded):
 def open_on(h, loaded, tmp_path, **kw) -> SerialBench:
     kw.setdefault("lock_dir", tmp_path)
     kw.setdefault("timeout", 0.5)
-    return SerialBench(loaded.config, fpga_url=h.url, out_dir=tmp_path / "runs", **kw)
+    return SerialBench(loaded.config, fpga_url=h.url, **kw)
 
 
 def test_every_driver_command_against_the_emulator(emu, loaded, tmp_path) -> None:
@@ -52,6 +53,7 @@ def test_every_driver_command_against_the_emulator(emu, loaded, tmp_path) -> Non
     BenchState(tmp_path / "runs", h.serial_number).set(
         "calibration", {"line": LINE, "amplitudes": [0.5, 0.5, 0.5]}, source=tmp_path / "c.h5")
     with open_on(h, loaded, tmp_path) as bench:
+        bench.load_calibration(current_calibration(bench, tmp_path / "runs"))
         f = bench.fpga
         assert bench.bench_id == h.serial_number == loaded.emulator.bench_id
         assert f.identity.proto_major == P.PROTOCOL_MAJOR and f.n_channels == 3

@@ -51,7 +51,7 @@ FAST = dict(points=8, settle_tc=4.0, min_window_s=3.0)
 def emulated(text: str, out: Path):
     loaded = parse_bench(text, "test-bench.toml")
     with emulated_or_real(loaded, quiet=True) as (url, _amp, handle), \
-            SerialBench(loaded.config, fpga_url=url, out_dir=out, handle_signals=False) as bench:
+            SerialBench(loaded.config, fpga_url=url, handle_signals=False) as bench:
         yield bench, handle
 
 

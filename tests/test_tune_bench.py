@@ -50,8 +50,7 @@ def emulated(text: str, out: Path, port: str = "pty"):
 
     loaded = parse_bench(text, "test-bench.toml")
     with start_emulator(loaded.emulator, loaded.config.stator, port=port) as handle, \
-            SerialBench(loaded.config, fpga_url=handle.url, out_dir=out,
-                        handle_signals=False) as bench:
+            SerialBench(loaded.config, fpga_url=handle.url, handle_signals=False) as bench:
         yield bench, handle
 
 

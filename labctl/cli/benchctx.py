@@ -3,8 +3,9 @@
 This is the only place (with ``labctl emulate``) where the CLI layer touches ``sim``: for an
 emulated bench it starts the emulator on a pseudo-terminal and hands its URL to the
 :class:`drivers.bench.SerialBench` exactly as a real port, so a procedure runs through the
-same driver path on both. ``sim``, the drivers and numpy are imported inside the function, so
-importing this module is cheap.
+same driver path on both. It is also where the bench's current calibration is looked up in
+the run store's bench state and handed to the drivers (which never read the store). ``sim``,
+the drivers and numpy are imported inside the functions, so importing this module is cheap.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # pragma: no cover
-    from drivers.bench import SerialBench
+    from drivers import SerialBench
     from labctl.core.config import LoadedBench
 
 _FROM_CLI: Any = object()
@@ -54,9 +55,26 @@ def emulated_or_real(loaded: LoadedBench, *, quiet: bool = False
         handle.stop()
 
 
+def current_calibration(bench: SerialBench, out: Path | None) -> dict[str, Any] | None:
+    """The open bench's current calibration from the bench state of run directory ``out``
+    (keyed by the bench id the FPGA reported), or None with a note in ``bench.notes``."""
+    from labctl.core.benchstate import BenchState
+
+    if out is None:
+        bench.notes.append("no run directory given: no calibration loaded")
+        return None
+    state = BenchState(out, bench.bench_id)
+    entry = state.get("calibration")
+    if entry is None:
+        bench.notes.append(f"bench {bench.bench_id} has no calibration in {state.path}: "
+                           "no control path loaded")
+    return entry
+
+
 @contextlib.contextmanager
 def open_bench(loaded: LoadedBench, *, out: Path | None, wire_log: Path | None = _FROM_CLI,
-               **bench_options: Any) -> Iterator[tuple[SerialBench, dict[str, Any]]]:
+               read_only: bool = False, **bench_options: Any
+               ) -> Iterator[tuple[SerialBench, dict[str, Any]]]:
     """Open the bench a command runs on, as a context manager yielding ``(bench, info)``.
 
     Parameters
@@ -64,34 +82,43 @@ def open_bench(loaded: LoadedBench, *, out: Path | None, wire_log: Path | None =
     loaded : LoadedBench
         From :func:`labctl.core.config.resolve_bench`.
     out : Path or None
-        The run directory: the bench's current calibration is read from its bench state.
+        The run directory: the bench's current calibration is read from its bench state
+        and loaded into the FPGA.
     wire_log : Path or None
         Frame log file; default: the global ``--wire-log`` option.
+    read_only : bool
+        Only identify and read the devices (``labctl bench info``): the calibration is
+        looked up but not loaded, and nothing is switched on leaving.
     **bench_options
-        Passed to :class:`drivers.bench.SerialBench` (timeout, retries, watchdog_s, ...).
+        Passed to :class:`drivers.SerialBench` (timeout, retries, watchdog_s, ...).
 
     Yields
     ------
     (SerialBench, dict)
         The open bench, and how it was opened: ``emulated``, ``ports``, ``bench_id``,
-        ``calibration`` (its source run file or None), ``notes``.
+        ``calibration`` (the loaded one's source run file or None), ``calibration_entry``
+        (the bench state's entry, loaded or not, or None), ``notes``.
 
     On leaving (also by an exception or Ctrl-C) the bench ramps its outputs to zero and
-    disables the amplifiers, then the emulator (if any) stops.
+    disables the amplifiers (not when read-only), then the emulator (if any) stops.
     """
-    from drivers.bench import SerialBench
+    from drivers import SerialBench
 
     if wire_log is _FROM_CLI:
         wire_log = wire_log_option()
     with emulated_or_real(loaded) as (fpga_url, amp_url, handle):
         bench = SerialBench(loaded.config, fpga_url=fpga_url, amplifiers_url=amp_url,
-                            out_dir=out, wire_log=wire_log, **bench_options)
+                            read_only=read_only, wire_log=wire_log, **bench_options)
         with bench:
+            entry = current_calibration(bench, out)
+            if entry is not None and not read_only:
+                bench.load_calibration(entry)
             info = {
                 "emulated": handle is not None,
                 "ports": {"fpga": fpga_url, "amplifiers": amp_url or fpga_url},
                 "bench_id": bench.bench_id,
                 "calibration": (bench.calibration or {}).get("source"),
+                "calibration_entry": entry,
                 "notes": list(bench.notes),
             }
             yield bench, info

@@ -59,17 +59,21 @@ def info(
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Identify every device of the bench: FPGA (serial number = bench id), protocol,
-    amplifier channels and faults, encoder position, the calibration in use.
+    amplifier channels and faults, encoder position, the bench's current calibration and
+    whether the FPGA holds its control path.
 
-    A device that does not answer is named with its port (exit code 3).
+    Read-only: it only identifies and reads the devices (nothing is switched, loaded or
+    ramped). A device that does not answer is named with its port (exit code 3).
     """
     from labctl.cli.benchctx import open_bench
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
 
     loaded = resolve_bench(bench)
-    with open_bench(loaded, out=out) as (b, how):
+    with open_bench(loaded, out=out, read_only=True) as (b, how):
         data = b.info()
+        entry = how["calibration_entry"]
+        data["calibration"] = b.describe_calibration(entry) if entry is not None else None
     data["ports"] = how["ports"]
     if json_out:
         emit_json(data)
@@ -107,13 +111,21 @@ def _print_info(data: dict, err: Any) -> None:
         err.print(f"Encoder: {e['counts']} counts = {e['angle_rad']:.5f} rad, signal "
                   + ("ok" if e["encoder_ok"] else "[red]LOST[/red]"))
     cal = data["calibration"]
-    if cal:
+    held = f["status"]["path_crc"]
+    held_text = f"a control path with CRC {held:08x}" if held else "no control path"
+    if cal and cal["line"]:
         ln = cal["line"]
-        err.print(f"Calibration in use: {cal['source']} (line s2={ln['s2']:.4g} "
+        err.print(f"Current calibration: {cal['source']} (line s2={ln['s2']:.4g} "
                   f"c2={ln['c2']:.4g} s3={ln['s3']:.4g} c3={ln['c3']:.4g}; path CRC "
                   f"{cal['path_crc']})")
+        err.print("  the FPGA holds its control path" if cal["loaded"] else
+                  f"  the FPGA holds {held_text}, not this one (a command that drives the "
+                  "bench loads it)")
+    elif cal:
+        err.print(f"Current calibration: {cal['source']} (no control line); the FPGA "
+                  f"holds {held_text}")
     else:
-        err.print("Calibration in use: none (no control path loaded)")
+        err.print(f"Current calibration: none; the FPGA holds {held_text}")
     for note in data["notes"]:
         err.print(f"  note: {note}")
 
@@ -122,7 +134,7 @@ def _print_info(data: dict, err: Any) -> None:
 @guarded
 def off(bench: Path | None = BENCH_OPTION, json_out: bool = JSON_OPTION) -> None:
     """Emergency stop: drive outputs off and amplifiers disabled at once (no ramp)."""
-    from drivers.bench import emergency_off
+    from drivers import emergency_off
     from labctl.cli.benchctx import emulated_or_real, wire_log_option
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
