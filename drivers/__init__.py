@@ -13,9 +13,10 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # pragma: no cover - the same names, for the type checker
     from drivers.amplifiers import AmplifierFault
-    from drivers.bench import Bench, BenchTerminated, SerialBench, emergency_off
+    from drivers.bench import BenchTerminated, SerialBench, emergency_off
     from drivers.encoder import EncoderLog, Position, unwrap_counts
     from drivers.fpga import ControlPath, Identity, LoopLog, LoopSettings, SensorCapture
+    from drivers.interface import Bench, BenchAmplifiers, BenchEncoder, BenchFpga
     from drivers.limits import Limits
     from drivers.looplaw import LoopLaw
     from drivers.protocol import DeviceError
@@ -24,7 +25,10 @@ if TYPE_CHECKING:  # pragma: no cover - the same names, for the type checker
 #: Public name -> the module that defines it.
 _HOME = {
     "AmplifierFault": "drivers.amplifiers",
-    "Bench": "drivers.bench",
+    "Bench": "drivers.interface",
+    "BenchAmplifiers": "drivers.interface",
+    "BenchEncoder": "drivers.interface",
+    "BenchFpga": "drivers.interface",
     "BenchTerminated": "drivers.bench",
     "ControlPath": "drivers.fpga",
     "DeviceError": "drivers.protocol",
@@ -46,6 +50,9 @@ _HOME = {
 __all__ = [
     "AmplifierFault",
     "Bench",
+    "BenchAmplifiers",
+    "BenchEncoder",
+    "BenchFpga",
     "BenchTerminated",
     "ControlPath",
     "DeviceError",

@@ -1,9 +1,9 @@
 """The Bench: everything a bench TOML names, opened together, kept alive, always left safe.
 
-Procedures see the :class:`Bench` protocol (``bench.fpga``, ``bench.amplifiers``,
-``bench.encoder``, ``bench.limits``, ``bench.config``, ``bench.bench_id``,
-``bench.calibration``) and never the emulator. :class:`SerialBench` is the implementation
-over pyserial URLs, a context manager::
+Procedures see the :class:`drivers.interface.Bench` protocol (``bench.fpga``,
+``bench.amplifiers``, ``bench.encoder``, ``bench.limits``, ``bench.config``,
+``bench.bench_id``, ``bench.calibration``) and never the emulator. :class:`SerialBench` is
+the implementation over pyserial URLs, a context manager::
 
     with SerialBench(config) as bench:
         bench.load_calibration(entry)          # the bench's current calibration, if any
@@ -49,7 +49,7 @@ import signal
 import threading
 from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -76,47 +76,6 @@ class BenchTerminated(SystemExit):
 
     def __init__(self, signum: int = signal.SIGTERM) -> None:
         super().__init__(128 + int(signum))
-
-
-@runtime_checkable
-class Bench(Protocol):
-    """What procedures see of a bench.
-
-    Attributes
-    ----------
-    config : BenchConfig
-        The bench description (no planted physics).
-    bench_id : str
-        The run store's bench id: the FPGA's serial number.
-    limits : Limits
-        Safety limits, with the amplifier rack's reported gain.
-    fpga : Fpga
-        Drive, control path, captures, position loop.
-    amplifiers : Amplifiers
-        The amplifier rack.
-    encoder : Encoder
-        Rotor angle, counts to radians, velocity.
-    calibration : dict or None
-        The calibration loaded into the FPGA's control path (its ``source`` run file,
-        ``line``, ``path_crc``), or None.
-    """
-
-    config: BenchConfig
-    bench_id: str
-    limits: Limits
-    fpga: Fpga
-    amplifiers: Amplifiers
-    encoder: Encoder
-    calibration: dict[str, Any] | None
-
-    def check(self) -> None:
-        """Raise the fault that tripped the bench, if any."""
-
-    def safe_off(self) -> list[str]:
-        """Abort, ramp to zero, outputs off, amplifiers off; return what failed."""
-
-    def info(self) -> dict[str, Any]:
-        """JSON-able description of every device and the calibration in use."""
 
 
 def open_transport(role: str, url: str, **kwargs: Any) -> Transport:
@@ -289,8 +248,7 @@ class SerialBench:
             self.notes.append("the FPGA's outputs were on at opening: ramped to zero")
             if st.op_state == P.OpState.RUNNING:
                 ft.request("abort")
-            self.fpga._drive = np.ones(self.fpga.n_channels)
-            self.fpga._ramp_from = self.fpga._drive.copy()
+            self.fpga.assume_drive(np.ones(self.fpga.n_channels))
             self.fpga.ramp_to_zero()
             self.fpga.outputs_off()
         if self._keepalive_on:
@@ -392,13 +350,10 @@ class SerialBench:
 
         ft = fpga.transport
         step("abort", lambda: ft.request("abort"))
-        if fpga._outputs_on:
-            # in path mode the loop may have left any u: ramp from the path's largest drive
-            if fpga.path is not None and fpga._mode == P.DriveMode.PATH:
-                fpga._drive = np.maximum(fpga._drive, fpga.path.amplitudes.max(axis=0))
-            step("ramp to zero", lambda: _ramp_down(fpga))
+        if fpga.outputs_on:
+            step("ramp to zero", fpga.ramp_down_from_worst)
         step("outputs off", lambda: ft.request("output_enable", enable=False))
-        fpga._outputs_on = False
+        fpga.note_outputs_off()
         amps = getattr(self, "amplifiers", None)
         if amps is not None:
             step("amplifiers off", lambda: amps.transport.request("amp_enable", enable=False))
@@ -429,7 +384,7 @@ class SerialBench:
                 t.request(cmd, enable=False)
             except LabctlError as exc:
                 log.error("trip: %s on %s failed: %s", cmd, t.url, exc)
-        self.fpga._outputs_on = False
+        self.fpga.note_outputs_off()
 
     # ------------------------------------------------------------------ keep-alive
     def _start_keepalive(self) -> None:
@@ -530,10 +485,6 @@ def _calibration_summary(entry: Mapping[str, Any], path: ControlPath) -> dict[st
             "line": dict(entry["line"]), "path_crc": f"{path.crc():08x}",
             "path_points": path.n_points,
             "amplitude_range": [float(path.amplitudes.min()), float(path.amplitudes.max())]}
-
-
-def _ramp_down(fpga: Fpga) -> None:
-    fpga.ramp_to_zero(wait=True)
 
 
 def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,

@@ -215,12 +215,9 @@ class Encoder(Device):
     def cpr(self) -> int:
         return self.fpga.encoder_cpr
 
-    def _request(self, cmd: str, **fields: Any) -> Any:
-        return self.fpga._request(cmd, **fields)
-
     def read(self) -> Position:
         """The encoder now (``get_position``); checks the speed since the previous read."""
-        msg = self._request("get_position")
+        msg = self.fpga.get_position()
         with self._lock:
             prev = self._prev
             start = prev.counts if prev is not None else None

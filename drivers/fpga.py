@@ -362,6 +362,8 @@ class Fpga(Device):
     watchdog_s = control("set_watchdog", "timeout_s", readback="watchdog_s",
                          doc="Watchdog time, s: outputs off after this long without traffic.")
     abort = action("abort", "End the running long operation at once (outputs keep values).")
+    get_position = measurement("get_position", None, "The encoder now: the raw reply "
+                               "(multi-turn ``counts``, ``encoder_ok``; see drivers.encoder).")
 
     def __init__(self, transport: Any, *, limits: Limits | None = None,
                  identity: Identity | None = None) -> None:
@@ -431,6 +433,22 @@ class Fpga(Device):
     def outputs_enabled(self, on: bool) -> None:
         self.output_enable(on)
 
+    @property
+    def outputs_on(self) -> bool:
+        """Drive outputs on, as this driver last set or saw them (no request)."""
+        return self._outputs_on
+
+    def note_outputs_off(self) -> None:
+        """Record that the outputs are off (switched off by someone else, or a request to
+        switch them off that may not have arrived), without a request."""
+        self._outputs_on = False
+
+    def assume_drive(self, amplitudes: Sequence[float] | np.ndarray) -> None:
+        """Take ``amplitudes`` (per channel) as what the device outputs, e.g. full scale for a
+        drive of unknown amplitude left on: the next ramp is timed from there."""
+        self._drive = as_pairs(amplitudes, self.n_channels, "assume_drive")
+        self._ramp_from = self._drive.copy()
+
     def outputs_off(self) -> None:
         """Drive outputs off at once (the emergency stop; always accepted)."""
         self._request("output_enable", enable=False)
@@ -450,7 +468,8 @@ class Fpga(Device):
         self._ramp_from = self._drive.copy()
 
     # ---- direct drive ------------------------------------------------------------------------
-    def set_drive(self, amplitudes: Sequence[float], phases_rad: Sequence[float], *,
+    def set_drive(self, amplitudes: Sequence[float] | np.ndarray,
+                  phases_rad: Sequence[float] | np.ndarray, *,
                   ramp_s: float | None = None, wait: bool = True) -> float:
         """Set every channel's amplitude and phase atomically (device-ramped).
 
@@ -518,6 +537,14 @@ class Fpga(Device):
         phases = self.path.at(self._u)[1] if (self._mode == P.DriveMode.PATH and self.path) \
             else np.zeros(n)
         return self.set_drive(np.zeros(n), phases, wait=wait)
+
+    def ramp_down_from_worst(self) -> float:
+        """Ramp to zero (waiting for the device) from the largest drive it may output: in
+        path mode the position loop may have left any u, so from the path's largest
+        amplitudes. The shutdown's ramp."""
+        if self.path is not None and self._mode == P.DriveMode.PATH:
+            self._drive = np.maximum(self._drive, self.path.amplitudes.max(axis=0))
+        return self.ramp_to_zero(wait=True)
 
     # ---- control path ------------------------------------------------------------------------
     def load_path(self, path: ControlPath) -> int:
@@ -690,8 +717,8 @@ class Fpga(Device):
                               duration_s=float(duration_s), log_every=int(log_every))
         return self._loop_log(ack, done)
 
-    def run_loop(self, reference: Sequence[tuple[float, float]], duration_s: float, *,
-                 relative: bool = True, log_every: int = 1) -> LoopLog:
+    def run_loop(self, reference: Sequence[tuple[float, float]] | np.ndarray,
+                 duration_s: float, *, relative: bool = True, log_every: int = 1) -> LoopLog:
         """Run the configured position loop on a reference sequence (device-timed).
 
         Parameters

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -58,6 +58,10 @@ from procedures.influence import (
     remap,
     symmetric_fit,
 )
+
+if TYPE_CHECKING:  # pragma: no cover
+    from drivers import Bench
+    from labctl.core.sink import RunSink
 
 STAGES = {"identify": 0, "refine+": 1, "refine-": 2, "line": 3, "verify-before": 4,
           "verify-after": 5, "check": 6}
@@ -138,7 +142,7 @@ class CalibrationResult:
 class _Recorder:
     """Counts and records every capture (flushed to the run file as it arrives)."""
 
-    def __init__(self, run: Any, progress: Callable[[str], None] | None) -> None:
+    def __init__(self, run: RunSink, progress: Callable[[str], None] | None) -> None:
         self.stream = run.stream("captures", {"stage": ("1", "int32"),
                                               "amplitude": ("1", "float64", (3,)),
                                               "phase": ("rad", "float64", (3,)),
@@ -158,7 +162,7 @@ class _Recorder:
         return sum(self.counts.get(s, 0) for s in stages)
 
 
-def _sweep(bench: Any, rec: _Recorder, params: CalibrateParams, stage: str,
+def _sweep(bench: Bench, rec: _Recorder, params: CalibrateParams, stage: str,
            u_values: np.ndarray) -> dict[str, np.ndarray]:
     twr, swr, rms, af, ab = [], [], [], [], []
     for u in u_values:
@@ -187,7 +191,7 @@ def _check_channels(infl: Influence, ratio: float) -> None:
                             "bench with a dead channel must not be used unknowingly")
 
 
-def calibrate(bench: Any, run: Any, params: CalibrateParams,
+def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
               progress: Callable[[str], None] | None = None) -> CalibrationResult:
     """Run the calibration on ``bench``, recording into ``run`` (a :class:`labctl.core.store.Run`).
 

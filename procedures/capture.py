@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from labctl.core.waves import physical_modal_from_sensors, wave_amplitudes
+
+if TYPE_CHECKING:  # pragma: no cover
+    from drivers import Bench
+    from labctl.core.sink import Columns
 
 #: Longest capture a calibration measurement may use (the issue's definition of "a capture").
 MAX_PERIODS = 64
@@ -48,7 +52,7 @@ class WaveCapture:
         return math.hypot(abs(self.A_f), abs(self.A_b))
 
 
-def energise(bench: Any) -> None:
+def energise(bench: Bench) -> None:
     """Amplifiers on and outputs on at zero drive (amplitudes then ramp by the slew limit)."""
     n = bench.fpga.n_channels
     bench.fpga.set_drive(np.zeros(n), np.zeros(n))
@@ -56,7 +60,7 @@ def energise(bench: Any) -> None:
     bench.fpga.output_enable(True)
 
 
-def capture_waves(bench: Any, k: int, amplitudes: Any, phases: Any, *, settle_s: float,
+def capture_waves(bench: Bench, k: int, amplitudes: Any, phases: Any, *, settle_s: float,
                   n_periods: int = MAX_PERIODS) -> WaveCapture:
     """Drive, settle, capture; return the waves.
 
@@ -78,7 +82,7 @@ def capture_waves(bench: Any, k: int, amplitudes: Any, phases: Any, *, settle_s:
     return capture_current(bench, k, settle_s=settle_s, n_periods=n_periods)
 
 
-def capture_current(bench: Any, k: int, *, settle_s: float,
+def capture_current(bench: Bench, k: int, *, settle_s: float,
                     n_periods: int = MAX_PERIODS) -> WaveCapture:
     """Capture the waves at whatever the bench drives now (direct or control-path mode).
 
@@ -97,7 +101,7 @@ def capture_current(bench: Any, k: int, *, settle_s: float,
                        A_b=complex(A_b), t_s=float(cap.t_end_s))
 
 
-CAPTURE_COLUMNS = {
+CAPTURE_COLUMNS: Columns = {
     "x": ("m", "complex128", (3,)),
     "A_f": ("m", "complex128"),
     "A_b": ("m", "complex128"),

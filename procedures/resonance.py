@@ -13,13 +13,17 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from labctl.core.errors import InputError
 from procedures.capture import MAX_PERIODS, capture_row, capture_waves, energise
 from procedures.doublet import DoubletFit, fit_doublet
+
+if TYPE_CHECKING:  # pragma: no cover
+    from drivers import Bench
+    from labctl.core.sink import RunSink, RunStream
 
 PATTERNS = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
 
@@ -63,7 +67,7 @@ class ResonanceResult:
                 "time_constant_s": f.time_constant_s}
 
 
-def measure_response(bench: Any, run_stream: Any, params: ResonanceParams,
+def measure_response(bench: Bench, run_stream: RunStream, params: ResonanceParams,
                      freqs: np.ndarray, settle_s: float,
                      progress: Callable[[str], None]) -> np.ndarray:
     """Modal responses (C, S) per unit drive of both patterns at each frequency.
@@ -84,7 +88,7 @@ def measure_response(bench: Any, run_stream: Any, params: ResonanceParams,
     return out
 
 
-def find_resonance(bench: Any, run: Any, params: ResonanceParams,
+def find_resonance(bench: Bench, run: RunSink, params: ResonanceParams,
                    progress: Callable[[str], None] | None = None) -> ResonanceResult:
     """Coarse and fine frequency sweeps, then the doublet fit; records every capture."""
     from procedures.capture import CAPTURE_COLUMNS

@@ -14,11 +14,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from labctl.core.errors import InputError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from drivers import Bench
+    from labctl.core.sink import RunSink
 
 
 @dataclass(frozen=True)
@@ -144,7 +148,7 @@ def reference(params: StepParams) -> list[tuple[float, float]]:
     return ref
 
 
-def run_steps(bench: Any, run: Any, params: StepParams,
+def run_steps(bench: Bench, run: RunSink, params: StepParams,
               progress: Callable[[str], None] | None = None) -> StepResult:
     """Load the loop, run the reference on the FPGA, log and compute the metrics.
 

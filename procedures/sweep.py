@@ -35,12 +35,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from labctl.core.errors import InputError
 from procedures.capture import capture_current, energise
+
+if TYPE_CHECKING:  # pragma: no cover
+    from drivers import Bench
+    from labctl.core.sink import RunSink
 
 ORDERS = ("up", "down", "random")
 #: Most encoder samples one window may log (the FPGA's log memory holds 2^20).
@@ -190,7 +194,7 @@ class Settled:
     t_end: float
 
 
-def wait_steady(bench: Any, params: SweepParams,
+def wait_steady(bench: Bench, params: SweepParams,
                 record: Callable[[int, Any], None] | None = None) -> Settled:
     """Capture encoder windows until two consecutive mean speeds agree (or the timeout).
 
@@ -295,7 +299,7 @@ def resume_state(record: Any, bench_id: str | None = None
     return params, {k: np.asarray(v) for k, v in data.items()} if n else {}
 
 
-def sweep(bench: Any, run: Any, params: SweepParams,
+def sweep(bench: Bench, run: RunSink, params: SweepParams,
           progress: Callable[[str], None] | None = None, *,
           completed: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
     """Run the sweep on ``bench``, recording into ``run`` (a :class:`labctl.core.store.Run`).

@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -47,6 +47,10 @@ from drivers import LoopSettings, unwrap_counts
 from labctl.core.errors import HardwareError, InputError
 from procedures.capture import energise
 from procedures.frf_fit import FrfFit, fit_frf
+
+if TYPE_CHECKING:  # pragma: no cover
+    from drivers import Bench
+    from labctl.core.sink import Columns, RunSink, RunStream
 
 TWO_PI = 2.0 * math.pi
 #: fewest loop ticks per modulation period: beyond f = rate / this the loop cannot resolve f
@@ -408,18 +412,18 @@ class TfResult:
         return out
 
 
-POINT_COLUMNS = {
+POINT_COLUMNS: Columns = {
     "freq": "Hz", "amp_u": "1", "G": ("rad", "complex128"), "sigma_G": "rad",
     "theta": ("rad", "complex128"), "u": ("1", "complex128"), "span_counts": "1",
     "swing": "1", "h2": "1", "h3": "1", "u_h2": "1", "drift": "rad/s", "decay_rate": "1/s",
     "residual": "rad", "n_periods": ("1", "int32"), "window": "s", "duration": "s",
     "attempts": ("1", "int32"), "resolved": ("1", "int8"), "max_amp_u": "1",
 }
-LOG_COLUMNS = {"point": ("1", "int32"), "attempt": ("1", "int32"), "t": "s",
+LOG_COLUMNS: Columns = {"point": ("1", "int32"), "attempt": ("1", "int32"), "t": "s",
                "counts": ("1", "int64"), "ref_counts": ("1", "int64"), "u": "1"}
 
 
-def max_amplitude(bench: Any, params: TfParams, freq_hz: float) -> float:
+def max_amplitude(bench: Bench, params: TfParams, freq_hz: float) -> float:
     """Largest U0 at ``freq_hz``: |u0| + U0 <= 1, ``max_amp``, and the slew limit of the
     path's amplitude (steepest |da/du| on the swept range x 2 pi f U0 <= 0.9 max slew)."""
     cap = min(params.max_amp, 1.0 - abs(params.u0) - 1e-9)
@@ -433,7 +437,8 @@ def max_amplitude(bench: Any, params: TfParams, freq_hz: float) -> float:
     return max(cap, 0.0)
 
 
-def spin_up(bench: Any, params: TfParams, rate_hz: float, stream: Any = None) -> float:
+def spin_up(bench: Bench, params: TfParams, rate_hz: float, stream: RunStream | None = None
+            ) -> float:
     """Spin to the bias speed: device-timed encoder windows until the mean speed changes by
     less than ``spin_tol`` (relative) between windows. Returns w0, rad/s.
 
@@ -472,7 +477,7 @@ def spin_up(bench: Any, params: TfParams, rate_hz: float, stream: Any = None) ->
     return float(speed)
 
 
-def measure_tf(bench: Any, run: Any, params: TfParams,
+def measure_tf(bench: Bench, run: RunSink, params: TfParams,
                progress: Callable[[str], None] | None = None) -> TfResult:
     """Sine-dwell at every frequency, then the 4th-order fit; records every dwell.
 

@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers import Bench
 from drivers import protocol as P
 from drivers.amplifiers import AmplifierFault
-from drivers.bench import Bench, BenchTerminated, SerialBench, emergency_off
+from drivers.bench import BenchTerminated, SerialBench, emergency_off
 from drivers.fpga import ControlPath
 from labctl.cli.benchctx import current_calibration
 from labctl.core.benchstate import BenchState

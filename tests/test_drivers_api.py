@@ -56,3 +56,28 @@ def test_the_checker_sees_a_private_import(tmp_path: Path) -> None:
                  "import drivers.limits\n")
     assert sorted(private_driver_imports(f)) == ["drivers.fpga", "drivers.limits",
                                                  "drivers.protocol"]
+
+
+def mypy(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "mypy", "--follow-imports=silent", str(path)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=600)
+
+
+def test_a_fake_bench_is_a_bench_to_the_type_checker(tmp_path: Path) -> None:
+    fake = ROOT / "tests" / "helpers" / "fake_bench.py"
+    r = mypy(fake)
+    assert r.returncode == 0, r.stdout + r.stderr
+    bad = tmp_path / "fake_bench_without_enable.py"
+    bad.write_text(fake.read_text().replace("    def enable(self)", "    def enable_all(self)"))
+    r = mypy(bad)
+    assert r.returncode == 1 and 'amplifiers: expected "BenchAmplifiers"' in r.stdout, r.stdout
+
+
+def test_a_fake_bench_drives_a_procedure() -> None:
+    from procedures.capture import energise
+
+    from .helpers.fake_bench import FakeBench
+
+    bench = FakeBench()
+    energise(bench)
+    assert bench.amplifiers.enabled and bench.fpga.outputs
