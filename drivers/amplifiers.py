@@ -14,8 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivers import protocol as P
-from drivers.limits import Device, Limits, action, measurement, record
+import drivers.protocol as P
+from drivers.descriptors import Device, action, measurement, record
+from drivers.limits import Limits
 from labctl.core.errors import HardwareError
 
 #: Reading above the voltage limit by more than this (relative) is a fault.

@@ -53,11 +53,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers import protocol as P
+import drivers.protocol as P
 from drivers.amplifiers import AmplifierFault, Amplifiers
+from drivers.descriptors import record
 from drivers.encoder import Encoder
 from drivers.fpga import ControlPath, Fpga, Identity
-from drivers.limits import Limits, record
+from drivers.limits import Limits
 from drivers.transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT, LinkError, Transport
 from labctl.core.benchstate import fpga_bench_id
 from labctl.core.errors import HardwareError, InputError, LabctlError

@@ -27,7 +27,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers.limits import Device, Limits
+from drivers.descriptors import Device
+from drivers.limits import Limits
 from labctl.core.errors import HardwareError, InputError
 
 if TYPE_CHECKING:  # pragma: no cover

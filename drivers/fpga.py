@@ -1,7 +1,7 @@
 """The FPGA board: drive, control path, modulation, sensor and encoder captures, position loop.
 
 Every FPGA command of docs/protocol.md has one method or property here. Simple settings are
-declared in one line each (:func:`drivers.limits.control` / ``measurement`` / ``action``);
+declared in one line each (:func:`drivers.descriptors.control` / ``measurement`` / ``action``);
 the rest are short methods that add what the wire cannot check: the bench's safety limits
 (:class:`drivers.limits.Limits`: refused, never clipped), units (radians and seconds on the
 host, counts on the wire), chunked reads of bulk data and the control-path CRC check.
@@ -32,16 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from drivers import protocol as P
-from drivers.limits import (
-    Device,
-    Limits,
-    action,
-    as_pairs,
-    control,
-    measurement,
-    record,
-)
+import drivers.codec as C
+import drivers.protocol as P
+from drivers.descriptors import Device, action, as_pairs, control, measurement, record
+from drivers.limits import Limits
 from labctl.core.errors import HardwareError, InputError
 
 CAPABILITY_NAMES = {P.CAP_DRIVE: "drive", P.CAP_SENSORS: "sensors", P.CAP_ENCODER: "encoder",
@@ -246,7 +240,7 @@ class ControlPath:
 
     def crc(self) -> int:
         """CRC-32 of the ``load_path`` body: what the device reports as ``path_crc``."""
-        return P.path_crc(P.encode_request("load_path", 1, **self.request_fields()))
+        return C.path_crc(C.encode_request("load_path", 1, **self.request_fields()))
 
     @classmethod
     def from_calibration(cls, cal: Mapping[str, Any], n_channels: int, *,

@@ -28,7 +28,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, TextIO
 
-from drivers import protocol as P
+import drivers.codec as C
+import drivers.protocol as P
 from drivers.framing import FrameDecoder, encode_frame
 from labctl.core.errors import HardwareError, InputError
 
@@ -285,7 +286,7 @@ class Transport:
         c = P.command(cmd)
         if c.kind == P.E:
             raise InputError(f"{c.name} is an event: only devices send it")
-        payload = bytearray(P.encode_request(c, 0, **fields))   # validates first
+        payload = bytearray(C.encode_request(c, 0, **fields))   # validates first
         attempts = 1 + (self.retries if c.idempotent else 0)
         reasons: list[str] = []
         with self._lock:
@@ -309,7 +310,7 @@ class Transport:
                         log.warning("%s: %s (seq %d); retrying (%d/%d)", self.url, exc, seq,
                                     attempt + 1, self.retries)
                     continue
-                return P.check(reply, self.url)
+                return C.check(reply, self.url)
         if c.idempotent:
             raise LinkError(
                 f"no valid reply to {c.name} from {self.url} after {attempts} attempts: "
@@ -460,7 +461,7 @@ class Transport:
         """Decode one received payload; queue events; None for anything unusable."""
         self.stats["rx_frames"] += 1
         try:
-            msg = P.decode_reply(payload)
+            msg = C.decode_reply(payload)
         except P.ProtocolError as exc:
             self.stats["bad_messages"] += 1
             log.warning("%s: malformed message dropped: %s", self.url, exc)

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers import codec as C
 from drivers import protocol as P
 from drivers.looplaw import LoopLaw
 from sim.plant import IDLE_DT, MAX_DT, Plant, PlantParams, plant_params
@@ -300,24 +301,24 @@ class Device:
         self.stats["requests"] += 1
         out: list[bytes] = []
         try:
-            req = P.decode_request(payload)
+            req = C.decode_request(payload)
         except P.RequestError as exc:
             self.stats["errors"] += 1
             if exc.seq is not None and exc.command_id is not None:
-                out.append(P.encode_error(exc.command_id, exc.seq, self.now_ns, exc.status,
+                out.append(C.encode_error(exc.command_id, exc.seq, self.now_ns, exc.status,
                                           exc.detail))
             return out
         name = req.name
         try:
             fields = getattr(self, "_cmd_" + name)(req, payload)
-            out.append(P.encode_reply(name, req.seq, self.now_ns, **(fields or {})))
+            out.append(C.encode_reply(name, req.seq, self.now_ns, **(fields or {})))
         except Refused as exc:
             self.stats["errors"] += 1
-            out.append(P.encode_reply(name, req.seq, self.now_ns, exc.status,
+            out.append(C.encode_reply(name, req.seq, self.now_ns, exc.status,
                                       f"{name}: {exc.detail}"))
         except Exception as exc:  # a bug in the emulator must not kill the link
             self.stats["errors"] += 1
-            out.append(P.encode_reply(name, req.seq, self.now_ns, ST.INTERNAL,
+            out.append(C.encode_reply(name, req.seq, self.now_ns, ST.INTERNAL,
                                       f"{name}: {type(exc).__name__}: {exc}"))
         out.extend(self.take_events())
         return out
@@ -410,7 +411,7 @@ class Device:
         npnt = int(req["n_points"])
         amp = np.asarray(pts["amplitude"], float).reshape(npnt, self.n).copy()
         ph = np.asarray(pts["phase_rad"], float).reshape(npnt, self.n).copy()
-        self.path = Path(float(req["u_min"]), float(req["u_max"]), amp, ph, P.path_crc(payload))
+        self.path = Path(float(req["u_min"]), float(req["u_max"]), amp, ph, C.path_crc(payload))
         self._fine = None
         if self.drive_mode == P.DriveMode.PATH:
             self._apply_drive()
@@ -530,7 +531,7 @@ class Device:
         self._end_ramp_if_done()
         self.wall_sync = self.clock()     # computing time is not device time
         self.last_rx = self.wall_sync     # the watchdog count restarts at the end
-        self._events.append(P.encode_event(
+        self._events.append(C.encode_event(
             "op_done", op.seq, self.now_ns, status, op_id=op.op_id, op_cmd=op.cmd.id,
             records=len(op.data), t_start_ns=_ns(op.t_start)))
 

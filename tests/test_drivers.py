@@ -23,6 +23,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers import codec as C
 from drivers import protocol as P
 from drivers.amplifiers import AmplifierFault, Amplifiers
 from drivers.encoder import (
@@ -95,13 +96,13 @@ class FakeBoard:
             return self._handle(payload)
 
     def _err(self, req: P.Message, status: P.Status, text: str) -> list[bytes]:
-        return [P.encode_reply(req.name, req.seq, self.clock, status, text)]
+        return [C.encode_reply(req.name, req.seq, self.clock, status, text)]
 
     def _handle(self, payload: bytes) -> list[bytes]:
         try:
-            req = P.decode_request(payload)
+            req = C.decode_request(payload)
         except P.RequestError as exc:
-            return [P.encode_error(exc.command_id, exc.seq, self.clock, exc.status, exc.detail)]
+            return [C.encode_error(exc.command_id, exc.seq, self.clock, exc.status, exc.detail)]
         self.requests.append(req)
         self.clock += 1000
         if self.realtime:
@@ -145,7 +146,7 @@ class FakeBoard:
             self.outputs = bool(f["enable"])
         elif name == "load_path":
             self.path = dict(f)
-            self.path_crc = P.path_crc(payload)
+            self.path_crc = C.path_crc(payload)
             out = dict(path_crc=self.path_crc)
         elif name == "set_u":
             if self.path is None:
@@ -174,7 +175,7 @@ class FakeBoard:
         elif name == "amp_clear_faults":
             self.amp_faults = {c: k for c, k in self.amp_faults.items() if k == "dead"}
             out = dict(faults_left=bool(self.amp_faults))
-        return [P.encode_reply(name, req.seq, self.clock, **out)]
+        return [C.encode_reply(name, req.seq, self.clock, **out)]
 
     def _long(self, req: P.Message) -> list[bytes]:
         f, name = req.fields, req.name
@@ -216,9 +217,9 @@ class FakeBoard:
                        n_periods=f.get("n_periods", 0))
         if status != P.Status.OK:
             self.outputs = False
-        ack = P.encode_reply(name, req.seq, t0, op_id=self.op_id, duration_s=dur,
+        ack = C.encode_reply(name, req.seq, t0, op_id=self.op_id, duration_s=dur,
                              records=len(data))
-        ev = P.encode_event("op_done", req.seq, self.clock, status, op_id=self.op_id,
+        ev = C.encode_event("op_done", req.seq, self.clock, status, op_id=self.op_id,
                             op_cmd=req.command.id, records=len(data), t_start_ns=t0)
         return [ack, ev]
 
@@ -236,7 +237,7 @@ class FakeBoard:
                        n_periods=op["n_periods"], freq_hz=self.freq, x=chunk)
         else:
             out = dict(op_id=op["id"], offset=lo, total=len(op["data"]), records=chunk)
-        return [P.encode_reply(req.name, req.seq, self.clock, **out)]
+        return [C.encode_reply(req.name, req.seq, self.clock, **out)]
 
 
 def attach(board: FakeBoard, t: Transport) -> list[bytes]:
@@ -352,7 +353,7 @@ def test_set_drive_is_one_atomic_frame_with_the_slew_ramp(board_link) -> None:
     got = payloads(sent[n0:])
     assert got[0] == hdr(got[0][2] | got[0][3] << 8, 0x11) + body
     # then it waited for the device's ramp: status polls until ramping == 0
-    assert [P.decode_request(p).name for p in got[1:]] == ["status"] * 3
+    assert [C.decode_request(p).name for p in got[1:]] == ["status"] * 3
     np.testing.assert_allclose(board.amps, [0.5, 0.4, 0.25])
     assert board.mode == 0
 
@@ -375,7 +376,7 @@ def test_control_path_load_crc_set_u_and_calibration(board_link) -> None:
     a, p = path.at(0.5)
     np.testing.assert_allclose(p, [0, 1.2 * math.pi, 0.8 * math.pi])
     fpga.set_u(0.25)
-    assert payloads(sent)[-1] == hdr(P.decode_request(payloads(sent)[-1]).seq, 0x14) + \
+    assert payloads(sent)[-1] == hdr(C.decode_request(payloads(sent)[-1]).seq, 0x14) + \
         struct.pack("<d", 0.25)
     assert board.mode == 1 and board.u == 0.25
 
@@ -387,8 +388,8 @@ def test_path_crc_mismatch_is_a_hardware_error(board_link) -> None:
     def wrong_crc(payload: bytes) -> list[bytes]:
         out = orig(payload)
         if payload[4] == 0x13:
-            m = P.decode_request(payload)
-            out = [P.encode_reply("load_path", m.seq, 0, path_crc=0xDEADBEEF)]
+            m = C.decode_request(payload)
+            out = [C.encode_reply("load_path", m.seq, 0, path_crc=0xDEADBEEF)]
         return out
 
     board.handle = wrong_crc
@@ -434,7 +435,7 @@ def test_sensor_capture_bulk_read_in_chunks(board_link) -> None:
     amps, ph = np.array([0.5, 0.4, 0.3]), np.array([0.0, 2.0, 4.0])
     fpga.set_drive(amps, ph)
     cap = fpga.capture_sensors(n_periods=280, repeats=2000)    # 6000 records: 2 chunks
-    reads = [P.decode_request(p) for p in payloads(sent) if p[4] == 0x40]
+    reads = [C.decode_request(p) for p in payloads(sent) if p[4] == 0x40]
     assert [r["offset"] for r in reads] == [0, P.max_records("read_sensors")]
     assert cap.x.shape == (2000, 3) and cap.freq_hz == 28e3 and cap.n_periods == 280
     want = 1e-6 * np.array([1, 2, 3]) * amps * np.exp(-1j * ph)
@@ -456,7 +457,7 @@ def test_recorded_replies_are_parsed(board_link) -> None:
     recorded = head + body
 
     def replay(payload: bytes) -> list[bytes]:
-        m = P.decode_request(payload)
+        m = C.decode_request(payload)
         return [recorded[:2] + struct.pack("<H", m.seq) + recorded[4:]]
 
     board.handle = replay
@@ -593,7 +594,7 @@ def test_amplifier_enable_disable_faults_name_the_channel(board_link) -> None:
     assert board.amp_on and amps.enabled
     n0 = len(sent)
     amps.disable()
-    assert payloads(sent[n0:]) == [hdr(P.decode_request(payloads(sent[n0:])[0]).seq, 0x50)
+    assert payloads(sent[n0:]) == [hdr(C.decode_request(payloads(sent[n0:])[0]).seq, 0x50)
                                    + b"\x00"]
     assert not board.amp_on
     board.amp_faults = {3: "dead", 1: "tripped"}
@@ -635,10 +636,10 @@ def test_device_of_another_protocol_version_is_refused(board_link) -> None:
 
     def v2(payload: bytes) -> list[bytes]:
         out = orig(payload)
-        m = P.decode_reply(out[0])
+        m = C.decode_reply(out[0])
         if m.name == "identify":
             f = dict(m.fields, proto_major=2)
-            out = [P.encode_reply("identify", m.seq, 0, **f)]
+            out = [C.encode_reply("identify", m.seq, 0, **f)]
         return out
 
     board.handle = v2

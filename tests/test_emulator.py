@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers import codec as C
 from drivers import protocol as P
 from drivers.framing import encode_frame
 from drivers.transport import LinkError, Transport
@@ -189,18 +190,18 @@ def test_long_operation_state_machine(tcp_emu, tmp_path) -> None:
 def test_versions_and_malformed_requests(tcp_emu, tmp_path) -> None:
     with connect(tcp_emu, tmp_path) as t:
         t.request("identify")
-        raw = bytearray(P.encode_request("status", 77))
+        raw = bytearray(C.encode_request("status", 77))
         raw[0] = 2                                      # protocol major 2
         t.port.write(encode_frame(bytes(raw)))
-        ident = bytearray(P.encode_request("identify", 78))
+        ident = bytearray(C.encode_request("identify", 78))
         ident[0] = 9
         t.port.write(encode_frame(bytes(ident)))
-        t.port.write(encode_frame(P.encode_request("status", 79) + b"\x01"))
+        t.port.write(encode_frame(C.encode_request("status", 79) + b"\x01"))
         got = {}
         deadline = time.monotonic() + 2
         while len(got) < 3 and time.monotonic() < deadline:
             for payload in t._feed(t._read(0.2)):
-                h = P.peek_header(payload)
+                h = C.peek_header(payload)
                 got[h.seq] = h.status
         assert got == {77: ST.BAD_VERSION, 78: ST.OK, 79: ST.BAD_LENGTH}
 

@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers import codec as C
 from drivers import protocol as P
 from drivers.framing import encode_frame
 from labctl.core.errors import HardwareError, InputError
@@ -32,7 +33,7 @@ def f8(x: float) -> bytes:
 # ------------------------------------------------------------------ exact request bytes
 
 def test_set_frequency_exact_bytes() -> None:
-    msg = P.encode_request("set_frequency", 1, freq_hz=28000.0)
+    msg = C.encode_request("set_frequency", 1, freq_hz=28000.0)
     # 28000.0 = 0x40DB580000000000
     assert msg == bytes.fromhex("01 01 0100 10 00 0000 0000000000000000 000000000058db40")
     # the frame on the wire: COBS(message + CRC-32 LE) + 0x00; CRC = 0x38c6a87a
@@ -41,28 +42,28 @@ def test_set_frequency_exact_bytes() -> None:
 
 
 def test_set_drive_exact_bytes() -> None:
-    msg = P.encode_request("set_drive", 0x1234, ramp_s=0.5,
+    msg = C.encode_request("set_drive", 0x1234, ramp_s=0.5,
                            channels=[(1.0, 0.0), (0.8, math.pi)])
     want = (hdr(1, 0x1234, 0x11) + f8(0.5) + (2).to_bytes(4, "little")
             + f8(1.0) + f8(0.0) + f8(0.8) + f8(math.pi))
     assert msg == want
     # same message from columns or a structured array
     cols = {"amplitude": np.array([1.0, 0.8]), "phase_rad": np.array([0.0, math.pi])}
-    assert P.encode_request("set_drive", 0x1234, ramp_s=0.5, channels=cols) == want
+    assert C.encode_request("set_drive", 0x1234, ramp_s=0.5, channels=cols) == want
     rec = np.zeros(2, [("phase_rad", "f8"), ("amplitude", "f8")])   # other field order
     rec["amplitude"], rec["phase_rad"] = [1.0, 0.8], [0.0, math.pi]
-    assert P.encode_request("set_drive", 0x1234, ramp_s=0.5, channels=rec) == want
+    assert C.encode_request("set_drive", 0x1234, ramp_s=0.5, channels=rec) == want
 
 
 def test_requests_without_fields_and_bools() -> None:
-    assert P.encode_request("identify", 7) == hdr(1, 7, 0x01)
-    assert P.encode_request("output_enable", 8, enable=True) == hdr(1, 8, 0x12) + b"\x01"
-    assert P.encode_request("capture_sensors", 9, n_periods=1000, repeats=4) == (
+    assert C.encode_request("identify", 7) == hdr(1, 7, 0x01)
+    assert C.encode_request("output_enable", 8, enable=True) == hdr(1, 8, 0x12) + b"\x01"
+    assert C.encode_request("capture_sensors", 9, n_periods=1000, repeats=4) == (
         hdr(1, 9, 0x30) + (1000).to_bytes(4, "little") + (4).to_bytes(4, "little"))
 
 
 def test_run_loop_reference_block_bytes() -> None:
-    msg = P.encode_request("run_loop", 3, duration_s=2.0, log_every=1, relative=True,
+    msg = C.encode_request("run_loop", 3, duration_s=2.0, log_every=1, relative=True,
                            reference=[(0.0, 0), (0.5, -4096)])
     want = (hdr(1, 3, 0x21) + f8(2.0) + (1).to_bytes(2, "little") + b"\x01"
             + (2).to_bytes(4, "little")
@@ -81,7 +82,7 @@ IDENTIFY_REPLY = (hdr(2, 5, 0x01, 0, 123_456_789_000)
 
 
 def test_decode_recorded_identify() -> None:
-    r = P.decode_reply(IDENTIFY_REPLY)
+    r = C.decode_reply(IDENTIFY_REPLY)
     assert r.kind == P.Kind.REPLY and r.name == "identify" and r.seq == 5 and r.ok
     assert r.clock_s == pytest.approx(123.456789)
     assert r["model"] == "labctl-emu" and r["serial"] == "EMU-0001"
@@ -89,7 +90,7 @@ def test_decode_recorded_identify() -> None:
     assert r["capabilities"] & P.CAP_AMPLIFIER
     assert (r["n_channels"], r["n_sensors"], r["encoder_cpr"]) == (3, 3, 16384)
     # the device side produces exactly the recorded bytes
-    assert P.encode_reply("identify", 5, 123_456_789_000, **r.fields) == IDENTIFY_REPLY
+    assert C.encode_reply("identify", 5, 123_456_789_000, **r.fields) == IDENTIFY_REPLY
 
 
 def test_decode_recorded_sensor_block() -> None:
@@ -97,7 +98,7 @@ def test_decode_recorded_sensor_block() -> None:
     body = ((7).to_bytes(2, "little") + (0).to_bytes(4, "little") + (3).to_bytes(4, "little")
             + bytes([3]) + (1000).to_bytes(4, "little") + f8(28000.0)
             + (3).to_bytes(4, "little") + b"".join(f8(x.real) + f8(x.imag) for x in xs))
-    r = P.decode_reply(hdr(2, 40, 0x40, 0, 10) + body)
+    r = C.decode_reply(hdr(2, 40, 0x40, 0, 10) + body)
     assert r["x"].dtype == np.complex128
     np.testing.assert_array_equal(r["x"], xs)
     assert (r["op_id"], r["total"], r["n_sensors"], r["freq_hz"]) == (7, 3, 3, 28000.0)
@@ -107,12 +108,12 @@ def test_decode_recorded_loop_log_and_event() -> None:
     rec = ((1_000_000).to_bytes(8, "little") + (5).to_bytes(4, "little", signed=True)
            + (-2).to_bytes(4, "little", signed=True) + f8(0.25))
     body = (2).to_bytes(2, "little") + (0).to_bytes(4, "little") + (1).to_bytes(4, "little")
-    r = P.decode_reply(hdr(2, 41, 0x42) + body + (1).to_bytes(4, "little") + rec)
+    r = C.decode_reply(hdr(2, 41, 0x42) + body + (1).to_bytes(4, "little") + rec)
     log = r["records"]
     assert log.dtype.itemsize == 24
     assert (int(log["t_ns"][0]), int(log["ref_counts"][0]), int(log["counts"][0]),
             float(log["u"][0])) == (1_000_000, 5, -2, 0.25)
-    ev = P.decode_reply(hdr(3, 9, 0x70, P.Status.ENCODER_LOST, 99)
+    ev = C.decode_reply(hdr(3, 9, 0x70, P.Status.ENCODER_LOST, 99)
                         + (2).to_bytes(2, "little") + bytes([0x21])
                         + (17).to_bytes(4, "little") + (50).to_bytes(8, "little"))
     assert ev.kind == P.Kind.EVENT and ev.status == P.Status.ENCODER_LOST
@@ -121,26 +122,26 @@ def test_decode_recorded_loop_log_and_event() -> None:
 
 def test_error_replies() -> None:
     raw = hdr(2, 3, 0x14, P.Status.NOT_READY, 5) + b"no control path loaded"
-    r = P.decode_reply(raw)
+    r = C.decode_reply(raw)
     assert r.status == P.Status.NOT_READY and r.detail == "no control path loaded"
     assert not r.ok and r.fields == {}
     with pytest.raises(P.DeviceError, match="NOT_READY.*no control path") as info:
-        P.check(r, port="socket://x:1")
+        C.check(r, port="socket://x:1")
     assert isinstance(info.value, HardwareError) and "socket://x:1" in str(info.value)
-    assert P.encode_reply("set_u", 3, 5, P.Status.NOT_READY, "no control path loaded") == raw
+    assert C.encode_reply("set_u", 3, 5, P.Status.NOT_READY, "no control path loaded") == raw
     # a code this labctl does not know stays an int
-    r = P.decode_reply(hdr(2, 3, 0x14, 200))
+    r = C.decode_reply(hdr(2, 3, 0x14, 200))
     assert r.status == 200 and "code 200" in str(P.DeviceError("set_u", r.status))
     # error text is truncated to 255 bytes
-    assert len(P.encode_reply("set_u", 1, 0, P.Status.INTERNAL, "x" * 999)) == 16 + 255
+    assert len(C.encode_reply("set_u", 1, 0, P.Status.INTERNAL, "x" * 999)) == 16 + 255
 
 
 def test_decode_reply_rejects_malformed() -> None:
-    good = P.encode_reply("get_position", 1, 0, counts=-5, encoder_ok=True)
-    assert P.decode_reply(good)["counts"] == -5
+    good = C.encode_reply("get_position", 1, 0, counts=-5, encoder_ok=True)
+    assert C.decode_reply(good)["counts"] == -5
     cases = {
         "shorter than": good[:10],
-        "kind 1": P.encode_request("get_position", 1),
+        "kind 1": C.encode_request("get_position", 1),
         "unknown command": hdr(2, 1, 0x7E),
         "layout needs": good[:-1],
         "version 2": hdr(2, 1, 0x23, ver=2) + good[16:],
@@ -148,13 +149,13 @@ def test_decode_reply_rejects_malformed() -> None:
     }
     for text, raw in cases.items():
         with pytest.raises(P.ProtocolError, match=text):
-            P.decode_reply(raw)
-    ok = P.encode_reply("read_encoder_log", 1, 0, op_id=1, offset=0, total=2,
+            C.decode_reply(raw)
+    ok = C.encode_reply("read_encoder_log", 1, 0, op_id=1, offset=0, total=2,
                         records=[(1, 2), (3, 4)])
     with pytest.raises(P.ProtocolError, match="block announces 2 records"):
-        P.decode_reply(ok[:-1])
+        C.decode_reply(ok[:-1])
     # identify is readable whatever the major version
-    assert P.decode_reply(bytes([9]) + IDENTIFY_REPLY[1:]).version == 9
+    assert C.decode_reply(bytes([9]) + IDENTIFY_REPLY[1:]).version == 9
 
 
 # ------------------------------------------------------------------ validation
@@ -194,26 +195,26 @@ def test_decode_reply_rejects_malformed() -> None:
 ])
 def test_invalid_requests_name_command_and_field(cmd: str, fields: dict, text: str) -> None:
     with pytest.raises(InputError, match=text) as info:
-        P.encode_request(cmd, 1, **fields)
+        C.encode_request(cmd, 1, **fields)
     assert str(info.value).startswith(cmd)
 
 
 def test_unknown_command_and_oversize() -> None:
     with pytest.raises(InputError, match="unknown protocol command 'warp'"):
-        P.encode_request("warp", 1)
+        C.encode_request("warp", 1)
     with pytest.raises(InputError, match="only devices send"):
-        P.encode_request("op_done", 1)
+        C.encode_request("op_done", 1)
     n = P.max_records("read_loop_log")
     fields = {"op_id": 1, "offset": 0, "total": n}
     recs = np.zeros(n, P.COMMANDS["read_loop_log"].reply.dtype)
-    assert len(P.encode_reply("read_loop_log", 1, 0, records=recs, **fields)) <= P.MAX_MESSAGE
+    assert len(C.encode_reply("read_loop_log", 1, 0, records=recs, **fields)) <= P.MAX_MESSAGE
     with pytest.raises(InputError, match="exceeds the protocol limit"):
-        P.encode_reply("read_loop_log", 1, 0, records=np.zeros(n + 1, recs.dtype), **fields)
+        C.encode_reply("read_loop_log", 1, 0, records=np.zeros(n + 1, recs.dtype), **fields)
 
 
 def test_device_side_decode_errors_carry_status_and_seq() -> None:
-    req = P.encode_request("set_frequency", 77, freq_hz=28e3)
-    assert P.decode_request(req)["freq_hz"] == 28e3
+    req = C.encode_request("set_frequency", 77, freq_hz=28e3)
+    assert C.decode_request(req)["freq_hz"] == 28e3
     cases = [
         (req[:-1], P.Status.BAD_LENGTH),
         (req + b"\x00", P.Status.BAD_LENGTH),
@@ -225,14 +226,14 @@ def test_device_side_decode_errors_carry_status_and_seq() -> None:
     ]
     for raw, status in cases:
         with pytest.raises(P.RequestError) as info:
-            P.decode_request(raw)
+            C.decode_request(raw)
         assert info.value.status == status and info.value.seq == 77
     with pytest.raises(P.RequestError) as info:
-        P.decode_request(b"\x01\x01")
+        C.decode_request(b"\x01\x01")
     assert info.value.seq is None
     # identify is answered even across major versions
-    assert P.decode_request(bytes([7]) + P.encode_request("identify", 3)[1:]).version == 7
-    err = P.encode_error(0x7E, 77, 5, P.Status.UNKNOWN_COMMAND, "command id 0x7e")
+    assert C.decode_request(bytes([7]) + C.encode_request("identify", 3)[1:]).version == 7
+    err = C.encode_error(0x7E, 77, 5, P.Status.UNKNOWN_COMMAND, "command id 0x7e")
     assert err == hdr(2, 77, 0x7E, 1, 5) + b"command id 0x7e"
 
 
@@ -276,7 +277,7 @@ VALID = {
 def test_every_command_round_trips(cmd: P.Command) -> None:
     rng = np.random.default_rng(cmd.id)
     fields = VALID.get(cmd.name) or {f.name: _sample(f, rng) for f in cmd.request.fields}
-    req = P.decode_request(P.encode_request(cmd.name, 321, **fields))
+    req = C.decode_request(C.encode_request(cmd.name, 321, **fields))
     assert req.command is cmd and req.seq == 321
     for k, v in fields.items():
         got = req[k]
@@ -292,7 +293,7 @@ def test_every_command_round_trips(cmd: P.Command) -> None:
         for f in cmd.reply.block:
             blk[f.name] = [_sample(f, rng) for _ in range(n)]
         out[cmd.reply.block_name] = blk
-    rep = P.decode_reply(P.encode_reply(cmd.name, 321, 2**63 + 5, **out))
+    rep = C.decode_reply(C.encode_reply(cmd.name, 321, 2**63 + 5, **out))
     assert rep.clock_ns == 2**63 + 5
     for k, v in out.items():
         if isinstance(v, np.ndarray):
@@ -337,7 +338,7 @@ def test_docs_cover_every_command_field_and_status() -> None:
 @settings(max_examples=500, deadline=None)
 @given(st.binary(max_size=200))
 def test_fuzz_decoders_raise_only_protocol_errors(raw: bytes) -> None:
-    for fn in (P.decode_reply, P.decode_request):
+    for fn in (C.decode_reply, C.decode_request):
         try:
             fn(raw)
         except P.ProtocolError:
@@ -348,10 +349,10 @@ def test_fuzz_decoders_raise_only_protocol_errors(raw: bytes) -> None:
 @given(st.sampled_from([c for c in P.COMMANDS.values() if c.kind != P.E]), st.data())
 def test_fuzz_header_of_valid_bodies(cmd: P.Command, data: st.DataObject) -> None:
     # a real body behind a random header: still only ProtocolError
-    body = P.encode_request(cmd.name, 1, **VALID.get(cmd.name, {}))[16:] \
+    body = C.encode_request(cmd.name, 1, **VALID.get(cmd.name, {}))[16:] \
         if cmd.name in VALID or not cmd.request.fields else b""
     head = data.draw(st.binary(min_size=16, max_size=16))
-    for fn in (P.decode_reply, P.decode_request):
+    for fn in (C.decode_reply, C.decode_request):
         try:
             fn(head + body)
         except P.ProtocolError:
@@ -361,5 +362,5 @@ def test_fuzz_header_of_valid_bodies(cmd: P.Command, data: st.DataObject) -> Non
 @settings(max_examples=200, deadline=None)
 @given(st.floats(1000, 100000), st.integers(0, 0xFFFF))
 def test_property_set_frequency(freq: float, seq: int) -> None:
-    req = P.decode_request(P.encode_request("set_frequency", seq, freq_hz=freq))
+    req = C.decode_request(C.encode_request("set_frequency", seq, freq_hz=freq))
     assert req["freq_hz"] == freq and req.seq == seq

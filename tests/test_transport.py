@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers import codec as C
 from drivers import protocol as P
 from drivers.framing import FrameDecoder, encode_frame
 from drivers.transport import LinkError, PortBusyError, Transport, lock_path
@@ -139,7 +140,7 @@ class FakeDevice:
     def _finish(self, conn: socket.socket, state: P.OpState, status: P.Status) -> None:
         op = self.op
         op["state"], op["status"] = state, status
-        ev = P.encode_event("op_done", op["seq"], self.clock(), status, op_id=op["id"],
+        ev = C.encode_event("op_done", op["seq"], self.clock(), status, op_id=op["id"],
                             op_cmd=op["cmd"], records=op["records"], t_start_ns=op["t0"])
         if self.drop_event:
             self.drop_event = False
@@ -167,10 +168,10 @@ class FakeDevice:
 
     def _handle(self, conn: socket.socket, payload: bytes) -> None:
         try:
-            req = P.decode_request(payload)
+            req = C.decode_request(payload)
         except P.RequestError as exc:
             if exc.seq is not None:
-                self._send(conn, P.encode_error(exc.command_id, exc.seq, self.clock(),
+                self._send(conn, C.encode_error(exc.command_id, exc.seq, self.clock(),
                                                 exc.status, exc.detail))
             return
         self.requests.append(req)
@@ -196,9 +197,9 @@ class FakeDevice:
             fields = dict(counts=-123, encoder_ok=True)
         elif name == "capture_sensors":
             if op and op["state"] == P.OpState.RUNNING:
-                return self._send(conn, P.encode_reply(name, seq, now, P.Status.BUSY, "busy"))
+                return self._send(conn, C.encode_reply(name, seq, now, P.Status.BUSY, "busy"))
             if self.freq == 0:
-                return self._send(conn, P.encode_reply(name, seq, now, P.Status.NOT_READY,
+                return self._send(conn, C.encode_reply(name, seq, now, P.Status.NOT_READY,
                                                        "drive frequency not set"))
             self.op_id += 1
             n = 3 * req["repeats"]
@@ -213,7 +214,7 @@ class FakeDevice:
                           records=n)
         elif name == "read_sensors":
             if not op or req["op_id"] != op["id"] or op["state"] != P.OpState.DONE:
-                return self._send(conn, P.encode_reply(name, seq, now, P.Status.NO_DATA,
+                return self._send(conn, C.encode_reply(name, seq, now, P.Status.NO_DATA,
                                                        f"no data for op {req['op_id']}"))
             lo = req["offset"]
             hi = min(lo + req["count"], len(op["data"]), lo + P.max_records(name))
@@ -223,14 +224,14 @@ class FakeDevice:
         elif name == "abort":
             running = bool(op and op["state"] == P.OpState.RUNNING)
             fields = dict(op_id=op["id"] if op else 0, was_running=running)
-            self._send(conn, P.encode_reply(name, seq, now, **fields))
+            self._send(conn, C.encode_reply(name, seq, now, **fields))
             if running:
                 self._finish(conn, P.OpState.ABORTED, P.Status.ABORTED)
             return None
         else:
-            return self._send(conn, P.encode_reply(name, seq, now, P.Status.UNKNOWN_COMMAND,
+            return self._send(conn, C.encode_reply(name, seq, now, P.Status.UNKNOWN_COMMAND,
                                                    name))
-        self._send(conn, P.encode_reply(name, seq, now, **fields))
+        self._send(conn, C.encode_reply(name, seq, now, **fields))
         return None
 
 
@@ -276,9 +277,9 @@ def test_exact_bytes_on_loop_and_recorded_reply(tmp_path) -> None:
     # first request after opening starts with a lone delimiter (flushes the device's
     # receiver), then COBS(message + CRC-32) + 0x00
     assert sent[0] == bytes.fromhex("00 04 010101 02 10" + " 01" * 15 + " 08 58db40 7aa8c638 00")
-    assert P.decode_reply(P.encode_reply("set_frequency", 1, 1_500_000_000)) == r
-    assert encode_frame(P.encode_reply("set_frequency", 1, 1_500_000_000)) == recorded
-    recorded = encode_frame(P.encode_reply("get_position", 2, 7, counts=-2, encoder_ok=True))
+    assert C.decode_reply(C.encode_reply("set_frequency", 1, 1_500_000_000)) == r
+    assert encode_frame(C.encode_reply("set_frequency", 1, 1_500_000_000)) == recorded
+    recorded = encode_frame(C.encode_reply("get_position", 2, 7, counts=-2, encoder_ok=True))
     assert t.request("get_position")["counts"] == -2
     assert sent[1][0] != 0          # no flush byte once the link is clean
     assert lock_path("loop://") is None
@@ -288,10 +289,10 @@ def test_exact_bytes_on_loop_and_recorded_reply(tmp_path) -> None:
 def test_event_in_the_same_chunk_as_a_reply_is_kept(tmp_path) -> None:
     t = Transport("loop://", timeout=FAST, lock_dir=tmp_path)
     write = t.port.write
-    ack = P.decode_reply(P.encode_reply("capture_sensors", 9, 0, op_id=5, duration_s=0.1,
+    ack = C.decode_reply(C.encode_reply("capture_sensors", 9, 0, op_id=5, duration_s=0.1,
                                         records=3))
-    canned = (encode_frame(P.encode_reply("abort", 1, 10, op_id=5, was_running=True))
-              + encode_frame(P.encode_event("op_done", 9, 11, P.Status.ABORTED, op_id=5,
+    canned = (encode_frame(C.encode_reply("abort", 1, 10, op_id=5, was_running=True))
+              + encode_frame(C.encode_event("op_done", 9, 11, P.Status.ABORTED, op_id=5,
                                             op_cmd=0x30, records=1, t_start_ns=2)))
     t.port.write = lambda data: write(canned)
     assert t.request("abort")["was_running"]
@@ -324,7 +325,7 @@ def test_exchanges_logging_and_wire_log(dev, tmp_path, caplog) -> None:
     rx = [ln for ln in lines if " RX " in ln]
     assert len(tx) == len(rx) == 3
     assert "request set_frequency seq=2 freq_hz=28123.5" in tx[1]
-    assert P.encode_request("set_frequency", 2, freq_hz=28123.5).hex(" ") in tx[1]
+    assert C.encode_request("set_frequency", 2, freq_hz=28123.5).hex(" ") in tx[1]
     assert "freq_hz=28123.5" in rx[2]
 
 
