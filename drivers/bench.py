@@ -147,14 +147,16 @@ class SerialBench:
                  lock_dir: str | Path = "/tmp") -> None:
         self.config = config
         ports = dict(config.ports or {})
-        self.fpga_url = fpga_url or ports.get("fpga")
+        url = fpga_url or ports.get("fpga")
         self.amplifiers_url = amplifiers_url if fpga_url else (amplifiers_url
                                                                or ports.get("amplifiers"))
-        if not self.fpga_url:
+        if not url:
             raise InputError(f"bench {config.source}: no FPGA port",
                              hint='add [ports] fpga = "/dev/ttyUSB0" to the bench TOML')
+        self.fpga_url: str = url
         self.read_only = read_only
-        self._tkw = dict(timeout=timeout, retries=retries, wire_log=wire_log, lock_dir=lock_dir)
+        self._tkw: dict[str, Any] = dict(timeout=timeout, retries=retries, wire_log=wire_log,
+                                         lock_dir=lock_dir)
         self.watchdog_s = float(watchdog_s)
         self._keepalive_on = keepalive and not read_only
         self._handle_signals = handle_signals

@@ -67,7 +67,7 @@ def _check_value(f: Field, value: Any) -> tuple[Any, str | None]:
             return value, f"expected a number, got {value!r}"
         if not math.isfinite(x):
             return x, f"{x} is not finite"
-        if f.lo is not None and not f.lo <= x <= f.hi:
+        if f.lo is not None and f.hi is not None and not f.lo <= x <= f.hi:
             return x, f"{x:g} outside {f.describe_range()}"
         return x, None
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -78,7 +78,7 @@ def _check_value(f: Field, value: Any) -> tuple[Any, str | None]:
         return x, f"{x} does not fit {t}"
     if f.choices is not None and x not in f.choices:
         return x, f"{x} not in {f.describe_range()}"
-    if f.lo is not None and not f.lo <= x <= f.hi:
+    if f.lo is not None and f.hi is not None and not f.lo <= x <= f.hi:
         return x, f"{x} outside {f.describe_range()}"
     return x, None
 
@@ -86,6 +86,8 @@ def _check_value(f: Field, value: Any) -> tuple[Any, str | None]:
 def _to_block(layout: Layout, value: Any) -> tuple[np.ndarray | None, str | None]:
     """Coerce a block value (array, structured array, dict of columns, list of tuples)."""
     dt = layout.dtype
+    assert dt is not None and dt.names is not None, "a layout without a block"
+    names = dt.names
     try:
         if len(layout.block) == 1:
             name = layout.block[0].name
@@ -99,22 +101,22 @@ def _to_block(layout: Layout, value: Any) -> tuple[np.ndarray | None, str | None
             out = np.zeros(len(arr), dt)
             out[name] = arr
         elif isinstance(value, Mapping):
-            n = {len(np.atleast_1d(value[k])) for k in dt.names}
+            n = {len(np.atleast_1d(value[k])) for k in names}
             if len(n) != 1:
                 return None, "columns of different lengths"
             out = np.zeros(n.pop(), dt)
-            for k in dt.names:
+            for k in names:
                 out[k] = value[k]
         elif isinstance(value, np.ndarray) and value.dtype.names:
             out = np.zeros(len(value), dt)
-            for k in dt.names:
+            for k in names:
                 out[k] = value[k]
         else:
             out = np.array([tuple(r) for r in value], dtype=dt)
     except KeyError as exc:
-        return None, f"missing column {exc.args[0]!r} (needs {', '.join(dt.names)})"
+        return None, f"missing column {exc.args[0]!r} (needs {', '.join(names)})"
     except (TypeError, ValueError) as exc:
-        return None, f"cannot read records ({', '.join(dt.names)}): {exc}"
+        return None, f"cannot read records ({', '.join(names)}): {exc}"
     return out, None
 
 
@@ -157,7 +159,7 @@ def _validate(cmd: Command, fields: Mapping[str, Any]) -> tuple[dict[str, Any], 
         out[f.name] = value
     if layout.block:
         arr, err = _to_block(layout, fields[layout.block_name])
-        if err is None:
+        if arr is not None:
             err = _check_block(layout, arr)
         if err:
             return out, f"{layout.block_name}: {err}"

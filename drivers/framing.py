@@ -33,7 +33,14 @@ DEFAULT_MAX_PAYLOAD = 1 << 18
 
 
 class FrameError(HardwareError):
-    """A frame failed its COBS decoding, its CRC or its length limit (a link fault)."""
+    """A frame failed its COBS decoding, its CRC or its length limit (a link fault).
+
+    Raised by :meth:`FrameDecoder.feed`, it also carries that chunk's good ``payloads`` and
+    its ``errors``.
+    """
+
+    payloads: list[bytes]
+    errors: list[str]
 
 
 def crc32(data: bytes) -> int:
@@ -163,16 +170,16 @@ class FrameDecoder:
         raw = self.max_payload + CRC_SIZE
         self._max_encoded = raw + raw // 254 + 1
         self.raise_errors = raise_errors
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget any partial frame and zero the counters."""
         self._buf = bytearray()
         self._scanned = 0          # bytes of _buf already known to hold no delimiter
         self._discarding = False   # inside an over-long frame: drop until the next 0x00
         self.good_frames = 0
         self.bad_frames = 0
         self.last_error: str | None = None
-
-    def reset(self) -> None:
-        """Forget any partial frame and zero the counters."""
-        self.__init__(self.max_payload, raise_errors=self.raise_errors)
 
     @property
     def pending(self) -> int:
@@ -233,8 +240,8 @@ class FrameDecoder:
             buf.clear()
             self._scanned = 0
         if errors and self.raise_errors:
-            exc = FrameError(f"{len(errors)} bad frame(s): {errors[-1]}")
-            exc.payloads = payloads  # type: ignore[attr-defined]
-            exc.errors = errors  # type: ignore[attr-defined]
-            raise exc
+            failure = FrameError(f"{len(errors)} bad frame(s): {errors[-1]}")
+            failure.payloads = payloads
+            failure.errors = errors
+            raise failure
         return payloads

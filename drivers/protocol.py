@@ -263,15 +263,16 @@ class Layout:
     ----------
     fields : tuple of Field
         Fixed fields, packed in order.
-    block_name : str or None
-        Keyword under which the block travels in ``**fields`` / ``Message.fields``.
+    block_name : str
+        Keyword under which the block travels in ``**fields`` / ``Message.fields`` (empty
+        without a block).
     block : tuple of Field
         Record fields of the block (empty if there is no block). A one-field block is
         exchanged as a plain 1-D array, a multi-field one as a numpy structured array.
     """
 
     fields: tuple[Field, ...] = ()
-    block_name: str | None = None
+    block_name: str = ""
     block: tuple[Field, ...] = ()
     packer: struct.Struct = field(init=False, repr=False, compare=False)
     dtype: np.dtype | None = field(init=False, repr=False, compare=False)

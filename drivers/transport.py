@@ -178,7 +178,7 @@ class Transport:
         self._seq = 0
         self._dirty = True          # the device's receiver may hold a partial frame
         self._t0 = time.monotonic()
-        self.stats = collections.Counter()
+        self.stats: collections.Counter[str] = collections.Counter()
         self._wire: TextIO | None = None
         path = lock_path(url, lock_dir)
         self._port_lock = _PortLock(path, url) if path is not None else None
@@ -218,7 +218,7 @@ class Transport:
         """Close the port, the wire log and release the lock (idempotent)."""
         with self._lock:
             try:
-                port = getattr(self, "port", None)
+                port: Any = getattr(self, "port", None)
                 sock = getattr(port, "_socket", None)
                 if sock is not None and type(port).__module__.endswith("protocol_socket"):
                     # pyserial's socket close() sleeps 0.3 s "for quick reconnects"; our

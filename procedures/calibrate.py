@@ -60,6 +60,8 @@ from procedures.influence import (
 )
 
 if TYPE_CHECKING:  # pragma: no cover
+    from numpy.typing import ArrayLike
+
     from drivers import Bench
     from labctl.core.sink import RunSink
 
@@ -211,8 +213,9 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
     energise(bench)
 
     # 1. identification: each actuator alone, then all together (redundancy -> noise level)
-    drives = [((a0, 0, 0), (0, 0, 0)), ((0, a0, 0), (0, 0, 0)), ((0, 0, a0), (0, 0, 0)),
-              ((a0, a0, a0), (0, 2 * math.pi / 3, 4 * math.pi / 3))]
+    drives: list[tuple[ArrayLike, ArrayLike]] = [
+        ((a0, 0, 0), (0, 0, 0)), ((0, a0, 0), (0, 0, 0)), ((0, 0, a0), (0, 0, 0)),
+        ((a0, a0, a0), (0, 2 * math.pi / 3, 4 * math.pi / 3))]
     D, Af, Ab = [], [], []
     for amps, ph in drives:
         cap = rec.add("identify", capture_waves(bench, params.k, amps, ph,
@@ -225,12 +228,12 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
     _check_channels(infl, params.dead_ratio)
 
     # 2.-3. predict and refine the strongest travelling-wave drive of each direction
-    cap = params.drive  # the largest amplitude any channel gets at the travelling points
+    a_cap = params.drive  # the largest amplitude any channel gets at the travelling points
     points: dict[str, dict[str, float]] = {}
     refined: dict[int, DrivePoint] = {}
     for d in (1, -1):
         stage = "refine+" if d > 0 else "refine-"
-        pt = best_point(infl, d, cap)
+        pt = best_point(infl, d, a_cap)
         for it in range(params.max_newton + 1):
             cap_ = rec.add(stage, capture_waves(bench, params.k, pt.amplitudes, pt.phases,
                                                 settle_s=params.settle_s,
@@ -244,7 +247,7 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
                 if math.isfinite(infl.sigma) else 0.0
             if cap_.twr <= max(params.refine_twr, floor) or it == params.max_newton:
                 break
-            pt = correct_point(infl, pt, cap_.A_b if d > 0 else cap_.A_f, cap)
+            pt = correct_point(infl, pt, cap_.A_b if d > 0 else cap_.A_f, a_cap)
         refined[d] = pt
         sig = point_sigma(infl, pt, infl.sigma if math.isfinite(infl.sigma) else 0.0)
         points["+1" if d > 0 else "-1"] = {
@@ -255,7 +258,8 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
 
     # 4. the line, checked along the way (the captures join the fit)
     cline = line_through(refined[1], refined[-1], infl)
-    checks = np.linspace(-0.5, 0.5, params.line_checks) if params.line_checks else []
+    checks: np.ndarray | list[float] = \
+        np.linspace(-0.5, 0.5, params.line_checks) if params.line_checks else []
     for v in checks:
         amps, phs = cline.drive(np.array([v]))
         cap_ = rec.add("line", capture_waves(bench, params.k, amps[0], phs[0],

@@ -116,8 +116,8 @@ class ProxyFit:
     """
 
     direction: int
-    alpha: tuple[float, float, float]
-    sigma: tuple[float, float, float]
+    alpha: tuple[float, ...]
+    sigma: tuple[float, ...]
     n: int
     rms: float
     speed_range: tuple[float, float]
@@ -277,7 +277,7 @@ class PhysicalFit:
     c0: float
     c1: float
     c2: float
-    sigma: tuple[float, float, float]
+    sigma: tuple[float, ...]
     cov: np.ndarray
     n: int
     rms_nm: float
@@ -402,7 +402,7 @@ def _zone(u: np.ndarray, stopped: np.ndarray) -> tuple[tuple[float, float] | Non
 
 
 def dead_zone(u: Any, speed: Any, stop_speed_rad_s: float,
-              passes: Sequence[int] | None = None) -> DeadZone:
+              passes: Sequence[int] | np.ndarray | None = None) -> DeadZone:
     """Find the dead zone: stopped points (|w| <= ``stop_speed_rad_s``) around u = 0.
 
     With several passes (an up-and-down sweep) the reported zone is the widest one (the

@@ -19,11 +19,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from labctl.core.errors import InputError
 from labctl.core.wavemap import Line, ideal_twr
+
+if TYPE_CHECKING:  # pragma: no cover
+    from numpy.typing import ArrayLike
 
 TWO_PI = 2.0 * math.pi
 
@@ -63,7 +67,7 @@ class Influence:
         return self.sigma / math.sqrt(max(self.captures / 3.0, 1.0))
 
 
-def drive_vector(amplitudes: np.ndarray, phases: np.ndarray) -> np.ndarray:
+def drive_vector(amplitudes: ArrayLike, phases: ArrayLike) -> np.ndarray:
     """``d_r = a_r e^{-i phi_r}``: the drive as the complex phasors the ring responds to."""
     return np.asarray(amplitudes, float) * np.exp(-1j * np.asarray(phases, float))
 

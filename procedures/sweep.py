@@ -337,7 +337,8 @@ def sweep(bench: Bench, run: RunSink, params: SweepParams,
     if completed:
         n = len(completed["u"])
         for i in range(n):
-            row = {c: np.asarray(completed[c][i]) for c in POINT_COLUMNS if c != "resumed"}
+            row: dict[str, Any] = {c: np.asarray(completed[c][i]) for c in POINT_COLUMNS
+                                   if c != "resumed"}
             row["resumed"] = True
             pts.append(**row)
             rows.append(row)
