@@ -1,7 +1,7 @@
 """The FPGA board: drive, control path, modulation, sensor and encoder captures, position loop.
 
 Every FPGA command of docs/protocol.md has one method or property here. Simple settings are
-declared in one line each (:func:`drivers.limits.control` / ``measurement`` / ``action``);
+declared in one line each (:func:`drivers.descriptors.control` / ``measurement`` / ``action``);
 the rest are short methods that add what the wire cannot check: the bench's safety limits
 (:class:`drivers.limits.Limits`: refused, never clipped), units (radians and seconds on the
 host, counts on the wire), chunked reads of bulk data and the control-path CRC check.
@@ -32,16 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from drivers import protocol as P
-from drivers.limits import (
-    Device,
-    Limits,
-    action,
-    as_pairs,
-    control,
-    measurement,
-    record,
-)
+import drivers.codec as C
+import drivers.protocol as P
+from drivers.descriptors import Device, action, as_pairs, control, measurement, record
+from drivers.limits import Limits
 from labctl.core.errors import HardwareError, InputError
 
 CAPABILITY_NAMES = {P.CAP_DRIVE: "drive", P.CAP_SENSORS: "sensors", P.CAP_ENCODER: "encoder",
@@ -246,7 +240,7 @@ class ControlPath:
 
     def crc(self) -> int:
         """CRC-32 of the ``load_path`` body: what the device reports as ``path_crc``."""
-        return P.path_crc(P.encode_request("load_path", 1, **self.request_fields()))
+        return C.path_crc(C.encode_request("load_path", 1, **self.request_fields()))
 
     @classmethod
     def from_calibration(cls, cal: Mapping[str, Any], n_channels: int, *,
@@ -362,6 +356,8 @@ class Fpga(Device):
     watchdog_s = control("set_watchdog", "timeout_s", readback="watchdog_s",
                          doc="Watchdog time, s: outputs off after this long without traffic.")
     abort = action("abort", "End the running long operation at once (outputs keep values).")
+    get_position = measurement("get_position", None, "The encoder now: the raw reply "
+                               "(multi-turn ``counts``, ``encoder_ok``; see drivers.encoder).")
 
     def __init__(self, transport: Any, *, limits: Limits | None = None,
                  identity: Identity | None = None) -> None:
@@ -431,6 +427,22 @@ class Fpga(Device):
     def outputs_enabled(self, on: bool) -> None:
         self.output_enable(on)
 
+    @property
+    def outputs_on(self) -> bool:
+        """Drive outputs on, as this driver last set or saw them (no request)."""
+        return self._outputs_on
+
+    def note_outputs_off(self) -> None:
+        """Record that the outputs are off (switched off by someone else, or a request to
+        switch them off that may not have arrived), without a request."""
+        self._outputs_on = False
+
+    def assume_drive(self, amplitudes: Sequence[float] | np.ndarray) -> None:
+        """Take ``amplitudes`` (per channel) as what the device outputs, e.g. full scale for a
+        drive of unknown amplitude left on: the next ramp is timed from there."""
+        self._drive = as_pairs(amplitudes, self.n_channels, "assume_drive")
+        self._ramp_from = self._drive.copy()
+
     def outputs_off(self) -> None:
         """Drive outputs off at once (the emergency stop; always accepted)."""
         self._request("output_enable", enable=False)
@@ -450,7 +462,8 @@ class Fpga(Device):
         self._ramp_from = self._drive.copy()
 
     # ---- direct drive ------------------------------------------------------------------------
-    def set_drive(self, amplitudes: Sequence[float], phases_rad: Sequence[float], *,
+    def set_drive(self, amplitudes: Sequence[float] | np.ndarray,
+                  phases_rad: Sequence[float] | np.ndarray, *,
                   ramp_s: float | None = None, wait: bool = True) -> float:
         """Set every channel's amplitude and phase atomically (device-ramped).
 
@@ -519,6 +532,14 @@ class Fpga(Device):
             else np.zeros(n)
         return self.set_drive(np.zeros(n), phases, wait=wait)
 
+    def ramp_down_from_worst(self) -> float:
+        """Ramp to zero (waiting for the device) from the largest drive it may output: in
+        path mode the position loop may have left any u, so from the path's largest
+        amplitudes. The shutdown's ramp."""
+        if self.path is not None and self._mode == P.DriveMode.PATH:
+            self._drive = np.maximum(self._drive, self.path.amplitudes.max(axis=0))
+        return self.ramp_to_zero(wait=True)
+
     # ---- control path ------------------------------------------------------------------------
     def load_path(self, path: ControlPath) -> int:
         """Load a control path; check the device's CRC of it. Returns the CRC.
@@ -544,12 +565,16 @@ class Fpga(Device):
         self.path, self.path_crc = path, want
         return want
 
-    def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
-        """Build the control path of a calibration (:meth:`ControlPath.from_calibration`)
-        and load it."""
-        path = ControlPath.from_calibration(
+    def calibration_path(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
+        """The control path of a calibration on this FPGA (:meth:`ControlPath.from_calibration`
+        with its channels and the bench's amplitude limit); nothing is sent."""
+        return ControlPath.from_calibration(
             cal, self.n_channels, source=source,
             default_amplitude=min(DEFAULT_PATH_AMPLITUDE, self.limits.max_amplitude))
+
+    def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
+        """Build the control path of a calibration (:meth:`calibration_path`) and load it."""
+        path = self.calibration_path(cal, source=source)
         self.load_path(path)
         return path
 
@@ -686,8 +711,8 @@ class Fpga(Device):
                               duration_s=float(duration_s), log_every=int(log_every))
         return self._loop_log(ack, done)
 
-    def run_loop(self, reference: Sequence[tuple[float, float]], duration_s: float, *,
-                 relative: bool = True, log_every: int = 1) -> LoopLog:
+    def run_loop(self, reference: Sequence[tuple[float, float]] | np.ndarray,
+                 duration_s: float, *, relative: bool = True, log_every: int = 1) -> LoopLog:
         """Run the configured position loop on a reference sequence (device-timed).
 
         Parameters

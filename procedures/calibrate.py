@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -58,6 +58,12 @@ from procedures.influence import (
     remap,
     symmetric_fit,
 )
+
+if TYPE_CHECKING:  # pragma: no cover
+    from numpy.typing import ArrayLike
+
+    from drivers import Bench
+    from labctl.core.sink import RunSink
 
 STAGES = {"identify": 0, "refine+": 1, "refine-": 2, "line": 3, "verify-before": 4,
           "verify-after": 5, "check": 6}
@@ -138,7 +144,7 @@ class CalibrationResult:
 class _Recorder:
     """Counts and records every capture (flushed to the run file as it arrives)."""
 
-    def __init__(self, run: Any, progress: Callable[[str], None] | None) -> None:
+    def __init__(self, run: RunSink, progress: Callable[[str], None] | None) -> None:
         self.stream = run.stream("captures", {"stage": ("1", "int32"),
                                               "amplitude": ("1", "float64", (3,)),
                                               "phase": ("rad", "float64", (3,)),
@@ -158,7 +164,7 @@ class _Recorder:
         return sum(self.counts.get(s, 0) for s in stages)
 
 
-def _sweep(bench: Any, rec: _Recorder, params: CalibrateParams, stage: str,
+def _sweep(bench: Bench, rec: _Recorder, params: CalibrateParams, stage: str,
            u_values: np.ndarray) -> dict[str, np.ndarray]:
     twr, swr, rms, af, ab = [], [], [], [], []
     for u in u_values:
@@ -187,7 +193,7 @@ def _check_channels(infl: Influence, ratio: float) -> None:
                             "bench with a dead channel must not be used unknowingly")
 
 
-def calibrate(bench: Any, run: Any, params: CalibrateParams,
+def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
               progress: Callable[[str], None] | None = None) -> CalibrationResult:
     """Run the calibration on ``bench``, recording into ``run`` (a :class:`labctl.core.store.Run`).
 
@@ -198,7 +204,7 @@ def calibrate(bench: Any, run: Any, params: CalibrateParams,
     CriterionNotMet
         The verification misses a target (exit code 4); the result is in the run file.
     """
-    from drivers.fpga import ControlPath
+    from drivers import ControlPath
 
     params.validate(bench.limits.max_amplitude)
     rec = _Recorder(run, progress)
@@ -207,8 +213,9 @@ def calibrate(bench: Any, run: Any, params: CalibrateParams,
     energise(bench)
 
     # 1. identification: each actuator alone, then all together (redundancy -> noise level)
-    drives = [((a0, 0, 0), (0, 0, 0)), ((0, a0, 0), (0, 0, 0)), ((0, 0, a0), (0, 0, 0)),
-              ((a0, a0, a0), (0, 2 * math.pi / 3, 4 * math.pi / 3))]
+    drives: list[tuple[ArrayLike, ArrayLike]] = [
+        ((a0, 0, 0), (0, 0, 0)), ((0, a0, 0), (0, 0, 0)), ((0, 0, a0), (0, 0, 0)),
+        ((a0, a0, a0), (0, 2 * math.pi / 3, 4 * math.pi / 3))]
     D, Af, Ab = [], [], []
     for amps, ph in drives:
         cap = rec.add("identify", capture_waves(bench, params.k, amps, ph,
@@ -221,12 +228,12 @@ def calibrate(bench: Any, run: Any, params: CalibrateParams,
     _check_channels(infl, params.dead_ratio)
 
     # 2.-3. predict and refine the strongest travelling-wave drive of each direction
-    cap = params.drive  # the largest amplitude any channel gets at the travelling points
+    a_cap = params.drive  # the largest amplitude any channel gets at the travelling points
     points: dict[str, dict[str, float]] = {}
     refined: dict[int, DrivePoint] = {}
     for d in (1, -1):
         stage = "refine+" if d > 0 else "refine-"
-        pt = best_point(infl, d, cap)
+        pt = best_point(infl, d, a_cap)
         for it in range(params.max_newton + 1):
             cap_ = rec.add(stage, capture_waves(bench, params.k, pt.amplitudes, pt.phases,
                                                 settle_s=params.settle_s,
@@ -240,7 +247,7 @@ def calibrate(bench: Any, run: Any, params: CalibrateParams,
                 if math.isfinite(infl.sigma) else 0.0
             if cap_.twr <= max(params.refine_twr, floor) or it == params.max_newton:
                 break
-            pt = correct_point(infl, pt, cap_.A_b if d > 0 else cap_.A_f, cap)
+            pt = correct_point(infl, pt, cap_.A_b if d > 0 else cap_.A_f, a_cap)
         refined[d] = pt
         sig = point_sigma(infl, pt, infl.sigma if math.isfinite(infl.sigma) else 0.0)
         points["+1" if d > 0 else "-1"] = {
@@ -251,7 +258,8 @@ def calibrate(bench: Any, run: Any, params: CalibrateParams,
 
     # 4. the line, checked along the way (the captures join the fit)
     cline = line_through(refined[1], refined[-1], infl)
-    checks = np.linspace(-0.5, 0.5, params.line_checks) if params.line_checks else []
+    checks: np.ndarray | list[float] = \
+        np.linspace(-0.5, 0.5, params.line_checks) if params.line_checks else []
     for v in checks:
         amps, phs = cline.drive(np.array([v]))
         cap_ = rec.add("line", capture_waves(bench, params.k, amps[0], phs[0],
