@@ -9,7 +9,7 @@ classes (:class:`~drivers.fpga.Fpga`, :class:`~drivers.amplifiers.Amplifiers`,
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -51,6 +51,9 @@ class BenchFpga(Protocol):
 
     def ramp_to_zero(self, wait: bool = True) -> float:
         """Ramp every amplitude to zero at the slew limit; returns the ramp time, s."""
+
+    def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
+        """Build a calibration's control path and load it."""
 
     def load_path(self, path: ControlPath) -> int:
         """Load a control path; returns its CRC (checked against the device's)."""

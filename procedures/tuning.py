@@ -10,8 +10,9 @@ acceptance of the measured step.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from procedures.closedloop import energise_calibrated
@@ -35,7 +36,7 @@ from procedures.tune import (
 if TYPE_CHECKING:  # pragma: no cover
     from drivers import Bench
     from labctl.core.benchstate import BenchState
-    from labctl.core.sink import RunSink
+    from labctl.core.sink import Columns, RunSink, RunStream
 
 #: The predicted robustness cases of the stored design: name -> PlantModel.scaled arguments.
 ROBUSTNESS = (("resonance -20%", {"resonance": 0.8}), ("resonance +20%", {"resonance": 1.2}),
@@ -43,13 +44,29 @@ ROBUSTNESS = (("resonance -20%", {"resonance": 0.8}), ("resonance +20%", {"reson
 
 
 class _Prefixed:
-    """A run whose streams get a prefix: several step tests in one run file."""
+    """A run whose streams and NXdata groups get a prefix: several step tests in one file."""
 
     def __init__(self, run: RunSink, prefix: str) -> None:
         self._run, self._prefix = run, prefix
+        self.set_results, self.link = run.set_results, run.link
+        self.provide, self.use = run.provide, run.use
 
-    def stream(self, name: str, columns: Any, **kw: Any) -> Any:
-        return self._run.stream(f"{self._prefix}_{name}", columns, **kw)
+    @property
+    def path(self) -> Path:
+        return self._run.path
+
+    def stream(self, name: str, columns: Columns, *, signal: str | None = None,
+               axes: Sequence[str] = (), attrs: Mapping[str, Any] | None = None
+               ) -> RunStream:
+        return self._run.stream(f"{self._prefix}_{name}", columns, signal=signal, axes=axes,
+                                attrs=attrs)
+
+    def write_nxdata(self, name: str, signal: tuple[str, Any, str],
+                     axes: Sequence[tuple[str, Any, str] | None] = (),
+                     extra: Sequence[tuple[str, Any, str]] = (), *, default: bool = False,
+                     attrs: Mapping[str, Any] | None = None, overwrite: bool = False) -> str:
+        return self._run.write_nxdata(f"{self._prefix}_{name}", signal, axes, extra,
+                                      default=default, attrs=attrs, overwrite=overwrite)
 
 
 def measure_step(bench: Bench, run: RunSink, loop: dict[str, Any], params: TuneParams,

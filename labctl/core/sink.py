@@ -9,7 +9,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol, overload
+
+if TYPE_CHECKING:  # pragma: no cover
+    import os
+
+    from labctl.core.benchstate import BenchState
 
 #: Columns of a stream: name -> SI units, or ``(units, dtype[, point_shape])``.
 Columns = Mapping[str, "str | tuple[Any, ...]"]
@@ -38,3 +43,38 @@ class RunSink(Protocol):
                ) -> RunStream:
         """Start a table ``name`` (:data:`Columns`); ``signal`` is the column viewers plot
         against ``axes``; ``attrs`` are extra scalar attributes of the table."""
+
+    def write_nxdata(self, name: str, signal: tuple[str, Any, str],
+                     axes: Sequence[tuple[str, Any, str] | None] = (),
+                     extra: Sequence[tuple[str, Any, str]] = (), *, default: bool = False,
+                     attrs: Mapping[str, Any] | None = None, overwrite: bool = False) -> str:
+        """Write a complete NXdata group ``name`` (signal, axes and extra datasets, SI units);
+        returns its path in the file."""
+
+    def set_results(self, results: Mapping[str, Any], *, key: Sequence[str] | None = None,
+                    merge: bool = False) -> None:
+        """Store (or ``merge`` into) the run's results; ``key`` names the headline ones."""
+
+    def link(self, role: str, path: str | os.PathLike[str]) -> None:
+        """Record that this run used run file ``path`` in ``role``."""
+
+    def provide(self, role: str, value: Mapping[str, Any],
+                state: BenchState | None = None) -> None:
+        """Record a value this run produces for the bench (it becomes the bench's current
+        ``role`` in ``state`` when the run succeeds)."""
+
+    @overload
+    def use(self, role: str, state: BenchState | None,
+            override: str | os.PathLike[str] | None = None, *, required: Literal[True]
+            ) -> dict[str, Any]: ...
+
+    @overload
+    def use(self, role: str, state: BenchState | None,
+            override: str | os.PathLike[str] | None = None, *, required: bool = False
+            ) -> dict[str, Any] | None: ...
+
+    def use(self, role: str, state: BenchState | None,
+            override: str | os.PathLike[str] | None = None, *, required: bool = False
+            ) -> dict[str, Any] | None:
+        """The value for ``role`` (run file ``override``, else the bench state), linked;
+        with ``required`` there always is one (else the store raises InputError)."""

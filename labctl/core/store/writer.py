@@ -19,7 +19,7 @@ import weakref
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, overload
 
 from labctl import __version__
 from labctl.core.benchstate import BenchState, check_role
@@ -633,6 +633,16 @@ class Run:
             self._pending_state = [p for p in self._pending_state if p[1] != role]
             self._pending_state.append((state, role, dict(value)))
         self.flush()
+
+    @overload
+    def use(self, role: str, state: BenchState | None,
+            override: str | os.PathLike[str] | None = None, *, required: Literal[True]
+            ) -> dict[str, Any]: ...
+
+    @overload
+    def use(self, role: str, state: BenchState | None,
+            override: str | os.PathLike[str] | None = None, *, required: bool = False
+            ) -> dict[str, Any] | None: ...
 
     def use(self, role: str, state: BenchState | None, override: str | os.PathLike[str] | None
             = None, *, required: bool = False) -> dict[str, Any] | None:
