@@ -1,7 +1,7 @@
 """The rotor's magnetic encoder: counts to radians, multi-turn unwrapping, velocity estimates.
 
 The encoder sits on the FPGA board (``identify.encoder_cpr`` counts per revolution, 16384 for
-the bench's 14-bit encoder). Angles follow NOTES.md: theta positive toward +theta
+the bench's 14-bit encoder). Angles follow docs/waves.md: theta positive toward +theta
 (counter-clockwise seen from the rotor side), ``theta = counts * 2 pi / cpr`` in radians.
 
 The device reports multi-turn signed counts (``i32``). The host still unwraps, for two

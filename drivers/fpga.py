@@ -6,7 +6,7 @@ the rest are short methods that add what the wire cannot check: the bench's safe
 (:class:`drivers.limits.Limits`: refused, never clipped), units (radians and seconds on the
 host, counts on the wire), chunked reads of bulk data and the control-path CRC check.
 
-Conventions (NOTES.md): channel r outputs ``amplitude_r cos(w t - phase_r)``, amplitudes are
+Conventions (docs/waves.md): channel r outputs ``amplitude_r cos(w t - phase_r)``, amplitudes are
 fractions of full scale, ``phase_1 = 0`` is the reference; a sensor capture returns
 ``X = (2/N) sum_j x(t_j) e^{-i w t_j}`` in metres, phase referenced to actuator 1's drive;
 u in [-1, 1], its sign is the sign of the commanded torque.
@@ -36,6 +36,7 @@ import drivers.codec as C
 import drivers.protocol as P
 from drivers.descriptors import Device, action, as_pairs, control, measurement, record
 from drivers.limits import Limits
+from drivers.looplaw import POWER_UP
 from labctl.core.errors import HardwareError, InputError
 
 CAPABILITY_NAMES = {P.CAP_DRIVE: "drive", P.CAP_SENSORS: "sensors", P.CAP_ENCODER: "encoder",
@@ -155,21 +156,24 @@ class LoopLog:
 
 @dataclass(frozen=True)
 class LoopSettings:
-    """Position-loop settings (``configure_loop``; units as in docs/protocol.md 0x20)."""
+    """Position-loop settings (``configure_loop``; units as in docs/protocol.md 0x20).
 
-    rate_hz: float = 1000.0
-    kp: float = 0.0
-    ki: float = 0.0
-    kd: float = 0.0
-    d_filter_hz: float = 50.0
-    antiwindup: int = int(P.AntiWindup.CLAMP)
-    kaw: float = 0.0
-    u_min: float = -1.0
-    u_max: float = 1.0
-    deadzone: float = 0.0
-    dz_band: float = 0.05
-    kff_v: float = 0.0
-    u_bias: float = 0.0
+    The defaults are the device's power-up settings (:data:`drivers.looplaw.POWER_UP`).
+    """
+
+    rate_hz: float = POWER_UP["rate_hz"]
+    kp: float = POWER_UP["kp"]
+    ki: float = POWER_UP["ki"]
+    kd: float = POWER_UP["kd"]
+    d_filter_hz: float = POWER_UP["d_filter_hz"]
+    antiwindup: int = POWER_UP["antiwindup"]
+    kaw: float = POWER_UP["kaw"]
+    u_min: float = POWER_UP["u_min"]
+    u_max: float = POWER_UP["u_max"]
+    deadzone: float = POWER_UP["deadzone"]
+    dz_band: float = POWER_UP["dz_band"]
+    kff_v: float = POWER_UP["kff_v"]
+    u_bias: float = POWER_UP["u_bias"]
 
     @classmethod
     def from_controller(cls, controller: Mapping[str, Any], **overrides: Any) -> LoopSettings:
@@ -248,7 +252,7 @@ class ControlPath:
                          n_points: int = DEFAULT_PATH_POINTS, source: str = ""
                          ) -> ControlPath:
         """The path of a calibration: the line ``phi_2 = (s2 u + c2) pi``,
-        ``phi_3 = (-s3 u + c3) pi``, ``phi_1 = 0`` (NOTES.md, the general form of Eq. 28).
+        ``phi_3 = (-s3 u + c3) pi``, ``phi_1 = 0`` (docs/paper.md: the general form of Eq. 28).
 
         Parameters
         ----------

@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from labctl.core import fpgalimits as FL
 from labctl.core.errors import HardwareError, InputError
 
 PROTOCOL_MAJOR = 1
@@ -417,7 +418,14 @@ _STATUS = ("outputs_enabled:bool drive_mode:u8 ramping:bool freq_hz:f8 u:f8 path
            "op_id:u16 op_seq:u16 op_status:u8 op_records:u32 op_t_start_ns:u64")
 _IDENTIFY = ("model:s16 serial:s16 firmware:s16 proto_major:u8 proto_minor:u8 "
              "capabilities:u32 n_channels:u8 n_sensors:u8 encoder_cpr:u32")
-_LOOP = ("rate_hz:f8[10,20000] kp:f8[0,1e6] ki:f8[0,1e6] kd:f8[0,1e6] d_filter_hz:f8[0.01,1e4] "
+def _rng(lo_hi: tuple[float, float]) -> str:
+    return f"[{lo_hi[0]:g},{lo_hi[1]:g}]"
+
+
+# the documented limits are core's (the bench-file validator checks the same numbers)
+_G = _rng((0.0, FL.LOOP_GAIN_MAX))
+_LOOP = (f"rate_hz:f8{_rng(FL.LOOP_RATE_HZ)} kp:f8{_G} ki:f8{_G} kd:f8{_G} "
+         f"d_filter_hz:f8{_rng(FL.D_FILTER_HZ)} "
          "antiwindup:u8{0,1,2} kaw:f8[0,1e6] u_min:f8[-1,1] u_max:f8[-1,1] "
          "deadzone:f8[0,0.5] dz_band:f8[1e-6,0.5] kff_v:f8[-1e3,1e3] u_bias:f8[-1,1]")
 _AMP = ("enabled:bool gain_v:f8 v_max:f8 | channels= enabled:bool over_current:bool "
@@ -439,7 +447,8 @@ _TABLE: tuple[Command, ...] = (
     _c(0x02, "status", I, "", _STATUS, doc="outputs, watchdog, last long operation"),
     _c(0x03, "set_watchdog", I, "timeout_s:f8[0.01,600]", "", doc="watchdog time, s"),
     _c(0x04, "abort", I, "", "op_id:u16 was_running:bool", doc="stop the long operation"),
-    _c(0x10, "set_frequency", I, "freq_hz:f8[1000,100000]", "", doc="drive frequency, Hz"),
+    _c(0x10, "set_frequency", I, f"freq_hz:f8{_rng(FL.DRIVE_FREQ_HZ)}", "",
+       doc="drive frequency, Hz"),
     _c(0x11, "set_drive", I, "ramp_s:f8[0,60] | channels= amplitude:f8[0,1] "
        "phase_rad:f8[-4pi,4pi]", "", _chk_drive, "all channels' amplitude+phase, atomically"),
     _c(0x12, "output_enable", I, "enable:bool", "", doc="drive outputs on/off"),

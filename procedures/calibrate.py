@@ -195,7 +195,8 @@ def _check_channels(infl: Influence, ratio: float) -> None:
 
 def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
               progress: Callable[[str], None] | None = None) -> CalibrationResult:
-    """Run the calibration on ``bench``, recording into ``run`` (a :class:`labctl.core.store.Run`).
+    """Run the calibration on ``bench``, recording into ``run`` (a
+    :class:`labctl.core.store.writer.Run`).
 
     Raises
     ------

@@ -3,7 +3,7 @@
 Every procedure that reads the vibration sensors goes through :func:`capture_waves`: set the
 drive, let the ring settle (device-timed), capture N drive periods, and convert the three
 sensors' complex amplitudes to physical modal coordinates (Eq. 26, rescaled to metres as in
-NOTES.md) and to A_f, A_b. Three sensors see only k mod 3, so neighbouring wavenumbers alias
+docs/waves.md) and to A_f, A_b. Three sensors see only k mod 3, so neighbouring wavenumbers alias
 onto the working wave; what comes out is what the sensors can tell, no more.
 """
 
@@ -27,7 +27,7 @@ MAX_PERIODS = 64
 
 @dataclass(frozen=True)
 class WaveCapture:
-    """What one capture says about the ring (physical metres, NOTES.md phasors)."""
+    """What one capture says about the ring (physical metres, docs/waves.md phasors)."""
 
     x: np.ndarray  # complex amplitude per sensor, m
     C: complex

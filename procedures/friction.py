@@ -1,6 +1,6 @@
 """Steady-speed friction fits (paper Eq. 29, Figs. 14-15) and the rotor's dead zone.
 
-At steady speed w the rotor's torque balance (Eq. 29, NOTES.md) is
+At steady speed w the rotor's torque balance (Eq. 29; docs/paper.md, docs/sweep.md) is
 
     c0 sign(w) + c1 w + c2 sign(w) w^2 = M(u)
 

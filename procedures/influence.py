@@ -4,7 +4,7 @@ At a fixed drive frequency the ring is linear: the forward and backward wave amp
 
     A_f = sum_r bf_r a_r e^{-i phi_r},    A_b = sum_r bb_r a_r e^{-i phi_r}
 
-for drive amplitudes a_r (fraction of full scale) and phases phi_r (NOTES.md convention
+for drive amplitudes a_r (fraction of full scale) and phases phi_r (docs/waves.md convention
 f_r = a_r cos(w t - phi_r)). The six complex coefficients ``bf``, ``bb`` (metres per unit
 drive) hold everything the calibration needs: actuator gains and phase lags, the doublet's
 split and orientation, and the modal receptances. They are estimated by linear least squares

@@ -258,7 +258,7 @@ def resume_state(record: Any, bench_id: str | None = None
 
     Parameters
     ----------
-    record : labctl.core.store.RunRecord
+    record : labctl.core.store.reader.RunRecord
         The earlier run (``open_run(path)``).
     bench_id : str, optional
         The bench now open: the earlier run must have been made on it.
@@ -302,7 +302,7 @@ def resume_state(record: Any, bench_id: str | None = None
 def sweep(bench: Bench, run: RunSink, params: SweepParams,
           progress: Callable[[str], None] | None = None, *,
           completed: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
-    """Run the sweep on ``bench``, recording into ``run`` (a :class:`labctl.core.store.Run`).
+    """Run the sweep on ``bench``, recording into ``run`` (a :class:`labctl.core.store.writer.Run`).
 
     Parameters
     ----------

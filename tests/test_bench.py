@@ -158,7 +158,8 @@ def test_keepalive_traffic_and_overspeed_trip(tmp_path, srv) -> None:
         assert srv.board.count("amp_status") >= 3
         srv.board.speed_counts_s = 50.0 * CPR / (2 * math.pi)     # 50 rad/s > 30
         t_end = time.monotonic() + 2
-        while srv.board.outputs and time.monotonic() < t_end:
+        # the trip sends outputs off, then amplifiers off: wait for both (a loaded machine)
+        while (srv.board.outputs or srv.board.amp_on) and time.monotonic() < t_end:
             time.sleep(0.01)
         assert not srv.board.outputs and not srv.board.amp_on     # tripped, no ramp
         with pytest.raises(HardwareError, match="over-speed"):

@@ -1,6 +1,7 @@
 """Where a procedure writes what it measures: the :class:`RunSink` protocol.
 
-Procedures take a ``run: RunSink`` rather than the run store's :class:`~labctl.core.store.Run`,
+Procedures take a ``run: RunSink`` rather than the run store's
+:class:`~labctl.core.store.writer.Run`,
 so a test (or another store) can hand them anything with these members. The store's ``Run``
 and ``Stream`` satisfy them structurally.
 """

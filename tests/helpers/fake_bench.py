@@ -7,7 +7,7 @@ implementations satisfy the protocols too.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -24,7 +24,7 @@ from drivers import (
 )
 from labctl.core.config import BenchConfig
 from labctl.core.sink import RunSink
-from labctl.core.store import Run
+from labctl.core.store.writer import Run
 
 
 class FakeFpga:
@@ -59,6 +59,11 @@ class FakeFpga:
 
     def ramp_to_zero(self, wait: bool = True) -> float:
         return self.set_drive([0.0] * 3, [0.0] * 3)
+
+    def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
+        path = ControlPath.from_calibration(cal, 3, source=source)
+        self.load_path(path)
+        return path
 
     def load_path(self, path: ControlPath) -> int:
         self._path = path

@@ -165,7 +165,7 @@ def _move(s, loop: dict, source: str, target: float, to_deg: float, hold: bool,
 
     import numpy as np
 
-    from drivers.fpga import LoopSettings
+    from drivers import LoopSettings
     from labctl.cli.console import err
     from procedures.closedloop import energise_calibrated
 
