@@ -15,10 +15,17 @@ if TYPE_CHECKING:  # pragma: no cover - the same names, for the type checker
     from drivers.amplifiers import AmplifierFault
     from drivers.bench import BenchTerminated, SerialBench, emergency_off
     from drivers.encoder import EncoderLog, Position, unwrap_counts
-    from drivers.fpga import ControlPath, Identity, LoopLog, LoopSettings, SensorCapture
+    from drivers.fpga import (
+        ControlPath,
+        Identity,
+        LoopLog,
+        LoopSettings,
+        RestSettings,
+        SensorCapture,
+    )
     from drivers.interface import Bench, BenchAmplifiers, BenchEncoder, BenchFpga
     from drivers.limits import Limits
-    from drivers.looplaw import LoopLaw
+    from drivers.looplaw import REST_OFF, LoopLaw
     from drivers.protocol import DeviceError
     from drivers.transport import LinkError, PortBusyError
 
@@ -37,7 +44,9 @@ _HOME = {
     "Limits": "drivers.limits",
     "LinkError": "drivers.transport",
     "LoopLaw": "drivers.looplaw",
+    "REST_OFF": "drivers.looplaw",
     "LoopLog": "drivers.fpga",
+    "RestSettings": "drivers.fpga",
     "LoopSettings": "drivers.fpga",
     "PortBusyError": "drivers.transport",
     "Position": "drivers.encoder",
@@ -64,7 +73,9 @@ __all__ = [
     "LoopLog",
     "LoopSettings",
     "PortBusyError",
+    "REST_OFF",
     "Position",
+    "RestSettings",
     "SensorCapture",
     "SerialBench",
     "emergency_off",

@@ -36,11 +36,12 @@ import drivers.codec as C
 import drivers.protocol as P
 from drivers.descriptors import Device, action, as_pairs, control, measurement, record
 from drivers.limits import Limits
-from drivers.looplaw import POWER_UP
+from drivers.looplaw import POWER_UP, REST_OFF
 from labctl.core.errors import HardwareError, InputError
 
 CAPABILITY_NAMES = {P.CAP_DRIVE: "drive", P.CAP_SENSORS: "sensors", P.CAP_ENCODER: "encoder",
-                    P.CAP_LOOP: "position loop", P.CAP_AMPLIFIER: "amplifier"}
+                    P.CAP_LOOP: "position loop", P.CAP_AMPLIFIER: "amplifier",
+                    P.CAP_LOOP_REST: "loop rest"}
 #: Amplitude of the control path when a calibration names none (fraction of full scale;
 #: lowered to the bench's limit if that is smaller).
 DEFAULT_PATH_AMPLITUDE = 0.5
@@ -185,6 +186,30 @@ class LoopSettings:
                     d_filter_hz=c.get("derivative_filter_Hz", 50.0), u_min=-lim, u_max=lim)
         base.update(overrides)
         return cls(**{k: v for k, v in base.items() if k in {f.name for f in fields(cls)}})
+
+
+@dataclass(frozen=True)
+class RestSettings:
+    """The loop's rest band and end (``configure_rest``, protocol 1.1; docs/protocol.md 0x24).
+
+    The defaults are the device's power-up settings: the 1.0 law, a run leaves the last u.
+    """
+
+    rest_band: float = REST_OFF["rest_band"]    # rad
+    rest_exit: float = REST_OFF["rest_exit"]    # rad
+    rest_still: int = REST_OFF["rest_still"]    # loop ticks
+    nudge_rate: float = REST_OFF["nudge_rate"]  # u/s
+    brake_decel: float = REST_OFF["brake_decel"]  # rad/s^2
+    brake_u: float = REST_OFF["brake_u"]
+    brake_hyst: float = REST_OFF["brake_hyst"]
+    end_mode: int = int(P.EndMode.KEEP)
+    settle_s: float = 0.0                       # s
+
+    @classmethod
+    def from_loop(cls, loop: Mapping[str, Any], **overrides: Any) -> RestSettings:
+        """The rest fields of a loop dict (a controller entry), then ``overrides``."""
+        base = {k: loop[k] for k in REST_OFF if k in loop}
+        return cls(**{**base, **overrides})
 
 
 @dataclass(frozen=True)
@@ -696,6 +721,26 @@ class Fpga(Device):
         self.loop_settings = s
         return s
 
+    @property
+    def has_loop_rest(self) -> bool:
+        """The firmware has protocol 1.1's ``configure_rest`` (capability ``loop rest``)."""
+        return self.identity.has(P.CAP_LOOP_REST)
+
+    def configure_rest(self, settings: RestSettings) -> RestSettings:
+        """Send the rest band and loop end (``configure_rest``).
+
+        Raises
+        ------
+        HardwareError
+            If the firmware lacks the capability (:attr:`has_loop_rest`).
+        """
+        if not self.has_loop_rest:
+            raise HardwareError(f"the FPGA on {self.port} (firmware {self.identity.firmware}, "
+                                f"protocol {self.identity.protocol}) has no loop rest band",
+                                hint="update the FPGA firmware to protocol 1.1")
+        self._request("configure_rest", **asdict(settings))
+        return settings
+
     def modulate(self, u0: float, amp_u: float, freq_hz: float, duration_s: float, *,
                  closed_loop: bool = False, log_every: int = 1) -> LoopLog:
         """Drive u(t) = u0 + amp_u sin(2 pi freq_hz t) through the path (device-timed).
@@ -716,7 +761,8 @@ class Fpga(Device):
         return self._loop_log(ack, done)
 
     def run_loop(self, reference: Sequence[tuple[float, float]] | np.ndarray,
-                 duration_s: float, *, relative: bool = True, log_every: int = 1) -> LoopLog:
+                 duration_s: float, *, relative: bool = True, log_every: int = 1,
+                 on_done: Callable[[], None] | None = None) -> LoopLog:
         """Run the configured position loop on a reference sequence (device-timed).
 
         Parameters
@@ -727,6 +773,9 @@ class Fpga(Device):
             Length of the run, s (device time).
         relative : bool
             The reference is an offset from the position at the start.
+        on_done : callable, optional
+            Called when the device reports the end, before the log is read (a 1.0 firmware
+            keeps driving the loop's last u until told otherwise).
 
         Raises
         ------
@@ -748,6 +797,8 @@ class Fpga(Device):
         ack, done = self._run("run_loop", duration_s=float(duration_s),
                               log_every=int(log_every), relative=bool(relative),
                               reference={"t_s": ref[:, 0], "ref_counts": counts.astype(np.int32)})
+        if on_done is not None:
+            on_done()       # before the (long) log read: e.g. end a 1.0 loop's stale u
         return self._loop_log(ack, done)
 
     # ---- summary -------------------------------------------------------------------------

@@ -9,13 +9,13 @@ classes (:class:`~drivers.fpga.Fpga`, :class:`~drivers.amplifiers.Amplifiers`,
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from drivers.encoder import EncoderLog
-from drivers.fpga import ControlPath, LoopLog, LoopSettings, SensorCapture
+from drivers.encoder import EncoderLog, Position
+from drivers.fpga import ControlPath, LoopLog, LoopSettings, RestSettings, SensorCapture
 from drivers.limits import Limits
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -76,8 +76,17 @@ class BenchFpga(Protocol):
         """u(t) = u0 + amp_u sin(2 pi freq_hz t) through the path, device-timed."""
 
     def run_loop(self, reference: Sequence[tuple[float, float]] | np.ndarray,
-                 duration_s: float, *, relative: bool = True, log_every: int = 1) -> LoopLog:
-        """The position loop on a reference of (t_s, ref_rad) points, device-timed."""
+                 duration_s: float, *, relative: bool = True, log_every: int = 1,
+                 on_done: Callable[[], None] | None = None) -> LoopLog:
+        """The position loop on a reference of (t_s, ref_rad) points, device-timed;
+        ``on_done`` runs when it ends, before its log is read."""
+
+    @property
+    def has_loop_rest(self) -> bool:
+        """The firmware has protocol 1.1's rest band and loop end."""
+
+    def configure_rest(self, settings: RestSettings) -> RestSettings:
+        """Send the rest band and loop end (protocol 1.1)."""
 
 
 class BenchAmplifiers(Protocol):
@@ -93,6 +102,9 @@ class BenchEncoder(Protocol):
     def capture(self, rate_hz: float, duration_s: float) -> EncoderLog:
         """Log the encoder at ``rate_hz`` for ``duration_s`` (device-timed), over-speed
         checked."""
+
+    def read(self) -> Position:
+        """The encoder now (multi-turn counts, rad)."""
 
 
 @runtime_checkable

@@ -45,7 +45,7 @@ from labctl.core import fpgalimits as FL
 from labctl.core.errors import HardwareError, InputError
 
 PROTOCOL_MAJOR = 1
-PROTOCOL_MINOR = 0
+PROTOCOL_MINOR = 1
 
 HEADER = struct.Struct("<BBHBBHQ")
 HEADER_SIZE = HEADER.size  # 16
@@ -110,8 +110,18 @@ class AntiWindup(IntEnum):
     BACK_CALC = 2     # back-calculation: integrator += kaw * (u_applied - u_unclipped) dt
 
 
+class EndMode(IntEnum):
+    """What the position loop leaves when a ``run_loop`` ends (``configure_rest.end_mode``)."""
+
+    KEEP = 0      # protocol 1.0: the drive stays at the loop's last u
+    ZERO = 1      # u goes to 0 (the path's point of no torque)
+    HOLD = 2      # the loop stays closed on the last reference until the next drive command
+
+
 #: Capability bits of ``identify.capabilities``.
 CAP_DRIVE, CAP_SENSORS, CAP_ENCODER, CAP_LOOP, CAP_AMPLIFIER = 1, 2, 4, 8, 16
+#: protocol 1.1: ``configure_rest`` (0x24): the loop's rest band, its end and early settle end
+CAP_LOOP_REST = 32
 
 
 class ProtocolError(HardwareError):
@@ -381,6 +391,12 @@ def _chk_loop(f: Mapping[str, Any]) -> str | None:
     return None
 
 
+def _chk_rest(f: Mapping[str, Any]) -> str | None:
+    if f["rest_exit"] < f["rest_band"]:
+        return f"rest_exit ({f['rest_exit']:g}) must be at least rest_band ({f['rest_band']:g})"
+    return None
+
+
 def _chk_run_loop(f: Mapping[str, Any]) -> str | None:
     ref = f["reference"]
     if not 1 <= len(ref) <= MAX_REFERENCE_POINTS:
@@ -428,6 +444,9 @@ _LOOP = (f"rate_hz:f8{_rng(FL.LOOP_RATE_HZ)} kp:f8{_G} ki:f8{_G} kd:f8{_G} "
          f"d_filter_hz:f8{_rng(FL.D_FILTER_HZ)} "
          "antiwindup:u8{0,1,2} kaw:f8[0,1e6] u_min:f8[-1,1] u_max:f8[-1,1] "
          "deadzone:f8[0,0.5] dz_band:f8[1e-6,0.5] kff_v:f8[-1e3,1e3] u_bias:f8[-1,1]")
+_REST = ("rest_band:f8[0,0.1] rest_exit:f8[0,0.1] rest_still:u16[0,10000] "
+         "nudge_rate:f8[0,100] brake_decel:f8[0,10000] brake_u:f8[0,1] brake_hyst:f8[0.01,1] "
+         "end_mode:u8{0,1,2} settle_s:f8[0,60]")
 _AMP = ("enabled:bool gain_v:f8 v_max:f8 | channels= enabled:bool over_current:bool "
         "dead:bool tripped:bool voltage_v:f8 current_a:f8")
 
@@ -465,6 +484,8 @@ _TABLE: tuple[Command, ...] = (
        "position loop on a reference sequence"),
     _c(0x22, "capture_encoder", L, "rate_hz:f8[1,100000] duration_s:f8[0.001,3600]", _ACK,
        _chk_encoder, "log encoder counts at a rate for a duration"),
+    _c(0x24, "configure_rest", I, _REST, "", _chk_rest,
+       doc="loop rest band, end of a run, settle end"),
     _c(0x23, "get_position", I, "", "counts:i32 encoder_ok:bool", doc="encoder now"),
     _c(0x30, "capture_sensors", L, "n_periods:u32[1,10000000] repeats:u32[1,100000]", _ACK,
        doc="complex sensor amplitudes over N drive periods"),

@@ -1,15 +1,40 @@
-"""Getting an open bench ready for a closed position loop on the FPGA."""
+"""The closed position loop on the FPGA: getting ready, ending safely, and where the rotor
+really is afterwards (docs/control.md, "How a loop ends").
+
+A loop run ends in two steps, so that nothing drives the rotor with a stale u:
+
+1. **At the device.** With protocol 1.1 (capability ``loop rest``) the loop is configured to
+   *hold* (``EndMode.HOLD``): when ``run_loop`` ends, the FPGA keeps the loop closed on the
+   last reference while the host reads the log back, and a following ``run_loop`` continues
+   its state (no integrator reset between the chunks of a long hold). A 1.0 firmware keeps
+   driving the loop's last u after the end; the host then sets u to 0 the moment the device
+   reports the end (``on_done``, before the log is read).
+2. **At the host.** :func:`release` ends the hold with u ramped to 0 (the path's point of no
+   torque), :func:`lasting_position` switches the outputs off and reads the encoder once the
+   rotor has stopped: that is the position the command reports, the one that lasts.
+"""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, Any
 
+from drivers import REST_OFF, LoopLog, LoopSettings, RestSettings
 from labctl.core.errors import InputError
 from procedures.capture import energise
 
 if TYPE_CHECKING:  # pragma: no cover
     from drivers import Bench
     from labctl.core.benchstate import BenchState
+
+#: ``configure_rest.end_mode`` HOLD (docs/protocol.md 0x24)
+END_HOLD = 2
+#: the loop settings a controller entry may carry (``configure_loop`` + ``configure_rest``)
+LOOP_KEYS = tuple(f.name for f in fields(LoopSettings))
+REST_KEYS = tuple(REST_OFF)
 
 
 def energise_calibrated(bench: Bench, state: BenchState) -> None:
@@ -36,3 +61,112 @@ def energise_calibrated(bench: Bench, state: BenchState) -> None:
     bench.fpga.frequency_hz = float(cal.get("freq_hz") or
                                     bench.config.stator["nominal_freq_Hz"])
     energise(bench)
+
+
+@dataclass(frozen=True)
+class LoopEnd:
+    """How the configured loop ends: ``"hold"`` (the device holds it closed until
+    :func:`release`) or ``"host"`` (a 1.0 firmware: the host zeroes u at the end)."""
+
+    how: str
+    notes: tuple[str, ...] = ()
+
+
+def configure(bench: Bench, loop: Mapping[str, Any], *, settle_s: float = 0.0) -> LoopEnd:
+    """Send a loop (``LoopSettings`` fields + rest band) to the FPGA, ending in a hold.
+
+    Parameters
+    ----------
+    loop : mapping
+        Loop settings (``configure_loop`` fields, rad/s units of docs/protocol.md 0x20) and
+        optionally the rest band ``rest_band``/``rest_exit`` (rad), ``rest_still`` (ticks).
+    settle_s : float
+        End a ``run_loop`` once it has rested this long at its last reference, s (0: run its
+        full duration). Needs protocol 1.1.
+
+    Returns
+    -------
+    LoopEnd
+        On a 1.0 firmware (no ``loop rest`` capability) the rest band cannot be sent: the
+        friction feed-forward is then dropped too (the 1.0 dead-zone inversion hunts at
+        rest), said in ``notes``.
+    """
+    base = LoopSettings.from_controller(bench.config.controller).__dict__
+    settings = {**base, **{k: loop[k] for k in LOOP_KEYS if k in loop}}
+    notes: list[str] = []
+    if bench.fpga.has_loop_rest:
+        bench.fpga.configure_loop(LoopSettings(**settings))
+        bench.fpga.configure_rest(RestSettings.from_loop(loop, end_mode=END_HOLD,
+                                                         settle_s=float(settle_s)))
+        return LoopEnd("hold")
+    if float(loop.get("rest_band", 0.0)) > 0 and float(settings.get("deadzone", 0.0)) > 0:
+        settings["deadzone"] = 0.0
+        notes.append("the FPGA firmware has no loop rest band (protocol 1.0): friction "
+                     "compensation off, the final error is friction-limited; update the "
+                     "firmware to 1.1")
+    bench.fpga.configure_loop(LoopSettings(**settings))
+    return LoopEnd("host", tuple(notes))
+
+
+def run_closed(bench: Bench, reference: Sequence[tuple[float, float]], duration_s: float,
+               end: LoopEnd, *, relative: bool) -> LoopLog:
+    """``run_loop`` that never leaves a stale u: held by the device (1.1) or zeroed by the
+    host as soon as the device reports the end (1.0)."""
+    on_done = None if end.how == "hold" else (lambda: bench.fpga.ramp_to_u(0.0))
+    return bench.fpga.run_loop(reference, duration_s, relative=relative, on_done=on_done)
+
+
+def release(bench: Bench) -> None:
+    """End a held loop: u ramped to 0 on the control path (no torque)."""
+    bench.fpga.ramp_to_u(0.0)
+
+
+@dataclass(frozen=True)
+class Lasting:
+    """Where the rotor is after the command's last action (outputs off, rotor stopped).
+
+    Attributes
+    ----------
+    counts : int
+        Encoder, multi-turn counts.
+    theta_rad : float
+        The same angle, rad.
+    settled : bool
+        The count did not change for ``still_s`` before the reading.
+    waited_s : float
+        Host time spent waiting for that, s.
+    """
+
+    counts: int
+    theta_rad: float
+    settled: bool
+    waited_s: float
+
+
+def lasting_position(bench: Bench, *, still_s: float = 0.5, timeout_s: float = 5.0,
+                     poll_s: float = 0.02) -> Lasting:
+    """Switch the drive off (ramped) and read the encoder once the rotor has stopped.
+
+    The rotor is still when its count has not changed for ``still_s`` (s); after
+    ``timeout_s`` the reading is taken anyway with ``settled`` False.
+    """
+    bench.fpga.ramp_to_zero()
+    bench.fpga.output_enable(False)
+    t0 = time.monotonic()
+    pos = bench.encoder.read()
+    since = t0
+    while True:
+        time.sleep(poll_s)
+        now = time.monotonic()
+        new = bench.encoder.read()
+        if new.counts != pos.counts:
+            pos, since = new, now
+        elif now - since >= still_s:
+            return Lasting(new.counts, new.theta_rad, True, now - t0)
+        if now - t0 >= timeout_s:
+            return Lasting(new.counts, new.theta_rad, False, now - t0)
+
+
+def counts_of(angle_rad: float, cpr: int) -> int:
+    """The encoder count the device uses for a reference angle (``run_loop`` rounds)."""
+    return int(round(angle_rad * cpr / (2.0 * math.pi)))

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from labctl.core.errors import InputError
+from procedures.closedloop import Lasting, configure, lasting_position, release, run_closed
 
 if TYPE_CHECKING:  # pragma: no cover
     from drivers import Bench
@@ -126,14 +127,58 @@ class StepParams:
             raise InputError(f"a step test of {total:.0f} s exceeds the FPGA's 3600 s limit")
 
 
+@dataclass(frozen=True)
+class StepCriteria:
+    """What a step test must meet (``labctl step-test`` exits 4 beyond it)."""
+
+    max_error_counts: float = 2.0
+    max_overshoot_pct: float = 10.0
+
+
 @dataclass
 class StepResult:
+    """A step test: the loop log, per-step metrics, and where the rotor ended.
+
+    ``loop_errors_counts[i]`` is the absolute reference minus the encoder at the end of step
+    i's hold (from the loop log); ``final`` is the position that lasts after the loop has
+    ended and the outputs are off, ``final_error_counts`` its error against the absolute
+    reference (counts, positive: short of it in the direction of the reference).
+    """
+
     t: np.ndarray
     ref: np.ndarray
     theta: np.ndarray
     u: np.ndarray
     metrics: list[StepMetrics]
     step_times: list[float]
+    loop_errors_counts: list[float] = field(default_factory=list)
+    target_counts: int = 0
+    final: Lasting | None = None
+    pre_swing_counts: float = 0.0
+    notes: tuple[str, ...] = ()
+
+    @property
+    def loop_error_counts(self) -> float:
+        return self.loop_errors_counts[-1]
+
+    @property
+    def final_error_counts(self) -> float:
+        assert self.final is not None
+        return float(self.target_counts - self.final.counts)
+
+    def verdict(self, criteria: StepCriteria) -> dict[str, Any]:
+        """``criteria`` against the lasting error and every step's overshoot."""
+        failures = []
+        if not abs(self.final_error_counts) <= criteria.max_error_counts:
+            failures.append(f"the rotor ended {self.final_error_counts:+.0f} counts from the "
+                            f"target (limit {criteria.max_error_counts:g})")
+        for i, m in enumerate(self.metrics):
+            if not m.overshoot_pct <= criteria.max_overshoot_pct:
+                failures.append(f"step {i + 1} overshot by {m.overshoot_pct:.1f} % (limit "
+                                f"{criteria.max_overshoot_pct:g} %)")
+        return {"max_error_counts": criteria.max_error_counts,
+                "max_overshoot_pct": criteria.max_overshoot_pct,
+                "passed": not failures, "failures": failures}
 
 
 def reference(params: StepParams) -> list[tuple[float, float]]:
@@ -150,30 +195,32 @@ def reference(params: StepParams) -> list[tuple[float, float]]:
 
 def run_steps(bench: Bench, run: RunSink, params: StepParams,
               progress: Callable[[str], None] | None = None) -> StepResult:
-    """Load the loop, run the reference on the FPGA, log and compute the metrics.
+    """Load the loop, run the reference on the FPGA, end the loop safely, log, and measure
+    the position that lasts.
 
     The position loop, its logging and its timing are the device's; outputs must be on and a
-    control path (the calibration) loaded.
+    control path (the calibration) loaded. On return the outputs are off (ramped) and the
+    rotor has stopped (``result.final``); see :mod:`procedures.closedloop`.
     """
-    from drivers import LoopSettings
-
     params.validate()
     say = progress or (lambda _m: None)
-    settings = LoopSettings(**{**LoopSettings.from_controller(
-        bench.config.controller).__dict__, **params.loop})
-    bench.fpga.configure_loop(settings)
+    end = configure(bench, params.loop)
     bench.fpga.ramp_to_u(0.0)
     duration = params.pre_s + params.hold_s * len(params.steps_rad)
     say(f"running {duration:.1f} s on the FPGA")
-    log = bench.fpga.run_loop(reference(params), duration, relative=True)
+    log = run_closed(bench, reference(params), duration, end, relative=True)
     bench.check()
     t = np.asarray(log.t_s, float)
     t = t - t[0]
     theta = log.theta_rad - log.theta_rad[0]
     ref = log.ref_rad - log.ref_rad[0]
+    u = np.asarray(log.u)
     stream = run.stream("loop_log", {"t": "s", "reference": "rad", "position": "rad", "u": "1"})
-    stream.append_many({"t": t, "reference": ref, "position": theta, "u": np.asarray(log.u)})
-    metrics, times = [], []
+    stream.append_many({"t": t, "reference": ref, "position": theta, "u": u})
+    release(bench)           # the log is on disk: end the hold, then read what lasts
+    final = lasting_position(bench)
+    metrics, times, errors = [], [], []
+    counts, ref_counts = np.asarray(log.counts), np.asarray(log.ref_counts)
     for i, s in enumerate(params.steps_rad):
         t0 = params.pre_s + i * params.hold_s
         sel = (t >= t0) & (t < t0 + params.hold_s)
@@ -181,8 +228,12 @@ def run_steps(bench: Bench, run: RunSink, params: StepParams,
             raise InputError("the loop log is too short for the step's hold time",
                              hint="increase --hold or the loop's log rate")
         y0 = float(np.interp(t0, t, theta))
-        metrics.append(step_metrics(t[sel] - t0, theta[sel] - y0, s, u=np.asarray(log.u)[sel],
-                                    cpr=log.cpr))
+        metrics.append(step_metrics(t[sel] - t0, theta[sel] - y0, s, u=u[sel], cpr=log.cpr))
+        last = int(np.flatnonzero(sel)[-1])
+        errors.append(float(ref_counts[last] - counts[last]))
         times.append(t0)
-    return StepResult(t=t, ref=ref, theta=theta, u=np.asarray(log.u), metrics=metrics,
-                      step_times=times)
+    pre = t < params.pre_s
+    swing = float(np.ptp(counts[pre])) if np.any(pre) else 0.0
+    return StepResult(t=t, ref=ref, theta=theta, u=u, metrics=metrics, step_times=times,
+                      loop_errors_counts=errors, target_counts=int(ref_counts[-1]),
+                      final=final, pre_swing_counts=swing, notes=end.notes)

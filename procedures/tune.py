@@ -26,10 +26,11 @@ The design (:func:`design`):
    from python-control's ``margin`` (:func:`loop_margins`) for the design plant and for the
    robustness set (torsional resonance shifted by +-20 %, gain from K(u0) to the small-signal
    gain).
-2. **Friction compensation**, three candidates: none (PD), dead-zone inversion (the loop's
-   ``deadzone``/``dz_band``: ``u + d clip(u/band, -1, 1)``, d the u whose torque equals the
-   Coulomb friction times a margin, band the u of ``dz_counts`` counts of error), and integral
-   action (PID with the clamping anti-windup). They are compared on predicted step responses;
+2. **Friction compensation**, three candidates: none (PD), the settling law
+   (``deadzone``: protocol 1.1's rest band, :func:`settle_law`: a Coulomb feed-forward
+   toward the target, a braking curve, rest with u = 0 within +-2 counts and
+   stiction-aware nudges outside), and integral action (PID with the clamping
+   anti-windup). They are compared on predicted step responses;
    ``labctl tune --choose measured`` compares them on the bench instead.
 3. **Prediction** (:func:`simulate_step`): the device's discrete loop law (docs/protocol.md,
    0x20) tick by tick, the encoder's quantisation, the output limits, and the plant as a
@@ -54,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers import LoopLaw
+from drivers import REST_OFF, LoopLaw
 from labctl.core.errors import InputError
 from procedures.frf_fit import FrfModel
 from procedures.steptest import StepMetrics, step_metrics
@@ -66,7 +67,16 @@ HAND_TUNED = {"kp": 2.0, "ki": 0.5, "kd": 1.5, "d_filter_hz": 50.0}
 #: The loop settings a controller entry stores (drivers.fpga.LoopSettings fields).
 LOOP_FIELDS = ("rate_hz", "kp", "ki", "kd", "d_filter_hz", "antiwindup", "kaw", "u_min",
                "u_max", "deadzone", "dz_band", "kff_v", "u_bias")
+#: The settling law's fields a controller entry stores (``configure_rest``, protocol 1.1).
+REST_FIELDS = tuple(REST_OFF)
 COMPENSATIONS = ("none", "deadzone", "integral")
+#: The settling law's fixed choices (docs/control.md, "Friction compensation that holds
+#: still"; measured on three emulated benches, 202 of 202 runs within their targets).
+SETTLE_BAND_COUNTS = 1.6   # |e - 1/2 count| <= 1.6 counts: true error within (-2, 2]
+SETTLE_EXIT_COUNTS = 4.0   # farther than this after a nudge: back to the PID
+SETTLE_NUDGE_S = 1.0       # a nudge's ramp climbs one Coulomb u per second
+BRAKE_U = 0.2              # the braking curve's u (a fifth of the range) ...
+BRAKE_HYST = 0.5           # ... held down to half the curve: no chatter on the hub's ringing
 #: |w| at or below this is "stopped" in the sweep's points (its own default --stop-speed)
 STOP_SPEED = 0.002
 
@@ -256,6 +266,26 @@ def plant_model(plant: Mapping[str, Any], friction: Mapping[str, Any] | None = N
 
 
 # ---------------------------------------------------------------------------- linear design
+
+def settle_law(pm: PlantModel, rate_hz: float) -> dict[str, float]:
+    """The settling law's parameters (``configure_rest`` fields and the Coulomb
+    feed-forward ``deadzone``) from what the bench measured.
+
+    The feed-forward is the Coulomb u itself (no margin); ``rest_still`` is long enough that a
+    rotor moving one count per ``rest_still`` ticks coasts less than half a count on the
+    Coulomb friction (``ceil(rate sqrt(q / (c0/J)))``, q one count); the braking curve
+    decelerates at ``c0/J + dA/du BRAKE_U``; nudges ramp one Coulomb u per second, so the
+    breakaway torque need not be known.
+    """
+    q = TWO_PI / pm.cpr
+    uc = pm.coulomb_u()
+    a_c = pm.coulomb
+    return {"deadzone": uc, "rest_band": SETTLE_BAND_COUNTS * q,
+            "rest_exit": SETTLE_EXIT_COUNTS * q,
+            "rest_still": int(math.ceil(rate_hz * math.sqrt(q / a_c))),
+            "nudge_rate": uc / SETTLE_NUDGE_S, "brake_decel": a_c + pm.small_signal_gain * BRAKE_U,
+            "brake_u": BRAKE_U, "brake_hyst": BRAKE_HYST}
+
 
 def pid_response(kp: float, ki: float, kd: float, wf: float, w: Any) -> np.ndarray:
     """C(i w) of ``kp + ki/s + kd s/(1 + s/w_f)`` (w in rad/s)."""
@@ -468,6 +498,7 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
     from drivers import LoopSettings
 
     cfg = asdict(LoopSettings(**{k: v for k, v in loop.items() if k in LOOP_FIELDS}))
+    rest = {k: v for k, v in loop.items() if k in REST_FIELDS}
     rate = float(cfg["rate_hz"])
     T = 1.0 / rate
     ticks = int(round((pre_s + hold_s) * rate))
@@ -497,7 +528,7 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
     counts0 = math.floor(y0 / to_rad)
     step_c = round(step_rad / to_rad)
     # the device's own law, state at rest on counts0 (the reference steps have no slope)
-    tick = LoopLaw({**cfg, "kff_v": 0.0}, counts0 * to_rad).tick
+    tick = LoopLaw({**cfg, "kff_v": 0.0, **rest, "count_rad": to_rad}, counts0 * to_rad).tick
     t_out = np.empty(ticks)
     ref_out = np.empty(ticks)
     th_out = np.empty(ticks)
@@ -564,10 +595,6 @@ class TuneParams:
         ki = kp w_c / this (integral candidate).
     resonance_shift : float
         Robustness set: torsional frequencies scaled by 1 -+ this.
-    friction_margin : float
-        Dead-zone compensation d = this times the Coulomb u.
-    dz_counts : float
-        Dead-zone blend band = the u of this many counts of error through kp.
     compensation : str
         "auto" (by prediction), or one of COMPENSATIONS.
     step_rad, pre_s, hold_s : float
@@ -588,8 +615,6 @@ class TuneParams:
     d_filter_ratio: float = 6.0
     integral_ratio: float = 8.0
     resonance_shift: float = 0.2
-    friction_margin: float = 3.0
-    dz_counts: float = 1.0
     compensation: str = "auto"
     step_rad: float = math.pi / 2
     pre_s: float = 0.5
@@ -691,9 +716,7 @@ def candidate(pm: PlantModel, params: TuneParams, wc_hz: float, compensation: st
             "u_min": -params.u_limit, "u_max": params.u_limit, "deadzone": 0.0,
             "dz_band": 0.05, "kff_v": 0.0, "u_bias": 0.0}
     if compensation == "deadzone":
-        d = min(0.5, params.friction_margin * pm.coulomb_u())
-        band = min(0.5, max(1e-6, kp * params.dz_counts * TWO_PI / pm.cpr))
-        loop.update(deadzone=d, dz_band=band)
+        loop.update(settle_law(pm, params.rate_hz))
     nominal = loop_margins(model, kp, ki, kd, wf, params.rate_hz, fast=fast)
     robust: list[dict[str, Any]] = []
     if not (nominal.stable and nominal.gain_margin_db >= params.min_gain_margin_db):
@@ -730,7 +753,8 @@ class Design:
     def controller_entry(self) -> dict[str, Any]:
         """The bench-state role ``controller``: the LoopSettings fields and the design."""
         c = self.chosen
-        return {**{k: c.loop[k] for k in LOOP_FIELDS}, "method": "labctl tune",
+        return {**{k: c.loop[k] for k in (*LOOP_FIELDS, *REST_FIELDS) if k in c.loop},
+                "method": "labctl tune",
                 "compensation": c.compensation, "crossover_hz": c.crossover_hz,
                 "gain_margin_db": c.margins.gain_margin_db,
                 "phase_margin_deg": c.margins.phase_margin_deg,

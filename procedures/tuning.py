@@ -11,7 +11,7 @@ acceptance of the measured step.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -69,12 +69,29 @@ class _Prefixed:
                                       default=default, attrs=attrs, overwrite=overwrite)
 
 
-def measure_step(bench: Bench, run: RunSink, loop: dict[str, Any], params: TuneParams,
-                 prefix: str) -> StepResult:
-    """One step test of ``loop`` on the bench (streams ``<prefix>_loop_log``)."""
+def measure_step(bench: Bench, run: RunSink, state: BenchState, loop: dict[str, Any],
+                 params: TuneParams, prefix: str) -> StepResult:
+    """One step test of ``loop`` on the bench (streams ``<prefix>_loop_log``): the code
+    path of ``labctl step-test`` (energised on the calibration, the loop ended safely, the
+    lasting position measured with the outputs off)."""
     sp = StepParams(steps_rad=(params.step_rad,), pre_s=params.pre_s, hold_s=params.hold_s,
                     loop=loop)
+    energise_calibrated(bench, state)
     return run_steps(bench, _Prefixed(run, prefix), sp)
+
+
+def measured_row(res: StepResult) -> dict[str, Any]:
+    """A measured step as ``labctl step-test`` reports it: its metrics, the lasting error
+    and the loop log's own final error (counts)."""
+    assert res.final is not None
+    return {**asdict(res.metrics[0]), "final_error_counts": res.final_error_counts,
+            "loop_error_counts": res.loop_error_counts, "settled": res.final.settled}
+
+
+def measured_score(res: StepResult, params: TuneParams) -> tuple[int, float]:
+    """:func:`procedures.tune.score` with the lasting error in place of the log's."""
+    m = replace(res.metrics[0], steady_state_error_counts=res.final_error_counts)
+    return score(m, params)
 
 
 def baseline_loop(gains: Sequence[float], params: TuneParams) -> dict[str, Any]:
@@ -84,10 +101,12 @@ def baseline_loop(gains: Sequence[float], params: TuneParams) -> dict[str, Any]:
             "rate_hz": params.rate_hz}
 
 
-def format_metrics(m: Any) -> str:
-    """One line of step metrics (overshoot %, settling s, error counts, rise s)."""
+def format_metrics(m: Any, final_error_counts: float | None = None) -> str:
+    """One line of step metrics (overshoot %, settling s, error counts, rise s); the error
+    is the lasting one when given."""
+    e = m.steady_state_error_counts if final_error_counts is None else final_error_counts
     return (f"overshoot {m.overshoot_pct:5.1f} %, settling {m.settling_time_s:6.2f} s, "
-            f"error {m.steady_state_error_counts:+6.1f} counts, rise {m.rise_time_s:.2f} s")
+            f"error {e:+6.1f} counts, rise {m.rise_time_s:.2f} s")
 
 
 @dataclass
@@ -129,8 +148,8 @@ class TuneResult:
         table = [{"controller": "tune (predicted)", **asdict(self.prediction.metrics)}]
         if self.verification is not None:
             v = self.verification
-            table += [{"controller": "tune (measured)", **asdict(v.design.metrics[0])},
-                      {"controller": "hand-tuned (measured)", **asdict(v.baseline.metrics[0])}]
+            table += [{"controller": "tune (measured)", **measured_row(v.design)},
+                      {"controller": "hand-tuned (measured)", **measured_row(v.baseline)}]
         return table
 
     def summary(self, run_file: str, figures: list[str]) -> dict[str, Any]:
@@ -143,7 +162,7 @@ class TuneResult:
                    "plant_from": self.plant.get("source"),
                    "friction_from": (self.friction or {}).get("source")}
         if self.measured:
-            summary["measured_candidates"] = {k: asdict(v.metrics[0])
+            summary["measured_candidates"] = {k: measured_row(v)
                                               for k, v in self.measured.items()}
         summary["kp"], summary["ki"], summary["kd"] = (c.loop["kp"], c.loop["ki"],
                                                        c.loop["kd"])
@@ -159,11 +178,11 @@ class TuneResult:
             return None
         m, p = self.comparison()[1], self.params
         if (m["overshoot_pct"] <= p.max_overshoot_pct
-                and abs(m["steady_state_error_counts"]) <= p.max_error_counts):
+                and abs(m["final_error_counts"]) <= p.max_error_counts):
             return None
         return (f"the measured step misses a target: overshoot {m['overshoot_pct']:.1f} % "
-                f"(<= {p.max_overshoot_pct:g}), error "
-                f"{m['steady_state_error_counts']:.1f} counts (<= "
+                f"(<= {p.max_overshoot_pct:g}), lasting error "
+                f"{m['final_error_counts']:.1f} counts (<= "
                 f"{p.max_error_counts:g}); the design is stored")
 
 
@@ -184,18 +203,18 @@ def _plant(bench: Bench, run: RunSink, state: BenchState, plant_run: Any, fricti
     return plant, friction, plant_model(plant, friction, sweep, cpr=bench.fpga.encoder_cpr)
 
 
-def _choose_measured(bench: Bench, run: RunSink, d: Design, pm: PlantModel,
-                     params: TuneParams, report: Callable[[str], None]
+def _choose_measured(bench: Bench, run: RunSink, state: BenchState, d: Design,
+                     pm: PlantModel, params: TuneParams, report: Callable[[str], None]
                      ) -> dict[str, StepResult]:
     """Step-test the best candidate of each compensation; make the best measured the choice."""
     best = best_per_compensation(d)
     measured: dict[str, StepResult] = {}
     for comp, cand in best.items():
-        res = measure_step(bench, run, cand.loop, params, f"choose_{comp}")
+        res = measure_step(bench, run, state, cand.loop, params, f"choose_{comp}")
         measured[comp] = res
         report(f"measured {comp:8s} at {cand.crossover_hz:g} Hz: "
-               f"{format_metrics(res.metrics[0])}")
-    comp = min(measured, key=lambda c: score(measured[c].metrics[0], params))
+               f"{format_metrics(res.metrics[0], res.final_error_counts)}")
+    comp = min(measured, key=lambda c: measured_score(measured[c], params))
     chosen = candidate(pm, params, best[comp].crossover_hz, comp) or best[comp]
     chosen.prediction = best[comp].prediction
     d.chosen = chosen
@@ -229,10 +248,8 @@ def tune(bench: Bench, run: RunSink, state: BenchState, params: TuneParams, *,
            f"zeros {pm.model.zero_freq_hz:.3f} Hz; Coulomb friction at u = "
            f"{pm.coulomb_u():.4f}")
     d = design(pm, params)
-    if choose == "measured" or verify:
-        energise_calibrated(bench, state)
-    measured = (_choose_measured(bench, run, d, pm, params, report) if choose == "measured"
-                else {})
+    measured = (_choose_measured(bench, run, state, d, pm, params, report)
+                if choose == "measured" else {})
     entry = d.controller_entry()
     entry["chosen_by"] = choose
     run.provide("controller", entry, state=state)
@@ -245,8 +262,9 @@ def tune(bench: Bench, run: RunSink, state: BenchState, params: TuneParams, *,
     if verify:
         res = measured.get(d.chosen.compensation) if choose == "measured" else None
         if res is None:
-            res = measure_step(bench, run, d.chosen.loop, params, "verify")
-        hand = measure_step(bench, run, baseline_loop(baseline, params), params, "baseline")
+            res = measure_step(bench, run, state, d.chosen.loop, params, "verify")
+        hand = measure_step(bench, run, state, baseline_loop(baseline, params), params,
+                            "baseline")
         n = min(len(result.prediction.t), len(res.t), len(hand.t))
         result.verification = Verification(res, hand, n)
     return result

@@ -31,15 +31,24 @@ import numpy as np
 
 from drivers import codec as C
 from drivers import protocol as P
-from drivers.looplaw import POWER_UP
+from drivers.looplaw import POWER_UP, REST_OFF
 from sim.amplifier_rack import AmplifierRack
 from sim.control_path import LoadedPath, PathForces, path_forces
-from sim.operations import OpBody, Operation, encoder_capture, loop_run, ns, sensor_capture
+from sim.operations import (
+    LoopTicker,
+    OpBody,
+    Operation,
+    encoder_capture,
+    loop_run,
+    ns,
+    sensor_capture,
+)
 from sim.plant import IDLE_DT, MAX_DT, Plant, PlantParams, plant_params
 
 ST = P.Status
 MODEL = "labctl-emu"
 FIRMWARE = "sim-1.0"
+#: protocol 1.0's capabilities; ``[emulator.firmware] loop_rest`` adds ``CAP_LOOP_REST``
 CAPABILITIES = P.CAP_DRIVE | P.CAP_SENSORS | P.CAP_ENCODER | P.CAP_LOOP | P.CAP_AMPLIFIER
 #: longest long operation, device time, s
 MAX_OP_S = 3600.0
@@ -97,6 +106,15 @@ class Device:
         self.path: LoadedPath | None = None
         self.u = 0.0
         self.loop = dict(POWER_UP)
+        self.loop_rest = bool(params.get("firmware", {}).get("loop_rest", True))
+        self.capabilities = CAPABILITIES | (P.CAP_LOOP_REST if self.loop_rest else 0)
+        self.rest: dict[str, Any] = dict(REST_OFF)
+        self.end_mode = P.EndMode.KEEP
+        self.settle_s = 0.0
+        #: a finished loop still closed on its last reference (EndMode.HOLD), and the idle
+        #: time (s) not yet ticked
+        self.holding: tuple[LoopTicker, float] | None = None
+        self._hold_carry = 0.0
         # watchdog
         self.watchdog_s = 2.0
         self.watchdog_tripped = False
@@ -136,6 +154,8 @@ class Device:
 
     def _advance_idle(self, duration: float) -> None:
         plant = self.plant
+        if self.holding is not None:
+            duration = self._advance_hold(duration)
         while self.ramp is not None and duration > 1e-12:
             dt = min(MAX_DT, duration)
             self.apply_drive()
@@ -145,6 +165,39 @@ class Device:
         if duration > 1e-12:
             self.apply_drive()
             plant.advance(duration, IDLE_DT if duration > 1.0 else MAX_DT)
+
+    def _advance_hold(self, duration: float) -> float:
+        """Tick the held loop over ``duration`` s of idle time; returns the time left over
+        when the hold ended on the way (encoder lost, amplifier fault), else 0."""
+        assert self.holding is not None
+        ticker, ref = self.holding
+        total = self._hold_carry + duration
+        n = int(total / ticker.T)
+        self._hold_carry = total - n * ticker.T
+        for i in range(n):
+            counts = ticker.read()
+            if counts is None or not self.outputs:
+                if counts is None:
+                    self.outputs_off()
+                self.holding = None
+                return (n - i) * ticker.T
+            ticker.drive(ticker.control(ref, counts, 0.0, 0.0))
+            if not self.outputs:
+                self.holding = None
+                return (n - i) * ticker.T
+            ticker.step()
+        return 0.0
+
+    def end_hold(self, zero: bool = True) -> None:
+        """End a held loop (a drive command or an operation came): u to 0 unless the
+        command sets the drive itself."""
+        if self.holding is None:
+            return
+        self.holding = None
+        self._hold_carry = 0.0
+        if zero:
+            self.u = 0.0
+            self.apply_drive()
 
     # ================================================================== drive
 
@@ -192,6 +245,7 @@ class Device:
 
     def outputs_off(self) -> None:
         """Drive outputs off (the emergency stop)."""
+        self.holding = None
         self.outputs = False
         self.apply_drive()
 
@@ -257,7 +311,7 @@ class Device:
     def _cmd_identify(self, req: P.Message, payload: bytes) -> dict:
         return dict(model=MODEL, serial=self.serial, firmware=FIRMWARE,
                     proto_major=P.PROTOCOL_MAJOR, proto_minor=P.PROTOCOL_MINOR,
-                    capabilities=CAPABILITIES, n_channels=self.n, n_sensors=self.n,
+                    capabilities=self.capabilities, n_channels=self.n, n_sensors=self.n,
                     encoder_cpr=self.prm.cpr)
 
     def _cmd_status(self, req: P.Message, payload: bytes) -> dict:
@@ -278,6 +332,7 @@ class Device:
         self.watchdog_s = float(req["timeout_s"])
 
     def _cmd_abort(self, req: P.Message, payload: bytes) -> dict:
+        self.end_hold()
         op = self.op
         running = self.op_running
         if running:
@@ -288,11 +343,13 @@ class Device:
 
     def _cmd_set_frequency(self, req: P.Message, payload: bytes) -> None:
         self._not_busy()
+        self.end_hold()
         self.freq = float(req["freq_hz"])
         self.plant.set_frequency(self.freq)
 
     def _cmd_set_drive(self, req: P.Message, payload: bytes) -> None:
         self._not_busy()
+        self.end_hold(zero=False)
         ch = req["channels"]
         if len(ch) != self.n:
             raise Refused(ST.BAD_VALUE, f"{len(ch)} channel records, the device has {self.n}")
@@ -309,6 +366,7 @@ class Device:
         self.apply_drive()
 
     def _cmd_output_enable(self, req: P.Message, payload: bytes) -> None:
+        self.end_hold(zero=bool(req["enable"]))
         if not req["enable"]:
             if self.op_running:
                 self._finish(ST.ABORTED)
@@ -323,6 +381,7 @@ class Device:
 
     def _cmd_load_path(self, req: P.Message, payload: bytes) -> dict:
         self._not_busy()
+        self.end_hold()
         if req["n_channels"] != self.n:
             raise Refused(ST.BAD_VALUE, f"n_channels = {req['n_channels']}, the device has "
                                         f"{self.n}")
@@ -338,6 +397,7 @@ class Device:
 
     def _cmd_set_u(self, req: P.Message, payload: bytes) -> None:
         self._not_busy()
+        self.end_hold(zero=False)
         if self.path is None:
             raise Refused(ST.NOT_READY, "no control path loaded (send load_path first)")
         self.u = float(req["u"])
@@ -349,7 +409,18 @@ class Device:
 
     def _cmd_configure_loop(self, req: P.Message, payload: bytes) -> None:
         self._not_busy()
+        self.end_hold()
         self.loop = {k: req[k] for k in POWER_UP}
+
+    def _cmd_configure_rest(self, req: P.Message, payload: bytes) -> None:
+        if not self.loop_rest:
+            raise Refused(ST.UNKNOWN_COMMAND, "this firmware has no loop rest band "
+                                              "(protocol 1.0)")
+        self._not_busy()
+        self.end_hold()
+        self.rest = {k: req[k] for k in REST_OFF}
+        self.end_mode = P.EndMode(int(req["end_mode"]))
+        self.settle_s = float(req["settle_s"])
 
     def _cmd_get_position(self, req: P.Message, payload: bytes) -> dict:
         return dict(counts=self._counts(), encoder_ok=self.plant.encoder_ok)
@@ -363,6 +434,7 @@ class Device:
     # ---------------------------------------------------------------- amplifiers
 
     def _cmd_amp_enable(self, req: P.Message, payload: bytes) -> None:
+        self.end_hold()
         if not req["enable"]:
             if self.op_running:
                 self._finish(ST.ABORTED)
@@ -417,6 +489,12 @@ class Device:
         if not op.running:
             return
         op.end(status)
+        if op.cmd.name == "run_loop" and self.outputs and self.end_mode != P.EndMode.KEEP:
+            if status == ST.OK and self.end_mode == P.EndMode.HOLD:
+                self.holding = (op.extra["ticker"], float(op.extra["ref_counts"]))
+                self._hold_carry = 0.0
+            else:
+                self.u = 0.0            # ended, aborted or failed: no stale u
         if op.cmd.name in ("modulate", "run_loop"):
             self.apply_drive()          # the exact path at the last u
         self._end_ramp_if_done()
@@ -449,6 +527,7 @@ class Device:
             return
         if self.outputs or self.rack.enabled:
             self.sync(expiry)
+            self.holding = None
             self.outputs = False
             self.rack.enabled = False
             self.amp_cmd = np.zeros(self.n)
@@ -475,6 +554,7 @@ class Device:
 
     def _cmd_capture_sensors(self, req: P.Message, payload: bytes) -> dict:
         self._not_busy()
+        self.end_hold()
         if self.freq <= 0:
             raise Refused(ST.NOT_READY, "no drive frequency (send set_frequency first)")
         n_per, reps = int(req["n_periods"]), int(req["repeats"])
@@ -489,6 +569,7 @@ class Device:
 
     def _cmd_capture_encoder(self, req: P.Message, payload: bytes) -> dict:
         self._not_busy()
+        self.end_hold()
         rate, dur = float(req["rate_hz"]), float(req["duration_s"])
         n = int(round(rate * dur))
         if n > P.MAX_LOG_RECORDS:
@@ -525,13 +606,17 @@ class Device:
         t_ref = np.asarray(ref["t_s"], float)
         c_ref = np.asarray(ref["ref_counts"], float)
         base = float(self._counts()) if req["relative"] else 0.0
+        # a held loop goes on: its integrator and derivative state are not reset
+        law = self.holding[0].law if self.holding is not None else None
+        self.holding = None
 
         return self._start(req, dur, records,
                            lambda op: loop_run(self, op, ticks, every, t_ref, c_ref + base,
-                                               None))
+                                               None, law))
 
     def _cmd_modulate(self, req: P.Message, payload: bytes) -> dict:
         self._not_busy()
+        self.end_hold()
         self._needs_outputs()
         closed = bool(req["closed_loop"])
         if closed and not self.plant.encoder_ok:

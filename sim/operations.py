@@ -99,6 +99,10 @@ class Host(Protocol):
     prm: PlantParams
     #: the ``configure_loop`` settings
     loop: dict[str, Any]
+    #: the ``configure_rest`` loop fields (rest band)
+    rest: dict[str, Any]
+    #: ``configure_rest.settle_s``: a run_loop ends after resting this long (0: never early)
+    settle_s: float
     #: the path coordinate the loop drives
     u: float
     #: the last encoder reading, counts (held while the signal is lost)
@@ -164,8 +168,71 @@ def encoder_capture(host: Host, op: Operation, rate: float, n: int) -> OpBody:
         yield
 
 
+class LoopTicker:
+    """One tick of the FPGA's position loop on the plant: read the encoder, compute u with
+    the loop law, drive the path at u for one tick. Used by ``run_loop``/``modulate`` and by
+    the device while it holds a finished loop (``EndMode.HOLD``)."""
+
+    def __init__(self, host: Host, law: LoopLaw | None = None) -> None:
+        plant, prm, cfg = host.plant, host.prm, host.loop
+        self.host, self.plant = host, plant
+        self.forces = host.enter_path_drive()
+        self.T = 1.0 / cfg["rate_hz"]
+        self.nsub = max(1, math.ceil(self.T / MAX_DT - 1e-9))
+        self.dts = self.T / self.nsub
+        self.to_rad = 2.0 * math.pi / prm.cpr
+        self.cpr2pi = prm.cpr / (2.0 * math.pi)
+        self.beta = prm.beta
+        self.law = law if law is not None else LoopLaw(
+            {**cfg, **host.rest, "count_rad": self.to_rad}, self.counts() * self.to_rad)
+
+    def counts(self) -> int:
+        """The encoder now (counts, multi-turn)."""
+        b, plant = self.beta, self.plant
+        return math.floor(((1.0 - b) * plant.th1 + b * plant.th2) * self.cpr2pi)
+
+    def read(self) -> int | None:
+        """The encoder, or None if its signal is lost (the last reading is kept)."""
+        if not self.plant.encoder_ok:
+            return None
+        c = self.counts()
+        self.host.last_counts = c
+        return c
+
+    def control(self, ref_c: float, counts: int, slope_c: float, extra: float) -> float:
+        """u from the loop law for reference ``ref_c`` (counts), slope (counts/s)."""
+        theta = counts * self.to_rad
+        return self.law.tick(ref_c * self.to_rad - theta, theta, slope_c * self.to_rad, extra)
+
+    def drive(self, u: float) -> bool:
+        """Drive the path at ``u`` for one tick; False if the drive ended (amplifier fault)."""
+        host, f = self.host, self.forces
+        host.u = u
+        x = (u - f.u_first) * f.inv_du
+        j = int(x)
+        if j < 0:
+            j, w = 0, 0.0
+        elif j >= f.n - 1:
+            j, w = f.n - 2, 1.0
+        else:
+            w = x - j
+        q1, q2, q0 = f.q1, f.q2, f.q0
+        self.plant.q = (q1[j] + w * (q1[j + 1] - q1[j]), q2[j] + w * (q2[j + 1] - q2[j]),
+                        q0[j] + w * (q0[j + 1] - q0[j]))
+        if f.risky:
+            host.apply_drive()      # evaluates currents; may end the drive AMP_FAULT
+        return True
+
+    def step(self) -> None:
+        """Advance the plant by one tick."""
+        step, dts = self.plant.step, self.dts
+        for _ in range(self.nsub):
+            step(dts)
+
+
 def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarray,
-             c_ref: np.ndarray, mod: tuple[float, float, float, bool] | None) -> OpBody:
+             c_ref: np.ndarray, mod: tuple[float, float, float, bool] | None,
+             law: LoopLaw | None = None) -> OpBody:
     """The position loop (``run_loop``), or open/closed modulation (``modulate``).
 
     Each tick: read the encoder, compute u, drive the path at u for one tick, log a
@@ -180,19 +247,15 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
     mod : (u0, amp_u, freq_hz, closed_loop) or None
         Modulation u0 + amp_u sin(2 pi freq_hz t): the whole u (open loop) or added to the
         loop's u_raw around the held reference (closed loop); None for ``run_loop``.
+    law : LoopLaw, optional
+        The state to continue (a held loop); default a fresh law from the settings.
+
+    With ``host.settle_s`` > 0 a ``run_loop`` ends early once the reference has reached its
+    last point and the loop has rested for ``settle_s``. The loop's state and last
+    reference stay in ``op.extra`` (``ticker``, ``ref_counts``) for a hold.
     """
-    plant, prm, cfg = host.plant, host.prm, host.loop
-    forces = host.enter_path_drive()
-    q1t, q2t, q0t = forces.q1, forces.q2, forces.q0
-    uf0, inv_du, nf, risky = forces.u_first, forces.inv_du, forces.n, forces.risky
-    rate = cfg["rate_hz"]
-    T = 1.0 / rate
-    nsub = max(1, math.ceil(T / MAX_DT - 1e-9))
-    dts = T / nsub
-    cpr = prm.cpr
-    to_rad = 2.0 * math.pi / cpr
-    cpr2pi = cpr / (2.0 * math.pi)
-    b = prm.beta
+    ticker = LoopTicker(host, law)
+    plant, T = host.plant, ticker.T
     closed = mod is None or mod[3]
     u0 = mod[0] if mod else 0.0
     um = mod[1] if mod else 0.0
@@ -201,18 +264,18 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
     cr = c_ref.tolist()
     nref = len(tr)
     seg = 0
-    law = LoopLaw(cfg, math.floor(((1.0 - b) * plant.th1 + b * plant.th2) * cpr2pi)
-                  * to_rad)
-    tick = law.tick
+    settle_ticks = (int(round(host.settle_s / T)) if mod is None and host.settle_s > 0
+                    else 0)
+    rested = 0
+    t_last = tr[-1]
+    op.extra["ticker"] = ticker
     t0 = plant.t
     data = op.data
+    ref_c = float(cr[0])
     for i in range(ticks):
         t = i * T
-        enc_ok = plant.encoder_ok
-        if enc_ok:
-            counts = math.floor(((1.0 - b) * plant.th1 + b * plant.th2) * cpr2pi)
-            host.last_counts = counts
-        else:
+        counts = ticker.read()
+        if counts is None:
             counts = host.last_counts
             if closed:
                 host.encoder_lost(op)
@@ -232,26 +295,20 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
             else:
                 slope = 0.0
                 ref_c = cr[seg]
-            theta = counts * to_rad
-            u = tick(ref_c * to_rad - theta, theta, slope * to_rad,
-                     u0 + um * math.sin(wm * t) if mod is not None else 0.0)
-        host.u = u
-        x = (u - uf0) * inv_du
-        j = int(x)
-        if j < 0:
-            j, w = 0, 0.0
-        elif j >= nf - 1:
-            j, w = nf - 2, 1.0
-        else:
-            w = x - j
-        plant.q = (q1t[j] + w * (q1t[j + 1] - q1t[j]), q2t[j] + w * (q2t[j + 1] - q2t[j]),
-                   q0t[j] + w * (q0t[j + 1] - q0t[j]))
-        if risky:
-            host.apply_drive()      # evaluates currents; may end the op AMP_FAULT
-            if not op.running:
-                return
+            u = ticker.control(ref_c, counts, slope,
+                               u0 + um * math.sin(wm * t) if mod is not None else 0.0)
+        ticker.drive(u)
+        if not op.running:
+            return
         if i % every == 0:
             data.append((ns(t0 + t), int(round(ref_c)), counts, u))
-        for _ in range(nsub):
-            plant.step(dts)
+        op.extra["ref_counts"] = ref_c
+        if settle_ticks and t >= t_last:
+            rested = rested + 1 if ticker.law.resting else 0
+            if rested >= settle_ticks:
+                if i % every:
+                    data.append((ns(t0 + t), int(round(ref_c)), counts, u))
+                ticker.step()
+                return
+        ticker.step()
         yield

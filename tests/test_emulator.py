@@ -22,7 +22,7 @@ from labctl.core.config import parse_bench, resolve_bench
 from sim.emulator import start_emulator
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = 0.3
+FAST = 1.0   # reply timeout; generous: a loaded machine delays the pty
 ST = P.Status
 FORWARD = [0.0, 1.462 * np.pi, 0.629 * np.pi]      # k = 11, gains 1, 0.8, 0.6: forward
 
@@ -86,7 +86,7 @@ def test_every_command_over_pty_and_tcp(emu, tmp_path) -> None:
         ident = t.request("identify")
         assert ident["serial"] == emu.serial_number == resolve_bench(None).emulator.bench_id
         assert ident["model"] == "labctl-emu" and ident["encoder_cpr"] == 16384
-        assert ident["capabilities"] == 31 and ident["n_channels"] == 3
+        assert ident["capabilities"] == 63 and ident["n_channels"] == 3   # 1.1: loop_rest
         st0 = t.request("status")
         assert not st0["outputs_enabled"] and st0["op_state"] == 0 and st0["freq_hz"] == 0
         t.request("set_watchdog", timeout_s=30.0)
@@ -104,6 +104,9 @@ def test_every_command_over_pty_and_tcp(emu, tmp_path) -> None:
         t.request("configure_loop", rate_hz=1000.0, kp=2.0, ki=0.5, kd=0.2, d_filter_hz=50.0,
                   antiwindup=1, kaw=0.0, u_min=-1.0, u_max=1.0, deadzone=0.0, dz_band=0.05,
                   kff_v=0.0, u_bias=0.0)
+        t.request("configure_rest", rest_band=0.0, rest_exit=0.0, rest_still=0, nudge_rate=0.0,
+                  brake_decel=0.0, brake_u=0.0, brake_hyst=1.0, end_mode=0,
+                  settle_s=0.0)                 # protocol 1.0's law and loop end
         pos0 = t.request("get_position")
         assert pos0["encoder_ok"]
         # long operations: capture_sensors, capture_encoder, modulate, run_loop

@@ -87,8 +87,16 @@ def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
     assert cal.returncode == 0, cal.stderr
     res = run_labctl("step-test", "--bench", str(bench), "--out", str(out), "--json",
                      "--step-deg", "45", "--hold", "4", "--kp", "3")
+    data = json.loads(res.stdout)               # printed whatever the verdict
+    # a plain P controller stops short (friction): beyond the default 2 counts, exit 4
+    assert abs(data["final_error_counts"]) > 2 and not data["criteria"]["passed"]
+    assert res.returncode == 4 and "counts from the target" in res.stderr
+    res = run_labctl("step-test", "--bench", str(bench), "--out", str(out), "--json",
+                     "--step-deg", "45", "--hold", "4", "--kp", "3",
+                     "--max-error-counts", "100000", "--max-overshoot-pct", "1000")
     assert res.returncode == 0, res.stderr
     data = json.loads(res.stdout)
+    assert data["criteria"]["passed"] and data["criteria"]["max_error_counts"] == 100000
     for key in ("rise_time_s", "overshoot_pct", "settling_time_s", "steady_state_error_rad"):
         assert key in data
     assert data["gains"]["kp"] == 3.0 and "kp from the command line" in data["gains_from"]

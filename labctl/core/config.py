@@ -191,6 +191,10 @@ SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
             "ambient_Pa": Key("float", 101325.0, "ambient pressure p_a", "Pa", min=0,
                               open_min=True),
         },
+        "firmware": {
+            "loop_rest": Key("bool", True, "the FPGA has protocol 1.1's loop rest band and "
+                             "loop end (capability loop_rest); false emulates a 1.0 firmware"),
+        },
         "faults": {
             "corrupt_rate": Key("float", 0.0, "fraction of reply bytes flipped on the wire "
                                 "from power-up", "1", min=0, max=1),

@@ -7,7 +7,7 @@ implementations satisfy the protocols too.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -19,6 +19,8 @@ from drivers import (
     Limits,
     LoopLog,
     LoopSettings,
+    Position,
+    RestSettings,
     SensorCapture,
     SerialBench,
 )
@@ -88,8 +90,18 @@ class FakeFpga:
         return _empty_log()
 
     def run_loop(self, reference: Sequence[tuple[float, float]] | np.ndarray,
-                 duration_s: float, *, relative: bool = True, log_every: int = 1) -> LoopLog:
+                 duration_s: float, *, relative: bool = True, log_every: int = 1,
+                 on_done: Callable[[], None] | None = None) -> LoopLog:
+        if on_done is not None:
+            on_done()
         return _empty_log()
+
+    @property
+    def has_loop_rest(self) -> bool:
+        return False
+
+    def configure_rest(self, settings: RestSettings) -> RestSettings:
+        return settings
 
 
 def _empty_log() -> LoopLog:
@@ -108,6 +120,9 @@ class FakeAmplifiers:
 class FakeEncoder:
     def capture(self, rate_hz: float, duration_s: float) -> EncoderLog:
         return EncoderLog(np.zeros(0), np.zeros(0, np.int64), 16384)
+
+    def read(self) -> Position:
+        return Position(0, 0.0, True, 0.0)
 
 
 class FakeBench:

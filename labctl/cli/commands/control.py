@@ -15,10 +15,17 @@ from labctl.cli.commands.common import (
 from labctl.cli.commands.guard import guarded
 
 GAIN_HELP = "(default: the latest `labctl tune` design, else the bench's [controller])"
+MAX_ERROR_OPTION = typer.Option(2.0, "--max-error-counts", help="Largest accepted error of "
+                                "the final (lasting) position, encoder counts; exit 4 beyond.")
+MAX_OVERSHOOT_OPTION = typer.Option(10.0, "--max-overshoot-pct", help="Largest accepted "
+                                    "overshoot of any step, % of the step; exit 4 beyond.")
 
 
 def _loop_settings(bench, state, run, kp, ki, kd, d_filter, rate) -> tuple[dict, str]:
     """Gains from the options, else the bench's current controller, else its TOML."""
+    from labctl.core.errors import InputError
+    from procedures.closedloop import LOOP_KEYS, REST_KEYS
+
     given = {k: float(v) for k, v in (("kp", kp), ("ki", ki), ("kd", kd),
                                       ("d_filter_hz", d_filter), ("rate_hz", rate))
              if v is not None}
@@ -32,8 +39,11 @@ def _loop_settings(bench, state, run, kp, ki, kd, d_filter, rate) -> tuple[dict,
         loop = {**toml, **given}
         source = f"{', '.join(given)} from the command line, the rest from {source}"
     elif (entry := run.use("controller", state)) is not None:
-        loop = {k: entry[k] for k in ("kp", "ki", "kd", "d_filter_hz", "rate_hz", "deadzone",
-                                      "dz_band", "kff_v", "antiwindup", "kaw") if k in entry}
+        if float(entry.get("deadzone", 0.0)) > 0 and "rest_band" not in entry:
+            raise InputError(f"the bench's controller ({entry.get('source')}) compensates "
+                             "friction with the old dead-zone inversion, which hunts at rest",
+                             hint="re-run `labctl tune` (its designs hold still)")
+        loop = {k: entry[k] for k in (*LOOP_KEYS, *REST_KEYS) if k in entry}
         source = f"controller from {entry.get('source')}"
     else:
         loop = toml
@@ -54,11 +64,14 @@ def step_test_command(
     kd: float | None = typer.Option(None, "--kd", help="Derivative gain, s/rad."),
     d_filter: float | None = typer.Option(None, "--d-filter", help="Derivative filter, Hz."),
     rate: float | None = typer.Option(None, "--rate", help="Loop rate, Hz (default 1000)."),
+    max_error: float = MAX_ERROR_OPTION,
+    max_overshoot: float = MAX_OVERSHOOT_OPTION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
 ) -> None:
-    """Closed-loop position step(s) on the FPGA's PID (section 4.4, Fig. 17) and their metrics."""
+    """Closed-loop position step(s) on the FPGA's loop (section 4.4, Fig. 17): per-step
+    metrics and the error of the position that lasts (exit 4 beyond the criteria)."""
     import math
 
     from labctl.cli import plots
@@ -66,10 +79,11 @@ def step_test_command(
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
     from procedures.closedloop import energise_calibrated
-    from procedures.steptest import StepParams, run_steps
+    from procedures.steptest import StepCriteria, StepParams, run_steps
 
     fmt = plots.check_format(figure_format)
     steps = tuple(math.radians(v) for v in parse_floats(step_deg, "--step-deg"))
+    criteria = StepCriteria(max_error, max_overshoot)
     with bench_run(resolve_bench(bench_file), out, "step-test", {}) as s:
         run = s.run
         loop, source = _loop_settings(s.bench, s.state, run, kp, ki, kd, d_filter, rate)
@@ -80,48 +94,92 @@ def step_test_command(
             run.link("calibration", s.info["calibration"])
         energise_calibrated(s.bench, s.state)
         res = run_steps(s.bench, run, params, progress=lambda m: err.print(m))
-        run.write_nxdata("response", signal=("position", res.theta, "rad"),
-                         axes=[("t", res.t, "s")],
-                         extra=[("reference", res.ref, "rad"), ("u", res.u, "1")],
-                         default=True)
-        files = s.figures(plots.curves(
-            s.stem("step"), fmt, res.t, [(res.ref, "reference"), (res.theta, "position"),
-                                         (res.u, "u")], xlabel="time (s)", ylabel="",
-            panels=[0, 0, 1], styles=["k--", "-", "-"], panel_labels=["angle (rad)", "u (1)"],
-            title=f"Closed-loop step response ({source})"))
-        per_step = [m.__dict__ for m in res.metrics]
-        summary = {**per_step[0], "steps": per_step, "gains": loop, "gains_from": source,
-                   "run_file": str(run.path), "figures": [str(f) for f in files]}
-        run.set_results(summary, key=["overshoot_pct", "settling_time_s",
-                                      "steady_state_error_counts"])
+        files = _step_outputs(s, res, fmt, source)
+        summary = _step_summary(res, criteria, loop, source, run.path, files)
+        run.set_results(summary, key=["final_error_counts", "overshoot_pct",
+                                      "settling_time_s", "passed"])
     if json_out:
         emit_json(summary)
     else:
-        _print_steps(res.metrics, steps, loop, source, files)
+        _print_steps(res, summary, steps, loop, source, files)
+    _verdict(summary["criteria"])
 
 
-def _print_steps(metrics, steps, loop: dict, source: str, files: list[Path]) -> None:
+def _step_outputs(s, res, fmt: str, source: str) -> list[Path]:
+    from labctl.cli import plots
+
+    s.run.write_nxdata("response", signal=("position", res.theta, "rad"),
+                       axes=[("t", res.t, "s")],
+                       extra=[("reference", res.ref, "rad"), ("u", res.u, "1")], default=True)
+    return s.figures(plots.curves(
+        s.stem("step"), fmt, res.t, [(res.ref, "reference"), (res.theta, "position"),
+                                     (res.u, "u")], xlabel="time (s)", ylabel="",
+        panels=[0, 0, 1], styles=["k--", "-", "-"], panel_labels=["angle (rad)", "u (1)"],
+        title=f"Closed-loop step response ({source})"))
+
+
+def _step_summary(res, criteria, loop: dict, source: str, run_path: Path,
+                  files: list[Path]) -> dict:
+    """The step test's JSON: per step, the lasting position and the verdict."""
+    per_step = [{**m.__dict__, "loop_error_counts": e}
+                for m, e in zip(res.metrics, res.loop_errors_counts, strict=True)]
+    verdict = res.verdict(criteria)
+    return {**per_step[-1], "steps": per_step, "final_error_counts": res.final_error_counts,
+            "loop_error_counts": res.loop_error_counts, "settled": res.final.settled,
+            "final_counts": res.final.counts, "target_counts": res.target_counts,
+            "pre_step_swing_counts": res.pre_swing_counts, "criteria": verdict,
+            "passed": verdict["passed"], "notes": list(res.notes), "gains": loop,
+            "gains_from": source, "run_file": str(run_path),
+            "figures": [str(f) for f in files]}
+
+
+def _verdict(criteria: dict) -> None:
+    from labctl.core.errors import CriterionNotMet
+
+    if not criteria["passed"]:
+        raise CriterionNotMet("; ".join(criteria["failures"]),
+                              hint="tune the controller (`labctl tune`), or change "
+                              "--max-error-counts / --max-overshoot-pct")
+
+
+def _print_steps(res, summary: dict, steps, loop: dict, source: str,
+                 files: list[Path]) -> None:
     import math
 
     from labctl.cli.console import err
 
-    for i, m in enumerate(metrics):
+    for i, m in enumerate(res.metrics):
+        settle = (f"{m.settling_time_s:.3f} s" if math.isfinite(m.settling_time_s)
+                  else "did not settle")
         err.print(f"step {i + 1} ({math.degrees(steps[i]):+g} deg): rise {m.rise_time_s:.3f} s, "
-                  f"overshoot {m.overshoot_pct:.1f}%, settling (2%) {m.settling_time_s:.3f} s, "
-                  f"steady-state error {m.steady_state_error_rad:.2e} rad "
-                  f"({m.steady_state_error_counts:.1f} counts), peak |u| {m.peak_abs_u:.2f}")
+                  f"overshoot {m.overshoot_pct:.1f}%, settling (2%) {settle}, error at the "
+                  f"end of the step {res.loop_errors_counts[i]:+.0f} counts, peak |u| "
+                  f"{m.peak_abs_u:.2f}")
+    still = "rotor stopped" if res.final.settled else "rotor still moving when read"
+    err.print(f"final position {res.final_error_counts:+.0f} counts from the target after "
+              f"the loop ended (outputs off, {still}); the loop's own last error "
+              f"{res.loop_error_counts:+.0f} counts")
     err.print(f"gains: kp {loop['kp']:g}, ki {loop['ki']:g}, kd {loop['kd']:g} ({source})")
+    for note in summary["notes"]:
+        err.print(f"[yellow]note:[/yellow] {note}")
     for f in files:
         err.print(f"figure: {f}")
 
 
 def move_command(
-    to_deg: float = typer.Option(..., "--to-deg", help="Target angle, degrees (absolute, "
-                                 "encoder zero)."),
+    to_deg: float | None = typer.Option(None, "--to-deg", help="Target angle, degrees, taken "
+                                        "in [0, 360) and reached the shortest way (a tie at "
+                                        "180 goes +)."),
+    by_deg: float | None = typer.Option(None, "--by-deg", help="Move by this many degrees "
+                                        "from where the rotor is."),
+    absolute: bool = typer.Option(False, "--absolute", help="--to-deg is a multi-turn angle "
+                                  "of the encoder (e.g. 720 = two turns from its zero)."),
     hold: bool = typer.Option(False, "--hold", help="Keep holding the position until Ctrl-C."),
-    timeout_s: float = typer.Option(30.0, "--timeout", help="Longest move, s."),
+    timeout_s: float = typer.Option(30.0, "--timeout", help="Longest move, s (it ends as "
+                                    "soon as the rotor rests at the target)."),
     tolerance_deg: float = typer.Option(0.5, "--tolerance-deg", help="Largest final error "
-                                        "accepted, degrees (exit 4 beyond it)."),
+                                        "accepted, degrees, at least one encoder count "
+                                        "(exit 4 beyond it)."),
     bench_file: Path | None = BENCH_OPTION,
     out: Path = OUT_OPTION,
     json_out: bool = JSON_OPTION,
@@ -132,62 +190,62 @@ def move_command(
     from labctl.cli.commands.common import bench_run
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
-    from labctl.core.errors import CriterionNotMet, InputError
+    from labctl.core.errors import CriterionNotMet
+    from procedures.closedloop import energise_calibrated
+    from procedures.move import move
 
-    if not math.isfinite(to_deg):
-        raise InputError(f"--to-deg {to_deg!r} must be finite")
-    if not 0 < timeout_s <= 3600:
-        raise InputError(f"--timeout {timeout_s:g} s must be in (0, 3600]")
-    loaded = resolve_bench(bench_file)
-    target = math.radians(to_deg)
-    with bench_run(loaded, out, "move", {"to_rad": target, "hold": hold}) as s:
+    params = _move_params(to_deg, by_deg, absolute, timeout_s, tolerance_deg, hold)
+    recorded = {"value_rad": params.value_rad, "mode": params.mode, "hold": hold,
+                "timeout_s": timeout_s, "tolerance_rad": params.tolerance_rad}
+    with bench_run(resolve_bench(bench_file), out, "move", recorded) as s:
+        params.validate(s.bench.fpga.encoder_cpr)
         loop, source = _loop_settings(s.bench, s.state, s.run, None, None, None, None, None)
-        final, cpr = _move(s, loop, source, target, to_deg, hold, timeout_s)
-        err_counts = (target - final) * cpr / (2 * math.pi)
-        summary = {"target_rad": target, "final_rad": final,
-                   "error_counts": err_counts, "gains_from": source,
-                   "run_file": str(s.run.path)}
-        s.run.set_results(summary, key=["final_rad", "error_counts"])
+        energise_calibrated(s.bench, s.state)
+        res = move(s.bench, s.run, loop, params, say=lambda m: err.print(f"{m} ({source})"))
+        summary = _move_summary(res, params, source, s.run.path)
+        s.run.set_results(summary, key=["final_rad", "final_error_counts", "within"])
     if json_out:
         emit_json(summary)
     else:
-        err.print(f"at {math.degrees(final):.3f} deg ({err_counts:+.1f} counts from target)")
-    if abs(math.degrees(target - final)) > tolerance_deg:
-        raise CriterionNotMet(f"the rotor stopped {math.degrees(target - final):.3f} deg from "
-                              f"the target (tolerance {tolerance_deg:g} deg)",
+        still = "" if res.final.settled else " (still moving when read)"
+        err.print(f"at {math.degrees(res.final.theta_rad):.3f} deg, "
+                  f"{res.final_error_counts:+.0f} counts from the target{still}; the loop's "
+                  f"own last error {res.loop_error_counts:+.0f} counts")
+    if not summary["within"]:
+        raise CriterionNotMet(f"the rotor stopped {res.final_error_counts:+.0f} counts "
+                              f"({summary['final_error_deg']:+.3f} deg) from the target "
+                              f"(tolerance {tolerance_deg:g} deg)",
                               hint="tune the controller (`labctl tune`) or raise --timeout")
 
 
-def _move(s, loop: dict, source: str, target: float, to_deg: float, hold: bool,
-          timeout_s: float) -> tuple[float, int]:
-    """Run the loop to ``target`` (rad), logging it; returns the final angle (rad) and cpr."""
+def _move_params(to_deg, by_deg, absolute: bool, timeout_s: float, tolerance_deg: float,
+                 hold: bool):
     import math
 
-    import numpy as np
+    from labctl.core.errors import InputError
+    from procedures.move import MoveParams
 
-    from drivers import LoopSettings
-    from labctl.cli.console import err
-    from procedures.closedloop import energise_calibrated
+    if (to_deg is None) == (by_deg is None):
+        raise InputError("give exactly one of --to-deg and --by-deg")
+    if absolute and to_deg is None:
+        raise InputError("--absolute qualifies --to-deg (a multi-turn target)")
+    mode = "by" if by_deg is not None else ("absolute" if absolute else "to")
+    value = by_deg if by_deg is not None else to_deg
+    return MoveParams(math.radians(value), mode, timeout_s, math.radians(tolerance_deg),
+                      hold)
 
-    bench = s.bench
-    bench.fpga.configure_loop(LoopSettings(**{**LoopSettings.from_controller(
-        bench.config.controller).__dict__, **loop}))
-    energise_calibrated(bench, s.state)
-    stream = s.run.stream("loop_log", {"t": "s", "reference": "rad", "position": "rad",
-                                       "u": "1"})
-    start = bench.encoder.read().theta_rad
-    err.print(f"moving from {math.degrees(start):.2f} deg to {to_deg:.2f} deg "
-              f"({source}){'; holding until Ctrl-C' if hold else ''}")
-    t_off = 0.0
-    while True:
-        log = bench.fpga.run_loop([(0.0, target)], 60.0 if hold else timeout_s,
-                                  relative=False)
-        bench.check()
-        stream.append_many({"t": log.t_s - log.t_s[0] + t_off, "reference": log.ref_rad,
-                            "position": log.theta_rad, "u": np.asarray(log.u)})
-        t_off += float(log.t_s[-1] - log.t_s[0])
-        if not hold:
-            return float(log.theta_rad[-1]), log.cpr
+
+def _move_summary(res, params, source: str, run_path: Path) -> dict:
+    import math
+
+    err_rad = res.final_error_counts * 2 * math.pi / res.cpr
+    return {"mode": params.mode, "start_rad": res.start_rad, "target_rad": res.target_rad,
+            "final_rad": res.final.theta_rad, "final_error_counts": res.final_error_counts,
+            "final_error_deg": math.degrees(err_rad), "error_counts": res.final_error_counts,
+            "loop_error_counts": res.loop_error_counts, "settled": res.final.settled,
+            "loop_time_s": res.loop_time_s, "within": res.within(params.tolerance_rad),
+            "tolerance_deg": math.degrees(params.tolerance_rad), "notes": list(res.notes),
+            "gains_from": source, "run_file": str(run_path)}
 
 
 def register(app: typer.Typer) -> None:

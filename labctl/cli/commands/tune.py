@@ -163,9 +163,11 @@ def _print(result, files: list[Path]) -> None:
               f"{c.margins.phase_margin_deg:.1f} deg; worst over resonance +-20 % and the "
               f"gain range: {c.worst_gain_margin_db:.1f} dB, "
               f"{c.worst_phase_margin_deg:.1f} deg")
+    names = set(StepMetrics.__dataclass_fields__)
     for row in result.comparison():
-        m = StepMetrics(**{k: v for k, v in row.items() if k != "controller"})
-        err.print(f"{row['controller']:24s} {format_metrics(m)}")
+        m = StepMetrics(**{k: v for k, v in row.items() if k in names})
+        # measured rows: the error that lasts (labctl step-test's), not the log's
+        err.print(f"{row['controller']:24s} {format_metrics(m, row.get('final_error_counts'))}")
     for note in result.design.notes:
         err.print(f"[yellow]note:[/yellow] {note}")
     err.print("stored as the bench's controller: `labctl step-test` and `labctl move` use "

@@ -1,0 +1,44 @@
+"""``labctl move`` targets: shortest way to an angle in [0, 360), multi-turn, relative."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from labctl.core.errors import InputError
+from procedures.move import MoveParams, plan_target
+
+D = math.radians
+
+
+@pytest.mark.parametrize("current_deg, to_deg, expected_deg", [
+    (0.0, 30.0, 30.0),
+    (43154.0, 90.0, 43154.0 + 136.0),       # 43154 = 119 turns + 314: 90 is 136 deg on
+    (350.0, 10.0, 370.0),                   # across zero, forward
+    (10.0, 350.0, -10.0),                   # across zero, backward
+    (0.0, 180.0, 180.0),                    # the tie goes +
+    (90.0, 270.0, 270.0),                   # the tie goes + from anywhere
+    (-725.0, 0.0, -720.0),
+    (0.0, 720.0, 0.0),                      # --to-deg is taken modulo 360
+])
+def test_to_is_the_shortest_way_and_ties_go_plus(current_deg, to_deg, expected_deg) -> None:
+    assert math.degrees(plan_target(D(current_deg), D(to_deg), "to")) == pytest.approx(
+        expected_deg, abs=1e-9)
+
+
+def test_absolute_and_by() -> None:
+    assert plan_target(D(43154.0), D(90.0), "absolute") == pytest.approx(D(90.0))
+    assert plan_target(D(43154.0), D(-30.0), "by") == pytest.approx(D(43124.0))
+    with pytest.raises(InputError):
+        plan_target(0.0, 0.0, "sideways")
+
+
+def test_validation_refuses_a_tolerance_below_one_count() -> None:
+    MoveParams(1.0, tolerance_rad=2 * math.pi / 16384).validate(16384)   # one count: ok
+    with pytest.raises(InputError, match="below one encoder count"):
+        MoveParams(1.0, tolerance_rad=D(0.01)).validate(16384)
+    with pytest.raises(InputError, match="--timeout"):
+        MoveParams(1.0, timeout_s=0.0).validate(16384)
+    with pytest.raises(InputError, match="finite"):
+        MoveParams(math.nan).validate(16384)

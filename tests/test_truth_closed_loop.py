@@ -1,0 +1,134 @@
+"""The closed-loop commands judged by the truth: where the rotor really is after they end.
+
+Each bench is served in-process on TCP, as a real bench would be (a bench file with
+``[ports]``); the real CLI runs against it as a subprocess (calibrate, sweep, tf, tune, then
+step-test and move); the emulator's ground truth is read at least 1 s after each command has
+ended. What the command printed is what is judged; the truth is the judge.
+
+Benches: the built-in one (torsional poles 3.7 Hz, zeros above them at 8 Hz), "A" (poles
+near 2.5 Hz, zeros above), "B" (zeros below the poles). The encoder's true error is allowed 2
+counts; the disk's (which the encoder does not see: it reads the hub side of the torsional
+compliance) 2 counts plus the twist the bearing's stiction can hold, stiction / k_t.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import pytest
+
+from labctl.core.config import BUILTIN_BENCH, parse_bench
+
+from .conftest import run_labctl
+
+pytestmark = pytest.mark.slow
+
+BENCHES = {
+    "builtin": "",
+    "A": "\n[emulator.torsion]\npole_freq_Hz = 2.5\nzero_freq_Hz = 5.0\n",
+    "B": "\n[emulator.torsion]\npole_freq_Hz = 3.7\nzero_freq_Hz = 3.2\n",
+}
+FREQ = 28035.0        # the built-in ring's resonance (labctl resonance finds it)
+HOLD = "12"
+COUNT = 2 * math.pi / 16384
+
+
+class Served:
+    """An emulated bench on TCP, its real-bench file and run directory."""
+
+    def __init__(self, text: str, tmp: Path) -> None:
+        from sim.emulator import start_emulator
+
+        loaded = parse_bench(text, "served.toml")
+        self.handle = start_emulator(loaded.emulator, loaded.config.stator, port="tcp")
+        self.params = self.handle.truth()["params"]
+        stator = text.split("[stator]", 1)[1].split("\n[", 1)[0]
+        self.file = tmp / "bench.toml"
+        self.file.write_text(f'name = "served"\n[stator]{stator}\n[ports]\n'
+                             f'fpga = "{self.handle.url}"\n')
+        self.out = tmp / "runs"
+
+    def labctl(self, *args: str, timeout: float = 300.0):
+        res = run_labctl(*args, "--bench", str(self.file), "--out", str(self.out),
+                         timeout=timeout)
+        time.sleep(1.0)          # the truth is read after the state has settled
+        return res
+
+    def truth(self) -> dict:
+        return self.handle.truth()
+
+    def twist_counts(self) -> float:
+        """The disk-hub twist the bearing's stiction can hold, counts."""
+        return self.params["stiction"] / self.params["k_t"] / COUNT
+
+
+@pytest.fixture(scope="module", params=sorted(BENCHES))
+def served(request, tmp_path_factory):
+    text = BUILTIN_BENCH.read_text() + BENCHES[request.param]
+    s = Served(text, tmp_path_factory.mktemp(f"truth-{request.param}"))
+    try:
+        for args in (("calibrate", "--freq", str(FREQ), "--verify-points", "5"),
+                     ("sweep", "--points", "21"), ("tf",), ("tune",)):
+            res = s.labctl(*args, "--json")
+            assert res.returncode == 0, (args, res.stderr[-2000:])
+        yield s
+    finally:
+        s.handle.stop()
+
+
+def encoder_counts(truth: dict) -> float:
+    return truth["angle_rad"] / COUNT
+
+
+@pytest.mark.parametrize("steps", ["10", "90", "180", "90,-45"])
+def test_step_test_reports_where_the_rotor_ends(served: Served, steps: str) -> None:
+    before = served.truth()
+    assert abs(before["speed_rad_s"]) < 1e-6 and not before["outputs_enabled"]
+    res = served.labctl("step-test", "--step-deg", steps, "--hold", HOLD, "--json")
+    data = json.loads(res.stdout)
+    after = served.truth()
+    # the state has settled: outputs off, rotor still
+    assert not after["outputs_enabled"] and abs(after["speed_rad_s"]) < 1e-6
+    target = data["target_counts"]
+    true_error = target - encoder_counts(after)
+    assert abs(true_error) <= 2.0, (data, true_error)
+    assert abs(data["final_error_counts"] - true_error) <= 1.5      # the encoder quantises
+    disk_error = target - after["disk_angle_rad"] / COUNT
+    assert abs(disk_error) <= 2.0 + served.twist_counts(), disk_error
+    assert data["settled"] and data["criteria"]["passed"] and res.returncode == 0
+    assert all(s["overshoot_pct"] <= 10.0 for s in data["steps"])
+    assert all(s["settling_time_s"] is not None for s in data["steps"])
+    assert data["pre_step_swing_counts"] <= 1.0
+    assert len(data["steps"]) == len(steps.split(","))
+    # the reference is absolute: where the rotor was plus the steps
+    start = math.floor(before["angle_rad"] / COUNT)
+    total = sum(round(math.radians(float(v)) / COUNT) for v in steps.split(","))
+    assert abs(target - (start + total)) <= 1
+
+
+def test_move_by_30_deg_within_a_tight_tolerance(served: Served) -> None:
+    before = served.truth()
+    res = served.labctl("move", "--by-deg", "30", "--tolerance-deg", "0.05", "--json")
+    assert res.returncode == 0, res.stderr[-2000:]
+    data = json.loads(res.stdout)
+    after = served.truth()
+    true_error = data["target_rad"] / COUNT - encoder_counts(after)
+    assert abs(true_error) <= 2.0 and abs(data["final_error_counts"] - true_error) <= 1.5
+    assert data["mode"] == "by"
+    assert data["target_rad"] == pytest.approx(before["angle_rad"] + math.radians(30),
+                                               abs=2 * COUNT)
+    assert data["loop_time_s"] < 30.0          # it ended when settled, not at the timeout
+
+
+def test_an_unreachable_move_exits_4_with_the_true_error(served: Served) -> None:
+    res = served.labctl("move", "--by-deg", "180", "--timeout", "0.3", "--json")
+    assert res.returncode == 4, res.stderr[-2000:]
+    data = json.loads(res.stdout)
+    after = served.truth()
+    true_error = data["target_rad"] / COUNT - encoder_counts(after)
+    assert abs(true_error) > 100           # nowhere near: 0.3 s is too short for 180 deg
+    assert abs(data["final_error_counts"] - true_error) <= 1.5
+    assert not data["within"]
