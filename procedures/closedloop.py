@@ -152,6 +152,14 @@ def lasting_position(bench: Bench, *, still_s: float = 0.5, timeout_s: float = 5
     """
     bench.fpga.ramp_to_zero()
     bench.fpga.output_enable(False)
+    return wait_still(bench, still_s=still_s, timeout_s=timeout_s, poll_s=poll_s)
+
+
+def wait_still(bench: Bench, *, still_s: float = 0.5, timeout_s: float = 5.0,
+               poll_s: float = 0.02) -> Lasting:
+    """Read the encoder until its count has not changed for ``still_s`` (s), at most
+    ``timeout_s`` (then ``settled`` is False): a rotor that lifts off or lands releases
+    the twist of its compliant hub, which rings for a while."""
     t0 = time.monotonic()
     pos = bench.encoder.read()
     since = t0

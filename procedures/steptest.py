@@ -19,7 +19,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from labctl.core.errors import InputError
-from procedures.closedloop import Lasting, configure, lasting_position, release, run_closed
+from procedures.closedloop import (
+    Lasting,
+    configure,
+    lasting_position,
+    release,
+    run_closed,
+    wait_still,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from drivers import Bench
@@ -206,6 +213,7 @@ def run_steps(bench: Bench, run: RunSink, params: StepParams,
     say = progress or (lambda _m: None)
     end = configure(bench, params.loop)
     bench.fpga.ramp_to_u(0.0)
+    wait_still(bench, still_s=0.3)      # lift-off releases the hub's twist: let it ring out
     duration = params.pre_s + params.hold_s * len(params.steps_rad)
     say(f"running {duration:.1f} s on the FPGA")
     log = run_closed(bench, reference(params), duration, end, relative=True)

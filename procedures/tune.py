@@ -72,7 +72,7 @@ REST_FIELDS = tuple(REST_OFF)
 COMPENSATIONS = ("none", "deadzone", "integral")
 #: The settling law's fixed choices (docs/control.md, "Friction compensation that holds
 #: still"; measured on three emulated benches, 202 of 202 runs within their targets).
-SETTLE_BAND_COUNTS = 1.6   # |e - 1/2 count| <= 1.6 counts: true error within (-2, 2]
+SETTLE_BAND_COUNTS = 1.6   # |e - 1/2 count| <= 1.6 counts: e in {-1, 0, 1, 2}, true error in (-2, 2]
 SETTLE_EXIT_COUNTS = 4.0   # farther than this after a nudge: back to the PID
 SETTLE_NUDGE_S = 1.0       # a nudge's ramp climbs one Coulomb u per second
 BRAKE_U = 0.2              # the braking curve's u (a fifth of the range) ...
@@ -711,6 +711,8 @@ def candidate(pm: PlantModel, params: TuneParams, wc_hz: float, compensation: st
     if gains is None:
         return None
     kp, ki, kd = gains
+    if compensation == "deadzone" and not pm.coulomb > 0:
+        return None          # no friction measured: nothing for the settling law to cancel
     loop = {"rate_hz": params.rate_hz, "kp": kp, "ki": ki, "kd": kd,
             "d_filter_hz": wf / TWO_PI, "antiwindup": 1, "kaw": 0.0,
             "u_min": -params.u_limit, "u_max": params.u_limit, "deadzone": 0.0,

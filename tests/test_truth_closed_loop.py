@@ -18,9 +18,11 @@ import math
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from labctl.core.config import BUILTIN_BENCH, parse_bench
+from labctl.core.store.reader import open_run
 
 from .conftest import run_labctl
 
@@ -32,6 +34,9 @@ BENCHES = {
     "B": "\n[emulator.torsion]\npole_freq_Hz = 3.7\nzero_freq_Hz = 3.2\n",
 }
 FREQ = 28035.0        # the built-in ring's resonance (labctl resonance finds it)
+#: the rotor's shift as the drive ramps down and it lands (the path's residual torque at
+#: u = 0 while the gap closes): measured 0.02-0.07 counts, after the loop has let go
+LANDING = 0.1
 HOLD = "12"
 COUNT = 2 * math.pi / 16384
 
@@ -55,7 +60,22 @@ class Served:
         res = run_labctl(*args, "--bench", str(self.file), "--out", str(self.out),
                          timeout=timeout)
         time.sleep(1.0)          # the truth is read after the state has settled
+        self.wait_still()
         return res
+
+    def wait_still(self, still_s: float = 0.5, timeout_s: float = 30.0) -> None:
+        """Until the rotor has not moved for ``still_s`` (a rotor that landed spinning
+        rings on its compliant hub for seconds: that is not the command's doing)."""
+        t0 = time.monotonic()
+        since = None
+        while time.monotonic() - t0 < timeout_s:
+            moving = abs(self.truth()["speed_rad_s"]) > 1e-6
+            now = time.monotonic()
+            since = None if moving else (since or now)
+            if since is not None and now - since >= still_s:
+                return
+            time.sleep(0.05)
+        raise AssertionError("the rotor did not come to rest within 30 s")
 
     def truth(self) -> dict:
         return self.handle.truth()
@@ -94,15 +114,23 @@ def test_step_test_reports_where_the_rotor_ends(served: Served, steps: str) -> N
     assert not after["outputs_enabled"] and abs(after["speed_rad_s"]) < 1e-6
     target = data["target_counts"]
     true_error = target - encoder_counts(after)
-    assert abs(true_error) <= 2.0, (data, true_error)
+    assert abs(true_error) <= 2.0 + LANDING, (true_error, data["final_error_counts"],
+                                              data["loop_error_counts"])
     assert abs(data["final_error_counts"] - true_error) <= 1.5      # the encoder quantises
     disk_error = target - after["disk_angle_rad"] / COUNT
-    assert abs(disk_error) <= 2.0 + served.twist_counts(), disk_error
+    assert abs(disk_error) <= 2.0 + LANDING + served.twist_counts(), disk_error
     assert data["settled"] and data["criteria"]["passed"] and res.returncode == 0
     assert all(s["overshoot_pct"] <= 10.0 for s in data["steps"])
     assert all(s["settling_time_s"] is not None for s in data["steps"])
     assert data["pre_step_swing_counts"] <= 1.0
     assert len(data["steps"]) == len(steps.split(","))
+    # holding still: over the last 5 s of the hold the encoder moves at most a count and u
+    # never changes sign (the loop log, the encoder's own counts)
+    log = open_run(data["run_file"]).data("loop_log")
+    tail = log["t"] >= log["t"][-1] - 5.0
+    assert np.ptp(log["position"][tail]) <= 1.0 * COUNT + 1e-12
+    u = log["u"][tail]
+    assert not (np.any(u > 1e-12) and np.any(u < -1e-12)), (u.min(), u.max())
     # the reference is absolute: where the rotor was plus the steps
     start = math.floor(before["angle_rad"] / COUNT)
     total = sum(round(math.radians(float(v)) / COUNT) for v in steps.split(","))
@@ -116,7 +144,8 @@ def test_move_by_30_deg_within_a_tight_tolerance(served: Served) -> None:
     data = json.loads(res.stdout)
     after = served.truth()
     true_error = data["target_rad"] / COUNT - encoder_counts(after)
-    assert abs(true_error) <= 2.0 and abs(data["final_error_counts"] - true_error) <= 1.5
+    assert abs(true_error) <= 2.0 + LANDING
+    assert abs(data["final_error_counts"] - true_error) <= 1.5
     assert data["mode"] == "by"
     assert data["target_rad"] == pytest.approx(before["angle_rad"] + math.radians(30),
                                                abs=2 * COUNT)
@@ -132,3 +161,28 @@ def test_an_unreachable_move_exits_4_with_the_true_error(served: Served) -> None
     assert abs(true_error) > 100           # nowhere near: 0.3 s is too short for 180 deg
     assert abs(data["final_error_counts"] - true_error) <= 1.5
     assert not data["within"]
+
+
+def test_settles_no_later_than_the_hand_tuned_pid(served: Served) -> None:
+    def settling(*gains: str) -> float:
+        res = served.labctl("step-test", "--step-deg", "90", "--hold", HOLD, "--json",
+                            "--max-error-counts", "1e6", "--max-overshoot-pct", "1e6", *gains)
+        assert res.returncode == 0, res.stderr[-2000:]
+        t = json.loads(res.stdout)["settling_time_s"]
+        return math.inf if t is None else t
+
+    hand = settling("--kp", "2", "--ki", "0.5", "--kd", "1.5", "--d-filter", "50")
+    assert settling() <= hand
+
+
+def test_tune_verify_is_what_step_test_then_measures(served: Served) -> None:
+    if served.file.parent.name.startswith("truth-builtin") is False:
+        pytest.skip("one bench is enough: the same code path on each")
+    tune = served.labctl("tune", "--verify", "--hold", HOLD, "--json")
+    assert tune.returncode == 0, tune.stderr[-2000:]
+    row = next(r for r in json.loads(tune.stdout)["comparison"]
+               if r["controller"] == "tune (measured)")
+    step = served.labctl("step-test", "--step-deg", "90", "--hold", HOLD, "--json")
+    data = json.loads(step.stdout)
+    assert abs(data["final_error_counts"] - row["final_error_counts"]) <= 1.5
+    assert abs(row["final_error_counts"]) <= 2.0

@@ -164,7 +164,8 @@ def test_a_step_beyond_the_limits_saturates_without_windup(tuned) -> None:
     # 4 turns with |u| <= 0.4 and integral action: u rides the limit, and the clamped
     # integrator does not carry the rotor past the target the way an unclamped one does
     big = 8 * math.pi
-    loop = {**tuned["design"].loop, "ki": 0.2, "u_min": -0.4, "u_max": 0.4}
+    # the PID's anti-windup, without the settling law (its braking curve is not the point)
+    loop = {**tuned["design"].loop, "ki": 0.2, "u_min": -0.4, "u_max": 0.4, "rest_band": 0.0}
     clamp, _ = step_on(IDEAL_RING, tuned, {**loop, "antiwindup": 1}, steps=(big,),
                        hold_s=25.0)
     free, _ = step_on(IDEAL_RING, tuned, {**loop, "antiwindup": 0}, steps=(big,),
