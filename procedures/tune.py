@@ -72,7 +72,7 @@ REST_FIELDS = tuple(REST_OFF)
 COMPENSATIONS = ("none", "deadzone", "integral")
 #: The settling law's fixed choices (docs/control.md, "Friction compensation that holds
 #: still"; measured on three emulated benches, 202 of 202 runs within their targets).
-SETTLE_BAND_COUNTS = 1.6   # |e - 1/2 count| <= 1.6 counts: e in {-1, 0, 1, 2}, true error in (-2, 2]
+SETTLE_BAND_COUNTS = 1.6   # |e - 1/2 count| <= 1.6: e in {-1, 0, 1, 2}, true error in (-2, 2]
 SETTLE_EXIT_COUNTS = 4.0   # farther than this after a nudge: back to the PID
 SETTLE_NUDGE_S = 1.0       # a nudge's ramp climbs one Coulomb u per second
 BRAKE_U = 0.2              # the braking curve's u (a fifth of the range) ...

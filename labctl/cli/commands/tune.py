@@ -149,16 +149,20 @@ def _step_figure(stem: Path, fmt: str, result) -> list[Path]:
 
 
 def _print(result, files: list[Path]) -> None:
+    import math
+
     from labctl.cli.console import err
     from procedures.steptest import StepMetrics
     from procedures.tuning import format_metrics
 
     c = result.chosen
     lp = c.loop
+    law = (f", settling law: Coulomb u {lp['deadzone']:.3g}, rest within "
+           f"{lp['rest_band'] * result.model.cpr / (2 * math.pi):.2g} counts"
+           if lp.get("rest_band") else "")
     err.print(f"design: {c.compensation} at crossover {c.crossover_hz:.3g} Hz: kp "
               f"{lp['kp']:.4g}, ki {lp['ki']:.4g}, kd {lp['kd']:.4g}, d-filter "
-              f"{lp['d_filter_hz']:.3g} Hz, deadzone {lp['deadzone']:.3g} (band "
-              f"{lp['dz_band']:.2g})")
+              f"{lp['d_filter_hz']:.3g} Hz{law}")
     err.print(f"margins: gain {c.margins.gain_margin_db:.1f} dB, phase "
               f"{c.margins.phase_margin_deg:.1f} deg; worst over resonance +-20 % and the "
               f"gain range: {c.worst_gain_margin_db:.1f} dB, "
