@@ -94,7 +94,7 @@ def test_bench_info_json_and_off_on_the_builtin_emulated_bench(tmp_path) -> None
     data = json.loads(r.stdout)
     bench_id = load_bench_file(BUILTIN_BENCH).emulator.bench_id
     assert data["bench_id"] == bench_id == data["fpga"]["serial"]
-    assert data["emulated"] and data["fpga"]["protocol"] == "1.0"
+    assert data["emulated"] and data["fpga"]["protocol"] == "1.1"
     assert len(data["amplifiers"]["channels"]) == 3 and data["encoder"]["encoder_ok"]
     assert data["calibration"] is None
     assert "emulated bench" in r.stderr

@@ -643,7 +643,7 @@ def test_device_of_another_protocol_version_is_refused(board_link) -> None:
         return out
 
     board.handle = v2
-    with pytest.raises(HardwareError, match="speaks protocol 2.0; labctl speaks 1.0"):
+    with pytest.raises(HardwareError, match="speaks protocol 2.0; labctl speaks 1.1"):
         Fpga(t)
 
 

@@ -110,3 +110,17 @@ def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
     assert mv.returncode in (0, 4), mv.stderr
     moved = json.loads(mv.stdout)
     assert math.degrees(moved["final_rad"]) == pytest.approx(20, abs=10)
+    # a controller stored by an earlier labctl (1.0 dead-zone inversion, no rest band): refused
+    from labctl.core.benchstate import BenchState
+    from labctl.core.store.writer import RunStore
+
+    bench_id = next((out / "bench-state").glob("*.json")).stem
+    old = RunStore(out).create("tune", params={}, bench={}, bench_id=bench_id)
+    with old:
+        old.provide("controller", {"rate_hz": 1000.0, "kp": 0.75, "ki": 0.0, "kd": 0.78,
+                                   "d_filter_hz": 1.8, "deadzone": 0.054, "dz_band": 3e-4},
+                    state=BenchState(out, bench_id))
+    res = run_labctl("step-test", "--bench", str(bench), "--out", str(out), "--hold", "2")
+    assert res.returncode == 2 and "re-run `labctl tune`" in res.stderr
+    assert "re-run `labctl tune`" in run_labctl("move", "--by-deg", "5", "--bench", str(bench),
+                                                "--out", str(out)).stderr

@@ -165,7 +165,8 @@ def test_a_step_beyond_the_limits_saturates_without_windup(tuned) -> None:
     # integrator does not carry the rotor past the target the way an unclamped one does
     big = 8 * math.pi
     # the PID's anti-windup, without the settling law (its braking curve is not the point)
-    loop = {**tuned["design"].loop, "ki": 0.2, "u_min": -0.4, "u_max": 0.4, "rest_band": 0.0}
+    loop = {**tuned["design"].loop, "ki": 0.2, "u_min": -0.4, "u_max": 0.4, "rest_band": 0.0,
+            "deadzone": 0.0}
     clamp, _ = step_on(IDEAL_RING, tuned, {**loop, "antiwindup": 1}, steps=(big,),
                        hold_s=25.0)
     free, _ = step_on(IDEAL_RING, tuned, {**loop, "antiwindup": 0}, steps=(big,),
@@ -237,8 +238,9 @@ def test_cli_tune_stores_the_controller_and_verifies(tmp_path, tuned) -> None:
     data = json.loads(res.stdout)
     assert data["controller"]["kp"] > 0 and data["gain_margin_db"] >= 6.0
     assert "no friction fit" in " ".join(data["notes"])
+    # no friction fit: a PD, which stops short; the criteria are not what is tested here
     st = run_labctl("step-test", "--bench", str(bench), "--out", str(out), "--json", "--hold",
-                    "6")
+                    "6", "--max-error-counts", "1e6")
     assert st.returncode == 0, st.stderr
     assert "controller from" in json.loads(st.stdout)["gains_from"]
     assert json.loads(st.stdout)["gains"]["kp"] == pytest.approx(data["kp"])
