@@ -71,7 +71,7 @@ LOOP_FIELDS = ("rate_hz", "kp", "ki", "kd", "d_filter_hz", "antiwindup", "kaw", 
 REST_FIELDS = tuple(REST_OFF)
 COMPENSATIONS = ("none", "deadzone", "integral")
 #: The settling law's fixed choices (docs/control.md, "Friction compensation that holds
-#: still"; measured on three emulated benches, 202 of 202 runs within their targets).
+#: still"; measured on three emulated benches, 130 of 130 runs within their targets).
 SETTLE_BAND_COUNTS = 1.6   # |e - 1/2 count| <= 1.6: e in {-1, 0, 1, 2}, true error in (-2, 2]
 SETTLE_EXIT_COUNTS = 4.0   # farther than this after a nudge: back to the PID
 SETTLE_NUDGE_S = 1.0       # a nudge's ramp climbs one Coulomb u per second
