@@ -179,14 +179,24 @@ def test_settles_no_later_than_the_hand_tuned_pid(served: Served) -> None:
     assert settling() <= hand
 
 
-def test_tune_verify_is_what_step_test_then_measures(served: Served) -> None:
-    if served.file.parent.name.startswith("truth-builtin") is False:
-        pytest.skip("one bench is enough: the same code path on each")
-    tune = served.labctl("tune", "--verify", "--hold", HOLD, "--json")
-    assert tune.returncode == 0, tune.stderr[-2000:]
-    row = next(r for r in json.loads(tune.stdout)["comparison"]
+def test_tune_verify_is_what_step_test_then_measures(tmp_path: Path) -> None:
+    """`step-test` with the tuned gains, on a fresh emulator of the same bench and seed (every
+    command on an emulated bench starts one), reproduces what `tune --verify` measured."""
+    bench = tmp_path / "bench.toml"
+    bench.write_text(BUILTIN_BENCH.read_text())
+    out = tmp_path / "runs"
+
+    def labctl(*args: str):
+        res = run_labctl(*args, "--bench", str(bench), "--out", str(out), "--json",
+                         timeout=300)
+        assert res.returncode == 0, (args, res.stderr[-2000:])
+        return json.loads(res.stdout)
+
+    for args in (("calibrate", "--freq", str(FREQ), "--verify-points", "5"),
+                 ("sweep", "--points", "21"), ("tf",)):
+        labctl(*args)
+    row = next(r for r in labctl("tune", "--verify", "--hold", HOLD)["comparison"]
                if r["controller"] == "tune (measured)")
-    step = served.labctl("step-test", "--step-deg", "90", "--hold", HOLD, "--json")
-    data = json.loads(step.stdout)
+    data = labctl("step-test", "--step-deg", "90", "--hold", HOLD)
     assert abs(data["final_error_counts"] - row["final_error_counts"]) <= 1.5
     assert abs(row["final_error_counts"]) <= 2.0
