@@ -26,7 +26,7 @@ if TYPE_CHECKING:  # pragma: no cover - the same names, for the type checker
     from drivers.interface import Bench, BenchAmplifiers, BenchEncoder, BenchFpga
     from drivers.limits import Limits
     from drivers.looplaw import REST_OFF, LoopLaw
-    from drivers.protocol import DeviceError
+    from drivers.protocol import DeviceError, EndMode
     from drivers.transport import LinkError, PortBusyError
 
 #: Public name -> the module that defines it.
@@ -39,6 +39,7 @@ _HOME = {
     "BenchTerminated": "drivers.bench",
     "ControlPath": "drivers.fpga",
     "DeviceError": "drivers.protocol",
+    "EndMode": "drivers.protocol",
     "EncoderLog": "drivers.encoder",
     "Identity": "drivers.fpga",
     "Limits": "drivers.limits",
@@ -65,6 +66,7 @@ __all__ = [
     "BenchTerminated",
     "ControlPath",
     "DeviceError",
+    "EndMode",
     "EncoderLog",
     "Identity",
     "Limits",

@@ -97,15 +97,7 @@ class LoopLaw:
         if self.rest_in > 0.0:
             return self._tick_settle(e, theta, dref, extra)
         T = self.T
-        if self.aw == 1:
-            lu, ld = self.last_u, self.last_udz
-            if not ((lu >= self.u_hi and ld > self.u_hi and e > 0)
-                    or (lu <= self.u_lo and ld < self.u_lo and e < 0)):
-                self.integ += self.ki * e * T
-        else:
-            self.integ += self.ki * e * T
-            if self.aw == 2:
-                self.integ += self.kaw * (self.last_u - self.last_udz) * T
+        self._integrate(e)
         a = self.a
         self.deriv = a * self.deriv - (1.0 - a) * self.kd * (theta - self.theta_prev) / T
         self.theta_prev = theta
@@ -116,8 +108,9 @@ class LoopLaw:
         self.last_u, self.last_udz = u, u_dz
         return u
 
-    def _pid(self, e: float, theta: float, dref: float, extra: float) -> float:
-        """PID + Coulomb feed-forward ``deadzone sign(e)`` (the MOVE state), u."""
+    def _integrate(self, e: float) -> None:
+        """The integrator's tick with the anti-windup of ``antiwindup`` (docs/protocol.md
+        0x20), shared by the 1.0 law and the settling law's MOVE state."""
         T = self.T
         if self.aw == 1:
             lu, ld = self.last_u, self.last_udz
@@ -128,6 +121,10 @@ class LoopLaw:
             self.integ += self.ki * e * T
             if self.aw == 2:
                 self.integ += self.kaw * (self.last_u - self.last_udz) * T
+
+    def _pid(self, e: float, theta: float, dref: float, extra: float) -> float:
+        """PID + Coulomb feed-forward ``deadzone sign(e)`` (the MOVE state), u."""
+        self._integrate(e)
         u_raw = self.kp * e + self.integ + self.deriv + self.kff * dref + self.bias + extra
         u_dz = u_raw + (self.dzd if e > 0.0 else (-self.dzd if e < 0.0 else 0.0))
         u = self.u_lo if u_dz < self.u_lo else (self.u_hi if u_dz > self.u_hi else u_dz)

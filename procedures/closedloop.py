@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any
 
-from drivers import REST_OFF, LoopLog, LoopSettings, RestSettings
+from drivers import REST_OFF, EndMode, LoopLog, LoopSettings, RestSettings
 from labctl.core.errors import InputError
 from procedures.capture import energise
 
@@ -30,8 +30,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from drivers import Bench
     from labctl.core.benchstate import BenchState
 
-#: ``configure_rest.end_mode`` HOLD (docs/protocol.md 0x24)
-END_HOLD = 2
 #: the loop settings a controller entry may carry (``configure_loop`` + ``configure_rest``)
 LOOP_KEYS = tuple(f.name for f in fields(LoopSettings))
 REST_KEYS = tuple(REST_OFF)
@@ -96,7 +94,7 @@ def configure(bench: Bench, loop: Mapping[str, Any], *, settle_s: float = 0.0) -
     notes: list[str] = []
     if bench.fpga.has_loop_rest:
         bench.fpga.configure_loop(LoopSettings(**settings))
-        bench.fpga.configure_rest(RestSettings.from_loop(loop, end_mode=END_HOLD,
+        bench.fpga.configure_rest(RestSettings.from_loop(loop, end_mode=int(EndMode.HOLD),
                                                          settle_s=float(settle_s)))
         return LoopEnd("hold")
     if float(loop.get("rest_band", 0.0)) > 0 and float(settings.get("deadzone", 0.0)) > 0:

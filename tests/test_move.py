@@ -42,3 +42,14 @@ def test_validation_refuses_a_tolerance_below_one_count() -> None:
         MoveParams(1.0, timeout_s=0.0).validate(16384)
     with pytest.raises(InputError, match="finite"):
         MoveParams(math.nan).validate(16384)
+
+
+def test_cli_refuses_a_tolerance_below_one_count_and_leaves_no_run(tmp_path) -> None:
+    from .conftest import run_labctl
+
+    res = run_labctl("move", "--by-deg", "1", "--tolerance-deg", "0.001", "--out",
+                     str(tmp_path))
+    assert res.returncode == 2 and "below one encoder count" in res.stderr
+    assert "Traceback" not in res.stderr and not list(tmp_path.glob("*.h5"))
+    both = run_labctl("move", "--by-deg", "1", "--to-deg", "3", "--out", str(tmp_path))
+    assert both.returncode == 2 and "exactly one of --to-deg and --by-deg" in both.stderr

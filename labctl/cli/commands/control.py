@@ -195,10 +195,13 @@ def move_command(
     from procedures.move import move
 
     params = _move_params(to_deg, by_deg, absolute, timeout_s, tolerance_deg, hold)
-    recorded = {"value_rad": params.value_rad, "mode": params.mode, "hold": hold,
+
+    def recorded(bench, _state) -> dict:
+        params.validate(bench.fpga.encoder_cpr)      # refused: no run file is left
+        return {"value_rad": params.value_rad, "mode": params.mode, "hold": hold,
                 "timeout_s": timeout_s, "tolerance_rad": params.tolerance_rad}
+
     with bench_run(resolve_bench(bench_file), out, "move", recorded) as s:
-        params.validate(s.bench.fpga.encoder_cpr)
         loop, source = _loop_settings(s.bench, s.state, s.run, None, None, None, None, None)
         energise_calibrated(s.bench, s.state)
         res = move(s.bench, s.run, loop, params, say=lambda m: err.print(f"{m} ({source})"))
