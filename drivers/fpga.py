@@ -554,12 +554,17 @@ class Fpga(Device):
             time.sleep(pause)   # a poll interval; the device times the ramp itself
         self._ramp_from = self._drive.copy()
 
-    def ramp_to_zero(self, wait: bool = True) -> float:
-        """Ramp every amplitude to zero at the slew limit (phases kept where known)."""
+    def ramp_to_zero(self, wait: bool = True, ramp_s: float | None = None) -> float:
+        """Ramp every amplitude to zero (phases kept where known) over ``ramp_s`` (s;
+        default and at least: the shortest the slew limit allows)."""
         n = self.n_channels
         phases = self.path.at(self._u)[1] if (self._mode == P.DriveMode.PATH and self.path) \
             else np.zeros(n)
-        return self.set_drive(np.zeros(n), phases, wait=wait)
+        if ramp_s is not None and self._outputs_on:
+            worst = np.maximum(np.abs(self._drive), np.abs(self._ramp_from))
+            ramp_s = max(float(ramp_s),
+                         float(np.max(worst, initial=0.0)) / self.limits.max_slew_per_s)
+        return self.set_drive(np.zeros(n), phases, ramp_s=ramp_s, wait=wait)
 
     def ramp_down_from_worst(self) -> float:
         """Ramp to zero (waiting for the device) from the largest drive it may output: in

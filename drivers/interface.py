@@ -49,8 +49,9 @@ class BenchFpga(Protocol):
         """Every channel's amplitude (fraction of full scale) and phase (rad), device-ramped
         at the slew limit; returns the ramp time, s."""
 
-    def ramp_to_zero(self, wait: bool = True) -> float:
-        """Ramp every amplitude to zero at the slew limit; returns the ramp time, s."""
+    def ramp_to_zero(self, wait: bool = True, ramp_s: float | None = None) -> float:
+        """Ramp every amplitude to zero, over ``ramp_s`` (s; default the shortest the slew
+        limit allows); returns the ramp time, s."""
 
     def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
         """Build a calibration's control path and load it."""

@@ -141,14 +141,26 @@ class Lasting:
     waited_s: float
 
 
+#: How long the drive takes to go off at the end, s. The rotor lands when the film collapses,
+#: and the twist its compliant hub has at that moment stays (the disk is grabbed by the
+#: contact, the hub by the bearing): a fast ramp leaves a transient travelling wave in the
+#: ring's doublet while the amplitudes fall. Measured through the emulator's truth (disk and
+#: encoder shift from rest to landed, counts; built-in bench / a bench whose encoder sits near
+#: the disk): the slew-limited ramp (~0.1 s) disk +0.47 / +0.49, encoder +0.07 / +0.45;
+#: outputs off at once +0.10 / +0.10, +0.015 / +0.09; a 2 s ramp -0.05 / -0.05, -0.007 /
+#: -0.044; 3 s -0.03 / -0.03.
+LAND_S = 2.0
+
+
 def lasting_position(bench: Bench, *, still_s: float = 0.5, timeout_s: float = 5.0,
-                     poll_s: float = 0.02) -> Lasting:
-    """Switch the drive off (ramped) and read the encoder once the rotor has stopped.
+                     poll_s: float = 0.02, land_s: float = LAND_S) -> Lasting:
+    """Switch the drive off, ramped over ``land_s`` (s), and read the encoder once the rotor
+    has stopped.
 
     The rotor is still when its count has not changed for ``still_s`` (s); after
     ``timeout_s`` the reading is taken anyway with ``settled`` False.
     """
-    bench.fpga.ramp_to_zero()
+    bench.fpga.ramp_to_zero(ramp_s=land_s)
     bench.fpga.output_enable(False)
     return wait_still(bench, still_s=still_s, timeout_s=timeout_s, poll_s=poll_s)
 

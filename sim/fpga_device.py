@@ -129,6 +129,7 @@ class Device:
         self._op_counter = 0
         self._events: list[bytes] = []
         self.last_counts = self.plant.encoder_counts()
+        self.truth_trace: list[tuple[float, float, float, float]] | None = None
         self.stats: dict[str, int] = {"requests": 0, "errors": 0, "ops": 0}
 
     # ================================================================== time

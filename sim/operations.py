@@ -107,6 +107,9 @@ class Host(Protocol):
     u: float
     #: the last encoder reading, counts (held while the signal is lost)
     last_counts: int
+    #: ground-truth samples (plant time s, encoder angle rad, disk angle rad, u), one per
+    #: logged loop record, when a test asks for them (None: not recorded); never on the wire
+    truth_trace: list[tuple[float, float, float, float]] | None
 
     def ramp_step(self) -> None:
         """Advance a running ``set_drive`` ramp to the present time."""
@@ -271,6 +274,7 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
     op.extra["ticker"] = ticker
     t0 = plant.t
     data = op.data
+    trace = host.truth_trace
     ref_c = float(cr[0])
     for i in range(ticks):
         t = i * T
@@ -302,12 +306,16 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
             return
         if i % every == 0:
             data.append((ns(t0 + t), int(round(ref_c)), counts, u))
+            if trace is not None:
+                trace.append((plant.t, plant.encoder_angle, plant.th1, u))
         op.extra["ref_counts"] = ref_c
         if settle_ticks and t >= t_last:
             rested = rested + 1 if ticker.law.resting else 0
             if rested >= settle_ticks:
                 if i % every:
                     data.append((ns(t0 + t), int(round(ref_c)), counts, u))
+                    if trace is not None:
+                        trace.append((plant.t, plant.encoder_angle, plant.th1, u))
                 ticker.step()
                 return
         ticker.step()

@@ -134,3 +134,28 @@ def test_a_1_0_firmware_is_ended_by_the_host(bench_on) -> None:
         bench.fpga.ramp_to_u(0.0)
         run_closed(bench, [(0.0, 0.0), (0.05, 0.0), (0.05, 0.2)], 0.6, end, relative=True)
         assert h.truth()["drive"]["u"] == 0.0           # zeroed before the log was read
+
+
+BENCH_B = "\n[emulator.torsion]\npole_freq_Hz = 3.7\nzero_freq_Hz = 3.2\n"
+
+
+@pytest.mark.parametrize("land_s, bound", [(0.0, None), (2.0, 0.08)])
+def test_the_drive_goes_off_slowly_enough_for_the_rotor_to_land_in_place(
+        bench_on, land_s: float, bound: float | None) -> None:
+    """A drive switched off at the slew limit leaves a transient travelling wave in the
+    ring as it falls; the twist it gives the disk at touchdown stays. On bench B the encoder
+    sees the disk: the slew-limited ramp moves it ~0.45 counts, the 2 s ramp < 0.08."""
+    with bench_on(BENCH_B) as (bench, h):
+        bench.fpga.ramp_to_u(0.0)
+        time.sleep(1.5)              # lift-off rings the hub's twist out; the film holds none
+        before = angle_counts(h)
+        t0 = time.monotonic()
+        final = lasting_position(bench, land_s=land_s)
+        took = time.monotonic() - t0
+        shift = angle_counts(h) - before
+    assert not h.truth()["outputs_enabled"] and final.settled
+    if bound is None:
+        assert abs(shift) > 0.2, shift         # the fast ramp's shift: what LAND_S avoids
+    else:
+        assert abs(shift) < bound, shift
+        assert took >= land_s

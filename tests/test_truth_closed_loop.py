@@ -3,12 +3,17 @@
 Each bench is served in-process on TCP, as a real bench would be (a bench file with
 ``[ports]``); the real CLI runs against it as a subprocess (calibrate, sweep, tf, tune, then
 step-test and move); the emulator's ground truth is read at least 1 s after each command has
-ended. What the command printed is what is judged; the truth is the judge.
+ended, and during a step test at every record the loop logs (the emulator's truth trace,
+which no procedure can reach). What the command printed is what is judged; the truth is the
+judge.
 
 Benches: the built-in one (torsional poles 3.7 Hz, zeros above them at 8 Hz), "A" (poles
 near 2.5 Hz, zeros above), "B" (zeros below the poles). The encoder's true error is allowed 2
-counts; the disk's (which the encoder does not see: it reads the hub side of the torsional
-compliance) 2 counts plus the twist the bearing's stiction can hold, stiction / k_t.
+counts plus the landing shift (LANDING); the disk's (which the encoder sees only in part: it
+reads a point along the torsional compliance, (1 - beta) disk + beta hub) as much plus the
+twist the bearing's stiction can hold, stiction / k_t (1.2 counts on B, 2.7 on A, computed
+from the planted values). Holding still: the true encoder angle within 1 count peak to peak
+over the last 5 s of the hold, u never changing sign there, and before the step.
 """
 
 from __future__ import annotations
@@ -34,10 +39,14 @@ BENCHES = {
     "B": "\n[emulator.torsion]\npole_freq_Hz = 3.7\nzero_freq_Hz = 3.2\n",
 }
 FREQ = 28035.0        # the built-in ring's resonance (labctl resonance finds it)
-#: the rotor's shift as the drive ramps down and it lands (the path's residual torque at
-#: u = 0 while the gap closes): measured 0.02-0.07 counts, after the loop has let go
+#: the rotor's shift while the drive ramps off and it lands (the twist of its compliant hub
+#: at touchdown stays): <= 0.08 counts measured with the 2 s landing ramp
+#: (procedures.closedloop.LAND_S; benchmarks/closed_loop_truth.py), on top of the rest band
 LANDING = 0.1
-HOLD = "12"
+#: long enough for the disk of bench B, which the encoder sees and which rings on its hub
+#: for seconds after the rotor stops, to be still in the last 5 s after a 180 deg step
+HOLD = "15"
+PRE = "0.5"
 COUNT = 2 * math.pi / 16384
 
 
@@ -81,6 +90,23 @@ class Served:
     def truth(self) -> dict:
         return self.handle.truth()
 
+    def traced(self, *args: str):
+        """``labctl(*args)`` with the ground truth sampled at every logged loop record:
+        (result, array of (plant time s, encoder angle rad, disk angle rad, u))."""
+        def arm(d):
+            d.truth_trace = []
+
+        def take(d):
+            out, d.truth_trace = d.truth_trace, None
+            return out
+
+        self.handle.call(arm)
+        try:
+            res = self.labctl(*args)
+        finally:
+            trace = self.handle.call(take)
+        return res, np.asarray(trace, float).reshape(-1, 4)
+
     def twist_counts(self) -> float:
         """The disk-hub twist the bearing's stiction can hold, counts."""
         return self.params["stiction"] / self.params["k_t"] / COUNT
@@ -107,11 +133,10 @@ def encoder_counts(truth: dict) -> float:
 
 @pytest.mark.parametrize("steps", ["10", "90", "180", "90,-45"])
 def test_step_test_reports_where_the_rotor_ends(served: Served, steps: str) -> None:
-    if steps == "90" and not served.file.parent.name.startswith("truth-builtin"):
-        pytest.skip("the planted benches' 90 deg step is the first step of 90,-45 (time)")
     before = served.truth()
     assert abs(before["speed_rad_s"]) < 1e-6 and not before["outputs_enabled"]
-    res = served.labctl("step-test", "--step-deg", steps, "--hold", HOLD, "--json")
+    res, trace = served.traced("step-test", "--step-deg", steps, "--hold", HOLD, "--pre",
+                               PRE, "--json")
     data = json.loads(res.stdout)
     after = served.truth()
     # the state has settled: outputs off, rotor still
@@ -126,15 +151,20 @@ def test_step_test_reports_where_the_rotor_ends(served: Served, steps: str) -> N
     assert data["settled"] and data["criteria"]["passed"] and res.returncode == 0
     assert all(s["overshoot_pct"] <= 10.0 for s in data["steps"])
     assert all(s["settling_time_s"] is not None for s in data["steps"])
-    assert data["pre_step_swing_counts"] <= 1.0
     assert len(data["steps"]) == len(steps.split(","))
-    # holding still: over the last 5 s of the hold the encoder moves at most a count and u
-    # never changes sign (the loop log, the encoder's own counts)
-    log = open_run(data["run_file"]).data("loop_log")
-    tail = log["t"] >= log["t"][-1] - 5.0
-    assert np.ptp(log["position"][tail]) <= 1.0 * COUNT + 1e-12
-    u = log["u"][tail]
+    # the truth, sampled at every loop record: still before the step (the reported swing
+    # too), and holding still over the last 5 s of the hold: the true encoder angle within
+    # a count peak to peak, u never changing sign
+    t = trace[:, 0] - trace[0, 0]
+    pre = t < float(PRE)
+    assert np.ptp(trace[pre, 1]) <= COUNT and data["pre_step_swing_counts"] <= 1.0
+    tail = t >= t[-1] - 5.0
+    assert t[-1] >= (float(PRE) + float(HOLD) * len(steps.split(","))) - 0.05
+    assert np.ptp(trace[tail, 1]) <= COUNT, np.ptp(trace[tail, 1]) / COUNT
+    u = trace[tail, 3]
     assert not (np.any(u > 1e-12) and np.any(u < -1e-12)), (u.min(), u.max())
+    log = open_run(data["run_file"]).data("loop_log")        # the log is the device's u
+    assert np.allclose(log["u"][-len(u):], u)
     # the reference is absolute: where the rotor was plus the steps
     start = math.floor(before["angle_rad"] / COUNT)
     total = sum(round(math.radians(float(v)) / COUNT) for v in steps.split(","))

@@ -59,8 +59,8 @@ class FakeFpga:
         self.drive = ([float(a) for a in amplitudes], [float(p) for p in phases_rad])
         return 0.0
 
-    def ramp_to_zero(self, wait: bool = True) -> float:
-        return self.set_drive([0.0] * 3, [0.0] * 3)
+    def ramp_to_zero(self, wait: bool = True, ramp_s: float | None = None) -> float:
+        return self.set_drive([0.0] * 3, [0.0] * 3, ramp_s=ramp_s)
 
     def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
         path = ControlPath.from_calibration(cal, 3, source=source)
