@@ -267,7 +267,8 @@ def resume_state(record: Any, bench_id: str | None = None
     ------
     InputError
         Not a sweep, finished successfully, still running, another bench, or points that do
-        not follow its own grid.
+        not follow its own grid. A sweep whose every point is measured (killed before its
+        fits) is accepted: resuming it measures nothing and finishes it.
     """
     name = record.path.name
     if record.procedure != "sweep":
@@ -293,9 +294,8 @@ def resume_state(record: Any, bench_id: str | None = None
                 and np.array_equal(np.asarray(data["index"]), np.arange(n))):
             raise InputError(f"--resume {name}: its points do not follow its own grid",
                              hint="the file may be damaged; start a new sweep")
-    if n == len(sched):
-        raise InputError(f"--resume {name}: every point of its grid is measured",
-                         hint="start a new sweep")
+    # n == len(sched) is a sweep killed after its last point: resuming it copies the points
+    # and produces what the kill prevented (fits, figures, bench state), driving nothing
     return params, {k: np.asarray(v) for k, v in data.items()} if n else {}
 
 
@@ -353,6 +353,8 @@ def sweep(bench: Bench, run: RunSink, params: SweepParams,
                             t=log.t_s, counts=log.counts)
         return rec
 
+    if start == len(sched):  # every point measured: nothing to drive
+        return {c: np.array([r[c] for r in rows]) for c in POINT_COLUMNS}
     bench.fpga.frequency_hz = params.freq_hz
     try:
         energise(bench)

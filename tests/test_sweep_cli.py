@@ -7,6 +7,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
 
 from labctl.core.benchstate import BenchState
 from labctl.core.config import parse_bench
@@ -79,7 +80,9 @@ def test_nominal_sweep_outputs_and_bench_state(tmp_path: Path) -> None:
     assert again.returncode == 2 and "nothing to resume" in again.stderr
 
 
-def test_cli_resumes_an_aborted_sweep(tmp_path: Path) -> None:
+@pytest.mark.parametrize("done", [3, 7])
+def test_cli_resumes_an_aborted_sweep(tmp_path: Path, done: int) -> None:
+    """Resumed after 3 of 7 points, or after all 7 (killed before the fits: issue 14)."""
     bench = _bench(tmp_path)
     out = tmp_path / "r"
     params = SweepParams(points=7, freq_hz=28000.0, window_s=0.5)
@@ -92,7 +95,7 @@ def test_cli_resumes_an_aborted_sweep(tmp_path: Path) -> None:
 
         def fault(_msg: str) -> None:
             n[0] += 1
-            if n[0] == 3:
+            if n[0] == done:
                 raise KeyboardInterrupt
 
         try:
@@ -105,7 +108,11 @@ def test_cli_resumes_an_aborted_sweep(tmp_path: Path) -> None:
                      str(run.path), "--json")
     assert res.returncode == 0, res.stderr
     data = json.loads(res.stdout)
-    assert data["points"] == 7 and data["resumed_points"] == 3
+    assert data["points"] == 7 and data["resumed_points"] == done
+    assert all(Path(f).exists() for f in data["figures"]) and data["friction_stored"]
+    bench_id = parse_bench(bench.read_text(), "b").emulator.bench_id
+    entry = BenchState(out, bench_id).get("friction")
+    assert entry is not None and Path(entry["source"]).name == Path(data["run_file"]).name
     rec = open_run(data["run_file"])
     assert rec.links["resumed_from"].name == run.path.name
     pts = rec.data("points")
