@@ -6,6 +6,7 @@ so a reader can re-plot it in their own tool. Phases are plotted in units of pi,
 
 from __future__ import annotations
 
+import contextlib
 import csv
 from collections.abc import Sequence
 from pathlib import Path
@@ -62,9 +63,32 @@ def save(fig: Any, stem: Path, fmt: str, header: Sequence[str],
     plt = pyplot()
     fig.tight_layout()
     out = with_ext(stem, fmt)
-    fig.savefig(out)
-    plt.close(fig)
-    return [out, write_csv(with_ext(stem, "csv"), header, columns, comment=comment)]
+    try:
+        _written(out, lambda: fig.savefig(out))
+    finally:
+        plt.close(fig)
+    csv_path = with_ext(stem, "csv")
+    _written(csv_path, lambda: write_csv(csv_path, header, columns, comment=comment))
+    return [out, csv_path]
+
+
+def _written(path: Path, write: Any) -> None:
+    """Run ``write()`` of ``path``; a disk that refuses it is a StorageError naming the path.
+
+    A half-written figure is removed: a truncated PNG next to the run would look like data.
+    """
+    from labctl.core.errors import STORAGE_ERRNOS, StorageError
+
+    try:
+        write()
+    except OSError as exc:
+        if exc.errno not in STORAGE_ERRNOS:
+            raise
+        with contextlib.suppress(OSError):
+            path.unlink()
+        raise StorageError(f"cannot write {path}: {exc.strerror}",
+                           hint="free disk space; the run file keeps the measured points") \
+            from None
 
 
 def phase_map(stem: Path, fmt: str, phi2: np.ndarray, phi3: np.ndarray, values: np.ndarray,

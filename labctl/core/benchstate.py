@@ -35,7 +35,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from labctl.core.errors import InputError
+from labctl.core.errors import STORAGE_ERRNOS, InputError, StorageError
 from labctl.core.jsonable import to_jsonable
 
 STATE_SCHEMA_VERSION = 1
@@ -246,6 +246,9 @@ class BenchState:
                 data["entries"][role] = entry
                 self._write(data)
         except OSError as exc:
+            if exc.errno in STORAGE_ERRNOS:
+                raise StorageError(f"bench state {self.path}: cannot write it "
+                                   f"({exc.strerror})", hint="free disk space") from None
             raise InputError(f"bench state {self.path}: cannot write it ({exc})",
                              hint="check that the --out directory is writable") from None
         return self._present(entry)

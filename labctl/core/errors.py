@@ -2,22 +2,28 @@
 
 Exit codes (fixed; scripts rely on them):
 
-====  =========================================================
+====  ===============================================================================
 0     success
 2     bad input or configuration (:class:`InputError`)
-3     hardware or link fault (:class:`HardwareError`)
+3     hardware, link or storage fault (:class:`HardwareError`, :class:`StorageError`)
 4     the run finished but missed its own criterion (:class:`CriterionNotMet`)
 130   interrupted (Ctrl-C / SIGINT)
-====  =========================================================
+====  ===============================================================================
 """
 
 from __future__ import annotations
+
+import errno
 
 EXIT_OK = 0
 EXIT_INPUT = 2
 EXIT_HARDWARE = 3
 EXIT_CRITERION = 4
 EXIT_INTERRUPTED = 130
+
+#: errno values that mean "the storage cannot take this write" (full, size limit, quota,
+#: read-only, I/O error), as opposed to a bad path: exit 3, not 2.
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EIO, errno.EROFS})
 
 
 class LabctlError(Exception):
@@ -62,3 +68,12 @@ class CriterionNotMet(LabctlError):
     """The run completed but missed its own acceptance criterion. Exit code 4."""
 
     exit_code = EXIT_CRITERION
+
+
+class StorageError(LabctlError):
+    """The disk cannot take a write (full, file-size limit, read-only, I/O error). Exit code 3.
+
+    The message names the file; what was written before the error is kept.
+    """
+
+    exit_code = EXIT_HARDWARE

@@ -9,7 +9,7 @@ from typing import Any, TypeVar
 
 import typer
 
-from labctl.core.errors import EXIT_INTERRUPTED, LabctlError
+from labctl.core.errors import EXIT_HARDWARE, EXIT_INTERRUPTED, STORAGE_ERRNOS, LabctlError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -41,14 +41,31 @@ def guarded(func: F) -> F:
             raise typer.Exit(EXIT_INTERRUPTED) from None
         except (typer.Exit, typer.Abort, SystemExit):
             raise
-        except Exception as exc:  # an internal error: say so plainly, keep the trace on demand
-            if state["debug"]:
-                err.print_exception()
-            err.print(
-                f"[red]internal error:[/red] {type(exc).__name__}: {escape(str(exc))}\n"
-                "  This is a bug in labctl; run again with --debug for the traceback.",
-                soft_wrap=True,
-            )
-            raise typer.Exit(1) from None
+        except OSError as exc:
+            if exc.errno not in STORAGE_ERRNOS:
+                return _internal(exc)
+            # a full disk anywhere (a figure, a table): a storage fault, not a bug
+            where = f" {exc.filename}" if exc.filename else ""
+            err.print(f"[red]error:[/red] cannot write{escape(where)}: "
+                      f"{escape(exc.strerror or str(exc))}", highlight=False, soft_wrap=True)
+            raise typer.Exit(EXIT_HARDWARE) from None
+        except Exception as exc:
+            return _internal(exc)
 
     return wrapper  # type: ignore[return-value]
+
+
+def _internal(exc: Exception) -> None:
+    """An internal error: say so plainly, keep the trace on demand; exit 1."""
+    from rich.markup import escape
+
+    from labctl.cli.console import err
+
+    if state["debug"]:
+        err.print_exception()
+    err.print(
+        f"[red]internal error:[/red] {type(exc).__name__}: {escape(str(exc))}\n"
+        "  This is a bug in labctl; run again with --debug for the traceback.",
+        soft_wrap=True,
+    )
+    raise typer.Exit(1) from None

@@ -1,4 +1,4 @@
-"""``labctl runs list [DIR]`` and ``labctl runs show RUN``: what the run files say.
+"""``labctl runs list [DIR]``, ``labctl runs show RUN``, ``labctl runs repair RUN``.
 
 Top level imports only typer and the standard library (start-up time); h5py, numpy and rich
 are imported inside the command bodies.
@@ -192,6 +192,27 @@ def show(
         err.print(_data_table(rec))
     for note in rec.notes:
         err.print(f"[yellow]note:[/] {_esc(note, 500)}")
+
+
+@app.command("repair")
+@guarded
+def repair(
+    run: Path = typer.Argument(..., help="The run file (.h5).", show_default=False),
+) -> None:
+    """Make a run file that a failed write (a full disk) left truncated readable again."""
+    from labctl.cli.console import err
+    from labctl.core.store.repair import repair_run
+
+    fix = repair_run(run)
+    rec = fix.record
+    points = {name: rec.points(name) for name in rec.groups()}
+    if fix.repaired:
+        cut = "".join(f"; '{k}' cut to {v} points (the failed write's point was not whole)"
+                      for k, v in fix.cut.items())
+        err.print(f"repaired {run}: extended from {fix.size_before} to {fix.size_after} "
+                  f"bytes; status {_status(rec.status)}, points {points or 'none'}{cut}")
+    else:
+        err.print(f"{run} opens as it is (status {_status(rec.status)}); nothing to repair")
 
 
 def _provenance(rec: Any) -> list[tuple[str, str]]:

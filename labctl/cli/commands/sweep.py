@@ -111,8 +111,9 @@ def sweep_command(
 
 
 def _interruptible(s: Any, *args: Any) -> dict[str, Any]:
-    """:func:`_run`, saying how to continue the sweep on Ctrl-C."""
+    """:func:`_run`, saying how to continue the sweep on Ctrl-C or a full disk."""
     from labctl.cli.console import err
+    from labctl.core.errors import StorageError
 
     try:
         return _run(s, *args)
@@ -120,6 +121,11 @@ def _interruptible(s: Any, *args: Any) -> dict[str, Any]:
         err.print(f"[yellow]sweep interrupted[/yellow]: {s.run.path} keeps the completed "
                   f"points; continue with `labctl sweep --resume {s.run.path}`")
         raise
+    except StorageError as exc:
+        first = exc.hint if "repair" in (exc.hint or "") else \
+            "free disk space (or raise the limit)"
+        raise StorageError(exc.message, hint=f"{first}; then `labctl sweep --resume "
+                           f"{s.run.path}` continues the sweep") from None
 
 
 def _resumed(resume: Path, nominal: bool, calibration: Path | None) -> tuple[Any, Any, bool,

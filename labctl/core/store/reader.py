@@ -531,8 +531,10 @@ def open_run(path: str | os.PathLike[str]) -> RunRecord:
                              message=f"a live process is writing this run; could not read it "
                              f"yet ({type(exc).__name__}: {exc})",
                              start_utc=stamp_time(p.name))
+        truncated = "truncated file" in str(exc)
         raise InputError(f"{p}: HDF5 cannot read this file ({type(exc).__name__}: {exc})",
-                         hint="the file may be truncated or damaged") from None
+                         hint=f"a failed write cut it short: `labctl runs repair {p}`"
+                         if truncated else "the file may be truncated or damaged") from None
 
 
 def list_runs(directory: str | os.PathLike[str]) -> list[RunRecord]:

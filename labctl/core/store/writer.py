@@ -16,14 +16,14 @@ import signal
 import sys
 import threading
 import weakref
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, overload
 
 from labctl import __version__
 from labctl.core.benchstate import BenchState, check_role
-from labctl.core.errors import InputError, LabctlError
+from labctl.core.errors import STORAGE_ERRNOS, InputError, LabctlError, StorageError
 from labctl.core.jsonable import to_jsonable
 from labctl.core.store.hdf5 import (
     LIVE_PATHS,
@@ -41,6 +41,12 @@ from labctl.core.store.hdf5 import (
     text_dataset,
 )
 from labctl.core.store.reader import RunRecord, entry_from_run, list_runs
+from labctl.core.store.space import (
+    abandon,
+    check_room,
+    file_size,
+    is_storage_failure,
+)
 
 __all__ = ["Run", "RunAborted", "RunStore", "Stream"]
 
@@ -160,14 +166,36 @@ class Stream:
             raise ValueError(f"{where}: per-point shape {tuple(got)} != {col.shape}")
         return arr.astype(col.dtype, copy=False)
 
-    def _dataset(self, col: _Column) -> Any:
+    @staticmethod
+    def _row_bytes(col: _Column) -> int:
         import numpy as np
 
+        return max(1, col.dtype.itemsize * int(np.prod(col.shape or (), dtype=np.int64)))
+
+    def _chunk_rows(self, col: _Column) -> int:
+        return int(max(1, min(1024, 65536 // self._row_bytes(col))))
+
+    def _growth(self, rows: Mapping[str, Any], m: int) -> int:
+        """Bytes appending ``m`` points adds to the file: the chunks rows n..n+m-1 open.
+
+        Points are appended in order, so the chunk of row n-1 is already allocated and
+        HDF5 allocates whole chunks (fill value included) as rows first reach them.
+        """
+        total = 0
+        for k in rows:
+            col = self._cols[k]
+            c = self._chunk_rows(col)
+            new_chunks = -(-(self._n + m) // c) - -(-self._n // c)
+            # each new chunk also gets an entry in the column's chunk index (B-tree nodes)
+            total += new_chunks * (c * self._row_bytes(col) + 4096)
+        return total
+
+    def _dataset(self, col: _Column) -> Any:
         if col.ds is None:
             shape = col.shape or ()
-            row_bytes = max(1, col.dtype.itemsize * int(np.prod(shape, dtype=np.int64)))
-            rows = int(max(1, min(1024, 65536 // row_bytes)))
-            fill = {"f": np.nan, "c": complex(np.nan, np.nan)}.get(col.dtype.kind)
+            rows = self._chunk_rows(col)
+            nan = float("nan")
+            fill = {"f": nan, "c": complex(nan, nan)}.get(col.dtype.kind)
             col.ds = self._group.create_dataset(
                 col.name, shape=(self._n, *shape), maxshape=(None, *shape), dtype=col.dtype,
                 chunks=(rows, *shape), fillvalue=fill)
@@ -188,11 +216,12 @@ class Stream:
         self._check_keys(values)
         rows = {k: self._coerce(self._cols[k], v, batch=False) for k, v in values.items()}
         n = self._n
-        for name, row in rows.items():
-            ds = self._dataset(self._cols[name])
-            ds.resize(n + 1, axis=0)
-            ds[n] = row
-        self._commit(n + 1)
+        with self._run._writing(self._growth(rows, 1), f"point {n + 1} of '{self.name}'"):
+            for name, row in rows.items():
+                ds = self._dataset(self._cols[name])
+                ds.resize(n + 1, axis=0)
+                ds[n] = row
+            self._commit(n + 1)
         return self._n
 
     def append_many(self, values: Mapping[str, Any] | None = None, **kw: Any) -> int:
@@ -218,11 +247,13 @@ class Stream:
             return self._n
         rows = {k: self._coerce(self._cols[k], a, batch=True) for k, a in arrays.items()}
         n = self._n
-        for name, block in rows.items():
-            ds = self._dataset(self._cols[name])
-            ds.resize(n + m, axis=0)
-            ds[n:n + m] = block
-        self._commit(n + m)
+        with self._run._writing(self._growth(rows, m),
+                                f"points {n + 1}-{n + m} of '{self.name}'"):
+            for name, block in rows.items():
+                ds = self._dataset(self._cols[name])
+                ds.resize(n + m, axis=0)
+                ds[n:n + m] = block
+            self._commit(n + m)
         return self._n
 
     def _commit(self, n: int) -> None:
@@ -259,6 +290,7 @@ class Run:
         self._streams: dict[str, Stream] = {}
         self._old_sigterm: Any = None
         self._sigterm_installed = False
+        self._broken = ""  # why the file takes no more writes (a write into it failed)
 
     def __repr__(self) -> str:
         return f"<Run {self.path.name} {self._status}>"
@@ -280,6 +312,33 @@ class Run:
     def flush(self) -> None:
         """Write everything to the file now (done after every point and every group)."""
         self._file.flush()
+
+    @contextlib.contextmanager
+    def _writing(self, nbytes: int, what: str) -> Iterator[None]:
+        """A write of up to ``nbytes`` data bytes (``what``, in words) into the file.
+
+        Refused before anything is written when it may not fit with the close's reserve
+        (:mod:`labctl.core.store.space`); a failed HDF5 write inside it leaves the run
+        ``broken``: nothing more goes into the file, which is closed without writing.
+
+        Raises
+        ------
+        StorageError
+            Not enough room, or the write failed; the message names the file.
+        """
+        if self._broken:
+            raise StorageError(f"run file {self.path}: not writing {what}: {self._broken}")
+        check_room(self.path, file_size(self._file, self.path), nbytes, what)
+        try:
+            yield
+        except (OSError, RuntimeError) as exc:
+            if not is_storage_failure(exc):
+                raise
+            self._broken = f"writing {what} failed ({str(exc).splitlines()[0][:200]})"
+            raise StorageError(
+                f"run file {self.path}: {self._broken}",
+                hint=f"free disk space, then `labctl runs repair {self.path}` makes the points "
+                     "written before readable again") from None
 
     def _used_name(self, name: str, overwrite: bool) -> None:
         check_name(name, "NXdata group name")
@@ -333,6 +392,7 @@ class Run:
         if status not in ("success", "aborted", "failed"):
             raise ValueError(f"status must be success, aborted or failed, got {status!r}")
         self._restore_sigterm()
+        self._room_to_close(message or "")
         error: BaseException | None = None
         if status == "success":
             try:
@@ -349,6 +409,13 @@ class Run:
                 "duration", data=(end - self.start_utc).total_seconds())
             set_attr(ds, "units", "s")
             self._file.flush()
+        except (OSError, RuntimeError) as exc:
+            if not is_storage_failure(exc):
+                raise
+            abandon(self._file)  # closing normally after a failed write crashes HDF5
+            error = StorageError(f"run file {self.path}: writing its status failed "
+                                 f"({str(exc).splitlines()[0][:200]})",
+                                 hint="free disk space; the points written before are kept")
         finally:
             self._status = status
             self._message = message or ""
@@ -356,6 +423,33 @@ class Run:
             LIVE_PATHS.discard(str(self.path.resolve()))
         if error is not None:
             raise error
+
+    def _room_to_close(self, message: str) -> None:
+        """Return if the status can be written; else close the file without writing, raise.
+
+        Every write keeps a reserve for this, so it fails only when something else took the
+        space (or a write broke the file): the run then reads as ``incomplete``, with its
+        points, and the bench state is not changed.
+
+        Raises
+        ------
+        StorageError
+            No room for the status, or an earlier write failed.
+        """
+        try:
+            if not self._broken:
+                check_room(self.path, file_size(self._file, self.path),
+                           3 * len(message.encode()) + 16 * 1024, "the run's status",
+                           reserve=0, slack=0)
+                return
+        except StorageError as exc:
+            self._broken = str(exc)
+        self._status, self._message = "failed", self._broken
+        abandon(self._file)
+        LIVE_PATHS.discard(str(self.path.resolve()))
+        raise StorageError(f"run file {self.path}: its status was not written (it reads as "
+                           "incomplete): " + self._broken.removeprefix(f"run file {self.path}: "),
+                           hint="free disk space; the points written before are kept")
 
     # -- data ---------------------------------------------------------------------------------
     def write_nxdata(
@@ -437,28 +531,30 @@ class Run:
             if arr.dtype.kind not in "biufc":
                 raise TypeError(f"NXdata '{name}' dataset '{ds_name}': numeric data only, got "
                                 f"dtype {arr.dtype}")
-        self._used_name(name, overwrite)
-        g = self._entry.create_group(name, track_order=True)
-        set_attr(g, "NX_class", "NXdata")
-        set_attr(g, "signal", sig_name)
-        set_attr(g, "axes", str_array(axes_attr))
-        for ax_name, idx in indices.items():
-            set_attr(g, f"{ax_name}_indices", np.asarray(idx, dtype=np.int64))
-        if aux:
-            set_attr(g, "auxiliary_signals", str_array(aux))
-        for key, value in (attrs or {}).items():
-            attr = scalar_attr(value)
-            if attr is None:
-                raise TypeError(f"NXdata '{name}': attribute {key!r} must be a scalar")
-            set_attr(g, key, attr)
-        for ds_name, arr, units, _ in entries:
-            big = arr.size >= 4096 and arr.ndim >= 1
-            ds = g.create_dataset(ds_name, data=arr,
-                                  **({"compression": "gzip", "compression_opts": 4,
-                                      "shuffle": True} if big else {}))
-            set_attr(ds, "units", units)
-        self._maybe_default(name, default)
-        self.flush()
+        nbytes = sum(int(e[1].nbytes) * 101 // 100 + 4096 for e in entries)
+        with self._writing(nbytes, f"NXdata '{name}'"):
+            self._used_name(name, overwrite)
+            g = self._entry.create_group(name, track_order=True)
+            set_attr(g, "NX_class", "NXdata")
+            set_attr(g, "signal", sig_name)
+            set_attr(g, "axes", str_array(axes_attr))
+            for ax_name, idx in indices.items():
+                set_attr(g, f"{ax_name}_indices", np.asarray(idx, dtype=np.int64))
+            if aux:
+                set_attr(g, "auxiliary_signals", str_array(aux))
+            for key, value in (attrs or {}).items():
+                attr = scalar_attr(value)
+                if attr is None:
+                    raise TypeError(f"NXdata '{name}': attribute {key!r} must be a scalar")
+                set_attr(g, key, attr)
+            for ds_name, arr, units, _ in entries:
+                big = arr.size >= 4096 and arr.ndim >= 1
+                ds = g.create_dataset(ds_name, data=arr,
+                                      **({"compression": "gzip", "compression_opts": 4,
+                                          "shuffle": True} if big else {}))
+                set_attr(ds, "units", units)
+            self._maybe_default(name, default)
+            self.flush()
         return g.name
 
     def stream(
@@ -514,29 +610,30 @@ class Run:
             if wanted not in names:
                 raise ValueError(f"stream '{name}': '{wanted}' is not one of its columns "
                                  f"{names}")
-        self._used_name(name, overwrite=False)
-        g = self._entry.create_group(name, track_order=True)
-        set_attr(g, "NX_class", "NXdata")
-        set_attr(g, "signal", signal)
-        set_attr(g, "axes", str_array(list(axes) or ["."]))
-        for ax in axes:
-            set_attr(g, f"{ax}_indices", np.int64(0))
-        set_attr(g, "labctl_stream", np.int64(1))
-        set_attr(g, "columns", str_array(names))
-        set_attr(g, "column_units", json.dumps({c.name: c.units for c in cols}))
-        set_attr(g, "points", np.int64(0))
-        for key, value in (attrs or {}).items():
-            attr = scalar_attr(value)
-            if attr is None:
-                raise TypeError(f"stream '{name}': attribute {key!r} must be a scalar")
-            set_attr(g, key, attr)
-        s = Stream(self, g, cols, signal, list(axes))
-        self._streams[name] = s
-        for col in cols:  # a declared dtype lets the column exist before the first point
-            if col.dtype is not None:
-                s._dataset(col)
-        self._maybe_default(name, default)
-        self.flush()
+        with self._writing(4096 * (len(cols) + 1), f"stream '{name}'"):
+            self._used_name(name, overwrite=False)
+            g = self._entry.create_group(name, track_order=True)
+            set_attr(g, "NX_class", "NXdata")
+            set_attr(g, "signal", signal)
+            set_attr(g, "axes", str_array(list(axes) or ["."]))
+            for ax in axes:
+                set_attr(g, f"{ax}_indices", np.int64(0))
+            set_attr(g, "labctl_stream", np.int64(1))
+            set_attr(g, "columns", str_array(names))
+            set_attr(g, "column_units", json.dumps({c.name: c.units for c in cols}))
+            set_attr(g, "points", np.int64(0))
+            for key, value in (attrs or {}).items():
+                attr = scalar_attr(value)
+                if attr is None:
+                    raise TypeError(f"stream '{name}': attribute {key!r} must be a scalar")
+                set_attr(g, key, attr)
+            s = Stream(self, g, cols, signal, list(axes))
+            self._streams[name] = s
+            for col in cols:  # a declared dtype lets the column exist before the first point
+                if col.dtype is not None:
+                    s._dataset(col)
+            self._maybe_default(name, default)
+            self.flush()
         return s
 
     def _stream_column_created(self, s: Stream, col: _Column) -> None:
@@ -574,13 +671,15 @@ class Run:
         new = dict(results)
         if merge:
             new = {**self._results, **new}
-        g = _json_group(self._entry, "results", "NXcollection", new, "results")
-        if key is not None:
-            self._key_results = [str(k) for k in key]
-        if self._key_results:
-            set_attr(g, "key_results", json.dumps(self._key_results))
-        self._results = new
-        self.flush()
+        text = json.dumps(to_jsonable(new, "results"), allow_nan=False)
+        with self._writing(3 * len(text), "the run's results"):
+            g = _json_group(self._entry, "results", "NXcollection", new, "results")
+            if key is not None:
+                self._key_results = [str(k) for k in key]
+            if self._key_results:
+                set_attr(g, "key_results", json.dumps(self._key_results))
+            self._results = new
+            self.flush()
 
     def link(self, role: str, path: str | os.PathLike[str]) -> None:
         """Record that this run used run file ``path`` in ``role`` (e.g. ``"calibration"``).
@@ -593,14 +692,16 @@ class Run:
         target = Path(path).resolve()
         rel = _rel(target, self.path.parent.resolve())
         self._links[role] = {"path": rel, "absolute": str(target)}
-        g = self._entry.require_group("links")
-        set_attr(g, "NX_class", "NXcollection")
-        set_attr(g, "json", json.dumps(self._links))
-        set_attr(g, role, rel)
-        delete(g, role)
-        if target.suffix in (".h5", ".hdf5", ".nxs"):
-            g[role] = h5py_module().ExternalLink(rel, "/entry")
-        self.flush()
+        text = json.dumps(self._links)
+        with self._writing(3 * len(text) + 4096, f"link '{role}'"):
+            g = self._entry.require_group("links")
+            set_attr(g, "NX_class", "NXcollection")
+            set_attr(g, "json", text)
+            set_attr(g, role, rel)
+            delete(g, role)
+            if target.suffix in (".h5", ".hdf5", ".nxs"):
+                g[role] = h5py_module().ExternalLink(rel, "/entry")
+            self.flush()
 
     def add_file(self, path: str | os.PathLike[str], role: str = "figure") -> None:
         """Record a file written next to the run file (a figure, a CSV table...)."""
@@ -610,10 +711,12 @@ class Run:
         self._files = [f for f in self._files if f["absolute"] != str(target)]
         self._files.append({"role": str(role), "path": _rel(target, self.path.parent.resolve()),
                             "absolute": str(target)})
-        g = self._entry.require_group("files")
-        set_attr(g, "NX_class", "NXcollection")
-        set_attr(g, "json", json.dumps(self._files))
-        self.flush()
+        text = json.dumps(self._files)
+        with self._writing(3 * len(text), f"the record of file {target.name}"):
+            g = self._entry.require_group("files")
+            set_attr(g, "NX_class", "NXcollection")
+            set_attr(g, "json", text)
+            self.flush()
 
     def provide(self, role: str, value: Mapping[str, Any],
                 state: BenchState | None = None) -> None:
@@ -626,13 +729,15 @@ class Run:
         self._check_open()
         check_role(role)
         data = to_jsonable(dict(value), f"provides['{role}']")
-        g = self._entry.require_group("provides")
-        set_attr(g, "NX_class", "NXcollection")
-        text_dataset(g, role, json.dumps(data, allow_nan=False))
-        if state is not None:
-            self._pending_state = [p for p in self._pending_state if p[1] != role]
-            self._pending_state.append((state, role, dict(value)))
-        self.flush()
+        text = json.dumps(data, allow_nan=False)
+        with self._writing(2 * len(text), f"the run's {role}"):
+            g = self._entry.require_group("provides")
+            set_attr(g, "NX_class", "NXcollection")
+            text_dataset(g, role, text)
+            if state is not None:
+                self._pending_state = [p for p in self._pending_state if p[1] != role]
+                self._pending_state.append((state, role, dict(value)))
+            self.flush()
 
     @overload
     def use(self, role: str, state: BenchState | None,
@@ -794,6 +899,10 @@ class RunStore:
             raise InputError(f"--out {self.out_dir}: cannot create the directory "
                              f"({exc.strerror or exc})",
                              hint="choose another --out directory") from None
+        # provenance and the close's reserve must fit before the file exists
+        check_room(self.out_dir, 0, 3 * len(json.dumps(to_jsonable(
+            {"p": dict(params or {}), "b": dict(bench or {}), "a": argv}, "params")))
+            + 32 * 1024, "a new run file")  # measured: 13 KB of groups besides the JSON
         start = _utc_now()
         for _attempt in range(20):
             path = self.out_dir / f"{file_stamp(start)}-{procedure}-{secrets.token_hex(3)}.h5"
@@ -807,6 +916,10 @@ class RunStore:
             except OSError as exc:
                 if path.exists():
                     continue
+                if exc.errno in STORAGE_ERRNOS:
+                    raise StorageError(f"--out {self.out_dir}: cannot create a run file there "
+                                       f"({exc.strerror})",
+                                       hint="free disk space and run again") from None
                 raise InputError(f"--out {self.out_dir}: cannot create a run file there ({exc})",
                                  hint="check that the directory is writable") from None
         else:  # pragma: no cover - 20 collisions of 24 random bits within one millisecond
@@ -815,10 +928,18 @@ class RunStore:
             _init_file(f, path, procedure, start, params or {}, bench or {}, argv, seed,
                        bench_id, title)
             f.flush()
-        except BaseException:
-            f.close()
+        except BaseException as exc:
+            failed = isinstance(exc, (OSError, RuntimeError)) and is_storage_failure(exc)
+            if failed:
+                abandon(f)  # closing normally after a failed write crashes HDF5
+            else:
+                f.close()
             with contextlib.suppress(OSError):
                 path.unlink()
+            if failed:
+                raise StorageError(f"--out {self.out_dir}: writing a new run file failed "
+                                   f"({str(exc).splitlines()[0][:200]})",
+                                   hint="free disk space and run again") from None
             raise
         key = str(path.resolve())
         LIVE_PATHS.add(key)
