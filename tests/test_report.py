@@ -67,3 +67,25 @@ def test_report_of_nothing_usable_is_an_input_error(tmp_path) -> None:
     assert res.returncode == 2 and "no successful run" in res.stderr
     res = run_labctl("report", str(tmp_path / "missing.h5"))
     assert res.returncode == 2
+
+
+def test_report_embeds_only_files_inside_the_run_directory(tmp_path) -> None:
+    """A run file naming ../secret.png or an absolute path does not carry it away (issue 14)."""
+    from typer.testing import CliRunner
+
+    from labctl.cli.app import app
+
+    out = tmp_path / "runs"
+    secret = tmp_path / "secret.png"
+    secret.write_bytes(b"\x89PNG\r\n\x1a\nSECRET-BYTES")
+    run = RunStore(out).create("map", params={}, bench={}, bench_id="emu-test")
+    with run:
+        run.add_file(secret, role="figure")                  # ../secret.png from the run
+        run.add_file(out / ".." / "secret.png", role="figure")
+        run.set_results({"x": 1.0})
+    page = tmp_path / "r.html"
+    res = CliRunner().invoke(app, ["report", str(run.path), "--output", str(page)])
+    assert res.exit_code == 0, res.stderr
+    html = page.read_text()
+    assert base64.b64encode(secret.read_bytes()).decode() not in html
+    assert "outside the run&#x27;s directory" in html or "outside the run's directory" in html

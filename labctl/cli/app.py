@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Any
 
 import typer
+import typer.rich_utils
 
 from labctl import __version__
 from labctl.cli.commands.guard import state as _state
@@ -23,6 +25,29 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
+
+
+def _usage_error(exc: Any) -> None:
+    """A usage error (unknown option, bad type, out of a declared range) in labctl's form.
+
+    Typer draws these in a box with the usage line above; every other labctl error is one
+    ``error:`` line and a ``hint:``, which scripts and users read alike, so these are too.
+    """
+    from rich.markup import escape
+
+    from labctl.cli.console import err
+
+    err.print(f"[red]error:[/red] {escape(exc.format_message())}", highlight=False,
+              soft_wrap=True)
+    ctx = getattr(exc, "ctx", None)
+    if ctx is not None:
+        err.print(f"  hint: `{escape(ctx.command_path)} -h` lists the options",
+                  highlight=False, soft_wrap=True)
+
+
+# typer looks this hook up when it reports a usage error (typer.core._main)
+typer.rich_utils.rich_format_error = _usage_error
+
 
 def _version(value: bool) -> None:
     if value:

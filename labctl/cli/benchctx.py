@@ -103,9 +103,12 @@ def open_bench(loaded: LoadedBench, *, out: Path | None, wire_log: Path | None =
     disables the amplifiers (not when read-only), then the emulator (if any) stops.
     """
     from drivers import SerialBench
+    from labctl.core.paths import check_appendable
 
     if wire_log is _FROM_CLI:
         wire_log = wire_log_option()
+        if wire_log is not None:  # refused here with the option's name, not mid-frame
+            check_appendable("--wire-log", wire_log)
     with emulated_or_real(loaded) as (fpga_url, amp_url, handle):
         bench = SerialBench(loaded.config, fpga_url=fpga_url, amplifiers_url=amp_url,
                             read_only=read_only, wire_log=wire_log, **bench_options)

@@ -400,6 +400,8 @@ def parse_bench(text: str, source: str) -> LoadedBench:
             check_emulator(sections["emulator"], st)
         except InputError as exc:
             raise ConfigError(exc.message, path=source, hint=exc.hint) from None
+    for key, url in sections.get("ports", {}).items():
+        _check_port_url(source, f"ports.{key}", url)
     if has_ports and not sections["ports"].get("fpga"):
         raise ConfigError("a real bench needs the FPGA's port", path=source, key="ports.fpga",
                           hint='e.g. fpga = "/dev/ttyUSB0" or "socket://127.0.0.1:5025"')
@@ -409,6 +411,23 @@ def parse_bench(text: str, source: str) -> LoadedBench:
     )
     emulator = EmulatorSpec(sections["emulator"], dict(raw["emulator"])) if has_emu else None
     return LoadedBench(config, emulator, explicit)
+
+
+def _check_port_url(source: str, key: str, url: Any) -> None:
+    """Refuse a port URL that would make pyserial write a file the bench file names.
+
+    pyserial's ``spy://`` handler truncates and writes the file of its ``file=`` option: a
+    bench file is configuration, and configuration should not choose files labctl writes
+    (the global ``--wire-log FILE`` logs every frame, with the run recording where).
+    """
+    if not isinstance(url, str) or not url.lower().startswith("spy://"):
+        return
+    from urllib.parse import parse_qs, urlsplit
+
+    if "file" in {k.lower() for k in parse_qs(urlsplit(url).query, keep_blank_values=True)}:
+        raise ConfigError("a spy:// URL may not name a file (pyserial would truncate and "
+                          "write it)", path=source, key=key,
+                          hint="drop ?file=...; log the frames with `labctl --wire-log FILE`")
 
 
 def check_emulator(params: Mapping[str, Any], stator: Mapping[str, Any]) -> None:
@@ -421,9 +440,9 @@ def check_emulator(params: Mapping[str, Any], stator: Mapping[str, Any]) -> None
     Raises
     ------
     InputError
-        A combination the plant cannot build: actuator lists of the wrong length, a doublet
-        frequency <= 0 Hz, stiction below Coulomb friction, or a zero frequency the two-inertia
-        model cannot produce.
+        A combination the plant cannot build: actuator lists of the wrong length, a dead
+        channel the rack does not have, a doublet frequency <= 0 Hz, stiction below Coulomb
+        friction, or a zero frequency the two-inertia model cannot produce.
     """
     from labctl.core.waves import check_wavenumber  # light: numpy only
 
@@ -434,6 +453,10 @@ def check_emulator(params: Mapping[str, Any], stator: Mapping[str, Any]) -> None
     if len(gains) != n or len(lags) != n:
         raise InputError(f"emulator.actuators: {len(gains)} gains and {len(lags)} phase lags "
                          f"for n = {n} actuators", hint="give one value per actuator")
+    dead = int(params.get("faults", {}).get("dead_channel", 0))
+    if dead > n:
+        raise InputError(f"emulator.faults.dead_channel = {dead}: the bench has {n} amplifier "
+                         f"channels", hint=f"give a channel 1..{n}, or 0 for none")
     ring, rot, tor = params["ring"], params["rotor"], params["torsion"]
     f0 = float(stator.get("nominal_freq_Hz", 28000.0)) + ring["freq_offset_Hz"]
     f1, f2 = f0 - ring["split_Hz"] / 2.0, f0 + ring["split_Hz"] / 2.0
@@ -460,6 +483,47 @@ def check_emulator(params: Mapping[str, Any], stator: Mapping[str, Any]) -> None
             "lowest zero of the two-inertia model (encoder on the disk) for this "
             "pole_freq_Hz and inertia_ratio",
             hint="raise zero_freq_Hz, or set it to 0 for an encoder on the hub (no zero)")
+
+
+#: Command-line options that reach an FPGA command: the documented range each must respect
+#: (:mod:`labctl.core.fpgalimits`) and its units. Checked before the bench is opened, so a
+#: refusal names the option the user typed, not the protocol field it would have become.
+OPTION_RANGES: dict[str, tuple[tuple[float, float], str, str]] = {
+    "--freq": (DRIVE_FREQ_HZ, "Hz", "the FPGA's drive-frequency range"),
+    "--centre": (DRIVE_FREQ_HZ, "Hz", "the FPGA's drive-frequency range"),
+    "--rate": (LOOP_RATE_HZ, "Hz", "the FPGA's loop-rate range"),
+    "--kp": ((0.0, LOOP_GAIN_MAX), "1/rad", "the FPGA's gain range"),
+    "--ki": ((0.0, LOOP_GAIN_MAX), "1/(rad s)", "the FPGA's gain range"),
+    "--kd": ((0.0, LOOP_GAIN_MAX), "s/rad", "the FPGA's gain range"),
+    "--d-filter": (D_FILTER_HZ, "Hz", "the FPGA's derivative-filter range"),
+}
+
+
+def check_options(values: Mapping[str, float | None]) -> None:
+    """Refuse option values outside the FPGA's documented ranges (:data:`OPTION_RANGES`).
+
+    Parameters
+    ----------
+    values
+        Option name (``"--freq"``, ``"--kp"``, ...) -> the value given, or None if not given.
+
+    Raises
+    ------
+    InputError
+        Naming the first option out of range, its value, the range and its units; also a
+        ``--d-filter`` at or above half the ``--rate`` (the loop's Nyquist frequency).
+    """
+    for option, value in values.items():
+        if value is None:
+            continue
+        (lo, hi), units, what = OPTION_RANGES[option]
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise InputError(f"{option} {value:g}: outside {what}, {lo:g}..{hi:g} {units}",
+                             hint=f"give {option} between {lo:g} and {hi:g} {units}")
+    rate, corner = values.get("--rate"), values.get("--d-filter")
+    if rate is not None and corner is not None and corner >= rate / 2:
+        raise InputError(f"--d-filter {corner:g} Hz must be below --rate / 2 = {rate / 2:g} Hz "
+                         "(the loop's Nyquist frequency)")
 
 
 def load_bench_file(path: Path) -> LoadedBench:

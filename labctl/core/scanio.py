@@ -59,6 +59,10 @@ FUNC_KINDS = {0: "general", 1: "time", 2: "auto", 3: "cross", 4: "frf", 5: "tran
               6: "coherence", 9: "psd", 12: "spectrum"}
 #: Kinds whose phase is referenced to the drive (usable for wave decomposition).
 PHASE_KINDS = ("time", "spectrum", "frf", "cross", "phasor")
+#: Largest magnitude a scan value may have: squares of sums of values this size stay finite
+#: (a value of 1e308 overflowed the fit into an internal error), and no vibrometer measures
+#: anything near it in any unit.
+MAX_ABS_VALUE = 1e150
 NO_PHASE = {"auto": "an auto-spectrum", "psd": "a power spectral density",
              "coherence": "a coherence"}
 
@@ -402,6 +406,10 @@ def _record_from_58(p: Path, i: int, d: dict, np: Any) -> ScanRecord:
         raise InputError(f"{where}: {bad} value(s) are NaN or infinite",
                          hint="the vibrometer marks invalid points so; remove the point from "
                          "the export or re-measure it")
+    if data.size and float(np.max(np.abs(data))) > MAX_ABS_VALUE:
+        raise InputError(f"{where}: a value of magnitude {float(np.max(np.abs(data))):g} is "
+                         f"too large to be measured (|value| > {MAX_ABS_VALUE:g})",
+                         hint="the export is corrupt or in the wrong units")
     try:
         unit = parse_unit(d.get("ordinate_axis_units_lab"), int(d.get("ordinate_spec_data_type",
                                                                       0)))
@@ -526,6 +534,10 @@ def read_csv(path: str | Path) -> ScanFile:
             if not math.isfinite(v):
                 raise InputError(f"{where}: column {col} is NaN or infinite",
                                  hint="remove invalid points from the export or re-measure")
+            if abs(v) > MAX_ABS_VALUE:
+                raise InputError(f"{where}: column {col}: {s} is too large to be a measured "
+                                 f"value (|value| > {MAX_ABS_VALUE:g})",
+                                 hint="the export is corrupt or in the wrong units")
             return v
 
         xyz = [num(c) * cscale for c in ("x", "y", "z")]

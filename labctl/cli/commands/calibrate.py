@@ -32,10 +32,11 @@ def resonance_command(
     from labctl.cli import plots
     from labctl.cli.commands.common import bench_run
     from labctl.cli.console import emit_json
-    from labctl.core.config import resolve_bench
+    from labctl.core.config import check_options, resolve_bench
     from procedures.resonance import ResonanceParams, find_resonance, summary
 
     fmt = plots.check_format(figure_format)
+    check_options({"--centre": centre_hz})
     loaded = resolve_bench(bench_file)
     st = loaded.config.stator
     params = ResonanceParams(k=st["k"], centre_hz=centre_hz or st["nominal_freq_Hz"],
@@ -127,7 +128,10 @@ def calibrate_command(
 
     if check:
         return _check(bench_file, calibration, out, json_out, check_twr, check_amplitude)
+    from labctl.core.config import check_options
+
     fmt = plots.check_format(figure_format)
+    check_options({"--freq": freq_hz})
     with bench_run(resolve_bench(bench_file), out, "calibrate", {}) as s:
         params = _calibrate_params(s, resonance, freq_hz, drive, verify_points, level)
         result, summ = _calibrate(s, fmt, params, json_out)

@@ -77,11 +77,12 @@ def step_test_command(
     from labctl.cli import plots
     from labctl.cli.commands.common import bench_run, parse_floats
     from labctl.cli.console import emit_json, err
-    from labctl.core.config import resolve_bench
+    from labctl.core.config import check_options, resolve_bench
     from procedures.closedloop import energise_calibrated
     from procedures.steptest import StepCriteria, StepParams, run_steps
 
     fmt = plots.check_format(figure_format)
+    check_options({"--kp": kp, "--ki": ki, "--kd": kd, "--d-filter": d_filter, "--rate": rate})
     steps = tuple(math.radians(v) for v in parse_floats(step_deg, "--step-deg"))
     criteria = StepCriteria(max_error, max_overshoot)
     with bench_run(resolve_bench(bench_file), out, "step-test", {}) as s:

@@ -93,10 +93,16 @@ def run_section(rec) -> dict:
             v = _lookup(rec.results, k)
             if v is not None:
                 rows.append((k, _value(v)))
+    from labctl.core.paths import inside
+
+    # a run file is data: only figures in its own directory are read into the page (it
+    # could name any .png or .svg, absolute or ../, and the page would carry it away)
+    run_dir = Path(rec.path).parent
     figures = [a.path for a in rec.files if a.role == "figure"]
     return {"name": rec.name, "procedure": rec.procedure, "status": rec.status,
             "start": rec.start_utc.isoformat() if rec.start_utc else None,
-            "rows": rows, "figures": [str(f) for f in figures],
+            "rows": rows, "figures": [str(f) for f in figures if inside(f, run_dir)],
+            "outside": [str(f) for f in figures if not inside(f, run_dir)],
             "comparison": rec.results.get("comparison") if rec.procedure == "tune" else None}
 
 
@@ -141,6 +147,9 @@ def render_html(sections: list[dict], title: str) -> str:
                              f"<figcaption>{escape(Path(f).name)}</figcaption></figure>")
             else:
                 parts.append(f"<p>figure: {escape(f)} (not embedded)</p>")
+        for f in s.get("outside", ()):
+            parts.append(f"<p>figure: {escape(f)} (not embedded: outside the run's "
+                         "directory)</p>")
     parts.append("</body></html>")
     return "\n".join(parts)
 
@@ -156,14 +165,13 @@ def report_command(
     import datetime as dt
 
     from labctl.cli.console import emit_json, err
+    from labctl.core.paths import write_text
 
     recs = select_runs(list(runs))
     sections = [run_section(r) for r in recs]
     stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     target = output or Path(recs[0].path).parent / f"report-{stamp}.html"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    target.write_text(render_html(sections, f"labctl session report ({stamp})"),
-                      encoding="utf-8")
+    write_text("--output", target, render_html(sections, f"labctl session report ({stamp})"))
     summary = {"report": str(target), "runs": sections}
     if json_out:
         emit_json(summary)

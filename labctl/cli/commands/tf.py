@@ -123,12 +123,13 @@ def tf_command(
     from labctl.cli import plots
     from labctl.cli.commands.common import bench_run
     from labctl.cli.console import emit_json
-    from labctl.core.config import resolve_bench
+    from labctl.core.config import check_options, resolve_bench
     from labctl.core.errors import InputError
     from procedures.identify import require_calibration
     from procedures.tf import TfParams
 
     fmt = plots.check_format(figure_format)
+    check_options({"--kp": kp, "--kd": kd})
     loaded = resolve_bench(bench_file)
     fl = tuple(parse_floats(freqs, "--freqs")) if freqs else None
     params = TfParams(f_min_hz=fmin, f_max_hz=fmax, points=points, freqs_hz=fl, u0=u0,
