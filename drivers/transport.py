@@ -15,6 +15,7 @@ also recovers a lost event. :meth:`Transport.run` does both.
 from __future__ import annotations
 
 import collections
+import contextlib
 import errno
 import fcntl
 import logging
@@ -22,6 +23,7 @@ import os
 import re
 import select
 import socket
+import stat
 import threading
 import time
 from datetime import datetime, timezone
@@ -64,8 +66,46 @@ def lock_path(url: str, lock_dir: str | os.PathLike = "/tmp") -> Path | None:
         return None
     if "://" not in target:
         target = os.path.realpath(target)
+    else:
+        target = _network_identity(target)
     key = re.sub(r"[^A-Za-z0-9.-]+", "_", target).strip("_") or "port"
-    return Path(lock_dir) / f"labctl-{key}.lock"
+    # one private directory per user: a shared, world-writable one lets anyone plant a
+    # symlink where a lock file will be opened
+    return Path(lock_dir) / f"labctl-{os.getuid()}" / f"labctl-{key}.lock"
+
+
+def _network_identity(target: str) -> str:
+    """``scheme://host:port`` with the host resolved, every loopback name as 127.0.0.1.
+
+    ``socket://localhost:P`` and ``socket://127.0.0.1:P`` reach the same server, so they
+    must share a lock; a host that does not resolve keeps its (lower-cased) name.
+    """
+    import ipaddress
+
+    m = re.fullmatch(r"([a-z0-9+]+)://\[?([^\]/]*?)\]?:(\d+)/?", target, re.IGNORECASE)
+    if not m:
+        return target
+    scheme, host, port = m.group(1).lower(), m.group(2).lower(), m.group(3)
+    try:
+        infos = socket.getaddrinfo(host, int(port), proto=socket.IPPROTO_TCP)
+        addrs = sorted({str(i[4][0]) for i in infos}, key=lambda a: (":" in a, a))
+    except (OSError, UnicodeError, ValueError):
+        addrs = []
+    if addrs:
+        ips = [ipaddress.ip_address(a.split("%", 1)[0]) for a in addrs]
+        host = "127.0.0.1" if all(ip.is_loopback for ip in ips) else addrs[0]
+    return f"{scheme}://{host}:{port}"
+
+
+def _private_dir(path: Path) -> None:
+    """Make ``path`` (mode 0700) or check that it is this user's own private directory."""
+    with contextlib.suppress(FileExistsError):
+        os.makedirs(path, mode=0o700)
+    st = os.lstat(path)
+    if (not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid()
+            or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)):
+        raise HardwareError(f"lock directory {path} is not a private directory of this user",
+                            hint=f"remove {path}; labctl makes it again (mode 0700)")
 
 
 def _is_device_path(url: str) -> bool:
@@ -77,7 +117,18 @@ class _PortLock:
 
     def __init__(self, path: Path, url: str) -> None:
         self.path = path
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        _private_dir(path.parent)
+        try:  # never through a symlink, never anything but a plain file of ours
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+        except OSError as exc:
+            raise HardwareError(f"lock file {path} of port {url}: cannot open it "
+                                f"({exc.strerror})",
+                                hint=f"remove {path} if it is a symbolic link") from None
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid():
+            os.close(fd)
+            raise HardwareError(f"lock file {path} of port {url} is not a plain file of yours",
+                                hint=f"remove {path}")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
