@@ -91,7 +91,12 @@ COMMANDS: list[tuple[str, int, str]] = [
     ("tune --phase-margin -5", 2, "--phase-margin -5"),
     ("step-test --hold -1", 2, "--hold"),
     ("step-test --step-deg x", 2, "--step-deg"),
-    ("move --to-deg nan", 2, "nan"),
+    ("move --to-deg nan", 2, "--to-deg nan"),
+    ("move --by-deg inf", 2, "--by-deg inf"),
+    ("move --to-deg 10 --tolerance-deg 0", 2, "--tolerance-deg 0"),
+    ("step-test --step-deg 1e9", 2, "--step-deg"),
+    ("calibrate --check --check-twr -1", 2, "--check-twr -1"),
+    ("calibrate --check --check-amplitude nan", 2, "--check-amplitude nan"),
     ("map --k 0", 2, "k = 0"),
     ("map --n 2", 2, "n = 2"),
     ("map --gains 1,2", 2, "--gains"),
@@ -188,7 +193,7 @@ def test_bad_command_line(corpus_dir: Path, tmp_path: Path, command: str, code: 
     if code == 2:
         assert not list(tmp_path.glob("runs/*.h5")) or command.startswith(
             ("calibrate --drive", "calibrate --verify", "sweep --calibration",
-             "step-test --hold", "step-test --step")), list(tmp_path.glob("runs/*.h5"))
+             "step-test --hold", "step-test --step-deg 1e9")), list(tmp_path.glob("runs/*.h5"))
 
 
 def test_corpus_size() -> None:

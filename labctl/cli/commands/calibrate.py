@@ -260,9 +260,12 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
     from labctl.cli.commands.common import bench_run
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
-    from labctl.core.errors import CriterionNotMet
+    from labctl.core.errors import CriterionNotMet, InputError
     from procedures.drift import check_calibration
 
+    for option, value in (("--check-twr", twr_tol), ("--check-amplitude", amp_tol)):
+        if not (value > 0 and value < float("inf")):   # NaN fails too
+            raise InputError(f"{option} {value:g}: must be a tolerance > 0")
     with bench_run(resolve_bench(bench_file), out, "calibrate-check", {}) as s:
         res = check_calibration(s.bench, s.run, s.state, calibration, twr_tol=twr_tol,
                                 amp_tol=amp_tol)

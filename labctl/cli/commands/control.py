@@ -90,6 +90,7 @@ def step_test_command(
         loop, source = _loop_settings(s.bench, s.state, run, kp, ki, kd, d_filter, rate)
         params = StepParams(steps_rad=steps, pre_s=pre_s, hold_s=hold_s, loop=loop)
         params.validate()
+        _check_reach(steps, s.bench.fpga.encoder_cpr)
         run.set_results({"params": params.__dict__, "gains_from": source})
         if s.info.get("calibration"):
             run.link("calibration", s.info["calibration"])
@@ -104,6 +105,21 @@ def step_test_command(
     else:
         _print_steps(res, summary, steps, loop, source, files)
     _verdict(summary["criteria"])
+
+
+def _check_reach(steps: tuple[float, ...], cpr: int) -> None:
+    """Refuse steps whose references leave the encoder's signed 32-bit count range."""
+    import itertools
+    import math
+
+    from labctl.core.errors import InputError
+
+    reach = max(abs(r) for r in itertools.accumulate(steps, initial=0.0))
+    limit = (2**31 - 1) / cpr * 2 * math.pi
+    if reach >= limit:
+        raise InputError(f"--step-deg: the steps reach {math.degrees(reach):.4g} deg from the "
+                         f"start, beyond the {math.degrees(limit):.4g} deg the encoder's "
+                         f"count range ({cpr} counts/rev) holds")
 
 
 def _step_outputs(s, res, fmt: str, source: str) -> list[Path]:
@@ -235,6 +251,11 @@ def _move_params(to_deg, by_deg, absolute: bool, timeout_s: float, tolerance_deg
         raise InputError("--absolute qualifies --to-deg (a multi-turn target)")
     mode = "by" if by_deg is not None else ("absolute" if absolute else "to")
     value = by_deg if by_deg is not None else to_deg
+    option = "--by-deg" if by_deg is not None else "--to-deg"
+    if not math.isfinite(value):
+        raise InputError(f"{option} {value}: must be a finite angle, degrees")
+    if not (math.isfinite(tolerance_deg) and tolerance_deg > 0):
+        raise InputError(f"--tolerance-deg {tolerance_deg:g}: must be > 0 degrees")
     return MoveParams(math.radians(value), mode, timeout_s, math.radians(tolerance_deg),
                       hold)
 
