@@ -198,3 +198,17 @@ def test_bad_command_line(corpus_dir: Path, tmp_path: Path, command: str, code: 
 
 def test_corpus_size() -> None:
     assert len(BENCH_FILES) + len(COMMANDS) >= 60
+
+
+def test_bench_file_against_the_device(tmp_path: Path) -> None:
+    """What no offline check can know: stator.n against the channels the FPGA reports."""
+    from .test_drivers import TcpBoard
+
+    board = TcpBoard()
+    try:
+        bench = tmp_path / "real.toml"
+        bench.write_text(f"[stator]\nn = 4\n[ports]\nfpga = \"{board.url}\"\n")
+        assert CliRunner().invoke(app, ["bench", "check", str(bench)]).exit_code == 0
+        _check(["bench", "info", "--bench", str(bench)], 2, "stator.n", tmp_path)
+    finally:
+        board.close()

@@ -103,6 +103,7 @@ def open_bench(loaded: LoadedBench, *, out: Path | None, wire_log: Path | None =
     disables the amplifiers (not when read-only), then the emulator (if any) stops.
     """
     from drivers import SerialBench
+    from labctl.core.config import check_against_device
     from labctl.core.paths import check_appendable
 
     if wire_log is _FROM_CLI:
@@ -113,6 +114,7 @@ def open_bench(loaded: LoadedBench, *, out: Path | None, wire_log: Path | None =
         bench = SerialBench(loaded.config, fpga_url=fpga_url, amplifiers_url=amp_url,
                             read_only=read_only, wire_log=wire_log, **bench_options)
         with bench:
+            check_against_device(loaded, bench.fpga.n_channels)
             entry = current_calibration(bench, out)
             if entry is not None and not read_only:
                 bench.load_calibration(entry)

@@ -526,6 +526,29 @@ def check_options(values: Mapping[str, float | None]) -> None:
                          "(the loop's Nyquist frequency)")
 
 
+def check_against_device(loaded: LoadedBench, n_channels: int) -> None:
+    """What :func:`parse_bench` cannot know offline: the bench file against the device.
+
+    Parameters
+    ----------
+    loaded
+        The bench file, validated.
+    n_channels
+        Drive channels the FPGA reports (``identify``).
+
+    Raises
+    ------
+    ConfigError
+        ``stator.n`` differs from the channels the FPGA drives (every path, capture and
+        calibration would have the wrong shape).
+    """
+    n = int(loaded.config.stator["n"])
+    if n != int(n_channels):
+        raise ConfigError(f"{n} actuators, but the FPGA drives {n_channels} channels",
+                          path=loaded.config.source, key="stator.n",
+                          hint=f"set n = {n_channels} (one actuator per channel)")
+
+
 def load_bench_file(path: Path) -> LoadedBench:
     """Read and validate a bench file; errors name the file and key."""
     try:
