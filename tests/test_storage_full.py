@@ -152,3 +152,30 @@ def test_calibrate_and_map_on_a_full_disk_exit_3(tmp_path: Path, command: str,
     if command == "map":
         assert rec.data("twr_map")["twr"].shape == (181, 181)
     assert not [f for f in out.glob("*.csv") if f.stat().st_size >= limit_kib * KIB]
+
+
+def test_a_full_disk_leaves_the_outputs_off(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                            ) -> None:
+    """In process, the limit planted in the store's view: the emulator's truth after."""
+    from labctl.core.errors import StorageError
+    from labctl.core.store import space
+    from labctl.core.store.writer import RunStore
+    from labctl.core.wavemap import EQ27
+    from procedures.sweep import SweepParams, sweep
+
+    from .test_calibrate import emulated
+    from .test_sweep import BENCH, SETS
+
+    params = SweepParams(points=7, freq_hz=28000.0, window_s=0.5)
+    with pytest.raises(StorageError, match="no room"):
+        with emulated(BENCH.format(**SETS["A"]), tmp_path) as (bench, handle):
+            bench.fpga.load_calibration({"line": {"s2": EQ27.s2, "c2": EQ27.c2,
+                                                  "s3": EQ27.s3, "c3": EQ27.c3}})
+            run = RunStore(tmp_path).create("sweep", params={}, bench={},
+                                            bench_id=bench.bench_id)
+            monkeypatch.setattr(space, "_limit_bytes", lambda: 350.0 * KIB)
+            with run:
+                sweep(bench, run, params)
+    truth = handle.truth()
+    assert not truth["outputs_enabled"] and not truth["amplifiers_enabled"]
+    assert open_run(run.path).status == "failed"
