@@ -120,6 +120,8 @@ COMMANDS: list[tuple[str, int, str]] = [
     ("runs list {tmp}/nodir", 2, "nodir"),
     ("runs repair {tmp}/notes.txt", 2, "notes.txt"),
     ("report {tmp}/none.h5", 2, "none.h5"),
+    ("report {tmp}/runs -o /proc/r.html", 2, "--output /proc/r.html"),
+    ("report {tmp}/runs -o /dev/full", 3, "--output /dev/full"),
     ("bench check {tmp}/none.toml", 2, "none.toml"),
     ("--wire-log /proc/x.log bench info", 2, "--wire-log /proc/x.log"),
     ("--wire-log {tmp} bench info", 2, "--wire-log"),
@@ -138,6 +140,10 @@ def corpus_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (d / "missing-port.toml").write_text("[ports]\nfpga = \"/dev/labctl-no-such-port\"\n")
     (d / "refused-port.toml").write_text("[ports]\nfpga = \"socket://127.0.0.1:1\"\n")
     (d / "notes.txt").write_text("not a run file\n")
+    from labctl.core.store.writer import RunStore
+
+    with RunStore(d / "runs").create("map", params={}, bench={}, command_line=[]) as run:
+        run.set_results({"x": 1.0})
     # a valid scan CSV with one sample too large to be measured
     res = CliRunner().invoke(app, ["scan", "synth", "-o", str(d / "scan.csv")])
     assert res.exit_code == 0, res.stderr

@@ -8,6 +8,7 @@ limit hits only that child.
 
 from __future__ import annotations
 
+import json
 import os
 import resource
 import signal
@@ -134,6 +135,12 @@ def test_sweep_on_a_full_disk_keeps_its_points_and_exits_3(tmp_path: Path) -> No
     assert np.isfinite(pts["speed"]).all()
     enc = rec.data("encoder")
     assert set(np.unique(enc["point"])) >= set(range(n))   # each kept point's raw log
+    # space freed: the hint's command finishes the sweep from the kept points
+    res = _labctl(resource.RLIM_INFINITY, tmp_path, "sweep", "--bench", str(bench), "--out",
+                  str(out), "--resume", str(path), "--json")
+    assert res.returncode == 0, res.stderr
+    data = json.loads(res.stdout)
+    assert data["points"] == 9 and data["resumed_points"] == n
 
 
 @pytest.mark.parametrize(("command", "limit_kib"), [("calibrate", 250), ("map", 1350)])

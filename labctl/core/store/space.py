@@ -64,8 +64,11 @@ def room(path: str | os.PathLike[str], size: int) -> tuple[float, str]:
     """
     limit = _limit_bytes()
     by_limit = limit - size
+    existing = Path(path)
+    while not existing.exists() and existing.parent != existing:  # a directory to be made
+        existing = existing.parent
     try:
-        st = os.statvfs(path)
+        st = os.statvfs(existing)
         by_disk = float(st.f_bavail * st.f_frsize)
     except OSError:
         by_disk = math.inf
