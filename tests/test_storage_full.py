@@ -143,7 +143,9 @@ def test_sweep_on_a_full_disk_keeps_its_points_and_exits_3(tmp_path: Path) -> No
     assert data["points"] == 9 and data["resumed_points"] == n
 
 
-@pytest.mark.parametrize(("command", "limit_kib"), [("calibrate", 250), ("map", 1350)])
+# 300 KiB: every capture fits (their chunks are allocated with the first), the
+# verification's NXdata does not; 1350 KiB: the maps fit, their 1.4 MB CSV table does not
+@pytest.mark.parametrize(("command", "limit_kib"), [("calibrate", 300), ("map", 1350)])
 def test_calibrate_and_map_on_a_full_disk_exit_3(tmp_path: Path, command: str,
                                                   limit_kib: int) -> None:
     out = tmp_path / "r"
@@ -158,6 +160,10 @@ def test_calibrate_and_map_on_a_full_disk_exit_3(tmp_path: Path, command: str,
     assert rec.status == "failed"
     if command == "map":
         assert rec.data("twr_map")["twr"].shape == (181, 181)
+    else:   # the search's 9 captures and the verification's, all whole
+        caps = rec.data("captures")
+        assert len(caps["twr"]) > 9 and np.isfinite(caps["twr"]).all()
+        assert np.isfinite(caps["x"]).all() and "no room" in rec.message
     assert not [f for f in out.glob("*.csv") if f.stat().st_size >= limit_kib * KIB]
 
 
