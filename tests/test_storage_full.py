@@ -122,7 +122,9 @@ def test_sweep_on_a_full_disk_keeps_its_points_and_exits_3(tmp_path: Path) -> No
     bench = tmp_path / "b.toml"
     bench.write_text(BENCH.format(**SETS["A"]))
     out = tmp_path / "r"
-    res = _labctl(500 * KIB, tmp_path, "sweep", "--bench", str(bench), "--out", str(out),
+    # 450 KiB: the whole sweep needs 490 KB; before issue 14 this run died (exit 1 or 139)
+    # with its file truncated and unreadable
+    res = _labctl(450 * KIB, tmp_path, "sweep", "--bench", str(bench), "--out", str(out),
                   "--nominal", "--points", "9", "--window", "0.5")
     path = _only_run(out, "sweep")
     _one_storage_error(res, path)
@@ -143,9 +145,11 @@ def test_sweep_on_a_full_disk_keeps_its_points_and_exits_3(tmp_path: Path) -> No
     assert data["points"] == 9 and data["resumed_points"] == n
 
 
-# 300 KiB: every capture fits (their chunks are allocated with the first), the
-# verification's NXdata does not; 1350 KiB: the maps fit, their 1.4 MB CSV table does not
-@pytest.mark.parametrize(("command", "limit_kib"), [("calibrate", 300), ("map", 1350)])
+# calibrate at 240 KiB: the whole run needs 250 KB, and before issue 14 it crashed; at
+# 300 KiB every capture fits (their chunks come with the first), the verification's NXdata
+# does not. map at 1350 KiB: the maps fit, their 1.4 MB CSV table does not (exit 1 before).
+@pytest.mark.parametrize(("command", "limit_kib"),
+                         [("calibrate", 240), ("calibrate", 300), ("map", 1350)])
 def test_calibrate_and_map_on_a_full_disk_exit_3(tmp_path: Path, command: str,
                                                   limit_kib: int) -> None:
     out = tmp_path / "r"
@@ -160,7 +164,7 @@ def test_calibrate_and_map_on_a_full_disk_exit_3(tmp_path: Path, command: str,
     assert rec.status == "failed"
     if command == "map":
         assert rec.data("twr_map")["twr"].shape == (181, 181)
-    else:   # the search's 9 captures and the verification's, all whole
+    elif limit_kib == 300:   # the search's 9 captures and the verification's, all whole
         caps = rec.data("captures")
         assert len(caps["twr"]) > 9 and np.isfinite(caps["twr"]).all()
         assert np.isfinite(caps["x"]).all() and "no room" in rec.message
