@@ -65,6 +65,8 @@ COMMANDS: list[tuple[str, int, str]] = [
     ("calibrate --freq 200000", 2, "--freq 200000"),
     ("calibrate --freq nan", 2, "--freq nan"),
     ("resonance --centre 500", 2, "--centre 500"),
+    ("resonance --centre 1200 --span 1000", 2, "--centre 1200 --span 1000"),
+    ("resonance --centre 99900", 2, "--centre 99900 --span 1000"),
     ("step-test --rate 0", 2, "--rate 0"),
     ("step-test --kp -1", 2, "--kp -1"),
     ("step-test --ki 1e9", 2, "--ki"),

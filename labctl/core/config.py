@@ -526,6 +526,28 @@ def check_options(values: Mapping[str, float | None]) -> None:
                          "(the loop's Nyquist frequency)")
 
 
+def check_drive_band(what: str, lo_hz: float, hi_hz: float) -> None:
+    """Refuse a band of drive frequencies that leaves the FPGA's documented range.
+
+    Parameters
+    ----------
+    what
+        The options that set the band, as the user wrote them (``--centre 1200 --span 1000``).
+    lo_hz, hi_hz
+        The band's ends, Hz.
+
+    Raises
+    ------
+    InputError
+        Naming ``what``, the band and the range.
+    """
+    lo, hi = DRIVE_FREQ_HZ
+    if not (lo <= lo_hz and hi_hz <= hi):
+        raise InputError(f"{what}: the band {lo_hz:g}..{hi_hz:g} Hz leaves the FPGA's "
+                         f"drive-frequency range, {lo:g}..{hi:g} Hz",
+                         hint="move the centre or narrow the span")
+
+
 def check_against_device(loaded: LoadedBench, n_channels: int) -> None:
     """What :func:`parse_bench` cannot know offline: the bench file against the device.
 

@@ -32,7 +32,7 @@ def resonance_command(
     from labctl.cli import plots
     from labctl.cli.commands.common import bench_run
     from labctl.cli.console import emit_json
-    from labctl.core.config import check_options, resolve_bench
+    from labctl.core.config import check_drive_band, check_options, resolve_bench
     from procedures.resonance import ResonanceParams, find_resonance, summary
 
     fmt = plots.check_format(figure_format)
@@ -42,6 +42,8 @@ def resonance_command(
     params = ResonanceParams(k=st["k"], centre_hz=centre_hz or st["nominal_freq_Hz"],
                              span_hz=span_hz, coarse_points=coarse_points,
                              fine_points=fine_points, drive=drive)
+    check_drive_band(f"--centre {params.centre_hz:g} --span {span_hz:g}",
+                     params.centre_hz - abs(span_hz) / 2, params.centre_hz + abs(span_hz) / 2)
 
     def run_params(bench, state) -> dict:
         params.validate(bench.limits.max_amplitude)
