@@ -16,6 +16,12 @@ groups, datasets and attributes once streaming starts (results, links and figure
 during and after a run), and a killed SWMR file opens only with ``swmr=True`` (its superblock
 stays marked "open for writing").
 
+A full disk or a file-size limit never corrupts a run file: before every write the writer
+checks that what it may add fits, keeping a reserve for the close
+(:mod:`~labctl.core.store.space`), and refuses the write with ``StorageError`` (exit 3)
+otherwise; a write that fails anyway is abandoned without crashing HDF5, and
+:mod:`~labctl.core.store.repair` (``labctl runs repair``) makes such a file readable again.
+
 A writer holds HDF5's exclusive file lock (``flock``) while the file is open; the kernel
 releases it when the process dies. Readers use it to tell a live run (``running``) from a
 dead one (``incomplete``), and open a live file with ``locking=False``.

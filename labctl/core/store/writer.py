@@ -259,9 +259,9 @@ class Stream:
     def _commit(self, n: int) -> None:
         # The point counter is written after the data, then everything is flushed: a reader
         # trusts min(counter, dataset lengths), so a point is only counted once it is whole.
-        self._n = n
         self._group.attrs.modify("points", n)
         self._run.flush()
+        self._n = n  # only a flushed point counts (a failed flush leaves the old count)
 
 
 class Run:
