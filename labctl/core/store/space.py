@@ -78,7 +78,7 @@ def room(path: str | os.PathLike[str], size: int) -> tuple[float, str]:
 
 
 def check_room(path: Path, size: int, nbytes: int, what: str, *, reserve: int = CLOSE_RESERVE,
-               slack: int = SLACK) -> None:
+               slack: int = SLACK, label: str = "run file") -> None:
     """Refuse a write of up to ``nbytes`` (plus :data:`SLACK`) that may not fit.
 
     Parameters
@@ -95,6 +95,8 @@ def check_room(path: Path, size: int, nbytes: int, what: str, *, reserve: int = 
         Bytes that must stay free after it (the close of the run), bytes.
     slack
         Metadata bytes the write may add besides ``nbytes``.
+    label
+        What ``path`` is, for the message (``--out`` for a run file yet to be made).
 
     Raises
     ------
@@ -104,10 +106,10 @@ def check_room(path: Path, size: int, nbytes: int, what: str, *, reserve: int = 
     need = int(nbytes) + slack + reserve
     left, limit = room(path, size)
     if need > left:
+        kept = "; it keeps everything written before" if label == "run file" else ""
         raise StorageError(
-            f"run file {path}: no room for {what} ({need / _KIB:.0f} KiB needed, "
-            f"{max(left, 0) / _KIB:.0f} KiB left under {limit}); it keeps everything written "
-            "before",
+            f"{label} {path}: no room for {what} ({need / _KIB:.0f} KiB needed, "
+            f"{max(left, 0) / _KIB:.0f} KiB left under {limit}){kept}",
             hint="free disk space (or raise the limit) and run again")
 
 

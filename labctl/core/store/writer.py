@@ -902,7 +902,7 @@ class RunStore:
         # provenance and the close's reserve must fit before the file exists
         check_room(self.out_dir, 0, 3 * len(json.dumps(to_jsonable(
             {"p": dict(params or {}), "b": dict(bench or {}), "a": argv}, "params")))
-            + 32 * 1024, "a new run file")  # measured: 13 KB of groups besides the JSON
+            + 32 * 1024, "a new run file", label="--out")  # measured: 13 KB besides the JSON
         start = _utc_now()
         for _attempt in range(20):
             path = self.out_dir / f"{file_stamp(start)}-{procedure}-{secrets.token_hex(3)}.h5"
