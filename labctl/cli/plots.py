@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -42,17 +43,23 @@ def check_format(fmt: str) -> str:
     return fmt
 
 
+def csv_text(header: Sequence[str], columns: Sequence[np.ndarray], comment: str = "") -> str:
+    """Equal-length columns as CSV text; ``comment`` lines start with '#'."""
+    cols = [np.asarray(c).ravel() for c in columns]
+    fh = io.StringIO(newline="")
+    for line in comment.splitlines():
+        fh.write(f"# {line}\n")
+    w = csv.writer(fh)
+    w.writerow(header)
+    for row in zip(*cols, strict=True):
+        w.writerow([f"{v:.12g}" if isinstance(v, (float, np.floating)) else v for v in row])
+    return fh.getvalue()
+
+
 def write_csv(path: Path, header: Sequence[str], columns: Sequence[np.ndarray],
               comment: str = "") -> Path:
     """Write equal-length columns as CSV; ``comment`` lines start with '#'."""
-    cols = [np.asarray(c).ravel() for c in columns]
-    with open(path, "w", newline="") as fh:
-        for line in comment.splitlines():
-            fh.write(f"# {line}\n")
-        w = csv.writer(fh)
-        w.writerow(header)
-        for row in zip(*cols, strict=True):
-            w.writerow([f"{v:.12g}" if isinstance(v, (float, np.floating)) else v for v in row])
+    write_file(path, csv_text(header, columns, comment).encode("utf-8"))
     return path
 
 
@@ -63,24 +70,34 @@ def save(fig: Any, stem: Path, fmt: str, header: Sequence[str],
     plt = pyplot()
     fig.tight_layout()
     out = with_ext(stem, fmt)
+    image = io.BytesIO()
     try:
-        _written(out, lambda: fig.savefig(out))
+        fig.savefig(image, format=fmt)
     finally:
         plt.close(fig)
-    csv_path = with_ext(stem, "csv")
-    _written(csv_path, lambda: write_csv(csv_path, header, columns, comment=comment))
-    return [out, csv_path]
+    write_file(out, image.getvalue())
+    return [out, write_csv(with_ext(stem, "csv"), header, columns, comment=comment)]
 
 
-def _written(path: Path, write: Any) -> None:
-    """Run ``write()`` of ``path``; a disk that refuses it is a StorageError naming the path.
+def write_file(path: Path, data: bytes) -> None:
+    """Write a figure or table next to its run file, if the disk has room for it and more.
 
-    A half-written figure is removed: a truncated PNG next to the run would look like data.
+    A full disk is a StorageError naming the path, and the file is written only if the run
+    file's reserve for its close stays free on the disk too (rendered in memory first, so its
+    size is known): a figure must not take the space the run needs to record its status. A
+    half-written file is removed: a truncated PNG next to the run would look like data.
     """
     from labctl.core.errors import STORAGE_ERRNOS, StorageError
+    from labctl.core.store.space import CLOSE_RESERVE, SLACK, room
 
+    left, limit = room(path.parent, 0)
+    if len(data) + CLOSE_RESERVE + SLACK > left:
+        raise StorageError(f"cannot write {path}: no room for {len(data) / 1024:.0f} KiB "
+                           f"under {limit} (the run file keeps a reserve to close)",
+                           hint="free disk space; the run file keeps the measured points")
     try:
-        write()
+        with open(path, "wb") as fh:
+            fh.write(data)
     except OSError as exc:
         if exc.errno not in STORAGE_ERRNOS:
             raise
