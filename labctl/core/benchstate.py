@@ -35,7 +35,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from labctl.core.errors import InputError
+from labctl.core.errors import STORAGE_ERRNOS, InputError, StorageError
 from labctl.core.jsonable import to_jsonable
 
 STATE_SCHEMA_VERSION = 1
@@ -119,7 +119,9 @@ def _locked(lock_path: Path) -> Iterator[None]:
     except ImportError:  # pragma: no cover - not POSIX
         yield
         return
-    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    # never through a symlink planted in the run directory (the lock file is never written,
+    # but O_CREAT through a dangling link would create the link's target)
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
         yield
@@ -246,6 +248,9 @@ class BenchState:
                 data["entries"][role] = entry
                 self._write(data)
         except OSError as exc:
+            if exc.errno in STORAGE_ERRNOS:
+                raise StorageError(f"bench state {self.path}: cannot write it "
+                                   f"({exc.strerror})", hint="free disk space") from None
             raise InputError(f"bench state {self.path}: cannot write it ({exc})",
                              hint="check that the --out directory is writable") from None
         return self._present(entry)

@@ -32,15 +32,18 @@ def resonance_command(
     from labctl.cli import plots
     from labctl.cli.commands.common import bench_run
     from labctl.cli.console import emit_json
-    from labctl.core.config import resolve_bench
+    from labctl.core.config import check_drive_band, check_options, resolve_bench
     from procedures.resonance import ResonanceParams, find_resonance, summary
 
     fmt = plots.check_format(figure_format)
+    check_options({"--centre": centre_hz})
     loaded = resolve_bench(bench_file)
     st = loaded.config.stator
     params = ResonanceParams(k=st["k"], centre_hz=centre_hz or st["nominal_freq_Hz"],
                              span_hz=span_hz, coarse_points=coarse_points,
                              fine_points=fine_points, drive=drive)
+    check_drive_band(f"--centre {params.centre_hz:g} --span {span_hz:g}",
+                     params.centre_hz - abs(span_hz) / 2, params.centre_hz + abs(span_hz) / 2)
 
     def run_params(bench, state) -> dict:
         params.validate(bench.limits.max_amplitude)
@@ -127,7 +130,10 @@ def calibrate_command(
 
     if check:
         return _check(bench_file, calibration, out, json_out, check_twr, check_amplitude)
+    from labctl.core.config import check_options
+
     fmt = plots.check_format(figure_format)
+    check_options({"--freq": freq_hz})
     with bench_run(resolve_bench(bench_file), out, "calibrate", {}) as s:
         params = _calibrate_params(s, resonance, freq_hz, drive, verify_points, level)
         result, summ = _calibrate(s, fmt, params, json_out)
@@ -256,9 +262,12 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
     from labctl.cli.commands.common import bench_run
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
-    from labctl.core.errors import CriterionNotMet
+    from labctl.core.errors import CriterionNotMet, InputError
     from procedures.drift import check_calibration
 
+    for option, value in (("--check-twr", twr_tol), ("--check-amplitude", amp_tol)):
+        if not (value > 0 and value < float("inf")):   # NaN fails too
+            raise InputError(f"{option} {value:g}: must be a tolerance > 0")
     with bench_run(resolve_bench(bench_file), out, "calibrate-check", {}) as s:
         res = check_calibration(s.bench, s.run, s.state, calibration, twr_tol=twr_tol,
                                 amp_tol=amp_tol)
