@@ -185,6 +185,19 @@ def wait_still(bench: Bench, *, still_s: float = 0.5, timeout_s: float = 5.0,
             return Lasting(new.counts, new.theta_rad, False, now - t0)
 
 
+def error_range(error_counts: float) -> tuple[float, float]:
+    """Where the true error lies, counts, given the encoder's: the count floors the angle, so
+    ``target - count = e`` means a true error in ``(e - 1, e]``."""
+    return (error_counts - 1.0, error_counts)
+
+
+def worst_error(error_counts: float) -> float:
+    """The largest true error (counts, magnitude) an encoder error of ``error_counts`` allows:
+    what a verdict must judge so that "passed" holds for the true angle."""
+    lo, hi = error_range(error_counts)
+    return max(abs(lo), abs(hi))
+
+
 def counts_of(angle_rad: float, cpr: int) -> int:
     """The encoder count the device uses for a reference angle (``run_loop`` rounds)."""
     return int(round(angle_rad * cpr / (2.0 * math.pi)))

@@ -21,9 +21,11 @@ from procedures.closedloop import (
     Lasting,
     configure,
     counts_of,
+    error_range,
     lasting_position,
     release,
     run_closed,
+    worst_error,
 )
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -102,8 +104,14 @@ class MoveResult:
     def loop_error_counts(self) -> float:
         return float(self.target_counts - self.loop_final_counts)
 
+    @property
+    def final_error_range_counts(self) -> tuple[float, float]:
+        """The true lasting error lies in ``(lo, hi]`` (counts): the encoder quantises."""
+        return error_range(self.final_error_counts)
+
     def within(self, tolerance_rad: float) -> bool:
-        return abs(self.final_error_counts) * 2.0 * math.pi / self.cpr <= tolerance_rad
+        """Every true error the lasting reading allows is within ``tolerance_rad``."""
+        return worst_error(self.final_error_counts) * 2.0 * math.pi / self.cpr <= tolerance_rad
 
 
 def move(bench: Bench, run: RunSink, loop: dict[str, Any], params: MoveParams,

@@ -22,10 +22,12 @@ from labctl.core.errors import InputError
 from procedures.closedloop import (
     Lasting,
     configure,
+    error_range,
     lasting_position,
     release,
     run_closed,
     wait_still,
+    worst_error,
 )
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -173,12 +175,21 @@ class StepResult:
         assert self.final is not None
         return float(self.target_counts - self.final.counts)
 
+    @property
+    def final_error_range_counts(self) -> tuple[float, float]:
+        """The true lasting error lies in ``(lo, hi]`` (counts): the encoder quantises."""
+        return error_range(self.final_error_counts)
+
     def verdict(self, criteria: StepCriteria) -> dict[str, Any]:
-        """``criteria`` against the lasting error and every step's overshoot."""
+        """``criteria`` against every true error the lasting reading allows (so that
+        "passed" holds for the true angle, not only for the count) and every step's
+        overshoot."""
         failures = []
-        if not abs(self.final_error_counts) <= criteria.max_error_counts:
+        if not worst_error(self.final_error_counts) <= criteria.max_error_counts:
+            lo, hi = self.final_error_range_counts
             failures.append(f"the rotor ended {self.final_error_counts:+.0f} counts from the "
-                            f"target (limit {criteria.max_error_counts:g})")
+                            f"target (the true error in ({lo:+.0f}, {hi:+.0f}] counts; limit "
+                            f"{criteria.max_error_counts:g})")
         for i, m in enumerate(self.metrics):
             if not m.overshoot_pct <= criteria.max_overshoot_pct:
                 failures.append(f"step {i + 1} overshot by {m.overshoot_pct:.1f} % (limit "

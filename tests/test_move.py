@@ -53,3 +53,17 @@ def test_cli_refuses_a_tolerance_below_one_count_and_leaves_no_run(tmp_path) -> 
     assert "Traceback" not in res.stderr and not list(tmp_path.glob("*.h5"))
     both = run_labctl("move", "--by-deg", "1", "--to-deg", "3", "--out", str(tmp_path))
     assert both.returncode == 2 and "exactly one of --to-deg and --by-deg" in both.stderr
+
+
+@pytest.mark.parametrize("e, tol_counts, within", [(2, 2.0, True), (-1, 2.0, True),
+                                                    (-2, 2.9, False), (-2, 3.0, True),
+                                                    (1, 1.0, True), (0, 1.0, True),
+                                                    (3, 2.99, False)])
+def test_within_means_the_true_error_is_within_the_tolerance(e: int, tol_counts: float,
+                                                             within: bool) -> None:
+    from procedures.closedloop import Lasting
+    from procedures.move import MoveResult
+
+    q = 2 * math.pi / 16384
+    res = MoveResult(0.0, 0.0, 100, 100, 1.0, Lasting(100 - e, 0.0, True, 0.5), 16384)
+    assert res.within(tol_counts * q * (1 + 1e-12)) is within

@@ -124,3 +124,39 @@ def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
     assert res.returncode == 2 and "re-run `labctl tune`" in res.stderr
     assert "re-run `labctl tune`" in run_labctl("move", "--by-deg", "5", "--bench", str(bench),
                                                 "--out", str(out)).stderr
+
+
+def test_steady_state_error_is_the_tail_mean_not_the_last_sample() -> None:
+    t = np.linspace(0.0, 10.0, 1001)
+    y = np.where(t < 9.0, 1.0, 0.9)          # the last 10 % averages 0.9..., the end 0.9
+    y[-1] = 0.5                              # a last sample unlike the tail
+    m = step_metrics(t, y, 1.0)
+    tail = y[-int(0.1 * t.size):]
+    assert m.steady_state_error_rad == pytest.approx(1.0 - tail.mean())
+    assert m.steady_state_error_rad != pytest.approx(0.5)
+
+
+def _result(final_error: int):
+    from procedures.closedloop import Lasting
+    from procedures.steptest import StepResult
+
+    m = step_metrics(np.linspace(0, 1, 11), np.linspace(0, 1, 11), 1.0)
+    return StepResult(t=np.zeros(3), ref=np.zeros(3), theta=np.zeros(3), u=np.zeros(3),
+                      metrics=[m], step_times=[0.0], loop_errors_counts=[0.0],
+                      target_counts=100, final=Lasting(100 - final_error, 0.0, True, 0.5))
+
+
+@pytest.mark.parametrize("e, passed", [(-2, False), (-1, True), (0, True), (2, True),
+                                       (3, False)])
+def test_the_verdict_judges_every_true_error_the_count_allows(e: int, passed: bool) -> None:
+    """The count floors the angle: an encoder error e is a true error in (e - 1, e], so -2
+    counts may be a true -2.9 (fails a 2-count limit) and +2 at most a true 2 (passes)."""
+    from procedures.steptest import StepCriteria
+
+    res = _result(e)
+    assert res.final_error_range_counts == (e - 1, e)
+    v = res.verdict(StepCriteria(max_error_counts=2.0, max_overshoot_pct=10.0))
+    assert v["passed"] is passed
+    assert (not passed) == any("counts from the target" in f for f in v["failures"])
+    assert not _result(0).verdict(StepCriteria(max_error_counts=2.0,
+                                               max_overshoot_pct=-1.0))["passed"]

@@ -187,14 +187,19 @@ def test_move_by_30_deg_within_a_tight_tolerance(served: Served) -> None:
 
 
 def test_an_unreachable_move_exits_4_with_the_true_error(served: Served) -> None:
-    res = served.labctl("move", "--by-deg", "180", "--timeout", "0.3", "--json")
+    # a tolerance (5 deg) well inside what 0.3 s leaves (> 100 deg) and well outside what a
+    # hundredfold tolerance would be: the verdict is judged on the stated tolerance
+    res = served.labctl("move", "--by-deg", "180", "--timeout", "0.3", "--tolerance-deg", "5",
+                        "--json")
     assert res.returncode == 4, res.stderr[-2000:]
     data = json.loads(res.stdout)
     after = served.truth()
     true_error = data["target_rad"] / COUNT - encoder_counts(after)
-    assert abs(true_error) > 100           # nowhere near: 0.3 s is too short for 180 deg
+    assert 100 / 360 * 16384 < abs(true_error) < 500 / 360 * 16384
     assert abs(data["final_error_counts"] - true_error) <= 1.5
-    assert not data["within"]
+    lo, hi = data["final_error_range_counts"]
+    assert lo < true_error <= hi
+    assert not data["within"] and data["tolerance_deg"] == 5
 
 
 def test_settles_no_later_than_the_hand_tuned_pid(served: Served) -> None:

@@ -142,6 +142,7 @@ def _step_summary(res, criteria, loop: dict, source: str, run_path: Path,
                 for m, e in zip(res.metrics, res.loop_errors_counts, strict=True)]
     verdict = res.verdict(criteria)
     return {**per_step[-1], "steps": per_step, "final_error_counts": res.final_error_counts,
+            "final_error_range_counts": list(res.final_error_range_counts),
             "loop_error_counts": res.loop_error_counts, "settled": res.final.settled,
             "final_counts": res.final.counts, "target_counts": res.target_counts,
             "pre_step_swing_counts": res.pre_swing_counts, "criteria": verdict,
@@ -267,6 +268,7 @@ def _move_summary(res, params, source: str, run_path: Path) -> dict:
     return {"mode": params.mode, "start_rad": res.start_rad, "target_rad": res.target_rad,
             "final_rad": res.final.theta_rad, "final_error_counts": res.final_error_counts,
             "final_error_deg": math.degrees(err_rad), "error_counts": res.final_error_counts,
+            "final_error_range_counts": list(res.final_error_range_counts),
             "loop_error_counts": res.loop_error_counts, "settled": res.final.settled,
             "loop_time_s": res.loop_time_s, "within": res.within(params.tolerance_rad),
             "tolerance_deg": math.degrees(params.tolerance_rad), "notes": list(res.notes),
