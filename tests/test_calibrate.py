@@ -108,6 +108,13 @@ def test_hard_ring_with_lags_split_noise_contamination(tmp_path: Path) -> None:
         run = RunStore(tmp_path).create("resonance", params={}, bench={})
         with run:
             res = find_resonance(bench, run, ResonanceParams(coarse_points=14, fine_points=14))
+        # the doublet against the planted modes, at the tightness reached (measured: within
+        # 0.08 Hz, <= 2.2 sigma; a sweep without settling is off by 1.5-7 Hz)
+        true_f = np.asarray(handle.truth()["modal_freqs_hz"])
+        fit_f, sigma = np.asarray(res.fit.freqs_hz), np.asarray(res.fit.freqs_sigma_hz)
+        assert np.all(np.abs(fit_f - true_f) <= 0.2), (fit_f, true_f)
+        assert np.all(np.abs(fit_f - true_f) <= 4 * sigma), (fit_f, true_f, sigma)
+        assert abs(res.fit.split_hz - (true_f[1] - true_f[0])) <= 0.3
         settle = settle_time(res.entry())
         result, params = run_calibration(bench, tmp_path, res.fit.operating_hz, settle)
         assert check_targets(result, params) == []
