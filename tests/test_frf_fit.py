@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from labctl.core.errors import InputError
@@ -87,8 +87,7 @@ def test_levy_sk_start_is_exact_for_the_rational_part() -> None:
        zz=st.floats(0.01, 0.2))
 def test_zeros_on_either_side_of_the_poles(fp: float, ratio: float, zp: float,
                                            zz: float) -> None:
-    if abs(ratio - 1) < 0.08:    # coincident pairs cancel: nothing to identify
-        return
+    assume(abs(ratio - 1) >= 0.08)   # coincident pairs cancel: nothing to identify
     m = FrfModel(0.3, fp, zp, fp * ratio, zz, real_pole_rad_s=0.3)
     fit = fit_frf(F, m.response(F), real_pole=True)
     assert fit.model.pole_freq_hz == pytest.approx(fp, rel=1e-4)
