@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import time
 from pathlib import Path
 
 import h5py
@@ -24,6 +25,7 @@ from labctl.core.config import parse_bench
 from labctl.core.errors import InputError
 from labctl.core.store.writer import RunStore
 from procedures.calibrate import CalibrateParams, calibrate
+from procedures.capture import energise
 from procedures.tf import TfParams, demodulate, measure_tf
 
 from .conftest import run_labctl
@@ -66,7 +68,22 @@ def measure(text: str, out: Path, **kw):
         run = RunStore(out).create("tf", params={}, bench={}, bench_id=bench.bench_id)
         with run:
             res = measure_tf(bench, run, TfParams(**{**FAST, **kw}))
-        return res, handle.truth()["params"], run.path
+        truth = dict(handle.truth()["params"])
+        truth["gain"] = true_gain(bench, handle, res.u0, truth["inertia"])
+        return res, truth, run.path
+
+
+def true_gain(bench, handle, u0: float, inertia: float, du: float = 0.05) -> float:
+    """K of the truth: the film torque's slope in u at the bias over the rotor's inertia,
+    rad/s^2 per u (the film torque depends on the ring's waves, not on the rotor's speed)."""
+    energise(bench)
+    torque = []
+    for u in (u0 - du, u0 + du):
+        bench.fpga.ramp_to_u(u)
+        time.sleep(0.3)                      # the ring settles in ~10 ms (Q ~ 700)
+        torque.append(handle.truth()["film_torque_Nm"])
+    bench.fpga.ramp_to_zero()
+    return (torque[1] - torque[0]) / (2 * du) / inertia
 
 
 @pytest.fixture(scope="module")
@@ -105,6 +122,9 @@ def test_bias_speed_real_pole_is_linearised_drag(case, request) -> None:
     k_data = abs(lo.demod.g) * abs((2j * math.pi * lo.freq_hz)
                                    * (2j * math.pi * lo.freq_hz + res.fit.model.real_pole_rad_s))
     assert res.fit.model.gain == pytest.approx(k_data, rel=0.05)
+    # ... and the truth's, at the tightness reached (measured within 0.1 %): the film
+    # torque's slope at the bias over the inertia
+    assert res.fit.model.gain == pytest.approx(truth["gain"], rel=0.01), truth["gain"]
 
 
 def test_amplitude_choice_and_flags(above) -> None:
