@@ -177,6 +177,19 @@ def test_spectrum_window_correction_off_bin() -> None:
 # --- synthetic round trips -------------------------------------------------------------------
 
 
+def _planted(truth, gains=(1.0, 1.0, 1.0), lags=(0.0, 0.0, 0.0)) -> tuple[float, int]:
+    """TWR and direction of a synthetic setting from first principles, independent of
+    ``labctl.core.waves`` (which both the synthesiser and the processing use): three point
+    forces ``g_r e^{-i(phi_r + lag_r)}`` at 0, 120, 240 deg on a ring of wavenumber K give
+    ``W = sum_r p_r cos(K (theta - theta_r)) = A_f e^{-iK theta} + A_b e^{iK theta}`` with
+    ``A_f = 1/2 sum p_r e^{iK theta_r}``, ``A_b = 1/2 sum p_r e^{-iK theta_r}``."""
+    th = 2 * math.pi * np.arange(3) / 3
+    p = np.asarray(gains) * np.exp(-1j * (np.array([0.0, truth.phi2, truth.phi3])
+                                          + np.asarray(lags)))
+    af, ab = abs(0.5 * np.sum(p * np.exp(1j * K * th))), abs(0.5 * np.sum(p * np.exp(-1j * K * th)))
+    return min(af, ab) / max(af, ab), (1 if af > ab else -1)
+
+
 def _files(tmp_path: Path, spec: SynthSpec, name: str = "s.uff", **kw) -> list[ScanFile]:
     return [read_scan(p) for p in write_scan(synthesize(spec), tmp_path / name, **kw)]
 
@@ -191,10 +204,12 @@ def test_round_trip_recovers_planted_twr_and_direction(tmp_path: Path, noise: fl
     scan = synthesize(spec)
     res = process_scan(_files(tmp_path, spec, "s.csv"), k=K, geometry=GEOM)
     for s, truth in zip(res.settings, scan.truth, strict=True):
+        planted, direction = _planted(truth, spec.gains, spec.phase_lags)
+        assert truth.twr == pytest.approx(planted, abs=1e-12)
         for rf in s.rings:
-            assert abs(rf.twr - truth.twr) <= 4 * rf.twr_sigma + rf.twr_floor, (noise, s.u)
-            if truth.twr < 0.8:
-                assert rf.direction == truth.direction
+            assert abs(rf.twr - planted) <= 4 * rf.twr_sigma + rf.twr_floor, (noise, s.u)
+            if planted < 0.8:
+                assert rf.direction == direction
             assert rf.k_dominant == K
         assert s.u == truth.u
 
