@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from procedures.closedloop import energise_calibrated
+from procedures.closedloop import energise_calibrated, worst_error
 from procedures.steptest import StepParams, StepResult, run_steps
 from procedures.tune import (
     HAND_TUNED,
@@ -178,8 +178,8 @@ class TuneResult:
             return None
         m, p = self.comparison()[1], self.params
         if (m["overshoot_pct"] <= p.max_overshoot_pct
-                and abs(m["final_error_counts"]) <= p.max_error_counts):
-            return None
+                and worst_error(m["final_error_counts"]) <= p.max_error_counts):
+            return None      # judged as step-test judges: every true error the count allows
         return (f"the measured step misses a target: overshoot {m['overshoot_pct']:.1f} % "
                 f"(<= {p.max_overshoot_pct:g}), lasting error "
                 f"{m['final_error_counts']:.1f} counts (<= "
