@@ -17,11 +17,19 @@ A frame on the wire is::
 
 Everything here is pure (no I/O): :func:`encode_frame` for senders and the streaming
 :class:`FrameDecoder` for receivers; the host transport and the emulator share them.
+
+The COBS work is done by the ``cobs`` package's C implementation (60-160x faster than the
+pure-Python one on a 36 kB loop-log frame: benchmarks/framing_bench.py);
+:func:`cobs_encode_reference` / :func:`cobs_decode_reference` are the readable
+specification, which the tests hold the C path to byte for byte, and which names the
+faulty block when a frame does not decode.
 """
 
 from __future__ import annotations
 
 import zlib
+
+from cobs import cobs as _cobs
 
 from labctl.core.errors import HardwareError
 
@@ -49,6 +57,22 @@ def crc32(data: bytes) -> int:
 
 
 def cobs_encode(data: bytes) -> bytes:
+    """COBS-stuff ``data`` (no 0x00 in the result, no delimiter added): the canonical
+    encoding of :func:`cobs_encode_reference`, computed in C."""
+    return bytes(_cobs.encode(bytes(data)))
+
+
+def cobs_decode(data: bytes) -> bytes:
+    """Undo :func:`cobs_encode` (in C). Raises :class:`FrameError` on an invalid stuffed
+    block, with the reference decoder's account of where."""
+    try:
+        return bytes(_cobs.decode(bytes(data)))
+    except _cobs.DecodeError:
+        cobs_decode_reference(data)      # raises FrameError naming the block
+        raise FrameError("COBS: invalid stuffed block") from None
+
+
+def cobs_encode_reference(data: bytes) -> bytes:
     """COBS-stuff ``data``; the result contains no 0x00 byte (no delimiter is added).
 
     The output is the canonical encoding: a trailing run of exactly 254 non-zero bytes is
@@ -70,8 +94,9 @@ def cobs_encode(data: bytes) -> bytes:
     return bytes(out)
 
 
-def cobs_decode(data: bytes) -> bytes:
-    """Undo :func:`cobs_encode`. Raises :class:`FrameError` on an invalid stuffed block."""
+def cobs_decode_reference(data: bytes) -> bytes:
+    """Undo :func:`cobs_encode_reference`. Raises :class:`FrameError` on an invalid stuffed
+    block."""
     out = bytearray()
     n = len(data)
     i = 0

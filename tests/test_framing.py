@@ -13,7 +13,9 @@ from drivers.framing import (
     FrameDecoder,
     FrameError,
     cobs_decode,
+    cobs_decode_reference,
     cobs_encode,
+    cobs_encode_reference,
     crc32,
     decode_frame,
     encode_frame,
@@ -38,6 +40,31 @@ COBS_VECTORS = [
     (R2[2:] + b"\x00\x01", b"\xfe" + R2[2:] + b"\x02\x01"),
     (b"", b"\x01"),
 ]
+
+
+@pytest.mark.parametrize("raw, stuffed", COBS_VECTORS)
+def test_reference_codec_vectors(raw: bytes, stuffed: bytes) -> None:
+    assert cobs_encode_reference(raw) == stuffed
+    assert cobs_decode_reference(stuffed) == raw
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.just(b"\x00"), st.binary(min_size=1, max_size=600)), max_size=6))
+def test_the_c_codec_is_the_reference_byte_for_byte(parts: list[bytes]) -> None:
+    """The ``cobs`` package (C) against our specification: same canonical stuffing (long
+    runs and zeros included), same decoding."""
+    raw = b"".join(parts)
+    stuffed = cobs_encode_reference(raw)
+    assert cobs_encode(raw) == stuffed
+    assert cobs_decode(stuffed) == raw == cobs_decode_reference(stuffed)
+
+
+@pytest.mark.parametrize("junk", [b"\x05\x01", b"\x03\x00\x01", b"\xff", b"\x02"])
+def test_the_c_decoder_refuses_what_the_reference_refuses(junk: bytes) -> None:
+    with pytest.raises(FrameError, match="COBS"):
+        cobs_decode_reference(junk)
+    with pytest.raises(FrameError, match="COBS"):
+        cobs_decode(junk)
 
 
 def test_crc32_check_value() -> None:
