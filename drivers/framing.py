@@ -18,7 +18,7 @@ A frame on the wire is::
 Everything here is pure (no I/O): :func:`encode_frame` for senders and the streaming
 :class:`FrameDecoder` for receivers; the host transport and the emulator share them.
 
-The COBS work is done by the ``cobs`` package's C implementation (60-160x faster than the
+The COBS work is done by the ``cobs`` package's C implementation (47-162x faster than the
 pure-Python one on a 36 kB loop-log frame: benchmarks/framing_bench.py);
 :func:`cobs_encode_reference` / :func:`cobs_decode_reference` are the readable
 specification, which the tests hold the C path to byte for byte, and which names the
