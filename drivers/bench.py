@@ -18,9 +18,10 @@ every device identified (the FPGA's serial number is the bench id of the run sto
 device that does not answer is named with its port), the amplifier rack's gain and rating
 read into the limits, the watchdogs set and a drive left on by someone else ramped down.
 A keep-alive thread per link sends ``get_position``/``status`` and ``amp_status`` every
-quarter watchdog period (a request restarts the device watchdog); it also watches the rotor
-speed and the amplifier faults and trips the bench (outputs and amplifiers off at once) on
-either.
+quarter watchdog period (a request restarts the device watchdog), also while a long
+operation runs (the transport's wait for it does not hold the link); it also watches the
+rotor speed and the amplifier faults and trips the bench (outputs and amplifiers off at
+once) on either.
 
 Calibration: the FPGA forgets its control path at power-up, so the caller that knows the
 bench's current calibration (the CLI's bench context reads it from the run store's bench
@@ -38,7 +39,9 @@ KeyboardInterrupt and SIGTERM :class:`BenchTerminated` (a SystemExit with code 1
 main thread, so the ``with`` block unwinds through the shutdown; the previous handlers are
 restored on close. Further signals during the (bounded) shutdown are ignored. Handlers are
 installed only when the bench is opened in the main thread. If the process is killed
-(SIGKILL) the device watchdog switches the outputs off.
+(SIGKILL) the device watchdog switches the outputs off within its time, also during a long
+operation on a device with capability ``op watchdog``; on one without it, captures and
+(protocol 1.1) loop runs go as operations of at most 1 s, so at most that much later.
 """
 
 from __future__ import annotations
@@ -57,7 +60,7 @@ import drivers.protocol as P
 from drivers.amplifiers import AmplifierFault, Amplifiers
 from drivers.descriptors import record
 from drivers.encoder import Encoder
-from drivers.fpga import ControlPath, Fpga, Identity
+from drivers.fpga import UNGUARDED_CAPTURE_S, ControlPath, Fpga, Identity
 from drivers.limits import Limits
 from drivers.transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT, LinkError, Transport
 from labctl.core.benchstate import fpga_bench_id
@@ -239,6 +242,16 @@ class SerialBench:
         for dev in (self.fpga, self.amplifiers, self.encoder):
             dev.guard = self._guard
         self.fpga.describe_amp_fault = lambda: self.amplifiers.status().describe_faults()
+        if not self.fpga.has_op_watchdog:
+            uncut = "modulations" + ("" if self.fpga.has_loop_rest else " and loop runs")
+            self.notes.append(
+                f"the FPGA (firmware {self.fpga.identity.firmware}) holds its watchdog while "
+                "an operation runs (no capability op watchdog): captures"
+                + (" and loop runs" if self.fpga.has_loop_rest else "")
+                + f" go as operations of at most {UNGUARDED_CAPTURE_S:g} s; {uncut} cannot "
+                "be cut, so a host that dies during one leaves the outputs on until it ends "
+                "(then "
+                f"{self.watchdog_s:g} s)")
         if self.read_only:
             if self.fpga.sync().outputs_enabled:
                 self.notes.append("the FPGA's outputs are on (left as they are: read-only)")

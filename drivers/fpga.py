@@ -41,12 +41,21 @@ from labctl.core.errors import HardwareError, InputError
 
 CAPABILITY_NAMES = {P.CAP_DRIVE: "drive", P.CAP_SENSORS: "sensors", P.CAP_ENCODER: "encoder",
                     P.CAP_LOOP: "position loop", P.CAP_AMPLIFIER: "amplifier",
-                    P.CAP_LOOP_REST: "loop rest"}
+                    P.CAP_LOOP_REST: "loop rest", P.CAP_OP_WATCHDOG: "op watchdog"}
 #: Amplitude of the control path when a calibration names none (fraction of full scale;
 #: lowered to the bench's limit if that is smaller).
 DEFAULT_PATH_AMPLITUDE = 0.5
 #: Grid points of a control path built from a calibration line.
 DEFAULT_PATH_POINTS = 201
+#: Longest capture operation started on a device whose watchdog is held while an operation
+#: runs (no capability ``op watchdog``), device s: a longer capture runs as consecutive
+#: operations of at most this length, so a host that dies leaves the outputs on for at most
+#: this plus the watchdog time.
+UNGUARDED_CAPTURE_S = 1.0
+#: The same bound for a ``run_loop`` on such a device with protocol 1.1's held loop end
+#: (capability ``loop rest``): the run goes as consecutive operations the device joins with
+#: ``EndMode.HOLD``, device s.
+UNGUARDED_LOOP_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -360,6 +369,30 @@ def _grid_amplitudes(cal: Mapping[str, Any], u: np.ndarray, n: int, where: str) 
     return np.stack([np.interp(u, grid, a[:, r]) for r in range(n)], axis=1)
 
 
+def _reference_value(ref: np.ndarray, t: float) -> float:
+    """The value at ``t`` of a ``run_loop`` reference ((t_s, counts) rows, points joined
+    linearly, equal times a step (the later value from its time on), the last value held)."""
+    times, c = ref[:, 0], ref[:, 1]
+    i = int(np.searchsorted(times, t, side="right")) - 1     # the last point at or before t
+    if i < 0:
+        return float(c[0])
+    if i + 1 < len(times):
+        return float(c[i] + (c[i + 1] - c[i]) * (t - times[i]) / (times[i + 1] - times[i]))
+    return float(c[i])
+
+
+def _reference_between(ref: np.ndarray, t0: float, t1: float) -> np.ndarray:
+    """The part of a ``run_loop`` reference between ``t0`` and ``t1`` (s), times from
+    ``t0``; the ends interpolated (whole counts, as the wire carries them)."""
+    times = ref[:, 0]
+    inside = (times > t0) & (times <= t1)
+    rows = [[0.0, np.rint(_reference_value(ref, t0))]]
+    rows += [[t - t0, c] for t, c in ref[inside]]
+    if np.any(times > t1):
+        rows.append([t1 - t0, np.rint(_reference_value(ref, t1))])
+    return np.array(rows, float)
+
+
 class Fpga(Device):
     """The FPGA board (every FPGA command of protocol 1.0).
 
@@ -400,6 +433,8 @@ class Fpga(Device):
         self._ramp_from = np.zeros(n)    # where the last ramp started (worst case mid-ramp)
         self._mode = P.DriveMode.DIRECT
         self._u = 0.0
+        #: The rest settings last sent (None: the device's power-up ones).
+        self.rest_settings: RestSettings | None = None
         #: Called with the device's text on an AMP_FAULT; returns the channels' description.
         self.describe_amp_fault: Callable[[], str] | None = None
 
@@ -684,29 +719,84 @@ class Fpga(Device):
         SensorCapture
             ``x[repeat, sensor]`` complex amplitudes, m, phase referenced to actuator 1.
         """
-        ack, done = self._run("capture_sensors", n_periods=int(n_periods), repeats=int(repeats))
-        parts = self._read_all("read_sensors", ack["op_id"], done["records"], "x")
-        head = self._last_read
+        n_periods, repeats = int(n_periods), int(repeats)
+        step = repeats
+        if not self.has_op_watchdog:
+            freq = self.status().freq_hz
+            if freq > 0 and n_periods / freq > UNGUARDED_CAPTURE_S:
+                return self._capture_in_pieces(n_periods, repeats, freq)
+            if freq > 0:     # else the device refuses the capture (NOT_READY) and says so
+                step = max(1, int(UNGUARDED_CAPTURE_S * freq / n_periods))
+        parts: list[Any] = []
+        t_start: float | None = None
+        head: P.Message | None = None
+        done_at = 0.0
+        for first in range(0, repeats, step):
+            ack, done = self._run("capture_sensors", n_periods=n_periods,
+                                  repeats=min(step, repeats - first))
+            parts += self._read_all("read_sensors", ack["op_id"], done["records"], "x")
+            head = head or self._last_read
+            t_start = done["t_start_ns"] * 1e-9 if t_start is None else t_start
+            done_at = done.clock_s
         x = np.concatenate(parts) if parts else np.zeros(0, complex)
         ns = int(head["n_sensors"]) if head is not None else self.n_sensors
         return SensorCapture(x.reshape(-1, ns), float(head["freq_hz"]) if head else 0.0,
-                             int(n_periods), done["t_start_ns"] * 1e-9, done.clock_s)
+                             n_periods, t_start or 0.0, done_at)
+
+    def _capture_in_pieces(self, n_periods: int, repeats: int, freq_hz: float
+                           ) -> SensorCapture:
+        """Captures longer than :data:`UNGUARDED_CAPTURE_S`, each as consecutive captures of
+        whole periods. X over N periods is the period-weighted mean of the X of its pieces
+        (the sum over every sample, referenced to the same drive phase clock), so the result
+        is the one capture's, but for the drive's drift between pieces."""
+        pieces = math.ceil(n_periods / freq_hz / UNGUARDED_CAPTURE_S)
+        sizes = [n_periods // pieces + (k < n_periods % pieces) for k in range(pieces)]
+        rows: list[np.ndarray] = []
+        t_start: float | None = None
+        freq, done_at = freq_hz, 0.0
+        for _ in range(repeats):
+            x = np.zeros(self.n_sensors, complex)
+            for m in sizes:
+                ack, done = self._run("capture_sensors", n_periods=m, repeats=1)
+                part = np.concatenate(self._read_all("read_sensors", ack["op_id"],
+                                                     done["records"], "x"))
+                x = x + part.reshape(-1)[: x.size] * (m / n_periods)
+                if self._last_read is not None:
+                    freq = float(self._last_read["freq_hz"])
+                t_start = done["t_start_ns"] * 1e-9 if t_start is None else t_start
+                done_at = done.clock_s
+            rows.append(x)
+        return SensorCapture(np.array(rows), freq, n_periods, t_start or 0.0, done_at)
 
     def capture_encoder(self, rate_hz: float, duration_s: float
                         ) -> tuple[np.ndarray, np.ndarray]:
         """Log the encoder (device-timed). Returns ``(t_ns, counts)`` arrays (raw; see
         :class:`drivers.encoder.Encoder` for radians and velocity)."""
-        ack, done = self._run("capture_encoder", rate_hz=float(rate_hz),
-                              duration_s=float(duration_s))
-        parts = self._read_all("read_encoder_log", ack["op_id"], done["records"], "records")
+        rate, total = float(rate_hz), float(duration_s)
+        chunks = [total]
+        if not self.has_op_watchdog and total > UNGUARDED_CAPTURE_S:
+            # whole records per chunk, as many as the one operation would have logged
+            n = max(1, round(rate * total))
+            per = max(1, int(UNGUARDED_CAPTURE_S * rate))
+            chunks = [min(per, n - k) / rate for k in range(0, n, per)]
+        parts = []
+        for d in chunks:
+            ack, done = self._run("capture_encoder", rate_hz=rate, duration_s=d)
+            parts += self._read_all("read_encoder_log", ack["op_id"], done["records"],
+                                    "records")
         rec = np.concatenate(parts) if parts else np.zeros(0, P.COMMANDS[
             "read_encoder_log"].reply.dtype)
         return rec["t_ns"].astype(np.uint64), rec["counts"].astype(np.int64)
 
-    def _loop_log(self, ack: P.Message, done: P.Message) -> LoopLog:
+    def _loop_records(self, ack: P.Message, done: P.Message) -> np.ndarray:
         parts = self._read_all("read_loop_log", ack["op_id"], done["records"], "records")
-        rec = np.concatenate(parts) if parts else np.zeros(0, P.COMMANDS[
+        return np.concatenate(parts) if parts else np.zeros(0, P.COMMANDS[
             "read_loop_log"].reply.dtype)
+
+    def _loop_log(self, ack: P.Message, done: P.Message) -> LoopLog:
+        return self._as_loop_log(self._loop_records(ack, done))
+
+    def _as_loop_log(self, rec: np.ndarray) -> LoopLog:
         return LoopLog(rec["t_ns"] * 1e-9, rec["ref_counts"].astype(np.int64),
                        rec["counts"].astype(np.int64), rec["u"].astype(float),
                        self.encoder_cpr)
@@ -720,6 +810,14 @@ class Fpga(Device):
         self._request("configure_loop", **asdict(s))
         self.loop_settings = s
         return s
+
+    @property
+    def has_op_watchdog(self) -> bool:
+        """The device's watchdog runs during long operations (capability ``op watchdog``):
+        the host keeps it fed while it waits. Without it the watchdog is held while an
+        operation runs, so captures are split into operations of at most
+        :data:`UNGUARDED_CAPTURE_S` (docs/protocol.md, *Watchdog*)."""
+        return self.identity.has(P.CAP_OP_WATCHDOG)
 
     @property
     def has_loop_rest(self) -> bool:
@@ -739,6 +837,7 @@ class Fpga(Device):
                                 f"protocol {self.identity.protocol}) has no loop rest band",
                                 hint="update the FPGA firmware to protocol 1.1")
         self._request("configure_rest", **asdict(settings))
+        self.rest_settings = settings
         return settings
 
     def modulate(self, u0: float, amp_u: float, freq_hz: float, duration_s: float, *,
@@ -794,12 +893,58 @@ class Fpga(Device):
         counts = np.rint(ref[:, 1] * self.encoder_cpr / (2 * math.pi))
         if np.any(np.abs(counts) > 2**31 - 1):
             raise InputError("run_loop: reference beyond the encoder's i32 count range")
+        if not self.has_op_watchdog and self.has_loop_rest \
+                and float(duration_s) > UNGUARDED_LOOP_S:
+            rec = self._run_loop_chained(np.stack([ref[:, 0], counts], axis=1),
+                                         float(duration_s), bool(relative), int(log_every))
+            if on_done is not None:
+                on_done()
+            return self._as_loop_log(rec)
         ack, done = self._run("run_loop", duration_s=float(duration_s),
                               log_every=int(log_every), relative=bool(relative),
                               reference={"t_s": ref[:, 0], "ref_counts": counts.astype(np.int32)})
         if on_done is not None:
             on_done()       # before the (long) log read: e.g. end a 1.0 loop's stale u
         return self._loop_log(ack, done)
+
+    def _run_loop_chained(self, ref: np.ndarray, duration_s: float, relative: bool,
+                          log_every: int) -> np.ndarray:
+        """One ``run_loop`` as consecutive operations of at most :data:`UNGUARDED_LOOP_S`
+        on a device whose watchdog is held while an operation runs.
+
+        The device joins them with ``EndMode.HOLD`` (the loop stays closed, its state kept);
+        the requested end (``KEEP``/``ZERO``) is applied after the last one. ``ref`` holds
+        (t_s, counts) rows; a relative run is made absolute from the position at the start.
+        A run that ends early by the settle end, with no reference point still to come, ends
+        the chain. Returns the concatenated log records.
+        """
+        rest = self.rest_settings or RestSettings()
+        hold = int(P.EndMode.HOLD)
+        if rest.end_mode != hold:
+            self._request("configure_rest", **{**asdict(rest), "end_mode": hold})
+        rate = float(getattr(self, "loop_settings", LoopSettings()).rate_hz)
+        per_s = max(1, int(UNGUARDED_LOOP_S * rate / log_every)) * log_every / rate
+        ref = ref.copy()
+        if relative:
+            ref[:, 1] += int(self.get_position()["counts"])
+        records: list[Any] = []
+        t = 0.0
+        while duration_s - t > 0.5 / rate:
+            d = min(per_s, duration_s - t)
+            pts = _reference_between(ref, t, t + d)
+            ack, done = self._run("run_loop", duration_s=d, log_every=log_every, relative=False,
+                                  reference={"t_s": pts[:, 0],
+                                             "ref_counts": pts[:, 1].astype(np.int32)})
+            records.append(self._loop_records(ack, done))
+            ran = (done.clock_ns - int(done["t_start_ns"])) * 1e-9
+            t += ran
+            if ran < d - 0.5 / rate and not np.any(ref[:, 0] > t):
+                break       # the settle end: resting at the last reference
+        if rest.end_mode != hold:
+            last_u = float(records[-1]["u"][-1]) if len(records[-1]) else 0.0
+            self._request("set_u", u=0.0 if rest.end_mode == P.EndMode.ZERO else last_u)
+            self._request("configure_rest", **asdict(rest))
+        return np.concatenate(records)
 
     # ---- summary -------------------------------------------------------------------------
     def describe(self) -> dict[str, Any]:

@@ -122,6 +122,9 @@ class EndMode(IntEnum):
 CAP_DRIVE, CAP_SENSORS, CAP_ENCODER, CAP_LOOP, CAP_AMPLIFIER = 1, 2, 4, 8, 16
 #: protocol 1.1: ``configure_rest`` (0x24): the loop's rest band, its end and early settle end
 CAP_LOOP_REST = 32
+#: the watchdog also runs during long operations (one expiring ends the operation with
+#: ``WATCHDOG``, outputs off); without it the watchdog is held while an operation runs
+CAP_OP_WATCHDOG = 64
 
 
 class ProtocolError(HardwareError):

@@ -40,6 +40,8 @@ DEFAULT_RETRIES = 2
 DEFAULT_BAUDRATE = 921600
 #: An exchange gives up after this long even while bytes keep arriving.
 MAX_EXCHANGE_S = 120.0
+#: Longest silence towards a device at its power-up watchdog (2 s), s.
+KEEPALIVE_S = 0.5
 
 
 class PortBusyError(HardwareError):
@@ -177,6 +179,10 @@ class Transport:
         self._events: collections.deque[P.Message] = collections.deque(maxlen=256)
         self._seq = 0
         self._dirty = True          # the device's receiver may hold a partial frame
+        self._last_tx = 0.0         # monotonic time of the last frame sent, s
+        #: Longest silence towards the device while :meth:`wait_done` waits, s: a quarter
+        #: of the device's watchdog (power-up 2 s; follows every ``set_watchdog`` sent).
+        self.keepalive_s = KEEPALIVE_S
         self._t0 = time.monotonic()
         self.stats: collections.Counter[str] = collections.Counter()
         self._wire: TextIO | None = None
@@ -310,7 +316,10 @@ class Transport:
                         log.warning("%s: %s (seq %d); retrying (%d/%d)", self.url, exc, seq,
                                     attempt + 1, self.retries)
                     continue
-                return C.check(reply, self.url)
+                reply = C.check(reply, self.url)
+                if c.name == "set_watchdog":
+                    self.keepalive_s = min(KEEPALIVE_S, float(fields["timeout_s"]) / 4)
+                return reply
         if c.idempotent:
             raise LinkError(
                 f"no valid reply to {c.name} from {self.url} after {attempts} attempts: "
@@ -335,10 +344,14 @@ class Transport:
                   check: bool = True) -> P.Message:
         """Block until the long operation ``ack`` started has ended; return its ``op_done``.
 
-        The wait reads the port (it never sleeps a computed time). Whenever the line stays
-        silent for the transport timeout it polls ``status``: that proves the device is
-        alive and recovers a lost ``op_done`` (the returned event is then rebuilt from the
-        status, with ``seq`` of the starting request).
+        The wait reads the port (it never sleeps a computed time) and holds the transport's
+        lock only while it reads, so another thread's requests (the Bench's keep-alive) go
+        through during the operation. Whenever the line stays silent for the transport
+        timeout it polls ``status``: that proves the device is alive and recovers a lost
+        ``op_done`` (the returned event is then rebuilt from the status, with ``seq`` of the
+        starting request). It also polls ``status`` when no frame has been sent to the
+        device for :attr:`keepalive_s`: a device with capability ``op_watchdog`` counts its
+        watchdog during the operation, and must hear from the host.
 
         Parameters
         ----------
@@ -354,8 +367,12 @@ class Transport:
         op_id = ack["op_id"]
         limit = timeout if timeout is not None else 1.25 * ack["duration_s"] + 5 * self.timeout
         t_end = time.monotonic() + limit
-        with self._lock:
-            while True:
+        last_rx = time.monotonic()
+        while True:
+            # The lock is held only to look at the port, never for the whole wait: another
+            # thread (the Bench's keep-alive) keeps the device's watchdog fed meanwhile, and
+            # the frames it reads queue this operation's op_done for us.
+            with self._lock:
                 ev = self._pop_event(op_id)
                 if ev is None:
                     now = time.monotonic()
@@ -363,17 +380,23 @@ class Transport:
                         raise LinkError(f"{ack.name} (op {op_id}) on {self.url} did not "
                                         f"finish within {limit:.3g} s",
                                         hint="the operation may still run: send abort")
-                    if self._pump(min(self.timeout, t_end - now)):
+                    if self._pump(0.0):
+                        last_rx = now
                         continue
-                    ev = self._status_event(ack)
-                    if ev is None:
-                        continue
-                if check and ev.status != P.Status.OK:
-                    st = ev.status.name if isinstance(ev.status, P.Status) else ev.status
-                    raise P.DeviceError(ack.name, ev.status,
-                                        f"op {op_id} ended {st} after {ev['records']} records",
-                                        port=self.url)
-                return ev
+                    if now - last_rx >= self.timeout or now - self._last_tx >= self.keepalive_s:
+                        # silence: prove the device alive and recover a lost op_done; also
+                        # the watchdog's traffic when no other thread sends any
+                        last_rx = now
+                        ev = self._status_event(ack)
+            if ev is None:
+                self._wait_readable(min(0.05, self.keepalive_s, max(0.0, t_end - now)))
+                continue
+            if check and ev.status != P.Status.OK:
+                st = ev.status.name if isinstance(ev.status, P.Status) else ev.status
+                raise P.DeviceError(ack.name, ev.status,
+                                    f"op {op_id} ended {st} after {ev['records']} records",
+                                    port=self.url)
+            return ev
 
     def run(self, cmd: str, /, *, timeout: float | None = None, **fields: Any
             ) -> tuple[P.Message, P.Message]:
@@ -420,7 +443,18 @@ class Transport:
                                        "records": st["op_records"],
                                        "t_start_ns": st["op_t_start_ns"]})
 
+    def _wait_readable(self, wait: float) -> None:
+        """Wait up to ``wait`` s for bytes, without the lock (another thread may read them)."""
+        if self._fd is not None:
+            try:
+                select.select([self._fd], [], [], wait)
+            except (OSError, ValueError):
+                pass         # closed under us: the next read reports it
+        else:
+            time.sleep(min(wait, 0.005))     # loop:// has no descriptor
+
     def _write(self, data: bytes) -> None:
+        self._last_tx = time.monotonic()
         try:
             self.port.write(data)
         except self._serial.SerialTimeoutException:

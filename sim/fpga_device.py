@@ -11,7 +11,9 @@ wall time elapsed since the last one (``idle="frozen"`` skips that, for determin
 tests). A long operation runs in emulated time: as fast as the computer allows
 (``realtime=False``), or paced to the wall clock (``realtime=True``). Its wall-clock
 computing time is not added to the clock afterwards. The watchdog counts wall-clock time
-since the last request frame and is held while a long operation runs.
+since the last request frame, also while a long operation runs (capability
+``op_watchdog``: an expiry ends the operation ``WATCHDOG``); ``[emulator.firmware]
+op_watchdog = false`` emulates a firmware that holds it during operations.
 
 Long operations (:mod:`sim.operations`) are generators stepping the plant;
 :meth:`Device.poll` resumes the running one for at most a time budget, so the serving loop
@@ -48,7 +50,8 @@ from sim.plant import IDLE_DT, MAX_DT, Plant, PlantParams, plant_params
 ST = P.Status
 MODEL = "labctl-emu"
 FIRMWARE = "sim-1.0"
-#: protocol 1.0's capabilities; ``[emulator.firmware] loop_rest`` adds ``CAP_LOOP_REST``
+#: protocol 1.0's capabilities; ``[emulator.firmware] loop_rest`` adds ``CAP_LOOP_REST``,
+#: ``op_watchdog`` ``CAP_OP_WATCHDOG``
 CAPABILITIES = P.CAP_DRIVE | P.CAP_SENSORS | P.CAP_ENCODER | P.CAP_LOOP | P.CAP_AMPLIFIER
 #: longest long operation, device time, s
 MAX_OP_S = 3600.0
@@ -107,7 +110,10 @@ class Device:
         self.u = 0.0
         self.loop = dict(POWER_UP)
         self.loop_rest = bool(params.get("firmware", {}).get("loop_rest", True))
-        self.capabilities = CAPABILITIES | (P.CAP_LOOP_REST if self.loop_rest else 0)
+        firmware = params.get("firmware", {})
+        self.op_watchdog = bool(firmware.get("op_watchdog", True))
+        self.capabilities = (CAPABILITIES | (P.CAP_LOOP_REST if self.loop_rest else 0)
+                             | (P.CAP_OP_WATCHDOG if self.op_watchdog else 0))
         self.rest: dict[str, Any] = dict(REST_OFF)
         self.end_mode = P.EndMode.KEEP
         self.settle_s = 0.0
@@ -499,7 +505,11 @@ class Device:
             self.apply_drive()          # the exact path at the last u
         self._end_ramp_if_done()
         self.wall_sync = self.clock()     # computing time is not device time
-        self.last_rx = self.wall_sync     # the watchdog count restarts at the end
+        if not self.op_watchdog:
+            # a firmware that held the watchdog during the operation restarts its count at
+            # the end; one that kept counting goes on counting from the last request (a
+            # host that died just before the end must not win another watchdog period)
+            self.last_rx = self.wall_sync
         self._events.append(C.encode_event(
             "op_done", op.seq, self.now_ns, status, op_id=op.op_id, op_cmd=op.cmd.id,
             records=len(op.data), t_start_ns=ns(op.t_start)))
@@ -517,6 +527,8 @@ class Device:
             end = op.run_slice(lambda: self.plant.t, target, deadline)
             if end is not None:
                 self._finish(end)
+            elif self.op_watchdog:
+                self._watchdog(wall)
         elif not self.op_running:
             self._watchdog(wall)
         return self.take_events()
@@ -525,6 +537,9 @@ class Device:
         expiry = self.last_rx + self.watchdog_s
         if wall < expiry:
             return
+        if self.op_running:
+            # the host is gone mid-operation: end it here, the outputs go off below
+            self._finish(ST.WATCHDOG)
         if self.outputs or self.rack.enabled:
             self.sync(expiry)
             self.holding = None

@@ -50,7 +50,8 @@ def hdr(seq: int, cid: int) -> bytes:
 
 
 class FakeBoard:
-    """A deterministic FPGA board with the amplifier rack on it (capabilities 31).
+    """A deterministic FPGA board with the amplifier rack on it (capabilities 31, and 64:
+    its watchdog runs during operations, so the driver sends each one whole).
 
     Device clock: +1 us per request, + the duration of every long operation (which
     completes at once: ACK then ``op_done``). Sensor capture: ``X_s = 1e-6 sum_r a_r
@@ -111,8 +112,8 @@ class FakeBoard:
         out: dict = {}
         if name == "identify":
             out = dict(model="fake-fpga", serial="FAKE-0001", firmware="t1", proto_major=1,
-                       proto_minor=0, capabilities=31, n_channels=3, n_sensors=3,
-                       encoder_cpr=CPR)
+                       proto_minor=0, capabilities=31 | P.CAP_OP_WATCHDOG, n_channels=3,
+                       n_sensors=3, encoder_cpr=CPR)
         elif name == "status":
             op = self.op or {}
             ramping = self.ramp_polls > 0
@@ -323,7 +324,7 @@ def make_fpga(board_link, **limits) -> tuple[FakeBoard, Fpga, list[bytes]]:
 def test_identify_and_settings_send_exact_bytes(board_link) -> None:
     board, fpga, sent = make_fpga(board_link)
     assert fpga.identity.serial == "FAKE-0001" and fpga.identity.protocol == "1.0"
-    assert fpga.encoder_cpr == CPR and fpga.identity.capability_names[-1] == "amplifier"
+    assert fpga.encoder_cpr == CPR and "amplifier" in fpga.identity.capability_names
     fpga.frequency_hz = 28000.0
     fpga.watchdog_s = 1.5
     fpga.outputs_off()

@@ -3,6 +3,7 @@ the watchdog, pacing, and `labctl emulate` in a subprocess. Raw Transport reques
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -86,7 +87,8 @@ def test_every_command_over_pty_and_tcp(emu, tmp_path) -> None:
         ident = t.request("identify")
         assert ident["serial"] == emu.serial_number == resolve_bench(None).emulator.bench_id
         assert ident["model"] == "labctl-emu" and ident["encoder_cpr"] == 16384
-        assert ident["capabilities"] == 63 and ident["n_channels"] == 3   # 1.1: loop_rest
+        # 1.1: loop_rest, op_watchdog
+        assert ident["capabilities"] == 127 and ident["n_channels"] == 3
         st0 = t.request("status")
         assert not st0["outputs_enabled"] and st0["op_state"] == 0 and st0["freq_hz"] == 0
         t.request("set_watchdog", timeout_s=30.0)
@@ -311,7 +313,10 @@ def test_encoder_loss_stops_the_loop(tcp_emu, tmp_path) -> None:
 
 
 def test_watchdog_turns_outputs_off_and_long_operations_hold_it(tmp_path) -> None:
+    """A firmware without capability op_watchdog (the one with it: test_watchdog_ops.py)."""
     spec, stator = bench()
+    firmware = {**spec.params.get("firmware", {}), "op_watchdog": False}
+    spec = dataclasses.replace(spec, params={**spec.params, "firmware": firmware})
     with start_emulator(spec, stator, port="tcp", realtime=True) as h, \
             connect(h, tmp_path) as t:
         drive_on(t)

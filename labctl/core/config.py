@@ -194,6 +194,9 @@ SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
         "firmware": {
             "loop_rest": Key("bool", True, "the FPGA has protocol 1.1's loop rest band and "
                              "loop end (capability loop_rest); false emulates a 1.0 firmware"),
+            "op_watchdog": Key("bool", True, "the FPGA's watchdog also runs during long "
+                               "operations (capability op_watchdog); false emulates a "
+                               "firmware that holds it while an operation runs"),
         },
         "faults": {
             "corrupt_rate": Key("float", 0.0, "fraction of reply bytes flipped on the wire "
