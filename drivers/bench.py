@@ -46,10 +46,13 @@ operation on a device with capability ``op watchdog``; on one without it, captur
 
 from __future__ import annotations
 
+import copy
 import logging
+import os
 import re
 import signal
 import threading
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -62,7 +65,15 @@ from drivers.descriptors import record
 from drivers.encoder import Encoder
 from drivers.fpga import UNGUARDED_CAPTURE_S, ControlPath, Fpga, Identity
 from drivers.limits import Limits
-from drivers.transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT, LinkError, Transport
+from drivers.transport import (
+    DEFAULT_RETRIES,
+    DEFAULT_TIMEOUT,
+    LinkError,
+    PortBusyError,
+    Transport,
+    is_labctl_process,
+    lock_holders,
+)
 from labctl.core.benchstate import fpga_bench_id
 from labctl.core.errors import HardwareError, InputError, LabctlError
 
@@ -93,7 +104,10 @@ def open_transport(role: str, url: str, **kwargs: Any) -> Transport:
     try:
         return Transport(url, **kwargs)
     except LabctlError as exc:
-        raise type(exc)(f"{role}: {exc.message}", hint=exc.hint) from None
+        named = copy.copy(exc)          # keeps what it carries (PortBusyError.holder_pid)
+        named.message = f"{role}: {exc.message}"
+        named.args = (named.message,)
+        raise named from None
 
 
 def identify(transport: Transport, role: str) -> Identity:
@@ -503,19 +517,92 @@ def _calibration_summary(entry: Mapping[str, Any], path: ControlPath) -> dict[st
             "amplitude_range": [float(path.amplitudes.min()), float(path.amplitudes.max())]}
 
 
+#: How long ``labctl bench off`` waits for a SIGTERMed holder of the port to let it go, s.
+TERM_WAIT_S = 1.0
+#: ... and after SIGKILL, s.
+KILL_WAIT_S = 1.0
+#: What the user must do when the bench cannot be switched off from here.
+ESTOP_HINT = ("press the bench's hardware emergency stop (or switch the amplifier rack's "
+              "mains off) now")
+
+
+def stop_port_holder(err: PortBusyError, url: str, *, term_wait_s: float = TERM_WAIT_S,
+                     kill_wait_s: float = KILL_WAIT_S) -> str:
+    """Stop the labctl process that holds ``url`` (``err`` from opening it), to switch the
+    bench off in its place: SIGTERM (it ramps down, disables the amplifiers and closes its
+    run as ``aborted``), then SIGKILL if the lock is still held after ``term_wait_s``.
+
+    The pid the lock file names must really hold the lock (``/proc/locks``) and run labctl
+    (its command line); no other process is ever signalled.
+
+    Returns
+    -------
+    str
+        What was done, for the user (``"stopped labctl process 4242 (SIGTERM, 0.31 s)"``).
+
+    Raises
+    ------
+    HardwareError
+        The holder is unknown, not labctl, this process, or still holds the port after
+        SIGKILL; the message says why.
+    """
+    pid, path = err.holder_pid, err.lock_file
+    if pid is None or path is None:
+        raise HardwareError(f"port {url} is held by a process labctl cannot name: "
+                            f"{err.message}", hint=ESTOP_HINT)
+    if pid == os.getpid():
+        raise HardwareError(f"port {url} is held by this very process (pid {pid})",
+                            hint=ESTOP_HINT)
+    holders = lock_holders(path)
+    if holders is None:
+        raise HardwareError(f"port {url}: cannot check that pid {pid} holds its lock {path} "
+                            "(no /proc/locks): not signalled", hint=ESTOP_HINT)
+    if pid not in holders:
+        raise HardwareError(f"port {url}: its lock file {path} names pid {pid}, which does "
+                            f"not hold the lock (held by {sorted(holders) or 'nobody'}): not "
+                            "signalled", hint=ESTOP_HINT)
+    if not is_labctl_process(pid):
+        raise HardwareError(f"port {url} is held by pid {pid}, which is not a labctl "
+                            "process: not signalled", hint=ESTOP_HINT)
+    t0 = time.monotonic()
+    for sig, wait in ((signal.SIGTERM, term_wait_s), (signal.SIGKILL, kill_wait_s)):
+        log.info("bench off: sending %s to labctl process %d, which holds %s",
+                    sig.name, pid, url)
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass                       # it has just ended: its lock goes with it
+        t_end = time.monotonic() + wait
+        while time.monotonic() < t_end:
+            if pid not in (lock_holders(path) or set()):
+                return (f"stopped labctl process {pid}, which held {url} ({sig.name}, "
+                        f"{time.monotonic() - t0:.2f} s)")
+            time.sleep(0.02)
+    raise HardwareError(f"labctl process {pid} still holds {url} after SIGTERM and SIGKILL",
+                        hint=ESTOP_HINT)
+
+
 def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,
                   timeout: float = 0.5, retries: int = 3, wire_log: str | Path | None = None,
-                  lock_dir: str | Path = "/tmp") -> dict[str, Any]:
+                  lock_dir: str | Path = "/tmp", take_over: bool = False) -> dict[str, Any]:
     """Outputs off and amplifiers disabled at once (``labctl bench off``), no ramp.
 
     Sends ``output_enable(0)`` first (the fastest way to stop the drive; it also ends a
     running operation), then ``amp_enable(0)``, then ``abort``, and reads back ``status`` /
     ``amp_status`` to confirm. Every device is tried even if another does not answer.
 
+    Parameters
+    ----------
+    take_over : bool
+        A port held by another labctl process: stop that process first
+        (:func:`stop_port_holder`) and switch off in its place. Otherwise the port is
+        reported busy.
+
     Returns
     -------
     dict
-        Per device: port and the confirmed state.
+        Per device: port and the confirmed state; ``stopped``: what was done to the
+        processes that held a port (empty if none).
 
     Raises
     ------
@@ -523,24 +610,29 @@ def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,
         Naming every device (and port) that did not confirm, after trying them all.
     """
     kw = dict(timeout=timeout, retries=retries, wire_log=wire_log, lock_dir=lock_dir)
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {"stopped": []}
     problems: list[str] = []
     links: list[Transport] = []
-    try:
+
+    def open_one(role: str, url: str) -> Transport | None:
         try:
-            ft = open_transport("FPGA (ports.fpga)", fpga_url, **kw)
-            links.append(ft)
+            try:
+                t = open_transport(role, url, **kw)
+            except PortBusyError as exc:
+                if not take_over:
+                    raise
+                out["stopped"].append(stop_port_holder(exc, url))
+                t = open_transport(role, url, **kw)
         except LabctlError as exc:
             problems.append(str(exc.message))
-            ft = None
-        at = ft
-        if amplifiers_url:
-            try:
-                at = open_transport("amplifier rack (ports.amplifiers)", amplifiers_url, **kw)
-                links.append(at)
-            except LabctlError as exc:
-                problems.append(str(exc.message))
-                at = None
+            return None
+        links.append(t)
+        return t
+
+    try:
+        ft = open_one("FPGA (ports.fpga)", fpga_url)
+        at = open_one("amplifier rack (ports.amplifiers)", amplifiers_url) \
+            if amplifiers_url else ft
         if ft is not None:
             try:
                 ft.request("output_enable", enable=False)
@@ -549,6 +641,8 @@ def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,
                 ft.request("abort")
                 st = ft.request("status")
                 out["fpga"] = {"port": ft.url, "outputs_enabled": bool(st["outputs_enabled"])}
+                if st["outputs_enabled"]:
+                    problems.append(f"the FPGA on {ft.url} still reports its outputs on")
             except LabctlError as exc:
                 problems.append(f"the FPGA on {ft.url}: {exc.message}")
         if at is not None:
@@ -557,6 +651,9 @@ def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,
                     at.request("amp_enable", enable=False)
                 ast = at.request("amp_status")
                 out["amplifiers"] = {"port": at.url, "enabled": bool(ast["enabled"])}
+                if ast["enabled"]:
+                    problems.append(f"the amplifier rack on {at.url} still reports itself "
+                                    "enabled")
             except LabctlError as exc:
                 problems.append(f"the amplifier rack on {at.url}: {exc.message}")
     finally:
@@ -567,7 +664,6 @@ def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,
         held = re.search(r"held by pid (\d+)", text)
         hint = (f"process {held.group(1)} holds the port and runs the bench: Ctrl-C it or "
                 f"`kill -TERM {held.group(1)}` (it ramps the outputs down and disables the "
-                "amplifiers), or switch the amplifier rack off by hand") if held else \
-            "switch the amplifier rack off by hand"
+                f"amplifiers); if the bench is driven, {ESTOP_HINT}") if held else ESTOP_HINT
         raise HardwareError("bench off incomplete: " + text, hint=hint)
     return out

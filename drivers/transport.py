@@ -45,7 +45,59 @@ KEEPALIVE_S = 0.5
 
 
 class PortBusyError(HardwareError):
-    """Another process (or another Transport in this one) holds the port."""
+    """Another process (or another Transport in this one) holds the port.
+
+    Attributes
+    ----------
+    holder_pid : int or None
+        The pid the port's lock file names (None: unknown, e.g. pyserial's exclusive lock).
+    lock_file : Path or None
+        The lock file.
+    """
+
+    def __init__(self, message: str, *, hint: str | None = None,
+                 holder_pid: int | None = None, lock_file: Path | None = None) -> None:
+        super().__init__(message, hint=hint)
+        self.holder_pid = holder_pid
+        self.lock_file = lock_file
+
+
+def lock_holders(path: Path) -> set[int] | None:
+    """Pids holding an ``flock`` on the lock file ``path``, from ``/proc/locks`` (Linux);
+    None where that cannot be read. Empty: nobody holds it (or the file is gone)."""
+    try:
+        st = os.stat(path)
+        table = Path("/proc/locks").read_text()
+    except OSError:
+        return None if not os.path.exists("/proc/locks") else set()
+    pids: set[int] = set()
+    for line in table.splitlines():
+        parts = line.split()
+        # "1: FLOCK  ADVISORY  WRITE 4242 fd:01:1234567 0 EOF"; waiters are "1: -> FLOCK ..."
+        if len(parts) < 6 or parts[1] != "FLOCK":
+            continue
+        try:
+            major, minor, inode = parts[5].split(":")
+            same = (int(inode) == st.st_ino and int(major, 16) == os.major(st.st_dev)
+                    and int(minor, 16) == os.minor(st.st_dev))
+            if same:
+                pids.add(int(parts[4]))
+        except ValueError:
+            continue
+    return pids
+
+
+def is_labctl_process(pid: int) -> bool:
+    """Whether process ``pid`` runs labctl (its command line, from ``/proc``; False if it
+    cannot be read): the console script, ``python -m labctl`` or ``labctl/__main__.py``."""
+    try:
+        argv = Path(f"/proc/{int(pid)}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    words = [a.decode("utf-8", "replace") for a in argv if a]
+    return any(os.path.basename(a) == "labctl" or a.endswith(os.path.join("labctl",
+                                                                           "__main__.py"))
+               for a in words[:3])
 
 
 class LinkError(HardwareError):
@@ -83,7 +135,7 @@ class _PortLock:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
-            holder = ""
+            holder = text = ""
             try:
                 text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
                 holder = f" (held by pid {int(text)})" if text.isdigit() else ""
@@ -95,7 +147,8 @@ class _PortLock:
             raise PortBusyError(
                 f"port {url} is in use by another labctl process{holder}",
                 hint=f"stop that process (or its emulator/bench session) first; lock file "
-                     f"{path}") from None
+                     f"{path}", holder_pid=int(text) if holder else None,
+                lock_file=path) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
         self.fd: int | None = fd

@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
+from tests.helpers.children import default_signals
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # CI replays the same examples every run (a failure there is reproducible, never luck);
@@ -19,10 +21,12 @@ if os.environ.get("CI"):
 
 def run_labctl(*args: str, cwd: Path | None = None, timeout: float = 120.0,
                env: dict | None = None) -> subprocess.CompletedProcess:
-    """Run ``python -m labctl ARGS`` in a subprocess, as a user would."""
+    """Run ``python -m labctl ARGS`` in a subprocess, as a user would (with the default
+    signal dispositions, however the test run itself was started)."""
     full_env = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
     return subprocess.run([sys.executable, "-m", "labctl", *args], cwd=cwd or ROOT,
-                          capture_output=True, text=True, timeout=timeout, env=full_env)
+                          capture_output=True, text=True, timeout=timeout, env=full_env,
+                          preexec_fn=default_signals)
 
 
 @pytest.fixture

@@ -241,13 +241,15 @@ def test_emergency_off(tmp_path, srv) -> None:
     b.freq, b.outputs, b.amp_on = 28e3, True, True
     out = emergency_off(srv.url, lock_dir=tmp_path)
     assert out == {"fpga": {"port": srv.url, "outputs_enabled": False},
-                   "amplifiers": {"port": srv.url, "enabled": False}}
+                   "amplifiers": {"port": srv.url, "enabled": False}, "stopped": []}
     assert [r.name for r in b.requests[:3]] == ["output_enable", "amp_enable", "abort"]
     with pytest.raises(HardwareError, match="bench off incomplete: FPGA"):
         emergency_off("/nonexistent/tty", lock_dir=tmp_path)
     with open_bench(tmp_path, srv, keepalive=False):
         with pytest.raises(HardwareError, match="in use by another") as info:
             emergency_off(srv.url, lock_dir=tmp_path)
+        with pytest.raises(HardwareError, match="held by this very process"):
+            emergency_off(srv.url, lock_dir=tmp_path, take_over=True)   # never itself
     assert f"kill -TERM {os.getpid()}" in info.value.hint
 
 

@@ -16,6 +16,7 @@ import time
 import pytest
 
 from labctl.core.config import BUILTIN_BENCH, load_bench_file
+from tests.helpers.children import default_signals
 
 from .conftest import ROOT, run_labctl
 
@@ -56,7 +57,7 @@ def test_signal_during_a_long_capture_leaves_the_emulator_safe(tmp_path, port, s
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         p = subprocess.Popen([sys.executable, "-c", CHILD, str(toml), str(tmp_path / "runs")],
                              cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+                             stderr=subprocess.PIPE, text=True, preexec_fn=default_signals)
         try:
             line = p.stdout.readline()
             assert line.strip() == "capturing", line + p.stderr.read()
@@ -101,6 +102,7 @@ def test_bench_info_json_and_off_on_the_builtin_emulated_bench(tmp_path) -> None
     r = run_labctl("bench", "off", cwd=tmp_path, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "outputs off" in r.stderr and "amplifiers disabled" in r.stderr
+    assert "starts an emulator of its own" in r.stderr
 
 
 #: Requests that only read a device: all `labctl bench info` may send.

@@ -24,6 +24,7 @@ from labctl.core.wavemap import ideal_twr
 from procedures.calibrate import CalibrateParams, calibrate, check_targets
 from procedures.capture import capture_current
 from procedures.resonance import ResonanceParams, find_resonance, settle_time
+from tests.helpers.children import default_signals
 
 from .conftest import run_labctl
 
@@ -193,7 +194,8 @@ def test_ctrl_c_during_calibration_keeps_the_points_and_stores_nothing(tmp_path:
     out = tmp_path / "runs"
     proc = subprocess.Popen([sys.executable, "-m", "labctl", "calibrate", "--bench", str(bench),
                              "--out", str(out)], cwd=tmp_path, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                            preexec_fn=default_signals)
     deadline = time.monotonic() + 60
     points = 0
     while time.monotonic() < deadline and points < 3:  # wait for a few captures on disk

@@ -21,6 +21,7 @@ from drivers.framing import encode_frame
 from drivers.transport import LinkError, Transport
 from labctl.core.config import parse_bench, resolve_bench
 from sim.emulator import start_emulator
+from tests.helpers.children import default_signals, ignore_sigint
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = 1.0   # reply timeout; generous: a loaded machine delays the pty
@@ -392,19 +393,27 @@ def test_emulation_speed_in_a_loop(tcp_emu, tmp_path) -> None:
 
 # ------------------------------------------------------------------ labctl emulate
 
-def test_labctl_emulate_subprocess_serves_and_stops_on_sigint(tmp_path) -> None:
+@pytest.mark.parametrize(("inherited", "sig", "code"), [
+    (default_signals, signal.SIGINT, 130),
+    (ignore_sigint, signal.SIGINT, 130),      # a background job of a script: SIGINT ignored
+    (default_signals, signal.SIGTERM, 143)])
+def test_labctl_emulate_subprocess_serves_and_stops_on_sigint(tmp_path, inherited, sig,
+                                                              code) -> None:
+    """A server installs its own SIGINT handler: it stops however it was started."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "labctl", "emulate", "--port", "tcp"],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)
+                            text=True, env=env, preexec_fn=inherited)
     try:
         url = proc.stdout.readline().strip()
         assert url.startswith("socket://127.0.0.1:"), proc.stderr.read()
         with Transport(url, timeout=2.0, lock_dir=tmp_path) as t:
             assert t.request("identify")["serial"] == resolve_bench(None).emulator.bench_id
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         rc = proc.wait(timeout=20)
-        assert rc in (0, 130), proc.stderr.read()
+        errs = proc.stderr.read()
+        assert rc == code, errs
+        assert "emulator stopped" in errs and "Traceback" not in errs
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 
 from labctl.cli.commands.runs import app
 from labctl.core.store.writer import RunStore
+from tests.helpers.children import default_signals
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,7 +43,8 @@ def _killed_run(out: Path, points: int) -> Path:
     """Run tests/helpers/kill_writer.py, let it flush ``points`` points, then kill -9 it."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "helpers" / "kill_writer.py"),
-                             str(out)], env=env, stdout=subprocess.PIPE, text=True)
+                             str(out)], env=env, stdout=subprocess.PIPE, text=True,
+                            preexec_fn=default_signals)
     path = Path(proc.stdout.readline().split()[1])
     for _ in range(points):
         proc.stdout.readline()

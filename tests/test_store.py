@@ -27,6 +27,7 @@ from labctl.core.jsonable import to_jsonable
 from labctl.core.store.hdf5 import SCHEMA_VERSION, check_units
 from labctl.core.store.reader import entry_from_run, list_runs, open_run
 from labctl.core.store.writer import RunAborted, RunStore
+from tests.helpers.children import default_signals
 
 ROOT = Path(__file__).resolve().parents[1]
 WRITER = ROOT / "tests" / "helpers" / "kill_writer.py"
@@ -391,7 +392,8 @@ def test_store_refuses_unusable_out(tmp_path: Path) -> None:
 def _writer(out: Path, *args: str) -> tuple[subprocess.Popen, Path]:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, str(WRITER), str(out), *args], env=env,
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            preexec_fn=default_signals)
     first = proc.stdout.readline().split()
     assert first and first[0] == "path", first
     return proc, Path(first[1])

@@ -8,6 +8,7 @@ Exit codes (fixed; scripts rely on them):
 3     hardware or link fault (:class:`HardwareError`)
 4     the run finished but missed its own criterion (:class:`CriterionNotMet`)
 130   interrupted (Ctrl-C / SIGINT)
+143   terminated (SIGTERM)
 ====  =========================================================
 """
 
@@ -18,6 +19,23 @@ EXIT_INPUT = 2
 EXIT_HARDWARE = 3
 EXIT_CRITERION = 4
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+
+
+class Terminated(KeyboardInterrupt):
+    """Raised in the main thread by a SIGTERM handler (exit code 143, run status
+    ``aborted``).
+
+    A KeyboardInterrupt subclass, so everything that cleans up after Ctrl-C (the bench's
+    safe shutdown, closing the run) does so after SIGTERM too; the CLI tells them apart by
+    the exit code.
+    """
+
+    def __init__(self, signum: int = 15, message: str | None = None) -> None:
+        import signal
+
+        self.signum = int(signum)
+        super().__init__(message or f"terminated by signal {signal.Signals(signum).name}")
 
 
 class LabctlError(Exception):

@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tests.helpers.children import default_signals
+
 ROOT = Path(__file__).resolve().parents[2]
 OPS = ("capture", "run_loop", "modulate", "move")
 #: the CLI's watchdog (drivers.bench.DEFAULT_WATCHDOG_S), s
@@ -58,13 +60,6 @@ with SerialBench(config, watchdog_s=watchdog) as b:
             b.fpga.modulate(0.0, 0.05, 2.0, 60.0, log_every=10)
 print("finished", flush=True)
 """
-
-
-def default_signals() -> None:
-    """``preexec_fn`` of a child: the default disposition of SIGINT (a test run started as a
-    background job of a script inherits it ignored) and SIGTERM."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def child_env() -> dict[str, str]:

@@ -133,20 +133,33 @@ def _print_info(data: dict, err: Any) -> None:
 @app.command("off")
 @guarded
 def off(bench: Path | None = BENCH_OPTION, json_out: bool = JSON_OPTION) -> None:
-    """Emergency stop: drive outputs off and amplifiers disabled at once (no ramp)."""
+    """Emergency stop: drive outputs off and amplifiers disabled at once (no ramp), verified.
+
+    While another labctl process holds the port (a sweep, a `move --hold`), that process is
+    stopped first: SIGTERM (it ramps down and closes its run file as aborted), SIGKILL if it
+    still holds the port after 1 s; only a process that really holds the port's lock and
+    runs labctl is signalled. Exit 0 once the devices confirm off, 3 otherwise: then press
+    the bench's hardware emergency stop.
+    """
     from drivers import emergency_off
     from labctl.cli.benchctx import emulated_or_real, wire_log_option
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
 
     loaded = resolve_bench(bench)
+    if loaded.emulator is not None:
+        err.print(f"{loaded.config.source} is an emulated bench: `bench off` starts an "
+                  "emulator of its own and switches that off; another command's emulator "
+                  "stops with that command (Ctrl-C it). For an emulator served by `labctl "
+                  "emulate`, give a bench file whose \\[ports] name it.", soft_wrap=True)
     with emulated_or_real(loaded) as (fpga_url, amp_url, _handle):
-        result = emergency_off(fpga_url, amp_url, wire_log=wire_log_option())
+        result = emergency_off(fpga_url, amp_url, wire_log=wire_log_option(),
+                               take_over=loaded.emulator is None)
     fo, ao = result.get("fpga", {}), result.get("amplifiers", {})
+    for what in result["stopped"]:
+        err.print(f"[yellow]{what}[/yellow]")
     if json_out:
         emit_json({"off": True, **result})
         return
-    err.print(f"[green]bench off[/green]: FPGA outputs "
-              f"{'ON (!)' if fo.get('outputs_enabled') else 'off'} ({fo.get('port')}), "
-              f"amplifiers {'ENABLED (!)' if ao.get('enabled') else 'disabled'} "
-              f"({ao.get('port')})")
+    err.print(f"[green]bench off[/green]: FPGA outputs off ({fo.get('port')}), amplifiers "
+              f"disabled ({ao.get('port')})")

@@ -28,7 +28,8 @@ def emulate(
     """Serve the bench's emulator (the planted physics of its emulator section) until Ctrl-C.
 
     The port's URL is the one line on stdout; everything else goes to stderr. Give the URL
-    to any command as the FPGA port of a bench file. Exit code 130 after Ctrl-C.
+    to any command as the FPGA port of a bench file. Exit code 130 after Ctrl-C (SIGINT),
+    143 after SIGTERM.
     """
     from labctl.core.config import resolve_bench
     from labctl.core.errors import InputError
@@ -57,17 +58,23 @@ def emulate(
 
 
 def _serve(handle, source: str, realtime: bool) -> None:
-    """Print the URL, serve until Ctrl-C / SIGTERM (exit 130) or the port hangs up (exit 3)."""
+    """Print the URL, serve until Ctrl-C (exit 130), SIGTERM (143) or the port hangs up (3)."""
     import signal
     import sys
     import time
 
     from labctl.cli.console import err
-    from labctl.core.errors import EXIT_INTERRUPTED
+    from labctl.core.errors import EXIT_INTERRUPTED, Terminated
 
-    def _terminate(signum: int, frame: object) -> None:
+    def _interrupt(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
+    def _terminate(signum: int, frame: object) -> None:
+        raise Terminated(signum)
+
+    # A server stops on Ctrl-C however it was started: a background job of a script
+    # inherits SIGINT ignored, and Python then leaves it so.
+    signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _terminate)
     sys.stdout.write(handle.url + "\n")
     sys.stdout.flush()
@@ -77,6 +84,10 @@ def _serve(handle, source: str, realtime: bool) -> None:
     try:
         while handle.running:
             time.sleep(0.1)
+    except Terminated:
+        handle.stop()
+        err.print("emulator stopped")
+        raise                      # guarded: one line, exit 143
     except KeyboardInterrupt:
         handle.stop()
         err.print("emulator stopped")

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import signal
+import threading
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 import typer
 
-from labctl.core.errors import EXIT_INTERRUPTED, LabctlError
+from labctl.core.errors import EXIT_INTERRUPTED, EXIT_TERMINATED, LabctlError, Terminated
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -20,6 +23,8 @@ def guarded(func: F) -> F:
     """Run a command body, turning labctl errors into a message and an exit code.
 
     No traceback reaches the user unless ``--debug`` (or ``LABCTL_DEBUG=1``) is given.
+    Ctrl-C exits 130, SIGTERM 143 (a run open then is closed ``aborted``), each with one
+    line on stderr.
     """
 
     @functools.wraps(func)
@@ -29,17 +34,28 @@ def guarded(func: F) -> F:
         from labctl.cli.console import err
 
         try:
-            return func(*args, **kwargs)
+            with _sigterm_raises():
+                return func(*args, **kwargs)
         except LabctlError as exc:
             if state["debug"]:
                 err.print_exception()
             # messages name keys like [emulator.ring]: never let rich read them as markup
             err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
             raise typer.Exit(exc.exit_code) from None
+        except Terminated as exc:
+            err.print(f"[yellow]terminated[/yellow] ({exc}): outputs off, completed points "
+                      "kept.")
+            raise typer.Exit(EXIT_TERMINATED) from None
         except KeyboardInterrupt:
             err.print("[yellow]interrupted[/yellow]: outputs off, completed points kept.")
             raise typer.Exit(EXIT_INTERRUPTED) from None
-        except (typer.Exit, typer.Abort, SystemExit):
+        except SystemExit as exc:
+            if exc.code == EXIT_TERMINATED:      # the Bench's own SIGTERM handler
+                err.print("[yellow]terminated[/yellow] (terminated by signal SIGTERM): "
+                          "outputs off, completed points kept.")
+                raise typer.Exit(EXIT_TERMINATED) from None
+            raise
+        except (typer.Exit, typer.Abort):
             raise
         except Exception as exc:  # an internal error: say so plainly, keep the trace on demand
             if state["debug"]:
@@ -52,3 +68,22 @@ def guarded(func: F) -> F:
             raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated(signum)
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Any:
+    """SIGTERM raises :class:`Terminated` in the main thread while a command runs (where
+    nothing else handles it: the Bench and the run install their own)."""
+    if threading.current_thread() is not threading.main_thread() \
+            or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        yield
+        return
+    signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)

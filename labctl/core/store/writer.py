@@ -23,7 +23,13 @@ from typing import Any, Literal, overload
 
 from labctl import __version__
 from labctl.core.benchstate import BenchState, check_role
-from labctl.core.errors import InputError, LabctlError
+from labctl.core.errors import (
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    InputError,
+    LabctlError,
+    Terminated,
+)
 from labctl.core.jsonable import to_jsonable
 from labctl.core.store.hdf5 import (
     LIVE_PATHS,
@@ -52,11 +58,12 @@ _RESERVED = frozenset({
 _PROCEDURE_RE = re.compile(r"^[a-z][a-z0-9_-]{0,39}$")
 
 
-class RunAborted(KeyboardInterrupt):
+class RunAborted(Terminated):
     """Raised in the main thread when SIGTERM arrives during ``with run:``.
 
-    A KeyboardInterrupt subclass, so everything that cleans up after Ctrl-C (the bench's
-    safe shutdown, the CLI's exit code 130) treats SIGTERM the same way.
+    A KeyboardInterrupt subclass (:class:`~labctl.core.errors.Terminated`), so everything
+    that cleans up after Ctrl-C (the bench's safe shutdown) does so after SIGTERM too; the
+    CLI exits 143.
     """
 
 
@@ -678,14 +685,14 @@ class Run:
 
 
 def _raise_aborted(signum: int, frame: Any) -> None:
-    raise RunAborted(f"terminated by signal {signal.Signals(signum).name}")
+    raise RunAborted(signum)
 
 
 def _classify(exc: BaseException | None) -> tuple[str, str]:
     """Run status and message for the exception (or None) that ended a ``with run:`` block."""
     if exc is None:
         return "success", ""
-    if isinstance(exc, RunAborted):
+    if isinstance(exc, Terminated):
         return "aborted", str(exc) or "terminated"
     if isinstance(exc, KeyboardInterrupt):
         return "aborted", "interrupted (Ctrl-C)"
@@ -698,8 +705,10 @@ def _classify(exc: BaseException | None) -> tuple[str, str]:
         return "failed", f"{type(exc).__name__}: {exc}"
     if code in (None, 0):
         return "success", ""
-    if code == 130:
+    if code == EXIT_INTERRUPTED:
         return "aborted", "interrupted (exit code 130)"
+    if code == EXIT_TERMINATED:      # the Bench's SIGTERM handler (drivers.BenchTerminated)
+        return "aborted", "terminated by signal SIGTERM (exit code 143)"
     return "failed", f"exited with code {code}"
 
 
