@@ -37,6 +37,7 @@ import drivers.protocol as P
 from drivers.descriptors import Device, action, as_pairs, control, measurement, record
 from drivers.limits import Limits
 from drivers.looplaw import POWER_UP, REST_OFF
+from drivers.transport import LinkError
 from labctl.core.errors import HardwareError, InputError
 
 CAPABILITY_NAMES = {P.CAP_DRIVE: "drive", P.CAP_SENSORS: "sensors", P.CAP_ENCODER: "encoder",
@@ -52,6 +53,12 @@ DEFAULT_PATH_POINTS = 201
 #: operations of at most this length, so a host that dies leaves the outputs on for at most
 #: this plus the watchdog time.
 UNGUARDED_CAPTURE_S = 1.0
+#: Smallest chunk of a bulk read, records (a few hundred bytes).
+MIN_READ_RECORDS = 16
+#: Failed chunk reads in a row (after the transport's own attempts) a bulk read survives.
+MAX_READ_FAILURES = 8
+#: Clean chunk reads in a row after which the chunk size doubles again.
+READ_GROW_AFTER = 4
 #: The same bound for a ``run_loop`` on such a device with protocol 1.1's held loop end
 #: (capability ``loop rest``): the run goes as consecutive operations the device joins with
 #: ``EndMode.HOLD``, device s.
@@ -276,6 +283,35 @@ class ControlPath:
                     points={"amplitude": self.amplitudes.reshape(-1),
                             "phase_rad": self.phases_rad.reshape(-1)})
 
+    def compact(self, tol: float = 1e-12) -> ControlPath:
+        """The same path on the coarsest uniform subgrid that the device's linear
+        interpolation turns back into every point (to ``tol``): a line calibration at
+        constant amplitude needs 2 points, not 201. The drive is the same at every u, and
+        the ``load_path`` frame, the one long request, is as short as it can be (on a line
+        with 1e-3 byte errors a 9.7 kB frame practically never arrives whole)."""
+        n = self.n_points
+        grid = self.u
+        for step in range(n - 1, 1, -1):
+            if (n - 1) % step:
+                continue
+            idx = np.arange(0, n, step)
+            sub = ControlPath(self.u_min, self.u_max, self.amplitudes[idx],
+                              self.phases_rad[idx], self.source)
+            a, p = sub.at_grid(grid)
+            if np.allclose(a, self.amplitudes, rtol=0, atol=tol) \
+                    and np.allclose(p, self.phases_rad, rtol=0, atol=tol):
+                return sub
+        return self
+
+    def at_grid(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Amplitudes and phases at every u of ``u`` (points, channels), as :meth:`at`."""
+        grid = self.u
+        a = np.stack([np.interp(u, grid, self.amplitudes[:, r])
+                      for r in range(self.n_channels)], axis=1)
+        p = np.stack([np.interp(u, grid, self.phases_rad[:, r])
+                      for r in range(self.n_channels)], axis=1)
+        return a, p
+
     def crc(self) -> int:
         """CRC-32 of the ``load_path`` body: what the device reports as ``path_crc``."""
         return C.path_crc(C.encode_request("load_path", 1, **self.request_fields()))
@@ -297,6 +333,7 @@ class ControlPath:
             optional: one number (every channel), one per channel, or one row per point of
             a grid ``"u"`` (a list of increasing u; interpolated onto this path's grid).
             Without it every channel runs at ``default_amplitude``.
+            The path is :meth:`compact`: as few points as reproduce it.
         n_channels : int
             The FPGA's drive channels; the line is defined for 3.
 
@@ -319,7 +356,7 @@ class ControlPath:
                     or not (np.all(np.isfinite(amps)) and np.all(np.isfinite(phases))):
                 raise InputError(f"{where}: the control-path table must hold finite "
                                  f"(points, {n_channels}) amplitudes and phases")
-            return cls(u_lo, u_hi, amps, phases, source)
+            return cls(u_lo, u_hi, amps, phases, source).compact()
         line = cal.get("line") if isinstance(cal, Mapping) else None
         if not isinstance(line, Mapping):
             raise InputError(f"{where}: no 'line' entry (s2, c2, s3, c3)",
@@ -342,7 +379,7 @@ class ControlPath:
         else:
             amps = _path_amplitudes(cal.get("amplitudes"), u, n_channels, default_amplitude,
                                     where)
-        return cls(-1.0, 1.0, amps, phases, source)
+        return cls(-1.0, 1.0, amps, phases, source).compact()
 
 
 def _path_amplitudes(spec: Any, u: np.ndarray, n: int, default: float, where: str
@@ -435,6 +472,8 @@ class Fpga(Device):
         self._u = 0.0
         #: The rest settings last sent (None: the device's power-up ones).
         self.rest_settings: RestSettings | None = None
+        #: Records per chunk of each bulk read, as the line allowed last (see _read_all).
+        self._read_chunk: dict[str, int] = {}
         #: Called with the device's text on an AMP_FAULT; returns the channels' description.
         self.describe_amp_fault: Callable[[], str] | None = None
 
@@ -694,13 +733,42 @@ class Fpga(Device):
         return ack, done
 
     def _read_all(self, read_cmd: str, op_id: int, total: int, block: str) -> list[Any]:
-        chunk = P.max_records(read_cmd)
+        """Every record of operation ``op_id``, in chunks whose size follows the line.
+
+        A chunk is one frame, CRC-checked; a lost or corrupted one is asked again (the
+        reads are idempotent). On a clean line every chunk is the largest a message holds;
+        a read that needed another attempt, or failed, shrinks the chunks (a long frame is
+        the likeliest to be hit: at 1e-3 per byte a 64 kB frame never arrives whole), and
+        :data:`READ_GROW_AFTER` clean reads in a row double them again. The size is kept
+        between operations: a noisy line stays noisy.
+        """
+        full = P.max_records(read_cmd)
+        chunk = min(full, self._read_chunk.get(read_cmd, full))
+        stats = getattr(self.transport, "stats", None)
         parts: list[Any] = []
-        got = 0
+        got = clean = failures = 0
         first: P.Message | None = None
         while got < total:
-            r = self.transport.request(read_cmd, op_id=op_id, offset=got,
-                                       count=min(chunk, total - got))
+            before = stats["failed_exchanges"] if stats is not None else 0
+            try:
+                # a long chunk hit twice: ask for a shorter one rather than again
+                r = self.transport.request(read_cmd, op_id=op_id, offset=got,
+                                           count=min(chunk, total - got),
+                                           noisy_retries=1 if chunk > MIN_READ_RECORDS
+                                           else None)
+            except LinkError:
+                failures += 1
+                if chunk <= MIN_READ_RECORDS or failures > MAX_READ_FAILURES:
+                    raise
+                chunk, clean = max(MIN_READ_RECORDS, chunk // 8), 0
+                continue
+            failures = 0
+            if stats is not None and stats["failed_exchanges"] > before:
+                chunk, clean = max(MIN_READ_RECORDS, chunk // 2), 0
+            else:
+                clean += 1
+                if clean >= READ_GROW_AFTER and chunk < full:
+                    chunk, clean = min(full, chunk * 2), 0
             first = first or r
             n = len(r[block])
             if n == 0:
@@ -709,6 +777,7 @@ class Fpga(Device):
             parts.append(r[block])
             got += n
         self._last_read = first
+        self._read_chunk[read_cmd] = chunk
         return parts
 
     def capture_sensors(self, n_periods: int, repeats: int = 1) -> SensorCapture:

@@ -42,6 +42,9 @@ DEFAULT_BAUDRATE = 921600
 MAX_EXCHANGE_S = 120.0
 #: Longest silence towards a device at its power-up watchdog (2 s), s.
 KEEPALIVE_S = 0.5
+#: Extra attempts of an idempotent command whose replies arrive corrupted: the link is
+#: alive but noisy, unlike a silent one (whose attempts ``retries`` bounds).
+NOISY_RETRIES = 6
 
 
 class PortBusyError(HardwareError):
@@ -177,7 +180,12 @@ def _summary(fields: dict[str, Any], limit: int = 8) -> str:
 
 
 class _Failed(Exception):
-    """One exchange failed (internal): reason text, and whether a retry is sensible."""
+    """One exchange failed (internal): reason text; ``noisy`` when frames did arrive (the
+    link is alive, the reply was corrupted), not a silence."""
+
+    def __init__(self, text: str, noisy: bool = False) -> None:
+        super().__init__(text)
+        self.noisy = noisy
 
 
 class Transport:
@@ -192,8 +200,10 @@ class Transport:
         Seconds of silence after which an exchange fails (reset while a long reply is
         still arriving, up to :data:`MAX_EXCHANGE_S`).
     retries : int
-        Extra attempts for idempotent commands after a failed exchange (timeout, corrupt
-        frame, malformed reply). Long operations are never resent.
+        Extra attempts for idempotent commands after a silent exchange (timeout); a reply
+        that arrives corrupted (CRC, COBS, malformed) allows :data:`NOISY_RETRIES` more.
+        Long operations are never resent blindly: a lost ACK is recovered from ``status``
+        (:meth:`start`).
     wire_log : path or None
         Append one line per frame (time, direction, message hex, decoded summary).
     baudrate : int
@@ -313,8 +323,8 @@ class Transport:
 
     # ------------------------------------------------------------------ public API
 
-    def request(self, cmd: str, /, *, timeout: float | None = None, **fields: Any
-                ) -> P.Message:
+    def request(self, cmd: str, /, *, timeout: float | None = None,
+                noisy_retries: int | None = None, **fields: Any) -> P.Message:
         """Send one command and return its checked reply.
 
         Parameters
@@ -323,6 +333,9 @@ class Transport:
             Command name from :data:`drivers.protocol.COMMANDS`.
         timeout : float, optional
             Overrides the transport's silence timeout for this exchange.
+        noisy_retries : int, optional
+            Overrides the extra attempts after a corrupted reply (default ``retries`` +
+            :data:`NOISY_RETRIES`): a bulk read gives up early to ask for a shorter chunk.
         **fields
             The command's request fields (validated before anything is sent).
 
@@ -346,15 +359,21 @@ class Transport:
         if c.kind == P.E:
             raise InputError(f"{c.name} is an event: only devices send it")
         payload = bytearray(C.encode_request(c, 0, **fields))   # validates first
-        attempts = 1 + (self.retries if c.idempotent else 0)
+        silent_budget = self.retries if c.idempotent else 0
+        noisy_budget = (silent_budget + NOISY_RETRIES if noisy_retries is None
+                        else int(noisy_retries)) if c.idempotent else 0
+        silent = noisy = 0
         reasons: list[str] = []
         with self._lock:
-            for attempt in range(attempts):
+            while silent <= silent_budget and noisy <= noisy_budget:
                 seq = self._next_seq()
                 payload[2:4] = seq.to_bytes(2, "little")
-                last = attempt == attempts - 1
                 try:
-                    reply = self._exchange(c, bytes(payload), seq, timeout, fail_fast=not last,
+                    # with no attempt left for a corrupt reply, wait for a good one instead,
+                    # unless the caller has a better plan (a bulk read asks for less)
+                    reply = self._exchange(c, bytes(payload), seq, timeout,
+                                           fail_fast=noisy < noisy_budget
+                                           or noisy_retries is not None,
                                            summary=_summary(fields))
                 except BaseException as exc:
                     # a Ctrl-C or a link error mid-exchange can leave a partial frame
@@ -362,12 +381,13 @@ class Transport:
                     if not isinstance(exc, _Failed):
                         raise
                     reasons.append(str(exc))
-                    self._dirty = True
                     self.stats["failed_exchanges"] += 1
-                    if not last:
+                    noisy += exc.noisy
+                    silent += not exc.noisy
+                    if silent <= silent_budget and noisy <= noisy_budget:
                         self.stats["retries"] += 1
-                        log.warning("%s: %s (seq %d); retrying (%d/%d)", self.url, exc, seq,
-                                    attempt + 1, self.retries)
+                        log.warning("%s: %s (seq %d); retrying (%d)", self.url, exc, seq,
+                                    len(reasons))
                     continue
                 reply = C.check(reply, self.url)
                 if c.name == "set_watchdog":
@@ -375,8 +395,8 @@ class Transport:
                 return reply
         if c.idempotent:
             raise LinkError(
-                f"no valid reply to {c.name} from {self.url} after {attempts} attempts: "
-                + "; ".join(reasons),
+                f"no valid reply to {c.name} from {self.url} after {len(reasons)} attempts: "
+                + "; ".join(reasons[-3:]),
                 hint="check the cable/port and that the device is powered; "
                      "`labctl bench info` identifies it")
         raise LinkError(
@@ -387,11 +407,53 @@ class Transport:
 
     def start(self, cmd: str, /, *, timeout: float | None = None, **fields: Any
               ) -> P.Message:
-        """Start a long operation; return its ACK (``op_id``, ``duration_s``, ``records``)."""
+        """Start a long operation; return its ACK (``op_id``, ``duration_s``, ``records``).
+
+        A long operation is never resent blindly (it is not idempotent). When its ACK does
+        not arrive, ``status`` tells whether the device started it: ``op_seq`` is the seq of
+        the request that started the last operation. Started: the ACK is rebuilt from the
+        status (``duration_s`` from the request; ``records`` so far). Not started (the
+        request itself was lost): it is sent again, at most :attr:`retries` times.
+
+        Raises
+        ------
+        LinkError
+            No ACK and no ``status`` either, or the request lost every time.
+        """
         c = P.command(cmd)
         if not c.long:
             raise InputError(f"{c.name} is not a long operation; use request()")
-        return self.request(c.name, timeout=timeout, **fields)
+        with self._lock:          # no other thread's request between the start and its check
+            for attempt in range(self.retries + 1):
+                try:
+                    return self.request(c.name, timeout=timeout, **fields)
+                except LinkError:
+                    seq = self._seq
+                    st = self.request("status")
+                    if st["op_seq"] == seq and st["op_cmd"] == c.id:
+                        return self._recovered_ack(c, seq, st, fields)
+                    if attempt == self.retries:
+                        raise
+                    self.stats["retries"] += 1
+                    log.warning("%s: %s (seq %d) was not received by the device; sending it "
+                                "again", self.url, c.name, seq)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _recovered_ack(self, c: P.Command, seq: int, st: P.Message, fields: dict[str, Any]
+                       ) -> P.Message:
+        """The ACK of an operation the device started, whose ACK was lost, from ``status``."""
+        if "duration_s" in fields:
+            duration = float(fields["duration_s"])
+        else:   # capture_sensors: its periods at the drive frequency
+            freq = float(st["freq_hz"]) or 1.0
+            duration = float(fields.get("n_periods", 0)) * float(fields.get("repeats", 1)) \
+                / freq
+        self.stats["acks_recovered"] += 1
+        log.warning("%s: the ACK of %s (seq %d, op %d) was lost; recovered from status",
+                    self.url, c.name, seq, st["op_id"])
+        return P.Message(P.Kind.REPLY, c, seq, P.Status.OK, st.clock_ns,
+                         {"op_id": st["op_id"], "duration_s": duration,
+                          "records": st["op_records"]})
 
     def wait_done(self, ack: P.Message, *, timeout: float | None = None,
                   check: bool = True) -> P.Message:
@@ -617,7 +679,7 @@ class Transport:
                 else:
                     found = msg
             if wrong is not None:
-                raise _Failed(wrong)
+                raise _Failed(wrong, noisy=True)
             if found is not None:
                 dt = (time.monotonic() - t_send) * 1e3
                 log.debug("%s: %s seq=%d %s-> %s in %.1f ms", self.url, c.name, seq,
@@ -626,7 +688,7 @@ class Transport:
             if corrupt and fail_fast:
                 # our reply may have been the corrupt frame: resend now, not at the timeout
                 raise _Failed(f"corrupt frame while waiting for {c.name}: "
-                              f"{self._decoder.last_error}")
+                              f"{self._decoder.last_error}", noisy=True)
 
     def _wire_line(self, direction: str, payload: bytes, text: str) -> None:
         if self._wire is None:

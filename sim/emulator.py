@@ -48,21 +48,31 @@ class Faults:
     ----------
     corrupt_rate : float
         Fraction of the bytes of every frame the device sends that are flipped (0..1).
+    corrupt_request_rate : float
+        Fraction of the bytes the device receives that are flipped (0..1).
     delay_s : float
         Wall-clock delay before every reply, s.
     """
 
-    def __init__(self, emu: Emulator, corrupt_rate: float = 0.0) -> None:
+    def __init__(self, emu: Emulator, corrupt_rate: float = 0.0,
+                 corrupt_request_rate: float = 0.0) -> None:
         self._emu = emu
         self.corrupt_rate = float(corrupt_rate)
+        self.corrupt_request_rate = float(corrupt_request_rate)
         self.delay_s = 0.0
         self._drop_replies = 0
+        self._drop_requests = 0
         self._drop_events = 0
         self._disconnect_after: int | None = None
 
     def drop_replies(self, n: int = 1) -> None:
         """Send no reply to the next ``n`` requests (they are still executed)."""
         self._drop_replies += int(n)
+
+    def drop_requests(self, n: int = 1) -> None:
+        """Lose the next ``n`` request frames on the way in (never executed, never
+        answered), as a request hit by a byte error."""
+        self._drop_requests += int(n)
 
     def drop_events(self, n: int = 1) -> None:
         """Lose the next ``n`` ``op_done`` events."""
@@ -85,9 +95,9 @@ class Faults:
 
     def clear(self) -> None:
         """Stop corrupting, delaying, dropping and disconnecting."""
-        self.corrupt_rate = 0.0
+        self.corrupt_rate = self.corrupt_request_rate = 0.0
         self.delay_s = 0.0
-        self._drop_replies = self._drop_events = 0
+        self._drop_replies = self._drop_requests = self._drop_events = 0
         self._disconnect_after = None
 
 
@@ -111,12 +121,13 @@ class Emulator:
     """
 
     def __init__(self, device: Device, serial_number: str, port: str = "pty",
-                 tcp_port: int = 0, corrupt_rate: float = 0.0) -> None:
+                 tcp_port: int = 0, corrupt_rate: float = 0.0,
+                 corrupt_request_rate: float = 0.0) -> None:
         self.port = Port(port, tcp_port)
         self.url = self.port.url
         self.device = device
         self.serial_number = serial_number
-        self.faults = Faults(self, corrupt_rate)
+        self.faults = Faults(self, corrupt_rate, corrupt_request_rate)
         self._rng = np.random.default_rng([device.prm.seed, 3])
         self._stop = threading.Event()
         self._calls: queue.SimpleQueue = queue.SimpleQueue()
@@ -244,8 +255,13 @@ class Emulator:
                         # on the next request, which gets no reply
                         return self._hangup(link)
                     bad = dec.bad_frames
-                    for payload in dec.feed(data):
+                    for payload in dec.feed(self._corrupt(data,
+                                                          self.faults.corrupt_request_rate)):
                         self.frames_in += 1
+                        if self.faults._drop_requests > 0:
+                            self.faults._drop_requests -= 1
+                            self.log.append("request dropped")
+                            continue
                         for msg in dev.handle(payload):
                             if not self._send(link, msg):
                                 return self._hangup(link)
@@ -279,13 +295,7 @@ class Emulator:
             f._drop_events -= 1
             self.log.append("event dropped")
             return True
-        frame = encode_frame(msg)
-        if f.corrupt_rate > 0:
-            b = np.frombuffer(frame, np.uint8).copy()
-            hit = self._rng.random(len(b)) < f.corrupt_rate
-            if hit.any():
-                b[hit] ^= self._rng.integers(1, 256, int(hit.sum()), dtype=np.uint8)
-                frame = b.tobytes()
+        frame = self._corrupt(encode_frame(msg), f.corrupt_rate)
         if kind == P.Kind.REPLY and f.delay_s > 0:
             time.sleep(f.delay_s)
         # count before writing: the peer may react (and the test set a new fault) at once
@@ -293,6 +303,18 @@ class Emulator:
         if f._disconnect_after is not None and f._disconnect_after > 0:
             f._disconnect_after -= 1
         return link.write(frame)
+
+
+    def _corrupt(self, data: bytes, rate: float) -> bytes:
+        """``data`` with each byte flipped (xor a random non-zero byte) with probability
+        ``rate``."""
+        if rate <= 0 or not data:
+            return data
+        b = np.frombuffer(data, np.uint8).copy()
+        hit = self._rng.random(len(b)) < rate
+        if hit.any():
+            b[hit] ^= self._rng.integers(1, 256, int(hit.sum()), dtype=np.uint8)
+        return b.tobytes()
 
 
 def start_emulator(spec: Any, stator: dict[str, Any], port: str = "pty", realtime: bool = False,
@@ -320,7 +342,9 @@ def start_emulator(spec: Any, stator: dict[str, Any], port: str = "pty", realtim
         Started; ``stop()`` it (or use it as a context manager).
     """
     serial = spec.bench_id
-    corrupt = float(spec.params.get("faults", {}).get("corrupt_rate", 0.0))
+    faults = spec.params.get("faults", {})
     device = Device(spec.params, stator, serial, realtime=realtime, idle=idle)
     return Emulator(device, serial, port=port, tcp_port=tcp_port,
-                    corrupt_rate=corrupt).start()
+                    corrupt_rate=float(faults.get("corrupt_rate", 0.0)),
+                    corrupt_request_rate=float(faults.get("corrupt_request_rate",
+                                                          0.0))).start()

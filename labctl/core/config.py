@@ -201,6 +201,9 @@ SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
         "faults": {
             "corrupt_rate": Key("float", 0.0, "fraction of reply bytes flipped on the wire "
                                 "from power-up", "1", min=0, max=1),
+            "corrupt_request_rate": Key("float", 0.0, "fraction of request bytes (host to "
+                                        "device) flipped on the wire from power-up", "1",
+                                        min=0, max=1),
             "encoder_lost": Key("bool", False, "no encoder signal from power-up"),
             "dead_channel": Key("int", 0, "amplifier channel dead from power-up (0: none)",
                                 min=0, max=64),

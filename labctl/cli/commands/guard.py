@@ -43,16 +43,16 @@ def guarded(func: F) -> F:
             err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
             raise typer.Exit(exc.exit_code) from None
         except Terminated as exc:
-            err.print(f"[yellow]terminated[/yellow] ({exc}): outputs off, completed points "
-                      "kept.")
+            err.print(f"[yellow]terminated[/yellow] by signal "
+                      f"{signal.Signals(exc.signum).name}: outputs off, completed points kept.")
             raise typer.Exit(EXIT_TERMINATED) from None
         except KeyboardInterrupt:
             err.print("[yellow]interrupted[/yellow]: outputs off, completed points kept.")
             raise typer.Exit(EXIT_INTERRUPTED) from None
         except SystemExit as exc:
             if exc.code == EXIT_TERMINATED:      # the Bench's own SIGTERM handler
-                err.print("[yellow]terminated[/yellow] (terminated by signal SIGTERM): "
-                          "outputs off, completed points kept.")
+                err.print("[yellow]terminated[/yellow] by signal SIGTERM: outputs off, "
+                          "completed points kept.")
                 raise typer.Exit(EXIT_TERMINATED) from None
             raise
         except (typer.Exit, typer.Abort):
