@@ -319,7 +319,7 @@ class ControlPath:
     @classmethod
     def from_calibration(cls, cal: Mapping[str, Any], n_channels: int, *,
                          default_amplitude: float = DEFAULT_PATH_AMPLITUDE,
-                         n_points: int = DEFAULT_PATH_POINTS, source: str = ""
+                         n_points: int | None = None, source: str = ""
                          ) -> ControlPath:
         """The path of a calibration: the line ``phi_2 = (s2 u + c2) pi``,
         ``phi_3 = (-s3 u + c3) pi``, ``phi_1 = 0`` (docs/paper.md: the general form of Eq. 28).
@@ -333,9 +333,12 @@ class ControlPath:
             optional: one number (every channel), one per channel, or one row per point of
             a grid ``"u"`` (a list of increasing u; interpolated onto this path's grid).
             Without it every channel runs at ``default_amplitude``.
-            The path is :meth:`compact`: as few points as reproduce it.
         n_channels : int
             The FPGA's drive channels; the line is defined for 3.
+        n_points : int, optional
+            Grid points of a path built from the line. Default: the
+            :data:`DEFAULT_PATH_POINTS` grid made :meth:`compact` (a line at constant
+            amplitude goes to the device as 2 points).
 
         Raises
         ------
@@ -356,7 +359,7 @@ class ControlPath:
                     or not (np.all(np.isfinite(amps)) and np.all(np.isfinite(phases))):
                 raise InputError(f"{where}: the control-path table must hold finite "
                                  f"(points, {n_channels}) amplitudes and phases")
-            return cls(u_lo, u_hi, amps, phases, source).compact()
+            return cls(u_lo, u_hi, amps, phases, source)
         line = cal.get("line") if isinstance(cal, Mapping) else None
         if not isinstance(line, Mapping):
             raise InputError(f"{where}: no 'line' entry (s2, c2, s3, c3)",
@@ -371,7 +374,7 @@ class ControlPath:
         if n_channels != 3:
             raise InputError(f"{where}: the calibration line (phi_2, phi_3) is defined for 3 "
                              f"actuators; this FPGA drives {n_channels}")
-        u = np.linspace(-1.0, 1.0, n_points)
+        u = np.linspace(-1.0, 1.0, n_points or DEFAULT_PATH_POINTS)
         phases = np.stack([np.zeros_like(u), (s2 * u + c2) * math.pi,
                            (-s3 * u + c3) * math.pi], axis=1)
         if cal.get("u") is not None and cal.get("amplitudes") is not None:
@@ -379,7 +382,8 @@ class ControlPath:
         else:
             amps = _path_amplitudes(cal.get("amplitudes"), u, n_channels, default_amplitude,
                                     where)
-        return cls(-1.0, 1.0, amps, phases, source).compact()
+        path = cls(-1.0, 1.0, amps, phases, source)
+        return path.compact() if n_points is None else path
 
 
 def _path_amplitudes(spec: Any, u: np.ndarray, n: int, default: float, where: str

@@ -650,16 +650,20 @@ class Transport:
         self.stats["tx_frames"] += 1
         t_cap = t_send + MAX_EXCHANGE_S
         deadline = t_send + silence
+        seen_corrupt = False
         while True:
             now = time.monotonic()
             if now >= deadline:
-                raise _Failed(f"no reply to {c.name} within {silence:g} s")
+                raise _Failed(f"no reply to {c.name} within {silence:g} s"
+                              + (" (a corrupt frame came)" if seen_corrupt else ""),
+                              noisy=seen_corrupt)
             data = self._read(deadline - now)
             if not data:
                 continue
             bad = self._decoder.bad_frames
             payloads = self._feed(data)
             corrupt = self._decoder.bad_frames > bad
+            seen_corrupt = seen_corrupt or corrupt
             if self._decoder.pending:
                 # a long frame is still arriving: the timeout counts silence, not size
                 deadline = min(max(deadline, time.monotonic() + silence), t_cap)

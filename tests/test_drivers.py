@@ -365,14 +365,23 @@ def test_control_path_load_crc_set_u_and_calibration(board_link) -> None:
     n0 = len(sent)
     path = fpga.load_calibration(cal, source="runs/x.h5")
     req = payloads(sent[n0:])[0]
-    assert req[4] == 0x13 and len(req) == 16 + 23 + 201 * 3 * 16
+    # a line at constant amplitude: 2 points reproduce the 201 of the grid exactly
+    assert req[4] == 0x13 and len(req) == 16 + 23 + 2 * 3 * 16
     # fields: u_min, u_max, n_points, n_channels, count, then point-major channel-minor
-    assert req[16:16 + 23] == struct.pack("<ddHBI", -1.0, 1.0, 201, 3, 603)
-    rec = np.frombuffer(req[16 + 23:], dtype="<f8").reshape(201, 3, 2)
-    u = np.linspace(-1, 1, 201)
+    assert req[16:16 + 23] == struct.pack("<ddHBI", -1.0, 1.0, 2, 3, 6)
+    rec = np.frombuffer(req[16 + 23:], dtype="<f8").reshape(2, 3, 2)
+    u = np.array([-1.0, 1.0])
     np.testing.assert_allclose(rec[:, 1, 1], (0.4 * u + 1.0) * math.pi)
     np.testing.assert_allclose(rec[:, 2, 1], (-0.4 * u + 1.0) * math.pi)
     np.testing.assert_array_equal(rec[:, :, 0], 0.5)
+    grid = np.linspace(-1, 1, 201)
+    a201, p201 = path.at_grid(grid)
+    np.testing.assert_allclose(p201[:, 1], (0.4 * grid + 1.0) * math.pi, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(p201[:, 2], (-0.4 * grid + 1.0) * math.pi, rtol=0, atol=1e-12)
+    # a path that is not a line keeps its points
+    bumpy = ControlPath(-1.0, 1.0, np.stack([0.3 + 0.1 * grid**2] * 3, axis=1),
+                        np.zeros((201, 3)))
+    assert bumpy.compact().n_points == 201
     assert fpga.path_crc == zlib.crc32(req[16:]) == board.path_crc == path.crc()
     a, p = path.at(0.5)
     np.testing.assert_allclose(p, [0, 1.2 * math.pi, 0.8 * math.pi])

@@ -241,10 +241,12 @@ def test_dropped_and_delayed_replies(tcp_emu, tmp_path) -> None:
         tcp_emu.faults.drop_events(1)
         ack, done = t.run("capture_sensors", n_periods=100, repeats=1)
         assert done.ok and t.stats["events_recovered"] == 1
-        # a long operation whose ACK is lost: not resent
+        # a long operation whose ACK is lost: not resent, recovered from status
         tcp_emu.faults.drop_replies(1)
-        with pytest.raises(LinkError, match="not resent"):
-            t.start("capture_sensors", n_periods=100, repeats=1)
+        ops = tcp_emu.device.stats["ops"]
+        ack = t.start("capture_sensors", n_periods=100, repeats=1)
+        assert t.stats["acks_recovered"] == 1 and tcp_emu.device.stats["ops"] == ops + 1
+        assert t.wait_done(ack).ok
 
 
 @pytest.mark.parametrize("port", ["pty", "tcp"])

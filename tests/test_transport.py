@@ -21,7 +21,7 @@ import pytest
 from drivers import codec as C
 from drivers import protocol as P
 from drivers.framing import FrameDecoder, encode_frame
-from drivers.transport import LinkError, PortBusyError, Transport, lock_path
+from drivers.transport import NOISY_RETRIES, LinkError, PortBusyError, Transport, lock_path
 from labctl.core.errors import HardwareError, InputError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -384,11 +384,18 @@ def test_idempotent_command_recovers_from_a_fault(link, dev, fault) -> None:
 
 
 def test_retries_are_bounded(link, dev) -> None:
-    dev.faults.extend(["drop", "corrupt", "drop"])
-    with pytest.raises(LinkError, match="no valid reply to status .* after 3 attempts"):
+    # silences: 1 + retries (2) attempts; a corrupted reply (the link is alive) is not one
+    dev.faults.extend(["drop", "corrupt", "drop", "drop"])
+    with pytest.raises(LinkError, match="no valid reply to status .* after 4 attempts"):
         link.request("status")
-    assert dev.count("status") == 3
+    assert dev.count("status") == 4
     assert link.request("status").ok                  # and the link still works
+    # corrupted replies: retries + NOISY_RETRIES more attempts, then it gives up too
+    n = 1 + link.retries + NOISY_RETRIES
+    dev.faults.extend(["corrupt"] * n)
+    with pytest.raises(LinkError, match=f"after {n} attempts"):
+        link.request("status")
+    assert dev.count("status") == 5 + n
 
 
 @pytest.mark.parametrize("fault", ["drop", "corrupt"])
@@ -397,12 +404,23 @@ def test_non_idempotent_command_raises_after_one_failed_exchange(link, dev, faul
     dev.faults.append(fault)
     with pytest.raises(LinkError, match="not resent because capture_sensors is not "
                                         "idempotent") as info:
-        link.start("capture_sensors", n_periods=100, repeats=1)
+        link.request("capture_sensors", n_periods=100, repeats=1)
     assert isinstance(info.value, HardwareError) and "op_seq" in info.value.hint
     assert dev.count("capture_sensors") == 1
     # the device did start it: status tells, by the seq of the lost request
     st = link.request("status")
     assert st["op_seq"] == dev.requests[-2].seq
+
+
+@pytest.mark.parametrize("fault", ["drop", "corrupt"])
+def test_start_recovers_a_lost_ack_from_status(link, dev, fault) -> None:
+    link.request("set_frequency", freq_hz=28e3)
+    dev.faults.append(fault)
+    ack = link.start("capture_sensors", n_periods=100, repeats=1)
+    assert dev.count("capture_sensors") == 1 and link.stats["acks_recovered"] == 1
+    st = link.request("status")
+    assert ack["op_id"] == st["op_id"] and ack.seq == st["op_seq"]
+    assert ack["duration_s"] == pytest.approx(100 / 28e3)
 
 
 def test_link_closed_by_device(link, dev) -> None:
