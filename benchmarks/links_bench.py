@@ -70,7 +70,6 @@ def values(kind: str, summary: dict | None) -> np.ndarray | None:
 
 def main() -> None:
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 3
-    seed_id = load_bench_file(BUILTIN_BENCH).emulator.bench_id
     rows = []
     clean: dict[str, np.ndarray] = {}
     for rate in RATES:
@@ -80,7 +79,8 @@ def main() -> None:
                 with tempfile.TemporaryDirectory() as d:
                     work = Path(d)
                     toml, out = bench_file(work, rate), work / "runs"
-                    BenchState(out, seed_id).set(
+                    bench_id = load_bench_file(toml).emulator.bench_id   # with its faults
+                    BenchState(out, bench_id).set(
                         "calibration", {"line": {"s2": EQ27.s2, "c2": EQ27.c2,
                                                  "s3": EQ27.s3, "c3": EQ27.c3}},
                         source=work / "nominal.h5")

@@ -447,8 +447,13 @@ class SerialBench:
     def _ping_fpga(self) -> None:
         if self.fpga.identity.has(P.CAP_ENCODER):
             self.encoder.read()          # traffic for the watchdog + the over-speed check
-        else:
-            self.fpga.transport.request("status")
+        st = self.fpga.transport.request("status")
+        if st["watchdog_tripped"] and self.fpga.outputs_on and not self._closing:
+            # output_enable(1) cleared the flag: it fired during this session, and every
+            # value measured from then on would be of a bench switched off
+            self._trip(f"the FPGA's watchdog switched its outputs off: no valid request "
+                       f"reached it for {self.watchdog_s:g} s (a failing link, or this "
+                       "process stalled)")
 
     def _ping_amps(self) -> None:
         self.amplifiers.check()

@@ -243,6 +243,7 @@ class Transport:
         self._seq = 0
         self._dirty = True          # the device's receiver may hold a partial frame
         self._last_tx = 0.0         # monotonic time of the last frame sent, s
+        self._last_request_seq = 0  # seq of the last attempt of request()
         #: Longest silence towards the device while :meth:`wait_done` waits, s: a quarter
         #: of the device's watchdog (power-up 2 s; follows every ``set_watchdog`` sent).
         self.keepalive_s = KEEPALIVE_S
@@ -366,7 +367,7 @@ class Transport:
         reasons: list[str] = []
         with self._lock:
             while silent <= silent_budget and noisy <= noisy_budget:
-                seq = self._next_seq()
+                seq = self._last_request_seq = self._next_seq()
                 payload[2:4] = seq.to_bytes(2, "little")
                 try:
                     # with no attempt left for a corrupt reply, wait for a good one instead,
@@ -428,7 +429,7 @@ class Transport:
                 try:
                     return self.request(c.name, timeout=timeout, **fields)
                 except LinkError:
-                    seq = self._seq
+                    seq = self._last_request_seq      # not a keep-alive ping's
                     st = self.request("status")
                     if st["op_seq"] == seq and st["op_cmd"] == c.id:
                         return self._recovered_ack(c, seq, st, fields)
@@ -558,6 +559,15 @@ class Transport:
                                        "records": st["op_records"],
                                        "t_start_ns": st["op_t_start_ns"]})
 
+    def _ping(self) -> None:
+        """Send a ``status`` request whose reply nobody waits for (keep-alive)."""
+        seq = self._next_seq()
+        payload = C.encode_request("status", seq)
+        self._wire_line("TX", payload, f"request status seq={seq} (keep-alive)")
+        self._write(encode_frame(payload))
+        self.stats["tx_frames"] += 1
+        self.stats["pings"] += 1
+
     def _wait_readable(self, wait: float) -> None:
         """Wait up to ``wait`` s for bytes, without the lock (another thread may read them)."""
         if self._fd is not None:
@@ -650,14 +660,21 @@ class Transport:
         self.stats["tx_frames"] += 1
         t_cap = t_send + MAX_EXCHANGE_S
         deadline = t_send + silence
+        next_ping = t_send + self.keepalive_s
         seen_corrupt = False
         while True:
             now = time.monotonic()
+            if now >= next_ping:
+                if c.name != "status" and not self._decoder.pending:
+                    # a late reply (or a lost request) must not starve the device's
+                    # watchdog: a status frame restarts it; its reply is dropped as stale
+                    self._ping()
+                next_ping = now + self.keepalive_s
             if now >= deadline:
                 raise _Failed(f"no reply to {c.name} within {silence:g} s"
                               + (" (a corrupt frame came)" if seen_corrupt else ""),
                               noisy=seen_corrupt)
-            data = self._read(deadline - now)
+            data = self._read(min(deadline, next_ping) - now)
             if not data:
                 continue
             bad = self._decoder.bad_frames

@@ -98,3 +98,20 @@ def test_requests_are_corrupted_too(bench) -> None:
     finally:
         h.faults.clear()
     assert h.bad_frames > 0 and t.stats["failed_exchanges"] >= h.bad_frames
+
+
+def test_a_lost_request_does_not_starve_the_watchdog(tmp_path) -> None:
+    """While the host waits out a request the device never got, its keep-alive frames
+    still reach the device: a 0.4 s watchdog survives a 1 s timeout."""
+    from drivers.transport import Transport
+
+    with start_emulator(LOADED.emulator, LOADED.config.stator, port="tcp") as h, \
+            Transport(h.url, timeout=1.0, lock_dir=tmp_path) as t:
+        t.request("set_watchdog", timeout_s=0.4)
+        t.request("amp_enable", enable=True)
+        t.request("set_frequency", freq_hz=28000.0)
+        t.request("output_enable", enable=True)
+        h.faults.drop_requests(1)
+        assert t.request("get_position").ok and t.stats["pings"] >= 5
+        st = t.request("status")
+        assert st["outputs_enabled"] and not st["watchdog_tripped"]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -193,3 +194,23 @@ def test_without_the_capability_a_loop_run_is_chained_holds(tmp_path) -> None:
     assert np.max(np.diff(b_.t_s)) < 0.05                    # held between operations
     # the same reference, relative to the start (a relative run made absolute)
     np.testing.assert_array_equal(a.ref_counts - a.ref_counts[0], b_.ref_counts - b_.ref_counts[0])
+
+
+def test_a_watchdog_trip_during_the_session_trips_the_bench(tmp_path) -> None:
+    """The outputs went off behind the host's back: every later value would be of a bench
+    switched off, so the bench refuses to go on (exit 3), it does not measure a stopped
+    rotor."""
+    from labctl.core.errors import HardwareError
+
+    with start_emulator(LOADED.emulator, LOADED.config.stator, port="tcp") as h, \
+            SerialBench(LOADED.config, fpga_url=h.url, lock_dir=tmp_path,
+                        handle_signals=False) as b:
+        b.amplifiers.enable()
+        b.fpga.frequency_hz = 28000.0
+        b.fpga.output_enable(True)
+        h.call(lambda d: d._watchdog(d.last_rx + d.watchdog_s + 1.0))    # it fires
+        deadline = time.monotonic() + 3.0
+        while b._fault is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        with pytest.raises(HardwareError, match="watchdog switched its outputs off"):
+            b.fpga.set_drive([0.1, 0.1, 0.1], [0.0, 2.0, 4.0])
