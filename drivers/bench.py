@@ -577,6 +577,10 @@ def stop_port_holder(err: PortBusyError, url: str, *, term_wait_s: float = TERM_
             os.kill(pid, sig)
         except ProcessLookupError:
             pass                       # it has just ended: its lock goes with it
+        except PermissionError:
+            raise HardwareError(f"port {url} is held by labctl process {pid}, which this "
+                                "user may not signal (another user's)",
+                                hint=ESTOP_HINT) from None
         t_end = time.monotonic() + wait
         while time.monotonic() < t_end:
             if pid not in (lock_holders(path) or set()):

@@ -1011,7 +1011,7 @@ class Fpga(Device):
             records.append(self._loop_records(ack, done))
             ran = (done.clock_ns - int(done["t_start_ns"])) * 1e-9
             t += ran
-            if ran < d - 0.5 / rate and not np.any(ref[:, 0] > t):
+            if ran <= 0 or (ran < d - 0.5 / rate and not np.any(ref[:, 0] > t)):
                 break       # the settle end: resting at the last reference
         if rest.end_mode != hold:
             last_u = float(records[-1]["u"][-1]) if len(records[-1]) else 0.0
