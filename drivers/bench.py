@@ -17,11 +17,11 @@ Opening: every port is opened (a second process is refused by the transport's lo
 every device identified (the FPGA's serial number is the bench id of the run store; a
 device that does not answer is named with its port), the amplifier rack's gain and rating
 read into the limits, the watchdogs set and a drive left on by someone else ramped down.
-A keep-alive thread per link sends ``get_position``/``status`` and ``amp_status`` every
+A keep-alive thread per link sends ``get_position`` + ``status`` and ``amp_status`` every
 quarter watchdog period (a request restarts the device watchdog), also while a long
 operation runs (the transport's wait for it does not hold the link); it also watches the
-rotor speed and the amplifier faults and trips the bench (outputs and amplifiers off at
-once) on either.
+rotor speed, the amplifier faults and a watchdog that fired during the session, and trips
+the bench (outputs and amplifiers off at once) on any of them.
 
 Calibration: the FPGA forgets its control path at power-up, so the caller that knows the
 bench's current calibration (the CLI's bench context reads it from the run store's bench
