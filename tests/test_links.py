@@ -88,16 +88,15 @@ def test_a_noisy_reply_gets_more_attempts_than_a_silent_one(bench) -> None:
     assert t.stats["bad_frames"] >= 5
 
 
-def test_requests_are_corrupted_too(bench) -> None:
-    h, b = bench
-    t = b.fpga.transport
-    h.faults.corrupt_request_rate = 0.01     # ~25 % of 30-byte requests hit
-    try:
-        for _ in range(20):
-            b.fpga.status()
-    finally:
-        h.faults.clear()
-    assert h.bad_frames > 0 and t.stats["failed_exchanges"] >= h.bad_frames
+def test_requests_are_corrupted_too(tmp_path) -> None:
+    from drivers.transport import Transport
+
+    with start_emulator(LOADED.emulator, LOADED.config.stator, port="tcp") as h, \
+            Transport(h.url, timeout=0.1, retries=8, lock_dir=tmp_path) as t:
+        h.faults.corrupt_request_rate = 0.01     # ~26 % of 30-byte requests hit
+        for _ in range(30):                      # P(no request hit) ~ 1e-4
+            assert t.request("status").ok
+        assert h.bad_frames > 0 and t.stats["failed_exchanges"] >= h.bad_frames
 
 
 def test_a_lost_request_does_not_starve_the_watchdog(tmp_path) -> None:

@@ -83,12 +83,12 @@ def test_a_wait_alone_keeps_a_short_watchdog_fed(tmp_path) -> None:
     with start_emulator(LOADED.emulator, LOADED.config.stator, port="tcp",
                         realtime=True) as h, \
             Transport(h.url, timeout=1.0, lock_dir=tmp_path) as t:
-        t.request("set_watchdog", timeout_s=0.3)
-        assert t.keepalive_s == pytest.approx(0.075)
+        t.request("set_watchdog", timeout_s=0.2)
+        assert t.keepalive_s == pytest.approx(0.05)
         t.request("amp_enable", enable=True)
         t.request("set_frequency", freq_hz=28000.0)
         t.request("output_enable", enable=True)
-        ack, done = t.run("capture_sensors", n_periods=28000, repeats=1)   # 1 s, real time
+        ack, done = t.run("capture_sensors", n_periods=14000, repeats=1)   # 0.5 s, real time
         assert done.status == P.Status.OK
         assert t.request("status")["outputs_enabled"]
 
@@ -111,14 +111,14 @@ def test_the_keepalive_thread_runs_during_an_operation(tmp_path) -> None:
     with start_emulator(LOADED.emulator, LOADED.config.stator, port="tcp",
                         realtime=True) as h, \
             SerialBench(LOADED.config, fpga_url=h.url, wire_log=wl, lock_dir=tmp_path,
-                        watchdog_s=0.4, handle_signals=False) as b:
+                        watchdog_s=0.2, handle_signals=False) as b:
         b.amplifiers.enable()
         b.fpga.frequency_hz = 28000.0
         b.fpga.output_enable(True)
-        b.fpga.capture_sensors(n_periods=28000)                         # 1 s, real time
+        b.fpga.capture_sensors(n_periods=14000)                         # 0.5 s, real time
         assert h.truth()["outputs_enabled"]
     during = _requests_during(wl, "capture_sensors")
-    # the keep-alive's get_position/amp_status every 0.1 s, not a status per timeout
+    # the keep-alive's get_position/amp_status every 0.05 s, not a status per timeout
     assert during.count("get_position") >= 5 and during.count("amp_status") >= 5, during
 
 
@@ -144,17 +144,17 @@ def test_without_the_capability_captures_go_in_pieces_of_one_second(tmp_path) ->
             b.fpga.frequency_hz = 28000.0
             b.fpga.output_enable(True)
             b.fpga.set_drive([0.5, 0.4, 0.3], [0.0, 2.0, 4.0])
-            caps[flag] = b.fpga.capture_sensors(28000 * 3, repeats=2)   # 2 x 3 s
-            short = b.fpga.capture_sensors(2800, repeats=25)            # 25 x 0.1 s
-            t_ns, counts = b.fpga.capture_encoder(1000.0, 2.5)
-            assert short.x.shape == (25, 3) and len(t_ns) == len(counts) == 2500
+            caps[flag] = b.fpga.capture_sensors(42000, repeats=2)       # 2 x 1.5 s
+            short = b.fpga.capture_sensors(2800, repeats=15)            # 15 x 0.1 s
+            t_ns, counts = b.fpga.capture_encoder(1000.0, 1.5)
+            assert short.x.shape == (15, 3) and len(t_ns) == len(counts) == 1500
             ops = h.device.stats["ops"]
         text = wl.read_text()
         n_sensor_ops = text.count("| request capture_sensors ")
         if flag:
             assert ops == 3 and n_sensor_ops == 2
-        else:   # 2 x 3 pieces; 25 x 0.1 s in 3 operations; 2.5 s of encoder in 3
-            assert n_sensor_ops == 6 + 3 and ops == 12
+        else:   # 2 x 2 pieces; 15 x 0.1 s in 2 operations; 1.5 s of encoder in 2
+            assert n_sensor_ops == 4 + 2 and ops == 8
             assert max(_durations(wl, "capture_encoder")) <= UNGUARDED_CAPTURE_S
             assert np.max(np.diff(t_ns.astype(float))) < 0.05e9     # pieces back to back
     assert caps[False].x.shape == caps[True].x.shape == (2, 3)
