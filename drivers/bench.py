@@ -17,10 +17,11 @@ Opening: every port is opened (a second process is refused by the transport's lo
 every device identified (the FPGA's serial number is the bench id of the run store; a
 device that does not answer is named with its port), the amplifier rack's gain and rating
 read into the limits, the watchdogs set and a drive left on by someone else ramped down.
-A keep-alive thread per link sends ``get_position``/``status`` and ``amp_status`` every
-quarter watchdog period (a request restarts the device watchdog); it also watches the rotor
-speed and the amplifier faults and trips the bench (outputs and amplifiers off at once) on
-either.
+A keep-alive thread per link sends ``get_position`` + ``status`` and ``amp_status`` every
+quarter watchdog period (a request restarts the device watchdog), also while a long
+operation runs (the transport's wait for it does not hold the link); it also watches the
+rotor speed, the amplifier faults and a watchdog that fired during the session, and trips
+the bench (outputs and amplifiers off at once) on any of them.
 
 Calibration: the FPGA forgets its control path at power-up, so the caller that knows the
 bench's current calibration (the CLI's bench context reads it from the run store's bench
@@ -38,15 +39,20 @@ KeyboardInterrupt and SIGTERM :class:`BenchTerminated` (a SystemExit with code 1
 main thread, so the ``with`` block unwinds through the shutdown; the previous handlers are
 restored on close. Further signals during the (bounded) shutdown are ignored. Handlers are
 installed only when the bench is opened in the main thread. If the process is killed
-(SIGKILL) the device watchdog switches the outputs off.
+(SIGKILL) the device watchdog switches the outputs off within its time, also during a long
+operation on a device with capability ``op watchdog``; on one without it, captures and
+(protocol 1.1) loop runs go as operations of at most 1 s, so at most that much later.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
+import os
 import re
 import signal
 import threading
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -57,9 +63,17 @@ import drivers.protocol as P
 from drivers.amplifiers import AmplifierFault, Amplifiers
 from drivers.descriptors import record
 from drivers.encoder import Encoder
-from drivers.fpga import ControlPath, Fpga, Identity
+from drivers.fpga import UNGUARDED_CAPTURE_S, ControlPath, Fpga, Identity
 from drivers.limits import Limits
-from drivers.transport import DEFAULT_RETRIES, DEFAULT_TIMEOUT, LinkError, Transport
+from drivers.transport import (
+    DEFAULT_RETRIES,
+    DEFAULT_TIMEOUT,
+    LinkError,
+    PortBusyError,
+    Transport,
+    is_labctl_process,
+    lock_holders,
+)
 from labctl.core.benchstate import fpga_bench_id
 from labctl.core.errors import HardwareError, InputError, LabctlError
 
@@ -90,7 +104,10 @@ def open_transport(role: str, url: str, **kwargs: Any) -> Transport:
     try:
         return Transport(url, **kwargs)
     except LabctlError as exc:
-        raise type(exc)(f"{role}: {exc.message}", hint=exc.hint) from None
+        named = copy.copy(exc)          # keeps what it carries (PortBusyError.holder_pid)
+        named.message = f"{role}: {exc.message}"
+        named.args = (named.message,)
+        raise named from None
 
 
 def identify(transport: Transport, role: str) -> Identity:
@@ -239,6 +256,16 @@ class SerialBench:
         for dev in (self.fpga, self.amplifiers, self.encoder):
             dev.guard = self._guard
         self.fpga.describe_amp_fault = lambda: self.amplifiers.status().describe_faults()
+        if not self.fpga.has_op_watchdog:
+            uncut = "modulations" + ("" if self.fpga.has_loop_rest else " and loop runs")
+            self.notes.append(
+                f"the FPGA (firmware {self.fpga.identity.firmware}) holds its watchdog while "
+                "an operation runs (no capability op watchdog): captures"
+                + (" and loop runs" if self.fpga.has_loop_rest else "")
+                + f" go as operations of at most {UNGUARDED_CAPTURE_S:g} s; {uncut} cannot "
+                "be cut, so a host that dies during one leaves the outputs on until it ends "
+                "(then "
+                f"{self.watchdog_s:g} s)")
         if self.read_only:
             if self.fpga.sync().outputs_enabled:
                 self.notes.append("the FPGA's outputs are on (left as they are: read-only)")
@@ -420,8 +447,13 @@ class SerialBench:
     def _ping_fpga(self) -> None:
         if self.fpga.identity.has(P.CAP_ENCODER):
             self.encoder.read()          # traffic for the watchdog + the over-speed check
-        else:
-            self.fpga.transport.request("status")
+        st = self.fpga.transport.request("status")
+        if st["watchdog_tripped"] and self.fpga.outputs_on and not self._closing:
+            # output_enable(1) cleared the flag: it fired during this session, and every
+            # value measured from then on would be of a bench switched off
+            self._trip(f"the FPGA's watchdog switched its outputs off: no valid request "
+                       f"reached it for {self.watchdog_s:g} s (a failing link, or this "
+                       "process stalled)")
 
     def _ping_amps(self) -> None:
         self.amplifiers.check()
@@ -490,19 +522,96 @@ def _calibration_summary(entry: Mapping[str, Any], path: ControlPath) -> dict[st
             "amplitude_range": [float(path.amplitudes.min()), float(path.amplitudes.max())]}
 
 
+#: How long ``labctl bench off`` waits for a SIGTERMed holder of the port to let it go, s.
+TERM_WAIT_S = 1.0
+#: ... and after SIGKILL, s.
+KILL_WAIT_S = 1.0
+#: What the user must do when the bench cannot be switched off from here.
+ESTOP_HINT = ("press the bench's hardware emergency stop (or switch the amplifier rack's "
+              "mains off) now")
+
+
+def stop_port_holder(err: PortBusyError, url: str, *, term_wait_s: float = TERM_WAIT_S,
+                     kill_wait_s: float = KILL_WAIT_S) -> str:
+    """Stop the labctl process that holds ``url`` (``err`` from opening it), to switch the
+    bench off in its place: SIGTERM (it ramps down, disables the amplifiers and closes its
+    run as ``aborted``), then SIGKILL if the lock is still held after ``term_wait_s``.
+
+    The pid the lock file names must really hold the lock (``/proc/locks``) and run labctl
+    (its command line); no other process is ever signalled.
+
+    Returns
+    -------
+    str
+        What was done, for the user (``"stopped labctl process 4242 (SIGTERM, 0.31 s)"``).
+
+    Raises
+    ------
+    HardwareError
+        The holder is unknown, not labctl, this process, or still holds the port after
+        SIGKILL; the message says why.
+    """
+    pid, path = err.holder_pid, err.lock_file
+    if pid is None or path is None:
+        raise HardwareError(f"port {url} is held by a process labctl cannot name: "
+                            f"{err.message}", hint=ESTOP_HINT)
+    if pid == os.getpid():
+        raise HardwareError(f"port {url} is held by this very process (pid {pid})",
+                            hint=ESTOP_HINT)
+    holders = lock_holders(path)
+    if holders is None:
+        raise HardwareError(f"port {url}: cannot check that pid {pid} holds its lock {path} "
+                            "(no /proc/locks): not signalled", hint=ESTOP_HINT)
+    if pid not in holders:
+        raise HardwareError(f"port {url}: its lock file {path} names pid {pid}, which does "
+                            f"not hold the lock (held by {sorted(holders) or 'nobody'}): not "
+                            "signalled", hint=ESTOP_HINT)
+    if not is_labctl_process(pid):
+        raise HardwareError(f"port {url} is held by pid {pid}, which is not a labctl "
+                            "process: not signalled", hint=ESTOP_HINT)
+    t0 = time.monotonic()
+    for sig, wait in ((signal.SIGTERM, term_wait_s), (signal.SIGKILL, kill_wait_s)):
+        log.info("bench off: sending %s to labctl process %d, which holds %s",
+                    sig.name, pid, url)
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass                       # it has just ended: its lock goes with it
+        except PermissionError:
+            raise HardwareError(f"port {url} is held by labctl process {pid}, which this "
+                                "user may not signal (another user's)",
+                                hint=ESTOP_HINT) from None
+        t_end = time.monotonic() + wait
+        while time.monotonic() < t_end:
+            if pid not in (lock_holders(path) or set()):
+                return (f"stopped labctl process {pid}, which held {url} ({sig.name}, "
+                        f"{time.monotonic() - t0:.2f} s)")
+            time.sleep(0.02)
+    raise HardwareError(f"labctl process {pid} still holds {url} after SIGTERM and SIGKILL",
+                        hint=ESTOP_HINT)
+
+
 def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,
                   timeout: float = 0.5, retries: int = 3, wire_log: str | Path | None = None,
-                  lock_dir: str | Path = "/tmp") -> dict[str, Any]:
+                  lock_dir: str | Path = "/tmp", take_over: bool = False) -> dict[str, Any]:
     """Outputs off and amplifiers disabled at once (``labctl bench off``), no ramp.
 
     Sends ``output_enable(0)`` first (the fastest way to stop the drive; it also ends a
     running operation), then ``amp_enable(0)``, then ``abort``, and reads back ``status`` /
     ``amp_status`` to confirm. Every device is tried even if another does not answer.
 
+    Parameters
+    ----------
+    take_over : bool
+        A port held by another labctl process: stop that process first
+        (:func:`stop_port_holder`) and switch off in its place. Otherwise the port is
+        reported busy.
+
     Returns
     -------
     dict
-        Per device: port and the confirmed state.
+        Per device: port and the confirmed state; ``stopped``: what was done to the
+        processes that held a port (empty if none).
 
     Raises
     ------
@@ -510,24 +619,29 @@ def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,
         Naming every device (and port) that did not confirm, after trying them all.
     """
     kw = dict(timeout=timeout, retries=retries, wire_log=wire_log, lock_dir=lock_dir)
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {"stopped": []}
     problems: list[str] = []
     links: list[Transport] = []
-    try:
+
+    def open_one(role: str, url: str) -> Transport | None:
         try:
-            ft = open_transport("FPGA (ports.fpga)", fpga_url, **kw)
-            links.append(ft)
+            try:
+                t = open_transport(role, url, **kw)
+            except PortBusyError as exc:
+                if not take_over:
+                    raise
+                out["stopped"].append(stop_port_holder(exc, url))
+                t = open_transport(role, url, **kw)
         except LabctlError as exc:
             problems.append(str(exc.message))
-            ft = None
-        at = ft
-        if amplifiers_url:
-            try:
-                at = open_transport("amplifier rack (ports.amplifiers)", amplifiers_url, **kw)
-                links.append(at)
-            except LabctlError as exc:
-                problems.append(str(exc.message))
-                at = None
+            return None
+        links.append(t)
+        return t
+
+    try:
+        ft = open_one("FPGA (ports.fpga)", fpga_url)
+        at = open_one("amplifier rack (ports.amplifiers)", amplifiers_url) \
+            if amplifiers_url else ft
         if ft is not None:
             try:
                 ft.request("output_enable", enable=False)
@@ -536,6 +650,8 @@ def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,
                 ft.request("abort")
                 st = ft.request("status")
                 out["fpga"] = {"port": ft.url, "outputs_enabled": bool(st["outputs_enabled"])}
+                if st["outputs_enabled"]:
+                    problems.append(f"the FPGA on {ft.url} still reports its outputs on")
             except LabctlError as exc:
                 problems.append(f"the FPGA on {ft.url}: {exc.message}")
         if at is not None:
@@ -544,6 +660,9 @@ def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,
                     at.request("amp_enable", enable=False)
                 ast = at.request("amp_status")
                 out["amplifiers"] = {"port": at.url, "enabled": bool(ast["enabled"])}
+                if ast["enabled"]:
+                    problems.append(f"the amplifier rack on {at.url} still reports itself "
+                                    "enabled")
             except LabctlError as exc:
                 problems.append(f"the amplifier rack on {at.url}: {exc.message}")
     finally:
@@ -554,7 +673,6 @@ def emergency_off(fpga_url: str, amplifiers_url: str | None = None, *,
         held = re.search(r"held by pid (\d+)", text)
         hint = (f"process {held.group(1)} holds the port and runs the bench: Ctrl-C it or "
                 f"`kill -TERM {held.group(1)}` (it ramps the outputs down and disables the "
-                "amplifiers), or switch the amplifier rack off by hand") if held else \
-            "switch the amplifier rack off by hand"
+                f"amplifiers); if the bench is driven, {ESTOP_HINT}") if held else ESTOP_HINT
         raise HardwareError("bench off incomplete: " + text, hint=hint)
     return out

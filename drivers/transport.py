@@ -42,10 +42,67 @@ DEFAULT_RETRIES = 2
 DEFAULT_BAUDRATE = 921600
 #: An exchange gives up after this long even while bytes keep arriving.
 MAX_EXCHANGE_S = 120.0
+#: Longest silence towards a device at its power-up watchdog (2 s), s.
+KEEPALIVE_S = 0.5
+#: Extra attempts of an idempotent command whose replies arrive corrupted: the link is
+#: alive but noisy, unlike a silent one (whose attempts ``retries`` bounds).
+NOISY_RETRIES = 6
 
 
 class PortBusyError(HardwareError):
-    """Another process (or another Transport in this one) holds the port."""
+    """Another process (or another Transport in this one) holds the port.
+
+    Attributes
+    ----------
+    holder_pid : int or None
+        The pid the port's lock file names (None: unknown, e.g. pyserial's exclusive lock).
+    lock_file : Path or None
+        The lock file.
+    """
+
+    def __init__(self, message: str, *, hint: str | None = None,
+                 holder_pid: int | None = None, lock_file: Path | None = None) -> None:
+        super().__init__(message, hint=hint)
+        self.holder_pid = holder_pid
+        self.lock_file = lock_file
+
+
+def lock_holders(path: Path) -> set[int] | None:
+    """Pids holding an ``flock`` on the lock file ``path``, from ``/proc/locks`` (Linux);
+    None where that cannot be read. Empty: nobody holds it (or the file is gone)."""
+    try:
+        st = os.stat(path)
+        table = Path("/proc/locks").read_text()
+    except OSError:
+        return None if not os.path.exists("/proc/locks") else set()
+    pids: set[int] = set()
+    for line in table.splitlines():
+        parts = line.split()
+        # "1: FLOCK  ADVISORY  WRITE 4242 fd:01:1234567 0 EOF"; waiters are "1: -> FLOCK ..."
+        if len(parts) < 6 or parts[1] != "FLOCK":
+            continue
+        try:
+            major, minor, inode = parts[5].split(":")
+            same = (int(inode) == st.st_ino and int(major, 16) == os.major(st.st_dev)
+                    and int(minor, 16) == os.minor(st.st_dev))
+            if same:
+                pids.add(int(parts[4]))
+        except ValueError:
+            continue
+    return pids
+
+
+def is_labctl_process(pid: int) -> bool:
+    """Whether process ``pid`` runs labctl (its command line, from ``/proc``; False if it
+    cannot be read): the console script, ``python -m labctl`` or ``labctl/__main__.py``."""
+    try:
+        argv = Path(f"/proc/{int(pid)}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    words = [a.decode("utf-8", "replace") for a in argv if a]
+    return any(os.path.basename(a) == "labctl" or a.endswith(os.path.join("labctl",
+                                                                           "__main__.py"))
+               for a in words[:3])
 
 
 class LinkError(HardwareError):
@@ -132,7 +189,7 @@ class _PortLock:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
-            holder = ""
+            holder = text = ""
             try:
                 text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
                 holder = f" (held by pid {int(text)})" if text.isdigit() else ""
@@ -144,7 +201,8 @@ class _PortLock:
             raise PortBusyError(
                 f"port {url} is in use by another labctl process{holder}",
                 hint=f"stop that process (or its emulator/bench session) first; lock file "
-                     f"{path}") from None
+                     f"{path}", holder_pid=int(text) if holder else None,
+                lock_file=path) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
         self.fd: int | None = fd
@@ -173,7 +231,12 @@ def _summary(fields: dict[str, Any], limit: int = 8) -> str:
 
 
 class _Failed(Exception):
-    """One exchange failed (internal): reason text, and whether a retry is sensible."""
+    """One exchange failed (internal): reason text; ``noisy`` when frames did arrive (the
+    link is alive, the reply was corrupted), not a silence."""
+
+    def __init__(self, text: str, noisy: bool = False) -> None:
+        super().__init__(text)
+        self.noisy = noisy
 
 
 class Transport:
@@ -188,8 +251,10 @@ class Transport:
         Seconds of silence after which an exchange fails (reset while a long reply is
         still arriving, up to :data:`MAX_EXCHANGE_S`).
     retries : int
-        Extra attempts for idempotent commands after a failed exchange (timeout, corrupt
-        frame, malformed reply). Long operations are never resent.
+        Extra attempts for idempotent commands after a silent exchange (timeout); a reply
+        that arrives corrupted (CRC, COBS, malformed) allows :data:`NOISY_RETRIES` more.
+        Long operations are never resent blindly: a lost ACK is recovered from ``status``
+        (:meth:`start`).
     wire_log : path or None
         Append one line per frame (time, direction, message hex, decoded summary).
     baudrate : int
@@ -228,6 +293,11 @@ class Transport:
         self._events: collections.deque[P.Message] = collections.deque(maxlen=256)
         self._seq = 0
         self._dirty = True          # the device's receiver may hold a partial frame
+        self._last_tx = 0.0         # monotonic time of the last frame sent, s
+        self._last_request_seq = 0  # seq of the last attempt of request()
+        #: Longest silence towards the device while :meth:`wait_done` waits, s: a quarter
+        #: of the device's watchdog (power-up 2 s; follows every ``set_watchdog`` sent).
+        self.keepalive_s = KEEPALIVE_S
         self._t0 = time.monotonic()
         self.stats: collections.Counter[str] = collections.Counter()
         self._wire: TextIO | None = None
@@ -305,8 +375,8 @@ class Transport:
 
     # ------------------------------------------------------------------ public API
 
-    def request(self, cmd: str, /, *, timeout: float | None = None, **fields: Any
-                ) -> P.Message:
+    def request(self, cmd: str, /, *, timeout: float | None = None,
+                noisy_retries: int | None = None, **fields: Any) -> P.Message:
         """Send one command and return its checked reply.
 
         Parameters
@@ -315,6 +385,9 @@ class Transport:
             Command name from :data:`drivers.protocol.COMMANDS`.
         timeout : float, optional
             Overrides the transport's silence timeout for this exchange.
+        noisy_retries : int, optional
+            Overrides the extra attempts after a corrupted reply (default ``retries`` +
+            :data:`NOISY_RETRIES`): a bulk read gives up early to ask for a shorter chunk.
         **fields
             The command's request fields (validated before anything is sent).
 
@@ -338,15 +411,21 @@ class Transport:
         if c.kind == P.E:
             raise InputError(f"{c.name} is an event: only devices send it")
         payload = bytearray(C.encode_request(c, 0, **fields))   # validates first
-        attempts = 1 + (self.retries if c.idempotent else 0)
+        silent_budget = self.retries if c.idempotent else 0
+        noisy_budget = (silent_budget + NOISY_RETRIES if noisy_retries is None
+                        else int(noisy_retries)) if c.idempotent else 0
+        silent = noisy = 0
         reasons: list[str] = []
         with self._lock:
-            for attempt in range(attempts):
-                seq = self._next_seq()
+            while silent <= silent_budget and noisy <= noisy_budget:
+                seq = self._last_request_seq = self._next_seq()
                 payload[2:4] = seq.to_bytes(2, "little")
-                last = attempt == attempts - 1
                 try:
-                    reply = self._exchange(c, bytes(payload), seq, timeout, fail_fast=not last,
+                    # with no attempt left for a corrupt reply, wait for a good one instead,
+                    # unless the caller has a better plan (a bulk read asks for less)
+                    reply = self._exchange(c, bytes(payload), seq, timeout,
+                                           fail_fast=noisy < noisy_budget
+                                           or noisy_retries is not None,
                                            summary=_summary(fields))
                 except BaseException as exc:
                     # a Ctrl-C or a link error mid-exchange can leave a partial frame
@@ -354,18 +433,22 @@ class Transport:
                     if not isinstance(exc, _Failed):
                         raise
                     reasons.append(str(exc))
-                    self._dirty = True
                     self.stats["failed_exchanges"] += 1
-                    if not last:
+                    noisy += exc.noisy
+                    silent += not exc.noisy
+                    if silent <= silent_budget and noisy <= noisy_budget:
                         self.stats["retries"] += 1
-                        log.warning("%s: %s (seq %d); retrying (%d/%d)", self.url, exc, seq,
-                                    attempt + 1, self.retries)
+                        log.warning("%s: %s (seq %d); retrying (%d)", self.url, exc, seq,
+                                    len(reasons))
                     continue
-                return C.check(reply, self.url)
+                reply = C.check(reply, self.url)
+                if c.name == "set_watchdog":
+                    self.keepalive_s = min(KEEPALIVE_S, float(fields["timeout_s"]) / 4)
+                return reply
         if c.idempotent:
             raise LinkError(
-                f"no valid reply to {c.name} from {self.url} after {attempts} attempts: "
-                + "; ".join(reasons),
+                f"no valid reply to {c.name} from {self.url} after {len(reasons)} attempts: "
+                + "; ".join(reasons[-3:]),
                 hint="check the cable/port and that the device is powered; "
                      "`labctl bench info` identifies it")
         raise LinkError(
@@ -376,20 +459,66 @@ class Transport:
 
     def start(self, cmd: str, /, *, timeout: float | None = None, **fields: Any
               ) -> P.Message:
-        """Start a long operation; return its ACK (``op_id``, ``duration_s``, ``records``)."""
+        """Start a long operation; return its ACK (``op_id``, ``duration_s``, ``records``).
+
+        A long operation is never resent blindly (it is not idempotent). When its ACK does
+        not arrive, ``status`` tells whether the device started it: ``op_seq`` is the seq of
+        the request that started the last operation. Started: the ACK is rebuilt from the
+        status (``duration_s`` from the request; ``records`` so far). Not started (the
+        request itself was lost): it is sent again, at most :attr:`retries` times.
+
+        Raises
+        ------
+        LinkError
+            No ACK and no ``status`` either, or the request lost every time.
+        """
         c = P.command(cmd)
         if not c.long:
             raise InputError(f"{c.name} is not a long operation; use request()")
-        return self.request(c.name, timeout=timeout, **fields)
+        with self._lock:          # no other thread's request between the start and its check
+            for attempt in range(self.retries + 1):
+                try:
+                    return self.request(c.name, timeout=timeout, **fields)
+                except LinkError:
+                    seq = self._last_request_seq      # not a keep-alive ping's
+                    st = self.request("status")
+                    if st["op_seq"] == seq and st["op_cmd"] == c.id:
+                        return self._recovered_ack(c, seq, st, fields)
+                    if attempt == self.retries:
+                        raise
+                    self.stats["retries"] += 1
+                    log.warning("%s: %s (seq %d) was not received by the device; sending it "
+                                "again", self.url, c.name, seq)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _recovered_ack(self, c: P.Command, seq: int, st: P.Message, fields: dict[str, Any]
+                       ) -> P.Message:
+        """The ACK of an operation the device started, whose ACK was lost, from ``status``."""
+        if "duration_s" in fields:
+            duration = float(fields["duration_s"])
+        else:   # capture_sensors: its periods at the drive frequency
+            freq = float(st["freq_hz"]) or 1.0
+            duration = float(fields.get("n_periods", 0)) * float(fields.get("repeats", 1)) \
+                / freq
+        self.stats["acks_recovered"] += 1
+        log.warning("%s: the ACK of %s (seq %d, op %d) was lost; recovered from status",
+                    self.url, c.name, seq, st["op_id"])
+        return P.Message(P.Kind.REPLY, c, seq, P.Status.OK, st.clock_ns,
+                         {"op_id": st["op_id"], "duration_s": duration,
+                          "records": st["op_records"]})
 
     def wait_done(self, ack: P.Message, *, timeout: float | None = None,
                   check: bool = True) -> P.Message:
         """Block until the long operation ``ack`` started has ended; return its ``op_done``.
 
-        The wait reads the port (it never sleeps a computed time). Whenever the line stays
-        silent for the transport timeout it polls ``status``: that proves the device is
-        alive and recovers a lost ``op_done`` (the returned event is then rebuilt from the
-        status, with ``seq`` of the starting request).
+        The wait reads the port (it never sleeps a computed time) and holds the transport's
+        lock only while it reads, so another thread's requests (the Bench's keep-alive) go
+        through during the operation. Whenever the line stays silent for the transport
+        timeout it polls ``status``: that proves the device is alive and recovers a lost
+        ``op_done`` (the returned event is then rebuilt from the status, with ``seq`` of the
+        starting request). It also polls ``status`` when no frame has been sent to the
+        device for :attr:`keepalive_s`: a device with capability ``op_watchdog`` counts its
+        watchdog during the operation, and must hear from the host.
 
         Parameters
         ----------
@@ -405,8 +534,12 @@ class Transport:
         op_id = ack["op_id"]
         limit = timeout if timeout is not None else 1.25 * ack["duration_s"] + 5 * self.timeout
         t_end = time.monotonic() + limit
-        with self._lock:
-            while True:
+        last_rx = time.monotonic()
+        while True:
+            # The lock is held only to look at the port, never for the whole wait: another
+            # thread (the Bench's keep-alive) keeps the device's watchdog fed meanwhile, and
+            # the frames it reads queue this operation's op_done for us.
+            with self._lock:
                 ev = self._pop_event(op_id)
                 if ev is None:
                     now = time.monotonic()
@@ -414,17 +547,23 @@ class Transport:
                         raise LinkError(f"{ack.name} (op {op_id}) on {self.url} did not "
                                         f"finish within {limit:.3g} s",
                                         hint="the operation may still run: send abort")
-                    if self._pump(min(self.timeout, t_end - now)):
+                    if self._pump(0.0):
+                        last_rx = now
                         continue
-                    ev = self._status_event(ack)
-                    if ev is None:
-                        continue
-                if check and ev.status != P.Status.OK:
-                    st = ev.status.name if isinstance(ev.status, P.Status) else ev.status
-                    raise P.DeviceError(ack.name, ev.status,
-                                        f"op {op_id} ended {st} after {ev['records']} records",
-                                        port=self.url)
-                return ev
+                    if now - last_rx >= self.timeout or now - self._last_tx >= self.keepalive_s:
+                        # silence: prove the device alive and recover a lost op_done; also
+                        # the watchdog's traffic when no other thread sends any
+                        last_rx = now
+                        ev = self._status_event(ack)
+            if ev is None:
+                self._wait_readable(min(0.05, self.keepalive_s, max(0.0, t_end - now)))
+                continue
+            if check and ev.status != P.Status.OK:
+                st = ev.status.name if isinstance(ev.status, P.Status) else ev.status
+                raise P.DeviceError(ack.name, ev.status,
+                                    f"op {op_id} ended {st} after {ev['records']} records",
+                                    port=self.url)
+            return ev
 
     def run(self, cmd: str, /, *, timeout: float | None = None, **fields: Any
             ) -> tuple[P.Message, P.Message]:
@@ -471,7 +610,27 @@ class Transport:
                                        "records": st["op_records"],
                                        "t_start_ns": st["op_t_start_ns"]})
 
+    def _ping(self) -> None:
+        """Send a ``status`` request whose reply nobody waits for (keep-alive)."""
+        seq = self._next_seq()
+        payload = C.encode_request("status", seq)
+        self._wire_line("TX", payload, f"request status seq={seq} (keep-alive)")
+        self._write(encode_frame(payload))
+        self.stats["tx_frames"] += 1
+        self.stats["pings"] += 1
+
+    def _wait_readable(self, wait: float) -> None:
+        """Wait up to ``wait`` s for bytes, without the lock (another thread may read them)."""
+        if self._fd is not None:
+            try:
+                select.select([self._fd], [], [], wait)
+            except (OSError, ValueError):
+                pass         # closed under us: the next read reports it
+        else:
+            time.sleep(min(wait, 0.005))     # loop:// has no descriptor
+
     def _write(self, data: bytes) -> None:
+        self._last_tx = time.monotonic()
         try:
             self.port.write(data)
         except self._serial.SerialTimeoutException:
@@ -552,16 +711,27 @@ class Transport:
         self.stats["tx_frames"] += 1
         t_cap = t_send + MAX_EXCHANGE_S
         deadline = t_send + silence
+        next_ping = t_send + self.keepalive_s
+        seen_corrupt = False
         while True:
             now = time.monotonic()
+            if now >= next_ping:
+                if c.name != "status" and not self._decoder.pending:
+                    # a late reply (or a lost request) must not starve the device's
+                    # watchdog: a status frame restarts it; its reply is dropped as stale
+                    self._ping()
+                next_ping = now + self.keepalive_s
             if now >= deadline:
-                raise _Failed(f"no reply to {c.name} within {silence:g} s")
-            data = self._read(deadline - now)
+                raise _Failed(f"no reply to {c.name} within {silence:g} s"
+                              + (" (a corrupt frame came)" if seen_corrupt else ""),
+                              noisy=seen_corrupt)
+            data = self._read(min(deadline, next_ping) - now)
             if not data:
                 continue
             bad = self._decoder.bad_frames
             payloads = self._feed(data)
             corrupt = self._decoder.bad_frames > bad
+            seen_corrupt = seen_corrupt or corrupt
             if self._decoder.pending:
                 # a long frame is still arriving: the timeout counts silence, not size
                 deadline = min(max(deadline, time.monotonic() + silence), t_cap)
@@ -581,7 +751,7 @@ class Transport:
                 else:
                     found = msg
             if wrong is not None:
-                raise _Failed(wrong)
+                raise _Failed(wrong, noisy=True)
             if found is not None:
                 dt = (time.monotonic() - t_send) * 1e3
                 log.debug("%s: %s seq=%d %s-> %s in %.1f ms", self.url, c.name, seq,
@@ -590,7 +760,7 @@ class Transport:
             if corrupt and fail_fast:
                 # our reply may have been the corrupt frame: resend now, not at the timeout
                 raise _Failed(f"corrupt frame while waiting for {c.name}: "
-                              f"{self._decoder.last_error}")
+                              f"{self._decoder.last_error}", noisy=True)
 
     def _wire_line(self, direction: str, payload: bytes, text: str) -> None:
         if self._wire is None:

@@ -50,7 +50,8 @@ def hdr(seq: int, cid: int) -> bytes:
 
 
 class FakeBoard:
-    """A deterministic FPGA board with the amplifier rack on it (capabilities 31).
+    """A deterministic FPGA board with the amplifier rack on it (capabilities 31, and 64:
+    its watchdog runs during operations, so the driver sends each one whole).
 
     Device clock: +1 us per request, + the duration of every long operation (which
     completes at once: ACK then ``op_done``). Sensor capture: ``X_s = 1e-6 sum_r a_r
@@ -111,8 +112,8 @@ class FakeBoard:
         out: dict = {}
         if name == "identify":
             out = dict(model="fake-fpga", serial="FAKE-0001", firmware="t1", proto_major=1,
-                       proto_minor=0, capabilities=31, n_channels=3, n_sensors=3,
-                       encoder_cpr=CPR)
+                       proto_minor=0, capabilities=31 | P.CAP_OP_WATCHDOG, n_channels=3,
+                       n_sensors=3, encoder_cpr=CPR)
         elif name == "status":
             op = self.op or {}
             ramping = self.ramp_polls > 0
@@ -323,7 +324,7 @@ def make_fpga(board_link, **limits) -> tuple[FakeBoard, Fpga, list[bytes]]:
 def test_identify_and_settings_send_exact_bytes(board_link) -> None:
     board, fpga, sent = make_fpga(board_link)
     assert fpga.identity.serial == "FAKE-0001" and fpga.identity.protocol == "1.0"
-    assert fpga.encoder_cpr == CPR and fpga.identity.capability_names[-1] == "amplifier"
+    assert fpga.encoder_cpr == CPR and "amplifier" in fpga.identity.capability_names
     fpga.frequency_hz = 28000.0
     fpga.watchdog_s = 1.5
     fpga.outputs_off()
@@ -364,14 +365,23 @@ def test_control_path_load_crc_set_u_and_calibration(board_link) -> None:
     n0 = len(sent)
     path = fpga.load_calibration(cal, source="runs/x.h5")
     req = payloads(sent[n0:])[0]
-    assert req[4] == 0x13 and len(req) == 16 + 23 + 201 * 3 * 16
+    # a line at constant amplitude: 2 points reproduce the 201 of the grid exactly
+    assert req[4] == 0x13 and len(req) == 16 + 23 + 2 * 3 * 16
     # fields: u_min, u_max, n_points, n_channels, count, then point-major channel-minor
-    assert req[16:16 + 23] == struct.pack("<ddHBI", -1.0, 1.0, 201, 3, 603)
-    rec = np.frombuffer(req[16 + 23:], dtype="<f8").reshape(201, 3, 2)
-    u = np.linspace(-1, 1, 201)
+    assert req[16:16 + 23] == struct.pack("<ddHBI", -1.0, 1.0, 2, 3, 6)
+    rec = np.frombuffer(req[16 + 23:], dtype="<f8").reshape(2, 3, 2)
+    u = np.array([-1.0, 1.0])
     np.testing.assert_allclose(rec[:, 1, 1], (0.4 * u + 1.0) * math.pi)
     np.testing.assert_allclose(rec[:, 2, 1], (-0.4 * u + 1.0) * math.pi)
     np.testing.assert_array_equal(rec[:, :, 0], 0.5)
+    grid = np.linspace(-1, 1, 201)
+    a201, p201 = path.at_grid(grid)
+    np.testing.assert_allclose(p201[:, 1], (0.4 * grid + 1.0) * math.pi, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(p201[:, 2], (-0.4 * grid + 1.0) * math.pi, rtol=0, atol=1e-12)
+    # a path that is not a line keeps its points
+    bumpy = ControlPath(-1.0, 1.0, np.stack([0.3 + 0.1 * grid**2] * 3, axis=1),
+                        np.zeros((201, 3)))
+    assert bumpy.compact().n_points == 201
     assert fpga.path_crc == zlib.crc32(req[16:]) == board.path_crc == path.crc()
     a, p = path.at(0.5)
     np.testing.assert_allclose(p, [0, 1.2 * math.pi, 0.8 * math.pi])

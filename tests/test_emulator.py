@@ -3,6 +3,7 @@ the watchdog, pacing, and `labctl emulate` in a subprocess. Raw Transport reques
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -20,6 +21,7 @@ from drivers.framing import encode_frame
 from drivers.transport import LinkError, Transport
 from labctl.core.config import parse_bench, resolve_bench
 from sim.emulator import start_emulator
+from tests.helpers.children import default_signals, ignore_sigint
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = 1.0   # reply timeout; generous: a loaded machine delays the pty
@@ -86,7 +88,8 @@ def test_every_command_over_pty_and_tcp(emu, tmp_path) -> None:
         ident = t.request("identify")
         assert ident["serial"] == emu.serial_number == resolve_bench(None).emulator.bench_id
         assert ident["model"] == "labctl-emu" and ident["encoder_cpr"] == 16384
-        assert ident["capabilities"] == 63 and ident["n_channels"] == 3   # 1.1: loop_rest
+        # 1.1: loop_rest, op_watchdog
+        assert ident["capabilities"] == 127 and ident["n_channels"] == 3
         st0 = t.request("status")
         assert not st0["outputs_enabled"] and st0["op_state"] == 0 and st0["freq_hz"] == 0
         t.request("set_watchdog", timeout_s=30.0)
@@ -238,10 +241,12 @@ def test_dropped_and_delayed_replies(tcp_emu, tmp_path) -> None:
         tcp_emu.faults.drop_events(1)
         ack, done = t.run("capture_sensors", n_periods=100, repeats=1)
         assert done.ok and t.stats["events_recovered"] == 1
-        # a long operation whose ACK is lost: not resent
+        # a long operation whose ACK is lost: not resent, recovered from status
         tcp_emu.faults.drop_replies(1)
-        with pytest.raises(LinkError, match="not resent"):
-            t.start("capture_sensors", n_periods=100, repeats=1)
+        ops = tcp_emu.device.stats["ops"]
+        ack = t.start("capture_sensors", n_periods=100, repeats=1)
+        assert t.stats["acks_recovered"] == 1 and tcp_emu.device.stats["ops"] == ops + 1
+        assert t.wait_done(ack).ok
 
 
 @pytest.mark.parametrize("port", ["pty", "tcp"])
@@ -311,7 +316,10 @@ def test_encoder_loss_stops_the_loop(tcp_emu, tmp_path) -> None:
 
 
 def test_watchdog_turns_outputs_off_and_long_operations_hold_it(tmp_path) -> None:
+    """A firmware without capability op_watchdog (the one with it: test_watchdog_ops.py)."""
     spec, stator = bench()
+    firmware = {**spec.params.get("firmware", {}), "op_watchdog": False}
+    spec = dataclasses.replace(spec, params={**spec.params, "firmware": firmware})
     with start_emulator(spec, stator, port="tcp", realtime=True) as h, \
             connect(h, tmp_path) as t:
         drive_on(t)
@@ -387,19 +395,27 @@ def test_emulation_speed_in_a_loop(tcp_emu, tmp_path) -> None:
 
 # ------------------------------------------------------------------ labctl emulate
 
-def test_labctl_emulate_subprocess_serves_and_stops_on_sigint(tmp_path) -> None:
+@pytest.mark.parametrize(("inherited", "sig", "code"), [
+    (default_signals, signal.SIGINT, 130),
+    (ignore_sigint, signal.SIGINT, 130),      # a background job of a script: SIGINT ignored
+    (default_signals, signal.SIGTERM, 143)])
+def test_labctl_emulate_subprocess_serves_and_stops_on_sigint(tmp_path, inherited, sig,
+                                                              code) -> None:
+    """A server installs its own SIGINT handler: it stops however it was started."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "labctl", "emulate", "--port", "tcp"],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)
+                            text=True, env=env, preexec_fn=inherited)
     try:
         url = proc.stdout.readline().strip()
         assert url.startswith("socket://127.0.0.1:"), proc.stderr.read()
         with Transport(url, timeout=2.0, lock_dir=tmp_path) as t:
             assert t.request("identify")["serial"] == resolve_bench(None).emulator.bench_id
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         rc = proc.wait(timeout=20)
-        assert rc in (0, 130), proc.stderr.read()
+        errs = proc.stderr.read()
+        assert rc == code, errs
+        assert "emulator stopped" in errs and "Traceback" not in errs
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -8,8 +8,8 @@ Exit codes (fixed; scripts rely on them):
 3     hardware, link or storage fault (:class:`HardwareError`, :class:`StorageError`)
 4     the run finished but missed its own criterion (:class:`CriterionNotMet`)
 130   interrupted (Ctrl-C / SIGINT)
-====  ===============================================================================
-"""
+143   terminated (SIGTERM)
+====  ========================================================================"""
 
 from __future__ import annotations
 
@@ -20,6 +20,23 @@ EXIT_INPUT = 2
 EXIT_HARDWARE = 3
 EXIT_CRITERION = 4
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
+
+
+class Terminated(KeyboardInterrupt):
+    """Raised in the main thread by a SIGTERM handler (exit code 143, run status
+    ``aborted``).
+
+    A KeyboardInterrupt subclass, so everything that cleans up after Ctrl-C (the bench's
+    safe shutdown, closing the run) does so after SIGTERM too; the CLI tells them apart by
+    the exit code.
+    """
+
+    def __init__(self, signum: int = 15, message: str | None = None) -> None:
+        import signal
+
+        self.signum = int(signum)
+        super().__init__(message or f"terminated by signal {signal.Signals(signum).name}")
 
 #: errno values that mean "the storage cannot take this write" (full, size limit, quota,
 #: read-only, I/O error), as opposed to a bad path: exit 3, not 2.
