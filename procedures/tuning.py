@@ -89,8 +89,10 @@ def measured_row(res: StepResult) -> dict[str, Any]:
 
 
 def measured_score(res: StepResult, params: TuneParams) -> tuple[int, float]:
-    """:func:`procedures.tune.score` with the lasting error in place of the log's."""
-    m = replace(res.metrics[0], steady_state_error_counts=res.final_error_counts)
+    """:func:`procedures.tune.score` with the lasting error in place of the log's (the
+    largest true error its count allows, as ``step-test`` judges it)."""
+    m = replace(res.metrics[0],
+                steady_state_error_counts=worst_error(res.final_error_counts))
     return score(m, params)
 
 

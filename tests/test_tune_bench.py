@@ -24,6 +24,7 @@ from labctl.core.errors import HardwareError
 from labctl.core.store.writer import RunStore
 from procedures.calibrate import CalibrateParams, calibrate
 from procedures.capture import capture_current, energise
+from procedures.closedloop import worst_error
 from procedures.frf_fit import FrfModel
 from procedures.steptest import StepParams, run_steps
 from procedures.tune import (
@@ -32,8 +33,8 @@ from procedures.tune import (
     TuneParams,
     best_per_compensation,
     design,
-    score,
 )
+from procedures.tuning import measured_score
 
 from .conftest import run_labctl
 
@@ -121,17 +122,18 @@ def settled_and_still(res, counts: float = 12.0) -> bool:
 
 def test_tuned_beats_the_hand_tuned_pid_on_the_90_degree_step(tuned) -> None:
     # `labctl tune --choose measured`: the best predicted design of each compensation is
-    # step-tested and the best measured one kept
+    # step-tested and the best measured one kept, judged as tune judges it: on the lasting
+    # error (the loop log's tail is relative to where the rotor was at the step)
     d = tuned["design"]
     runs = {comp: step_on(IDEAL_RING, tuned, c.loop)[0]
             for comp, c in best_per_compensation(d).items()}
-    comp = min(runs, key=lambda k: score(runs[k].metrics[0], d.params))
+    comp = min(runs, key=lambda k: measured_score(runs[k], d.params))
     res = runs[comp]
     chosen = best_per_compensation(d)[comp]
     hand, _ = step_on(IDEAL_RING, tuned, {**HAND_TUNED, "deadzone": 0.0})
     m, h = res.metrics[0], hand.metrics[0]
     assert m.overshoot_pct <= 10.0
-    assert abs(m.steady_state_error_counts) <= 2.0
+    assert worst_error(res.final_error_counts) <= 2.0, (comp, res.final_error_counts)
     assert m.settling_time_s <= h.settling_time_s
     assert h.overshoot_pct > m.overshoot_pct                   # the paper-like one overshoots
     # the prediction is what the bench does
