@@ -156,3 +156,27 @@ def test_runs_module_imports_no_heavy_modules() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=ROOT, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_list_at_80_columns_keeps_every_value_whole(tmp_path: Path) -> None:
+    """Issue 15: at 80 columns (piped) `runs list` folded `operating_hz=28035` into
+    `operating_hz=2` / `035,`. Every line fits 80 columns, and every file name and every
+    key result appears whole on one line."""
+    store = RunStore(tmp_path / "runs")
+    values = {"operating_hz": 28035.0, "split_hz": 20.0267, "twr_at_minus_one": 0.14423,
+              "swr_inverse_fit_residual": 0.000123456, "label": "a fairly long label text"}
+    names = []
+    for proc in ("resonance", "calibrate-check"):
+        with store.create(proc, params={}) as run:
+            run.set_results(values, key=list(values))
+        names.append(run.path.name)
+    for width in ("80", "200"):
+        res = CliRunner().invoke(app, ["list", str(tmp_path / "runs")],
+                                 env={"COLUMNS": width})
+        assert res.exit_code == 0, res.output
+        lines = res.stderr.splitlines()
+        assert all(len(ln) <= int(width) for ln in lines), lines
+        for text in names + ["operating_hz=28035", "split_hz=20.0267", "twr_at_minus_one=0.14423",
+                             "swr_inverse_fit_residual=0.000123456",
+                             "label=a fairly long label text"]:
+            assert any(text in ln for ln in lines), (width, text, lines)

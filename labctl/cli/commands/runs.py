@@ -128,32 +128,81 @@ def list_(
     if not records:
         err.print(f"no run files in {shown}")
         return
-    from rich import box
-    from rich.table import Table
-
-    table = Table(title=f"runs in {_esc(str(shown), 200)}", title_justify="left",
-                  box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
-    # wide terminals show each file name on one line; narrow ones fold it rather than
-    # dropping columns
-    table.add_column("file", overflow="fold", min_width=16)
-    table.add_column("procedure", overflow="fold")
-    table.add_column("start (UTC)", overflow="fold")
-    table.add_column("status", no_wrap=True)
-    table.add_column("duration", justify="right", no_wrap=True)
-    table.add_column("key results", overflow="fold", min_width=10)
-    for rec in records:
-        if rec.status == "unreadable":
-            key = f"[dim]{_esc(rec.message, 200)}[/]"
-        else:
-            key = ", ".join(f"{_esc(k)}={_esc(v, 24)}" for k, v in rec.key_values().items())
-        table.add_row(_esc(rec.path.name, 200), _esc(rec.procedure or "-"),
-                      _fmt_time(rec.start_utc), _status(rec.status),
-                      _fmt_duration(rec.duration), key)
-    err.print(table)
+    _print_list(shown, records, err)
     counts: dict[str, int] = {}
     for rec in records:
         counts[rec.status] = counts.get(rec.status, 0) + 1
     err.print(f"{len(records)} run(s): " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+
+
+def _list_rows(records: list[Any]) -> list[tuple[list[str], str, list[str]]]:
+    """Per run: the plain-text cells (file, procedure, start, status, duration), the status
+    and the key results as whole ``name=value`` items (never cut: ``--json`` has them too)."""
+    rows = []
+    for rec in records:
+        if rec.status == "unreadable":
+            items = [str(rec.message)]
+        else:
+            items = [f"{k}={_fmt_value(v, 10**6)}" for k, v in rec.key_values().items()]
+        cells = [rec.path.name, rec.procedure or "-", _fmt_time(rec.start_utc), rec.status,
+                 _fmt_duration(rec.duration)]
+        rows.append((cells, rec.status, items))
+    return rows
+
+
+def _pack(items: list[str], width: int) -> list[str]:
+    """``items`` joined by ", " into lines of at most ``width`` characters, breaking only
+    between items; an item longer than ``width`` gets a line of its own, whole."""
+    lines: list[str] = []
+    for i, item in enumerate(items):
+        text = item + ("," if i < len(items) - 1 else "")
+        if lines and len(lines[-1]) + 1 + len(text) <= width:
+            lines[-1] += " " + text
+        else:
+            lines.append(text)
+    return lines
+
+
+def _print_list(shown: Path, records: list[Any], err: Any) -> None:
+    """The run table on ``err``: one row per run where every row fits the console's width
+    unbroken, else one block per run (file name line, then the details and key results
+    wrapped between values), so no value is ever split or cut at any width, piped too."""
+    from rich.markup import escape
+    from rich.text import Text
+
+    width = max(40, err.size.width)
+    rows = _list_rows(records)
+    heads = ["file", "procedure", "start (UTC)", "status", "duration", "key results"]
+    lines = [[*cells, ", ".join(items)] for cells, _, items in rows]
+    widths = [max(len(h), *(len(ln[i]) for ln in lines)) for i, h in enumerate(heads)]
+    err.print(f"runs in {escape(str(shown))}", soft_wrap=True)
+
+    def out(text: str, style: str = "") -> None:
+        err.print(Text(text, style=style), soft_wrap=True)  # soft_wrap: rich never folds it
+
+    if sum(widths) + 2 * (len(widths) - 1) <= width:
+        def row(cells: list[str]) -> str:
+            return "  ".join(c.rjust(w) if i == 4 else c.ljust(w)
+                             for i, (c, w) in enumerate(zip(cells, widths, strict=True))).rstrip()
+
+        out(row(heads), "bold")
+        out("-" * min(width, sum(widths) + 2 * (len(widths) - 1)))
+        for (_, status, _), ln in zip(rows, lines, strict=True):
+            out(row(ln), _STYLE.get(status, "") if status != "success" else "")
+        return
+    for cells, status, items in rows:
+        out(cells[0], "bold")
+        details = "  ".join(cells[1:])
+        out("  " + details, _STYLE.get(status, "") if status != "success" else "")
+        if status == "unreadable":  # a sentence, wrapped between words (paths kept whole)
+            import textwrap
+
+            packed = textwrap.wrap(items[0], width - 4, break_long_words=False,
+                                   break_on_hyphens=False)
+        else:
+            packed = _pack(items, width - 4)
+        for line in packed:
+            out("    " + line)
 
 
 @app.command("show")
