@@ -138,3 +138,38 @@ def test_bench_info_is_read_only_and_compares_the_calibration(tmp_path) -> None:
         held = bench.describe_calibration(info["calibration_entry"])
     assert held["loaded"] and held["path_crc"] == cal["path_crc"]
     assert {"set_watchdog", "load_path"} <= set(requests_sent(wl2)) - READ_ONLY
+
+
+def test_bench_load_calibration_loads_the_current_or_the_named_one(tmp_path) -> None:
+    from labctl.core.benchstate import BenchState
+
+    r = run_labctl("bench", "load-calibration", "--out", str(tmp_path / "runs"), cwd=tmp_path,
+                   timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert "has no calibration" in r.stderr and "--calibration RUN" in r.stderr
+    assert "Traceback" not in r.stderr
+    r = run_labctl("bench", "load-calibration", "--calibration", str(tmp_path / "nope.h5"),
+                   cwd=tmp_path, timeout=60)
+    assert r.returncode == 2 and "nope.h5" in r.stderr, r.stderr
+    loaded = load_bench_file(BUILTIN_BENCH)
+    line = {"s2": 0.4, "c2": 1.0, "s3": 0.4, "c3": 1.0}
+    BenchState(tmp_path / "runs", loaded.emulator.bench_id).set(
+        "calibration", {"line": line}, source=tmp_path / "cal.h5")
+    wl = tmp_path / "load.log"
+    r = run_labctl("--wire-log", str(wl), "bench", "load-calibration", "--json", "--out",
+                   str(tmp_path / "runs"), cwd=tmp_path, timeout=60)
+    assert r.returncode == 0, r.stderr
+    cal = json.loads(r.stdout)["calibration"]
+    assert cal["loaded"] and cal["fpga_path_crc"] == cal["path_crc"] != "00000000"
+    assert cal["source"].endswith("cal.h5")
+    assert "load_path" in requests_sent(wl)
+    from labctl.core.store.writer import RunStore
+
+    with RunStore(tmp_path / "other").create("calibrate") as run:
+        run.provide("calibration", {"line": {"s2": 0.3, "c2": 1.0, "s3": 0.5, "c3": 1.0}})
+    r = run_labctl("bench", "load-calibration", "--json", "--calibration", str(run.path),
+                   "--out", str(tmp_path / "runs"), cwd=tmp_path, timeout=60)
+    assert r.returncode == 0, r.stderr
+    named = json.loads(r.stdout)["calibration"]
+    assert named["loaded"] and named["source"] == str(run.path)
+    assert named["path_crc"] != cal["path_crc"]  # not the bench state's one

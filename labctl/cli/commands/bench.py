@@ -120,7 +120,7 @@ def _print_info(data: dict, err: Any) -> None:
                   f"{cal['path_crc']})")
         err.print("  the FPGA holds its control path" if cal["loaded"] else
                   f"  the FPGA holds {held_text}, not this one (a command that drives the "
-                  "bench loads it)")
+                  "bench loads it, or: labctl bench load-calibration)")
     elif cal:
         err.print(f"Current calibration: {cal['source']} (no control line); the FPGA "
                   f"holds {held_text}")
@@ -128,6 +128,57 @@ def _print_info(data: dict, err: Any) -> None:
         err.print(f"Current calibration: none; the FPGA holds {held_text}")
     for note in data["notes"]:
         err.print(f"  note: {note}")
+
+
+@app.command("load-calibration")
+@guarded
+def load_calibration(
+    bench: Path | None = BENCH_OPTION,
+    out: Path = OUT_OPTION,
+    calibration: Path | None = typer.Option(
+        None, "--calibration", help="Load this calibration run's control path instead of "
+        "the bench's current one (the bench state under --out).", show_default=False),
+    json_out: bool = JSON_OPTION,
+) -> None:
+    """Load a calibration's control path into the FPGA: the bench's current one (the bench
+    state under --out), or the run given with --calibration. The bench state is not changed;
+    `labctl bench info` then shows whether the FPGA holds it.
+    """
+    from labctl.cli.benchctx import open_bench
+    from labctl.cli.console import emit_json, err
+    from labctl.core.config import resolve_bench
+    from labctl.core.errors import HardwareError, InputError
+    from labctl.core.store.reader import entry_from_run
+
+    loaded = resolve_bench(bench)
+    # a named run is read (and refused) before any device is touched
+    entry = entry_from_run(calibration, "calibration") if calibration is not None else None
+    # with --calibration the bench state's calibration is not loaded first (out=None)
+    with open_bench(loaded, out=None if entry else out) as (b, how):
+        if entry is None:
+            entry = how["calibration_entry"]
+            if entry is None:
+                raise InputError(
+                    f"bench {b.bench_id} has no calibration in the bench state under --out "
+                    f"{out}", hint="calibrate first (labctl calibrate --out DIR), pass the "
+                    "--out directory you calibrated into, or --calibration RUN")
+        else:
+            b.load_calibration(entry)
+        if b.calibration is None:
+            raise InputError(f"the calibration {entry.get('source')} has no control line: "
+                             "nothing to load", hint="pass a run of `labctl calibrate`")
+        data = b.describe_calibration(entry)
+        if not data["loaded"]:
+            raise HardwareError(f"the FPGA of bench {b.bench_id} reports path CRC "
+                                f"{data['fpga_path_crc']} after loading {data['path_crc']}",
+                                hint="run labctl bench info; power-cycle the FPGA board")
+    if json_out:
+        emit_json({"bench_id": how["bench_id"], "calibration": data})
+        return
+    err.print(f"loaded {data['source']} into the FPGA of bench {how['bench_id']}: path CRC "
+              f"{data['path_crc']}, {data['path_points']} points; the FPGA reports "
+              f"{data['fpga_path_crc']} ("
+              + ("[green]match[/green])" if data["loaded"] else "[red]no match[/red])"))
 
 
 @app.command("off")
