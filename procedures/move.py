@@ -116,8 +116,9 @@ def move(bench: Bench, run: RunSink, loop: dict[str, Any], params: MoveParams,
     start = bench.encoder.read().theta_rad
     target = plan_target(start, params.value_rad, params.mode)
     end = configure(bench, loop, settle_s=0.0 if params.hold else SETTLE_S)
+    # the default plot: position against time (not time against the sample index)
     stream = run.stream("loop_log", {"t": "s", "reference": "rad", "position": "rad",
-                                     "u": "1"})
+                                     "u": "1"}, signal="position", axes=["t"], default=True)
     say(f"moving from {math.degrees(start):.2f} deg to {math.degrees(target):.2f} deg"
         + ("; holding until Ctrl-C" if params.hold else ""))
     t_off = 0.0

@@ -56,10 +56,10 @@ class _Prefixed:
         return self._run.path
 
     def stream(self, name: str, columns: Columns, *, signal: str | None = None,
-               axes: Sequence[str] = (), attrs: Mapping[str, Any] | None = None
-               ) -> RunStream:
+               axes: Sequence[str] = (), default: bool = False,
+               attrs: Mapping[str, Any] | None = None) -> RunStream:
         return self._run.stream(f"{self._prefix}_{name}", columns, signal=signal, axes=axes,
-                                attrs=attrs)
+                                default=default, attrs=attrs)
 
     def write_nxdata(self, name: str, signal: tuple[str, Any, str],
                      axes: Sequence[tuple[str, Any, str] | None] = (),

@@ -350,7 +350,7 @@ def write_table(data: TableData, path: str | os.PathLike, *, command: str = "") 
     """Write the table to HDF5 (atomically: a temporary file renamed into place).
 
     Layout: datasets ``h0`` (m), ``closure``, ``swr_inv``, ``af_over_h0``, ``ab_over_h0``
-    (``1``), ``lift`` (N), ``torque`` (N*m), ``error_lift``, ``error_torque`` (1),
+    (``1``), ``lift`` (N), ``torque`` (N m), ``error_lift``, ``error_torque`` (1),
     ``periods``, ``wall_s`` (s), each with a ``units`` attribute; root attributes: the
     geometry (``r_in``, ``r_out`` m, ``k``, ``freq`` Hz), the fluid (``mu`` Pa s, ``pa`` Pa),
     the solver grid (``nr``, ``nth``, ``nsteps``, ``tol``), ``solver_version``, the axes
@@ -400,7 +400,7 @@ def write_table(data: TableData, path: str | os.PathLike, *, command: str = "") 
         for name, arr, units in (("h0", data.h0, "m"), ("closure", data.closure, "1"),
                                  ("swr_inv", data.swr_inv, "1"), ("af_over_h0", af, "1"),
                                  ("ab_over_h0", ab, "1"), ("lift", data.lift, "N"),
-                                 ("torque", data.torque, "N*m"),
+                                 ("torque", data.torque, "N m"),
                                  ("error_lift", data.error_lift, "1"),
                                  ("error_torque", data.error_torque, "1"),
                                  ("periods", data.periods, "1"), ("wall_s", data.wall_s, "s")):

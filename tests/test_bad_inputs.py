@@ -200,8 +200,8 @@ def test_bad_command_line(corpus_dir: Path, tmp_path: Path, command: str, code: 
         assert field not in line, line        # protocol names never reach the user
     if code == 2:
         assert not list(tmp_path.glob("runs/*.h5")) or command.startswith(
-            ("calibrate --drive", "calibrate --verify", "sweep --calibration",
-             "step-test --hold", "step-test --step-deg 1e9")), list(tmp_path.glob("runs/*.h5"))
+            ("calibrate --drive", "calibrate --verify", "sweep --calibration")), list(
+                tmp_path.glob("runs/*.h5"))
 
 
 def test_corpus_size() -> None:

@@ -79,7 +79,7 @@ def test_file_records_geometry_fluid_grid_version_axes_and_units(small) -> None:
         assert attrs["solver_version"] == SOLVER_VERSION
         assert np.array_equal(attrs["axis_h0"], f["h0"][()])
         units = {name: f[name].attrs["units"] for name in f}
-        assert units["lift"] == "N" and units["torque"] == "N*m" and units["h0"] == "m"
+        assert units["lift"] == "N" and units["torque"] == "N m" and units["h0"] == "m"
         assert units["closure"] == units["swr_inv"] == units["af_over_h0"] == "1"
         assert f["lift"].shape == (4, 3, 3)
         af = f["af_over_h0"][()]

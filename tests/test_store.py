@@ -133,7 +133,7 @@ def test_nexus_layout_and_units(store: RunStore) -> None:
         assert [_text(a) for a in g.attrs["auxiliary_signals"]] == ["amplitude"]
         assert g["twr"].shape == (5, 7) and _text(g["phi3"].attrs["units"]) == "rad"
         assert _text(e["start_time"].asstr()[()]).endswith("+00:00")
-        assert json.loads(e["parameters/json"].asstr()[()])["k"] == 11
+        assert json.loads(e["parameters/json"].asstr()[()])["k"] == {"value": 11, "units": "1"}
         assert int(e["parameters"].attrs["k"]) == 11
         assert float(e["results"].attrs["fit.s"]) == 0.3
         assert _text(e["program_name"].attrs["configuration"]) == "labctl map --k 11"

@@ -17,6 +17,7 @@ from labctl.core.wavemap import EQ27
 from procedures.sweep import SweepParams, sweep
 
 from .conftest import run_labctl
+from .helpers.old_layout import to_schema_1
 from .test_calibrate import emulated
 from .test_sweep import BENCH, SETS
 
@@ -80,9 +81,10 @@ def test_nominal_sweep_outputs_and_bench_state(tmp_path: Path) -> None:
     assert again.returncode == 2 and "nothing to resume" in again.stderr
 
 
-@pytest.mark.parametrize("done", [3, 7])
-def test_cli_resumes_an_aborted_sweep(tmp_path: Path, done: int) -> None:
-    """Resumed after 3 of 7 points, or after all 7 (killed before the fits: issue 14)."""
+@pytest.mark.parametrize(("done", "old"), [(3, True), (7, False)])
+def test_cli_resumes_an_aborted_sweep(tmp_path: Path, done: int, old: bool) -> None:
+    """Resumed after 3 of 7 points, or after all 7 (killed before the fits: issue 14); the
+    first from a file of the previous run-file schema (plain parameters: issue 15)."""
     bench = _bench(tmp_path)
     out = tmp_path / "r"
     params = SweepParams(points=7, freq_hz=28000.0, window_s=0.5)
@@ -104,6 +106,9 @@ def test_cli_resumes_an_aborted_sweep(tmp_path: Path, done: int) -> None:
         except KeyboardInterrupt:
             pass
     assert open_run(run.path).status == "aborted"
+    if old:
+        to_schema_1(run.path)
+        assert open_run(run.path).schema_version == 1
     res = run_labctl("sweep", "--bench", str(bench), "--out", str(out), "--resume",
                      str(run.path), "--json")
     assert res.returncode == 0, res.stderr

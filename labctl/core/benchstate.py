@@ -269,3 +269,32 @@ class BenchState:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
             raise
+
+
+def dirs_with(role: str, bench_id: str, near: str | os.PathLike[str],
+              limit: int = 5) -> list[Path]:
+    """Run directories around ``near`` whose bench state of ``bench_id`` has a ``role``
+    entry: ``near`` itself, its parent, the working directory and their subdirectories
+    (one level), for a message saying which ``--out`` has, say, a calibration."""
+    near = Path(near)
+    roots = [near, near.parent if str(near.parent) else Path("."), Path(".")]
+    seen: list[Path] = []
+    for root in roots:
+        if not root.is_dir():
+            continue
+        try:
+            candidates = [root, *sorted(p for p in root.iterdir() if p.is_dir())]
+        except OSError:
+            continue
+        for d in candidates:
+            state = d / STATE_DIR / f"{bench_id}.json"
+            if len(seen) >= limit or not state.is_file():
+                continue
+            try:
+                data = json.loads(state.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            if role in data.get("entries", {}) and d.resolve() not in {
+                    s.resolve() for s in seen}:
+                seen.append(d)
+    return seen

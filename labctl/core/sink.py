@@ -40,10 +40,11 @@ class RunSink(Protocol):
         """The run file (procedures name it as the source of what they produce)."""
 
     def stream(self, name: str, columns: Columns, *, signal: str | None = None,
-               axes: Sequence[str] = (), attrs: Mapping[str, Any] | None = None
-               ) -> RunStream:
+               axes: Sequence[str] = (), default: bool = False,
+               attrs: Mapping[str, Any] | None = None) -> RunStream:
         """Start a table ``name`` (:data:`Columns`); ``signal`` is the column viewers plot
-        against ``axes``; ``attrs`` are extra scalar attributes of the table."""
+        against ``axes``; ``default`` makes it the run's default plot; ``attrs`` are extra
+        scalar attributes of the table."""
 
     def write_nxdata(self, name: str, signal: tuple[str, Any, str],
                      axes: Sequence[tuple[str, Any, str] | None] = (),

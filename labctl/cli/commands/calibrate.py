@@ -160,6 +160,7 @@ def _calibrate_params(s, resonance: Path | None, freq_hz: float | None, drive: f
                              settle_s=settle_time(res_entry),
                              verify_points=verify_points, level_amplitude=level)
     params.validate(s.bench.limits.max_amplitude)
+    s.run.add_params(params.__dict__)   # the resolved frequency and settle time
     s.run.set_results({"params": params.__dict__})
     return params
 
@@ -272,6 +273,7 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
         res = check_calibration(s.bench, s.run, s.state, calibration, twr_tol=twr_tol,
                                 amp_tol=amp_tol)
         summ = res.summary(str(s.run.path))
+        _write_check(s.run, res)
         s.run.set_results(summ, key=["twr_at.-1", "twr_at.1", "drifted"])
     if json_out:
         emit_json(summ)
@@ -287,6 +289,21 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
     if res.missed:
         raise CriterionNotMet("the calibration has drifted: " + "; ".join(res.missed),
                               hint="run `labctl calibrate` again")
+
+
+def _write_check(run, res) -> None:
+    """The check's default plot: TWR now (and at the calibration) against u at the ends."""
+    import numpy as np
+
+    ends = sorted(res.rows, key=float)
+    then = [res.drift[e]["twr_then"] for e in ends]
+    run.write_nxdata(
+        "twr_check", signal=("twr", np.array([res.rows[e]["twr"] for e in ends]), "1"),
+        axes=[("u", np.array([float(e) for e in ends]), "1")],
+        extra=[("twr_at_calibration", np.array([np.nan if t is None else t for t in then],
+                                               dtype=float), "1"),
+               ("rms", np.array([res.rows[e]["rms_m"] for e in ends]), "m")],
+        default=True)
 
 
 def register(app: typer.Typer) -> None:

@@ -34,36 +34,128 @@ FIGURE_FORMAT_OPTION = typer.Option(
 )
 
 
+#: A valid value of each comma-list option, for the hint of a bad one (an option not listed
+#: gets ``count`` ones, or two numbers).
+LIST_EXAMPLES = {
+    "--gains": "1,0.8,0.6", "--phase-lags-deg": "0,5,-5", "--step-deg": "90,-45,-45",
+    "--baseline": "2,0.5,1.5", "--freqs": "0.5,1,2,5", "--centre": "0,0", "--u": "-1,0,1",
+    "--radii": "0.055,0.0625,0.07", "--phases": "1.333,0.667", "--line": "0.3,1.033,0.3,1.033",
+}
+
+
+def list_example(option: str, count: int | None = None) -> str:
+    """A valid value of comma-list ``option`` (with ``count`` numbers if given)."""
+    example = LIST_EXAMPLES.get(option)
+    if example is None or (count is not None and example.count(",") + 1 != count):
+        example = ",".join(["1"] * (count or 2))
+    return example
+
+
 def parse_floats(text: str, option: str, count: int | None = None) -> list[float]:
-    """Parse ``"1,0.8,0.6"`` for ``option``; InputError names the option on bad text."""
+    """Parse ``"1,0.8,0.6"`` for ``option``; InputError names the option on bad text and
+    hints a valid value of that option."""
     import math
 
     from labctl.core.errors import InputError
 
+    hint = f"e.g. {option} {list_example(option, count)}"
     try:
         values = [float(v) for v in text.replace(" ", "").split(",") if v != ""]
     except ValueError:
         raise InputError(f"{option} {text!r}: expected comma-separated numbers",
-                         hint=f"e.g. {option} 1,0.8,0.6") from None
+                         hint=hint) from None
     if not values or not all(math.isfinite(v) for v in values):
-        raise InputError(f"{option} {text!r}: expected finite comma-separated numbers")
+        raise InputError(f"{option} {text!r}: expected finite comma-separated numbers",
+                         hint=hint)
     if count is not None and len(values) != count:
-        raise InputError(f"{option} {text!r}: expected {count} values, got {len(values)}")
+        raise InputError(f"{option} {text!r}: expected {count} values, got {len(values)}",
+                         hint=hint)
     return values
 
 
+#: SI units of options whose name does not end in its unit (``span_hz``, ``hold_s`` do);
+#: "deg" and "%" values are stored converted (rad, fraction) under ``<name>_rad`` /
+#: ``<name>_fraction`` (see :func:`option_params`).
+OPTION_UNITS = {
+    "drive": "1", "kp": "1/rad", "ki": "1/(rad s)", "kd": "s/rad", "d_filter": "Hz",
+    "rate": "Hz", "af": "m", "ab": "m", "amplitude": "m", "h0": "m", "h_min": "m",
+    "h_max": "m", "h0_min": "m", "h0_max": "m", "r_in": "m", "r_out": "m", "freq": "Hz",
+    "mu": "Pa s", "pa": "Pa", "mass": "kg", "fmin": "Hz", "fmax": "Hz", "freqs": "Hz",
+    "crossover": "Hz", "pole_freq": "Hz", "phase_margin": "deg", "min_gain_margin": "dB",
+    "window": "s", "drift_tol": "rad/s", "stop_speed": "rad/s", "timeout": "s",
+    "radius_tol": "m", "plate_thickness": "m", "radii": "m", "centre": "m",
+    "check_amplitude": "%", "max_overshoot": "%", "max_error": "1", "noise": "m",
+    "drop_off_annulus": "m", "phases": "rad",
+}
+
+
+def _option_value(value: Any) -> Any:
+    """An option's value as JSON: paths as text, a comma list of numbers as numbers."""
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, tuple):
+        return [_option_value(v) for v in value]
+    if isinstance(value, str) and "," in value and ";" not in value:
+        try:
+            return [float(v) for v in value.split(",")]
+        except ValueError:
+            return value
+    return value
+
+
+def option_params(options: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Every option of the command line, resolved (defaults included), as run parameters
+    ``{"name": {"value": ..., "units": ...}}`` in SI units: degrees become radians and
+    percentages fractions, under a name saying so (``step_deg`` -> ``step_rad``)."""
+    import math
+
+    from labctl.core.store.hdf5 import units_from_name
+
+    out: dict[str, dict[str, Any]] = {}
+    for name, raw in options.items():
+        value = _option_value(raw)
+        stem = name[:-4] if name.endswith(("_deg", "_pct")) else name
+        units = ("deg" if name.endswith("_deg") else "%" if name.endswith("_pct")
+                 else OPTION_UNITS.get(name) or units_from_name(name, value))
+        if isinstance(value, (int, float)) and not isinstance(value, bool) or (
+                isinstance(value, list) and value and all(isinstance(v, float) for v in value)):
+            factor = {"deg": math.pi / 180, "%": 0.01}.get(str(units))
+            if factor is not None:
+                value = ([v * factor for v in value] if isinstance(value, list)
+                         else value * factor)
+                name, units = (f"{stem}_rad", "rad") if units == "deg" else (
+                    f"{stem}_fraction", "1")
+        elif units_from_name(name, value) is None:
+            units = None  # text, flags, paths: no units
+        out[name] = {"value": value, "units": units}
+    return out
+
+
+def _command_options() -> dict[str, Any]:
+    """The running command's options as the command line resolved them (kept by
+    :func:`labctl.cli.commands.guard.guarded`; {} outside a command)."""
+    from labctl.cli.commands.guard import state
+
+    return dict(state.get("options") or {})
+
+
 def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | None = None,
-              links: dict | None = None, bench_id: str | None = None):  # -> store.Run
-    """Create the run's HDF5 file under ``out`` and say where it is (stderr)."""
+              links: dict | None = None, bench_id: str | None = None,
+              fpga: dict | None = None):  # -> store.Run
+    """Create the run's HDF5 file under ``out`` and say where it is (stderr).
+
+    Its parameters are ``params`` (the procedure's, SI) plus every option of the command
+    line (:func:`option_params`) that ``params`` does not name already."""
     import sys
 
     from labctl.cli.commands.guard import state
     from labctl.cli.console import err
     from labctl.core.store.writer import RunStore
 
-    run = RunStore(out).create(procedure, params=params, bench=bench,
+    merged = {**option_params(_command_options()), **params}
+    run = RunStore(out).create(procedure, params=merged, bench=bench,
                                command_line=list(sys.argv), seed=seed, links=links,
-                               bench_id=bench_id)
+                               bench_id=bench_id, fpga=fpga)
     if state.get("wire_log"):  # --wire-log: the frame log belongs with the run
         run.add_file(Path(state["wire_log"]), role="wire-log")
     err.print(f"run file: {run.path}")
@@ -130,10 +222,35 @@ def bench_run(loaded: Any, out: Path, procedure: str,
     with open_bench(loaded, out=out) as (bench, info):
         state = BenchState(out, bench.bench_id)
         values = params(bench, state) if callable(params) else params
+        ident = bench.fpga.identity
         run = start_run(out, procedure, values, loaded.config.describe(),
-                        bench_id=bench.bench_id, **run_options)
+                        bench_id=bench.bench_id, fpga={
+                            "model": ident.model, "serial": ident.serial,
+                            "firmware": ident.firmware, "protocol": ident.protocol},
+                        **run_options)
         with run:
             yield Session(loaded, bench, info, state, run)
+
+
+def require_calibration(bench: Any, out: Path) -> None:
+    """Refuse (before a run file exists) a closed-loop command on a bench whose FPGA holds
+    no calibrated control path: say where the calibration was looked for and which run
+    directories nearby have one for this bench."""
+    from labctl.core.benchstate import BenchState, dirs_with
+    from labctl.core.errors import InputError
+
+    if bench.fpga.path is not None:
+        return
+    state = BenchState(out, bench.bench_id)
+    found = [d for d in dirs_with("calibration", bench.bench_id, out)
+             if d.resolve() != Path(out).resolve()]
+    hint = (f"pass --out {found[0]}" + (f" (also: {', '.join(map(str, found[1:]))})"
+                                        if found[1:] else "")
+            + " where this bench was calibrated, or run `labctl calibrate --out "
+            f"{out}`" if found else f"run `labctl calibrate --out {out}` first")
+    raise InputError(f"no calibration for bench {bench.bench_id} under --out {out} (looked "
+                     f"in {state.path}): the loop drives u through the calibrated control "
+                     "path", hint=hint)
 
 
 def progress_bar(total: int, label: str, *, done: int = 0, untimed_first: bool = False):

@@ -75,7 +75,7 @@ def step_test_command(
     import math
 
     from labctl.cli import plots
-    from labctl.cli.commands.common import bench_run, parse_floats
+    from labctl.cli.commands.common import bench_run, parse_floats, require_calibration
     from labctl.cli.console import emit_json, err
     from labctl.core.config import check_options, resolve_bench
     from procedures.closedloop import energise_calibrated
@@ -85,12 +85,18 @@ def step_test_command(
     check_options({"--kp": kp, "--ki": ki, "--kd": kd, "--d-filter": d_filter, "--rate": rate})
     steps = tuple(math.radians(v) for v in parse_floats(step_deg, "--step-deg"))
     criteria = StepCriteria(max_error, max_overshoot)
-    with bench_run(resolve_bench(bench_file), out, "step-test", {}) as s:
+    StepParams(steps_rad=steps, pre_s=pre_s, hold_s=hold_s, loop={}).validate()
+
+    def checked(bench, _state) -> dict:
+        _check_reach(steps, bench.fpga.encoder_cpr)
+        require_calibration(bench, out)           # refused: no run file is left
+        return {"steps_rad": list(steps), "pre_s": pre_s, "hold_s": hold_s}
+
+    with bench_run(resolve_bench(bench_file), out, "step-test", checked) as s:
         run = s.run
         loop, source = _loop_settings(s.bench, s.state, run, kp, ki, kd, d_filter, rate)
         params = StepParams(steps_rad=steps, pre_s=pre_s, hold_s=hold_s, loop=loop)
-        params.validate()
-        _check_reach(steps, s.bench.fpga.encoder_cpr)
+        run.add_params({**loop_entries(loop), "gains_from": source})
         run.set_results({"params": params.__dict__, "gains_from": source})
         if s.info.get("calibration"):
             run.link("calibration", s.info["calibration"])
@@ -105,6 +111,15 @@ def step_test_command(
     else:
         _print_steps(res, summary, steps, loop, source, files)
     _verdict(summary["criteria"])
+
+
+def loop_entries(loop: dict) -> dict:
+    """The loop settings a run used, as parameters ``loop_<key>`` with their units."""
+    from labctl.core.store.hdf5 import units_from_name
+
+    units = {"kp": "1/rad", "ki": "1/(rad s)", "kd": "s/rad", "u_min": "1", "u_max": "1"}
+    return {f"loop_{k}": {"value": v, "units": units.get(k, units_from_name(k, v))}
+            for k, v in loop.items()}
 
 
 def _check_reach(steps: tuple[float, ...], cpr: int) -> None:
@@ -204,7 +219,7 @@ def move_command(
     """Position the rotor with the current controller (the everyday use of the motor)."""
     import math
 
-    from labctl.cli.commands.common import bench_run
+    from labctl.cli.commands.common import bench_run, require_calibration
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
     from labctl.core.errors import CriterionNotMet
@@ -215,11 +230,13 @@ def move_command(
 
     def recorded(bench, _state) -> dict:
         params.validate(bench.fpga.encoder_cpr)      # refused: no run file is left
+        require_calibration(bench, out)
         return {"value_rad": params.value_rad, "mode": params.mode, "hold": hold,
                 "timeout_s": timeout_s, "tolerance_rad": params.tolerance_rad}
 
     with bench_run(resolve_bench(bench_file), out, "move", recorded) as s:
         loop, source = _loop_settings(s.bench, s.state, s.run, None, None, None, None, None)
+        s.run.add_params({**loop_entries(loop), "gains_from": source})
         energise_calibrated(s.bench, s.state)
         res = move(s.bench, s.run, loop, params, say=lambda m: err.print(f"{m} ({source})"))
         summary = _move_summary(res, params, source, s.run.path)

@@ -13,7 +13,7 @@ from labctl.core.errors import EXIT_HARDWARE, EXIT_INTERRUPTED, STORAGE_ERRNOS, 
 
 F = TypeVar("F", bound=Callable[..., Any])
 
-state = {"debug": bool(os.environ.get("LABCTL_DEBUG"))}
+state: dict[str, Any] = {"debug": bool(os.environ.get("LABCTL_DEBUG"))}
 
 
 def guarded(func: F) -> F:
@@ -28,6 +28,11 @@ def guarded(func: F) -> F:
 
         from labctl.cli.console import err
 
+        # the command's resolved options, for the run file's parameters (start_run): the
+        # outermost command's, kept for the call and restored after it
+        before = state.get("options")
+        if before is None:
+            state["options"] = dict(kwargs)
         try:
             return func(*args, **kwargs)
         except LabctlError as exc:
@@ -51,6 +56,9 @@ def guarded(func: F) -> F:
             raise typer.Exit(EXIT_HARDWARE) from None
         except Exception as exc:
             return _internal(exc)
+        finally:
+            if before is None:
+                state.pop("options", None)
 
     return wrapper  # type: ignore[return-value]
 

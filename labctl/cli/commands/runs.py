@@ -222,8 +222,12 @@ def show(
     if rec.status in ("incomplete", "running", "failed", "aborted"):
         err.print(f"{_status(rec.status, upper=True)}: {_esc(rec.message, 300)}")
     err.print(_kv_table("run", _provenance(rec)))
-    for title, mapping in (("parameters", rec.params), ("bench", rec.bench),
-                           ("results", rec.results)):
+    if rec.params:
+        err.print(_kv_table("parameters", [
+            (k, _esc(v) + (f" {_esc(rec.param_units[k])}" if rec.param_units.get(k)
+                           not in (None, "1") else ""))
+            for k, v in rec.params.items()]))
+    for title, mapping in (("bench", rec.bench), ("results", rec.results)):
         if mapping:
             err.print(_kv_table(title, [(k, _esc(v)) for k, v in _flatten(mapping)]))
     if rec.provides:
@@ -276,6 +280,8 @@ def _provenance(rec: Any) -> list[tuple[str, str]]:
         ("bench id", _esc(rec.bench_id or "-")),
         ("labctl", _esc(f"{rec.labctl_version} (run file schema {rec.schema_version}, "
                         f"h5py {rec.h5py_version}, HDF5 {rec.hdf5_version})", 200)),
+        ("software", _esc(", ".join(f"{k} {v}" for k, v in rec.software.items()) or "-")),
+        ("FPGA", _esc(" ".join(f"{k} {v}" for k, v in rec.fpga.items()) or "-", 200)),
         ("command line", _esc(" ".join(rec.command_line) or "-", 500)),
         ("default plot", _esc(rec.default or "-")),
     ]

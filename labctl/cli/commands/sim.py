@@ -233,7 +233,7 @@ def _write_torque_curve(run: Any, fmt: str, s: Any, rows: list[dict[str, Any]], 
 
     torque = np.array([r["torque_Nm"] for r in rows])
     lift = np.array([r["lift_N"] for r in rows])
-    run.write_nxdata("torque_curve", signal=("torque", torque, "N*m"),
+    run.write_nxdata("torque_curve", signal=("torque", torque, "N m"),
                      axes=[("swr_inv", s, "1")],
                      extra=[("lift", lift, "N"),
                             ("af", np.array([r["af"] for r in rows]), "m"),
@@ -340,7 +340,7 @@ def _write_lift_curve(run: Any, fmt: str, gaps: Any, rows: list[dict[str, Any]],
 
     lift = np.array([r["lift_N"] for r in rows])
     run.write_nxdata("lift_curve", signal=("lift", lift, "N"), axes=[("h0", gaps, "m")],
-                     extra=[("torque", np.array([r["torque_Nm"] for r in rows]), "N*m")],
+                     extra=[("torque", np.array([r["torque_Nm"] for r in rows]), "N m")],
                      default=True)
     return add_figures(run, plots.curves(
         figure_stem(run, "lift-curve"), fmt, gaps * 1e6,

@@ -14,7 +14,15 @@ from typing import Any
 
 #: Version of the file layout described in docs/runfile.md. Bump it (and document the change)
 #: whenever a reader of the old layout would misread a new file.
-SCHEMA_VERSION = 1
+#: 2: ``parameters/json`` holds ``{"name": {"value": ..., "units": ...}}`` (1: plain values).
+SCHEMA_VERSION = 2
+
+#: Name suffix -> SI units of a parameter the procedure names by its unit (``span_hz``).
+_SUFFIX_UNITS = (
+    ("_rad_s", "rad/s"), ("_nms2", "N m s^2"), ("_nms", "N m s"), ("_nm", "N m"),
+    ("_hz", "Hz"), ("_rad", "rad"), ("_s", "s"), ("_m", "m"), ("_v", "V"), ("_a", "A"),
+    ("_kg", "kg"), ("_pa", "Pa"), ("_n", "N"),
+)
 
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
 _STAMP_RE = re.compile(r"^(\d{8}T\d{6})\.(\d{3})Z-")
@@ -71,7 +79,60 @@ def check_units(units: Any, where: str) -> str:
     if units in _NON_SI:
         raise ValueError(f"{where}: units {units!r} are not SI; convert the data and use "
                          f"{_NON_SI[units]!r}")
-    return units
+    return normal_units(units)
+
+
+def normal_units(units: str) -> str:
+    """The one spelling of a unit: ``"N m"``, never ``"N*m"`` (files of labctl 0.x wrote
+    ``N*m``; readers pass what they read through this)."""
+    return " ".join(units.replace("*", " ").split())
+
+
+def units_from_name(name: str, value: Any) -> str | None:
+    """SI units of a parameter from its name's unit suffix (``span_hz`` -> Hz); ``"1"``
+    for another number, None for text, flags and other non-numbers."""
+    if isinstance(value, bool) or value is None:
+        return None
+    numeric = isinstance(value, (int, float)) or (
+        isinstance(value, (list, tuple)) and bool(value)
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value))
+    if not numeric and not hasattr(value, "dtype"):
+        return None
+    low = name.lower()
+    for suffix, units in _SUFFIX_UNITS:
+        if low.endswith(suffix):
+            return units
+    return "1"
+
+
+def is_param_entry(value: Any) -> bool:
+    """True for a schema-2 parameter entry ``{"value": ..., "units": ...}``."""
+    return isinstance(value, Mapping) and set(value) == {"value", "units"}
+
+
+def param_entries(params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Parameters as stored (schema 2): every name -> ``{"value": v, "units": u}``; an entry
+    already in that form is kept, a plain value gets the units its name says."""
+    return {str(k): dict(v) if is_param_entry(v) else {"value": v,
+                                                          "units": units_from_name(str(k), v)}
+            for k, v in params.items()}
+
+
+def split_params(stored: Mapping[str, Any], schema: int | None
+                 ) -> tuple[dict[str, Any], dict[str, str | None]]:
+    """``(values, units)`` of a file's ``parameters``: schema 2 entries are unwrapped;
+    schema 1 (plain values, no units) reads as it is, with no units."""
+    if schema is None or schema < 2:
+        return dict(stored), {}
+    values: dict[str, Any] = {}
+    units: dict[str, str | None] = {}
+    for k, v in stored.items():
+        if is_param_entry(v):
+            values[k] = v["value"]
+            units[k] = None if v["units"] is None else normal_units(str(v["units"]))
+        else:  # not written by labctl's writer: kept as it is
+            values[k] = v
+    return values, units
 
 
 def check_name(name: str, what: str) -> str:

@@ -24,7 +24,9 @@ from labctl.core.store.hdf5 import (
     flat_scalars,
     h5py_module,
     iso_time,
+    normal_units,
     py_value,
+    split_params,
     stamp_time,
 )
 
@@ -105,6 +107,7 @@ class RunRecord:
     message: str = ""
     procedure: str | None = None
     params: dict[str, Any] = field(default_factory=dict)
+    param_units: dict[str, str | None] = field(default_factory=dict)
     bench: dict[str, Any] = field(default_factory=dict)
     bench_id: str | None = None
     results: dict[str, Any] = field(default_factory=dict)
@@ -120,6 +123,8 @@ class RunRecord:
     schema_version: int | None = None
     h5py_version: str | None = None
     hdf5_version: str | None = None
+    software: dict[str, str] = field(default_factory=dict)
+    fpga: dict[str, str] = field(default_factory=dict)
     default: str | None = None
     nxdata: dict[str, GroupInfo] = field(default_factory=dict)
     datasets: list[DatasetInfo] = field(default_factory=list)
@@ -204,6 +209,9 @@ class RunRecord:
             "hdf5_version": self.hdf5_version,
             "command_line": self.command_line,
             "params": self.params,
+            "param_units": self.param_units,
+            "software": self.software,
+            "fpga": self.fpga,
             "bench": self.bench,
             "results": self.results,
             "key_results": self.key_results,
@@ -368,7 +376,8 @@ def _walk(group: Any, out: list[DatasetInfo], r: _Reader) -> None:
         elif isinstance(obj, h5py.Dataset):
             units = r.get(f"{obj.name} units", lambda o=obj: o.attrs.get("units"), None)
             out.append(DatasetInfo(obj.name, tuple(obj.shape), str(obj.dtype),
-                                   None if units is None else str(py_value(units))))
+                                   None if units is None else normal_units(
+                                       str(py_value(units)))))
 
 
 def _read_group(g: Any, r: _Reader) -> GroupInfo:
@@ -379,10 +388,11 @@ def _read_group(g: Any, r: _Reader) -> GroupInfo:
     for key, ds in _hard_children(g, r):
         if isinstance(ds, h5py.Dataset):
             u = r.get(f"{ds.name} units", lambda d=ds: d.attrs.get("units"), None)
-            cols[key] = DatasetInfo(ds.name, tuple(ds.shape), str(ds.dtype),
-                                    None if u is None else str(py_value(u)))
-            if u is not None:
-                units[key] = str(py_value(u))
+            # "N*m" of older files reads as "N m"
+            text = None if u is None else normal_units(str(py_value(u)))
+            cols[key] = DatasetInfo(ds.name, tuple(ds.shape), str(ds.dtype), text)
+            if text is not None:
+                units[key] = text
     stream = bool(a.get("labctl_stream", 0))
     axes = a.get("axes", [])
     axes = [axes] if isinstance(axes, str) else list(axes)
@@ -392,7 +402,7 @@ def _read_group(g: Any, r: _Reader) -> GroupInfo:
     if stream:
         with contextlib.suppress(ValueError, TypeError):
             for k, v in json.loads(a.get("column_units", "{}")).items():
-                units.setdefault(k, v)
+                units.setdefault(k, normal_units(str(v)))
         declared = a.get("columns", [])
         declared = [declared] if isinstance(declared, str) else list(declared)
         lengths = [c.shape[0] if c.shape else 0 for c in cols.values()]
@@ -473,12 +483,15 @@ def _read_record(f: Any, path: Path, live: bool) -> RunRecord:
     _walk(f, datasets, r)
     root = _attrs(f, r.notes)
     seed = a.get("seed")
+    params, param_units = split_params(r.json_dict(e.get("parameters"), "json"),
+                                       schema if isinstance(schema, int) else None)
     return RunRecord(
         path=path,
         status=status,
         message=message,
         procedure=a.get("procedure"),
-        params=r.json_dict(e.get("parameters"), "json"),
+        params=params,
+        param_units=param_units,
         bench=r.json_dict(e.get("instrument"), "json"),
         bench_id=a.get("bench_id"),
         results=r.json_dict(results_group, "json") if results_group is not None else {},
@@ -494,6 +507,9 @@ def _read_record(f: Any, path: Path, live: bool) -> RunRecord:
         schema_version=schema if isinstance(schema, int) else None,
         h5py_version=root.get("h5py_version"),
         hdf5_version=root.get("HDF5_Version"),
+        software={k[:-len("_version")]: str(v) for k, v in root.items()
+                  if k in ("python_version", "numpy_version", "scipy_version")},
+        fpga={k[len("fpga_"):]: str(v) for k, v in a.items() if k.startswith("fpga_")},
         default=a.get("default"),
         nxdata=nxdata,
         datasets=datasets,

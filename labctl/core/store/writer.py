@@ -35,6 +35,7 @@ from labctl.core.store.hdf5 import (
     flat_scalars,
     h5py_module,
     iso_time,
+    param_entries,
     scalar_attr,
     set_attr,
     str_array,
@@ -71,14 +72,15 @@ def _utc_now() -> _dt.datetime:
 
 
 def _json_group(parent: Any, name: str, nx_class: str, value: Mapping[str, Any],
-                where: str) -> Any:
-    """(Re)write group ``name``: a ``json`` text dataset plus scalar attributes."""
+                where: str, scalars: Mapping[str, Any] | None = None) -> Any:
+    """(Re)write group ``name``: a ``json`` text dataset plus scalar attributes (of
+    ``scalars`` if given, else of ``value``)."""
     data = to_jsonable(dict(value), where)
     delete(parent, name)
     g = parent.create_group(name, track_order=True)
     set_attr(g, "NX_class", nx_class)
     text_dataset(g, "json", json.dumps(data, sort_keys=False, allow_nan=False))
-    for key, attr in flat_scalars(value):
+    for key, attr in flat_scalars(value if scalars is None else scalars):
         set_attr(g, key, attr)
     return g
 
@@ -525,9 +527,11 @@ class Run:
         names = [e[0] for e in entries]
         if len(set(names)) != len(names):
             raise ValueError(f"NXdata '{name}': dataset names repeat: {names}")
-        for ds_name, arr, units, _ in entries:
+        # one spelling on disk ("N m", not "N*m")
+        entries = [(n, a, check_units(u, f"NXdata '{name}' dataset '{n}'"), k)
+                   for n, a, u, k in entries]
+        for ds_name, arr, _units, _ in entries:
             check_name(ds_name, f"NXdata '{name}' dataset")
-            check_units(units, f"NXdata '{name}' dataset '{ds_name}'")
             if arr.dtype.kind not in "biufc":
                 raise TypeError(f"NXdata '{name}' dataset '{ds_name}': numeric data only, got "
                                 f"dtype {arr.dtype}")
@@ -598,7 +602,7 @@ class Run:
                 units, dtype, shape = spec, None, None
             else:
                 units, dtype, shape = (tuple(spec) + (None, None))[:3]
-            check_units(units, f"stream '{name}' column '{col_name}'")
+            units = check_units(units, f"stream '{name}' column '{col_name}'")
             cols.append(_Column(col_name, units,
                                 None if dtype is None else np.dtype(dtype),
                                 None if shape is None else tuple(shape)))
@@ -679,6 +683,20 @@ class Run:
             if self._key_results:
                 set_attr(g, "key_results", json.dumps(self._key_results))
             self._results = new
+            self.flush()
+
+    def add_params(self, params: Mapping[str, Any]) -> None:
+        """Add (or replace) parameters resolved once the run is open (a frequency taken from
+        the bench's resonance, a settle time): stored as :meth:`RunStore.create` stores them,
+        ``{"value": v, "units": u}`` per name."""
+        self._check_open()
+        g = self._entry["parameters"]
+        current = json.loads(g["json"].asstr()[()])
+        new = {**current, **param_entries(dict(params))}
+        text = json.dumps(to_jsonable(new, "params"), allow_nan=False)
+        with self._writing(3 * len(text), "the run's parameters"):
+            _json_group(self._entry, "parameters", "NXparameters", new, "params",
+                        scalars={k: v["value"] for k, v in new.items()})
             self.flush()
 
     def link(self, role: str, path: str | os.PathLike[str]) -> None:
@@ -854,6 +872,7 @@ class RunStore:
         *,
         bench_id: str | None = None,
         title: str | None = None,
+        fpga: Mapping[str, str] | None = None,
     ) -> Run:
         """Create a new run file, status ``running``, with its provenance written and flushed.
 
@@ -862,7 +881,10 @@ class RunStore:
         procedure
             Procedure name, ``[a-z][a-z0-9_-]*`` (it goes into the file name).
         params
-            The procedure's parameters (JSON-able mapping, numpy allowed), SI units.
+            The run's parameters (JSON-able mapping, numpy allowed), SI units: a plain value
+            is stored as ``{"value": v, "units": u}`` with the units its name's suffix says
+            (``span_hz`` -> Hz, another number "1", text None); an entry already in that
+            form is kept.
         bench
             The bench description (``BenchConfig.describe()``), without the emulator section.
         command_line
@@ -875,6 +897,9 @@ class RunStore:
             The bench's id (FPGA serial or emulated-bench hash), recorded for provenance.
         title
             NeXus title (default ``"<procedure> <start UTC>"``).
+        fpga
+            The FPGA's identity for provenance (``model``, ``serial``, ``firmware``,
+            ``protocol``): ``/entry`` attributes ``fpga_<key>``.
 
         Returns
         -------
@@ -888,7 +913,8 @@ class RunStore:
             raise ValueError(f"procedure name {procedure!r} must match [a-z][a-z0-9_-]* "
                              "(max 40 chars)")
         # convert before touching the disk: a refused value leaves no half-made file
-        to_jsonable(dict(params or {}), "params")
+        params = param_entries(dict(params or {}))
+        to_jsonable(params, "params")
         to_jsonable(dict(bench or {}), "bench")
         argv = [str(a) for a in (sys.argv if command_line is None else command_line)]
         if seed is not None and not isinstance(seed, (int, np.integer)):
@@ -925,8 +951,10 @@ class RunStore:
         else:  # pragma: no cover - 20 collisions of 24 random bits within one millisecond
             raise RuntimeError("could not find a free run file name")
         try:
-            _init_file(f, path, procedure, start, params or {}, bench or {}, argv, seed,
+            _init_file(f, path, procedure, start, params, bench or {}, argv, seed,
                        bench_id, title)
+            for key, value in (fpga or {}).items():
+                set_attr(f["entry"], f"fpga_{key}", str(value))
             f.flush()
         except BaseException as exc:
             failed = isinstance(exc, (OSError, RuntimeError)) and is_storage_failure(exc)
@@ -950,6 +978,21 @@ class RunStore:
         return run
 
 
+def _software_versions() -> dict[str, str]:
+    """Python, numpy and scipy versions for provenance (scipy from its metadata: it is not
+    imported for this; "not installed" if absent)."""
+    import importlib.metadata
+    import platform
+
+    import numpy as np
+
+    try:
+        scipy = importlib.metadata.version("scipy")
+    except importlib.metadata.PackageNotFoundError:
+        scipy = "not installed"
+    return {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy}
+
+
 def _init_file(f: Any, path: Path, procedure: str, start: _dt.datetime,
                params: Mapping[str, Any], bench: Mapping[str, Any], argv: list[str],
                seed: int | None, bench_id: str | None, title: str | None) -> None:
@@ -964,6 +1007,8 @@ def _init_file(f: Any, path: Path, procedure: str, start: _dt.datetime,
     set_attr(f, "creator_version", __version__)
     set_attr(f, "HDF5_Version", h5py.version.hdf5_version)
     set_attr(f, "h5py_version", h5py.version.version)
+    for name, version in _software_versions().items():
+        set_attr(f, f"{name}_version", version)
     set_attr(f, "labctl_schema_version", np.int64(SCHEMA_VERSION))
     e = f.create_group("entry", track_order=True)
     set_attr(e, "NX_class", "NXentry")
@@ -983,6 +1028,8 @@ def _init_file(f: Any, path: Path, procedure: str, start: _dt.datetime,
     prog = text_dataset(e, "program_name", "labctl")
     set_attr(prog, "version", __version__)
     set_attr(prog, "configuration", shlex.join(argv))
-    _json_group(e, "parameters", "NXparameters", params, "params")
+    # attributes keep the plain values (as schema 1) for h5py users; the json has the units
+    _json_group(e, "parameters", "NXparameters", params, "params",
+                scalars={k: v["value"] for k, v in params.items()})
     inst = _json_group(e, "instrument", "NXinstrument", bench, "bench")
     text_dataset(inst, "name", str(bench_id or bench.get("name") or "unknown"))
