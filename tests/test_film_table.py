@@ -215,7 +215,7 @@ def test_cli_table_through_a_dask_scheduler(labctl, tmp_path, small) -> None:
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
                                   protocol="tcp", host="127.0.0.1",
                                   dashboard_address=None) as cluster:
-        p = labctl("sim", "table", "--out", str(out), *SMALL_ARGS, "--scheduler",
+        p = labctl("sim", "table", "-o", str(out), *SMALL_ARGS, "--scheduler",
                    cluster.scheduler_address, "--json")
     assert p.returncode == 0, p.stderr
     assert "Dask cluster" in p.stderr and "tcp://127.0.0.1" in p.stderr
@@ -228,14 +228,27 @@ def test_cli_table_through_a_dask_scheduler(labctl, tmp_path, small) -> None:
 
 def test_cli_table_writes_the_file_and_json(labctl, tmp_path, small) -> None:
     out = tmp_path / "t.h5"
-    p = labctl("sim", "table", "--out", str(out), *SMALL_ARGS, "--workers", "1", "--json")
+    p = labctl("sim", "table", "-o", str(out), *SMALL_ARGS, "--workers", "1", "--json")
     assert p.returncode == 0, p.stderr
     summary = json.loads(p.stdout)
     assert summary["solves"] == 36 and summary["path"] == str(out)
     assert summary["solver_version"] == SOLVER_VERSION
-    assert summary["command"].startswith("labctl sim table --out")
+    assert summary["command"].startswith("labctl sim table -o")
     t = ft.FilmTable.load(out)
     assert np.array_equal(t.lift, small.lift)
+
+
+def test_cli_table_out_is_a_directory_and_the_old_use_is_explained(labctl, tmp_path) -> None:
+    """Issue 15: `--out` is a directory as for every command; the file is -o/--output."""
+    p = labctl("sim", "table", "--out", str(tmp_path / "t.h5"), *SMALL_ARGS)
+    assert p.returncode == 2, p.stderr
+    assert "--out is the directory" in p.stderr and f"-o {tmp_path / 't.h5'}" in p.stderr
+    assert "Traceback" not in p.stderr and not (tmp_path / "t.h5").exists()
+    from labctl.cli.commands.sim import _table_path
+
+    assert _table_path(None, tmp_path / "d") == tmp_path / "d" / "film_table.h5"
+    assert _table_path(Path("mine.h5"), tmp_path / "d") == tmp_path / "d" / "mine.h5"
+    assert _table_path(tmp_path / "abs.h5", Path(".")) == tmp_path / "abs.h5"
 
 
 def test_cli_defaults_are_the_table_spec_defaults() -> None:
@@ -257,7 +270,7 @@ def test_cli_defaults_are_the_table_spec_defaults() -> None:
     (["--k", "0"], "k = 0"),
 ])
 def test_cli_table_bad_input_exit_2(labctl, tmp_path, args, word) -> None:
-    p = labctl("sim", "table", "--out", str(tmp_path / "x.h5"), *args)
+    p = labctl("sim", "table", "-o", str(tmp_path / "x.h5"), *args)
     assert p.returncode == 2, p.stderr
     assert word in p.stderr and "Traceback" not in p.stderr
 
@@ -266,7 +279,7 @@ def test_cli_scheduler_without_dask_says_how_to_install(labctl, tmp_path) -> Non
     fake = tmp_path / "fake"
     (fake / "dask").mkdir(parents=True)
     (fake / "dask" / "__init__.py").write_text("raise ImportError('dask hidden by the test')\n")
-    p = labctl("sim", "table", "--out", str(tmp_path / "x.h5"), "--scheduler",
+    p = labctl("sim", "table", "-o", str(tmp_path / "x.h5"), "--scheduler",
                "tcp://127.0.0.1:8786", env={"PYTHONPATH": f"{fake}:{ROOT}"})
     assert p.returncode == 2
     assert "pip install dask distributed" in p.stderr

@@ -9,17 +9,26 @@ import pytest
 COARSE = ["--nr", "16", "--nth", "12", "--nsteps", "32"]
 
 
-def test_sim_solve_json_has_the_fixed_keys(labctl) -> None:
+def test_sim_solve_json_has_the_fixed_keys_and_a_run_file(labctl, tmp_path) -> None:
     p = labctl("sim", "solve", "--r-in", "0.05", "--r-out", "0.075", "--h0", "20e-6",
                "--af", "2e-6", "--ab", "0", "--k", "11", "--freq", "28000", "--mu", "1.81e-5",
-               "--pa", "101325", "--nr", "16", "--nth", "12", "--json")
+               "--pa", "101325", "--nr", "16", "--nth", "12", "--out", str(tmp_path / "r"),
+               "--json")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
-    for key in ("lift_N", "torque_Nm", "mean_gauge_Pa", "converged", "wall_s"):
+    for key in ("lift_N", "torque_Nm", "mean_gauge_Pa", "converged", "wall_s", "run_file"):
         assert key in out
     assert out["converged"] is True
     assert out["lift_N"] > 0 and out["torque_Nm"] > 0
     assert out["grid"]["nr"] == 16
+    # the computation is recorded as every other one is (issue 15)
+    from labctl.core.store.reader import open_run
+
+    rec = open_run(out["run_file"])
+    assert rec.procedure == "sim-solve" and rec.status == "success"
+    assert rec.path.parent == tmp_path / "r"
+    assert rec.params["h0"] == 20e-6 and rec.param_units["h0"] == "m"
+    assert rec.param_units["mu"] == "Pa s" and rec.results["torque_Nm"] == out["torque_Nm"]
 
 
 @pytest.mark.parametrize("args, word", [

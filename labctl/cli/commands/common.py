@@ -150,9 +150,17 @@ def start_run(out: Path, procedure: str, params: dict, bench: dict, seed: int | 
 
     from labctl.cli.commands.guard import state
     from labctl.cli.console import err
+    from labctl.core.store.hdf5 import is_param_entry, units_from_name
     from labctl.core.store.writer import RunStore
 
-    merged = {**option_params(_command_options()), **params}
+    def entry(name: str, value: Any) -> Any:
+        """A procedure's plain value with the units of its name (table, then suffix)."""
+        if is_param_entry(value) or units_from_name(name, value) is None:
+            return value
+        return {"value": value, "units": OPTION_UNITS.get(name) or units_from_name(name, value)}
+
+    merged = {**option_params(_command_options()),
+              **{k: entry(k, v) for k, v in params.items()}}
     run = RunStore(out).create(procedure, params=merged, bench=bench,
                                command_line=list(sys.argv), seed=seed, links=links,
                                bench_id=bench_id, fpga=fpga)

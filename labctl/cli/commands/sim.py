@@ -100,26 +100,40 @@ def solve_command(
     tangential_velocity: bool = TANG, plate_thickness: float = THICK,
     error_estimate: bool = typer.Option(True, "--error-estimate/--no-error-estimate",
                                         help="Richardson error estimate from a coarser grid."),
+    out: Path = OUT_OPTION,
     json_out: bool = JSON_OPTION,
 ) -> None:
-    """Lift, torque and mean gauge pressure at one operating point (periodic steady state).
+    """Lift, torque and mean gauge pressure at one operating point (periodic steady state),
+    recorded in a run file under --out.
 
     Torque is positive toward +theta; a forward wave (A_f) pushes the rotor along the wave.
     """
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.commands.common import start_run
+    from labctl.cli.console import emit_json
     from sim.squeeze import solve
 
+    inputs = {"h0": h0, "af": af, "ab": ab,
+              **_geometry(r_in, r_out, k, freq, mu, pa, nr, nth, nsteps, tangential_velocity,
+                          plate_thickness)}
     res = solve(r_in, r_out, h0, af, ab, k, freq, mu=mu, pa=pa, nr=nr, nth=nth,
                 nsteps=nsteps, tangential_velocity=tangential_velocity,
                 plate_thickness=plate_thickness, error_estimate=error_estimate)
-    summary = {"procedure": "sim-solve", **res.summary(),
-               "inputs": {"h0": h0, "af": af, "ab": ab,
-                          **_geometry(r_in, r_out, k, freq, mu, pa, nr, nth, nsteps,
-                                      tangential_velocity, plate_thickness)}}
+    run = start_run(out, "sim-solve", {**inputs, "error_estimate": error_estimate}, SIM_BENCH)
+    with run:
+        summary = {"procedure": "sim-solve", **res.summary(), "inputs": inputs,
+                   "run_file": str(run.path)}
+        run.set_results(summary, key=["lift_N", "torque_Nm", "error_estimate"])
     if json_out:
         emit_json(summary)
         return
+    _print_solve(res, h0, af, ab, k, freq, tangential_velocity)
+
+
+def _print_solve(res: Any, h0: float, af: float, ab: float, k: int, freq: float,
+                 tangential_velocity: bool) -> None:
     from rich.table import Table
+
+    from labctl.cli.console import err
 
     table = Table(title=f"squeeze film: h0 = {h0 * 1e6:g} um, |A_f| = {af * 1e6:g} um, "
                         f"|A_b| = {ab * 1e6:g} um, k = {k}, {freq:g} Hz")
@@ -370,8 +384,11 @@ def _print_lift_curve(rows: list[dict[str, Any]], eq: Any, mass: float, weight: 
         err.print(f"figure: {f}")
 
 
-TABLE_OUT = typer.Option(Path("film_table.h5"), "--out",
-                         help="HDF5 file to write (replaced atomically if it exists).")
+TABLE_OUTPUT = typer.Option(None, "-o", "--output",
+                            help="HDF5 file to write (replaced atomically if it exists); "
+                            "default: film_table.h5 in --out.", show_default=False)
+TABLE_OUT_DIR = typer.Option(Path("."), "--out", help="Directory the table file goes to "
+                             "(as every --out, a directory; the file itself is -o).")
 TABLE_H0_POINTS = typer.Option(15, "--h0-points", help="Gaps, log-spaced from --h0-min to "
                                "--h0-max.")
 TABLE_AMP_POINTS = typer.Option(8, "--amp-points", help="Nodes in the peak gap closure "
@@ -391,7 +408,8 @@ TABLE_SCHEDULER = typer.Option(None, "--scheduler", help="Run the points on a Da
 @app.command("table")
 @guarded
 def table_command(
-    out: Path = TABLE_OUT,
+    output: Path | None = TABLE_OUTPUT,
+    out: Path = TABLE_OUT_DIR,
     h0_points: int = TABLE_H0_POINTS,
     amp_points: int = TABLE_AMP_POINTS,
     swr_points: int = TABLE_SWR_POINTS,
@@ -419,6 +437,7 @@ def table_command(
     from labctl.cli.console import emit_json, err
     from sim import table as film_table
 
+    out = _table_path(output, out)
     _check_table_options(scheduler, out)
     spec = film_table.TableSpec(
         r_in=r_in, r_out=r_out, k=k, freq=freq, mu=mu, pa=pa, nr=nr, nth=nth, nsteps=nsteps,
@@ -452,6 +471,21 @@ def table_command(
               "(torque)")
 
 
+def _table_path(output: Path | None, out: Path) -> Path:
+    """The table file: ``-o FILE`` (relative to --out), else ``--out/film_table.h5``.
+    ``--out FILE.h5`` (the option's meaning before issue 15) is refused with the new
+    spelling."""
+    from labctl.core.errors import InputError
+
+    if out.suffix.lower() in (".h5", ".hdf5") or out.is_file():
+        raise InputError(f"--out {out}: --out is the directory the table goes to (as for "
+                         "every command); the table file is given with -o/--output",
+                         hint=f"labctl sim table -o {out}")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: not a directory", hint="give a directory to --out")
+    return out / (output if output is not None else Path("film_table.h5"))
+
+
 def _check_table_options(scheduler: str | None, out: Path) -> None:
     """Refuse a malformed --scheduler (or one without dask) and a directory as --out."""
     from labctl.core.errors import InputError
@@ -466,5 +500,5 @@ def _check_table_options(scheduler: str | None, out: Path) -> None:
         except ImportError:
             raise film_table.dask_missing_error() from None
     if out.exists() and out.is_dir():
-        raise InputError(f"--out {out}: is a directory; give the HDF5 file to write",
-                         hint="e.g. --out film_table.h5")
+        raise InputError(f"-o {out}: is a directory; give the HDF5 file to write",
+                         hint="e.g. -o film_table.h5")
