@@ -74,6 +74,8 @@ def test_calibrate_and_check_record_every_option(tmp_path: Path) -> None:
                    "--json", cwd=tmp_path, timeout=120)
     assert r.returncode == 0, r.stderr
     cal = json.loads(r.stdout)["run_file"]
+    # stderr is a pipe here: the progress is plain lines, not a silent live bar
+    assert any(ln.startswith("calibrate: 0/") for ln in r.stderr.splitlines()), r.stderr
     params = _stored(Path(tmp_path / "runs" / Path(cal).name))
     assert params["drive"] == {"value": 0.45, "units": "1"}
     assert params["verify_points"] == {"value": 5, "units": "1"}
@@ -148,3 +150,21 @@ def test_a_bad_list_hints_a_value_of_its_own_option(option: str) -> None:
     parse_floats(hint.split()[-1], option)      # the example itself is valid
     if option == "--step-deg":
         assert "1,0.8,0.6" not in hint          # not the gains' example (issue 15)
+
+
+def test_plain_progress_speaks_at_least_every_period_in_one_long_step(capsys) -> None:
+    """Issue 15: a long step (a resonance point, a sweep's wait) was 20-30 s of silence in
+    a log: off a terminal the progress prints a line at least every period, also while one
+    step runs."""
+    import time
+
+    from labctl.cli.commands.common import PlainProgress
+
+    with PlainProgress(3, "sweep", every_s=0.1) as p:
+        p.step("u = -1")
+        time.sleep(0.45)            # one long step: no callback meanwhile
+        p.step("u = 0")
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("sweep: ")]
+    assert len(lines) >= 5, lines     # start, >= 3 ticks during the step, end
+    assert lines[0].startswith("sweep: 0/3") and lines[-1].startswith("sweep: 2/3")
+    assert any("(u = -1)" in ln and "ETA" in ln for ln in lines[1:-1])

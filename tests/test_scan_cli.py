@@ -157,3 +157,25 @@ def test_group_help_shows_both_spellings() -> None:
     assert code == 0 and "labctl scan FILE..." in out and "synth" in out
     code, out, _ = _invoke("scan", "process", "--help")
     assert code == 0 and "--theta0-deg" in out and "--centre" in out
+
+
+def test_synth_and_scan_share_the_model_defaults_and_print_them(tmp_path: Path) -> None:
+    """Issue 15: `scan synth` planted the bench's gains (1, 0.8, 0.6) while `scan` compared
+    with gains 1,1,1 (model TWR 0 against a measured 0.144); the "all" row printed a
+    direction without the "not significant" brackets the radii have."""
+    truth = _synth(tmp_path, "m.uff", "--u", "-1,0,1", "--radii", "0.06,0.07", "--points",
+                   "36")
+    code, out, err = _invoke("scan", str(tmp_path / "m.uff"), "--out", str(tmp_path / "r"))
+    assert code == 0, err
+    assert "gains 1,0.8,0.6" in err and "phase lags" in err
+    all_rows = [ln.split() for ln in err.splitlines() if re.match(r"\s*[+-]\d\s+all\b", ln)]
+    assert [r[0] for r in all_rows] == ["-1", "+0", "+1"]
+    assert all_rows[1][-1].startswith("(") and not all_rows[0][-1].startswith("(")
+    code, out, err = _invoke("scan", str(tmp_path / "m.uff"), "--json", "--out",
+                             str(tmp_path / "r"))
+    model = json.loads(out)["model"]
+    assert model["gains"] == truth["gains"] == [1.0, 0.8, 0.6]
+    for row, t in zip(model["comparison"], truth["truth"], strict=True):
+        assert row["twr_model"] == pytest.approx(t["twr"], abs=1e-6)
+    code, out, err = _invoke("scan", "synth", "-o", str(tmp_path / "n.uff"))
+    assert code == 0 and "planted model:" in err and "gains 1,0.8,0.6" in err, err

@@ -261,13 +261,88 @@ def require_calibration(bench: Any, out: Path) -> None:
                      "path", hint=hint)
 
 
-def progress_bar(total: int, label: str, *, done: int = 0, untimed_first: bool = False):
-    """A rich progress bar on stderr with elapsed time and ETA, and the callback that steps it.
+#: Longest silence of a long step when stderr is not a terminal (a log file, CI), s.
+PLAIN_PROGRESS_EVERY_S = 5.0
 
-    Procedures call the callback with a short message after every measured point; with
-    ``untimed_first`` the first message only sets the description (a preparation step, e.g.
-    the spin-up before a sine dwell, which is not one of the ``total`` points).
+
+class PlainProgress:
+    """Progress as plain lines for a stderr that is not a terminal (where rich's live bar
+    draws nothing): a line at the start, then at least one every ``every_s`` seconds while
+    it runs (from a timer thread, so one long step is not silent either), and at the end.
     """
+
+    def __init__(self, total: int, label: str, done: int = 0,
+                 every_s: float = PLAIN_PROGRESS_EVERY_S) -> None:
+        import threading
+
+        self.total, self.label, self.done, self.every_s = total, label, done, every_s
+        self.message = ""
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._tick, daemon=True)
+        self._t0 = 0.0
+
+    def line(self) -> str:
+        import time
+
+        elapsed = time.monotonic() - self._t0
+        eta = ""
+        if 0 < self.done < self.total:
+            eta = f", ETA {elapsed / self.done * (self.total - self.done):.0f} s"
+        return (f"{self.label}: {self.done}/{self.total} after {elapsed:.0f} s{eta}"
+                + (f" ({self.message})" if self.message else ""))
+
+    def _say(self) -> None:
+        from labctl.cli.console import err
+
+        with self._lock:
+            err.print(self.line(), markup=False, highlight=False, soft_wrap=True)
+
+    def _tick(self) -> None:
+        while not self._stop.wait(self.every_s):
+            self._say()
+
+    def __enter__(self) -> PlainProgress:
+        import time
+
+        self._t0 = time.monotonic()
+        self._say()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        self._thread.join(timeout=self.every_s + 1)
+        self._say()
+
+    def step(self, message: str, advance: int = 1) -> None:
+        with self._lock:
+            self.done += advance
+            self.message = message
+
+
+def progress_bar(total: int, label: str, *, done: int = 0, untimed_first: bool = False):
+    """A progress display on stderr with elapsed time and ETA, and the callback that steps it.
+
+    Procedures call the callback with a short message after every measured point
+    (``advance`` points at once if given); with ``untimed_first`` the first message only
+    sets the description (a preparation step, e.g. the spin-up before a sine dwell, which is
+    not one of the ``total`` points). On a terminal it is a rich bar; elsewhere (a log) a
+    :class:`PlainProgress` line at least every 5 s.
+    """
+    from labctl.cli.console import err
+
+    first = [untimed_first]
+    if not err.is_terminal:
+        plain = PlainProgress(total, label, done)
+
+        def plain_step(msg: str, advance: int = 1) -> None:
+            if first[0]:
+                first[0] = False
+                advance = 0
+            plain.step(msg, advance)
+
+        return plain, plain_step
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -277,19 +352,16 @@ def progress_bar(total: int, label: str, *, done: int = 0, untimed_first: bool =
         TimeRemainingColumn,
     )
 
-    from labctl.cli.console import err
-
     bar = Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(),
                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
                    TextColumn("{task.description}"), console=err, transient=True)
     task = bar.add_task("", total=total, completed=done)
-    first = [untimed_first]
 
-    def step(msg: str) -> None:
+    def step(msg: str, advance: int = 1) -> None:
         if first[0]:
             first[0] = False
             bar.update(task, description=msg)
             return
-        bar.update(task, advance=1, description=msg)
+        bar.update(task, advance=advance, description=msg)
 
     return bar, step

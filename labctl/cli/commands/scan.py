@@ -67,6 +67,15 @@ def _geometry(bench_cfg: Any, centre: str | None, theta0_deg: float | None,
                     r_in=float(st["r_in_m"]), r_out=float(st["r_out_m"]), clockwise=clockwise)
 
 
+def model_text(ln: Any, gains: list[float], lags_rad: list[float]) -> str:
+    """The wave model's parameters as printed by `scan` and `scan synth` alike."""
+    import math
+
+    return (f"line s2,c2,s3,c3 = {ln.s2:.4g},{ln.c2:.4g},{ln.s3:.4g},{ln.c3:.4g} (pi), "
+            f"gains {','.join(f'{v:g}' for v in gains)}, phase lags "
+            f"{','.join(f'{math.degrees(v):g}' for v in lags_rad)} deg")
+
+
 def _significant(rf: Any) -> bool:
     import math
 
@@ -108,7 +117,11 @@ PROCESS_LINE = typer.Option(None, "--line", help="Control line s2,c2,s3,c3 (unit
                             "of pi) for the model comparison (default Eq. 27).",
                             show_default=False)
 PROCESS_GAINS = typer.Option(None, "--gains", help="Actuator gains for the model "
-                             "comparison (default 1,1,1).", show_default=False)
+                             "comparison (default: the emulated bench's, as `scan synth` "
+                             "uses, else 1,1,1).", show_default=False)
+PROCESS_LAGS = typer.Option(None, "--phase-lags-deg", help="Actuator phase lags in deg for "
+                            "the model comparison (default: the emulated bench's, else 0).",
+                            show_default=False)
 
 
 def process_command(
@@ -126,6 +139,7 @@ def process_command(
     drop_off_annulus: bool = PROCESS_DROP_OFF_ANNULUS,
     line: str | None = PROCESS_LINE,
     gains: str | None = PROCESS_GAINS,
+    phase_lags_deg: str | None = PROCESS_LAGS,
     bench: Path | None = BENCH_OPTION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
@@ -139,25 +153,24 @@ def process_command(
     from labctl.cli import plots
     from labctl.cli.console import emit_json, warn
     from labctl.core.config import resolve_bench
-    from labctl.core.wavemap import EQ27, Line
     from procedures.scan import data_unit, process_paths, summary
 
     fmt = plots.check_format(figure_format)
-    cfg = resolve_bench(bench).config
+    loaded = resolve_bench(bench)
+    cfg = loaded.config
     kk = _check_process_options(cfg, k, window, freq, radius_tol)
     geom = _geometry(cfg, centre, theta0_deg, clockwise)
     uu = parse_floats(u, "--u") if u else None
-    ln = Line.parse(line) if line else EQ27
-    g = parse_floats(gains, "--gains", 3) if gains else [1.0, 1.0, 1.0]
+    ln, g, lags = _model(loaded, line, gains, phase_lags_deg)
     res = process_paths(files, k=kk, geometry=geom, u=uu, freq_hz=freq,
                         nominal_hz=float(cfg.stator["nominal_freq_Hz"]), radius_tol=radius_tol,
-                        drop_off_annulus=drop_off_annulus, window=window, line=ln, gains=g)
+                        drop_off_annulus=drop_off_annulus, window=window, line=ln, gains=g,
+                        phase_lags=lags)
     summ = summary(res)
     params = {"files": [str(f) for f in files], "u": uu, "k": kk,
-              "centre_m": list(geom.centre), "theta0_rad": geom.theta0,
-              "clockwise": clockwise, "freq_Hz": freq, "window": window,
-              "radius_tol_m": radius_tol, "drop_off_annulus": drop_off_annulus,
-              "line": {"s2": ln.s2, "c2": ln.c2, "s3": ln.s3, "c3": ln.c3}, "gains": g}
+              "centre_m": list(geom.centre), "theta0_rad": geom.theta0, "freq_Hz": freq,
+              "radius_tol_m": radius_tol, "line": {"s2": ln.s2, "c2": ln.c2, "s3": ln.s3,
+                                                   "c3": ln.c3}, "gains": g, "phase_lags_rad": lags}
     unit = data_unit(res)
     run = start_run(out, "scan", params, cfg.describe())
     with run:
@@ -171,6 +184,18 @@ def process_command(
         emit_json(summ)
     else:
         _print_process(res, summ, unit, kk, ln, g, files_out)
+
+
+def _model(loaded: Any, line: str | None, gains: str | None, lags_deg: str | None
+           ) -> tuple[Any, list[float], list[float]]:
+    """The model comparison's line, gains and lags (rad): the options, else the defaults
+    `scan synth` plants (Eq. 27, the emulated bench's actuators)."""
+    import math
+
+    from labctl.core.wavemap import EQ27, Line
+
+    g, lag = _actuators(loaded, gains, lags_deg)
+    return (Line.parse(line) if line else EQ27), g, [math.radians(v) for v in lag]
 
 
 def _check_process_options(cfg: Any, k: int | None, window: str | None, freq: float | None,
@@ -227,7 +252,9 @@ def _print_process(res: Any, summ: dict, unit: str, kk: int, ln: Any, g: list[fl
     if res.model is not None:
         from rich.table import Table
 
-        mt = Table(title=f"Measured against the model (line {ln}, gains {g})")
+        m = summ["model"]
+        err.print("model: " + model_text(ln, m["gains"], m["phase_lags_rad"]))
+        mt = Table(title="Measured against the model")
         for col in ("u", "TWR meas.", "TWR model", "SWR^-1 meas.", "SWR^-1 model"):
             mt.add_column(col, justify="right")
         for row in summ["model"]["comparison"]:
@@ -262,7 +289,8 @@ def _ring_table(res: Any, unit: str, kk: int) -> Any:
                           f"{rf.contamination_pct:.2f}",
                           _fmt(rf.ellipse.twr if rf.ellipse else None, ".3f"))
         table.add_row(tag, "all", "", "", "", f"{s.twr:.4f}",
-                      _fmt(s.twr_sigma, ".4f"), f"{s.swr_inv:+.3f}", f"{s.direction:+d}",
+                      _fmt(s.twr_sigma, ".4f"), f"{s.swr_inv:+.3f}",
+                      f"{s.direction:+d}" if _significant(s) else f"({s.direction:+d})",
                       "", "", style="bold", end_section=True)
     return table
 
@@ -363,14 +391,15 @@ def synth_command(
     if json_out:
         emit_json(summ)
     else:
-        _print_synth(summ)
+        _print_synth(summ, model_text(spec.line, g, list(spec.phase_lags)))
 
 
-def _print_synth(summ: dict) -> None:
+def _print_synth(summ: dict, model: str) -> None:
     from labctl.cli.console import err
 
     for p in summ["files"]:
         err.print(f"wrote {p}")
+    err.print(f"planted model: {model}")
     for t in summ["truth"]:
         err.print(f"  u = {t['u']}: TWR {t['twr']:.4f}, SWR^-1 {t['swr_inv']:+.4f}, "
                   f"direction {t['direction']:+d}")

@@ -14,7 +14,12 @@ from typing import Any
 
 import typer
 
-from labctl.cli.commands.common import FIGURE_FORMAT_OPTION, JSON_OPTION, OUT_OPTION
+from labctl.cli.commands.common import (
+    FIGURE_FORMAT_OPTION,
+    JSON_OPTION,
+    OUT_OPTION,
+    progress_bar,
+)
 from labctl.cli.commands.guard import guarded
 
 app = typer.Typer(no_args_is_help=True, add_completion=False,
@@ -58,20 +63,16 @@ def _map_points(points: list[dict[str, Any]], workers: int, label: str) -> list[
     import os
     from concurrent.futures import ProcessPoolExecutor
 
-    from rich.progress import Progress
-
-    from labctl.cli.console import err
-
     if workers <= 0:
         workers = max(1, min(4, os.cpu_count() or 1))
     workers = min(workers, len(points))
     results: list[dict[str, Any] | None] = [None] * len(points)
-    with Progress(console=err, transient=True) as bar:
-        task = bar.add_task(label, total=len(points))
+    bar, step = progress_bar(len(points), label)
+    with bar:
         if workers == 1:
             for i, p in enumerate(points):
                 results[i] = _solve_point(p)
-                bar.advance(task)
+                step("solved")
         else:
             with ProcessPoolExecutor(max_workers=workers) as pool:
                 futures = {pool.submit(_solve_point, p): i for i, p in enumerate(points)}
@@ -79,7 +80,7 @@ def _map_points(points: list[dict[str, Any]], workers: int, label: str) -> list[
 
                 for fut in as_completed(futures):
                     results[futures[fut]] = fut.result()
-                    bar.advance(task)
+                    step("solved")
     return [r for r in results if r is not None]
 
 
@@ -448,15 +449,11 @@ def table_command(
     where = f"Dask cluster {scheduler}" if scheduler else "local processes"
     err.print(f"film table: {total} solves ({h0_points} gaps x {amp_points} closures x "
               f"{swr_points} SWR^-1) on {where}")
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
     t0 = time.perf_counter()
-    with Progress("[progress.description]{task.description}", BarColumn(),
-                  MofNCompleteColumn(), TimeRemainingColumn(), console=err,
-                  transient=True) as bar:
-        task = bar.add_task("film table", total=total)
+    bar, step = progress_bar(total, "film table")
+    with bar:
         data = film_table.compute_table(spec, workers=workers, scheduler=scheduler,
-                                        progress=lambda n: bar.advance(task, n))
+                                        progress=lambda n: step("solved", advance=n))
     command = " ".join(["labctl", *sys.argv[1:]])
     path = film_table.write_table(data, out, command=command)
     table = film_table.FilmTable.load(path)
@@ -464,11 +461,11 @@ def table_command(
                "wall_s": time.perf_counter() - t0, "file_bytes": path.stat().st_size}
     if json_out:
         emit_json(summary)
-        return
-    err.print(f"wrote {path} ({summary['file_bytes'] / 1024:.0f} KiB) in "
-              f"{summary['wall_s']:.1f} s; solver error estimates <= "
-              f"{summary['max_error_lift']:.2%} (lift), {summary['max_error_torque']:.2%} "
-              "(torque)")
+    else:
+        err.print(f"wrote {path} ({summary['file_bytes'] / 1024:.0f} KiB) in "
+                  f"{summary['wall_s']:.1f} s; solver error estimates <= "
+                  f"{summary['max_error_lift']:.2%} (lift), "
+                  f"{summary['max_error_torque']:.2%} (torque)")
 
 
 def _table_path(output: Path | None, out: Path) -> Path:
