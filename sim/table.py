@@ -548,7 +548,7 @@ class FilmTable:
         path = Path(path)
         if not path.is_file():
             raise InputError(f"film table {path}: no such file",
-                             hint="generate one with `labctl sim table --out FILE`")
+                             hint="generate one with `labctl sim table -o FILE`")
         try:
             with h5py.File(path, "r") as f:
                 attrs = {key: _plain(v) for key, v in f.attrs.items()}
@@ -557,7 +557,7 @@ class FilmTable:
                            "error_torque")}
         except (OSError, KeyError) as exc:
             raise InputError(f"film table {path}: not a readable lift/torque table ({exc})",
-                             hint="generate one with `labctl sim table --out FILE`") from None
+                             hint="generate one with `labctl sim table -o FILE`") from None
         if attrs.get("format") != TABLE_FORMAT:
             raise InputError(f"film table {path}: attribute 'format' is "
                              f"{attrs.get('format')!r}, not {TABLE_FORMAT!r}")
@@ -613,7 +613,7 @@ class FilmTable:
                     f"film table {self.path}: attribute '{attr}' = {mine:g} {unit} does not "
                     f"match the bench's {attr} = {float(value):g} {unit}".replace("  ", " "),
                     hint=f"generate a table for this bench: labctl sim table "
-                         f"--{attr.replace('_', '-')} {float(value):g} ... --out FILE "
+                         f"--{attr.replace('_', '-')} {float(value):g} ... -o FILE "
                          "(docs/simulator.md)")
 
     def covers(self, af_m: Any, ab_m: Any, gap_m: Any, *, freq_hz: float | None = None
