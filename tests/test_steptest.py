@@ -82,6 +82,7 @@ def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
     out = tmp_path / "runs"
     res = run_labctl("step-test", "--bench", str(bench), "--out", str(out))
     assert res.returncode == 2 and "labctl calibrate" in res.stderr  # no calibration yet
+    assert not list(out.glob("*.h5"))           # a refused start leaves no run file
     cal = run_labctl("calibrate", "--bench", str(bench), "--out", str(out), "--verify-points",
                      "5")
     assert cal.returncode == 0, cal.stderr
@@ -105,11 +106,23 @@ def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
     assert {"t", "reference", "position", "u"} <= set(log)
     assert log["reference"][-1] == pytest.approx(math.radians(45), abs=1e-3)
     assert Path(data["figures"][0]).exists()
+    # every option, resolved, with SI units (issue 15)
+    assert rec.params["step_rad"] == pytest.approx(math.radians(45))
+    assert rec.params["steps_rad"] == pytest.approx([math.radians(45)])
+    assert rec.param_units["step_rad"] == "rad" and rec.param_units["hold_s"] == "s"
+    assert rec.params["hold_s"] == 4.0 and rec.params["kp"] == 3.0
+    assert rec.params["loop_kp"] == 3.0 and rec.param_units["loop_kp"] == "1/rad"
+    assert rec.params["max_overshoot_fraction"] == pytest.approx(10.0)
+    assert rec.fpga["protocol"] and rec.software["numpy"]
     mv = run_labctl("move", "--to-deg", "20", "--bench", str(bench), "--out", str(out),
                     "--json", "--tolerance-deg", "5")
     assert mv.returncode in (0, 4), mv.stderr
     moved = json.loads(mv.stdout)
     assert math.degrees(moved["final_rad"]) == pytest.approx(20, abs=10)
+    # the move's default plot is the position against time, not t against the index
+    mrec = open_run(moved["run_file"])
+    assert mrec.default == "loop_log"
+    assert mrec.nxdata["loop_log"].signal == "position" and mrec.nxdata["loop_log"].axes == ["t"]
     # a controller stored by an earlier labctl (1.0 dead-zone inversion, no rest band): refused
     from labctl.core.benchstate import BenchState
     from labctl.core.store.writer import RunStore

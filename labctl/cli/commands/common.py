@@ -114,6 +114,11 @@ def option_params(options: dict[str, Any]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for name, raw in options.items():
         value = _option_value(raw)
+        if isinstance(value, str) and (name.endswith(("_deg", "_pct")) or name in OPTION_UNITS):
+            try:  # one number given to a list option (--step-deg 90)
+                value = float(value)
+            except ValueError:
+                pass
         stem = name[:-4] if name.endswith(("_deg", "_pct")) else name
         units = ("deg" if name.endswith("_deg") else "%" if name.endswith("_pct")
                  else OPTION_UNITS.get(name) or units_from_name(name, value))
