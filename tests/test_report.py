@@ -11,13 +11,14 @@ from labctl.core.store.writer import RunStore
 from .conftest import run_labctl
 
 
-def make_run(out, procedure, results, figure=True, key=None):
-    run = RunStore(out).create(procedure, params={}, bench={}, bench_id="emu-test")
+def make_run(out, procedure, results, figure=True, key=None, bench_id="emu-test",
+             bench=None, figure_name="fig"):
+    run = RunStore(out).create(procedure, params={}, bench=bench or {}, bench_id=bench_id)
     with run:
         if figure:
             from labctl.cli import plots
 
-            stem = run.path.with_name(run.path.stem + "-fig")
+            stem = run.path.with_name(run.path.stem + "-" + figure_name)
             for f in plots.curves(stem, "png", [0.0, 1.0], [([0.0, 1.0], "y")],
                                   xlabel="x", ylabel="y", title=procedure):
                 run.add_file(f, role="figure" if f.suffix != ".csv" else "figure-data")
@@ -43,7 +44,7 @@ def test_report_embeds_figures_and_numbers(tmp_path) -> None:
     imgs = re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", html)
     assert len(imgs) == 2
     assert base64.b64decode(imgs[0])[:8] == b"\x89PNG\r\n\x1a\n"     # real PNGs, inline
-    assert "<th>overshoot_pct</th><td>4.25</td>" in html
+    assert "<code>overshoot_pct</code></th><td class='num value'>4.25</td>" in html
     assert "<td>n/a</td>" in html                                     # NaN shown as n/a
     assert "deadzone" in html and "tune (measured)" in html
     assert "src='runs/" not in html and "file:" not in html          # nothing external
@@ -89,3 +90,88 @@ def test_report_embeds_only_files_inside_the_run_directory(tmp_path) -> None:
     html = page.read_text()
     assert base64.b64encode(secret.read_bytes()).decode() not in html
     assert "outside the run&#x27;s directory" in html or "outside the run's directory" in html
+
+
+def test_report_page_structure_header_units_uncertainties_captions_warnings(tmp_path) -> None:
+    """Issue 15: the page is the record of a session: a header with the bench id and the
+    labctl version, every key number with units and +-, captions that say what a figure
+    shows (not its file name), and a warning when runs come from two benches."""
+    from html.parser import HTMLParser
+
+    from labctl import __version__
+
+    out = tmp_path / "runs"
+    a = {"name": "bench A", "stator": {"k": 11}}
+    sweep = make_run(out, "sweep", {"physical": {"c0_Nm": 3.1e-6, "c0_sigma_Nm": 7e-8,
+                                                 "c1_Nms": 1.5e-5, "c1_sigma_Nms": 1.4e-7},
+                                    "points": 15},
+                     key=["physical.c0_Nm", "physical.c1_Nms", "points"], bench=a,
+                     figure_name="speed-u")
+    b = {"name": "bench B", "stator": {"k": 12}}
+    res_ = make_run(out, "resonance", {"operating_hz": 28035.0, "split_hz": 20.0},
+                    key=["operating_hz", "split_hz"], bench_id="emu-other", bench=b,
+                    figure_name="response")
+    page = tmp_path / "r.html"
+    r = run_labctl("report", str(sweep), str(res_), "-o", str(page), "--json")
+    assert r.returncode == 0, r.stderr
+    assert "different benches" in r.stderr                       # said on the terminal too
+
+    class Page(HTMLParser):
+        def __init__(self) -> None:
+            super().__init__()
+            self.stack: list[tuple[str, dict]] = []
+            self.rows: list[dict[str, str]] = []
+            self.captions: list[str] = []
+            self.warnings: list[str] = []
+            self.header: dict[str, str] = {}
+            self._cell: str | None = None
+            self._text = ""
+
+        def handle_starttag(self, tag, attrs) -> None:
+            attrs = dict(attrs)
+            if tag == "tr":
+                self.stack.append(("tr", attrs))
+                self._row: dict[str, str] = {}
+            if tag in ("td", "th", "figcaption", "p"):
+                self._cell, self._text = attrs.get("class") or tag, ""
+                self._tag = tag
+
+        def handle_data(self, data) -> None:
+            if self._cell is not None:
+                self._text += data
+
+        def handle_endtag(self, tag) -> None:
+            if tag in ("td", "th", "figcaption", "p") and self._cell is not None:
+                if tag == "figcaption":
+                    self.captions.append(self._text)
+                elif tag == "p" and self._cell == "warning":
+                    self.warnings.append(self._text)
+                elif tag in ("td", "th"):
+                    self._row[self._cell] = self._text
+                self._cell = None
+            if tag == "tr" and self.stack:
+                _, attrs = self.stack.pop()
+                if attrs.get("class") == "number":
+                    self.rows.append(self._row)
+                elif set(self._row) == {"th", "td"}:
+                    self.header.setdefault(self._row["th"], self._row["td"])
+
+    p = Page()
+    p.feed(page.read_text())
+    assert "emu-test" in p.header["bench id"] and "emu-other" in p.header["bench id"]
+    assert p.header["labctl (this report)"] == __version__
+    assert __version__ in p.header["labctl (runs)"] and "numpy" in p.header["software"]
+    assert p.header["generated"][:4].isdigit()
+    # every key number (summary and sections) has a value, units and a +- cell
+    assert len(p.rows) == 2 * 5
+    for row in p.rows:
+        assert row["num value"] and row["units"] and row["num sigma"].startswith("\u00b1 ")
+    c0 = [row for row in p.rows if "physical.c0_Nm" in row["th"]]
+    assert c0 and all(row["units"] == "N m" and "7e-08" in row["num sigma"] for row in c0)
+    hz = [row for row in p.rows if "operating_hz" in row["th"]]
+    assert hz and all(row["units"] == "Hz" and "operating frequency" in row["th"] for row in hz)
+    # captions say what is shown (and the paper figure), the file name only as a reference
+    assert any("Steady rotor speed against u" in c and "Fig. 14" in c for c in p.captions)
+    assert any(c.startswith("Resonance search") for c in p.captions)
+    assert any("different benches" in w and "emu-other" in w for w in p.warnings)
+    assert any("different bench files or configurations" in w for w in p.warnings)

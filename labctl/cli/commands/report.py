@@ -30,6 +30,110 @@ DETAILS = {
 }
 
 
+#: readable names of result keys (dotted paths); others read as the key without its unit
+LABELS = {
+    "operating_hz": "operating frequency", "split_hz": "doublet split",
+    "q_factors": "Q factors", "line.s2": "control line s2", "line.c2": "control line c2",
+    "line.s3": "control line s3", "line.c3": "control line c3",
+    "twr_at.-1": "TWR at u = -1", "twr_at.1": "TWR at u = +1",
+    "max_twr_error": "largest |TWR - ideal| along the path", "drifted": "drifted",
+    "dead_zone_u": "dead zone (u)", "physical.c0_Nm": "Coulomb friction c0",
+    "physical.c1_Nms": "viscous friction c1", "physical.c2_Nms2": "quadratic friction c2",
+    "points": "points", "fit.gain": "plant gain", "fit.pole_freq_hz": "torsional pole",
+    "fit.pole_damping": "pole damping", "fit.zero_freq_hz": "torsional zero",
+    "fit.zero_damping": "zero damping", "fit.real_pole_rad_s": "real pole",
+    "fit.rms_mag_db": "RMS magnitude misfit", "plant_stored": "plant stored",
+    "bias_speed_rad_s": "bias speed", "compensation": "friction compensation",
+    "crossover_hz": "crossover", "gain_margin_db": "gain margin",
+    "phase_margin_deg": "phase margin", "rise_time_s": "rise time",
+    "overshoot_pct": "overshoot", "settling_time_s": "settling time",
+    "steady_state_error_counts": "steady-state error", "final_error_counts": "final error",
+    "peak_abs_u": "peak |u|", "passed": "criteria met", "final_rad": "final angle",
+    "within": "within tolerance", "torque_at_plus1_Nm": "torque at SWR^-1 = +1",
+    "max_error_estimate": "largest solver error estimate",
+}
+#: unit suffix of a result name -> units shown (SI as stored; counts and % as measured)
+SUFFIX_UNITS = (
+    ("_rad_s", "rad/s"), ("_nms2", "N m s^2"), ("_nms", "N m s"), ("_nm", "N m"),
+    ("_hz", "Hz"), ("_rad", "rad"), ("_s", "s"), ("_m", "m"), ("_n", "N"),
+    ("_pct", "%"), ("_deg", "deg"), ("_db", "dB"), ("_counts", "counts"), ("_u", "1"),
+)
+#: figure name (after the run's stem) -> caption, with the paper figure it reproduces
+CAPTIONS = {
+    "response": "Resonance search: ring response against drive frequency, doublet fit",
+    "twr-u": "TWR and SWR^-1 along u on the control path (cf. Fig. 13)",
+    "speed-u": "Steady rotor speed against u, dead zone and Eq. 29 fit (cf. Fig. 14)",
+    "speed-swr": "Steady speed against SWR^-1 with the proxy fits (cf. Fig. 15)",
+    "torque-speed": "Film torque against speed: Eq. 29 in physical units",
+    "bode": "Plant frequency response u -> angle with the 4th-order fit (cf. Fig. 16)",
+    "step": "Closed-loop position step response (cf. Fig. 17)",
+    "twr-map": "TWR over the drive phases (phi2, phi3) (cf. Fig. 9)",
+    "amplitude-map": "Wave amplitude over the drive phases",
+    "circumference": "Scanned wave around the circumference per radius (cf. Fig. 11)",
+    "complex-plane": "Scan points in the complex plane",
+    "twr-swr": "TWR against SWR^-1", "amplitude": "Wave amplitude along the path",
+    "torque-curve": "Squeeze-film torque against SWR^-1 (cf. Fig. 4)",
+    "lift-curve": "Squeeze-film lift against gap, equilibrium with the rotor's weight",
+}
+
+
+def label(key: str) -> str:
+    """A result key as a reader names it."""
+    if key in LABELS:
+        return LABELS[key]
+    last = key.rsplit(".", 1)[-1]
+    for suffix, _ in SUFFIX_UNITS:
+        if last.lower().endswith(suffix) and len(last) > len(suffix):
+            last = last[: -len(suffix)]
+            break
+    head = key.rsplit(".", 1)[0] + " " if "." in key else ""
+    return (head + last).replace("_", " ")
+
+
+#: results whose units their name does not say
+KEY_UNITS = {"line.s2": "pi rad", "line.c2": "pi rad", "line.s3": "pi rad",
+             "line.c3": "pi rad", "kp": "1/rad", "ki": "1/(rad s)", "kd": "s/rad"}
+
+
+def units_of(key: str, value) -> str:
+    """Units of a result: its name's unit suffix, "1" for another number, "" for text."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, list, tuple)):
+        return ""
+    if key in KEY_UNITS:
+        return KEY_UNITS[key]
+    low = key.rsplit(".", 1)[-1].lower()
+    for suffix, units in SUFFIX_UNITS:
+        if low.endswith(suffix):
+            return units
+    return "1"
+
+
+def sigma_of(results: dict, key: str):
+    """The standard uncertainty stored next to a result (``c0_sigma_Nm`` for ``c0_Nm``,
+    ``twr_sigma`` for ``twr``, ``x_sigma``), or None when the run did not estimate one."""
+    parent, _, last = key.rpartition(".")
+    holder = _lookup(results, parent) if parent else results
+    if not isinstance(holder, dict):
+        return None
+    candidates = [f"{last}_sigma", f"sigma_{last}"]
+    for suffix, _ in SUFFIX_UNITS:
+        if last.lower().endswith(suffix) and len(last) > len(suffix):
+            stem, tail = last[: -len(suffix)], last[-len(suffix):]
+            candidates += [f"{stem}_sigma{tail}", f"{stem}_sigma"]
+    for c in candidates:
+        v = holder.get(c)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return v
+    return None
+
+
+def caption(run_path: str, figure: str, procedure: str) -> str:
+    """A figure's caption: what it shows (and the paper figure), from its name."""
+    stem, name = Path(run_path).stem, Path(figure).stem
+    what = name[len(stem) + 1:] if name.startswith(stem + "-") else name
+    return f"{CAPTIONS.get(what, what.replace('-', ' '))} ({procedure} run)"
+
+
 def _lookup(results: dict, path: str):
     cur = results
     for part in path.split("."):
@@ -81,18 +185,30 @@ def select_runs(paths: list[Path]) -> list:
     return out
 
 
+def _number_rows(rec) -> list[dict]:
+    """The run's key numbers: key, label, value, uncertainty, units. A scan's are the TWR
+    of each setting (not the geometry its first results are)."""
+    if rec.procedure == "scan":
+        return [{"key": f"settings.{i}.twr",
+                 "label": "TWR" + (f" at u = {st['u']:+g}" if st.get("u") is not None
+                                   else f" of setting {i}"),
+                 "value": _value(st.get("twr")), "sigma": st.get("twr_sigma"), "units": "1"}
+                for i, st in enumerate(rec.results.get("settings") or [])]
+    keys = list(rec.key_values())
+    keys += [k for k in DETAILS.get(rec.procedure or "", ()) if k not in keys
+             and _lookup(rec.results, k) is not None]
+    rows = []
+    for k in keys:
+        v = _lookup(rec.results, k)
+        rows.append({"key": k, "label": label(k), "value": _value(v),
+                     "sigma": sigma_of(rec.results, k), "units": units_of(k, v)})
+    return rows
+
+
 def run_section(rec) -> dict:
     """What the page shows of one run: title, table rows, figures (PNG paths)."""
-    rows = []
-    seen = set()
-    for k, v in rec.key_values().items():
-        rows.append((k, _value(v)))
-        seen.add(k)
-    for k in DETAILS.get(rec.procedure or "", ()):
-        if k not in seen:
-            v = _lookup(rec.results, k)
-            if v is not None:
-                rows.append((k, _value(v)))
+    numbers = _number_rows(rec)
+    rows = [(n["key"], n["value"]) for n in numbers]
     from labctl.core.paths import inside
 
     # a run file is data: only figures in its own directory are read into the page (it
@@ -101,9 +217,59 @@ def run_section(rec) -> dict:
     figures = [a.path for a in rec.files if a.role == "figure"]
     return {"name": rec.name, "procedure": rec.procedure, "status": rec.status,
             "start": rec.start_utc.isoformat() if rec.start_utc else None,
-            "rows": rows, "figures": [str(f) for f in figures if inside(f, run_dir)],
+            "path": str(rec.path), "bench_id": rec.bench_id, "rows": rows,
+            "numbers": numbers, "figures": [str(f) for f in figures if inside(f, run_dir)],
             "outside": [str(f) for f in figures if not inside(f, run_dir)],
             "comparison": rec.results.get("comparison") if rec.procedure == "tune" else None}
+
+
+def session_header(recs: list, generated: str) -> list[tuple[str, str]]:
+    """The page's header rows: bench(es), configuration, versions, FPGA, dates."""
+    from labctl import __version__
+
+    def joined(values) -> str:
+        seen = list(dict.fromkeys(v for v in values if v))
+        return "; ".join(seen) or "n/a"
+
+    starts = [r.start_utc for r in recs if r.start_utc]
+    ends = [r.end_utc or r.start_utc for r in recs if r.end_utc or r.start_utc]
+    return [
+        ("bench id", joined(r.bench_id for r in recs)),
+        ("bench", joined(str(r.bench.get("name") or r.bench.get("source") or "")
+                         for r in recs)),
+        ("labctl (runs)", joined(r.labctl_version for r in recs)),
+        ("labctl (this report)", __version__),
+        ("software", joined(", ".join(f"{k} {v}" for k, v in r.software.items())
+                            for r in recs)),
+        ("FPGA", joined(" ".join(f"{k} {r.fpga[k]}" for k in ("model", "firmware", "protocol")
+                                 if k in r.fpga) for r in recs)),
+        ("runs", f"{len(recs)}, from {min(starts).isoformat() if starts else 'n/a'} to "
+                 f"{max(ends).isoformat() if ends else 'n/a'} (UTC)"),
+        ("generated", generated),
+    ]
+
+
+def mixed_warnings(recs: list) -> list[str]:
+    """Warnings for a page that mixes benches or bench configurations: numbers from two
+    benches side by side read as one session otherwise."""
+    import json
+
+    out = []
+    ids: dict[str, list[str]] = {}
+    for r in recs:
+        ids.setdefault(r.bench_id or "unknown", []).append(r.path.name)
+    if len(ids) > 1:
+        out.append("these runs come from different benches: " + "; ".join(
+            f"{b}: {', '.join(names)}" for b, names in ids.items()))
+    confs: dict[str, list[str]] = {}
+    for r in recs:
+        if r.bench:  # the simulator's runs carry no bench description
+            confs.setdefault(json.dumps(r.bench, sort_keys=True), []).append(r.path.name)
+    if len(confs) > 1:
+        out.append("these runs come from different bench files or configurations: "
+                   + "; ".join(f"{', '.join(names)}" for names in confs.values())
+                   + " (compare them with `labctl runs show`)")
+    return out
 
 
 def _png_data(path: Path) -> tuple[str, str] | None:
@@ -118,38 +284,82 @@ def _png_data(path: Path) -> tuple[str, str] | None:
     return kind, base64.b64encode(path.read_bytes()).decode("ascii")
 
 
-def render_html(sections: list[dict], title: str) -> str:
-    """The page: one section per run, a table of numbers and the figures inline."""
+_STYLE = ("body{font-family:sans-serif;max-width:60em;margin:auto}"
+          "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #bbb;"
+          "padding:2px 8px;text-align:left}td.num{text-align:right}img{max-width:100%}"
+          ".warning{background:#fff3cd;border:1px solid #e0a800;padding:0.5em}"
+          "code{color:#555;font-size:85%}")
+
+
+def _numbers_table(rows: list[dict], with_procedure: bool = False) -> str:
+    """Key numbers with their uncertainty and units (the raw key kept small)."""
+    from html import escape
+
+    head = (("<th>procedure</th>" if with_procedure else "")
+            + "<th>quantity</th><th>value</th><th>&plusmn;</th><th>units</th>")
+    body = []
+    for n in rows:
+        sig = (_value(n["sigma"]) if n["sigma"] is not None
+               else "not estimated" if n["units"] else "-")   # text and flags: no +-
+        body.append("<tr class='number'>"
+                    + (f"<td>{escape(str(n.get('procedure')))}</td>" if with_procedure else "")
+                    + f"<th>{escape(n['label'])} <code>{escape(n['key'])}</code></th>"
+                    f"<td class='num value'>{escape(n['value'])}</td>"
+                    f"<td class='num sigma'>&plusmn; {escape(sig)}</td>"
+                    f"<td class='units'>{escape(n['units'] or '-')}</td></tr>")
+    return f"<table><tr>{head}</tr>" + "".join(body) + "</table>"
+
+
+def _section_html(i: int, s: dict) -> list[str]:
+    from html import escape
+
+    parts = [f"<h2 id='run-{i}'>{escape(str(s['procedure']))}: {escape(s['name'])}</h2>",
+             f"<p>status {escape(s['status'])}, started {escape(str(s['start']))}, bench "
+             f"{escape(str(s.get('bench_id')))}</p>", _numbers_table(s["numbers"])]
+    if s.get("comparison"):
+        cols = ("controller", "overshoot_pct", "settling_time_s",
+                "steady_state_error_counts", "rise_time_s", "iae_rad_s")
+        parts.append("<table><tr>" + "".join(
+            f"<th>{escape(label(c))} ({escape(units_of(c, 0.0))})</th>" if c != "controller"
+            else "<th>controller</th>" for c in cols) + "</tr>"
+            + "".join("<tr>" + "".join(f"<td>{escape(_value(r.get(c)))}</td>" for c in cols)
+                      + "</tr>" for r in s["comparison"]) + "</table>")
+    for f in s["figures"]:
+        data = _png_data(Path(f))
+        cap = caption(s["path"], f, str(s["procedure"]))
+        if data:
+            parts.append(f"<figure><img alt='{escape(cap)}' "
+                         f"src='data:{data[0]};base64,{data[1]}'>"
+                         f"<figcaption>{escape(cap)} <code>{escape(Path(f).name)}</code>"
+                         "</figcaption></figure>")
+        else:
+            parts.append(f"<p>figure: {escape(cap)}: {escape(f)} (not embedded)</p>")
+    for f in s.get("outside", ()):
+        parts.append(f"<p>figure: {escape(f)} (not embedded: outside the run's directory)</p>")
+    return parts
+
+
+def render_html(sections: list[dict], title: str, header: list[tuple[str, str]] = (),
+                warnings: list[str] = ()) -> str:
+    """The page: header (bench, versions, dates), warnings, contents, a summary of every
+    key number with units and uncertainty, then one section per run with its figures."""
     from html import escape
 
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{escape(title)}"
-             "</title><style>body{font-family:sans-serif;max-width:60em;margin:auto}"
-             "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #bbb;"
-             "padding:2px 8px;text-align:left}img{max-width:100%}</style></head><body>",
-             f"<h1>{escape(title)}</h1>"]
-    for s in sections:
-        parts.append(f"<h2>{escape(str(s['procedure']))}: {escape(s['name'])}</h2>")
-        parts.append(f"<p>status {escape(s['status'])}, started {escape(str(s['start']))}</p>")
-        parts.append("<table>" + "".join(f"<tr><th>{escape(k)}</th><td>{escape(v)}</td></tr>"
-                                         for k, v in s["rows"]) + "</table>")
-        if s.get("comparison"):
-            cols = ("controller", "overshoot_pct", "settling_time_s",
-                    "steady_state_error_counts", "rise_time_s", "iae_rad_s")
-            parts.append("<table><tr>" + "".join(f"<th>{c}</th>" for c in cols) + "</tr>"
-                         + "".join("<tr>" + "".join(f"<td>{escape(_value(r.get(c)))}</td>"
-                                                     for c in cols) + "</tr>"
-                                   for r in s["comparison"]) + "</table>")
-        for f in s["figures"]:
-            data = _png_data(Path(f))
-            if data:
-                parts.append(f"<figure><img alt='{escape(Path(f).name)}' "
-                             f"src='data:{data[0]};base64,{data[1]}'>"
-                             f"<figcaption>{escape(Path(f).name)}</figcaption></figure>")
-            else:
-                parts.append(f"<p>figure: {escape(f)} (not embedded)</p>")
-        for f in s.get("outside", ()):
-            parts.append(f"<p>figure: {escape(f)} (not embedded: outside the run's "
-                         "directory)</p>")
+             f"</title><style>{_STYLE}</style></head><body>", f"<h1>{escape(title)}</h1>"]
+    if header:
+        parts.append("<table class='header'>" + "".join(
+            f"<tr><th>{escape(k)}</th><td>{escape(v)}</td></tr>" for k, v in header)
+            + "</table>")
+    parts += [f"<p class='warning'>warning: {escape(w)}</p>" for w in warnings]
+    parts.append("<h2>Contents</h2><ol class='toc'>" + "".join(
+        f"<li><a href='#run-{i}'>{escape(str(s['procedure']))}: {escape(s['name'])}</a></li>"
+        for i, s in enumerate(sections)) + "</ol>")
+    parts.append("<h2>Summary</h2>" + _numbers_table(
+        [{**n, "procedure": s["procedure"]} for s in sections for n in s["numbers"]],
+        with_procedure=True))
+    for i, s in enumerate(sections):
+        parts += _section_html(i, s)
     parts.append("</body></html>")
     return "\n".join(parts)
 
@@ -164,15 +374,22 @@ def report_command(
     """Assemble a session's figures and key numbers into one self-contained HTML page."""
     import datetime as dt
 
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.console import emit_json, err, warn
     from labctl.core.paths import write_text
 
     recs = select_runs(list(runs))
     sections = [run_section(r) for r in recs]
-    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    now = dt.datetime.now(dt.timezone.utc)
+    stamp = now.strftime("%Y%m%dT%H%M%SZ")
     target = output or Path(recs[0].path).parent / f"report-{stamp}.html"
-    write_text("--output", target, render_html(sections, f"labctl session report ({stamp})"))
-    summary = {"report": str(target), "runs": sections}
+    header, warnings = session_header(recs, now.isoformat(timespec="seconds")), \
+        mixed_warnings(recs)
+    write_text("--output", target, render_html(sections, f"labctl session report ({stamp})",
+                                               header, warnings))
+    summary = {"report": str(target), "runs": sections, "header": dict(header),
+               "warnings": warnings}
+    for w in warnings:
+        warn(w)
     if json_out:
         emit_json(summary)
         return
