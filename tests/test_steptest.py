@@ -137,3 +137,14 @@ def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
     assert res.returncode == 2 and "re-run `labctl tune`" in res.stderr
     assert "re-run `labctl tune`" in run_labctl("move", "--by-deg", "5", "--bench", str(bench),
                                                 "--out", str(out)).stderr
+
+
+def test_step_title_names_files_not_absolute_paths() -> None:
+    """Issue 15: the step-test figure's title carried an absolute path and was clipped."""
+    from labctl.cli.commands.control import step_title
+
+    title = step_title("kp from the command line, the rest from the controller section of "
+                       "/home/lab/benches/bench-a.toml")
+    assert "/home" not in title and "bench-a.toml" in title
+    assert step_title("controller from /r/runs/20261216T1-tune-abc.h5") == (
+        "Closed-loop step response (controller from 20261216T1-tune-abc.h5)")

@@ -132,8 +132,8 @@ def phase_map(stem: Path, fmt: str, phi2: np.ndarray, phi3: np.ndarray, values: 
         ax.plot(p2 / np.pi, p3 / np.pi, "o", ms=6, mfc="none", mec="r", mew=1.5)
         ax.annotate(name, (p2 / np.pi, p3 / np.pi), textcoords="offset points", xytext=(5, 5),
                     color="r", fontsize=7)
-    ax.set_xlabel(r"$\varphi_2$ / $\pi$ (rad/$\pi$)")
-    ax.set_ylabel(r"$\varphi_3$ / $\pi$ (rad/$\pi$)")
+    ax.set_xlabel(r"$\varphi_2$ ($\pi$ rad)")   # the value times pi rad, not "phi/pi (rad/pi)"
+    ax.set_ylabel(r"$\varphi_3$ ($\pi$ rad)")
     ax.set_xlim(0, 2)
     ax.set_ylim(0, 2)
     ax.set_aspect("equal")

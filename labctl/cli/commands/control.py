@@ -147,7 +147,15 @@ def _step_outputs(s, res, fmt: str, source: str) -> list[Path]:
         s.stem("step"), fmt, res.t, [(res.ref, "reference"), (res.theta, "position"),
                                      (res.u, "u")], xlabel="time (s)", ylabel="",
         panels=[0, 0, 1], styles=["k--", "-", "-"], panel_labels=["angle (rad)", "u (1)"],
-        title=f"Closed-loop step response ({source})"))
+        title=step_title(source)))
+
+
+def step_title(source: str) -> str:
+    """The step figure's title: where the gains came from, with file names, not absolute
+    paths (a path made the title run off the figure)."""
+    import re
+
+    return "Closed-loop step response (" + re.sub(r"\S*/(\S+)", r"\1", source) + ")"
 
 
 def _step_summary(res, criteria, loop: dict, source: str, run_path: Path,
