@@ -147,10 +147,12 @@ def phase_map(stem: Path, fmt: str, phi2: np.ndarray, phi3: np.ndarray, values: 
 
 def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarray, str]],
            *, xlabel: str, ylabel: str, title: str, panels: Sequence[int] | None = None,
-           panel_labels: Sequence[str] = (), styles: Sequence[str] | None = None) -> list[Path]:
+           panel_labels: Sequence[str] = (), styles: Sequence[str] | None = None,
+           log: bool = False, marks: Sequence[tuple[float, str]] = ()) -> list[Path]:
     """Curves against one x axis (Figs. 7, 9, 13), optionally in stacked panels, plus a CSV.
 
-    ``panels[i]`` puts series i in panel ``panels[i]``; ``panel_labels`` are the y labels.
+    ``panels[i]`` puts series i in panel ``panels[i]``; ``panel_labels`` are the y labels;
+    ``log`` makes both axes logarithmic; ``marks`` are (x, label) vertical lines.
     """
     plt = pyplot()
     panels = list(panels) if panels is not None else [0] * len(series)
@@ -163,6 +165,11 @@ def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarra
         ax.plot(x, y, style, label=name, lw=1.4)
     for j in range(npanel):
         ax = axes[j, 0]
+        if log:
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+        for xm, name in marks:
+            ax.axvline(xm, color="r", lw=0.9, ls=":", label=name)
         ax.set_ylabel(panel_labels[j] if j < len(panel_labels) else ylabel)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)

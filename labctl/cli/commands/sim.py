@@ -318,7 +318,7 @@ def lift_curve_command(
     with run:
         title = (f"Squeeze-film lift, |A_f| = {af * 1e6:g} um, |A_b| = {ab * 1e6:g} um, "
                  f"m = {mass:g} kg")
-        files = _write_lift_curve(run, fmt, gaps, rows, weight, title)
+        files = _write_lift_curve(run, fmt, gaps, rows, weight, title, eq.h_m)
         summary = {"procedure": "sim-lift-curve", "curve": rows, "weight_N": weight,
                    "h_equilibrium_m": eq.h_m, "stiffness_N_per_m": eq.stiffness_N_per_m,
                    "note": eq.note, "run_file": str(run.path),
@@ -347,7 +347,11 @@ def _check_lift_options(mass: float, points: int, af: float, ab: float, k: int, 
 
 
 def _write_lift_curve(run: Any, fmt: str, gaps: Any, rows: list[dict[str, Any]],
-                      weight: float, title: str) -> list[Path]:
+                      weight: float, title: str, h_eq: float) -> list[Path]:
+    """The lift against the gap on log axes (linear ones hid the equilibrium: the lift
+    spans decades), with the rotor's weight and the equilibrium gap marked."""
+    import math
+
     import numpy as np
 
     from labctl.cli import plots
@@ -360,7 +364,9 @@ def _write_lift_curve(run: Any, fmt: str, gaps: Any, rows: list[dict[str, Any]],
     return add_figures(run, plots.curves(
         figure_stem(run, "lift-curve"), fmt, gaps * 1e6,
         [(lift, "lift (N)"), (np.full(gaps.size, weight), "weight m g (N)")],
-        xlabel="gap h0 (um)", ylabel="force (N)", styles=["-o", "--"], title=title))
+        xlabel="gap h0 (um)", ylabel="force (N)", styles=["-o", "--"], title=title, log=True,
+        marks=[(h_eq * 1e6, f"equilibrium {h_eq * 1e6:.1f} um")] if math.isfinite(h_eq)
+        else []))
 
 
 def _print_lift_curve(rows: list[dict[str, Any]], eq: Any, mass: float, weight: float,
