@@ -129,20 +129,33 @@ def phase_map(stem: Path, fmt: str, phi2: np.ndarray, phi3: np.ndarray, values: 
         ax.plot(np.mod(p2, 2 * np.pi) / np.pi, np.mod(p3, 2 * np.pi) / np.pi, "--", color="k",
                 lw=0.8)
     for p2, p3, name in points:
-        ax.plot(p2 / np.pi, p3 / np.pi, "o", ms=6, mfc="none", mec="r", mew=1.5)
-        ax.annotate(name, (p2 / np.pi, p3 / np.pi), textcoords="offset points", xytext=(5, 5),
+        x, y = np.mod(p2 / np.pi, 2.0), np.mod(p3 / np.pi, 2.0)
+        ax.plot(x, y, "o", ms=6, mfc="none", mec="r", mew=1.5)
+        # labels lean into the map near its right and top edges (they were cut there)
+        right, top = x > 1.5, y > 1.8
+        ax.annotate(name, (x, y), textcoords="offset points",
+                    xytext=(-5 if right else 5, -9 if top else 5),
+                    ha="right" if right else "left", va="top" if top else "bottom",
                     color="r", fontsize=7)
     ax.set_xlabel(r"$\varphi_2$ ($\pi$ rad)")   # the value times pi rad, not "phi/pi (rad/pi)"
     ax.set_ylabel(r"$\varphi_3$ ($\pi$ rad)")
     ax.set_xlim(0, 2)
     ax.set_ylim(0, 2)
     ax.set_aspect("equal")
-    ax.set_title(title, fontsize=9)
+    ax.set_title(wrapped(title), fontsize=9)
     if paths:
         ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
     g2, g3 = np.meshgrid(phi2, phi3, indexing="ij")
     return save(fig, stem, fmt, ["phi2_rad", "phi3_rad", label], [g2, g3, np.asarray(values)],
                 comment=title)
+
+
+def wrapped(title: str, width: int = 72) -> str:
+    """A figure title on as many lines as it needs (a long one was cut at the figure's
+    edges)."""
+    import textwrap
+
+    return "\n".join(textwrap.wrap(title, width, break_long_words=False)) or title
 
 
 def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarray, str]],
@@ -174,7 +187,7 @@ def curves(stem: Path, fmt: str, x: np.ndarray, series: Sequence[tuple[np.ndarra
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
     axes[-1, 0].set_xlabel(xlabel)
-    axes[0, 0].set_title(title, fontsize=9)
+    axes[0, 0].set_title(wrapped(title), fontsize=9)
     return save(fig, stem, fmt, [xlabel] + [name for _, name in series],
                 [x] + [y for y, _ in series], comment=title)
 
@@ -198,7 +211,7 @@ def response_figure(stem: Path, fmt: str, freqs: np.ndarray, data: np.ndarray,
     ax_m.set_ylabel("|response| (m per unit drive)")
     ax_p.set_ylabel("phase (rad)")
     ax_p.set_xlabel("drive frequency (Hz)")
-    ax_m.set_title(title, fontsize=9)
+    ax_m.set_title(wrapped(title), fontsize=9)
     ax_m.legend(fontsize=7)
     for ax in (ax_m, ax_p):
         ax.grid(True, alpha=0.3)

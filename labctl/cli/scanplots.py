@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from labctl.cli.plots import pyplot, save
+from labctl.cli.plots import pyplot, save, wrapped
 
 __all__ = ["MAX_PANELS", "circumference_figure", "complex_plane_figure", "twr_u_figure"]
 
@@ -168,7 +168,7 @@ def twr_u_figure(stem: Path, fmt: str, settings: Sequence[Any], model: dict[str,
         ax.set_ylabel(lab)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
-    a1.set_title(title, fontsize=9)
+    a1.set_title(wrapped(title), fontsize=9)
     a2.set_xlabel("u (1)")
     return save(fig, stem, fmt, list(rows), [np.asarray(v) for v in rows.values()],
                 comment=title)
