@@ -282,16 +282,18 @@ def _torque_speed(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[
     lev, phys = res.levitation, res.physical
     fig, ax = plt.subplots(figsize=(5.6, 4.0), dpi=150)
     ok = res.used & np.isfinite(lev.torque_nm)
-    ax.plot(w[ok], lev.torque_nm[ok], "o", ms=4, mfc="none",
+    # the torques are micro-newton-metres: plotted in uN m so the ticks read 75, not 0.000075
+    # (the CSV keeps N m)
+    ax.plot(w[ok], 1e6 * lev.torque_nm[ok], "o", ms=4, mfc="none",
             label="film torque at the levitation gap")
     wmax = float(np.max(np.abs(w[ok]))) if np.any(ok) else 1.0
     grid = np.linspace(-wmax, wmax, 201)
     grid = grid[grid != 0]
-    ax.plot(grid, phys.torque(grid), "k-", lw=1,
+    ax.plot(grid, 1e6 * phys.torque(grid), "k-", lw=1,
             label=f"c0 = {phys.c0:.3g} N m, c1 = {phys.c1:.3g} N m s, "
                   f"c2 = {phys.c2:.3g} N m s$^2$")
     ax.set_xlabel(r"steady speed $\dot\theta$ (rad/s)")
-    ax.set_ylabel("torque M (N m)")
+    ax.set_ylabel(r"torque M ($\mu$N m)")
     ax.set_title("Eq. 29 in physical units", fontsize=9)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
