@@ -350,7 +350,7 @@ def write_table(data: TableData, path: str | os.PathLike, *, command: str = "") 
     """Write the table to HDF5 (atomically: a temporary file renamed into place).
 
     Layout: datasets ``h0`` (m), ``closure``, ``swr_inv``, ``af_over_h0``, ``ab_over_h0``
-    (``1``), ``lift`` (N), ``torque`` (N*m), ``error_lift``, ``error_torque`` (1),
+    (``1``), ``lift`` (N), ``torque`` (N m), ``error_lift``, ``error_torque`` (1),
     ``periods``, ``wall_s`` (s), each with a ``units`` attribute; root attributes: the
     geometry (``r_in``, ``r_out`` m, ``k``, ``freq`` Hz), the fluid (``mu`` Pa s, ``pa`` Pa),
     the solver grid (``nr``, ``nth``, ``nsteps``, ``tol``), ``solver_version``, the axes
@@ -400,7 +400,7 @@ def write_table(data: TableData, path: str | os.PathLike, *, command: str = "") 
         for name, arr, units in (("h0", data.h0, "m"), ("closure", data.closure, "1"),
                                  ("swr_inv", data.swr_inv, "1"), ("af_over_h0", af, "1"),
                                  ("ab_over_h0", ab, "1"), ("lift", data.lift, "N"),
-                                 ("torque", data.torque, "N*m"),
+                                 ("torque", data.torque, "N m"),
                                  ("error_lift", data.error_lift, "1"),
                                  ("error_torque", data.error_torque, "1"),
                                  ("periods", data.periods, "1"), ("wall_s", data.wall_s, "s")):
@@ -548,7 +548,7 @@ class FilmTable:
         path = Path(path)
         if not path.is_file():
             raise InputError(f"film table {path}: no such file",
-                             hint="generate one with `labctl sim table --out FILE`")
+                             hint="generate one with `labctl sim table -o FILE`")
         try:
             with h5py.File(path, "r") as f:
                 attrs = {key: _plain(v) for key, v in f.attrs.items()}
@@ -557,7 +557,7 @@ class FilmTable:
                            "error_torque")}
         except (OSError, KeyError) as exc:
             raise InputError(f"film table {path}: not a readable lift/torque table ({exc})",
-                             hint="generate one with `labctl sim table --out FILE`") from None
+                             hint="generate one with `labctl sim table -o FILE`") from None
         if attrs.get("format") != TABLE_FORMAT:
             raise InputError(f"film table {path}: attribute 'format' is "
                              f"{attrs.get('format')!r}, not {TABLE_FORMAT!r}")
@@ -613,7 +613,7 @@ class FilmTable:
                     f"film table {self.path}: attribute '{attr}' = {mine:g} {unit} does not "
                     f"match the bench's {attr} = {float(value):g} {unit}".replace("  ", " "),
                     hint=f"generate a table for this bench: labctl sim table "
-                         f"--{attr.replace('_', '-')} {float(value):g} ... --out FILE "
+                         f"--{attr.replace('_', '-')} {float(value):g} ... -o FILE "
                          "(docs/simulator.md)")
 
     def covers(self, af_m: Any, ab_m: Any, gap_m: Any, *, freq_hz: float | None = None

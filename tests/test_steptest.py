@@ -82,13 +82,15 @@ def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
     out = tmp_path / "runs"
     res = run_labctl("step-test", "--bench", str(bench), "--out", str(out))
     assert res.returncode == 2 and "labctl calibrate" in res.stderr  # no calibration yet
+    assert not list(out.glob("*.h5"))           # a refused start leaves no run file
     cal = run_labctl("calibrate", "--bench", str(bench), "--out", str(out), "--verify-points",
                      "5")
     assert cal.returncode == 0, cal.stderr
     res = run_labctl("step-test", "--bench", str(bench), "--out", str(out), "--json",
-                     "--step-deg", "45", "--hold", "4", "--kp", "3")
+                     "--step-deg", "45", "--hold", "4", "--kp", "0.3")
     data = json.loads(res.stdout)               # printed whatever the verdict
-    # a plain P controller stops short (friction): beyond the default 2 counts, exit 4
+    # a plain P controller stops short (friction): its dead band, u_c / kp, is ~150 counts
+    # wide here (at kp 3 only ~15, and a lucky stop inside 2 counts happened): exit 4
     assert abs(data["final_error_counts"]) > 2 and not data["criteria"]["passed"]
     assert res.returncode == 4 and "counts from the target" in res.stderr
     res = run_labctl("step-test", "--bench", str(bench), "--out", str(out), "--json",
@@ -105,11 +107,23 @@ def test_cli_step_test_and_move_on_the_emulator(tmp_path) -> None:
     assert {"t", "reference", "position", "u"} <= set(log)
     assert log["reference"][-1] == pytest.approx(math.radians(45), abs=1e-3)
     assert Path(data["figures"][0]).exists()
+    # every option, resolved, with SI units (issue 15)
+    assert rec.params["step_rad"] == pytest.approx(math.radians(45))
+    assert rec.params["steps_rad"] == pytest.approx([math.radians(45)])
+    assert rec.param_units["step_rad"] == "rad" and rec.param_units["hold_s"] == "s"
+    assert rec.params["hold_s"] == 4.0 and rec.params["kp"] == 3.0
+    assert rec.params["loop_kp"] == 3.0 and rec.param_units["loop_kp"] == "1/rad"
+    assert rec.params["max_overshoot_fraction"] == pytest.approx(10.0)
+    assert rec.fpga["protocol"] and rec.software["numpy"]
     mv = run_labctl("move", "--to-deg", "20", "--bench", str(bench), "--out", str(out),
                     "--json", "--tolerance-deg", "5")
     assert mv.returncode in (0, 4), mv.stderr
     moved = json.loads(mv.stdout)
     assert math.degrees(moved["final_rad"]) == pytest.approx(20, abs=10)
+    # the move's default plot is the position against time, not t against the index
+    mrec = open_run(moved["run_file"])
+    assert mrec.default == "loop_log"
+    assert mrec.nxdata["loop_log"].signal == "position" and mrec.nxdata["loop_log"].axes == ["t"]
     # a controller stored by an earlier labctl (1.0 dead-zone inversion, no rest band): refused
     from labctl.core.benchstate import BenchState
     from labctl.core.store.writer import RunStore
@@ -160,3 +174,14 @@ def test_the_verdict_judges_every_true_error_the_count_allows(e: int, passed: bo
     assert (not passed) == any("counts from the target" in f for f in v["failures"])
     assert not _result(0).verdict(StepCriteria(max_error_counts=2.0,
                                                max_overshoot_pct=-1.0))["passed"]
+
+
+def test_step_title_names_files_not_absolute_paths() -> None:
+    """Issue 15: the step-test figure's title carried an absolute path and was clipped."""
+    from labctl.cli.commands.control import step_title
+
+    title = step_title("kp from the command line, the rest from the controller section of "
+                       "/home/lab/benches/bench-a.toml")
+    assert "/home" not in title and "bench-a.toml" in title
+    assert step_title("controller from /r/runs/20261216T1-tune-abc.h5") == (
+        "Closed-loop step response (controller from 20261216T1-tune-abc.h5)")

@@ -14,7 +14,12 @@ from typing import Any
 
 import typer
 
-from labctl.cli.commands.common import FIGURE_FORMAT_OPTION, JSON_OPTION, OUT_OPTION
+from labctl.cli.commands.common import (
+    FIGURE_FORMAT_OPTION,
+    JSON_OPTION,
+    OUT_OPTION,
+    progress_bar,
+)
 from labctl.cli.commands.guard import guarded
 
 app = typer.Typer(no_args_is_help=True, add_completion=False,
@@ -58,20 +63,16 @@ def _map_points(points: list[dict[str, Any]], workers: int, label: str) -> list[
     import os
     from concurrent.futures import ProcessPoolExecutor
 
-    from rich.progress import Progress
-
-    from labctl.cli.console import err
-
     if workers <= 0:
         workers = max(1, min(4, os.cpu_count() or 1))
     workers = min(workers, len(points))
     results: list[dict[str, Any] | None] = [None] * len(points)
-    with Progress(console=err, transient=True) as bar:
-        task = bar.add_task(label, total=len(points))
+    bar, step = progress_bar(len(points), label)
+    with bar:
         if workers == 1:
             for i, p in enumerate(points):
                 results[i] = _solve_point(p)
-                bar.advance(task)
+                step("solved")
         else:
             with ProcessPoolExecutor(max_workers=workers) as pool:
                 futures = {pool.submit(_solve_point, p): i for i, p in enumerate(points)}
@@ -79,7 +80,7 @@ def _map_points(points: list[dict[str, Any]], workers: int, label: str) -> list[
 
                 for fut in as_completed(futures):
                     results[futures[fut]] = fut.result()
-                    bar.advance(task)
+                    step("solved")
     return [r for r in results if r is not None]
 
 
@@ -100,26 +101,40 @@ def solve_command(
     tangential_velocity: bool = TANG, plate_thickness: float = THICK,
     error_estimate: bool = typer.Option(True, "--error-estimate/--no-error-estimate",
                                         help="Richardson error estimate from a coarser grid."),
+    out: Path = OUT_OPTION,
     json_out: bool = JSON_OPTION,
 ) -> None:
-    """Lift, torque and mean gauge pressure at one operating point (periodic steady state).
+    """Lift, torque and mean gauge pressure at one operating point (periodic steady state),
+    recorded in a run file under --out.
 
     Torque is positive toward +theta; a forward wave (A_f) pushes the rotor along the wave.
     """
-    from labctl.cli.console import emit_json, err
+    from labctl.cli.commands.common import start_run
+    from labctl.cli.console import emit_json
     from sim.squeeze import solve
 
+    inputs = {"h0": h0, "af": af, "ab": ab,
+              **_geometry(r_in, r_out, k, freq, mu, pa, nr, nth, nsteps, tangential_velocity,
+                          plate_thickness)}
     res = solve(r_in, r_out, h0, af, ab, k, freq, mu=mu, pa=pa, nr=nr, nth=nth,
                 nsteps=nsteps, tangential_velocity=tangential_velocity,
                 plate_thickness=plate_thickness, error_estimate=error_estimate)
-    summary = {"procedure": "sim-solve", **res.summary(),
-               "inputs": {"h0": h0, "af": af, "ab": ab,
-                          **_geometry(r_in, r_out, k, freq, mu, pa, nr, nth, nsteps,
-                                      tangential_velocity, plate_thickness)}}
+    run = start_run(out, "sim-solve", {**inputs, "error_estimate": error_estimate}, SIM_BENCH)
+    with run:
+        summary = {"procedure": "sim-solve", **res.summary(), "inputs": inputs,
+                   "run_file": str(run.path)}
+        run.set_results(summary, key=["lift_N", "torque_Nm", "error_estimate"])
     if json_out:
         emit_json(summary)
         return
+    _print_solve(res, h0, af, ab, k, freq, tangential_velocity)
+
+
+def _print_solve(res: Any, h0: float, af: float, ab: float, k: int, freq: float,
+                 tangential_velocity: bool) -> None:
     from rich.table import Table
+
+    from labctl.cli.console import err
 
     table = Table(title=f"squeeze film: h0 = {h0 * 1e6:g} um, |A_f| = {af * 1e6:g} um, "
                         f"|A_b| = {ab * 1e6:g} um, k = {k}, {freq:g} Hz")
@@ -233,7 +248,7 @@ def _write_torque_curve(run: Any, fmt: str, s: Any, rows: list[dict[str, Any]], 
 
     torque = np.array([r["torque_Nm"] for r in rows])
     lift = np.array([r["lift_N"] for r in rows])
-    run.write_nxdata("torque_curve", signal=("torque", torque, "N*m"),
+    run.write_nxdata("torque_curve", signal=("torque", torque, "N m"),
                      axes=[("swr_inv", s, "1")],
                      extra=[("lift", lift, "N"),
                             ("af", np.array([r["af"] for r in rows]), "m"),
@@ -303,7 +318,7 @@ def lift_curve_command(
     with run:
         title = (f"Squeeze-film lift, |A_f| = {af * 1e6:g} um, |A_b| = {ab * 1e6:g} um, "
                  f"m = {mass:g} kg")
-        files = _write_lift_curve(run, fmt, gaps, rows, weight, title)
+        files = _write_lift_curve(run, fmt, gaps, rows, weight, title, eq.h_m)
         summary = {"procedure": "sim-lift-curve", "curve": rows, "weight_N": weight,
                    "h_equilibrium_m": eq.h_m, "stiffness_N_per_m": eq.stiffness_N_per_m,
                    "note": eq.note, "run_file": str(run.path),
@@ -332,7 +347,11 @@ def _check_lift_options(mass: float, points: int, af: float, ab: float, k: int, 
 
 
 def _write_lift_curve(run: Any, fmt: str, gaps: Any, rows: list[dict[str, Any]],
-                      weight: float, title: str) -> list[Path]:
+                      weight: float, title: str, h_eq: float) -> list[Path]:
+    """The lift against the gap on log axes (linear ones hid the equilibrium: the lift
+    spans decades), with the rotor's weight and the equilibrium gap marked."""
+    import math
+
     import numpy as np
 
     from labctl.cli import plots
@@ -340,12 +359,14 @@ def _write_lift_curve(run: Any, fmt: str, gaps: Any, rows: list[dict[str, Any]],
 
     lift = np.array([r["lift_N"] for r in rows])
     run.write_nxdata("lift_curve", signal=("lift", lift, "N"), axes=[("h0", gaps, "m")],
-                     extra=[("torque", np.array([r["torque_Nm"] for r in rows]), "N*m")],
+                     extra=[("torque", np.array([r["torque_Nm"] for r in rows]), "N m")],
                      default=True)
     return add_figures(run, plots.curves(
         figure_stem(run, "lift-curve"), fmt, gaps * 1e6,
         [(lift, "lift (N)"), (np.full(gaps.size, weight), "weight m g (N)")],
-        xlabel="gap h0 (um)", ylabel="force (N)", styles=["-o", "--"], title=title))
+        xlabel="gap h0 (um)", ylabel="force (N)", styles=["-o", "--"], title=title, log=True,
+        marks=[(h_eq * 1e6, f"equilibrium {h_eq * 1e6:.1f} um")] if math.isfinite(h_eq)
+        else []))
 
 
 def _print_lift_curve(rows: list[dict[str, Any]], eq: Any, mass: float, weight: float,
@@ -370,8 +391,11 @@ def _print_lift_curve(rows: list[dict[str, Any]], eq: Any, mass: float, weight: 
         err.print(f"figure: {f}")
 
 
-TABLE_OUT = typer.Option(Path("film_table.h5"), "--out",
-                         help="HDF5 file to write (replaced atomically if it exists).")
+TABLE_OUTPUT = typer.Option(None, "-o", "--output",
+                            help="HDF5 file to write (replaced atomically if it exists); "
+                            "default: film_table.h5 in --out.", show_default=False)
+TABLE_OUT_DIR = typer.Option(Path("."), "--out", help="Directory the table file goes to "
+                             "(as every --out, a directory; the file itself is -o).")
 TABLE_H0_POINTS = typer.Option(15, "--h0-points", help="Gaps, log-spaced from --h0-min to "
                                "--h0-max.")
 TABLE_AMP_POINTS = typer.Option(8, "--amp-points", help="Nodes in the peak gap closure "
@@ -391,7 +415,8 @@ TABLE_SCHEDULER = typer.Option(None, "--scheduler", help="Run the points on a Da
 @app.command("table")
 @guarded
 def table_command(
-    out: Path = TABLE_OUT,
+    output: Path | None = TABLE_OUTPUT,
+    out: Path = TABLE_OUT_DIR,
     h0_points: int = TABLE_H0_POINTS,
     amp_points: int = TABLE_AMP_POINTS,
     swr_points: int = TABLE_SWR_POINTS,
@@ -419,6 +444,7 @@ def table_command(
     from labctl.cli.console import emit_json, err
     from sim import table as film_table
 
+    out = _table_path(output, out)
     _check_table_options(scheduler, out)
     spec = film_table.TableSpec(
         r_in=r_in, r_out=r_out, k=k, freq=freq, mu=mu, pa=pa, nr=nr, nth=nth, nsteps=nsteps,
@@ -429,15 +455,11 @@ def table_command(
     where = f"Dask cluster {scheduler}" if scheduler else "local processes"
     err.print(f"film table: {total} solves ({h0_points} gaps x {amp_points} closures x "
               f"{swr_points} SWR^-1) on {where}")
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
     t0 = time.perf_counter()
-    with Progress("[progress.description]{task.description}", BarColumn(),
-                  MofNCompleteColumn(), TimeRemainingColumn(), console=err,
-                  transient=True) as bar:
-        task = bar.add_task("film table", total=total)
+    bar, step = progress_bar(total, "film table")
+    with bar:
         data = film_table.compute_table(spec, workers=workers, scheduler=scheduler,
-                                        progress=lambda n: bar.advance(task, n))
+                                        progress=lambda n: step("solved", advance=n))
     command = " ".join(["labctl", *sys.argv[1:]])
     path = film_table.write_table(data, out, command=command)
     table = film_table.FilmTable.load(path)
@@ -445,11 +467,26 @@ def table_command(
                "wall_s": time.perf_counter() - t0, "file_bytes": path.stat().st_size}
     if json_out:
         emit_json(summary)
-        return
-    err.print(f"wrote {path} ({summary['file_bytes'] / 1024:.0f} KiB) in "
-              f"{summary['wall_s']:.1f} s; solver error estimates <= "
-              f"{summary['max_error_lift']:.2%} (lift), {summary['max_error_torque']:.2%} "
-              "(torque)")
+    else:
+        err.print(f"wrote {path} ({summary['file_bytes'] / 1024:.0f} KiB) in "
+                  f"{summary['wall_s']:.1f} s; solver error estimates <= "
+                  f"{summary['max_error_lift']:.2%} (lift), "
+                  f"{summary['max_error_torque']:.2%} (torque)")
+
+
+def _table_path(output: Path | None, out: Path) -> Path:
+    """The table file: ``-o FILE`` (relative to --out), else ``--out/film_table.h5``.
+    ``--out FILE.h5`` (the option's meaning before issue 15) is refused with the new
+    spelling."""
+    from labctl.core.errors import InputError
+
+    if out.suffix.lower() in (".h5", ".hdf5") or out.is_file():
+        raise InputError(f"--out {out}: --out is the directory the table goes to (as for "
+                         "every command); the table file is given with -o/--output",
+                         hint=f"labctl sim table -o {out}")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: not a directory", hint="give a directory to --out")
+    return out / (output if output is not None else Path("film_table.h5"))
 
 
 def _check_table_options(scheduler: str | None, out: Path) -> None:
@@ -466,5 +503,5 @@ def _check_table_options(scheduler: str | None, out: Path) -> None:
         except ImportError:
             raise film_table.dask_missing_error() from None
     if out.exists() and out.is_dir():
-        raise InputError(f"--out {out}: is a directory; give the HDF5 file to write",
-                         hint="e.g. --out film_table.h5")
+        raise InputError(f"-o {out}: is a directory; give the HDF5 file to write",
+                         hint="e.g. -o film_table.h5")
