@@ -208,15 +208,16 @@ def test_corpus_size() -> None:
     assert len(BENCH_FILES) + len(COMMANDS) >= 60
 
 
-def test_bench_file_against_the_device(tmp_path: Path) -> None:
-    """What no offline check can know: stator.n against the channels the FPGA reports."""
-    from .test_drivers import TcpBoard
-
-    board = TcpBoard()
-    try:
-        bench = tmp_path / "real.toml"
-        bench.write_text(f"[stator]\nn = 4\n[ports]\nfpga = \"{board.url}\"\n")
-        assert CliRunner().invoke(app, ["bench", "check", str(bench)]).exit_code == 0
-        _check(["bench", "info", "--bench", str(bench)], 2, "stator.n", tmp_path)
-    finally:
-        board.close()
+def test_four_actuators_refused_when_the_bench_file_is_loaded(tmp_path: Path) -> None:
+    """n = 4 used to pass `bench check` and fail deep inside resonance/calibrate with
+    "set_drive amplitudes: expected 4 values": it is refused at load, with the reason."""
+    for text in ("[stator]\nn = 4\n[ports]\nfpga = \"socket://127.0.0.1:1\"\n",
+                 "[stator]\nn = 4\n[emulator]\nseed = 1\n"):
+        bench = tmp_path / "four.toml"
+        bench.write_text(text)
+        for cmd in (["bench", "check", str(bench)], ["resonance", "--bench", str(bench)],
+                    ["calibrate", "--bench", str(bench)]):
+            res = CliRunner().invoke(app, cmd)
+            assert res.exit_code == 2, (cmd, res.output)
+            assert "stator.n" in res.output and "three actuators" in res.output, res.output
+            assert "Traceback" not in res.output

@@ -7,6 +7,7 @@ A bench file has these sections (every key optional unless marked required):
 ``[limits]``     safety limits, enforced by the drivers.
 ``[rotor]``      nominal rotor values (mass, inertia).
 ``[controller]`` position-loop defaults.
+``[sensors]``    stated tolerances of the vibration sensors (the calibration's TWR bound).
 ``[emulator]``   planted physics of an emulated bench. Goes to the emulator and nowhere else:
                  :class:`BenchConfig` (what procedures receive) has no field for it.
 
@@ -58,12 +59,24 @@ class Key:
 SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
     "stator": {
         "k": Key("int", 11, "working mode: nodal diameters of the doublet", min=1, max=200),
-        "n": Key("int", 3, "number of equally spaced actuators", min=3, max=64),
+        # three: the sensor conversion (Eq. 26), the influence fit and the control path are
+        # built for three actuators with a sensor above each (parse_bench says so for n != 3)
+        "n": Key("int", 3, "number of equally spaced actuators (and sensors above them); "
+                 "only 3 is supported", min=3, max=3),
         "r_in_m": Key("float", 0.050, "inner radius of the annulus", "m", min=0, open_min=True),
         "r_out_m": Key("float", 0.075, "outer radius of the annulus", "m", min=0, open_min=True),
         "thickness_m": Key("float", 0.005, "annulus thickness", "m", min=0, open_min=True),
         "nominal_freq_Hz": Key("float", 28000.0, "nominal drive frequency", "Hz",
                                min=DRIVE_FREQ_HZ[0], max=DRIVE_FREQ_HZ[1]),
+        "contamination_tolerance": Key("float", 0.01, "stated largest k-1 modal response "
+                                       "relative to the working doublet's resonant gain (rms "
+                                       "over the ring; the three sensors cannot see it), used "
+                                       "by the calibration's TWR bound", "1", min=0, max=0.2),
+    },
+    "sensors": {
+        "gain_tolerance": Key("float", 0.01, "stated rms relative gain error of each vibration "
+                              "sensor (independent per sensor; the sensors cannot see it), "
+                              "used by the calibration's TWR bound", "1", min=0, max=0.2),
     },
     "ports": {
         "fpga": Key("str", None, "pyserial URL of the FPGA board (required on a real bench)"),
@@ -218,6 +231,7 @@ class BenchConfig:
     rotor: dict[str, Any]
     controller: dict[str, Any]
     name: str = ""
+    sensors: dict[str, Any] = field(default_factory=dict)
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able description for run files (no emulator section)."""
@@ -230,6 +244,7 @@ class BenchConfig:
             "limits": self.limits,
             "rotor": self.rotor,
             "controller": self.controller,
+            "sensors": self.sensors,
         }
 
 
@@ -369,10 +384,18 @@ def parse_bench(text: str, source: str) -> LoadedBench:
     stator_raw = raw.get("stator", {})
     if not isinstance(stator_raw, dict):
         raise ConfigError("expected a table (section)", path=source, key="stator")
+    n_raw = stator_raw.get("n", 3)
+    if isinstance(n_raw, int) and not isinstance(n_raw, bool) and n_raw > 3:
+        raise ConfigError(f"n = {n_raw} actuators is not supported: the sensor-to-wave "
+                          "conversion (Eq. 26), the calibration's influence fit and the "
+                          "control path are built for three actuators with a sensor above "
+                          "each", path=source, key="stator.n",
+                          hint="use n = 3; a bench with more actuators needs its own "
+                          "calibration model (docs/calibration.md)")
     sections["stator"] = _validate_table(source, "stator", SCHEMA["stator"], stator_raw, 3,
                                          explicit)
     n = sections["stator"]["n"]
-    for sec in ("ports", "limits", "rotor", "controller", "emulator"):
+    for sec in ("ports", "limits", "rotor", "controller", "sensors", "emulator"):
         sub = raw.get(sec, {})
         if not isinstance(sub, dict):
             raise ConfigError("expected a table (section)", path=source, key=sec)
@@ -408,6 +431,7 @@ def parse_bench(text: str, source: str) -> LoadedBench:
     config = BenchConfig(
         source=source, emulated=has_emu, name=name, stator=st, ports=sections["ports"],
         limits=sections["limits"], rotor=sections["rotor"], controller=sections["controller"],
+        sensors=sections["sensors"],
     )
     emulator = EmulatorSpec(sections["emulator"], dict(raw["emulator"])) if has_emu else None
     return LoadedBench(config, emulator, explicit)
@@ -602,7 +626,7 @@ def explain(loaded: LoadedBench) -> list[dict[str, Any]]:
     cfg = loaded.config
     values: dict[str, Any] = {
         "stator": cfg.stator, "ports": cfg.ports, "limits": cfg.limits, "rotor": cfg.rotor,
-        "controller": cfg.controller,
+        "controller": cfg.controller, "sensors": cfg.sensors,
     }
     if loaded.emulator is not None:
         values["emulator"] = loaded.emulator.params
