@@ -58,6 +58,7 @@ from procedures.influence import (
     remap,
     symmetric_fit,
 )
+from procedures.twrbound import Tolerances, TwrBound, contamination_coupling, twr_bound
 
 if TYPE_CHECKING:  # pragma: no cover
     from numpy.typing import ArrayLike
@@ -87,6 +88,20 @@ class CalibrateParams:
     level_amplitude: bool = True
     dead_ratio: float = 0.2
     path_points: int = 101
+    #: windows each capture's periods are split into: the scatter is its own noise estimate
+    capture_windows: int = 8
+    #: stated tolerances of what the sensors cannot see (bench file: ``[sensors]
+    #: gain_tolerance``, ``[stator] contamination_tolerance``), rms, 1
+    gain_tolerance: float = 0.01
+    contamination_tolerance: float = 0.01
+    confidence: float = 0.99
+    target_twr_bound: float = 0.05
+    #: the working doublet ((f1 Hz, Q1), (f2 Hz, Q2)) from ``labctl resonance``: the k-1
+    #: term of the bound needs it (None: no bound unless contamination_tolerance is 0)
+    doublet: tuple[tuple[float, float], tuple[float, float]] | None = None
+
+    def tolerances(self) -> Tolerances:
+        return Tolerances(self.gain_tolerance, self.contamination_tolerance, self.confidence)
 
     def validate(self, max_drive: float) -> None:
         if not 0 < self.drive <= max_drive:
@@ -99,6 +114,13 @@ class CalibrateParams:
             raise InputError(f"settle time {self.settle_s!r} s must be >= 0")
         if self.verify_points < 3:
             raise InputError(f"--verify-points {self.verify_points}: need at least 3")
+        if self.capture_windows < 1 or self.n_periods % self.capture_windows:
+            raise InputError(f"{self.n_periods} periods do not split into "
+                             f"{self.capture_windows} windows")
+        if not 0 < self.confidence < 1:
+            raise InputError(f"confidence {self.confidence!r} must be in (0, 1)")
+        if not self.target_twr_bound > 0:
+            raise InputError(f"--target-bound {self.target_twr_bound!r} must be > 0")
 
 
 @dataclass
@@ -119,6 +141,9 @@ class CalibrationResult:
     after: dict[str, np.ndarray] = field(default_factory=dict)
     rms_change_pct: float = math.nan
     twr_floor: float = math.nan
+    #: bounds of the true TWR at every verified u (None: no bound, see ``no_bound``)
+    bounds: list[TwrBound] | None = None
+    no_bound: str = ""
 
     def twr_at(self) -> dict[str, float]:
         u, t = self.after["u"], self.after["twr"]
@@ -126,6 +151,38 @@ class CalibrationResult:
 
     def max_twr_error(self) -> float:
         return float(np.max(np.abs(self.after["twr"] - ideal_twr(self.after["u"]))))
+
+    def twr_bound_at(self) -> dict[str, float] | None:
+        """Upper bounds of the true TWR at u = -1 and +1 (None: no bound)."""
+        if self.bounds is None:
+            return None
+        u = self.after["u"]
+        return {"-1": self.bounds[int(np.argmin(u))].upper,
+                "1": self.bounds[int(np.argmax(u))].upper}
+
+    def twr_bound_along(self) -> list[float] | None:
+        """Upper bounds of the true TWR at every verified u (``after["u"]``)."""
+        return None if self.bounds is None else [b.upper for b in self.bounds]
+
+    def bound_terms(self) -> dict[str, dict[str, Any]] | None:
+        """Per end: each source's contribution to the bound (1) and the dominant one."""
+        if self.bounds is None:
+            return None
+        u = self.after["u"]
+        out = {}
+        for end, i in (("-1", int(np.argmin(u))), ("1", int(np.argmax(u)))):
+            b = self.bounds[i]
+            out[end] = {"noise": b.noise, "sensor_gains": b.gain,
+                        "contamination": b.contamination, "dominant": b.dominant}
+        return out
+
+    def twr_error_bound(self) -> float | None:
+        """Upper bound of max |TWR_true(u) - TWR_ideal(u)| over the verified u."""
+        if self.bounds is None:
+            return None
+        ideal = ideal_twr(self.after["u"])
+        return float(max(max(b.upper - t, t - b.lower)
+                         for b, t in zip(self.bounds, ideal, strict=True)))
 
     def calibration_entry(self) -> dict[str, Any]:
         """What the bench state keeps and the FPGA's control path is built from."""
@@ -166,18 +223,22 @@ class _Recorder:
 
 def _sweep(bench: Bench, rec: _Recorder, params: CalibrateParams, stage: str,
            u_values: np.ndarray) -> dict[str, np.ndarray]:
-    twr, swr, rms, af, ab = [], [], [], [], []
+    twr, swr, rms, af, ab, sig, dof = [], [], [], [], [], [], []
     for u in u_values:
         bench.fpga.ramp_to_u(float(u))
         cap = rec.add(stage, capture_current(bench, params.k, settle_s=params.settle_s,
-                                             n_periods=params.n_periods), u=float(u))
+                                             n_periods=params.n_periods,
+                                             windows=params.capture_windows), u=float(u))
+        sig.append(cap.sigma)
+        dof.append(cap.dof)
         twr.append(cap.twr)
         swr.append(cap.swr_inv)
         rms.append(cap.rms)
         af.append(cap.A_f)
         ab.append(cap.A_b)
     return {"u": np.asarray(u_values, float), "twr": np.asarray(twr), "swr_inv": np.asarray(swr),
-            "rms": np.asarray(rms), "A_f": np.asarray(af), "A_b": np.asarray(ab)}
+            "rms": np.asarray(rms), "A_f": np.asarray(af), "A_b": np.asarray(ab),
+            "sigma": np.asarray(sig), "dof": np.asarray(dof, int)}
 
 
 def _check_channels(infl: Influence, ratio: float) -> None:
@@ -221,7 +282,8 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
     for amps, ph in drives:
         cap = rec.add("identify", capture_waves(bench, params.k, amps, ph,
                                                 settle_s=params.settle_s,
-                                                n_periods=params.n_periods), amps, ph)
+                                                n_periods=params.n_periods,
+                                                windows=params.capture_windows), amps, ph)
         D.append(drive_vector(amps, ph))
         Af.append(cap.A_f)
         Ab.append(cap.A_b)
@@ -238,7 +300,8 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
         for it in range(params.max_newton + 1):
             cap_ = rec.add(stage, capture_waves(bench, params.k, pt.amplitudes, pt.phases,
                                                 settle_s=params.settle_s,
-                                                n_periods=params.n_periods),
+                                                n_periods=params.n_periods,
+                                                windows=params.capture_windows),
                            pt.amplitudes, pt.phases)
             D.append(pt.drive)
             Af.append(cap_.A_f)
@@ -265,7 +328,8 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
         amps, phs = cline.drive(np.array([v]))
         cap_ = rec.add("line", capture_waves(bench, params.k, amps[0], phs[0],
                                              settle_s=params.settle_s,
-                                             n_periods=params.n_periods), amps[0], phs[0])
+                                             n_periods=params.n_periods,
+                                             windows=params.capture_windows), amps[0], phs[0])
         D.append(drive_vector(amps[0], phs[0]))
         Af.append(cap_.A_f)
         Ab.append(cap_.A_b)
@@ -305,7 +369,25 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
         before=before, after=after, rms_change_pct=rms_change,
         twr_floor=0.886 * infl.sigma / max(typical, 1e-30) if math.isfinite(infl.sigma)
         else math.nan)
+    result.bounds, result.no_bound = verified_bounds(after, params)
     return result
+
+
+def verified_bounds(sweep: dict[str, np.ndarray], params: CalibrateParams
+                    ) -> tuple[list[TwrBound] | None, str]:
+    """Bounds of the true TWR at every capture of a verification sweep
+    (:mod:`procedures.twrbound`), or None and the reason there is none."""
+    o_c = contamination_coupling(params.contamination_tolerance, params.freq_hz,
+                                 params.doublet)
+    if not math.isfinite(o_c):
+        why = ("no resonance is known, and the k-1 term needs the doublet's frequencies and "
+               "Q (run `labctl resonance`)" if params.doublet is None else
+               "the stated k-1 contamination can cancel the doublet's response")
+        return None, why
+    tol = params.tolerances()
+    return [twr_bound(complex(a), complex(b), float(s), int(d), tol, params.k, o_c)
+            for a, b, s, d in zip(sweep["A_f"], sweep["A_b"], sweep["sigma"], sweep["dof"],
+                                  strict=True)], ""
 
 
 def _levelled_amplitudes(infl: Influence, cline: ControlLine, v: np.ndarray, a_max: float,
@@ -324,7 +406,7 @@ def _levelled_amplitudes(infl: Influence, cline: ControlLine, v: np.ndarray, a_m
     return amps * scale[:, None], float(100 * (final.max() - final.min()) / final.max())
 
 
-def summary(result: CalibrationResult) -> dict[str, Any]:
+def summary(result: CalibrationResult, params: CalibrateParams) -> dict[str, Any]:
     """The JSON summary of a calibration (radians; line coefficients in units of pi)."""
     ln = result.line
     return {
@@ -339,6 +421,15 @@ def summary(result: CalibrationResult) -> dict[str, Any]:
                           "1": float(result.before["twr"][-1])},
         "rms_change_pct": result.rms_change_pct,
         "twr_noise_floor": result.twr_floor,
+        "twr_bound_at": result.twr_bound_at(),
+        "twr_bound_along": result.twr_bound_along(),
+        "twr_bound_u": result.after["u"].tolist(),
+        "twr_error_bound": result.twr_error_bound(),
+        "bound_terms": result.bound_terms(),
+        "bound": {"confidence": params.confidence, "gain_tolerance": params.gain_tolerance,
+                  "contamination_tolerance": params.contamination_tolerance,
+                  "target_twr_bound": params.target_twr_bound,
+                  "why_none": result.no_bound or None},
         "measurements": result.measurements,
         "verification_captures": result.verification_captures,
         "influence": {"forward": result.influence.bf, "backward": result.influence.bb,
@@ -360,10 +451,23 @@ def check_targets(result: CalibrationResult, params: CalibrateParams) -> list[st
 
 
 
+def check_bound(result: CalibrationResult, params: CalibrateParams) -> list[str] | None:
+    """The bounds over ``target_twr_bound`` (empty: met; None: there is no bound)."""
+    at = result.twr_bound_at()
+    if at is None:
+        return None
+    terms = result.bound_terms() or {}
+    return [f"the {params.confidence:.0%} bound of the true TWR at u = {end} is {b:.4f} "
+            f"(target <= {params.target_twr_bound}; dominated by "
+            f"{terms.get(end, {}).get('dominant', '?')})"
+            for end, b in at.items() if not b <= params.target_twr_bound]
+
+
 def stored_entry(result: CalibrationResult, params: CalibrateParams) -> dict[str, Any]:
     """The bench state's ``calibration`` entry: the control path, its drive, and what
     ``labctl calibrate --check`` compares against (TWR and RMS amplitude, m, at u = +-1)."""
     after = result.after
     ends = {"-1": float(after["rms"][0]), "1": float(after["rms"][-1])}
     return {**result.calibration_entry(), "freq_hz": params.freq_hz,
-            "settle_s": params.settle_s, "twr_at": result.twr_at(), "rms_at_m": ends}
+            "settle_s": params.settle_s, "twr_at": result.twr_at(), "rms_at_m": ends,
+            "twr_bound_at": result.twr_bound_at()}

@@ -36,6 +36,10 @@ class WaveCapture:
     A_f: complex
     A_b: complex
     t_s: float  # device clock at the end of the capture, s
+    #: complex standard deviation (m) of A_f or A_b of this capture, from the scatter of its
+    #: windows (NaN for a single-window capture) and the real degrees of freedom behind it
+    sigma: float = math.nan
+    dof: int = 0
 
     @property
     def twr(self) -> float:
@@ -61,7 +65,7 @@ def energise(bench: Bench) -> None:
 
 
 def capture_waves(bench: Bench, k: int, amplitudes: Any, phases: Any, *, settle_s: float,
-                  n_periods: int = MAX_PERIODS) -> WaveCapture:
+                  n_periods: int = MAX_PERIODS, windows: int = 1) -> WaveCapture:
     """Drive, settle, capture; return the waves.
 
     Parameters
@@ -77,28 +81,52 @@ def capture_waves(bench: Bench, k: int, amplitudes: Any, phases: Any, *, settle_
         constants so the ring's envelope has settled to < e^-5 = 0.7 %).
     n_periods : int
         Drive periods integrated (at most :data:`MAX_PERIODS`).
+    windows : int
+        Windows the periods are split into for the capture's own noise estimate
+        (:func:`capture_current`).
     """
     bench.fpga.set_drive(np.asarray(amplitudes, float), np.asarray(phases, float))
-    return capture_current(bench, k, settle_s=settle_s, n_periods=n_periods)
+    return capture_current(bench, k, settle_s=settle_s, n_periods=n_periods, windows=windows)
 
 
 def capture_current(bench: Bench, k: int, *, settle_s: float,
-                    n_periods: int = MAX_PERIODS) -> WaveCapture:
+                    n_periods: int = MAX_PERIODS, windows: int = 1) -> WaveCapture:
     """Capture the waves at whatever the bench drives now (direct or control-path mode).
 
     The wait for the ring to settle is device-timed, in the same command: the FPGA integrates
-    consecutive windows of ``n_periods`` and only the last one, which starts at least
-    ``settle_s`` after the command, is kept. The host never sleeps to time the ring.
+    consecutive windows and only the last ``n_periods`` drive periods, which start at least
+    ``settle_s`` after the command, are kept. The host never sleeps to time the ring.
+
+    Parameters
+    ----------
+    windows : int
+        Split the kept ``n_periods`` into this many equal windows (``n_periods`` must divide
+        by it): their mean is the capture (the same integral as one window), their scatter
+        gives the capture's own noise, ``sigma`` (m, complex standard deviation of A_f or
+        A_b of the mean) with ``4 (windows - 1)`` real degrees of freedom. White sensor noise
+        maps through T with equal, uncorrelated parts on A_f and A_b, so both are pooled.
     """
-    window_s = n_periods / float(bench.fpga.frequency_hz)
+    if windows < 1 or n_periods % windows:
+        raise ValueError(f"{n_periods} periods do not split into {windows} windows")
+    sub = n_periods // windows
+    window_s = sub / float(bench.fpga.frequency_hz)
     wait_windows = math.ceil(settle_s / window_s) if settle_s > 0 else 0
-    cap = bench.fpga.capture_sensors(int(n_periods), wait_windows + 1)
+    cap = bench.fpga.capture_sensors(int(sub), wait_windows + windows)
     bench.check()
-    x = np.asarray(cap.x[-1], complex)
+    xs = np.asarray(cap.x[-windows:], complex)
+    x = xs.mean(axis=0)
     C, S, eta0 = physical_modal_from_sensors(x, k)
     A_f, A_b = wave_amplitudes(C, S)
+    sigma, dof = math.nan, 0
+    if windows > 1:
+        per = [wave_amplitudes(*physical_modal_from_sensors(row, k)[:2]) for row in xs]
+        af = np.array([p[0] for p in per], complex)
+        ab = np.array([p[1] for p in per], complex)
+        ss = float(np.sum(np.abs(af - af.mean()) ** 2) + np.sum(np.abs(ab - ab.mean()) ** 2))
+        sigma = math.sqrt(ss / (2 * (windows - 1)) / windows)  # of the mean of the windows
+        dof = 4 * (windows - 1)
     return WaveCapture(x=x, C=complex(C), S=complex(S), eta0=complex(eta0), A_f=complex(A_f),
-                       A_b=complex(A_b), t_s=float(cap.t_end_s))
+                       A_b=complex(A_b), t_s=float(cap.t_end_s), sigma=sigma, dof=dof)
 
 
 CAPTURE_COLUMNS: Columns = {

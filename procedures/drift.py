@@ -32,7 +32,8 @@ class DriftResult:
     rows : dict
         Per end (``"-1"``, ``"1"``): ``twr``, ``swr_inv`` (1) and ``rms_m`` (m) now.
     drift : dict
-        Per end: ``twr_then``, ``twr_now`` and, if the calibration recorded the amplitude,
+        Per end: ``twr_then``, ``twr_now``, ``bound_then`` (the calibration's bound of the
+        true TWR there, None when it has none) and, if the calibration recorded the amplitude,
         ``amplitude_change_pct`` (%).
     twr_tol, amp_tol
         The tolerances: largest TWR (1), largest amplitude change (%).
@@ -72,7 +73,9 @@ def compare(rows: dict[str, dict[str, float]], cal: dict[str, Any], twr_tol: flo
     then_rms = cal.get("rms_at_m") or {}
     drift = {}
     for end, r in rows.items():
-        d: dict[str, Any] = {"twr_then": then_twr.get(end), "twr_now": r["twr"]}
+        # calibrations stored before bounds existed have none: "no bound", not a failure
+        d: dict[str, Any] = {"twr_then": then_twr.get(end), "twr_now": r["twr"],
+                             "bound_then": (cal.get("twr_bound_at") or {}).get(end)}
         if then_rms.get(end):
             d["amplitude_change_pct"] = 100 * (r["rms_m"] / then_rms[end] - 1)
         drift[end] = d

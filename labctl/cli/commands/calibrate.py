@@ -109,6 +109,8 @@ def calibrate_command(
                                       "verification sweep (counted apart)."),
     level: bool = typer.Option(True, "--level/--no-level", help="Scale the drive along the "
                                "path so the RMS amplitude (the lift) stays constant."),
+    target_bound: float = typer.Option(0.05, "--target-bound", help="Largest accepted 99 % "
+                                       "bound of the true TWR at u = +-1."),
     check: bool = typer.Option(False, "--check", help="Only verify the current calibration "
                                "(TWR at u = +-1, amplitude) and report its drift."),
     calibration: Path | None = typer.Option(None, "--calibration", help="With --check: the "
@@ -135,7 +137,8 @@ def calibrate_command(
     fmt = plots.check_format(figure_format)
     check_options({"--freq": freq_hz})
     with bench_run(resolve_bench(bench_file), out, "calibrate", {}) as s:
-        params = _calibrate_params(s, resonance, freq_hz, drive, verify_points, level)
+        params = _calibrate_params(s, resonance, freq_hz, drive, verify_points, level,
+                                   target_bound)
         result, summ = _calibrate(s, fmt, params, json_out)
     if json_out:
         emit_json(summ)
@@ -144,7 +147,8 @@ def calibrate_command(
 
 
 def _calibrate_params(s, resonance: Path | None, freq_hz: float | None, drive: float,
-                      verify_points: int, level: bool):  # -> CalibrateParams
+                      verify_points: int, level: bool, target_bound: float
+                      ):  # -> CalibrateParams
     """The search's parameters at the resonance's operating frequency (else the nominal)."""
     from labctl.cli.console import err
     from procedures.calibrate import CalibrateParams
@@ -156,9 +160,16 @@ def _calibrate_params(s, resonance: Path | None, freq_hz: float | None, drive: f
     if res_entry is None and freq_hz is None:
         err.print("[yellow]no resonance measured for this bench[/yellow]: using the "
                   f"nominal {freq:g} Hz and a 0.1 s settle (run `labctl resonance`)")
+    doublet = None
+    if res_entry and len(res_entry.get("modal_freqs_hz", [])) == 2:
+        doublet = tuple((float(f), float(q)) for f, q in zip(
+            res_entry["modal_freqs_hz"], res_entry["q_factors"], strict=True))
     params = CalibrateParams(k=st["k"], freq_hz=float(freq), drive=drive,
                              settle_s=settle_time(res_entry),
-                             verify_points=verify_points, level_amplitude=level)
+                             verify_points=verify_points, level_amplitude=level,
+                             gain_tolerance=s.loaded.config.sensors["gain_tolerance"],
+                             contamination_tolerance=st["contamination_tolerance"],
+                             target_twr_bound=target_bound, doublet=doublet)
     params.validate(s.bench.limits.max_amplitude)
     s.run.set_results({"params": params.__dict__})
     return params
@@ -168,17 +179,25 @@ def _calibrate(s, fmt: str, params, json_out: bool):
     """Search, write, judge; the calibration stored if it meets its targets."""
     from labctl.cli.console import emit_json
     from labctl.core.errors import CriterionNotMet
-    from procedures.calibrate import calibrate, check_targets, stored_entry, summary
+    from procedures.calibrate import (
+        calibrate,
+        check_bound,
+        check_targets,
+        stored_entry,
+        summary,
+    )
 
     bar, step = progress_bar(14 + 2 * params.verify_points, "calibrate")
     with bar:
         result = calibrate(s.bench, s.run, params, progress=step)
-    summ = summary(result)
+    summ = summary(result, params)
     files = _write_calibration(s, fmt, result)
-    missed = check_targets(result, params)
+    missed, over = check_targets(result, params), check_bound(result, params)
     summ.update({"run_file": str(s.run.path), "figures": [str(f) for f in files],
                  "calibration": str(s.run.path), "targets_met": not missed,
+                 "bound_met": None if over is None else not over,
                  "freq_hz": params.freq_hz})
+    missed += over or []
     s.run.set_results(summ, key=["line.s2", "line.c2", "line.s3", "line.c3",
                                  "twr_at.-1", "twr_at.1", "measurements"])
     if missed:
@@ -243,10 +262,33 @@ def _print_calibration(result, summ: dict) -> None:
               f"(Eq. 27 before: {summ['twr_before_at']['-1']:.4f}, "
               f"{summ['twr_before_at']['1']:.4f}); max |TWR - ideal| "
               f"{summ['max_twr_error']:.4f}; RMS amplitude within {summ['rms_change_pct']:.1f}%")
+    _print_bound(summ)
     err.print(f"captures: {summ['measurements']} for the calibration, "
               f"{summ['verification_captures']} for verification")
     for f in summ["figures"]:
         err.print(f"figure: {f}")
+
+
+def _print_bound(summ: dict) -> None:
+    """Estimate and bound of the true TWR side by side, and the source that dominates."""
+    from labctl.cli.console import err
+
+    bound, terms = summ.get("twr_bound_at"), summ.get("bound_terms") or {}
+    if bound is None:
+        why = (summ.get("bound") or {}).get("why_none") or "not computed"
+        err.print(f"[yellow]no bound[/yellow] of the true TWR: {why}")
+        return
+    conf = (summ.get("bound") or {}).get("confidence", 0.99)
+    for end in ("-1", "1"):
+        t = terms.get(end, {})
+        err.print(f"u = {end:>2}: TWR estimate {summ['twr_at'][end]:.4f}, {conf:.0%} bound of "
+                  f"the truth {bound[end]:.4f} (noise {t.get('noise', 0):.4f}, sensor gains "
+                  f"{t.get('sensor_gains', 0):.4f}, k-1 contamination "
+                  f"{t.get('contamination', 0):.4f}: {t.get('dominant', '?')} dominates)")
+    b = summ["bound"]
+    err.print(f"bound from gain tolerance {b['gain_tolerance']:g}, contamination tolerance "
+              f"{b['contamination_tolerance']:g} (bench file); max |TWR - ideal| "
+              f"<= {summ['twr_error_bound']:.4f}")
 
 
 def eq28(s2: float, c2: float, s3: float, c3: float) -> str:
@@ -280,7 +322,10 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
             then = f"{d['twr_then']:.4f}" if d["twr_then"] is not None else "?"
             amp_txt = (f", amplitude {d['amplitude_change_pct']:+.1f}%"
                        if "amplitude_change_pct" in d else "")
-            err.print(f"u = {end}: TWR {d['twr_now']:.4f} (at calibration {then}){amp_txt}")
+            bound = (f"bound {d['bound_then']:.4f}" if d.get("bound_then") is not None
+                     else "no bound")
+            err.print(f"u = {end}: TWR {d['twr_now']:.4f} (at calibration {then}, {bound})"
+                      f"{amp_txt}")
         verdict = "DRIFTED: " + "; ".join(res.missed) if res.missed else "ok"
         err.print(f"calibration {res.source}: {verdict}"
                   f" (RMS amplitude {res.mean_rms_m * 1e6:.3f} um)")

@@ -93,6 +93,8 @@ def run_section(rec) -> dict:
             v = _lookup(rec.results, k)
             if v is not None:
                 rows.append((k, _value(v)))
+    if rec.procedure == "calibrate":
+        rows.extend(calibrate_rows(rec.results))
     from labctl.core.paths import inside
 
     # a run file is data: only figures in its own directory are read into the page (it
@@ -104,6 +106,23 @@ def run_section(rec) -> dict:
             "rows": rows, "figures": [str(f) for f in figures if inside(f, run_dir)],
             "outside": [str(f) for f in figures if not inside(f, run_dir)],
             "comparison": rec.results.get("comparison") if rec.procedure == "tune" else None}
+
+
+def calibrate_rows(results: dict) -> list[tuple[str, str]]:
+    """A calibration's TWR at u = +-1: estimate and bound of the truth side by side, and the
+    bound's dominant source; "no bound" for calibrations stored before bounds existed."""
+    rows = []
+    bound = results.get("twr_bound_at")
+    terms = results.get("bound_terms") or {}
+    for end in ("-1", "1"):
+        est = _lookup(results, f"twr_at.{end}")
+        if bound is None or bound.get(end) is None:
+            why = _lookup(results, "bound.why_none")
+            b = "no bound" + (f" ({why})" if why else "")
+        else:
+            b = f"{_value(bound[end])} (dominant: {terms.get(end, {}).get('dominant', '?')})"
+        rows.append((f"TWR at u = {end}: estimate / bound", f"{_value(est)} / {b}"))
+    return rows
 
 
 def _png_data(path: Path) -> tuple[str, str] | None:
