@@ -81,8 +81,8 @@ class CalibrateParams:
     n_periods: int = MAX_PERIODS
     refine_twr: float = 0.004
     max_newton: int = 4
-    line_checks: int = 3
-    verify_points: int = 21
+    line_checks: int = 1
+    verify_points: int = 11
     target_twr_ends: float = 0.02
     target_twr_error: float = 0.05
     level_amplitude: bool = True
@@ -241,6 +241,15 @@ def _sweep(bench: Bench, rec: _Recorder, params: CalibrateParams, stage: str,
             "sigma": np.asarray(sig), "dof": np.asarray(dof, int)}
 
 
+def _noise(infl: Influence, scatter: list[float]) -> float:
+    """Noise of one wave amplitude (m): the fit's residual once it has redundancy, else the
+    captures' own window scatter (rms over the captures so far)."""
+    if math.isfinite(infl.sigma):
+        return infl.sigma
+    own = [s for s in scatter if math.isfinite(s)]
+    return math.sqrt(sum(s * s for s in own) / len(own)) if own else math.nan
+
+
 def _check_channels(infl: Influence, ratio: float) -> None:
     strength = infl.strength
     ref = float(np.median(strength))
@@ -274,10 +283,12 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
     bench.fpga.frequency_hz = params.freq_hz
     energise(bench)
 
-    # 1. identification: each actuator alone, then all together (redundancy -> noise level)
+    # 1. identification: each actuator alone. Three captures determine the six coefficients;
+    # the noise level comes from each capture's own window scatter, so no redundant capture
+    # is needed for it (the later captures join the fit and give the residual as well)
     drives: list[tuple[ArrayLike, ArrayLike]] = [
-        ((a0, 0, 0), (0, 0, 0)), ((0, a0, 0), (0, 0, 0)), ((0, 0, a0), (0, 0, 0)),
-        ((a0, a0, a0), (0, 2 * math.pi / 3, 4 * math.pi / 3))]
+        ((a0, 0, 0), (0, 0, 0)), ((0, a0, 0), (0, 0, 0)), ((0, 0, a0), (0, 0, 0))]
+    scatter: list[float] = []
     D, Af, Ab = [], [], []
     for amps, ph in drives:
         cap = rec.add("identify", capture_waves(bench, params.k, amps, ph,
@@ -287,6 +298,7 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
         D.append(drive_vector(amps, ph))
         Af.append(cap.A_f)
         Ab.append(cap.A_b)
+        scatter.append(cap.sigma)
     infl = fit_influence(np.array(D), np.array(Af), np.array(Ab))
     _check_channels(infl, params.dead_ratio)
 
@@ -307,13 +319,16 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
             Af.append(cap_.A_f)
             Ab.append(cap_.A_b)
             infl = fit_influence(np.array(D), np.array(Af), np.array(Ab))
-            floor = 2.0 * infl.sigma / max(abs(cap_.A_f), abs(cap_.A_b)) \
-                if math.isfinite(infl.sigma) else 0.0
+            scatter.append(cap_.sigma)
+            noise = _noise(infl, scatter)
+            floor = 2.0 * noise / max(abs(cap_.A_f), abs(cap_.A_b)) \
+                if math.isfinite(noise) else 0.0
             if cap_.twr <= max(params.refine_twr, floor) or it == params.max_newton:
                 break
             pt = correct_point(infl, pt, cap_.A_b if d > 0 else cap_.A_f, a_cap)
         refined[d] = pt
-        sig = point_sigma(infl, pt, infl.sigma if math.isfinite(infl.sigma) else 0.0)
+        noise = _noise(infl, scatter)
+        sig = point_sigma(infl, pt, noise if math.isfinite(noise) else 0.0)
         points["+1" if d > 0 else "-1"] = {
             "phi2": pt.phases[1], "phi3": pt.phases[2], "a1": pt.amplitudes[0],
             "a2": pt.amplitudes[1], "a3": pt.amplitudes[2], "phi2_sigma": sig["phi2"],
@@ -323,7 +338,8 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
     # 4. the line, checked along the way (the captures join the fit)
     cline = line_through(refined[1], refined[-1], infl)
     checks: np.ndarray | list[float] = \
-        np.linspace(-0.5, 0.5, params.line_checks) if params.line_checks else []
+        np.linspace(-0.5, 0.5, params.line_checks) if params.line_checks > 1 else \
+        np.zeros(params.line_checks)  # one check: the middle of the line (standing wave)
     for v in checks:
         amps, phs = cline.drive(np.array([v]))
         cap_ = rec.add("line", capture_waves(bench, params.k, amps[0], phs[0],

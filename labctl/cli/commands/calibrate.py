@@ -105,7 +105,7 @@ def calibrate_command(
                                          "the current resonance, else the nominal one)."),
     resonance: Path | None = typer.Option(None, "--resonance", help="Use this resonance run "
                                           "instead of the bench's current one."),
-    verify_points: int = typer.Option(21, "--verify-points", help="u values of each "
+    verify_points: int = typer.Option(11, "--verify-points", help="u values of each "
                                       "verification sweep (counted apart)."),
     level: bool = typer.Option(True, "--level/--no-level", help="Scale the drive along the "
                                "path so the RMS amplitude (the lift) stays constant."),
@@ -187,7 +187,7 @@ def _calibrate(s, fmt: str, params, json_out: bool):
         summary,
     )
 
-    bar, step = progress_bar(14 + 2 * params.verify_points, "calibrate")
+    bar, step = progress_bar(10 + 2 * params.verify_points, "calibrate")
     with bar:
         result = calibrate(s.bench, s.run, params, progress=step)
     summ = summary(result, params)
