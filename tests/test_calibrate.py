@@ -90,9 +90,9 @@ def test_ideal_ring_detuned_gains(tmp_path: Path) -> None:
         assert result.before["twr"][0] == pytest.approx(0.144, abs=0.01)
         assert result.before["twr"][-1] == pytest.approx(0.144, abs=0.01)
         assert check_targets(result, params) == []
-        assert result.measurements <= 40
+        assert result.measurements <= 6            # a clean bench: 6 captures suffice
         for u in (-1.0, 1.0):
-            assert true_twr(bench, handle, u, 0.05) <= 0.02
+            assert true_twr(bench, handle, u, 0.05) <= 0.01
         us = np.linspace(-1, 1, 9)
         err = [abs(true_twr(bench, handle, u, 0.05) - ideal_twr(u)) for u in us]
         assert max(err) <= 0.05
@@ -134,7 +134,8 @@ def test_dead_actuator_seen_by_its_influence(tmp_path: Path) -> None:
 
 def test_cli_calibrate_stores_and_checks(tmp_path: Path) -> None:
     bench = tmp_path / "b.toml"
-    bench.write_text(IDEAL_RING)
+    # no k-1 contamination planted, and the bench file states none: the bound needs no doublet
+    bench.write_text("[stator]\ncontamination_tolerance = 0.0\n" + IDEAL_RING)
     out = tmp_path / "runs"
     wire = tmp_path / "wire.log"
     res = run_labctl("--wire-log", str(wire), "calibrate", "--bench", str(bench), "--out",
@@ -149,16 +150,31 @@ def test_cli_calibrate_stores_and_checks(tmp_path: Path) -> None:
     assert set(data["symmetric"]) >= {"s", "c"}
     assert data["twr_at"]["-1"] <= 0.02 and data["twr_at"]["1"] <= 0.02
     assert data["max_twr_error"] <= 0.05
-    assert data["measurements"] <= 40 and data["verification_captures"] == 22
+    assert data["measurements"] <= 6 and data["verification_captures"] == 22
     assert Path(data["calibration"]).exists()
-    state = json.loads(next((out / "bench-state").glob("*.json")).read_text())
+    # estimate and bound: the bound is above the estimate, met, and says what dominates
+    assert data["targets_met"] is True and data["bound_met"] is True
+    for end in ("-1", "1"):
+        assert data["twr_at"][end] < data["twr_bound_at"][end] <= 0.05
+        assert data["bound_terms"][end]["dominant"] == "sensor gains"
+    assert len(data["twr_bound_along"]) == len(data["twr_bound_u"]) == 11
+    state_file = next((out / "bench-state").glob("*.json"))
+    state = json.loads(state_file.read_text())
     assert Path(state["entries"]["calibration"]["source"]).name == Path(data["run_file"]).name
+    assert state["entries"]["calibration"]["twr_bound_at"] == data["twr_bound_at"]
     chk = run_labctl("calibrate", "--check", "--bench", str(bench), "--out", str(out), "--json")
     assert chk.returncode == 0, chk.stderr
     report = json.loads(chk.stdout)
     assert report["drifted"] is False
     assert abs(report["drift"]["1"]["amplitude_change_pct"]) < 2
     assert report["drift"]["-1"]["twr_then"] == pytest.approx(data["twr_at"]["-1"])
+    assert report["drift"]["1"]["bound_then"] == pytest.approx(data["twr_bound_at"]["1"])
+    # a calibration stored by the previous version has no bound: "no bound", not a failure
+    del state["entries"]["calibration"]["twr_bound_at"]
+    state_file.write_text(json.dumps(state))
+    chk = run_labctl("calibrate", "--check", "--bench", str(bench), "--out", str(out))
+    assert chk.returncode == 0, chk.stderr
+    assert "no bound" in chk.stderr and "Traceback" not in chk.stderr
     # the ring's resonance moved by 10 Hz (thermal drift): the same calibration no longer holds
     moved = tmp_path / "moved.toml"
     moved.write_text(IDEAL_RING.replace("freq_offset_Hz = 0.0", "freq_offset_Hz = 10.0"))

@@ -90,6 +90,16 @@ def test_bound_brackets_and_names_its_source() -> None:
     assert twr_bound(1e-6, 0.99e-6, 1e-8, 28, Tolerances(), 11, 0.005).upper == 1.0
 
 
+def test_report_says_no_bound_for_an_older_calibration() -> None:
+    from labctl.cli.commands.report import calibrate_rows
+
+    old = {"twr_at": {"-1": 0.001, "1": 0.002}}            # results of the previous version
+    assert [v for _, v in calibrate_rows(old)] == ["0.001 / no bound", "0.002 / no bound"]
+    new = {**old, "twr_bound_at": {"-1": 0.03, "1": 0.031},
+           "bound_terms": {"-1": {"dominant": "sensor gains"}, "1": {"dominant": "noise"}}}
+    assert calibrate_rows(new)[1][1] == "0.002 / 0.031 (dominant: noise)"
+
+
 def _bench(seed: int, gain: float, c_minus: float, c_plus: float) -> str:
     # the slew limit is raised so each bench's amplitude ramps cost little emulated time
     return f"""
