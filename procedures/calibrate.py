@@ -88,6 +88,8 @@ class CalibrateParams:
     level_amplitude: bool = True
     dead_ratio: float = 0.2
     path_points: int = 101
+    #: sweep Eq. 27 before the calibration too (the command's Fig. 13; studies may skip it)
+    verify_before: bool = True
     #: windows each capture's periods are split into: the scatter is its own noise estimate
     capture_windows: int = 8
     #: stated tolerances of what the sensors cannot see (bench file: ``[sensors]
@@ -363,10 +365,12 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
 
     # 6. verification before (Eq. 27, the uncalibrated bench) and after
     uv = np.linspace(-1.0, 1.0, params.verify_points)
-    bench.fpga.load_path(ControlPath.from_calibration(
-        {"line": {"s2": EQ27.s2, "c2": EQ27.c2, "s3": EQ27.s3, "c3": EQ27.c3},
-         "amplitudes": a0}, 3, n_points=params.path_points, source="Eq. 27"))
-    before = _sweep(bench, rec, params, "verify-before", uv)
+    before: dict[str, np.ndarray] = {}
+    if params.verify_before:
+        bench.fpga.load_path(ControlPath.from_calibration(
+            {"line": {"s2": EQ27.s2, "c2": EQ27.c2, "s3": EQ27.s3, "c3": EQ27.c3},
+             "amplitudes": a0}, 3, n_points=params.path_points, source="Eq. 27"))
+        before = _sweep(bench, rec, params, "verify-before", uv)
     bench.fpga.load_path(path)
     after = _sweep(bench, rec, params, "verify-after", uv)
 

@@ -142,8 +142,8 @@ def test_bound_covers_the_truth_on_20_benches(tmp_path: Path) -> None:
             run = RunStore(tmp_path).create("calibrate", params={}, bench={},
                                             bench_id=bench.bench_id)
             params = CalibrateParams(freq_hz=OPERATING_HZ, settle_s=SETTLE_S, verify_points=3,
-                                     gain_tolerance=0.02, contamination_tolerance=0.02,
-                                     doublet=DOUBLET)
+                                     verify_before=False, gain_tolerance=0.02,
+                                     contamination_tolerance=0.02, doublet=DOUBLET)
             with run:
                 result = calibrate(bench, run, params)
             assert check_targets(result, params) == []
@@ -163,6 +163,7 @@ def test_bound_covers_the_truth_on_20_benches(tmp_path: Path) -> None:
                 assert max(r[-1] for r in rows[-2:]) <= 0.01
     table = "\n".join(f"seed {r[0]} gain {r[1]:.3f} k-1 {r[2]:+.3f} u={r[3]:>2}: estimate "
                       f"{r[4]:.4f} bound {r[5]:.4f} truth {r[6]:.4f}" for r in rows)
+    print(table)  # shown with pytest -s: the table of docs/calibration.md
     assert len(misses) <= 0.05 * len(rows), f"misses: {misses}\n{table}"
     # the planted errors are seen by the truth, not by the sensors: without the bound the
     # estimate would have been taken for the truth
