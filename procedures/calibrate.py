@@ -389,14 +389,19 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
         before=before, after=after, rms_change_pct=rms_change,
         twr_floor=0.886 * infl.sigma / max(typical, 1e-30) if math.isfinite(infl.sigma)
         else math.nan)
-    result.bounds, result.no_bound = verified_bounds(after, params)
+    fallback = (infl.sigma, 4 * (infl.captures - 3))  # the fit's residual, if no scatter
+    result.bounds, result.no_bound = verified_bounds(after, params, fallback)
     return result
 
 
-def verified_bounds(sweep: dict[str, np.ndarray], params: CalibrateParams
+def verified_bounds(sweep: dict[str, np.ndarray], params: CalibrateParams,
+                    fallback: tuple[float, int] = (math.nan, 0)
                     ) -> tuple[list[TwrBound] | None, str]:
     """Bounds of the true TWR at every capture of a verification sweep
-    (:mod:`procedures.twrbound`), or None and the reason there is none."""
+    (:mod:`procedures.twrbound`), or None and the reason there is none.
+
+    Each capture's noise is its own window scatter; a capture without one (a single window)
+    takes ``fallback``, the influence fit's residual noise (m) and its degrees of freedom."""
     o_c = contamination_coupling(params.contamination_tolerance, params.freq_hz,
                                  params.doublet)
     if not math.isfinite(o_c):
@@ -404,10 +409,17 @@ def verified_bounds(sweep: dict[str, np.ndarray], params: CalibrateParams
                "Q (run `labctl resonance`)" if params.doublet is None else
                "the stated k-1 contamination can cancel the doublet's response")
         return None, why
+    sig = np.asarray(sweep["sigma"], float)
+    dof = np.asarray(sweep["dof"], int)
+    own = np.isfinite(sig) & (dof > 0)
+    if not np.all(own):
+        if not (math.isfinite(fallback[0]) and fallback[1] > 0):
+            return None, "no noise estimate (single-window captures and no fit residual)"
+        sig = np.where(own, sig, fallback[0])
+        dof = np.where(own, dof, fallback[1])
     tol = params.tolerances()
     return [twr_bound(complex(a), complex(b), float(s), int(d), tol, params.k, o_c)
-            for a, b, s, d in zip(sweep["A_f"], sweep["A_b"], sweep["sigma"], sweep["dof"],
-                                  strict=True)], ""
+            for a, b, s, d in zip(sweep["A_f"], sweep["A_b"], sig, dof, strict=True)], ""
 
 
 def _levelled_amplitudes(infl: Influence, cline: ControlLine, v: np.ndarray, a_max: float,

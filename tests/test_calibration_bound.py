@@ -168,3 +168,22 @@ def test_bound_covers_the_truth_on_20_benches(tmp_path: Path) -> None:
     # the planted errors are seen by the truth, not by the sensors: without the bound the
     # estimate would have been taken for the truth
     assert sum(r[6] > 3 * r[4] + 0.005 for r in rows) >= 10, table
+
+
+def test_verified_bounds_fall_back_or_say_why_there_is_none() -> None:
+    from procedures.calibrate import verified_bounds
+
+    sweep = {"A_f": np.array([1e-6, 0.5e-6, 1e-9]), "A_b": np.array([1e-9, 0.5e-6, 1e-6]),
+             "sigma": np.array([2e-9, math.nan, 2e-9]), "dof": np.array([28, 0, 28])}
+    params = CalibrateParams(freq_hz=OPERATING_HZ, doublet=DOUBLET)
+    bounds, why = verified_bounds(sweep, params, (2e-9, 12))
+    assert bounds is not None and why == ""
+    assert bounds[0].upper == pytest.approx(bounds[2].upper) and bounds[1].upper == 1.0
+    # single-window captures and no residual: no noise estimate, so no bound
+    assert verified_bounds(sweep, params)[0] is None
+    # no resonance known: the k-1 term cannot be sized
+    bounds, why = verified_bounds(sweep, CalibrateParams(freq_hz=OPERATING_HZ), (2e-9, 12))
+    assert bounds is None and "labctl resonance" in why
+    # ... unless the bench file states no k-1 contamination
+    free = CalibrateParams(freq_hz=OPERATING_HZ, contamination_tolerance=0.0)
+    assert verified_bounds(sweep, free, (2e-9, 12))[0] is not None
