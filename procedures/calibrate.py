@@ -3,10 +3,11 @@ bench, put the Eq. 28 line through them, remap u, verify.
 
 Method (docs/calibration.md has the reasoning and the measured capture counts):
 
-1. **Identify** each actuator's influence on (A_f, A_b): four captures at known drives
-   (each actuator alone, then all three) give the six complex coefficients of the linear ring
-   by least squares (:mod:`procedures.influence`), and the noise level from the residual. A
-   dead actuator shows as an influence far below the others: a bench fault.
+1. **Identify** each actuator's influence on (A_f, A_b): three captures at known drives
+   (each actuator alone) give the six complex coefficients of the linear ring
+   (:mod:`procedures.influence`); each capture's own window scatter gives the noise level
+   until the fit has redundancy. A dead actuator shows as an influence far below the others:
+   a bench fault.
 2. **Predict** the travelling-wave points from the coefficients (closed-form triangle: the
    three drive phasors close a triangle that cancels the unwanted wave) and take the strong
    one of each direction.
@@ -15,13 +16,16 @@ Method (docs/calibration.md has the reasoning and the measured capture counts):
    with every new capture, until the sensor TWR is below ``refine_twr`` or the noise floor.
 4. **Line**: phi2 = (s2 u + c2) pi, phi3 = (-s3 u + c3) pi through the two points, the
    representative on the torus that keeps the ring's RMS amplitude largest (never across the
-   weak all-in-phase corner). Three captures along it join the influence fit.
+   weak all-in-phase corner). One capture in its middle joins the influence fit.
 5. **Remap** u so that the predicted SWR^-1 (and with it TWR) along the line follows the ideal
    curve of Fig. 7a, and optionally level the drive amplitude so the RMS amplitude (and the
    levitation) stays constant along the path. The result is a control-path table loaded into
    the FPGA.
 6. **Verify**: sweep u in [-1, 1] through the FPGA's control path, before (Eq. 27) and after
    (the calibration), counting those captures apart.
+7. **Bound**: at every verified u an upper bound of the *true* TWR at the stated confidence
+   (:mod:`procedures.twrbound`): the capture's noise plus what three sensors cannot see,
+   sensor gain error and k-1 contamination, at the bench file's stated tolerances.
 """
 
 from __future__ import annotations
