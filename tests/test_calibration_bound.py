@@ -38,7 +38,9 @@ from .test_calibrate import emulated
 #: measured once and reused, because a resonance run per seed would cost 11-17 s each.
 DOUBLET = ((28025.06, 700.3), (28045.08, 697.3))
 OPERATING_HZ = 28035.07
-SETTLE_S = 5 * 7.95e-3
+#: 6 time constants: with the raised slew limit below, the envelope's lag behind a ramp
+#: (tau x slew, 16 % of the change) must decay to well below the TWR resolved (e^-6 of it)
+SETTLE_S = 6 * 7.95e-3
 
 
 def test_gain_term_covers_sampled_sensor_gains() -> None:
@@ -101,10 +103,11 @@ def test_report_says_no_bound_for_an_older_calibration() -> None:
 
 
 def _bench(seed: int, gain: float, c_minus: float, c_plus: float) -> str:
-    # the slew limit is raised so each bench's amplitude ramps cost little emulated time
+    # the slew limit is raised (default 5/s) so each bench's amplitude ramps cost little
+    # emulated time; at 50/s the envelope's lag left 0.3 % after 5 time constants
     return f"""
 [limits]
-max_slew_per_s = 50.0
+max_slew_per_s = 20.0
 [emulator]
 seed = {seed}
 [emulator.actuators]
