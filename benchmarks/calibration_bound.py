@@ -41,9 +41,8 @@ GROUPS = [
 
 
 def bench_text(seed: int, gain: float, cont: tuple[float, float]) -> str:
+    # the bench file's default slew limit (5/s): the ring follows the ramps quasi-statically
     return f"""
-[limits]
-max_slew_per_s = 50.0
 [emulator]
 seed = {seed}
 [emulator.actuators]
