@@ -3,10 +3,11 @@ bench, put the Eq. 28 line through them, remap u, verify.
 
 Method (docs/calibration.md has the reasoning and the measured capture counts):
 
-1. **Identify** each actuator's influence on (A_f, A_b): four captures at known drives
-   (each actuator alone, then all three) give the six complex coefficients of the linear ring
-   by least squares (:mod:`procedures.influence`), and the noise level from the residual. A
-   dead actuator shows as an influence far below the others: a bench fault.
+1. **Identify** each actuator's influence on (A_f, A_b): three captures at known drives
+   (each actuator alone) give the six complex coefficients of the linear ring
+   (:mod:`procedures.influence`); each capture's own window scatter gives the noise level
+   until the fit has redundancy. A dead actuator shows as an influence far below the others:
+   a bench fault.
 2. **Predict** the travelling-wave points from the coefficients (closed-form triangle: the
    three drive phasors close a triangle that cancels the unwanted wave) and take the strong
    one of each direction.
@@ -15,13 +16,16 @@ Method (docs/calibration.md has the reasoning and the measured capture counts):
    with every new capture, until the sensor TWR is below ``refine_twr`` or the noise floor.
 4. **Line**: phi2 = (s2 u + c2) pi, phi3 = (-s3 u + c3) pi through the two points, the
    representative on the torus that keeps the ring's RMS amplitude largest (never across the
-   weak all-in-phase corner). Three captures along it join the influence fit.
+   weak all-in-phase corner). One capture in its middle joins the influence fit.
 5. **Remap** u so that the predicted SWR^-1 (and with it TWR) along the line follows the ideal
    curve of Fig. 7a, and optionally level the drive amplitude so the RMS amplitude (and the
    levitation) stays constant along the path. The result is a control-path table loaded into
    the FPGA.
 6. **Verify**: sweep u in [-1, 1] through the FPGA's control path, before (Eq. 27) and after
    (the calibration), counting those captures apart.
+7. **Bound**: at every verified u an upper bound of the *true* TWR at the stated confidence
+   (:mod:`procedures.twrbound`): the capture's noise plus what three sensors cannot see,
+   sensor gain error and k-1 contamination, at the bench file's stated tolerances.
 """
 
 from __future__ import annotations
@@ -58,6 +62,7 @@ from procedures.influence import (
     remap,
     symmetric_fit,
 )
+from procedures.twrbound import Tolerances, TwrBound, contamination_coupling, twr_bound
 
 if TYPE_CHECKING:  # pragma: no cover
     from numpy.typing import ArrayLike
@@ -80,13 +85,29 @@ class CalibrateParams:
     n_periods: int = MAX_PERIODS
     refine_twr: float = 0.004
     max_newton: int = 4
-    line_checks: int = 3
-    verify_points: int = 21
+    line_checks: int = 1
+    verify_points: int = 11
     target_twr_ends: float = 0.02
     target_twr_error: float = 0.05
     level_amplitude: bool = True
     dead_ratio: float = 0.2
     path_points: int = 101
+    #: sweep Eq. 27 before the calibration too (the command's Fig. 13; studies may skip it)
+    verify_before: bool = True
+    #: windows each capture's periods are split into: the scatter is its own noise estimate
+    capture_windows: int = 8
+    #: stated tolerances of what the sensors cannot see (bench file: ``[sensors]
+    #: gain_tolerance``, ``[stator] contamination_tolerance``), rms, 1
+    gain_tolerance: float = 0.01
+    contamination_tolerance: float = 0.01
+    confidence: float = 0.99
+    target_twr_bound: float = 0.05
+    #: the working doublet ((f1 Hz, Q1), (f2 Hz, Q2)) from ``labctl resonance``: the k-1
+    #: term of the bound needs it (None: no bound unless contamination_tolerance is 0)
+    doublet: tuple[tuple[float, float], tuple[float, float]] | None = None
+
+    def tolerances(self) -> Tolerances:
+        return Tolerances(self.gain_tolerance, self.contamination_tolerance, self.confidence)
 
     def validate(self, max_drive: float) -> None:
         if not 0 < self.drive <= max_drive:
@@ -99,6 +120,13 @@ class CalibrateParams:
             raise InputError(f"settle time {self.settle_s!r} s must be >= 0")
         if self.verify_points < 3:
             raise InputError(f"--verify-points {self.verify_points}: need at least 3")
+        if self.capture_windows < 1 or self.n_periods % self.capture_windows:
+            raise InputError(f"{self.n_periods} periods do not split into "
+                             f"{self.capture_windows} windows")
+        if not 0 < self.confidence < 1:
+            raise InputError(f"confidence {self.confidence!r} must be in (0, 1)")
+        if not self.target_twr_bound > 0:
+            raise InputError(f"--target-bound {self.target_twr_bound!r} must be > 0")
 
 
 @dataclass
@@ -119,6 +147,9 @@ class CalibrationResult:
     after: dict[str, np.ndarray] = field(default_factory=dict)
     rms_change_pct: float = math.nan
     twr_floor: float = math.nan
+    #: bounds of the true TWR at every verified u (None: no bound, see ``no_bound``)
+    bounds: list[TwrBound] | None = None
+    no_bound: str = ""
 
     def twr_at(self) -> dict[str, float]:
         u, t = self.after["u"], self.after["twr"]
@@ -126,6 +157,38 @@ class CalibrationResult:
 
     def max_twr_error(self) -> float:
         return float(np.max(np.abs(self.after["twr"] - ideal_twr(self.after["u"]))))
+
+    def twr_bound_at(self) -> dict[str, float] | None:
+        """Upper bounds of the true TWR at u = -1 and +1 (None: no bound)."""
+        if self.bounds is None:
+            return None
+        u = self.after["u"]
+        return {"-1": self.bounds[int(np.argmin(u))].upper,
+                "1": self.bounds[int(np.argmax(u))].upper}
+
+    def twr_bound_along(self) -> list[float] | None:
+        """Upper bounds of the true TWR at every verified u (``after["u"]``)."""
+        return None if self.bounds is None else [b.upper for b in self.bounds]
+
+    def bound_terms(self) -> dict[str, dict[str, Any]] | None:
+        """Per end: each source's contribution to the bound (1) and the dominant one."""
+        if self.bounds is None:
+            return None
+        u = self.after["u"]
+        out = {}
+        for end, i in (("-1", int(np.argmin(u))), ("1", int(np.argmax(u)))):
+            b = self.bounds[i]
+            out[end] = {"noise": b.noise, "sensor_gains": b.gain,
+                        "contamination": b.contamination, "dominant": b.dominant}
+        return out
+
+    def twr_error_bound(self) -> float | None:
+        """Upper bound of max |TWR_true(u) - TWR_ideal(u)| over the verified u."""
+        if self.bounds is None:
+            return None
+        ideal = ideal_twr(self.after["u"])
+        return float(max(max(b.upper - t, t - b.lower)
+                         for b, t in zip(self.bounds, ideal, strict=True)))
 
     def calibration_entry(self) -> dict[str, Any]:
         """What the bench state keeps and the FPGA's control path is built from."""
@@ -166,18 +229,31 @@ class _Recorder:
 
 def _sweep(bench: Bench, rec: _Recorder, params: CalibrateParams, stage: str,
            u_values: np.ndarray) -> dict[str, np.ndarray]:
-    twr, swr, rms, af, ab = [], [], [], [], []
+    twr, swr, rms, af, ab, sig, dof = [], [], [], [], [], [], []
     for u in u_values:
         bench.fpga.ramp_to_u(float(u))
         cap = rec.add(stage, capture_current(bench, params.k, settle_s=params.settle_s,
-                                             n_periods=params.n_periods), u=float(u))
+                                             n_periods=params.n_periods,
+                                             windows=params.capture_windows), u=float(u))
+        sig.append(cap.sigma)
+        dof.append(cap.dof)
         twr.append(cap.twr)
         swr.append(cap.swr_inv)
         rms.append(cap.rms)
         af.append(cap.A_f)
         ab.append(cap.A_b)
     return {"u": np.asarray(u_values, float), "twr": np.asarray(twr), "swr_inv": np.asarray(swr),
-            "rms": np.asarray(rms), "A_f": np.asarray(af), "A_b": np.asarray(ab)}
+            "rms": np.asarray(rms), "A_f": np.asarray(af), "A_b": np.asarray(ab),
+            "sigma": np.asarray(sig), "dof": np.asarray(dof, int)}
+
+
+def _noise(infl: Influence, scatter: list[float]) -> float:
+    """Noise of one wave amplitude (m): the fit's residual once it has redundancy, else the
+    captures' own window scatter (rms over the captures so far)."""
+    if math.isfinite(infl.sigma):
+        return infl.sigma
+    own = [s for s in scatter if math.isfinite(s)]
+    return math.sqrt(sum(s * s for s in own) / len(own)) if own else math.nan
 
 
 def _check_channels(infl: Influence, ratio: float) -> None:
@@ -213,18 +289,22 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
     bench.fpga.frequency_hz = params.freq_hz
     energise(bench)
 
-    # 1. identification: each actuator alone, then all together (redundancy -> noise level)
+    # 1. identification: each actuator alone. Three captures determine the six coefficients;
+    # the noise level comes from each capture's own window scatter, so no redundant capture
+    # is needed for it (the later captures join the fit and give the residual as well)
     drives: list[tuple[ArrayLike, ArrayLike]] = [
-        ((a0, 0, 0), (0, 0, 0)), ((0, a0, 0), (0, 0, 0)), ((0, 0, a0), (0, 0, 0)),
-        ((a0, a0, a0), (0, 2 * math.pi / 3, 4 * math.pi / 3))]
+        ((a0, 0, 0), (0, 0, 0)), ((0, a0, 0), (0, 0, 0)), ((0, 0, a0), (0, 0, 0))]
+    scatter: list[float] = []
     D, Af, Ab = [], [], []
     for amps, ph in drives:
         cap = rec.add("identify", capture_waves(bench, params.k, amps, ph,
                                                 settle_s=params.settle_s,
-                                                n_periods=params.n_periods), amps, ph)
+                                                n_periods=params.n_periods,
+                                                windows=params.capture_windows), amps, ph)
         D.append(drive_vector(amps, ph))
         Af.append(cap.A_f)
         Ab.append(cap.A_b)
+        scatter.append(cap.sigma)
     infl = fit_influence(np.array(D), np.array(Af), np.array(Ab))
     _check_channels(infl, params.dead_ratio)
 
@@ -238,19 +318,23 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
         for it in range(params.max_newton + 1):
             cap_ = rec.add(stage, capture_waves(bench, params.k, pt.amplitudes, pt.phases,
                                                 settle_s=params.settle_s,
-                                                n_periods=params.n_periods),
+                                                n_periods=params.n_periods,
+                                                windows=params.capture_windows),
                            pt.amplitudes, pt.phases)
             D.append(pt.drive)
             Af.append(cap_.A_f)
             Ab.append(cap_.A_b)
             infl = fit_influence(np.array(D), np.array(Af), np.array(Ab))
-            floor = 2.0 * infl.sigma / max(abs(cap_.A_f), abs(cap_.A_b)) \
-                if math.isfinite(infl.sigma) else 0.0
+            scatter.append(cap_.sigma)
+            noise = _noise(infl, scatter)
+            floor = 2.0 * noise / max(abs(cap_.A_f), abs(cap_.A_b)) \
+                if math.isfinite(noise) else 0.0
             if cap_.twr <= max(params.refine_twr, floor) or it == params.max_newton:
                 break
             pt = correct_point(infl, pt, cap_.A_b if d > 0 else cap_.A_f, a_cap)
         refined[d] = pt
-        sig = point_sigma(infl, pt, infl.sigma if math.isfinite(infl.sigma) else 0.0)
+        noise = _noise(infl, scatter)
+        sig = point_sigma(infl, pt, noise if math.isfinite(noise) else 0.0)
         points["+1" if d > 0 else "-1"] = {
             "phi2": pt.phases[1], "phi3": pt.phases[2], "a1": pt.amplitudes[0],
             "a2": pt.amplitudes[1], "a3": pt.amplitudes[2], "phi2_sigma": sig["phi2"],
@@ -260,12 +344,14 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
     # 4. the line, checked along the way (the captures join the fit)
     cline = line_through(refined[1], refined[-1], infl)
     checks: np.ndarray | list[float] = \
-        np.linspace(-0.5, 0.5, params.line_checks) if params.line_checks else []
+        np.linspace(-0.5, 0.5, params.line_checks) if params.line_checks > 1 else \
+        np.zeros(params.line_checks)  # one check: the middle of the line (standing wave)
     for v in checks:
         amps, phs = cline.drive(np.array([v]))
         cap_ = rec.add("line", capture_waves(bench, params.k, amps[0], phs[0],
                                              settle_s=params.settle_s,
-                                             n_periods=params.n_periods), amps[0], phs[0])
+                                             n_periods=params.n_periods,
+                                             windows=params.capture_windows), amps[0], phs[0])
         D.append(drive_vector(amps[0], phs[0]))
         Af.append(cap_.A_f)
         Ab.append(cap_.A_b)
@@ -283,10 +369,12 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
 
     # 6. verification before (Eq. 27, the uncalibrated bench) and after
     uv = np.linspace(-1.0, 1.0, params.verify_points)
-    bench.fpga.load_path(ControlPath.from_calibration(
-        {"line": {"s2": EQ27.s2, "c2": EQ27.c2, "s3": EQ27.s3, "c3": EQ27.c3},
-         "amplitudes": a0}, 3, n_points=params.path_points, source="Eq. 27"))
-    before = _sweep(bench, rec, params, "verify-before", uv)
+    before: dict[str, np.ndarray] = {}
+    if params.verify_before:
+        bench.fpga.load_path(ControlPath.from_calibration(
+            {"line": {"s2": EQ27.s2, "c2": EQ27.c2, "s3": EQ27.s3, "c3": EQ27.c3},
+             "amplitudes": a0}, 3, n_points=params.path_points, source="Eq. 27"))
+        before = _sweep(bench, rec, params, "verify-before", uv)
     bench.fpga.load_path(path)
     after = _sweep(bench, rec, params, "verify-after", uv)
 
@@ -305,7 +393,37 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
         before=before, after=after, rms_change_pct=rms_change,
         twr_floor=0.886 * infl.sigma / max(typical, 1e-30) if math.isfinite(infl.sigma)
         else math.nan)
+    fallback = (infl.sigma, 4 * (infl.captures - 3))  # the fit's residual, if no scatter
+    result.bounds, result.no_bound = verified_bounds(after, params, fallback)
     return result
+
+
+def verified_bounds(sweep: dict[str, np.ndarray], params: CalibrateParams,
+                    fallback: tuple[float, int] = (math.nan, 0)
+                    ) -> tuple[list[TwrBound] | None, str]:
+    """Bounds of the true TWR at every capture of a verification sweep
+    (:mod:`procedures.twrbound`), or None and the reason there is none.
+
+    Each capture's noise is its own window scatter; a capture without one (a single window)
+    takes ``fallback``, the influence fit's residual noise (m) and its degrees of freedom."""
+    o_c = contamination_coupling(params.contamination_tolerance, params.freq_hz,
+                                 params.doublet)
+    if not math.isfinite(o_c):
+        why = ("no resonance is known, and the k-1 term needs the doublet's frequencies and "
+               "Q (run `labctl resonance`)" if params.doublet is None else
+               "the stated k-1 contamination can cancel the doublet's response")
+        return None, why
+    sig = np.asarray(sweep["sigma"], float)
+    dof = np.asarray(sweep["dof"], int)
+    own = np.isfinite(sig) & (dof > 0)
+    if not np.all(own):
+        if not (math.isfinite(fallback[0]) and fallback[1] > 0):
+            return None, "no noise estimate (single-window captures and no fit residual)"
+        sig = np.where(own, sig, fallback[0])
+        dof = np.where(own, dof, fallback[1])
+    tol = params.tolerances()
+    return [twr_bound(complex(a), complex(b), float(s), int(d), tol, params.k, o_c)
+            for a, b, s, d in zip(sweep["A_f"], sweep["A_b"], sig, dof, strict=True)], ""
 
 
 def _levelled_amplitudes(infl: Influence, cline: ControlLine, v: np.ndarray, a_max: float,
@@ -324,7 +442,7 @@ def _levelled_amplitudes(infl: Influence, cline: ControlLine, v: np.ndarray, a_m
     return amps * scale[:, None], float(100 * (final.max() - final.min()) / final.max())
 
 
-def summary(result: CalibrationResult) -> dict[str, Any]:
+def summary(result: CalibrationResult, params: CalibrateParams) -> dict[str, Any]:
     """The JSON summary of a calibration (radians; line coefficients in units of pi)."""
     ln = result.line
     return {
@@ -339,6 +457,15 @@ def summary(result: CalibrationResult) -> dict[str, Any]:
                           "1": float(result.before["twr"][-1])},
         "rms_change_pct": result.rms_change_pct,
         "twr_noise_floor": result.twr_floor,
+        "twr_bound_at": result.twr_bound_at(),
+        "twr_bound_along": result.twr_bound_along(),
+        "twr_bound_u": result.after["u"].tolist(),
+        "twr_error_bound": result.twr_error_bound(),
+        "bound_terms": result.bound_terms(),
+        "bound": {"confidence": params.confidence, "gain_tolerance": params.gain_tolerance,
+                  "contamination_tolerance": params.contamination_tolerance,
+                  "target_twr_bound": params.target_twr_bound,
+                  "why_none": result.no_bound or None},
         "measurements": result.measurements,
         "verification_captures": result.verification_captures,
         "influence": {"forward": result.influence.bf, "backward": result.influence.bb,
@@ -360,10 +487,23 @@ def check_targets(result: CalibrationResult, params: CalibrateParams) -> list[st
 
 
 
+def check_bound(result: CalibrationResult, params: CalibrateParams) -> list[str] | None:
+    """The bounds over ``target_twr_bound`` (empty: met; None: there is no bound)."""
+    at = result.twr_bound_at()
+    if at is None:
+        return None
+    terms = result.bound_terms() or {}
+    return [f"the {params.confidence:.0%} bound of the true TWR at u = {end} is {b:.4f} "
+            f"(target <= {params.target_twr_bound}; dominated by "
+            f"{terms.get(end, {}).get('dominant', '?')})"
+            for end, b in at.items() if not b <= params.target_twr_bound]
+
+
 def stored_entry(result: CalibrationResult, params: CalibrateParams) -> dict[str, Any]:
     """The bench state's ``calibration`` entry: the control path, its drive, and what
     ``labctl calibrate --check`` compares against (TWR and RMS amplitude, m, at u = +-1)."""
     after = result.after
     ends = {"-1": float(after["rms"][0]), "1": float(after["rms"][-1])}
     return {**result.calibration_entry(), "freq_hz": params.freq_hz,
-            "settle_s": params.settle_s, "twr_at": result.twr_at(), "rms_at_m": ends}
+            "settle_s": params.settle_s, "twr_at": result.twr_at(), "rms_at_m": ends,
+            "twr_bound_at": result.twr_bound_at()}

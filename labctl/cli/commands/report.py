@@ -208,6 +208,11 @@ def _number_rows(rec) -> list[dict]:
 def run_section(rec) -> dict:
     """What the page shows of one run: title, table rows, figures (PNG paths)."""
     numbers = _number_rows(rec)
+    if rec.procedure == "calibrate":
+        # the estimate and the bound of the truth side by side (a text row: the bound is
+        # the uncertainty statement, not a +- of the estimate)
+        numbers += [{"key": "twr_bound_at", "label": label, "value": value, "sigma": None,
+                     "units": ""} for label, value in calibrate_rows(rec.results)]
     rows = [(n["key"], n["value"]) for n in numbers]
     from labctl.core.paths import inside
 
@@ -270,6 +275,23 @@ def mixed_warnings(recs: list) -> list[str]:
                    + "; ".join(f"{', '.join(names)}" for names in confs.values())
                    + " (compare them with `labctl runs show`)")
     return out
+
+
+def calibrate_rows(results: dict) -> list[tuple[str, str]]:
+    """A calibration's TWR at u = +-1: estimate and bound of the truth side by side, and the
+    bound's dominant source; "no bound" for calibrations stored before bounds existed."""
+    rows = []
+    bound = results.get("twr_bound_at")
+    terms = results.get("bound_terms") or {}
+    for end in ("-1", "1"):
+        est = _lookup(results, f"twr_at.{end}")
+        if bound is None or bound.get(end) is None:
+            why = _lookup(results, "bound.why_none")
+            b = "no bound" + (f" ({why})" if why else "")
+        else:
+            b = f"{_value(bound[end])} (dominant: {terms.get(end, {}).get('dominant', '?')})"
+        rows.append((f"TWR at u = {end}: estimate / bound", f"{_value(est)} / {b}"))
+    return rows
 
 
 def _png_data(path: Path) -> tuple[str, str] | None:
