@@ -25,6 +25,7 @@ from procedures.closedloop import (
     lasting_position,
     release,
     run_closed,
+    wait_still,
     worst_error,
 )
 
@@ -37,6 +38,8 @@ MODES = ("to", "absolute", "by")
 HOLD_CHUNK_S = 60.0
 #: the loop ends after resting this long at the target (protocol 1.1)
 SETTLE_S = 0.3
+#: before letting go of a held loop: the count still this long (s), waited at most so long
+HELD_STILL_S, HELD_TIMEOUT_S = 1.0, 8.0
 
 
 def plan_target(current_rad: float, value_rad: float, mode: str) -> float:
@@ -139,6 +142,12 @@ def move(bench: Bench, run: RunSink, loop: dict[str, Any], params: MoveParams,
         t_off += float(log.t_s[-1] - log.t_s[0])
         if not params.hold:
             break
+    if end.how == "hold" and not params.hold and t_off < params.timeout_s - 0.05:
+        # the loop ended SETTLE_S after the rotor came to rest (not at --timeout, which
+        # must stay a limit), and the disk may still ring on its hub (seconds on a lightly
+        # damped hub); landing would freeze what is left of that ringing, so the device
+        # keeps the loop closed until the count stands still
+        wait_still(bench, still_s=HELD_STILL_S, timeout_s=HELD_TIMEOUT_S)
     release(bench)
     final = lasting_position(bench)
     return MoveResult(start, target, counts_of(target, cpr), int(log.counts[-1]), t_off,
