@@ -9,7 +9,7 @@ and read again after the command has ended and the rotor has stopped. Not part o
 Usage::
 
     .venv/bin/python benchmarks/closed_loop_truth.py [--reps 3] [--benches builtin,A,B]
-        [--steps "10;90;180;90,-45"] [--hold 12] [--jsonl FILE]
+        [--steps "10;90;180;90,-45"] [--hold 15] [--jsonl FILE]
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--benches", default="builtin,A,B")
     ap.add_argument("--steps", default="10;90;180;90,-45")
-    ap.add_argument("--hold", type=float, default=12.0)
+    ap.add_argument("--hold", type=float, default=15.0)
     ap.add_argument("--jsonl", type=Path)
     a = ap.parse_args()
     rows: list[dict] = []
