@@ -198,39 +198,61 @@ def ring_draw(rng: np.random.Generator, n: int) -> np.ndarray:
     return rng.standard_normal(n)
 
 
+#: film tables are built at drive-frequency nodes this far apart (relative) and blended
+#: linearly in between: the gap and torque are smooth in frequency (through the squeeze
+#: number), so the blend's error is second order: levitated, < 1e-4 relative in the gap and
+#: < 5e-4 in torque (tests/test_plant.py)
+FILM_NODE_STEP = 0.01
+
+
 class FilmTable:
     """Quasi-static gap and film torque as functions of the wave's squared amplitudes.
 
-    Built from :func:`sim.film.film_forces` (so a replacement of that function changes the
-    plant) on a grid of ``P = |A_f|^2 + |A_b|^2`` (log-spaced) and gaps, for one drive
-    frequency: for each P the equilibrium gap ``F_L(h, P) = m g`` (or touch-down), the
+    Built (:meth:`build`) from :func:`sim.film.film_forces` (so a replacement of that function
+    changes the plant) on a grid of ``P = |A_f|^2 + |A_b|^2`` (log-spaced) and gaps, for one
+    drive frequency: for each P the equilibrium gap ``F_L(h, P) = m g`` (or touch-down), the
     torque per unit ``D = |A_f|^2 - |A_b|^2`` there, and the contact normal force.
     Forward and backward waves are assumed to add in the torque as ``D/P`` times the
     pure-forward torque at the same P: exact for the second-order surrogate and for pure
-    travelling waves of either direction.
+    travelling waves of either direction. :func:`film_table_at` gives the table at any
+    frequency, blended from cached node tables.
     """
 
     N_P = 481
     LOG_P_MIN = math.log(1e-20)      # A_rms = 0.01 nm
     LOG_P_MAX = math.log(1e-8)       # A_rms = 100 um
 
-    def __init__(self, prm: PlantParams, freq_hz: float) -> None:
+    def __init__(self, freq_hz: float, gap: np.ndarray, torque_per_p: np.ndarray,
+                 contact: np.ndarray, r_eff: float) -> None:
+        self.freq = float(freq_hz)
+        self.logp = np.linspace(self.LOG_P_MIN, self.LOG_P_MAX, self.N_P)
+        self.dlogp = float(self.logp[1] - self.logp[0])
+        self._arrays = (np.asarray(gap, float), np.asarray(torque_per_p, float),
+                        np.asarray(contact, float))
+        # lists: the plant's per-step lookup indexes them (faster than NumPy scalars)
+        self.gap = self._arrays[0].tolist()
+        self.torque_per_p = self._arrays[1].tolist()   # torque = this * D
+        self.contact = self._arrays[2].tolist()        # contact friction torque, N m
+        self.r_eff = r_eff
+
+    @classmethod
+    def build(cls, prm: PlantParams, freq_hz: float) -> FilmTable:
+        """Solve the gap equilibrium on the P grid at ``freq_hz`` (~0.1 s)."""
         from sim.film import film_forces
 
-        self.freq = float(freq_hz)
-        logp = np.linspace(self.LOG_P_MIN, self.LOG_P_MAX, self.N_P)
+        logp = np.linspace(cls.LOG_P_MIN, cls.LOG_P_MAX, cls.N_P)
         amp = np.exp(logp / 2.0)
         gaps = np.geomspace(prm.touchdown_gap, 5e-3, 260)
         lift, torque = film_forces(amp[:, None], 0.0, gaps[None, :], prm.stator,
-                                   freq_hz=self.freq, mu=prm.mu_air, p_a=prm.p_a)
+                                   freq_hz=float(freq_hz), mu=prm.mu_air, p_a=prm.p_a)
         lift = np.asarray(lift, float)
         torque = np.asarray(torque, float)
         weight = prm.mass * G_ACCEL
         above = lift >= weight          # (P, h): lift enough at this gap (lift falls with h)
-        h_eq = np.empty(self.N_P)
-        t_eq = np.empty(self.N_P)
-        normal = np.zeros(self.N_P)
-        for i in range(self.N_P):
+        h_eq = np.empty(cls.N_P)
+        t_eq = np.empty(cls.N_P)
+        normal = np.zeros(cls.N_P)
+        for i in range(cls.N_P):
             row = above[i]
             if not row[0]:                        # touch-down: not enough lift even at contact
                 h_eq[i] = gaps[0]
@@ -246,13 +268,15 @@ class FilmTable:
             w = (math.log(weight) - l0) / (l1 - l0)
             h_eq[i] = math.exp((1 - w) * math.log(gaps[j - 1]) + w * math.log(gaps[j]))
             t_eq[i] = (1 - w) * torque[i, j - 1] + w * torque[i, j]
-        self.logp = logp
-        self.dlogp = float(logp[1] - logp[0])
-        self.gap = h_eq.tolist()
-        self.torque_per_p = (t_eq / np.exp(logp)).tolist()   # torque = this * D
         r_eff = 2.0 / 3.0 * (prm.r_out ** 3 - prm.r_in ** 3) / (prm.r_out ** 2 - prm.r_in ** 2)
-        self.contact = (prm.contact_mu * r_eff * normal).tolist()  # friction torque, N m
-        self.r_eff = r_eff
+        return cls(freq_hz, h_eq, t_eq / np.exp(logp), prm.contact_mu * r_eff * normal, r_eff)
+
+    @classmethod
+    def blend(cls, a: FilmTable, b: FilmTable, freq_hz: float) -> FilmTable:
+        """Linear interpolation in frequency between the tables ``a`` and ``b``."""
+        w = (freq_hz - a.freq) / (b.freq - a.freq) if b.freq != a.freq else 0.0
+        g, t, c = ((1.0 - w) * x + w * y for x, y in zip(a._arrays, b._arrays, strict=True))
+        return cls(freq_hz, g, t, c, a.r_eff)
 
     def lookup(self, p: float) -> tuple[float, float, float]:
         """``(gap_m, torque per unit D (N m / m^2), contact friction torque N m)`` at P."""
@@ -266,6 +290,40 @@ class FilmTable:
         g, t, c = self.gap, self.torque_per_p, self.contact
         return (g[i] + w * (g[i + 1] - g[i]), t[i] + w * (t[i + 1] - t[i]),
                 c[i] + w * (c[i + 1] - c[i]))
+
+
+#: node tables, shared by every plant of this process with the same film-relevant
+#: parameters (tests and benchmarks build many plants of one bench)
+_NODE_TABLES: dict[tuple, FilmTable] = {}
+
+
+def _film_key(prm: PlantParams) -> tuple:
+    st = prm.stator
+    return (prm.touchdown_gap, prm.mass, prm.mu_air, prm.p_a, prm.contact_mu, prm.r_in,
+            prm.r_out, prm.nominal_freq, tuple(sorted((k, repr(v)) for k, v in st.items())))
+
+
+def film_table_at(prm: PlantParams, freq_hz: float) -> FilmTable:
+    """The film table at ``freq_hz``: a blend of the node tables bracketing it (nodes at
+    ``nominal_freq (1 + FILM_NODE_STEP)^n``, each built once per process)."""
+    step = math.log1p(FILM_NODE_STEP)
+    x = math.log(freq_hz / prm.nominal_freq) / step
+    n = math.floor(x)
+    key = _film_key(prm)
+    nodes = []
+    for m in (n, n + 1):
+        f = prm.nominal_freq * math.exp(m * step)
+        if m == 0:
+            f = prm.nominal_freq
+        node = _NODE_TABLES.get((key, m))
+        if node is None:
+            if len(_NODE_TABLES) > 256:
+                _NODE_TABLES.clear()
+            node = _NODE_TABLES[(key, m)] = FilmTable.build(prm, f)
+        nodes.append(node)
+    if x == n:
+        return nodes[0]
+    return FilmTable.blend(nodes[0], nodes[1], freq_hz)
 
 
 class Plant:
@@ -324,8 +382,8 @@ class Plant:
         """Drive frequency (phase-continuous: the envelopes carry over), Hz."""
         self.freq = float(freq_hz)
         self._coef_key = None
-        if self._film is None or abs(self._film.freq - self.freq) > 1e-3 * self.freq:
-            self._film = FilmTable(self.prm, self.freq)
+        if self.freq > 0 and (self._film is None or self._film.freq != self.freq):
+            self._film = film_table_at(self.prm, self.freq)
 
     def modal_forces(self, inputs: Any) -> np.ndarray:
         """Modal forces (7 complex: modes 1, 2, uniform, k-1 c/s, k+1 c/s) of actuator
@@ -378,7 +436,7 @@ class Plant:
         if self._film is None:
             self.gap, self.torque, self.contact_torque = self.prm.touchdown_gap, 0.0, 0.0
             if p > 0:
-                self._film = FilmTable(self.prm, self.freq or self.prm.nominal_freq)
+                self._film = film_table_at(self.prm, self.freq or self.prm.nominal_freq)
             else:
                 # no wave at all: resting on the stator with the full weight
                 r_eff = 2.0 / 3.0 * (self.prm.r_out ** 3 - self.prm.r_in ** 3) / (

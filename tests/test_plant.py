@@ -356,3 +356,43 @@ def test_ring_drift_moves_the_modal_frequencies() -> None:
     p.advance(4.0)
     f1, f2 = p.truth()["modal_freqs_hz"]
     assert f1 == pytest.approx(p.prm.f1 + 2.0) and f2 == pytest.approx(p.prm.f2 + 2.0)
+
+
+@pytest.mark.parametrize("freq", [27_713.0, 28_000.0, 28_131.0, 28_455.5])
+def test_film_table_blended_in_frequency_matches_an_exact_build(freq) -> None:
+    """The plant's film table at any frequency is blended from node tables 1 % apart; it
+    must agree with a table solved at that very frequency (levitated: gap < 1e-4, torque and
+    contact < 5e-4 relative) where the table
+    is smooth, and within the table's own step in P at the lift-off kink (which moves with
+    frequency by less than one P step). Touched down, the film model itself steps by ~0.3 %
+    in torque where the drive frequency crosses the solver table's (its lowest gap leaves
+    the table and the surrogate takes over): there the blend may spread that step, 2e-3."""
+    from sim.plant import FilmTable, film_table_at
+
+    prm = plant().prm
+    blended = film_table_at(prm, freq)
+    exact = FilmTable.build(prm, freq)
+    gap_e = np.asarray(exact.gap)
+    down = gap_e <= prm.touchdown_gap * (1 + 1e-9)
+    kink = np.flatnonzero(np.diff(down.astype(int)))
+    smooth = np.ones(gap_e.size, bool)
+    for i in kink:
+        smooth[max(0, i - 3):i + 5] = False
+    assert kink.size == 1 and smooth.sum() > 400
+    for name in ("gap", "torque_per_p", "contact"):
+        b, e = np.asarray(getattr(blended, name)), np.asarray(getattr(exact, name))
+        scale = np.maximum(np.abs(e), 1e-9 * np.max(np.abs(e)))
+        up = smooth & ~down
+        assert np.max(np.abs(b - e)[up] / scale[up]) < (1e-4 if name == "gap" else 5e-4), name
+        assert np.max(np.abs(b - e)[smooth & down] / scale[smooth & down]) < 2e-3, name
+        step = np.abs(np.diff(e))
+        near = ~smooth
+        local = np.maximum(np.r_[step, 0], np.r_[0, step])[near]
+        assert np.all(np.abs(b - e)[near] <= local + 2e-3 * scale[near]), name
+    # a blend is not a copy of a node: off a node the node's gap is much further off
+    x = math.log(freq / prm.nominal_freq) / math.log1p(0.01)
+    if abs(x - round(x)) > 0.1:
+        node = FilmTable.build(prm, prm.nominal_freq * 1.01 ** math.floor(x))
+        err_b = np.max(np.abs(np.asarray(blended.gap) / gap_e - 1)[smooth])
+        err_n = np.max(np.abs(np.asarray(node.gap) / gap_e - 1)[smooth])
+        assert err_n > 10 * err_b
