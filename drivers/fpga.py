@@ -53,6 +53,9 @@ DEFAULT_PATH_POINTS = 201
 #: operations of at most this length, so a host that dies leaves the outputs on for at most
 #: this plus the watchdog time.
 UNGUARDED_CAPTURE_S = 1.0
+#: rate of the encoder log that times a wait on the device (:meth:`FpgaDriver.wait_device`),
+#: Hz: 5 ms resolution, and a 2 s wait is 400 records (one read)
+WAIT_LOG_HZ = 200.0
 #: Smallest chunk of a bulk read, records (a few hundred bytes).
 MIN_READ_RECORDS = 16
 #: Failed chunk reads in a row (after the transport's own attempts) a bulk read survives.
@@ -622,7 +625,14 @@ class Fpga(Device):
         return ramp_s
 
     def wait_ramp(self, ramp_s: float) -> None:
-        """Poll ``status`` until the device's ramp has ended (bounded wall time)."""
+        """Wait until the device's ramp has ended, timed by the device.
+
+        The wait is an encoder capture as long as the ramp (:meth:`wait_device`), so the
+        device times it: a bench in real time, an emulator at its own speed. The host then
+        polls ``status`` (bounded wall time) for the end; a device that cannot capture
+        (no encoder capability, no encoder signal) is only polled.
+        """
+        self.wait_device(ramp_s)
         t_end = time.monotonic() + 1.25 * ramp_s + 5 * getattr(self.transport, "timeout", 1.0)
         pause = min(0.02, max(ramp_s / 20, 0.001))
         while self.transport.request("status")["ramping"]:
@@ -631,6 +641,24 @@ class Fpga(Device):
                                     f"{1.25 * ramp_s:.3g} s (ramp of {ramp_s:.3g} s)")
             time.sleep(pause)   # a poll interval; the device times the ramp itself
         self._ramp_from = self._drive.copy()
+
+    def wait_device(self, duration_s: float, rate_hz: float = WAIT_LOG_HZ
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Let ``duration_s`` (s) of device time pass, timed by the device: an encoder
+        capture at ``rate_hz``, whose log is returned as ``(t_ns, counts)``.
+
+        Returns None, having waited for nothing, where the device cannot capture the
+        encoder (no ``encoder`` capability, no signal: refused ``NOT_READY``); the caller
+        then polls. Other errors propagate.
+        """
+        if duration_s * rate_hz < 1 or not self.identity.has(P.CAP_ENCODER):
+            return None
+        try:
+            return self.capture_encoder(rate_hz, duration_s)
+        except P.DeviceError as exc:
+            if exc.status == P.Status.NOT_READY:
+                return None
+            raise
 
     def ramp_to_zero(self, wait: bool = True, ramp_s: float | None = None) -> float:
         """Ramp every amplitude to zero (phases kept where known) over ``ramp_s`` (s;

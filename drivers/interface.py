@@ -53,6 +53,11 @@ class BenchFpga(Protocol):
         """Ramp every amplitude to zero, over ``ramp_s`` (s; default the shortest the slew
         limit allows); returns the ramp time, s."""
 
+    def wait_device(self, duration_s: float, rate_hz: float = ...
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Let ``duration_s`` of device time pass, timed by the device (an encoder
+        capture, returned as ``(t_ns, counts)``); None where it cannot capture."""
+
     def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
         """Build a calibration's control path and load it."""
 

@@ -22,6 +22,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from drivers import REST_OFF, EndMode, LoopLog, LoopSettings, RestSettings
 from labctl.core.errors import InputError
 from procedures.capture import energise
@@ -169,7 +171,49 @@ def wait_still(bench: Bench, *, still_s: float = 0.5, timeout_s: float = 5.0,
                poll_s: float = 0.02) -> Lasting:
     """Read the encoder until its count has not changed for ``still_s`` (s), at most
     ``timeout_s`` (then ``settled`` is False): a rotor that lifts off or lands releases
-    the twist of its compliant hub, which rings for a while."""
+    the twist of its compliant hub, which rings for a while.
+
+    Timed by the device: encoder captures of ``still_s`` each, judged on their records
+    (5 ms apart), so an emulator runs the wait at its own speed and the time waited is
+    device time. A device that cannot capture is polled every ``poll_s`` of wall time.
+    A held loop (protocol 1.1) must not be waited on here: a capture ends the hold; use
+    :func:`wait_still_held`.
+    """
+    chunk = max(still_s, 0.05)
+    log = bench.fpga.wait_device(min(chunk, timeout_s))
+    if log is None:
+        return wait_still_held(bench, still_s=still_s, timeout_s=timeout_s, poll_s=poll_s)
+    t_ns, counts = log
+    step_s = float(t_ns[1] - t_ns[0]) * 1e-9 if t_ns.size > 1 else 0.0
+    waited = float(t_ns[-1] - t_ns[0]) * 1e-9 + step_s
+    while True:
+        # seconds before the capture's end (a record stands for its interval, 5 ms)
+        t = (t_ns.astype(np.int64) - int(t_ns[-1])) * 1e-9 - step_s
+        changed = np.flatnonzero(counts != counts[-1])
+        since = -float(t[changed[-1] + 1]) if changed.size else -float(t[0])
+        if since >= still_s - 1e-9:
+            break
+        if waited >= timeout_s - 1e-9:
+            return _lasting(bench, False, waited)
+        more = bench.fpga.wait_device(min(chunk, max(timeout_s - waited, 0.01)))
+        if more is None:
+            return wait_still_held(bench, still_s=still_s, timeout_s=timeout_s - waited,
+                                   poll_s=poll_s)
+        waited += float(more[0][-1] - t_ns[-1]) * 1e-9
+        t_ns, counts = np.concatenate([t_ns, more[0]]), np.concatenate([counts, more[1]])
+    return _lasting(bench, True, waited)
+
+
+def _lasting(bench: Bench, settled: bool, waited_s: float) -> Lasting:
+    pos = bench.encoder.read()
+    return Lasting(pos.counts, pos.theta_rad, settled, waited_s)
+
+
+def wait_still_held(bench: Bench, *, still_s: float = 0.5, timeout_s: float = 5.0,
+                    poll_s: float = 0.02) -> Lasting:
+    """:func:`wait_still` by reading the position every ``poll_s`` of wall time: for a
+    loop the device holds (a capture would end the hold) and devices that cannot
+    capture."""
     t0 = time.monotonic()
     pos = bench.encoder.read()
     since = t0

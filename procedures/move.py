@@ -25,7 +25,7 @@ from procedures.closedloop import (
     lasting_position,
     release,
     run_closed,
-    wait_still,
+    wait_still_held,
     worst_error,
 )
 
@@ -147,7 +147,7 @@ def move(bench: Bench, run: RunSink, loop: dict[str, Any], params: MoveParams,
         # must stay a limit), and the disk may still ring on its hub (seconds on a lightly
         # damped hub); landing would freeze what is left of that ringing, so the device
         # keeps the loop closed until the count stands still
-        wait_still(bench, still_s=HELD_STILL_S, timeout_s=HELD_TIMEOUT_S)
+        wait_still_held(bench, still_s=HELD_STILL_S, timeout_s=HELD_TIMEOUT_S)
     release(bench)
     final = lasting_position(bench)
     return MoveResult(start, target, counts_of(target, cpr), int(log.counts[-1]), t_off,

@@ -353,8 +353,12 @@ def test_set_drive_is_one_atomic_frame_with_the_slew_ramp(board_link) -> None:
                                                    zip([0.5, 0.4, 0.25], ph, strict=True))
     got = payloads(sent[n0:])
     assert got[0] == hdr(got[0][2] | got[0][3] << 8, 0x11) + body
-    # then it waited for the device's ramp: status polls until ramping == 0
-    assert [C.decode_request(p).name for p in got[1:]] == ["status"] * 3
+    # then it waited for the device's ramp, timed by the device: an encoder capture as
+    # long as the ramp (200 Hz, 0.1 s), its log read, then status until ramping == 0
+    names = [C.decode_request(p).name for p in got[1:]]
+    assert got[1][4] == 0x22 and got[1][16:] == struct.pack("<dd", 200.0, 0.1)
+    assert names[1:] and set(names[1:]) <= {"status", "read_encoder_log"}
+    assert names[-1] == "status" and "read_encoder_log" in names
     np.testing.assert_allclose(board.amps, [0.5, 0.4, 0.25])
     assert board.mode == 0
 

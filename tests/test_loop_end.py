@@ -149,9 +149,9 @@ def test_the_drive_goes_off_slowly_enough_for_the_rotor_to_land_in_place(
         bench.fpga.ramp_to_u(0.0)
         time.sleep(1.5)              # lift-off rings the hub's twist out; the film holds none
         before = angle_counts(h)
-        t0 = time.monotonic()
+        t0 = h.truth()["time_s"]
         final = lasting_position(bench, land_s=land_s)
-        took = time.monotonic() - t0
+        took = h.truth()["time_s"] - t0           # device time: the host waits on the device
         shift = angle_counts(h) - before
     assert not h.truth()["outputs_enabled"] and final.settled
     if bound is None:

@@ -62,6 +62,10 @@ class FakeFpga:
     def ramp_to_zero(self, wait: bool = True, ramp_s: float | None = None) -> float:
         return self.set_drive([0.0] * 3, [0.0] * 3, ramp_s=ramp_s)
 
+    def wait_device(self, duration_s: float, rate_hz: float = 200.0
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+        return None           # this fake cannot capture: callers poll
+
     def load_calibration(self, cal: Mapping[str, Any], *, source: str = "") -> ControlPath:
         path = ControlPath.from_calibration(cal, 3, source=source)
         self.load_path(path)
