@@ -92,6 +92,9 @@ class Device:
             raise ValueError(f"idle must be 'wall' or 'frozen', got {idle!r}")
         self.prm: PlantParams = plant_params(params, stator)
         self.plant = Plant(self.prm)
+        # the film at the nominal frequency now, not in the first set_frequency (whose
+        # reply would wait ~1 s for it: longer than a host's reply timeout)
+        self.plant.prepare_film(self.prm.nominal_freq)
         self.serial = serial[:16]
         self.realtime = realtime
         self.idle = idle

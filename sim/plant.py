@@ -72,6 +72,8 @@ G_ACCEL = 9.80665
 MAX_DT = 1e-3
 #: largest step while fast-forwarding idle time, s
 IDLE_DT = 5e-3
+#: grid of the last, partial step of :meth:`Plant.advance`, s
+ADVANCE_GRID = 1e-5
 
 
 @dataclass(frozen=True)
@@ -292,6 +294,9 @@ class FilmTable:
                 c[i] + w * (c[i + 1] - c[i]))
 
 
+#: rotor discretisations (Phi, Gamma) by rotor parameters and step (ns), process-wide
+_ROTOR_CACHE: dict[tuple, tuple] = {}
+
 #: node tables, shared by every plant of this process with the same film-relevant
 #: parameters (tests and benchmarks build many plants of one bench)
 _NODE_TABLES: dict[tuple, FilmTable] = {}
@@ -370,6 +375,7 @@ class Plant:
         self._coef: tuple | None = None       # per-frequency envelope coefficients
         self._coef_key: tuple[float, float] | None = None
         self._rotor_dt = -1.0
+        self._advance_carry = 0.0             # s of advance() not yet stepped (< 5 us)
         self._rotor_mats: tuple = ()
         self.gap = prm.touchdown_gap
         self.torque = 0.0
@@ -384,6 +390,11 @@ class Plant:
         self._coef_key = None
         if self.freq > 0 and (self._film is None or self._film.freq != self.freq):
             self._film = film_table_at(self.prm, self.freq)
+
+    def prepare_film(self, freq_hz: float) -> None:
+        """Build (or find cached) the film tables around ``freq_hz``: the first drive at
+        that frequency then costs nothing."""
+        film_table_at(self.prm, freq_hz * (1.0 + 0.5 * FILM_NODE_STEP))
 
     def modal_forces(self, inputs: Any) -> np.ndarray:
         """Modal forces (7 complex: modes 1, 2, uniform, k-1 c/s, k+1 c/s) of actuator
@@ -484,26 +495,28 @@ class Plant:
         """
         if dt == self._rotor_dt:
             return self._rotor_mats
-        cache = self.__dict__.setdefault("_rotor_cache", {})
-        if dt in cache:
-            self._rotor_dt, self._rotor_mats = dt, cache[dt]
-            return cache[dt]
-        from scipy.linalg import expm
-
         prm = self.prm
-        j1, j2, k, c = prm.j1, prm.j2, prm.k_t, prm.c_t
-        m = np.zeros((6, 6))
-        m[0, 1] = m[2, 3] = 1.0
-        m[1, :4] = [-k / j1, -(c + prm.c1) / j1, k / j1, c / j1]
-        m[3, :4] = [k / j2, c / j2, -k / j2, -c / j2]
-        m[1, 4] = 1.0 / j1
-        m[3, 5] = 1.0 / j2
-        e = expm(m * dt)
-        out = (tuple(float(v) for v in e[:4, :4].ravel()),
-               tuple(float(v) for v in e[:4, 4:].ravel()))
-        if len(cache) > 16:
-            cache.clear()
-        cache[dt] = out
+        # keyed by the step in whole nanoseconds: steps that differ by rounding (t_next - t)
+        # share one discretisation (the step is then exact to 0.5 ns), and plants of one
+        # rotor share them all (tests build hundreds)
+        key = (prm.j1, prm.j2, prm.k_t, prm.c_t, prm.c1, round(dt * 1e9))
+        out = _ROTOR_CACHE.get(key)
+        if out is None:
+            from scipy.linalg import expm
+
+            j1, j2, k, c = prm.j1, prm.j2, prm.k_t, prm.c_t
+            m = np.zeros((6, 6))
+            m[0, 1] = m[2, 3] = 1.0
+            m[1, :4] = [-k / j1, -(c + prm.c1) / j1, k / j1, c / j1]
+            m[3, :4] = [k / j2, c / j2, -k / j2, -c / j2]
+            m[1, 4] = 1.0 / j1
+            m[3, 5] = 1.0 / j2
+            e = expm(m * (key[-1] * 1e-9))
+            out = (tuple(float(v) for v in e[:4, :4].ravel()),
+                   tuple(float(v) for v in e[:4, 4:].ravel()))
+            if len(_ROTOR_CACHE) > 4096:
+                _ROTOR_CACHE.clear()
+            _ROTOR_CACHE[key] = out
         self._rotor_dt, self._rotor_mats = dt, out
         return out
 
@@ -571,12 +584,22 @@ class Plant:
 
     def advance(self, duration: float, max_dt: float = MAX_DT) -> None:
         """Advance by ``duration`` s with the inputs held, in steps of at most ``max_dt``."""
+        duration += self._advance_carry
+        self._advance_carry = 0.0
         if duration <= 0:
+            self._advance_carry = duration
             return
-        n = max(1, math.ceil(duration / max_dt - 1e-9))
-        dt = duration / n
+        # whole steps of max_dt, then the rest on a 10 us grid (the sub-grid part carries
+        # over to the next call): arbitrary idle intervals reuse a few hundred rotor
+        # discretisations instead of computing one each (a matrix exponential, ~0.2 ms)
+        n = math.floor(duration / max_dt + 1e-9)
         for _ in range(n):
-            self.step(dt)
+            self.step(max_dt)
+        rest = duration - n * max_dt
+        q = round(rest / ADVANCE_GRID) * ADVANCE_GRID
+        if q > 0:
+            self.step(q)
+        self._advance_carry = rest - q
 
     # ------------------------------------------------------------------ readings
 
