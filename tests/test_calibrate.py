@@ -152,8 +152,10 @@ def test_cli_calibrate_stores_and_checks(tmp_path: Path) -> None:
     data = json.loads(res.stdout)
     # the frame log is kept with the run
     assert wire.stat().st_size > 0
-    assert any(f.role == "wire-log" and f.path.name == "wire.log"
-               for f in open_run(data["run_file"]).files)
+    rec = open_run(data["run_file"])
+    assert any(f.role == "wire-log" and f.path.name == "wire.log" for f in rec.files)
+    # the bench time is the device's: its settles and captures (32 x >= 50 ms settle)
+    assert rec.bench_time_s is not None and 1.6 < rec.bench_time_s < 60
     assert set(data["line"]) == {"s2", "c2", "s3", "c3"}
     assert set(data["symmetric"]) >= {"s", "c"}
     assert data["twr_at"]["-1"] <= 0.02 and data["twr_at"]["1"] <= 0.02

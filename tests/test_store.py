@@ -24,7 +24,7 @@ from labctl import __version__
 from labctl.core.benchstate import BenchState, emulated_bench_id, fpga_bench_id
 from labctl.core.errors import InputError
 from labctl.core.jsonable import to_jsonable
-from labctl.core.store.hdf5 import SCHEMA_VERSION, check_units
+from labctl.core.store.hdf5 import SCHEMA_VERSION, check_units, py_value
 from labctl.core.store.reader import entry_from_run, list_runs, open_run
 from labctl.core.store.writer import RunAborted, RunStore
 from tests.helpers.children import default_signals
@@ -607,3 +607,28 @@ def test_stream_append_many_equals_concatenation(tmp_path: Path, chunks: list[in
     np.testing.assert_array_equal(np.column_stack([d["x"], d["y"]]) if len(want)
                                   else np.empty((0, 2)), want)
     run.path.unlink()
+
+
+def test_bench_time_is_the_device_clock_between_start_and_close(tmp_path: Path) -> None:
+    """A run timed by the bench records the device-clock seconds from its start to its close
+    (an emulator's differ from the wall clock's duration); a clock that fails at the close
+    (a lost link) costs the bench time only, not the status; files without it read None."""
+
+    ticks = iter([100.0, 103.25])
+    store = RunStore(tmp_path)
+    with store.create("sweep") as run:
+        run.time_bench(lambda: next(ticks))
+    rec = open_run(run.path)
+    assert rec.status == "success" and rec.bench_time_s == pytest.approx(3.25)
+    with h5py.File(run.path, "r") as f:
+        assert py_value(f["entry/bench_time"].attrs["units"]) == "s"
+
+    def lost() -> float:
+        raise OSError("link lost")
+
+    clocks = iter([5.0])
+    with store.create("sweep") as run2:
+        run2.time_bench(lambda: next(clocks) if clocks.__length_hint__() else lost())
+    rec2 = open_run(run2.path)
+    assert rec2.status == "success" and rec2.bench_time_s is None
+    assert rec2.summary()["bench_time_s"] is None

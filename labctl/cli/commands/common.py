@@ -241,6 +241,7 @@ def bench_run(loaded: Any, out: Path, procedure: str,
                             "model": ident.model, "serial": ident.serial,
                             "firmware": ident.firmware, "protocol": ident.protocol},
                         **run_options)
+        run.time_bench(lambda: bench.fpga.status().clock_s)
         with run:
             yield Session(loaded, bench, info, state, run)
 

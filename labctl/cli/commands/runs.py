@@ -276,6 +276,7 @@ def _provenance(rec: Any) -> list[tuple[str, str]]:
         ("start (UTC)", rec.start_utc.isoformat() if rec.start_utc else "-"),
         ("end (UTC)", rec.end_utc.isoformat() if rec.end_utc else "-"),
         ("duration", _fmt_duration(rec.duration)),
+        ("bench time", "-" if rec.bench_time_s is None else _fmt_duration(rec.bench_time_s)),
         ("seed", "-" if rec.seed is None else str(rec.seed)),
         ("bench id", _esc(rec.bench_id or "-")),
         ("labctl", _esc(f"{rec.labctl_version} (run file schema {rec.schema_version}, "

@@ -115,6 +115,8 @@ class RunRecord:
     provides: dict[str, dict[str, Any]] = field(default_factory=dict)
     start_utc: _dt.datetime | None = None
     end_utc: _dt.datetime | None = None
+    #: device-clock seconds the run took (None: not recorded: files of earlier versions)
+    bench_time_s: float | None = None
     seed: int | None = None
     labctl_version: str | None = None
     command_line: list[str] = field(default_factory=list)
@@ -201,6 +203,7 @@ class RunRecord:
             "start_utc": iso_time(self.start_utc) if self.start_utc else None,
             "end_utc": iso_time(self.end_utc) if self.end_utc else None,
             "duration_s": self.duration,
+            "bench_time_s": self.bench_time_s,
             "seed": self.seed,
             "bench_id": self.bench_id,
             "labctl_version": self.labctl_version,
@@ -499,6 +502,8 @@ def _read_record(f: Any, path: Path, live: bool) -> RunRecord:
         provides=r.get("/entry/provides", read_provides, {}),
         start_utc=r.get("/entry/start_time", lambda: _parse_iso(_text(e, "start_time")), None),
         end_utc=r.get("/entry/end_time", lambda: _parse_iso(_text(e, "end_time")), None),
+        bench_time_s=r.get("/entry/bench_time", lambda: float(e["bench_time"][()])
+                           if "bench_time" in e else None, None),
         seed=None if seed is None else int(seed),
         labctl_version=a.get("labctl_version"),
         command_line=[str(x) for x in argv] if isinstance(argv, list) else [],

@@ -16,7 +16,7 @@ import signal
 import sys
 import threading
 import weakref
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, overload
@@ -61,7 +61,8 @@ __all__ = ["Run", "RunAborted", "RunStore", "Stream"]
 
 # Names the store itself uses inside /entry; NXdata groups must not take them.
 _RESERVED = frozenset({
-    "title", "entry_identifier", "start_time", "end_time", "duration", "program_name",
+    "title", "entry_identifier", "start_time", "end_time", "duration", "bench_time",
+    "program_name",
     "parameters", "instrument", "results", "links", "files", "provides",
 })
 _PROCEDURE_RE = re.compile(r"^[a-z][a-z0-9_-]{0,39}$")
@@ -302,6 +303,8 @@ class Run:
         self._old_sigterm: Any = None
         self._sigterm_installed = False
         self._broken = ""  # why the file takes no more writes (a write into it failed)
+        self._bench_clock: Callable[[], float] | None = None
+        self._bench_t0 = 0.0
 
     def __repr__(self) -> str:
         return f"<Run {self.path.name} {self._status}>"
@@ -391,8 +394,23 @@ class Run:
             with contextlib.suppress(ValueError, OSError, TypeError):
                 signal.signal(signal.SIGTERM, self._old_sigterm or signal.SIG_DFL)
 
+    def time_bench(self, clock: Callable[[], float]) -> None:
+        """Record, when the run closes, the bench (device) time it took: ``clock()`` (s)
+        now and then. An emulator runs faster than its bench: wall and bench time differ."""
+        self._bench_t0 = float(clock())
+        self._bench_clock = clock
+
+    def _bench_elapsed(self) -> float | None:
+        if self._bench_clock is None:
+            return None
+        try:
+            return float(self._bench_clock()) - self._bench_t0
+        except Exception:  # a lost link must not keep the status from being written
+            return None
+
     def close(self, status: str = "success", message: str | None = None) -> None:
-        """End the run: record status, message, end time and duration; close the file.
+        """End the run: record status, message, end time, duration (wall clock) and bench
+        time (device clock, when :meth:`time_bench` was called); close the file.
 
         On ``success`` the bench-state entries given to :meth:`provide` are published first
         (if that fails the run is recorded as ``failed`` and the error is raised).
@@ -411,6 +429,7 @@ class Run:
                     state.set(role, value, source=self.path)
             except Exception as exc:
                 status, message, error = "failed", f"{type(exc).__name__}: {exc}", exc
+        bench_s = self._bench_elapsed()
         try:
             end = _utc_now()
             set_attr(self._entry, "status", status)
@@ -419,6 +438,10 @@ class Run:
             ds = self._entry.create_dataset(
                 "duration", data=(end - self.start_utc).total_seconds())
             set_attr(ds, "units", "s")
+            if bench_s is not None:
+                ds = self._entry.create_dataset("bench_time", data=bench_s)
+                set_attr(ds, "units", "s")
+                set_attr(ds, "long_name", "bench (device clock) time from start to end")
             self._file.flush()
         except (OSError, RuntimeError) as exc:
             if not is_storage_failure(exc):
