@@ -651,10 +651,13 @@ class Fpga(Device):
         encoder (no ``encoder`` capability, no signal: refused ``NOT_READY``); the caller
         then polls. Other errors propagate.
         """
-        if duration_s * rate_hz < 1 or not self.identity.has(P.CAP_ENCODER):
+        if duration_s <= 0 or not self.identity.has(P.CAP_ENCODER):
             return None
+        # records are 1/rate apart from the start: one more than the duration holds, so the
+        # capture ends at or after duration_s
+        n = math.ceil(duration_s * rate_hz - 1e-9) + 1
         try:
-            return self.capture_encoder(rate_hz, duration_s)
+            return self.capture_encoder(rate_hz, n / rate_hz)
         except P.DeviceError as exc:
             if exc.status == P.Status.NOT_READY:
                 return None

@@ -317,8 +317,32 @@ class Emulator:
         return b.tobytes()
 
 
+#: environment variable that sets the default idle mode of every emulator started
+IDLE_ENV = "LABCTL_EMULATOR_IDLE"
+
+
+def idle_mode() -> str:
+    """The idle mode ``LABCTL_EMULATOR_IDLE`` asks for (``"wall"`` when unset).
+
+    Raises
+    ------
+    InputError
+        Any other value than ``wall`` or ``frozen``.
+    """
+    import os
+
+    from labctl.core.errors import InputError
+
+    mode = os.environ.get(IDLE_ENV, "").strip().lower() or "wall"
+    if mode not in ("wall", "frozen"):
+        raise InputError(f"{IDLE_ENV}={os.environ[IDLE_ENV]!r}: expected 'wall' or 'frozen'",
+                         hint=f"unset {IDLE_ENV} for an emulator whose idle time passes at "
+                         "the wall clock")
+    return mode
+
+
 def start_emulator(spec: Any, stator: dict[str, Any], port: str = "pty", realtime: bool = False,
-                   *, tcp_port: int = 0, idle: str = "wall") -> Emulator:
+                   *, tcp_port: int = 0, idle: str | None = None) -> Emulator:
     """Start an emulated bench serving the wire protocol; return its running handle.
 
     Parameters
@@ -333,8 +357,10 @@ def start_emulator(spec: Any, stator: dict[str, Any], port: str = "pty", realtim
         Pace long operations to the wall clock (default: as fast as possible).
     tcp_port : int
         TCP port (0: any free one).
-    idle : {"wall", "frozen"}
-        Idle time passes at the wall-clock rate (default), or not at all (tests).
+    idle : {"wall", "frozen"}, optional
+        Idle time passes at the wall-clock rate, or not at all (deterministic runs: the
+        host's computing time between requests is not bench time). Default: the
+        environment variable ``LABCTL_EMULATOR_IDLE`` (:data:`IDLE_ENV`), else ``"wall"``.
 
     Returns
     -------
@@ -343,6 +369,7 @@ def start_emulator(spec: Any, stator: dict[str, Any], port: str = "pty", realtim
     """
     serial = spec.bench_id
     faults = spec.params.get("faults", {})
+    idle = idle_mode() if idle is None else idle
     device = Device(spec.params, stator, serial, realtime=realtime, idle=idle)
     return Emulator(device, serial, port=port, tcp_port=tcp_port,
                     corrupt_rate=float(faults.get("corrupt_rate", 0.0)),

@@ -226,6 +226,7 @@ class Device:
     def _end_ramp_if_done(self) -> None:
         if self.ramp is not None and self.plant.t >= self.ramp[0] + self.ramp[1] - 1e-12:
             self.ramp = None
+            self.apply_drive()      # the target itself, not the last step's ramp value
 
     def channel_mask(self) -> np.ndarray:
         """1 for channels whose force reaches the ring (outputs on, rack on, no fault)."""

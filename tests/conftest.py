@@ -18,6 +18,11 @@ settings.register_profile("ci", derandomize=True, database=None)
 if os.environ.get("CI"):
     settings.load_profile("ci")
 
+# Emulators (in this process and in every labctl subprocess) let no idle time pass between
+# requests: a seeded run then gives the same numbers every time, whatever the machine's load.
+# Tests of what the wall clock does (watchdogs, holds between requests) ask for "wall".
+os.environ.setdefault("LABCTL_EMULATOR_IDLE", "frozen")
+
 
 def run_labctl(*args: str, cwd: Path | None = None, timeout: float = 120.0,
                env: dict | None = None) -> subprocess.CompletedProcess:

@@ -144,11 +144,12 @@ def test_without_the_capability_captures_go_in_pieces_of_one_second(tmp_path) ->
             b.fpga.frequency_hz = 28000.0
             b.fpga.output_enable(True)
             b.fpga.set_drive([0.5, 0.4, 0.3], [0.0, 2.0, 4.0])
+            ops0 = h.device.stats["ops"]          # the ramp's wait is an encoder capture
             caps[flag] = b.fpga.capture_sensors(42000, repeats=2)       # 2 x 1.5 s
             short = b.fpga.capture_sensors(2800, repeats=15)            # 15 x 0.1 s
             t_ns, counts = b.fpga.capture_encoder(1000.0, 1.5)
             assert short.x.shape == (15, 3) and len(t_ns) == len(counts) == 1500
-            ops = h.device.stats["ops"]
+            ops = h.device.stats["ops"] - ops0
         text = wl.read_text()
         n_sensor_ops = text.count("| request capture_sensors ")
         if flag:
