@@ -27,6 +27,9 @@ if TYPE_CHECKING:  # pragma: no cover
 
 PATTERNS = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
 
+#: settle of the fine sweep, time constants of the slower mode (from the coarse fit)
+FINE_SETTLE_TC = 7.0
+
 
 @dataclass(frozen=True)
 class ResonanceParams:
@@ -38,7 +41,7 @@ class ResonanceParams:
     coarse_points: int = 26
     fine_points: int = 31
     drive: float = 0.3
-    settle_s: float = 0.1  # before the doublet is known: 5 time constants of a Q ~ 4000 ring
+    settle_s: float = 0.1  # before the doublet is known: 2.2 time constants of a Q ~ 4000 ring
     n_periods: int = MAX_PERIODS
 
     def validate(self, max_drive: float) -> None:
@@ -108,7 +111,9 @@ def find_resonance(bench: Bench, run: RunSink, params: ResonanceParams,
     width = min(max(width, 4 * (coarse[1] - coarse[0])), params.span_hz)
     fine = np.linspace(first.operating_hz - width / 2, first.operating_hz + width / 2,
                        params.fine_points)
-    settle = max(5 * first.time_constant_s, 1e-3)
+    # 7 time constants (e^-7 = 0.1 % of a step's transient left): with 5, a seeded hard ring
+    # fitted 14 + 14 points 0.15 Hz (4 sigma) off, once idle time no longer added settling
+    settle = max(FINE_SETTLE_TC * first.time_constant_s, 1e-3)
     y_fine = measure_response(bench, stream, params, fine, settle, say)
     freqs = np.concatenate([coarse, fine])
     y = np.vstack([y_coarse, y_fine])

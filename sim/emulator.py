@@ -175,6 +175,11 @@ class Emulator:
         self._calls.put((fn, fut))
         return fut.result(timeout)
 
+    def settle(self, duration_s: float) -> None:
+        """Let ``duration_s`` of bench time pass on the device now (:meth:`Device.idle_for`):
+        a test's "after the state has settled", deterministic with frozen idle."""
+        self.call(lambda d: d.idle_for(duration_s), timeout=max(10.0, 5 * duration_s))
+
     def truth(self) -> dict[str, Any]:
         """Planted parameters and the true state now (idle time brought up to date)."""
 

@@ -162,6 +162,13 @@ class Device:
             return
         self._advance_idle(dt)
 
+    def idle_for(self, duration_s: float) -> None:
+        """Let ``duration_s`` of idle time pass now (a held loop ticks, a ramp runs), as the
+        wall clock would: how a test with frozen idle lets the bench settle. No-op while an
+        operation runs."""
+        if not self.op_running and duration_s > 0:
+            self._advance_idle(float(duration_s))
+
     def _advance_idle(self, duration: float) -> None:
         plant = self.plant
         if self.holding is not None:

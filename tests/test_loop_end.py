@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import time
 
 import pytest
 
@@ -76,10 +75,10 @@ def angle_counts(h) -> float:
 def test_keep_leaves_a_stale_u_that_drives_the_rotor_and_zero_does_not(bench_on) -> None:
     with bench_on() as (bench, h):
         short_step(bench, 0)                            # KEEP, protocol 1.0's end
-        time.sleep(0.2)
+        h.settle(0.2)
         keep = h.truth()
         short_step(bench, 1)                            # ZERO
-        time.sleep(0.2)
+        h.settle(0.2)
         zero = h.truth()
     stiction = keep["params"]["stiction"]
     assert abs(keep["drive"]["u"]) >= 0.09              # the dead-zone offset, left on
@@ -92,9 +91,9 @@ def test_hold_keeps_the_loop_closed_until_the_next_drive_command(bench_on) -> No
     with bench_on() as (bench, h):
         short_step(bench, 2)                            # HOLD
         t0 = h.truth()["time_s"]
-        time.sleep(0.4)
+        h.settle(0.4)                                   # idle time: the held loop ticks
         t1 = h.truth()
-        assert t1["time_s"] - t0 >= 0.3                 # idle time passed, the loop ticking
+        assert t1["time_s"] - t0 >= 0.4 - 1e-9
         assert t1["drive"]["mode"] == "path"
         release(bench)                                  # ramp_to_u(0): ends the hold
         assert h.truth()["drive"]["u"] == 0.0
@@ -147,7 +146,7 @@ def test_the_drive_goes_off_slowly_enough_for_the_rotor_to_land_in_place(
     sees the disk: the slew-limited ramp moves it ~0.45 counts, the 2 s ramp < 0.08."""
     with bench_on(BENCH_B) as (bench, h):
         bench.fpga.ramp_to_u(0.0)
-        time.sleep(1.5)              # lift-off rings the hub's twist out; the film holds none
+        h.settle(1.5)                # lift-off rings the hub's twist out; the film holds none
         before = angle_counts(h)
         t0 = h.truth()["time_s"]
         final = lasting_position(bench, land_s=land_s)

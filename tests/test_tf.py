@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import time
 from pathlib import Path
 
 import h5py
@@ -80,7 +79,7 @@ def true_gain(bench, handle, u0: float, inertia: float, du: float = 0.05) -> flo
     torque = []
     for u in (u0 - du, u0 + du):
         bench.fpga.ramp_to_u(u)
-        time.sleep(0.3)                      # the ring settles in ~10 ms (Q ~ 700)
+        handle.settle(0.3)                   # the ring settles in ~10 ms (Q ~ 700)
         torque.append(handle.truth()["film_torque_Nm"])
     bench.fpga.ramp_to_zero()
     return (torque[1] - torque[0]) / (2 * du) / inertia

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -70,23 +69,24 @@ class Served:
         res = run_labctl(*args, "--bench", str(self.file), "--out", str(self.out),
                          timeout=timeout)
         if settle:
-            time.sleep(1.0)      # the truth is read after the state has settled
+            self.handle.settle(1.0)  # the truth is read after the state has settled
             self.wait_still()
         return res
 
     def wait_still(self, still_s: float = 0.5, timeout_s: float = 30.0) -> None:
-        """Until the rotor has not moved for ``still_s`` (a rotor that landed spinning
-        rings on its compliant hub for seconds: that is not the command's doing)."""
-        t0 = time.monotonic()
-        since = None
-        while time.monotonic() - t0 < timeout_s:
+        """Let bench time pass until the rotor has not moved for ``still_s`` (a rotor that
+        landed spinning rings on its compliant hub for seconds: that is not the command's
+        doing). Device time (:meth:`Emulator.settle`): deterministic with frozen idle."""
+        waited = since = 0.0
+        step = 0.05
+        while waited < timeout_s:
             moving = abs(self.truth()["speed_rad_s"]) > 1e-6
-            now = time.monotonic()
-            since = None if moving else (since or now)
-            if since is not None and now - since >= still_s:
+            since = 0.0 if moving else since + step
+            if since >= still_s:
                 return
-            time.sleep(0.05)
-        raise AssertionError("the rotor did not come to rest within 30 s")
+            self.handle.settle(step)
+            waited += step
+        raise AssertionError(f"the rotor did not come to rest within {timeout_s:g} s")
 
     def truth(self) -> dict:
         return self.handle.truth()
