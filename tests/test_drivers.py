@@ -356,7 +356,8 @@ def test_set_drive_is_one_atomic_frame_with_the_slew_ramp(board_link) -> None:
     # then it waited for the device's ramp, timed by the device: an encoder capture as
     # long as the ramp (200 Hz, 0.1 s), its log read, then status until ramping == 0
     names = [C.decode_request(p).name for p in got[1:]]
-    assert got[1][4] == 0x22 and got[1][16:] == struct.pack("<dd", 200.0, 0.1)
+    # 21 records 5 ms apart: the capture ends at or after the 0.1 s ramp
+    assert got[1][4] == 0x22 and got[1][16:] == struct.pack("<dd", 200.0, 21 / 200.0)
     assert names[1:] and set(names[1:]) <= {"status", "read_encoder_log"}
     assert names[-1] == "status" and "read_encoder_log" in names
     np.testing.assert_allclose(board.amps, [0.5, 0.4, 0.25])
@@ -445,6 +446,9 @@ def test_modulate_bytes_and_log(board_link) -> None:
 
 def test_sensor_capture_bulk_read_in_chunks(board_link) -> None:
     board, fpga, sent = make_fpga(board_link)
+    # building a 64 kB reply takes this fake 0.1-0.3 s on a loaded 2-core machine: the
+    # chunking is under test here, not the speed (a late reply would shrink the chunks)
+    fpga.transport.timeout = 5.0
     fpga.frequency_hz = 28e3
     amps, ph = np.array([0.5, 0.4, 0.3]), np.array([0.0, 2.0, 4.0])
     fpga.set_drive(amps, ph)

@@ -76,12 +76,14 @@ def _serve(handle, source: str, realtime: bool) -> None:
     # inherits SIGINT ignored, and Python then leaves it so.
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _terminate)
-    sys.stdout.write(handle.url + "\n")
-    sys.stdout.flush()
-    mode = "real time" if realtime else "emulated time (as fast as possible)"
-    err.print(f"emulating {source} (bench id {handle.serial_number}) on "
-              f"{handle.url}, {mode}; Ctrl-C stops")
     try:
+        # a client may connect (and a signal come) as soon as the URL is out: the banner
+        # is inside the try, so a signal during it still stops the server cleanly
+        sys.stdout.write(handle.url + "\n")
+        sys.stdout.flush()
+        mode = "real time" if realtime else "emulated time (as fast as possible)"
+        err.print(f"emulating {source} (bench id {handle.serial_number}) on "
+                  f"{handle.url}, {mode}; Ctrl-C stops")
         while handle.running:
             time.sleep(0.1)
     except Terminated:
