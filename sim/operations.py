@@ -20,7 +20,7 @@ import numpy as np
 from drivers import protocol as P
 from drivers.looplaw import LoopLaw
 from sim.control_path import PathForces
-from sim.plant import MAX_DT, Plant, PlantParams
+from sim.plant import BATCH_S, MAX_DT, Plant, PlantParams
 
 ST = P.Status
 OpBody = Generator[None, None, None]
@@ -110,6 +110,10 @@ class Host(Protocol):
     #: ground-truth samples (plant time s, encoder angle rad, disk angle rad, u), one per
     #: logged loop record, when a test asks for them (None: not recorded); never on the wire
     truth_trace: list[tuple[float, float, float, float]] | None
+    #: the running ``set_drive`` ramp (None: none, the drive is held between commands)
+    ramp: Any
+    #: long operations are paced to the wall clock (step by step: no batches of steps)
+    realtime: bool
 
     def ramp_step(self) -> None:
         """Advance a running ``set_drive`` ramp to the present time."""
@@ -126,8 +130,13 @@ class Host(Protocol):
 
 def sensor_capture(host: Host, op: Operation, n_periods: int, repeats: int) -> OpBody:
     """``capture_sensors``: ``repeats`` demodulations over ``n_periods`` drive periods."""
+    def held() -> bool:
+        # batches of steps: the drive is held (no ramp) and the operation is not paced
+        return host.ramp is None and not host.realtime
+
     for _ in range(repeats):
-        x = yield from host.plant.capture_iter(n_periods, before_step=host.ramp_step)
+        x = yield from host.plant.capture_iter(n_periods, before_step=host.ramp_step,
+                                               held=held)
         op.data.extend(complex(v) for v in x)
 
 
@@ -143,6 +152,13 @@ def encoder_capture(host: Host, op: Operation, rate: float, n: int) -> OpBody:
         if not plant.encoder_ok:
             host.encoder_lost(op)
             return
+        if host.ramp is None and not host.realtime and plant.batches:
+            # no ramp: the drive is held, so the kernel steps a batch of samples exactly as
+            # the loop below does (the same steps), one yield per batch (not when paced to
+            # the wall clock: a batch would run ahead of it)
+            j = _encoder_batch(plant, op, t0, rate, j, n, per, cpr2pi)
+            yield
+            continue
         t_a = plant.t
         th_a = (1.0 - beta) * plant.th1 + beta * plant.th2
         if per <= 1:
@@ -169,6 +185,33 @@ def encoder_capture(host: Host, op: Operation, rate: float, n: int) -> OpBody:
                            strict=True))
         j += m
         yield
+
+
+def _encoder_batch(plant: Plant, op: Operation, t0: float, rate: float, j: int, n: int,
+                   per: int, cpr2pi: float) -> int:
+    """Samples ``j..`` of an encoder capture (at most :data:`BATCH_S` of them) from
+    :meth:`Plant.encoder_grid`, appended to ``op.data`` as the sample loop of
+    :func:`encoder_capture` computes them (the same arithmetic, vectorised); returns the
+    next sample index."""
+    if per <= 1:
+        m = min(n - j, max(1, int(BATCH_S * rate)))
+        t, th, _ = plant.encoder_grid(t0, rate, j, m, per)
+        op.data.extend(zip(np.maximum(np.rint(t * 1e9), 0.0).astype(np.int64).tolist(),
+                           np.floor(th * cpr2pi).astype(np.int64).tolist(), strict=True))
+        return j + m
+    blocks = min(-(-(n - j) // per), max(1, int(BATCH_S * rate / per)))
+    t_a, th_a, th_b = plant.encoder_grid(t0, rate, j, blocks, per)
+    assert th_b is not None
+    # each block: interpolate linearly between its two ends (see encoder_capture)
+    t_b = t0 + (j + per * np.arange(blocks) + per) / rate
+    slope = (th_b - th_a) / (t_b - t_a)
+    k = np.arange(j, min(n, j + blocks * per))
+    b = (k - j) // per
+    ts = t0 + k / rate
+    th = th_a[b] + slope[b] * (ts - t_a[b])
+    op.data.extend(zip(np.rint(ts * 1e9).astype(np.int64).tolist(),
+                       np.floor(th * cpr2pi).astype(np.int64).tolist(), strict=True))
+    return int(k[-1]) + 1
 
 
 class LoopTicker:
@@ -227,10 +270,8 @@ class LoopTicker:
         return True
 
     def step(self) -> None:
-        """Advance the plant by one tick."""
-        step, dts = self.plant.step, self.dts
-        for _ in range(self.nsub):
-            step(dts)
+        """Advance the plant by one tick (``nsub`` steps, one kernel call)."""
+        self.plant.steps(self.dts, self.nsub)
 
 
 def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarray,

@@ -52,12 +52,21 @@ Model, in the order a drive signal travels:
   over each step (<= 1 ms, the loop's own zero-order hold); the film torque, c2 drag and
   the Coulomb frictions are inputs held over the step; sticking by the zero-crossing rule.
 * **Encoder**: ``floor(theta_enc 2^bits / 2 pi)`` counts, multi-turn.
+
+Stepping. :meth:`Plant._step_py` (with :meth:`Plant._update_film` and :meth:`Plant._rotor`)
+is the specification of one step. The C kernel ``sim._plant`` (sim/_plant.c) performs the same
+arithmetic in the same order, bit for bit (tests/test_plant_kernel.py), for N steps per call
+with the inputs held: :meth:`Plant.step`, :meth:`Plant.steps`, :meth:`Plant.advance`,
+:meth:`Plant.capture_iter` and :meth:`Plant.encoder_grid` use it when it is built and
+:attr:`Plant.kernel` is on (:func:`kernel_available`; ``LABCTL_PLANT_KERNEL=0`` in the
+environment turns it off for a process), else the Python steps.
 """
 
 from __future__ import annotations
 
 import cmath
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -74,6 +83,38 @@ MAX_DT = 1e-3
 IDLE_DT = 5e-3
 #: grid of the last, partial step of :meth:`Plant.advance`, s
 ADVANCE_GRID = 1e-5
+#: longest stretch of emulated time one kernel call steps for a long operation, s: a slice of
+#: an operation may run past its realtime target by this much (sim.operations)
+BATCH_S = 0.02
+
+try:
+    from sim._plant import PlantState as _StateBase
+
+    _KERNEL_BUILT = True
+except ImportError:  # not compiled: the same state as plain attributes, Python steps only
+    _KERNEL_BUILT = False
+
+    class _StateBase:  # type: ignore[no-redef]
+        """Stand-in for ``sim._plant.PlantState`` (the attributes live in the instance)."""
+
+        t: float
+        th1: float
+        w1: float
+        th2: float
+        w2: float
+        gap: float
+        torque: float
+        contact_torque: float
+        stuck1: bool
+        stuck2: bool
+
+#: new plants step with the C kernel when it is built (tests and benchmarks may switch it)
+USE_KERNEL = os.environ.get("LABCTL_PLANT_KERNEL", "1") != "0"
+
+
+def kernel_available() -> bool:
+    """True when the compiled plant kernel ``sim._plant`` can be imported."""
+    return _KERNEL_BUILT
 
 
 @dataclass(frozen=True)
@@ -331,23 +372,48 @@ def film_table_at(prm: PlantParams, freq_hz: float) -> FilmTable:
     return FilmTable.blend(nodes[0], nodes[1], freq_hz)
 
 
-class Plant:
+#: rotor discretisations one plant keeps for its kernel (rows of sim._plant's ``mats``)
+_KERNEL_MATS = 8
+#: the kernel's film binding before the first (no film table is this)
+_UNBOUND = object()
+
+
+class Plant(_StateBase):
     """State and time stepping of the emulated bench's physics (not thread-safe).
 
     The device (:mod:`sim.fpga_device`) sets the actuator inputs with :meth:`set_inputs` (or
     interpolated modal forces with :meth:`set_modal_forces`) and the drive frequency with
-    :meth:`set_frequency`, then advances time with :meth:`step` / :meth:`advance`, reads
-    the encoder with :meth:`encoder_counts` and integrates sensor captures with
-    :meth:`capture`. :meth:`truth` is the ground truth for tests.
+    :meth:`set_frequency`, then advances time with :meth:`step` / :meth:`steps` /
+    :meth:`advance`, reads the encoder with :meth:`encoder_counts` and integrates sensor
+    captures with :meth:`capture`. :meth:`truth` is the ground truth for tests.
+
+    The stepped state (``t``, ``th1``, ``w1``, ``th2``, ``w2``, ``stuck1``, ``stuck2``,
+    ``gap``, ``torque``, ``contact_torque``) lives in the C base ``sim._plant.PlantState``
+    when it is built, so the kernel reads it without Python attribute traffic; ``x`` (the
+    envelopes) and ``q`` (the modal forces) stay Python objects.
 
     Parameters
     ----------
     prm : PlantParams
         The planted parameters.
+    kernel : bool, optional
+        Step with the C kernel (default :data:`USE_KERNEL`, and only if it is built). The
+        attribute :attr:`kernel` may be switched at any time: both paths step the same state.
     """
 
-    def __init__(self, prm: PlantParams) -> None:
+    def __init__(self, prm: PlantParams, kernel: bool | None = None) -> None:
         self.prm = prm
+        #: step with the C kernel (sim._plant); False: the Python specification
+        self.kernel = _KERNEL_BUILT and (USE_KERNEL if kernel is None else bool(kernel))
+        # the kernel's buffers (sim/_plant.c has the layouts): constants + film table (bound
+        # per table), envelope coefficients (G, lambda, exp(-lambda dt), dt) for the
+        # frequency _kfreq (NaN: recomputed every step, the ring drifts), rotor
+        # discretisations by step in ns (-1: empty row)
+        self._kfilm: object = _UNBOUND
+        self._kfreq = math.nan if prm.drift else -1.0
+        self._kcoef = np.full(19, math.nan)
+        self._kmats = np.full((_KERNEL_MATS, 25), -1.0)
+        self._kmat_next = 0
         n, k = prm.n, prm.k
         th = actuator_angles(n)
         a, b = math.sqrt(2.0 / n), math.sqrt(1.0 / n)
@@ -471,8 +537,106 @@ class Plant:
         self.contact_torque = c[i] + w * (c[i + 1] - c[i])
 
     def step(self, dt: float) -> None:
-        """Advance everything by ``dt`` (<= :data:`MAX_DT`, or <= :data:`IDLE_DT` when the
-        drive is constant) with the inputs held."""
+        """Advance everything by ``dt`` s (<= :data:`MAX_DT`, or <= :data:`IDLE_DT` when the
+        drive is constant) with the inputs held: :meth:`_step_py`, in the C kernel when
+        :attr:`kernel` is on."""
+        self.steps(dt, 1)
+
+    def steps(self, dt: float, n: int) -> None:
+        """``n`` steps of ``dt`` s with the inputs held (``n`` times :meth:`step`, one kernel
+        call)."""
+        # the common case first: kernel bound to this film and frequency, rotor
+        # discretisation at hand (-1: it is not)
+        if (self.kernel and self._kfilm is self._film and self._kfreq == self.freq
+                and self._krun(self.x, self.q, dt, n, self.freq > 0.0) >= 0):
+            return
+        self._kernel_run(dt, n)
+
+    def _kernel_run(self, dt: float, n: int, acc: np.ndarray | None = None,
+                    inputs: np.ndarray | None = None, enc: np.ndarray | None = None) -> None:
+        """:meth:`steps` through whatever the kernel needs first (film binding, envelope
+        coefficients, rotor discretisation), or the Python steps when it is off.
+
+        ``acc``/``inputs``: the capture accumulators of :meth:`capture_iter` (float64,
+        ``a1, a2, a0`` then the inputs' sum; the inputs as float64); ``enc``: the encoder
+        angle after each step (rad, >= n float64).
+        """
+        if not self.kernel or (self.freq > 0.0 and self._film is None):
+            if acc is not None or enc is not None:
+                raise RuntimeError("capture accumulators and angle records need the kernel")
+            for _ in range(n):
+                self._step_py(dt)
+            return
+        if self.freq > 0.0 and self.prm.drift:
+            # the coefficients follow the drifting ring: recomputed (in Python, as the
+            # specification keys them) before every step
+            if self._kfilm is not self._film:
+                self._kbind_film()
+            for i in range(n):
+                self._kset_coef(self._coefficients(dt), dt)
+                self._krun_mats(dt, 1, acc, inputs, None if enc is None else enc[i:i + 1])
+            return
+        self._kernel_prepare(dt)
+        self._krun_mats(dt, n, acc, inputs, enc)
+
+    def _kernel_prepare(self, dt: float) -> None:
+        """Bind the kernel to the present film table and hand it the envelope coefficients
+        of the present frequency (G and lambda; it computes ``exp(-lambda dt)`` for any
+        step itself, as :meth:`_coefficients`)."""
+        if self._kfilm is not self._film:
+            self._kbind_film()
+        if not self.prm.drift and self._kfreq != self.freq:
+            if self.freq > 0.0:
+                self._kset_coef(self._coefficients(dt), dt)
+            self._kfreq = self.freq
+
+    @property
+    def batches(self) -> bool:
+        """Multi-step kernel calls reproduce the Python steps (:meth:`encoder_grid`): the
+        kernel is on and the ring does not drift (its coefficients then change with t)."""
+        return self.kernel and not self.prm.drift and not (self.freq > 0.0 and self._film is None)
+
+    def _krun_mats(self, dt: float, n: int, acc: np.ndarray | None,
+                   inputs: np.ndarray | None, enc: np.ndarray | None) -> None:
+        """One kernel call; the rotor discretisation for ``dt`` supplied if it lacks it."""
+        ring = self.freq > 0.0
+        if self._krun(self.x, self.q, dt, n, ring, acc, inputs, enc) < 0:
+            self._kadd_mats(dt)
+            self._krun(self.x, self.q, dt, n, ring, acc, inputs, enc)
+
+    def _kbind_film(self) -> None:
+        """Bind the kernel to the present film table (constants + its three columns)."""
+        prm, ft = self.prm, self._film
+        head = [prm.k_t, prm.c_t, prm.c1, prm.c2, prm.c0, prm.stiction, prm.beta]
+        if ft is None:               # no drive yet: the rotor only (contact friction held)
+            cfg = np.array(head + [0.0, 1.0, 0.0])
+        else:
+            cfg = np.concatenate([head + [ft.LOG_P_MIN, ft.dlogp, float(ft.N_P)],
+                                  *ft._arrays])
+        self._kcfg = cfg             # the kernel holds its buffer; kept alive here too
+        self._kbind(cfg, self._kcoef, self._kmats)
+        self._kfilm = ft
+
+    def _kset_coef(self, coef: tuple, dt: float) -> None:
+        """Hand :meth:`_coefficients` (computed for ``dt``) to the kernel."""
+        c = self._kcoef
+        for j, (g, e, lam) in enumerate(coef):
+            c[6 * j:6 * j + 6] = (g.real, g.imag, lam.real, lam.imag, e.real, e.imag)
+        c[18] = dt
+
+    def _kadd_mats(self, dt: float) -> None:
+        """Hand the rotor discretisation for ``dt`` (:meth:`_rotor_matrices`) to the kernel,
+        in place of the oldest one it has."""
+        phi, gam = self._rotor_matrices(dt)
+        row = self._kmats[self._kmat_next]
+        row[0] = round(dt * 1e9)     # the key of _rotor_matrices, matched in the kernel
+        row[1:17] = phi
+        row[17:25] = gam
+        self._kmat_next = (self._kmat_next + 1) % _KERNEL_MATS
+
+    def _step_py(self, dt: float) -> None:
+        """One step of ``dt`` s with the inputs held: the specification of :meth:`step`
+        (exact envelope update, film lookup, rotor step, time)."""
         if self.freq > 0.0:
             (g1, e1, _), (g2, e2, _), (g0, e0, _) = self._coefficients(dt)
             q1, q2, q0 = self.q
@@ -593,8 +757,8 @@ class Plant:
         # over to the next call): arbitrary idle intervals reuse a few hundred rotor
         # discretisations instead of computing one each (a matrix exponential, ~0.2 ms)
         n = math.floor(duration / max_dt + 1e-9)
-        for _ in range(n):
-            self.step(max_dt)
+        if n:
+            self.steps(max_dt, n)
         rest = duration - n * max_dt
         q = round(rest / ADVANCE_GRID) * ADVANCE_GRID
         if q > 0:
@@ -651,14 +815,43 @@ class Plant:
             except StopIteration as stop:
                 return stop.value
 
-    def capture_iter(self, n_periods: int, max_dt: float = MAX_DT, before_step: Any = None):
-        """Generator form of :meth:`capture`: yields after every physics step, returns the
-        sensor phasors. ``before_step()`` is called before each step (the device's ramps)."""
+    def capture_iter(self, n_periods: int, max_dt: float = MAX_DT, before_step: Any = None,
+                     held: Any = None):
+        """Generator form of :meth:`capture`: yields after every physics step (in the kernel:
+        after every batch of steps, at most :data:`BATCH_S` of them), returns the sensor
+        phasors. ``before_step()`` is called before each step (the device's ramps);
+        ``held()`` (optional) is True while ``before_step`` would change nothing (no ramp
+        running): the steps then run in batches without it."""
         if self.freq <= 0:
             raise InputError("sensor capture without a drive frequency")
         duration = n_periods / self.freq
         n = max(1, math.ceil(duration / max_dt - 1e-9))
         dt = duration / n
+        if not self.kernel or self._film is None:
+            sums = yield from self._capture_steps_py(n, dt, before_step)
+            return self._capture_result(sums, duration, n_periods)
+        # the accumulators of _capture_steps_py as float64: a1, a2, a0, then the inputs' sum
+        acc = np.zeros(6 + 2 * self.prm.n)
+        batch = max(1, int(BATCH_S / dt))
+        i = 0
+        while i < n:
+            if before_step is None or (held is not None and held()):
+                m = min(batch, n - i)
+            else:
+                before_step()
+                m = 1
+            inputs = np.ascontiguousarray(self.inputs, complex).view(np.float64)
+            self._kernel_run(dt, m, acc, inputs)
+            i += m
+            yield
+        a = acc[:6].view(complex)
+        sums = (complex(a[0]), complex(a[1]), complex(a[2]), acc[6:].view(complex))
+        return self._capture_result(sums, duration, n_periods)
+
+    def _capture_steps_py(self, n: int, dt: float, before_step: Any):
+        """The specification of a capture's steps: ``n`` steps of ``dt`` (a yield after each),
+        accumulating the exact time integrals of the envelopes and of the inputs; returns
+        ``(a1, a2, a0, acc_in)``."""
         a1 = a2 = a0 = 0j
         acc_in = np.zeros(self.prm.n, complex)
         for _ in range(n):
@@ -673,8 +866,14 @@ class Plant:
             a2 += s2 * dt + (x2 - s2) * (1.0 - e2) / l2
             a0 += s0 * dt + (x0 - s0) * (1.0 - e0) / l0
             acc_in += self.inputs * dt
-            self.step(dt)
+            self._step_py(dt)
             yield
+        return a1, a2, a0, acc_in
+
+    def _capture_result(self, sums: tuple, duration: float, n_periods: int) -> np.ndarray:
+        """Sensor phasors (m) from a capture's integrals ``(a1, a2, a0, acc_in)`` over
+        ``duration`` s: the mean envelopes through the surface, sensor gains, noise."""
+        a1, a2, a0, acc_in = sums
         mean = (a1 / duration, a2 / duration, a0 / duration)
         C, S, x0m, cont = self.surface(mean, acc_in / duration)
         clean = self.sensor_phasors(C, S, x0m, cont) * np.asarray(self.prm.sensor_gains)
@@ -682,6 +881,33 @@ class Plant:
         noise = sigma * (self.rng.standard_normal(self.prm.n)
                          + 1j * self.rng.standard_normal(self.prm.n))
         return clean + noise
+
+    def encoder_grid(self, t0: float, rate: float, j: int, m: int, per: int,
+                     max_dt: float = MAX_DT) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The stepping of an encoder capture (:func:`sim.operations.encoder_capture`) from
+        sample ``j`` of the grid ``t0 + j/rate`` (s), in the kernel (needs :attr:`batches`).
+
+        ``per <= 1``: ``m`` samples, each the plant time (s) and encoder angle (rad) before
+        the steps (of at most ``max_dt``) to the next sample time; returns ``(t, angle,
+        None)``. ``per > 1``: ``m`` blocks of ``per`` samples, each one step from the block's
+        start to ``t0 + (j + per)/rate``; returns ``(t_start, angle_start, angle_end)``.
+        """
+        if not self.batches:
+            raise RuntimeError("encoder_grid needs the kernel and a ring that does not drift")
+        self._kernel_prepare(max_dt)
+        ring = self.freq > 0.0
+        out_t, out_th = np.empty(m), np.empty(m)
+        out_thb = np.empty(m) if per > 1 else None
+        done, pending = 0, False
+        while True:
+            k, pending, need = self._kgrid(
+                self.x, self.q, ring, t0, rate, j + done * max(per, 1), m - done, per, pending,
+                max_dt, out_t[done:], out_th[done:],
+                None if out_thb is None else out_thb[done:])
+            done += k
+            if not need:              # a step always lasts > 0: 0 means it finished
+                return out_t, out_th, out_thb
+            self._kadd_mats(need)
 
     def waves(self) -> tuple[complex, complex]:
         """True ``(A_f, A_b)`` of the k wave now, physical metres."""

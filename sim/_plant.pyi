@@ -1,0 +1,30 @@
+"""Type stub of the C extension sim._plant (sim/_plant.c): the plant kernel."""
+
+from typing import Any
+
+CFG_HEAD: int
+COEF_LEN: int
+MAT_ROW: int
+
+class PlantState:
+    """The plant's stepped state (base of sim.plant.Plant) and its kernel."""
+
+    t: float
+    th1: float
+    w1: float
+    th2: float
+    w2: float
+    gap: float
+    torque: float
+    contact_torque: float
+    stuck1: bool
+    stuck2: bool
+
+    def _kbind(self, cfg: Any, coef: Any, mats: Any, /) -> None: ...
+    def _krun(self, x: list[complex], q: Any, dt: float, n: int, ring: bool,
+              acc: Any = None, inputs: Any = None, enc: Any = None, /) -> int: ...
+    def _kgrid(self, x: list[complex], q: Any, ring: bool, t0: float, rate: float, j: int,
+               m: int, per: int, pending: bool, max_dt: float, out_t: Any, out_th: Any,
+               out_thb: Any, /) -> tuple[int, bool, float]: ...
+
+def _cexp(re: float, im: float, /) -> tuple[float, float]: ...
