@@ -317,15 +317,30 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
     data = op.data
     trace = host.truth_trace
     ref_c = float(cr[0])
+    # the tick's parts inlined (LoopTicker.read, control, drive, step: the same arithmetic),
+    # and a yield every `per_yield` ticks: at 1 kHz the Python around the kernel's step is
+    # the loop's cost (one tick at a time when paced to the wall clock)
+    law = ticker.law
+    tick = law.tick
+    to_rad, cpr2pi, b = ticker.to_rad, ticker.cpr2pi, ticker.beta
+    b1 = 1.0 - b
+    f = ticker.forces
+    q1, q2, q0 = f.q1, f.q2, f.q0
+    u_first, inv_du, last_j, risky = f.u_first, f.inv_du, f.n - 2, f.risky
+    steps, dts, nsub = plant.steps, ticker.dts, ticker.nsub
+    per_yield = 1 if host.realtime else max(1, int(BATCH_S / T))
+    open_loop = mod is not None and not closed
     for i in range(ticks):
         t = i * T
-        counts = ticker.read()
-        if counts is None:
+        if not plant.encoder_ok:
             counts = host.last_counts
             if closed:
                 host.encoder_lost(op)
                 return
-        if mod is not None and not closed:
+        else:
+            counts = math.floor((b1 * plant.th1 + b * plant.th2) * cpr2pi)
+            host.last_counts = counts
+        if open_loop:
             u = u0 + um * math.sin(wm * t)
             u = -1.0 if u < -1.0 else (1.0 if u > 1.0 else u)
             ref_c = 0.0
@@ -340,24 +355,40 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
             else:
                 slope = 0.0
                 ref_c = cr[seg]
-            u = ticker.control(ref_c, counts, slope,
-                               u0 + um * math.sin(wm * t) if mod is not None else 0.0)
-        ticker.drive(u)
-        if not op.running:
-            return
+            theta = counts * to_rad
+            u = tick(ref_c * to_rad - theta, theta, slope * to_rad,
+                     u0 + um * math.sin(wm * t) if mod is not None else 0.0)
+        # drive the path at u for the tick (LoopTicker.drive)
+        host.u = u
+        x = (u - u_first) * inv_du
+        j = int(x)
+        if j < 0:
+            j, w = 0, 0.0
+        elif j > last_j:
+            j, w = last_j, 1.0
+        else:
+            w = x - j
+        plant.q = (q1[j] + w * (q1[j + 1] - q1[j]), q2[j] + w * (q2[j + 1] - q2[j]),
+                   q0[j] + w * (q0[j + 1] - q0[j]))
+        if risky:
+            host.apply_drive()      # evaluates currents; may end the drive AMP_FAULT
+            if not op.running:
+                return
         if i % every == 0:
-            data.append((ns(t0 + t), int(round(ref_c)), counts, u))
+            # ns(t0 + t) and int(round(ref_c)): t0 + t >= 0, and round() of a float is an int
+            data.append((round((t0 + t) * 1e9), round(ref_c), counts, u))
             if trace is not None:
                 trace.append((plant.t, plant.encoder_angle, plant.th1, u))
         op.extra["ref_counts"] = ref_c
         if settle_ticks and t >= t_last:
-            rested = rested + 1 if ticker.law.resting else 0
+            rested = rested + 1 if law.resting else 0
             if rested >= settle_ticks:
                 if i % every:
-                    data.append((ns(t0 + t), int(round(ref_c)), counts, u))
+                    data.append((round((t0 + t) * 1e9), round(ref_c), counts, u))
                     if trace is not None:
                         trace.append((plant.t, plant.encoder_angle, plant.th1, u))
-                ticker.step()
+                steps(dts, nsub)
                 return
-        ticker.step()
-        yield
+        steps(dts, nsub)
+        if i % per_yield == per_yield - 1:
+            yield

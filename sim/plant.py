@@ -83,9 +83,10 @@ MAX_DT = 1e-3
 IDLE_DT = 5e-3
 #: grid of the last, partial step of :meth:`Plant.advance`, s
 ADVANCE_GRID = 1e-5
-#: longest stretch of emulated time one kernel call steps for a long operation, s: a slice of
-#: an operation may run past its realtime target by this much (sim.operations)
-BATCH_S = 0.02
+#: longest stretch of emulated time a long operation steps in the kernel between two of its
+#: yields (the points where the device may answer a request), s; an operation paced to the
+#: wall clock yields after every step instead (sim.operations)
+BATCH_S = 0.1
 
 try:
     from sim._plant import PlantState as _StateBase
@@ -424,8 +425,14 @@ class Plant(_StateBase):
         applied = np.asarray(prm.gains) * np.exp(-1j * np.asarray(prm.lags))
         #: actuator inputs -> modal forces (mode 1, mode 2, uniform, c/s of k-1, c/s of k+1)
         self.force_matrix = np.vstack(rows) * applied[None, :]
+        self._force3 = self.force_matrix[:3]      # modes 1, 2, uniform (set_inputs, per step)
         self._cos_kpsi, self._sin_kpsi = math.cos(kp), math.sin(kp)
         self._th = th
+        #: the mode shapes at the sensors (cos/sin of k, k-1, k+1 times theta_r): constants
+        #: of every capture (sensor_phasors)
+        self._sensor_trig = list(zip(*(f(m * th).tolist() for m in (k, k - 1, k + 1)
+                                       for f in (np.cos, np.sin)), strict=True))
+        self._sensor_gains = np.asarray(prm.sensor_gains)
         self.rng = np.random.default_rng([prm.seed, 2])
         self.t = 0.0
         self.freq = 0.0
@@ -470,8 +477,8 @@ class Plant(_StateBase):
     def set_inputs(self, inputs: Any) -> None:
         """Actuator input phasors ``a_r e^{-i phi_r}`` actually reaching the actuators."""
         self.inputs = np.asarray(inputs, complex).copy()
-        q = self.force_matrix[:3] @ self.inputs
-        self.q = (complex(q[0]), complex(q[1]), complex(q[2]))
+        q = (self._force3 @ self.inputs).tolist()
+        self.q = (q[0], q[1], q[2])
 
     def set_modal_forces(self, q1: complex, q2: complex, q0: complex, inputs: Any = None
                          ) -> None:
@@ -785,20 +792,21 @@ class Plant(_StateBase):
         c, s = self._cos_kpsi, self._sin_kpsi
         C = x1 * c - x2 * s
         S = x1 * s + x2 * c
-        q = self.modal_forces(self.inputs if inputs is None else inputs)
-        cm = self.prm.contamination
-        cont = self.prm.modal_gain * np.array([cm[0] * q[3], cm[0] * q[4], cm[1] * q[5],
-                                               cm[1] * q[6]])
+        q = self.modal_forces(self.inputs if inputs is None else inputs).tolist()
+        cm, g = self.prm.contamination, self.prm.modal_gain
+        # Python complex arithmetic: the same products as NumPy's, without its per-scalar cost
+        cont = np.array([g * (cm[0] * q[3]), g * (cm[0] * q[4]), g * (cm[1] * q[5]),
+                         g * (cm[1] * q[6])])
         return C, S, x0, cont
 
     def sensor_phasors(self, C: complex, S: complex, x0: complex, cont: np.ndarray
                        ) -> np.ndarray:
         """Noise-free surface phasors at the sensors (above the actuators), m."""
-        k, th = self.prm.k, self._th
-        w = (C * np.cos(k * th) + S * np.sin(k * th) + x0
-             + cont[0] * np.cos((k - 1) * th) + cont[1] * np.sin((k - 1) * th)
-             + cont[2] * np.cos((k + 1) * th) + cont[3] * np.sin((k + 1) * th))
-        return w
+        c0, c1, c2, c3 = cont.tolist()
+        # per sensor in Python complex arithmetic: the same products and sums, in the same
+        # order, as the NumPy expression over the sensors, without its per-operation cost
+        return np.array([C * ck + S * sk + x0 + c0 * cm + c1 * sm + c2 * cp + c3 * sp
+                         for ck, sk, cm, sm, cp, sp in self._sensor_trig])
 
     def capture(self, n_periods: int, max_dt: float = MAX_DT) -> np.ndarray:
         """Integrate one sensor capture of ``n_periods`` drive periods (advancing time).
@@ -876,7 +884,7 @@ class Plant(_StateBase):
         a1, a2, a0, acc_in = sums
         mean = (a1 / duration, a2 / duration, a0 / duration)
         C, S, x0m, cont = self.surface(mean, acc_in / duration)
-        clean = self.sensor_phasors(C, S, x0m, cont) * np.asarray(self.prm.sensor_gains)
+        clean = self.sensor_phasors(C, S, x0m, cont) * self._sensor_gains
         sigma = self.prm.noise_m / math.sqrt(2.0 * n_periods)
         noise = sigma * (self.rng.standard_normal(self.prm.n)
                          + 1j * self.rng.standard_normal(self.prm.n))
