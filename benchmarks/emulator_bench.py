@@ -1,18 +1,24 @@
-"""Emulated seconds per wall second of the bench emulator, through the real wire path.
+"""Emulated seconds per wall second of the bench emulator, through the real wire path, with
+the plant stepped in Python and by the C kernel side by side.
 
 Run: .venv/bin/python benchmarks/emulator_bench.py   (writes its section of docs/benchmarks.md)
 
-Each case starts the built-in emulated bench on a pty, drives it through
-drivers.transport.Transport exactly as a procedure would, and times one long operation
-(request to op_done, plus the bulk read of its log).
+Two built-in emulated benches are started on ptys in this process, one whose plant steps in
+Python (``sim.plant.USE_KERNEL = False``: the specification, the emulator before the kernel)
+and one with the C kernel ``sim._plant``. Each is driven through
+drivers.transport.Transport exactly as a procedure would; each case times one long operation
+(request to op_done, plus the bulk read of its log), the two emulators alternating repeat by
+repeat so that a change of the machine's load hits both.
 """
 
 from __future__ import annotations
 
+import contextlib
 import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).parent))
 from _report import write_section  # noqa: E402
 
+import sim.plant  # noqa: E402
 from drivers.transport import Transport  # noqa: E402
 from labctl.core.config import resolve_bench  # noqa: E402
 from sim.emulator import start_emulator  # noqa: E402
@@ -28,6 +35,8 @@ from sim.emulator import start_emulator  # noqa: E402
 REPEATS = 3
 LOOP = dict(rate_hz=1000.0, kp=2.0, ki=0.5, kd=0.2, d_filter_hz=50.0, antiwindup=1, kaw=0.0,
             u_min=-1.0, u_max=1.0, deadzone=0.0, dz_band=0.05, kff_v=0.0, u_bias=0.0)
+#: the two emulators: plant stepped in Python (kernel off) and by the C kernel
+KERNELS = {"Python": False, "C kernel": True}
 
 
 def setup(t: Transport) -> None:
@@ -48,52 +57,98 @@ def read(t: Transport, cmd: str, ack) -> None:
         got += len(t.request(cmd, op_id=ack["op_id"], offset=got, count=65536)["records"])
 
 
-CASES = {
-    "run_loop 1 kHz, 20 s (PID, log every tick)": (
+def operation(cmd: str, fields: dict, reader: str | None) -> Callable[[Transport], float]:
+    """A case: run ``cmd``, read its log; returns the emulated seconds it covered."""
+    def case(t: Transport) -> float:
+        ack, _done = t.run(cmd, **fields)
+        if reader:
+            read(t, reader, ack)
+        return float(ack["duration_s"])
+    return case
+
+
+#: per link: the amplitude the last ramp went to (the next one goes back)
+_RAMP_TO: dict[int, float] = {}
+
+
+def ramp(t: Transport) -> float:
+    """A 1 s set_drive ramp waited for as drivers.fpga does it: an encoder capture at 200 Hz
+    as long as the ramp (the device steps the ramp's drive every step), its log, a status."""
+    amp = _RAMP_TO[id(t)] = 0.6 if _RAMP_TO.get(id(t)) == 0.2 else 0.2
+    t.request("set_drive", ramp_s=1.0, channels=[(amp, 0.0), (amp, 2.0), (amp, -2.0)])
+    ack, _done = t.run("capture_encoder", rate_hz=200.0, duration_s=1.0)
+    read(t, "read_encoder_log", ack)
+    assert not t.request("status")["ramping"]
+    return 1.0
+
+
+CASES: dict[str, Callable[[Transport], float]] = {
+    "run_loop 1 kHz, 20 s (PID, log every tick)": operation(
         "run_loop", dict(duration_s=20.0, log_every=1, relative=1,
                          reference=[(0.0, 0), (1.0, 0), (1.0, 2000)]), "read_loop_log"),
-    "modulate closed loop 1 kHz, 20 s": (
+    "modulate closed loop 1 kHz, 20 s": operation(
         "modulate", dict(u0=0.0, amp_u=0.2, freq_hz=3.7, closed_loop=1, duration_s=20.0,
                          log_every=1), "read_loop_log"),
-    "capture_encoder 1 kHz, 20 s": (
+    "capture_encoder 1 kHz, 20 s": operation(
         "capture_encoder", dict(rate_hz=1000.0, duration_s=20.0), "read_encoder_log"),
-    "capture_encoder 20 kHz, 5 s": (
+    "capture_encoder 20 kHz, 5 s": operation(
         "capture_encoder", dict(rate_hz=20000.0, duration_s=5.0), "read_encoder_log"),
-    "capture_sensors 100 x 1000 periods (3.6 s)": (
+    "capture_sensors 100 x 1000 periods (3.6 s)": operation(
         "capture_sensors", dict(n_periods=1000, repeats=100), None),
+    "set_drive ramp 1 s, waited (capture_encoder 200 Hz)": ramp,
 }
 
 
 def main() -> None:
     loaded = resolve_bench(None)
-    rows = []
-    with tempfile.TemporaryDirectory() as lock_dir, \
-            start_emulator(loaded.emulator, loaded.config.stator, port="pty") as h, \
-            Transport(h.url, timeout=2.0, lock_dir=lock_dir) as t:
-        setup(t)
-        for name, (cmd, fields, reader) in CASES.items():
-            ratios = []
+    ratios: dict[tuple[str, str], list[float]] = {}
+    with tempfile.TemporaryDirectory() as lock_dir, contextlib.ExitStack() as stack:
+        links = {}
+        for label, kernel in KERNELS.items():
+            sim.plant.USE_KERNEL = kernel       # the emulator's plant is built now
+            try:
+                h = stack.enter_context(start_emulator(loaded.emulator, loaded.config.stator,
+                                                       port="pty"))
+            finally:
+                sim.plant.USE_KERNEL = True
+            assert h.device.plant.kernel is kernel
+            links[label] = stack.enter_context(Transport(h.url, timeout=2.0,
+                                                         lock_dir=lock_dir))
+            setup(links[label])
+        for name, case in CASES.items():
             for _ in range(REPEATS):
-                w0 = time.perf_counter()
-                ack, _done = t.run(cmd, **fields)
-                if reader:
-                    read(t, reader, ack)
-                ratios.append(ack["duration_s"] / (time.perf_counter() - w0))
-            rows.append((name, statistics.median(ratios), min(ratios)))
-            print(f"{name}: {statistics.median(ratios):.0f}x")
+                for label, t in links.items():
+                    w0 = time.perf_counter()
+                    emulated = case(t)
+                    ratios.setdefault((name, label), []).append(
+                        emulated / (time.perf_counter() - w0))
+            line = ", ".join(f"{label} {statistics.median(ratios[(name, label)]):.0f}x"
+                             for label in KERNELS)
+            print(f"{name}: {line}")
+    py, c = KERNELS
     lines = ["## Emulator speed", "",
-             "Command: `.venv/bin/python benchmarks/emulator_bench.py` (built-in emulated bench "
-             f"on a pty, through `drivers.transport.Transport`; median of {REPEATS}). Emulated "
-             "seconds per wall second, from the request to `op_done` plus the bulk read of the "
-             "log.", "",
-             "| operation | emulated s / wall s (median) | (min) |", "|---|---|---|"]
-    lines += [f"| {n} | {m:.0f}x | {lo:.0f}x |" for n, m, lo in rows]
-    lines += ["", "Target: at least 50x with the rotor loop at 1 kHz, aim 200x. The physics "
-              "(ring envelopes, film lookup, two-inertia rotor with an exact discretisation, "
-              "PID) steps once per loop tick (1 ms) in pure Python; the film's gap and torque "
-              "come from a table built once per drive frequency."]
-    text = "\n".join(lines)
-    write_section("emulator", text)
+             "Command: `.venv/bin/python benchmarks/emulator_bench.py` (two built-in emulated "
+             "benches on ptys in one process, driven through `drivers.transport.Transport`: "
+             "one whose plant steps in Python, `sim.plant.USE_KERNEL = False`, the emulator "
+             "before the kernel, and one with the C kernel `sim._plant`; the two alternate "
+             f"repeat by repeat; median and min of {REPEATS}). Emulated seconds per wall "
+             "second, from the request to `op_done` plus the bulk read of the log.", "",
+             f"| operation | {py} (median) | {c} (median) | {c} (min) | speed-up |",
+             "|---|---|---|---|---|"]
+    for name in CASES:
+        mp, mc = (statistics.median(ratios[(name, k)]) for k in KERNELS)
+        lines.append(f"| {name} | {mp:.0f}x | {mc:.0f}x | {min(ratios[(name, c)]):.0f}x "
+                     f"| {mc / mp:.1f} |")
+    lines += ["", "Target: at least 300x for captures, 200x for the 1 kHz closed loop. The "
+              "kernel steps the physics (ring envelopes, film lookup, two-inertia rotor with "
+              "an exact discretisation and frictions) bit for bit as the Python specification "
+              "(tests/test_plant_kernel.py), many steps per call where the drive is held "
+              "(captures, idle); the loop calls it once per tick, around the Python loop law "
+              "(drivers/looplaw.py). What remains of each case: the loop's Python tick (law, "
+              "path interpolation, log record); the 20 kHz capture's 100 000 log records "
+              "(their creation and the bulk read through the codec); a ramp's drive, "
+              "evaluated by the device before every 1 ms step (sim/fpga_device.py)."]
+    write_section("emulator", "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -330,6 +330,12 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
     steps, dts, nsub = plant.steps, ticker.dts, ticker.nsub
     per_yield = 1 if host.realtime else max(1, int(BATCH_S / T))
     open_loop = mod is not None and not closed
+    # between two yields nothing changes the film or the frequency (the device refuses
+    # drive commands while an operation runs): after Plant.steps has checked them at the
+    # first tick of a stretch, the kernel is called directly (-1: it lacked a discretisation)
+    krun = plant._krun if plant.batches else None
+    x_env, ring = plant.x, plant.freq > 0.0
+    fresh = True
     for i in range(ticks):
         t = i * T
         if not plant.encoder_ok:
@@ -368,8 +374,8 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
             j, w = last_j, 1.0
         else:
             w = x - j
-        plant.q = (q1[j] + w * (q1[j + 1] - q1[j]), q2[j] + w * (q2[j + 1] - q2[j]),
-                   q0[j] + w * (q0[j + 1] - q0[j]))
+        plant.q = q = (q1[j] + w * (q1[j + 1] - q1[j]), q2[j] + w * (q2[j + 1] - q2[j]),
+                       q0[j] + w * (q0[j + 1] - q0[j]))
         if risky:
             host.apply_drive()      # evaluates currents; may end the drive AMP_FAULT
             if not op.running:
@@ -389,6 +395,11 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
                         trace.append((plant.t, plant.encoder_angle, plant.th1, u))
                 steps(dts, nsub)
                 return
-        steps(dts, nsub)
+        if fresh or krun is None or risky:
+            steps(dts, nsub)          # checks the kernel's bindings (or steps in Python)
+            fresh = False
+        elif krun(x_env, q, dts, nsub, ring) < 0:
+            steps(dts, nsub)
         if i % per_yield == per_yield - 1:
             yield
+            fresh = True
