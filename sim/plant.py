@@ -67,6 +67,7 @@ from __future__ import annotations
 import cmath
 import math
 import os
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -377,6 +378,9 @@ def film_table_at(prm: PlantParams, freq_hz: float) -> FilmTable:
 _KERNEL_MATS = 8
 #: the kernel's film binding before the first (no film table is this)
 _UNBOUND = object()
+#: the stepped state (members of the kernel's base type)
+_STEPPED = ("t", "th1", "w1", "th2", "w2", "gap", "torque", "contact_torque", "stuck1",
+            "stuck2")
 
 
 class Plant(_StateBase):
@@ -454,6 +458,22 @@ class Plant(_StateBase):
         self.torque = 0.0
         self.contact_torque = 0.0
         self._update_film()
+
+    # the stepped state lives in the C base type, outside __dict__: copies and pickles carry
+    # it explicitly, and a copy binds its own kernel buffers on its first step
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_stepped"] = {k: getattr(self, k) for k in _STEPPED}
+        state["_kfilm"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        stepped = state.pop("_stepped")
+        self.__dict__.update(state)
+        for k, v in stepped.items():
+            setattr(self, k, v)
+        self._kfilm = _UNBOUND
 
     # ------------------------------------------------------------------ inputs
 
@@ -823,8 +843,10 @@ class Plant(_StateBase):
             except StopIteration as stop:
                 return stop.value
 
-    def capture_iter(self, n_periods: int, max_dt: float = MAX_DT, before_step: Any = None,
-                     held: Any = None):
+    def capture_iter(self, n_periods: int, max_dt: float = MAX_DT,
+                     before_step: Callable[[], None] | None = None,
+                     held: Callable[[], bool] | None = None
+                     ) -> Generator[None, None, np.ndarray]:
         """Generator form of :meth:`capture`: yields after every physics step (in the kernel:
         after every batch of steps, at most :data:`BATCH_S` of them), returns the sensor
         phasors. ``before_step()`` is called before each step (the device's ramps);
@@ -856,7 +878,8 @@ class Plant(_StateBase):
         sums = (complex(a[0]), complex(a[1]), complex(a[2]), acc[6:].view(complex))
         return self._capture_result(sums, duration, n_periods)
 
-    def _capture_steps_py(self, n: int, dt: float, before_step: Any):
+    def _capture_steps_py(self, n: int, dt: float, before_step: Callable[[], None] | None
+                          ) -> Generator[None, None, tuple]:
         """The specification of a capture's steps: ``n`` steps of ``dt`` (a yield after each),
         accumulating the exact time integrals of the envelopes and of the inputs; returns
         ``(a1, a2, a0, acc_in)``."""

@@ -12,6 +12,7 @@ import cmath
 import copy
 import math
 import os
+import pickle
 import subprocess
 import sys
 import textwrap
@@ -218,6 +219,39 @@ def test_n_step_trajectories_are_the_specs(drift: float) -> None:
     # spinning free, touched down with the disk held and the hub coasting, all at rest
     assert {(False, False, False, True), (True, False, True, False),
             (True, True, True, False)} <= regimes, regimes
+
+
+def test_kernel_records_the_encoder_angle_after_each_step() -> None:
+    c, py = twins()
+    for p in (c, py):
+        p.set_frequency(FREQ)
+        p.set_inputs(0.5 * np.exp(-1j * FORWARD))
+        p.advance(0.5)
+    angles = np.full(300, np.nan)
+    c._kernel_run(1e-3, 300, enc=angles)
+    expected = []
+    for _ in range(300):
+        py._step_py(1e-3)
+        expected.append(py.encoder_angle)
+    assert angles.tolist() == expected
+    assert_same(c, py, "after recording angles")
+
+
+def test_copies_and_pickles_carry_the_stepped_state() -> None:
+    """The stepped state lives in the C base type, not in __dict__: a copy must carry it and
+    step on (binding its own kernel) exactly as the original."""
+    c, _ = twins()
+    c.set_frequency(FREQ)
+    c.set_inputs(0.5 * np.exp(-1j * FORWARD))
+    c.advance(0.3)
+    for other in (copy.deepcopy(c), pickle.loads(pickle.dumps(c))):
+        assert state(other) == state(c)
+        other.advance(0.2)
+        assert other.t > c.t
+    twin = copy.deepcopy(c)
+    c.advance(0.2)
+    twin.advance(0.2)
+    assert_same(twin, c, "a deep copy stepped on")
 
 
 def test_idle_advance_is_the_specs() -> None:
