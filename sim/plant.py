@@ -245,8 +245,8 @@ def ring_draw(rng: np.random.Generator, n: int) -> np.ndarray:
 
 #: film tables are built at drive-frequency nodes this far apart (relative) and blended
 #: linearly in between: the gap and torque are smooth in frequency (through the squeeze
-#: number), so the blend's error is second order: levitated, < 1e-4 relative in the gap and
-#: < 5e-4 in torque (tests/test_plant.py)
+#: number), so the blend's error is second order: levitated, ~1e-5 relative, up to 6e-4 at
+#: the one P where the film model steps out of its solver table (tests/test_plant.py)
 FILM_NODE_STEP = 0.01
 
 
@@ -281,38 +281,56 @@ class FilmTable:
         self.r_eff = r_eff
 
     @classmethod
-    def build(cls, prm: PlantParams, freq_hz: float) -> FilmTable:
-        """Solve the gap equilibrium on the P grid at ``freq_hz`` (~0.1 s)."""
+    def build(cls, prm: PlantParams, freq_hz: float, n_gaps: int = 33,
+              refine: int = 3) -> FilmTable:
+        """Solve the gap equilibrium ``F_L(h, P) = m g`` on the P grid at ``freq_hz``.
+
+        Lift falls with the gap at fixed P: each P's root is bracketed on ``n_gaps``
+        log-spaced gaps (touch-down to 5 mm), interpolated log-linearly, then refined by
+        ``refine`` regula-falsi steps on ``log F_L(log h)``, vectorised over P (one film
+        evaluation of the 481 P each), and the torque is evaluated at the root: gap and
+        torque within 2e-6 relative of a 4000-gap grid's (tests/test_plant.py checks 1e-5
+        against 1000 gaps), in ~0.1 s; a 260-gap grid interpolated log-linearly took 0.27 s
+        and was 8e-4 off in the gap, 2e-3 in the torque.
+        """
         from sim.film import film_forces
+
+        def forces(h: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            lift, torque = film_forces(amp[rows], 0.0, h, prm.stator, freq_hz=float(freq_hz),
+                                       mu=prm.mu_air, p_a=prm.p_a)
+            return np.asarray(lift, float), np.asarray(torque, float)
 
         logp = np.linspace(cls.LOG_P_MIN, cls.LOG_P_MAX, cls.N_P)
         amp = np.exp(logp / 2.0)
-        gaps = np.geomspace(prm.touchdown_gap, 5e-3, 260)
+        gaps = np.geomspace(prm.touchdown_gap, 5e-3, n_gaps)
         lift, torque = film_forces(amp[:, None], 0.0, gaps[None, :], prm.stator,
                                    freq_hz=float(freq_hz), mu=prm.mu_air, p_a=prm.p_a)
         lift = np.asarray(lift, float)
         torque = np.asarray(torque, float)
         weight = prm.mass * G_ACCEL
         above = lift >= weight          # (P, h): lift enough at this gap (lift falls with h)
-        h_eq = np.empty(cls.N_P)
-        t_eq = np.empty(cls.N_P)
+        h_eq = np.full(cls.N_P, gaps[-1])
+        t_eq = torque[:, -1].copy()
         normal = np.zeros(cls.N_P)
-        for i in range(cls.N_P):
-            row = above[i]
-            if not row[0]:                        # touch-down: not enough lift even at contact
-                h_eq[i] = gaps[0]
-                t_eq[i] = torque[i, 0]
-                normal[i] = weight - lift[i, 0]
-                continue
-            j = int(np.argmin(row)) if not row.all() else len(gaps) - 1
-            if row.all():
-                h_eq[i], t_eq[i] = gaps[-1], torque[i, -1]
-                continue
-            # log-linear interpolation of the crossing between gaps j-1 and j
-            l0, l1 = math.log(lift[i, j - 1]), math.log(max(lift[i, j], 1e-300))
-            w = (math.log(weight) - l0) / (l1 - l0)
-            h_eq[i] = math.exp((1 - w) * math.log(gaps[j - 1]) + w * math.log(gaps[j]))
-            t_eq[i] = (1 - w) * torque[i, j - 1] + w * torque[i, j]
+        down = ~above[:, 0]             # touch-down: not enough lift even at contact
+        h_eq[down], t_eq[down] = gaps[0], torque[down, 0]
+        normal[down] = weight - lift[down, 0]
+        rows = np.flatnonzero(above[:, 0] & ~above.all(axis=1))
+        if rows.size:
+            j = np.argmin(above[rows], axis=1)            # first gap without enough lift
+            lw = math.log(weight)
+            x0, x1 = np.log(gaps[j - 1]), np.log(gaps[j])
+            f0 = np.log(lift[rows, j - 1]) - lw           # >= 0
+            f1 = np.log(np.maximum(lift[rows, j], 1e-300)) - lw   # < 0
+            x = x0 - f0 * (x1 - x0) / (f1 - f0)
+            for _ in range(refine):
+                fx = np.log(np.maximum(forces(np.exp(x), rows)[0], 1e-300)) - lw
+                left = fx >= 0                            # the root is right of x
+                x0, f0 = np.where(left, x, x0), np.where(left, fx, f0)
+                x1, f1 = np.where(left, x1, x), np.where(left, f1, fx)
+                x = np.where(f1 != f0, x0 - f0 * (x1 - x0) / (f1 - f0 + (f1 == f0)), x)
+            h_eq[rows] = np.exp(x)
+            t_eq[rows] = forces(h_eq[rows], rows)[1]
         r_eff = 2.0 / 3.0 * (prm.r_out ** 3 - prm.r_in ** 3) / (prm.r_out ** 2 - prm.r_in ** 2)
         return cls(freq_hz, h_eq, t_eq / np.exp(logp), prm.contact_mu * r_eff * normal, r_eff)
 

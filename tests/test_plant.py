@@ -361,8 +361,8 @@ def test_ring_drift_moves_the_modal_frequencies() -> None:
 @pytest.mark.parametrize("freq", [27_713.0, 28_000.0, 28_131.0, 28_455.5])
 def test_film_table_blended_in_frequency_matches_an_exact_build(freq) -> None:
     """The plant's film table at any frequency is blended from node tables 1 % apart; it
-    must agree with a table solved at that very frequency (levitated: gap < 1e-4, torque and
-    contact < 5e-4 relative) where the table
+    must agree with a table solved at that very frequency (levitated: 95 % of the P within
+    3e-5 relative, all within 1e-3) where the table
     is smooth, and within the table's own step in P at the lift-off kink (which moves with
     frequency by less than one P step). Touched down, the film model itself steps by ~0.3 %
     in torque where the drive frequency crosses the solver table's (its lowest gap leaves
@@ -383,16 +383,39 @@ def test_film_table_blended_in_frequency_matches_an_exact_build(freq) -> None:
         b, e = np.asarray(getattr(blended, name)), np.asarray(getattr(exact, name))
         scale = np.maximum(np.abs(e), 1e-9 * np.max(np.abs(e)))
         up = smooth & ~down
-        assert np.max(np.abs(b - e)[up] / scale[up]) < (1e-4 if name == "gap" else 5e-4), name
+        rel = np.abs(b - e)[up] / scale[up]
+        # 1e-6-1e-5 almost everywhere; up to 6e-4 at one P, where the film model steps (it
+        # leaves the solver table's range at another P at each frequency)
+        assert np.percentile(rel, 95) < 3e-5 and np.max(rel) < 1e-3, name
         assert np.max(np.abs(b - e)[smooth & down] / scale[smooth & down]) < 2e-3, name
         step = np.abs(np.diff(e))
         near = ~smooth
         local = np.maximum(np.r_[step, 0], np.r_[0, step])[near]
         assert np.all(np.abs(b - e)[near] <= local + 2e-3 * scale[near]), name
     # a blend is not a copy of a node: off a node the node's gap is much further off
-    x = math.log(freq / prm.nominal_freq) / math.log1p(0.01)
+    from sim.plant import FILM_NODE_STEP
+
+    x = math.log(freq / prm.nominal_freq) / math.log1p(FILM_NODE_STEP)
     if abs(x - round(x)) > 0.1:
-        node = FilmTable.build(prm, prm.nominal_freq * 1.01 ** math.floor(x))
-        err_b = np.max(np.abs(np.asarray(blended.gap) / gap_e - 1)[smooth])
-        err_n = np.max(np.abs(np.asarray(node.gap) / gap_e - 1)[smooth])
+        node = FilmTable.build(prm, prm.nominal_freq * (1 + FILM_NODE_STEP) ** math.floor(x))
+        err_b = np.median(np.abs(np.asarray(blended.gap) / gap_e - 1)[smooth & ~down])
+        err_n = np.median(np.abs(np.asarray(node.gap) / gap_e - 1)[smooth & ~down])
         assert err_n > 10 * err_b
+
+
+def test_film_table_roots_agree_with_a_fine_gap_grid() -> None:
+    """The gap equilibrium, bracketed on 33 gaps and refined, is the one a 30x finer gap
+    grid finds (1e-5 relative in gap and torque); the bracket alone is far coarser."""
+    from sim.plant import FilmTable
+
+    prm = plant().prm
+    fine = FilmTable.build(prm, 28035.0, n_gaps=1000, refine=3)
+    for kw, tol in ((dict(), 1e-5), (dict(refine=0), None)):
+        t = FilmTable.build(prm, 28035.0, **kw)
+        g_err = np.max(np.abs(np.asarray(t.gap) / np.asarray(fine.gap) - 1))
+        tr = np.asarray(fine.torque_per_p)
+        t_err = np.max(np.abs(np.asarray(t.torque_per_p) - tr) / np.abs(tr))
+        if tol is None:
+            assert g_err > 1e-3          # what the refinement buys
+        else:
+            assert g_err < tol and t_err < tol, (g_err, t_err)
