@@ -334,8 +334,7 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
     # drive commands while an operation runs): after Plant.steps has checked them at the
     # first tick of a stretch, the kernel is called directly (-1: it lacked a discretisation)
     krun = plant._krun if plant.batches else None
-    x_env, ring = plant.x, plant.freq > 0.0
-    fresh = True
+    x_env, ring, fresh = plant.x, plant.freq > 0.0, True
     for i in range(ticks):
         t = i * T
         if not plant.encoder_ok:
@@ -397,7 +396,7 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
                 return
         if fresh or krun is None or risky:
             steps(dts, nsub)          # checks the kernel's bindings (or steps in Python)
-            fresh = False
+            x_env, fresh = plant.x, False
         elif krun(x_env, q, dts, nsub, ring) < 0:
             steps(dts, nsub)
         if i % per_yield == per_yield - 1:
