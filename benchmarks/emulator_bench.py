@@ -14,6 +14,7 @@ repeat so that a change of the machine's load hits both.
 from __future__ import annotations
 
 import contextlib
+import os
 import statistics
 import sys
 import tempfile
@@ -32,7 +33,7 @@ from drivers.transport import Transport  # noqa: E402
 from labctl.core.config import resolve_bench  # noqa: E402
 from sim.emulator import start_emulator  # noqa: E402
 
-REPEATS = 3
+REPEATS = 5
 LOOP = dict(rate_hz=1000.0, kp=2.0, ki=0.5, kd=0.2, d_filter_hz=50.0, antiwindup=1, kaw=0.0,
             u_min=-1.0, u_max=1.0, deadzone=0.0, dz_band=0.05, kff_v=0.0, u_bias=0.0)
 #: the two emulators: plant stepped in Python (kernel off) and by the C kernel
@@ -82,6 +83,10 @@ def ramp(t: Transport) -> float:
     return 1.0
 
 
+#: issue 16's targets (emulated s per wall s): 200x for the closed loop, 300x for the rest
+TARGETS = {"run_loop 1 kHz, 20 s (PID, log every tick)": 200.0,
+           "modulate closed loop 1 kHz, 20 s": 200.0}
+
 CASES: dict[str, Callable[[Transport], float]] = {
     "run_loop 1 kHz, 20 s (PID, log every tick)": operation(
         "run_loop", dict(duration_s=20.0, log_every=1, relative=1,
@@ -102,6 +107,7 @@ CASES: dict[str, Callable[[Transport], float]] = {
 def main() -> None:
     loaded = resolve_bench(None)
     ratios: dict[tuple[str, str], list[float]] = {}
+    load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as lock_dir, contextlib.ExitStack() as stack:
         links = {}
         for label, kernel in KERNELS.items():
@@ -132,22 +138,28 @@ def main() -> None:
              "one whose plant steps in Python, `sim.plant.USE_KERNEL = False`, the emulator "
              "before the kernel, and one with the C kernel `sim._plant`; the two alternate "
              f"repeat by repeat; median and min of {REPEATS}). Emulated seconds per wall "
-             "second, from the request to `op_done` plus the bulk read of the log.", "",
-             f"| operation | {py} (median) | {c} (median) | {c} (min) | speed-up |",
-             "|---|---|---|---|---|"]
+             "second, from the request to `op_done` plus the bulk read of the log. Load "
+             f"average of the machine when the run started: {load:.1f} (other jobs slow "
+             "both columns alike; compare the speed-ups).", "",
+             f"| operation | {py} (median) | {c} (median) | {c} (min) | speed-up | target |",
+             "|---|---|---|---|---|---|"]
     for name in CASES:
         mp, mc = (statistics.median(ratios[(name, k)]) for k in KERNELS)
+        target = TARGETS.get(name, 300.0)
         lines.append(f"| {name} | {mp:.0f}x | {mc:.0f}x | {min(ratios[(name, c)]):.0f}x "
-                     f"| {mc / mp:.1f} |")
-    lines += ["", "Target: at least 300x for captures, 200x for the 1 kHz closed loop. The "
-              "kernel steps the physics (ring envelopes, film lookup, two-inertia rotor with "
-              "an exact discretisation and frictions) bit for bit as the Python specification "
-              "(tests/test_plant_kernel.py), many steps per call where the drive is held "
-              "(captures, idle); the loop calls it once per tick, around the Python loop law "
-              "(drivers/looplaw.py). What remains of each case: the loop's Python tick (law, "
-              "path interpolation, log record); the 20 kHz capture's 100 000 log records "
-              "(their creation and the bulk read through the codec); a ramp's drive, "
-              "evaluated by the device before every 1 ms step (sim/fpga_device.py)."]
+                     f"| {mc / mp:.1f} | {target:.0f}x: {'met' if mc >= target else 'not met'} |")
+    lines += ["", "Target: at least 300x for captures and ramps, 200x for the 1 kHz closed "
+              "loop. The kernel steps the physics (ring envelopes, film lookup, two-inertia "
+              "rotor with an exact discretisation and frictions) bit for bit as the Python "
+              "specification (tests/test_plant_kernel.py), many steps per call where the "
+              "drive is held (captures, idle); the loop calls it once per tick, around the "
+              "Python loop law (drivers/looplaw.py). What bounds each case now: the loop's "
+              "Python tick (law, path interpolation, log record; ~8 us on this machine, the "
+              "kernel's step ~0.5 us) and the bulk read of its 20 000 records; the 20 kHz "
+              "capture's 100 000 log records (their creation and the read through the codec, "
+              "~60 ms in process); a ramp's drive, evaluated by the device before every 1 ms "
+              "step (sim/fpga_device.py, ~50-80 us a step); and, for every case, the host's "
+              "and the emulator's threads sharing one interpreter lock in this process."]
     write_section("emulator", "\n".join(lines))
 
 
