@@ -157,8 +157,10 @@ def test_long_operation_state_machine(tcp_emu, tmp_path) -> None:
                     reference=[(0.0, 0)])
         with pytest.raises(P.DeviceError, match="TOO_LARGE"):
             t.start("capture_sensors", n_periods=10_000_000, repeats=100)
-        # a long capture (600 s of device time): answers status/abort while it computes
-        ack = t.start("capture_encoder", rate_hz=10.0, duration_s=600.0)
+        # a long capture (the protocol's longest, 3600 s of device time: a few seconds of
+        # computing with the plant kernel, so it outlasts the requests below under load):
+        # answers status/abort while it computes
+        ack = t.start("capture_encoder", rate_hz=1.0, duration_s=3600.0)
         st = t.request("status")
         assert st["op_state"] == P.OpState.RUNNING and st["op_id"] == ack["op_id"]
         assert st["op_seq"] == ack.seq
@@ -176,13 +178,13 @@ def test_long_operation_state_machine(tcp_emu, tmp_path) -> None:
         ab = t.request("abort")
         assert ab["was_running"] and ab["op_id"] == ack["op_id"]
         done = t.wait_done(ack, check=False)
-        assert done.status == ST.ABORTED and 0 < done["records"] < 6000
+        assert done.status == ST.ABORTED and 0 < done["records"] < 3600
         part = t.request("read_encoder_log", op_id=ack["op_id"], offset=0, count=10)
         assert part["total"] == done["records"]
         with pytest.raises(P.DeviceError, match="NO_DATA"):
             t.request("read_sensors", op_id=ack["op_id"], offset=0, count=1)
         # output_enable(0) ends an operation with ABORTED
-        ack = t.start("capture_encoder", rate_hz=10.0, duration_s=600.0)
+        ack = t.start("capture_encoder", rate_hz=1.0, duration_s=3600.0)
         t.request("output_enable", enable=0)
         assert t.wait_done(ack, check=False).status == ST.ABORTED
         # clocks are monotonic, and the device clock is emulated time
