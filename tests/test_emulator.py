@@ -157,10 +157,11 @@ def test_long_operation_state_machine(tcp_emu, tmp_path) -> None:
                     reference=[(0.0, 0)])
         with pytest.raises(P.DeviceError, match="TOO_LARGE"):
             t.start("capture_sensors", n_periods=10_000_000, repeats=100)
-        # a long capture (the protocol's longest, 3600 s of device time: a few seconds of
-        # computing with the plant kernel, so it outlasts the requests below under load):
-        # answers status/abort while it computes
-        ack = t.start("capture_encoder", rate_hz=1.0, duration_s=3600.0)
+        # a long capture (600 s of device time), paced to the wall clock so that it is
+        # still running whatever the machine's speed (the plant kernel computes it in
+        # 0.2-0.4 s): answers status/abort while it runs
+        tcp_emu.device.realtime = True
+        ack = t.start("capture_encoder", rate_hz=10.0, duration_s=600.0)
         st = t.request("status")
         assert st["op_state"] == P.OpState.RUNNING and st["op_id"] == ack["op_id"]
         assert st["op_seq"] == ack.seq
@@ -178,15 +179,16 @@ def test_long_operation_state_machine(tcp_emu, tmp_path) -> None:
         ab = t.request("abort")
         assert ab["was_running"] and ab["op_id"] == ack["op_id"]
         done = t.wait_done(ack, check=False)
-        assert done.status == ST.ABORTED and 0 < done["records"] < 3600
+        assert done.status == ST.ABORTED and 0 < done["records"] < 6000
         part = t.request("read_encoder_log", op_id=ack["op_id"], offset=0, count=10)
         assert part["total"] == done["records"]
         with pytest.raises(P.DeviceError, match="NO_DATA"):
             t.request("read_sensors", op_id=ack["op_id"], offset=0, count=1)
         # output_enable(0) ends an operation with ABORTED
-        ack = t.start("capture_encoder", rate_hz=1.0, duration_s=3600.0)
+        ack = t.start("capture_encoder", rate_hz=10.0, duration_s=600.0)
         t.request("output_enable", enable=0)
         assert t.wait_done(ack, check=False).status == ST.ABORTED
+        tcp_emu.device.realtime = False
         # clocks are monotonic, and the device clock is emulated time
         c1 = t.request("status").clock_ns
         ack, done = t.run("capture_encoder", rate_hz=100.0, duration_s=30.0)
@@ -277,6 +279,7 @@ def test_amplifier_faults_reported(tcp_emu, tmp_path, kind, field) -> None:
         t.request("load_path", u_min=-1.0, u_max=1.0, n_points=21, n_channels=3,
                   points=path_points())
         t.request("set_u", u=0.0)
+        tcp_emu.device.realtime = True          # still running when the fault comes
         ack = t.start("modulate", u0=0.0, amp_u=0.2, freq_hz=1.0, closed_loop=0,
                       duration_s=600.0, log_every=100)
         tcp_emu.faults.amp_fault(2, kind)
@@ -300,6 +303,7 @@ def test_encoder_loss_stops_the_loop(tcp_emu, tmp_path) -> None:
         drive_on(t)
         t.request("load_path", u_min=-1.0, u_max=1.0, n_points=21, n_channels=3,
                   points=path_points())
+        tcp_emu.device.realtime = True          # still running when the encoder goes
         ack = t.start("run_loop", duration_s=600.0, log_every=10, relative=1,
                       reference=[(0.0, 0)])
         tcp_emu.faults.encoder_loss(True)
