@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import cmath
 import copy
-import math
 import os
 import pickle
 import subprocess
@@ -26,21 +25,9 @@ from labctl.core.config import parse_bench
 from sim import _plant
 from sim.fpga_device import Device
 from sim.plant import Plant, kernel_available, plant_params
+from tests.test_plant import BASE, FORWARD, STATOR
 
-BASE = """
-[stator]
-k = 11
-n = 3
-nominal_freq_Hz = 28000.0
-[emulator]
-seed = 7
-[emulator.actuators]
-gains = [1.0, 0.8, 0.6]
-phase_lags_deg = [0.0, 10.0, -15.0]
-"""
-STATOR = dict(k=11, n=3, r_in_m=0.05, r_out_m=0.075, nominal_freq_Hz=28000.0)
 FREQ = 28035.0
-FORWARD = np.array([0.0, 1.462 * np.pi - math.radians(10.0), 0.629 * np.pi + math.radians(15.0)])
 STATE = ("t", "th1", "w1", "th2", "w2", "stuck1", "stuck2", "gap", "torque", "contact_torque")
 
 
