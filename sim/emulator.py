@@ -180,6 +180,27 @@ class Emulator:
         a test's "after the state has settled", deterministic with frozen idle."""
         self.call(lambda d: d.idle_for(duration_s), timeout=max(10.0, 5 * duration_s))
 
+    def settle_until_still(self, still_s: float = 0.5, timeout_s: float = 30.0,
+                           step_s: float = 0.05) -> float:
+        """Let bench time pass in ``step_s`` steps until the rotor's true speed has been zero
+        for ``still_s``; returns the bench time that passed. One call on the serving thread
+        (a request round trip per step would cost a test seconds). AssertionError if the
+        rotor is still moving after ``timeout_s``: a test's "after the state has settled"."""
+
+        def run(d: Device) -> float:
+            d.sync()
+            waited = since = 0.0
+            while waited < timeout_s:
+                moving = abs(d.plant.truth()["speed_rad_s"]) > 1e-6
+                since = 0.0 if moving else since + step_s
+                if since >= still_s:
+                    return waited
+                d.idle_for(step_s)
+                waited += step_s
+            raise AssertionError(f"the rotor did not come to rest within {timeout_s:g} s")
+
+        return self.call(run, timeout=max(10.0, 5 * timeout_s))
+
     def truth(self) -> dict[str, Any]:
         """Planted parameters and the true state now (idle time brought up to date)."""
 

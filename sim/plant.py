@@ -358,6 +358,27 @@ class FilmTable:
 #: rotor discretisations (Phi, Gamma) by rotor parameters and step (ns), process-wide
 _ROTOR_CACHE: dict[tuple, tuple] = {}
 
+
+def expm_small(a: np.ndarray) -> np.ndarray:
+    """Matrix exponential of a small dense matrix: scaling and squaring with Taylor terms.
+
+    Scaled to an infinity norm <= 1/2, 20 Taylor terms leave a truncation below 1e-25 of
+    the scaled norm, so the result is exact to rounding times the 2^s squarings (agrees with
+    ``scipy.linalg.expm`` to 1e-13 relative on the rotor's matrices, tests/test_plant.py).
+    Here, not scipy's, because importing scipy.linalg costs each bench command ~0.4 s.
+    """
+    a = np.asarray(a, dtype=float)
+    norm = float(np.max(np.sum(np.abs(a), axis=1))) if a.size else 0.0
+    s = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
+    x = a / 2.0**s
+    eye = np.eye(a.shape[0])
+    out = eye.copy()
+    for k in range(20, 0, -1):       # Horner: I + x/1 (I + x/2 (I + ... x/20))
+        out = eye + (x @ out) / k
+    for _ in range(s):
+        out = out @ out
+    return out
+
 #: node tables, shared by every plant of this process with the same film-relevant
 #: parameters (tests and benchmarks build many plants of one bench)
 _NODE_TABLES: dict[tuple, FilmTable] = {}
@@ -711,8 +732,6 @@ class Plant(_StateBase):
         key = (prm.j1, prm.j2, prm.k_t, prm.c_t, prm.c1, round(dt * 1e9))
         out = _ROTOR_CACHE.get(key)
         if out is None:
-            from scipy.linalg import expm
-
             j1, j2, k, c = prm.j1, prm.j2, prm.k_t, prm.c_t
             m = np.zeros((6, 6))
             m[0, 1] = m[2, 3] = 1.0
@@ -720,7 +739,7 @@ class Plant(_StateBase):
             m[3, :4] = [k / j2, c / j2, -k / j2, -c / j2]
             m[1, 4] = 1.0 / j1
             m[3, 5] = 1.0 / j2
-            e = expm(m * (key[-1] * 1e-9))
+            e = expm_small(m * (key[-1] * 1e-9))
             out = (tuple(float(v) for v in e[:4, :4].ravel()),
                    tuple(float(v) for v in e[:4, 4:].ravel()))
             if len(_ROTOR_CACHE) > 4096:

@@ -425,8 +425,6 @@ def infinite_sigma_gauge(a: Any, b: Any) -> np.ndarray:
     ``m = 4ab / (1 - (a - b)^2)`` (module docstring); ``= sqrt((1 + 1.5 e^2)/(1 - e^2)) - 1``
     for one travelling wave (docs/simulator.md, "Theory anchors"). Requires ``a + b < 1``.
     """
-    from scipy.special import ellipk
-
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     den = 1.0 - (a - b) ** 2
@@ -455,28 +453,78 @@ class _Geometry:
                 * sk / (1.0 + sk**2))
 
 
+def ellipk(m: Any) -> np.ndarray:
+    """Complete elliptic integral of the first kind K(m), parameter m = k^2 in [0, 1).
+
+    ``pi / (2 AGM(1, sqrt(1 - m)))``: the arithmetic-geometric mean converges quadratically,
+    so a few iterations reach rounding (agrees with ``scipy.special.ellipk`` to 1e-15
+    relative, tests/test_film_table.py). Computed here because importing scipy.special costs
+    a bench command ~0.3 s at start-up; m >= 1 gives inf, as scipy's does.
+    """
+    m = np.asarray(m, dtype=float)
+    a = np.ones_like(m)
+    with np.errstate(invalid="ignore"):
+        b = np.sqrt(1.0 - m)
+    for _ in range(60):
+        if np.all(np.abs(a - b) <= 4e-16 * a):
+            break
+        a, b = 0.5 * (a + b), np.sqrt(a * b)
+    with np.errstate(divide="ignore"):
+        return np.where(m < 1.0, math.pi / (2.0 * a), np.inf)
+
+
+def _not_a_knot(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Second derivatives of the not-a-knot cubic splines through the cardinal data.
+
+    Returns ``M`` (n, n), column j the second derivatives at the nodes of the spline through
+    ``y = e_j``, and the interval widths. Continuity of the second derivative at the interior
+    nodes, and of the third at ``x[1]`` and ``x[-2]`` (not-a-knot), as scipy's CubicSpline;
+    ``n >= 4``.
+    """
+    n = x.size
+    if n < 4:
+        raise ValueError(f"a not-a-knot cardinal spline needs >= 4 nodes, got {n}")
+    h = np.diff(x)
+    lhs = np.zeros((n, n))
+    rhs = np.zeros((n, n))
+    eye = np.eye(n)
+    for i in range(1, n - 1):
+        lhs[i, i - 1:i + 2] = h[i - 1], 2.0 * (h[i - 1] + h[i]), h[i]
+        rhs[i] = 6.0 * ((eye[i + 1] - eye[i]) / h[i] - (eye[i] - eye[i - 1]) / h[i - 1])
+    lhs[0, :3] = h[1], -(h[0] + h[1]), h[0]
+    lhs[-1, -3:] = h[-1], -(h[-2] + h[-1]), h[-2]
+    return np.linalg.solve(lhs, rhs), h
+
+
 def _cardinal(nodes: np.ndarray, mirrored: bool):
     """Callable x -> weights (len(x), len(nodes)) of the cubic spline through ``nodes``.
 
-    With ``mirrored`` the spline is built on ``-nodes[::-1], nodes`` with even data, so the
-    interpolant is even in x; the weights of the mirrored nodes are folded back.
+    The not-a-knot cubic spline (as ``scipy.interpolate.CubicSpline(bc_type="not-a-knot")``,
+    to which tests/test_film_table.py compares it; outside the nodes the end cubics
+    extrapolate). With ``mirrored`` the spline is built on ``-nodes[::-1], nodes`` with even
+    data, so the interpolant is even in x; the weights of the mirrored nodes are folded back.
+    Built with numpy alone: importing scipy.interpolate costs a bench command ~0.4 s.
     """
-    from scipy.interpolate import CubicSpline
-
     n = nodes.size
-    if mirrored:
-        full = np.concatenate([-nodes[::-1], nodes])
-        spline = CubicSpline(full, np.eye(2 * n), bc_type="not-a-knot")
+    full = np.concatenate([-nodes[::-1], nodes]) if mirrored else np.asarray(nodes, float)
+    second, h = _not_a_knot(full)
+    eye = np.eye(full.size)
 
+    def spline(x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        i = np.clip(np.searchsorted(full, x, side="right") - 1, 0, full.size - 2)
+        hi = h[i][:, None]
+        a = (full[i + 1][:, None] - x[:, None]) / hi
+        b = 1.0 - a
+        return (a * eye[i] + b * eye[i + 1]
+                + ((a**3 - a) * second[i] + (b**3 - b) * second[i + 1]) * hi**2 / 6.0)
+
+    if mirrored:
         def weights(x: np.ndarray) -> np.ndarray:
             w = spline(x)
             return w[:, n:] + w[:, :n][:, ::-1]
-    else:
-        spline = CubicSpline(nodes, np.eye(n), bc_type="not-a-knot")
-
-        def weights(x: np.ndarray) -> np.ndarray:
-            return spline(x)
-    return weights
+        return weights
+    return spline
 
 
 def _match_value(mapping: Mapping[str, Any], names: Iterable[str]) -> Any:

@@ -92,11 +92,13 @@ def test_ideal_ring_detuned_gains(tmp_path: Path) -> None:
         assert result.before["twr"][-1] == pytest.approx(0.144, abs=0.01)
         assert check_targets(result, params) == []
         assert result.measurements <= 6            # a clean bench: 6 captures suffice
+        # the truth at the tightness reached (measured: ends 0.0010 / 0.0008, along the path
+        # 0.0010 at most); without the remap of u the path error is 0.007
         for u in (-1.0, 1.0):
-            assert true_twr(bench, handle, u, 0.05) <= 0.01
+            assert true_twr(bench, handle, u, 0.05) <= 0.005
         us = np.linspace(-1, 1, 9)
         err = [abs(true_twr(bench, handle, u, 0.05) - ideal_twr(u)) for u in us]
-        assert max(err) <= 0.05
+        assert max(err) <= 0.003, err
         # u = +1 commands the wave toward +theta (sign convention of docs/waves.md)
         bench.fpga.ramp_to_u(1.0)
         capture_current(bench, 11, settle_s=0.05)

@@ -65,6 +65,51 @@ def test_infinite_sigma_gauge_matches_notes_and_quadrature() -> None:
         assert ft.infinite_sigma_gauge(a, b) == pytest.approx(direct, rel=1e-10)
 
 
+def test_ellipk_agrees_with_scipy_to_rounding() -> None:
+    from scipy.special import ellipk
+    m = np.concatenate([np.linspace(0.0, 1.0 - 1e-12, 2001), [1.0 - 1e-15, 0.5]])
+    assert np.max(np.abs(ft.ellipk(m) / ellipk(m) - 1.0)) < 2e-15
+    assert ft.ellipk(0.0) == pytest.approx(math.pi / 2, rel=1e-15)
+    assert ft.ellipk(1.0) == math.inf
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+@pytest.mark.parametrize("n", [4, 6, 15])
+def test_cardinal_weights_are_scipys_not_a_knot_spline(n: int, mirrored: bool) -> None:
+    from scipy.interpolate import CubicSpline
+    rng = np.random.default_rng(n)
+    nodes = np.sort(rng.uniform(0.1, 2.0, n))
+    full = np.concatenate([-nodes[::-1], nodes]) if mirrored else nodes
+    # inside the span, at the nodes, and a little outside (the end cubics extrapolate)
+    x = np.concatenate([rng.uniform(full[0], full[-1], 300), full,
+                        [full[0] - 0.05, full[-1] + 0.05]])
+    ref = CubicSpline(full, np.eye(full.size), bc_type="not-a-knot")(x)
+    if mirrored:
+        ref = ref[:, n:] + ref[:, :n][:, ::-1]
+    got = ft._cardinal(nodes, mirrored)(x)
+    assert np.max(np.abs(got - ref)) < 1e-10
+    # through the nodes: the weights are the identity there
+    assert np.allclose(ft._cardinal(nodes, mirrored)(nodes), np.eye(n), atol=1e-12)
+
+
+def test_cardinal_needs_four_nodes() -> None:
+    with pytest.raises(ValueError, match=">= 4 nodes"):
+        ft._cardinal(np.array([0.1, 0.2, 0.3]), mirrored=False)
+
+
+def test_an_emulated_bench_starts_without_scipy_special_or_interpolate() -> None:
+    # each labctl command on an emulated bench starts one; these two imports cost it ~0.7 s
+    code = ("import sys; from sim.table import default_table; t = default_table(); "
+            "t.forces(1e-6, 0.5e-6, 20e-6); "
+            "print(sorted(m for m in sys.modules if m.startswith(('scipy.special', "
+            "'scipy.interpolate'))))")
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, check=True).stdout
+    assert out.strip() == "[]"
+
+
 # ---------------------------------------------------------------------------------------------
 # the file and the interpolant (small table)
 

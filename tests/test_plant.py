@@ -419,3 +419,35 @@ def test_film_table_roots_agree_with_a_fine_gap_grid() -> None:
             assert g_err > 1e-3          # what the refinement buys
         else:
             assert g_err < tol and t_err < tol, (g_err, t_err)
+
+
+# ------------------------------------------------------------------ rotor discretisation
+
+
+# the plant steps by at most IDLE_DT = 5 ms; 0.05 s is ten times that
+@pytest.mark.parametrize("dt", [1e-5, 1e-3, 5e-3, 0.05])
+def test_rotor_discretisation_is_scipys_expm(dt: float) -> None:
+    from scipy.linalg import expm
+
+    from sim.plant import _ROTOR_CACHE, expm_small
+    p = plant()
+    _ROTOR_CACHE.clear()
+    phi, gamma = p._rotor_matrices(dt)
+    prm = p.prm
+    m = np.zeros((6, 6))
+    m[0, 1] = m[2, 3] = 1.0
+    m[1, :4] = [-prm.k_t / prm.j1, -(prm.c_t + prm.c1) / prm.j1, prm.k_t / prm.j1,
+                prm.c_t / prm.j1]
+    m[3, :4] = [prm.k_t / prm.j2, prm.c_t / prm.j2, -prm.k_t / prm.j2, -prm.c_t / prm.j2]
+    m[1, 4], m[3, 5] = 1.0 / prm.j1, 1.0 / prm.j2
+    ref = expm(m * dt)
+    assert np.allclose(np.reshape(phi, (4, 4)), ref[:4, :4], rtol=1e-12, atol=1e-14)
+    assert np.allclose(np.reshape(gamma, (4, 2)), ref[:4, 4:], rtol=1e-12, atol=1e-14 * dt)
+    # and on matrices of any scale, rotations included
+    rng = np.random.default_rng(3)
+    for scale in (1e-4, 1.0, 30.0):
+        a = rng.normal(size=(5, 5)) * scale
+        assert np.allclose(expm_small(a), expm(a), rtol=1e-11, atol=1e-13)
+    w = 40.0
+    assert np.allclose(expm_small(np.array([[0.0, w], [-w, 0.0]])),
+                       [[math.cos(w), math.sin(w)], [-math.sin(w), math.cos(w)]], atol=1e-12)

@@ -76,17 +76,9 @@ class Served:
     def wait_still(self, still_s: float = 0.5, timeout_s: float = 30.0) -> None:
         """Let bench time pass until the rotor has not moved for ``still_s`` (a rotor that
         landed spinning rings on its compliant hub for seconds: that is not the command's
-        doing). Device time (:meth:`Emulator.settle`): deterministic with frozen idle."""
-        waited = since = 0.0
-        step = 0.05
-        while waited < timeout_s:
-            moving = abs(self.truth()["speed_rad_s"]) > 1e-6
-            since = 0.0 if moving else since + step
-            if since >= still_s:
-                return
-            self.handle.settle(step)
-            waited += step
-        raise AssertionError(f"the rotor did not come to rest within {timeout_s:g} s")
+        doing). Device time (:meth:`Emulator.settle_until_still`): deterministic with frozen
+        idle."""
+        self.handle.settle_until_still(still_s, timeout_s)
 
     def truth(self) -> dict:
         return self.handle.truth()
