@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SOURCES := pyproject.toml setup.py $(wildcard sim/*.c)
 
-.PHONY: run test lint venv bench clean
+.PHONY: run test lint venv bench clean mutate
 
 $(STAMP): $(SOURCES)
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,12 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q
+
+# Mutation testing of the wave model and the experiment code's numerics (docs/testing.md):
+# not part of `make test`; one worker, so the machine stays usable (~30 min).
+mutate: $(STAMP)
+	$(BIN)/mutmut run --max-children 1
+	$(BIN)/mutmut results
 
 bench: $(STAMP)
 	for b in benchmarks/*_bench.py; do $(BIN)/python $$b || exit 1; done

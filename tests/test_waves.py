@@ -492,3 +492,164 @@ def test_fit_ellipse_degenerate_for_standing_wave():
     assert e.semi_minor > 10 * abs(abs(ls.A_f) - abs(ls.A_b))
     assert abs(W.WaveState(ls.A_f, ls.A_b).semi_major - 2.0) < 0.01
     assert abs(e.semi_major - 2.0) > 0.05
+
+
+# ---- mutation testing (docs/testing.md): behaviour the tests above left unpinned ----------
+
+
+def test_invalid_k_names_the_cause_and_both_neighbours() -> None:
+    """The refusal says which condition failed and offers the nearest valid k on each side
+    (hand-checked: for n = 4 the invalid k are the even ones; for n = 3 the multiples of 3)."""
+    with pytest.raises(InputError) as exc:
+        W.check_wavenumber(4, 2)
+    text = f"{exc.value} {exc.value.hint}"
+    assert "n/2" in text and "multiple" not in text
+    assert "k = 1 or k = 3" in text
+    with pytest.raises(InputError) as exc:
+        W.check_wavenumber(3, 3)
+    text = f"{exc.value} {exc.value.hint}"
+    assert "multiple of n = 3" in text and "n/2 for" not in text
+    assert "k = 2 or k = 4" in text
+
+
+def test_single_actuator_and_dead_actuator_models_are_allowed() -> None:
+    assert W.actuator_angles(1).tolist() == [0.0]
+    with pytest.raises(InputError):
+        W.actuator_angles(0)
+    one = W.ActuatorModel((2.0,), (0.1,))
+    assert one.n == 1
+    # a dead channel (gain 0) is a bench the emulator models: it must be representable
+    dead = W.ActuatorModel((1.0, 0.0, 1.0), (0.0, 0.0, 0.0))
+    assert dead.applied([1.0, 1.0, 1.0], [0.0, 0.0, 0.0])[1] == 0
+    with pytest.raises(InputError):
+        W.ActuatorModel((), ())
+    with pytest.raises(InputError):
+        W.ActuatorModel((1.0, -0.1), (0.0, 0.0))
+
+
+def test_actuator_model_is_normalised_to_hashable_float_tuples() -> None:
+    """Lists or arrays in, the same frozen value out: equal models compare and hash equal."""
+    a = W.ActuatorModel([1, 2, 3], np.array([0, 0.5, 1]))  # type: ignore[arg-type]
+    b = W.ActuatorModel((1.0, 2.0, 3.0), (0.0, 0.5, 1.0))
+    assert a.gains == (1.0, 2.0, 3.0) and a.phase_lags == (0.0, 0.5, 1.0)
+    assert a == b and hash(a) == hash(b)
+
+
+def test_scalar_figures_of_merit_are_plain_scalars() -> None:
+    """Scalars in, scalars out (JSON summaries take them as they are); arrays stay arrays."""
+    import json
+
+    for f in (W.twr, W.swr_inv):
+        value = f(1.0, 0.5)
+        assert isinstance(value, float)
+        json.dumps(value)
+        assert f(np.array([1.0, 0.5]), np.array([0.5, 1.0])).shape == (2,)
+    d = W.direction(2.0, 1.0)
+    assert isinstance(d, (int, np.integer)) and not isinstance(d, np.ndarray)
+    assert W.direction(np.array([2.0, 1.0]), np.array([1.0, 2.0])).dtype.kind == "i"
+
+
+def test_phasor_fit_limits_of_its_inputs() -> None:
+    """omega > 0 (any positive value, not only above 1 rad/s); N >= 4 (3 parameters + 1)."""
+    t = np.linspace(0.0, 40.0, 50)
+    fit = W.phasor_fit(t, np.cos(0.5 * t), 0.5)
+    assert abs(fit.X - 1.0) < 1e-9
+    with pytest.raises(InputError):
+        W.phasor_fit(t, np.cos(0.5 * t), 0.0)
+    t4 = np.array([0.0, 0.25, 0.5, 0.75])
+    assert abs(W.phasor_fit(t4, np.cos(TWO_PI * t4), TWO_PI).X - 1.0) < 1e-9
+    with pytest.raises(InputError):
+        W.phasor_fit(t4[:3], np.cos(TWO_PI * t4[:3]), TWO_PI)
+
+
+def test_phasor_fit_residual_rms_is_the_rms_of_what_the_model_cannot_fit() -> None:
+    """An alternating +-0.1 on 8 samples per period is orthogonal to cos, sin and 1, so it is
+    exactly the residual: residual_rms = 0.1."""
+    t = np.arange(16) / 8.0
+    x = 2.0 * np.cos(TWO_PI * t) + 0.3 + 0.1 * (-1.0) ** np.arange(16)
+    fit = W.phasor_fit(t, x, TWO_PI)
+    assert fit.residual_rms == pytest.approx(0.1, rel=1e-9)
+    assert abs(fit.X - 2.0) < 1e-9 and fit.offset == pytest.approx(0.3)
+
+
+def test_phasor_fit_sigma_unbiased_with_few_samples() -> None:
+    """With N = 6 the N - 3 degrees of freedom matter: the mean reported sigma^2 must match
+    the observed scatter E|X_hat - X|^2 (Monte Carlo, 2000 fits, seeded)."""
+    rng = np.random.default_rng(7)
+    t = np.arange(6) / 6.0
+    err2, rep2 = [], []
+    for _ in range(2000):
+        fit = W.phasor_fit(t, np.cos(TWO_PI * t) + rng.normal(0.0, 0.1, 6), TWO_PI)
+        err2.append(abs(fit.X - 1.0) ** 2)
+        rep2.append(fit.sigma ** 2)
+    assert np.mean(rep2) / np.mean(err2) == pytest.approx(1.0, abs=0.1)
+
+
+def test_estimate_waves_every_field_and_alpha_range() -> None:
+    """A pure forward wave of amplitude 2 with noise of known size: each field against its
+    definition in docs/waves.md, computed independently here."""
+    rng = np.random.default_rng(3)
+    omega = TWO_PI * 50.0
+    t = np.arange(400) / 400.0 * 0.4
+    sig = 0.01
+    C, S = 2.0, -2.0j   # A_f = (C + iS)/2 = 2, A_b = 0
+    ec = np.real(C * np.exp(1j * omega * t)) + rng.normal(0, sig, t.size)
+    es = np.real(S * np.exp(1j * omega * t)) + rng.normal(0, sig, t.size)
+    est = W.estimate_waves(t, ec, es, omega, alpha=1e-3)
+    fc, fs = W.phasor_fit(t, ec, omega), W.phasor_fit(t, es, omega)
+    assert est.C == fc.X and est.S == fs.X
+    assert est.sigma_f == est.sigma_b == pytest.approx(0.5 * math.hypot(fc.sigma, fs.sigma))
+    # sigma of a phasor from N samples of noise sig: sqrt(2/N) sig per quadrature (4/N total)
+    assert est.sigma_f == pytest.approx(0.5 * math.sqrt(2 * 4 / t.size) * sig, rel=0.15)
+    big = abs(est.A_f)
+    assert est.twr_floor == pytest.approx(0.886 * est.sigma_b / big, rel=1e-3)
+    assert est.twr_threshold == pytest.approx(math.sqrt(math.log(1e3)) * est.sigma_b / big)
+    assert est.swr_inv == pytest.approx((abs(est.A_f) - abs(est.A_b))
+                                        / (abs(est.A_f) + abs(est.A_b)))
+    assert est.residual_rms == pytest.approx(sig, rel=0.15)
+    assert not est.twr_significant
+    # the threshold is where significance starts: r just above it is significant
+    strong = W.estimate_waves(t, ec + 0.2 * np.cos(omega * t), es, omega)
+    assert strong.twr > strong.twr_threshold and strong.twr_significant
+    for bad in (0.0, 1.0, 1.5):
+        with pytest.raises(InputError):
+            W.estimate_waves(t, ec, es, omega, alpha=bad)
+
+
+def test_estimate_waves_without_any_wave_reports_no_floor_and_no_significance() -> None:
+    t = np.arange(64) / 64.0
+    zero = np.zeros_like(t)
+    est = W.estimate_waves(t, zero, zero, TWO_PI)
+    assert math.isnan(est.twr) and math.isnan(est.twr_floor) and math.isnan(est.twr_threshold)
+    assert est.twr_significant is False
+
+
+def test_fit_ellipse_recovers_an_offset_tilted_ellipse_exactly() -> None:
+    """Clean points of a known ellipse (centre (3, -2), axes 2 and 0.5, tilt 0.6 rad) at
+    uneven parameter values: every field exact, residual zero."""
+    s = np.linspace(0.0, TWO_PI, 37)[:-1] ** 1.1
+    a, b, phi = 2.0, 0.5, 0.6
+    x = 3.0 + a * np.cos(s) * math.cos(phi) - b * np.sin(s) * math.sin(phi)
+    y = -2.0 + a * np.cos(s) * math.sin(phi) + b * np.sin(s) * math.cos(phi)
+    fit = W.fit_ellipse(x, y)
+    assert fit.center == pytest.approx((3.0, -2.0), abs=1e-9)
+    assert fit.semi_major == pytest.approx(a, rel=1e-9)
+    assert fit.semi_minor == pytest.approx(b, rel=1e-9)
+    assert fit.angle == pytest.approx(phi, abs=1e-9)
+    assert fit.residual_rms < 1e-9
+    assert fit.twr == pytest.approx((a - b) / (a + b))
+    with pytest.raises(InputError):
+        W.fit_ellipse(x[:5], y[:5])
+    assert W.fit_ellipse(x[::6], y[::6]).semi_major == pytest.approx(a, rel=1e-6)  # 6 points
+
+
+def test_fit_ellipse_residual_is_the_geometric_distance_to_first_order() -> None:
+    """Points of a circle of radius 1 pushed radially in and out by +-d: the Sampson distance
+    of each is d to first order, so residual_rms ~ d in the points' units (scale-free)."""
+    s = np.linspace(0.0, TWO_PI, 200, endpoint=False)
+    d = 1e-3
+    r = 1.0 + d * (-1.0) ** np.arange(200)
+    for scale in (1.0, 1e-6):
+        fit = W.fit_ellipse(5 * scale + scale * r * np.cos(s), scale * r * np.sin(s))
+        assert fit.residual_rms == pytest.approx(d * scale, rel=0.05)
+        assert fit.center == pytest.approx((5 * scale, 0.0), abs=1e-6 * scale)

@@ -1,0 +1,187 @@
+"""Unit tests of the calibration's pure parts (no bench), written for ``make mutate``.
+
+``tests/test_calibrate.py`` runs the whole calibration on the emulator (seconds per test);
+these pin the helpers and the result's figures against hand-computed values, fast enough to
+run once per mutant (docs/testing.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from labctl.core.errors import HardwareError, InputError
+from labctl.core.wavemap import Line, ideal_twr
+from procedures.calibrate import (
+    CalibrateParams,
+    CalibrationResult,
+    _check_channels,
+    _levelled_amplitudes,
+    _noise,
+    check_bound,
+    check_targets,
+    verified_bounds,
+)
+from procedures.influence import ControlLine, Influence
+from procedures.twrbound import TwrBound
+
+
+def _influence(strength: tuple[float, float, float] = (1.0, 1.0, 1.0),
+               sigma: float = math.nan) -> Influence:
+    s = np.asarray(strength)
+    return Influence(bf=s * (1.0 + 0j), bb=s * 0.5j, sigma=sigma, captures=3)
+
+
+def _result(u: np.ndarray, twr: np.ndarray, bounds: list[TwrBound] | None = None
+            ) -> CalibrationResult:
+    line = Line(0.5, 1.0, 0.5, 1.0)
+    n = u.size
+    return CalibrationResult(
+        line=line, control=ControlLine(line, (0.5,) * 3, (0.5,) * 3),
+        symmetric=(0.5, 1.0, 0.0), line_sigma={}, points={}, remap_u=u, remap_v=u,
+        amplitudes=np.full((n, 3), 0.5), path_phases=np.zeros((n, 3)),
+        influence=_influence(), measurements=0, verification_captures=0,
+        after={"u": u, "twr": twr, "rms": np.linspace(1.0, 2.0, n)}, bounds=bounds)
+
+
+def test_validate_accepts_the_edges_of_every_range() -> None:
+    CalibrateParams(drive=0.5, n_periods=64, capture_windows=8).validate(0.5)
+    CalibrateParams(n_periods=1, capture_windows=1, settle_s=0.0, verify_points=3,
+                    confidence=0.5).validate(1.0)
+
+
+@pytest.mark.parametrize("kw", [
+    {"drive": 0.0}, {"drive": 0.51}, {"n_periods": 0, "capture_windows": 1},
+    {"n_periods": 65, "capture_windows": 1}, {"settle_s": -1e-9}, {"settle_s": math.inf},
+    {"verify_points": 2}, {"capture_windows": 0}, {"n_periods": 60, "capture_windows": 8},
+    {"confidence": 0.0}, {"confidence": 1.0}, {"target_twr_bound": 0.0},
+])
+def test_validate_refuses_outside_every_range(kw: dict) -> None:
+    with pytest.raises(InputError):
+        CalibrateParams(**kw).validate(0.5)
+
+
+def test_tolerances_are_the_stated_ones() -> None:
+    tol = CalibrateParams(gain_tolerance=0.02, contamination_tolerance=0.03,
+                          confidence=0.9).tolerances()
+    assert (tol.gain, tol.contamination, tol.confidence) == (0.02, 0.03, 0.9)
+
+
+def test_noise_is_the_fit_residual_else_the_rms_window_scatter() -> None:
+    assert _noise(_influence(sigma=2e-9), [1.0]) == 2e-9
+    # rms of 3 and 4 (the NaN scatter of a single-window capture is skipped): sqrt(12.5)
+    assert _noise(_influence(), [3.0, math.nan, 4.0]) == pytest.approx(math.sqrt(12.5))
+    assert math.isnan(_noise(_influence(), [math.nan]))
+
+
+def test_a_channel_below_the_ratio_of_the_median_is_dead() -> None:
+    _check_channels(_influence((1.0, 0.21, 1.0)), 0.2)
+    with pytest.raises(HardwareError, match="actuator 2"):
+        _check_channels(_influence((1.0, 0.19, 1.0)), 0.2)
+    with pytest.raises(HardwareError, match="actuator 3"):
+        _check_channels(_influence((1.0, 1.0, 0.0)), 0.2)
+
+
+def test_result_reads_the_ends_by_u_not_by_position() -> None:
+    u = np.array([1.0, 0.0, -1.0])        # descending: the ends are found by value
+    twr = ideal_twr(u) + np.array([0.01, -0.03, 0.02])
+    res = _result(u, twr)
+    assert res.twr_at() == pytest.approx({"-1": twr[2], "1": twr[0]})
+    assert res.max_twr_error() == pytest.approx(0.03)
+    assert res.twr_bound_at() is None and res.twr_bound_along() is None
+    assert res.bound_terms() is None and res.twr_error_bound() is None
+    assert check_bound(res, CalibrateParams()) is None
+
+
+def test_result_bounds_at_the_ends_and_their_worst_distance_from_ideal() -> None:
+    u = np.array([1.0, 0.0, -1.0])
+    ideal = ideal_twr(u)                   # 0, 1, 0
+    b = [TwrBound(0.0, 0.04, 0.0, 0.03, 0.01, 0.0),
+         TwrBound(1.0, 1.0, 0.9, 0.05, 0.0, 0.0),
+         TwrBound(0.0, 0.06, 0.0, 0.0, 0.01, 0.05)]
+    res = _result(u, ideal, b)
+    assert res.twr_bound_at() == {"-1": 0.06, "1": 0.04}
+    assert res.twr_bound_along() == [0.04, 1.0, 0.06]
+    assert res.twr_error_bound() == pytest.approx(0.1)   # 1 - 0.9 at u = 0
+    terms = res.bound_terms()
+    assert terms is not None
+    assert terms["1"] == {"noise": 0.03, "sensor_gains": 0.01, "contamination": 0.0,
+                          "dominant": "noise"}
+    assert terms["-1"]["dominant"] == "k-1 contamination"
+    over = check_bound(res, CalibrateParams(target_twr_bound=0.05))
+    assert over is not None and len(over) == 1 and "u = -1" in over[0]
+    assert "k-1 contamination" in over[0]
+    assert check_bound(res, CalibrateParams(target_twr_bound=0.06)) == []
+
+
+def test_check_targets_names_each_missed_target() -> None:
+    u = np.array([-1.0, 0.0, 1.0])
+    res = _result(u, np.array([0.03, 1.0, 0.01]))   # ideal: 0, 1, 0
+    missed = check_targets(res, CalibrateParams(target_twr_ends=0.02, target_twr_error=0.05))
+    assert len(missed) == 1 and "u = -1" in missed[0]
+    missed = check_targets(res, CalibrateParams(target_twr_ends=0.05, target_twr_error=0.02))
+    assert len(missed) == 1 and "ideal" in missed[0]
+    # a value on the target meets it
+    assert check_targets(res, CalibrateParams(target_twr_ends=0.03,
+                                              target_twr_error=0.0301)) == []
+
+
+def test_calibration_entry_is_the_line_and_the_uniform_table() -> None:
+    u = np.linspace(-1.0, 1.0, 3)
+    entry = _result(u, ideal_twr(u)).calibration_entry()
+    assert entry["line"] == {"s2": 0.5, "c2": 1.0, "s3": 0.5, "c3": 1.0}
+    assert entry["symmetric"] == {"s": 0.5, "c": 1.0, "rms_rad": 0.0}
+    assert entry["remap"] == {"u": [-1.0, 0.0, 1.0], "v": [-1.0, 0.0, 1.0]}
+    assert entry["table"]["u_min"] == -1.0 and entry["table"]["u_max"] == 1.0
+    assert entry["table"]["amplitudes"] == [[0.5] * 3] * 3
+
+
+def _sweep(sigma: float, dof: int) -> dict[str, np.ndarray]:
+    return {"A_f": np.array([1e-6, 1e-6]), "A_b": np.array([1e-9, 2e-9]),
+            "sigma": np.array([sigma, sigma]), "dof": np.array([dof, dof])}
+
+
+def test_verified_bounds_need_a_resonance_unless_contamination_is_ruled_out() -> None:
+    bounds, why = verified_bounds(_sweep(1e-10, 10), CalibrateParams())
+    assert bounds is None and "labctl resonance" in why
+    bounds, why = verified_bounds(_sweep(1e-10, 10), CalibrateParams(contamination_tolerance=0))
+    assert why == "" and bounds is not None and len(bounds) == 2
+    # every bound brackets its capture's own estimate, which grows with A_b
+    assert all(b.lower <= b.estimate <= b.upper for b in bounds)
+    assert bounds[0].estimate == pytest.approx(1e-3) and bounds[1].estimate == pytest.approx(2e-3)
+
+
+def test_verified_bounds_fall_back_to_the_fit_residual_for_single_window_captures() -> None:
+    p = CalibrateParams(contamination_tolerance=0)
+    bounds, why = verified_bounds(_sweep(math.nan, 0), p)
+    assert bounds is None and "no noise estimate" in why
+    with_fit, _ = verified_bounds(_sweep(math.nan, 0), p, (1e-10, 10))
+    own, _ = verified_bounds(_sweep(1e-10, 10), p)
+    assert with_fit == own
+    noisier, _ = verified_bounds(_sweep(math.nan, 0), p, (1e-9, 10))
+    assert noisier is not None and own is not None
+    assert noisier[0].upper > own[0].upper
+
+
+def test_levelled_amplitudes_hold_the_rms_amplitude_within_the_limit() -> None:
+    infl = Influence(bf=np.array([1.0, 0.8, 1.2], complex), bb=np.array([0.3, 0.5j, -0.2]),
+                     sigma=math.nan, captures=3)
+    cline = ControlLine(Line(0.5, 1.0, 0.5, 1.0), (0.4, 0.5, 0.3), (0.3, 0.4, 0.5))
+    v = np.linspace(-1.0, 1.0, 21)
+    plain, change = _levelled_amplitudes(infl, cline, v, 1.0, level=False)
+    np.testing.assert_allclose(plain, cline.drive(v)[0])
+
+    def rms(amps: np.ndarray) -> np.ndarray:
+        phases = cline.drive(v)[1]
+        return np.array([math.hypot(*map(abs, infl.waves(a, p)))
+                         for a, p in zip(amps, phases, strict=True)])
+
+    r = rms(plain)
+    assert change == pytest.approx(100 * (r.max() - r.min()) / r.max())
+    levelled, change = _levelled_amplitudes(infl, cline, v, 10.0, level=True)
+    np.testing.assert_allclose(rms(levelled), 0.5 * (r[0] + r[-1]), rtol=1e-12)
+    assert change == pytest.approx(0.0, abs=1e-9)
+    capped, change = _levelled_amplitudes(infl, cline, v, 0.45, level=True)
+    assert capped.max() <= 0.45 + 1e-12 and change > 0
