@@ -67,3 +67,39 @@ def test_within_means_the_true_error_is_within_the_tolerance(e: int, tol_counts:
     q = 2 * math.pi / 16384
     res = MoveResult(0.0, 0.0, 100, 100, 1.0, Lasting(100 - e, 0.0, True, 0.5), 16384)
     assert res.within(tol_counts * q * (1 + 1e-12)) is within
+
+
+def test_an_exact_half_turn_goes_plus_and_near_half_turns_the_short_way() -> None:
+    """The tie at exactly 180 deg either way goes +; 170 deg back stays back (docs: the
+    shortest way, ties +)."""
+    assert plan_target(math.pi, 0.0, "to") == pytest.approx(2 * math.pi)   # d = -pi exactly
+    assert plan_target(0.0, math.pi, "to") == pytest.approx(math.pi)
+    back = math.radians(170.0)
+    assert plan_target(0.0, -back, "to") == pytest.approx(-back)
+
+
+@pytest.mark.parametrize("timeout_s, ok", [(0.5, True), (3600.0, True), (3600.5, False),
+                                           (0.0, False)])
+def test_timeout_range_is_zero_exclusive_to_an_hour(timeout_s: float, ok: bool) -> None:
+    params = MoveParams(0.0, timeout_s=timeout_s)
+    if ok:
+        params.validate(16384)
+    else:
+        with pytest.raises(InputError):
+            params.validate(16384)
+
+
+def test_a_too_fine_tolerance_is_told_the_smallest_one() -> None:
+    with pytest.raises(InputError) as exc:
+        MoveParams(0.0, tolerance_rad=math.radians(0.01)).validate(16384)
+    assert exc.value.hint is not None and "0.0220" in exc.value.hint   # 360/16384 deg
+
+
+def test_a_worst_error_equal_to_the_tolerance_is_within() -> None:
+    from procedures.closedloop import Lasting
+    from procedures.move import MoveResult
+
+    # cpr 4: one count is exactly pi/2, so the comparison is exact in floating point
+    res = MoveResult(0.0, 0.0, 10, 10, 1.0, Lasting(9, 0.0, True, 0.5), 4)
+    assert res.within(math.pi / 2)
+    assert not res.within(math.nextafter(math.pi / 2, 0.0))

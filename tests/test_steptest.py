@@ -190,3 +190,33 @@ def test_step_title_names_files_not_absolute_paths() -> None:
     assert "/home" not in title and "bench-a.toml" in title
     assert step_title("controller from /r/runs/20261216T1-tune-abc.h5") == (
         "Closed-loop step response (controller from 20261216T1-tune-abc.h5)")
+
+
+@pytest.mark.parametrize("kw, ok", [
+    ({"steps_rad": ()}, False), ({"pre_s": 0.0}, True), ({"pre_s": 0.5}, True),
+    ({"pre_s": -0.1}, False), ({"hold_s": 0.0}, False), ({"hold_s": 0.5}, True),
+    ({"pre_s": 0.0, "hold_s": 1800.0, "steps_rad": (1.0, 1.0)}, True),        # 3600 s
+    ({"pre_s": 0.5, "hold_s": 1800.0, "steps_rad": (1.0, 1.0)}, False),       # 3600.5 s
+    ({"pre_s": 100.0, "hold_s": 1800.0, "steps_rad": (1.0, 1.0)}, False),
+    ({"pre_s": 0.0, "hold_s": 1000.0, "steps_rad": (1.0,) * 4}, False),
+])
+def test_step_params_ranges(kw: dict, ok: bool) -> None:
+    """--pre >= 0, --hold > 0, and the whole test (pre + hold per step) within 3600 s."""
+    params = StepParams(**kw)
+    if ok:
+        params.validate()
+    else:
+        with pytest.raises(InputError):
+            params.validate()
+
+
+def test_the_verdict_names_the_overshooting_step_and_keeps_its_limits() -> None:
+    from procedures.steptest import StepCriteria
+
+    res = _result(0)
+    over = res.metrics[0].overshoot_pct
+    on_limit = res.verdict(StepCriteria(max_error_counts=2.0, max_overshoot_pct=over))
+    assert on_limit["passed"]
+    v = res.verdict(StepCriteria(max_error_counts=2.0, max_overshoot_pct=over - 1.0))
+    assert v["max_error_counts"] == 2.0 and v["max_overshoot_pct"] == over - 1.0
+    assert len(v["failures"]) == 1 and v["failures"][0].startswith("step 1 overshot")
