@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SOURCES := pyproject.toml setup.py $(wildcard sim/*.c)
 
-.PHONY: run test lint venv bench clean mutate
+.PHONY: run test lint venv bench clean mutate replant
 
 $(STAMP): $(SOURCES)
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,10 @@ test: $(STAMP)
 mutate: $(STAMP)
 	$(BIN)/mutmut run --max-children 1
 	$(BIN)/mutmut results
+
+# the audit's five planted bugs, re-planted one at a time in a copy: each must fail its tests
+replant: $(STAMP)
+	$(BIN)/python tests/replant.py
 
 bench: $(STAMP)
 	for b in benchmarks/*_bench.py; do $(BIN)/python $$b || exit 1; done

@@ -1,5 +1,6 @@
-"""Re-plant the five bugs an audit once planted in a copy of the code, and check that the
-suite catches each one (docs/testing.md, "Planted bugs").
+"""Re-plant the five bugs an audit once planted in a copy of the code (and a sixth, milder
+form of the last), and check that the suite catches each one (docs/testing.md, "Planted
+bugs").
 
 Each bug is a one-place text substitution in a fresh copy of the source tree (the built C
 extensions included); the tests named for it, all part of ``make test``, are run on that copy
@@ -61,6 +62,13 @@ BUGS = (
         (("coarse, params.settle_s, say)", "coarse, 0.0, say)"),
          ("settle = max(FINE_SETTLE_TC * first.time_constant_s, 1e-3)", "settle = 0.0")),
         ("tests/test_calibrate.py::test_hard_ring_with_lags_split_noise_contamination",)),
+    # without any settling the doublet fit refuses the data (its residual criterion): this
+    # one passes that criterion, so only the truth can catch it (modes 1.7 / 5.4 Hz off)
+    Bug("short-settle", "the fine resonance sweep settled 2 time constants, not 7",
+        "procedures/resonance.py",
+        (("settle = max(FINE_SETTLE_TC * first.time_constant_s, 1e-3)",
+          "settle = max(2.0 * first.time_constant_s, 1e-3)"),),
+        ("tests/test_calibrate.py::test_hard_ring_with_lags_split_noise_contamination",)),
 )
 
 
@@ -89,11 +97,16 @@ def run_tests(tree: Path, tests: tuple[str, ...]) -> tuple[int, str, float]:
     env = {**os.environ, "PYTHONPATH": str(tree), "LABCTL_EMULATOR_IDLE": "frozen"}
     t0 = time.monotonic()
     res = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
-                          "-o", "addopts=", *tests], cwd=tree, env=env, capture_output=True,
+                          "-o", "addopts=", "--tb=line", *tests], cwd=tree, env=env, capture_output=True,
                          text=True, timeout=1800)
-    failed = [ln for ln in res.stdout.splitlines() if ln.startswith("FAILED")]
-    return res.returncode, failed[0] if failed else res.stdout.strip().splitlines()[-1], \
-        time.monotonic() - t0
+    lines = res.stdout.splitlines()
+    # --tb=line: "path:line: Error: message", the assertion that caught the bug
+    why = [ln for ln in lines if ln.startswith(("/", "tests/")) and ": " in ln]
+    failed = [ln.split(" - ")[0] for ln in lines if ln.startswith("FAILED")]
+    if failed:
+        return res.returncode, failed[0] + (f"\n    {why[0][:300]}" if why else ""), \
+            time.monotonic() - t0
+    return res.returncode, lines[-1] if lines else res.stderr[-300:], time.monotonic() - t0
 
 
 def main(argv: list[str] | None = None) -> int:
