@@ -601,7 +601,8 @@ class TuneParams:
         The step the prediction (and --verify) uses.
     friction_check : float
         Candidates are ranked on the predicted step with the friction as measured and with
-        it scaled by this (a bearing that wears; 1: nominal only).
+        it scaled by this (a bearing that wears; 1: nominal only). The scaled step is
+        simulated only where it can change the choice (:func:`design`).
     max_overshoot_pct, max_error_counts : float
         Targets of the predicted response.
     rate_hz, u_limit : float
@@ -797,10 +798,6 @@ def design(pm: PlantModel, params: TuneParams,
             if c.meets_margins:
                 c.prediction = simulate_step(pm, c.loop, params.step_rad, pre_s=params.pre_s,
                                              hold_s=params.hold_s)
-                if params.friction_check > 1:
-                    c.friction_check = simulate_step(
-                        pm.scaled(friction=params.friction_check), c.loop, params.step_rad,
-                        pre_s=params.pre_s, hold_s=params.hold_s).metrics
                 m = c.prediction.metrics
                 say(f"{comp} at {wc:g} Hz: predicted overshoot {m.overshoot_pct:.1f} %, "
                     f"settling {m.settling_time_s:.2f} s, error "
@@ -814,6 +811,17 @@ def design(pm: PlantModel, params: TuneParams,
         raise InputError("no crossover meets the margins over the robustness set"
                          + detail, hint="lower --crossover or --phase-margin, or relax "
                          "--min-gain-margin")
+    # the friction check only breaks ties among the candidates that miss the fewest targets
+    # nominally (the rank's first key): no other can be chosen, whatever it would say, and
+    # each check is a whole simulated step (~0.3 s)
+    if params.friction_check > 1:
+        fewest = min(score(c.prediction.metrics, params)[0]  # type: ignore[union-attr]
+                     for c in usable)
+        for c in usable:
+            if score(c.prediction.metrics, params)[0] == fewest:  # type: ignore[union-attr]
+                c.friction_check = simulate_step(
+                    pm.scaled(friction=params.friction_check), c.loop, params.step_rad,
+                    pre_s=params.pre_s, hold_s=params.hold_s).metrics
     best = min(usable, key=lambda c: c.rank(params))
     # the reported margins of the chosen design: python-control's margin
     final = candidate(pm, params, best.crossover_hz, best.compensation)

@@ -96,9 +96,9 @@ def plant(tree: Path, bug: Bug) -> None:
 def run_tests(tree: Path, tests: tuple[str, ...]) -> tuple[int, str, float]:
     env = {**os.environ, "PYTHONPATH": str(tree), "LABCTL_EMULATOR_IDLE": "frozen"}
     t0 = time.monotonic()
-    res = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
-                          "-o", "addopts=", "--tb=line", *tests], cwd=tree, env=env, capture_output=True,
-                         text=True, timeout=1800)
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-o",
+           "addopts=", "--tb=line", *tests]
+    res = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, timeout=1800)
     lines = res.stdout.splitlines()
     # --tb=line: "path:line: Error: message", the assertion that caught the bug
     why = [ln for ln in lines if ln.startswith(("/", "tests/")) and ": " in ln]

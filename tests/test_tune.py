@@ -141,3 +141,25 @@ def test_design_meets_margins_and_prefers_the_settled_response() -> None:
     assert c.prediction is not None and math.isfinite(c.prediction.metrics.settling_time_s)
     entry = d.controller_entry()
     assert {"kp", "ki", "kd", "d_filter_hz", "deadzone", "dz_band", "antiwindup"} <= set(entry)
+
+
+def test_the_friction_check_runs_where_it_can_change_the_choice() -> None:
+    # every candidate checked (the exhaustive ranking) picks the same design as the check of
+    # only those missing the fewest targets nominally
+    from procedures.tune import score, simulate_step
+    pm = linear_plant(coulomb=0.03, cpr=16384)
+    params = TuneParams(hold_s=4.0, crossover_grid=(0.05, 0.08, 0.13))
+    d = design(pm, params)
+    usable = [c for c in d.candidates if c.prediction is not None]
+    fewest = min(score(c.prediction.metrics, params)[0] for c in usable)
+    assert any(score(c.prediction.metrics, params)[0] > fewest for c in usable)
+    for c in usable:
+        checked = c.friction_check is not None
+        assert checked == (score(c.prediction.metrics, params)[0] == fewest)
+        if not checked:
+            c.friction_check = simulate_step(pm.scaled(friction=params.friction_check), c.loop,
+                                             params.step_rad, pre_s=params.pre_s,
+                                             hold_s=params.hold_s).metrics
+    best = min(usable, key=lambda c: c.rank(params))
+    assert (best.compensation, best.crossover_hz) == (d.chosen.compensation,
+                                                      d.chosen.crossover_hz)
