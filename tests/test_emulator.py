@@ -384,21 +384,6 @@ def test_encoder_counts_over_the_wire(tcp_emu, tmp_path) -> None:
         assert t.request("get_position")["counts"] == 3 * 16384 + 100
 
 
-def test_emulation_speed_in_a_loop(tcp_emu, tmp_path) -> None:
-    """The 1 kHz loop runs well faster than real time (target >= 50x; measured in
-    benchmarks/emulator_bench.py)."""
-    with connect(tcp_emu, tmp_path, timeout=2.0) as t:
-        drive_on(t)
-        t.request("load_path", u_min=-1.0, u_max=1.0, n_points=21, n_channels=3,
-                  points=path_points())
-        t.request("configure_loop", rate_hz=1000.0, kp=2.0, ki=0.5, kd=0.2, d_filter_hz=50.0,
-                  antiwindup=1, kaw=0.0, u_min=-1.0, u_max=1.0, deadzone=0.0, dz_band=0.05,
-                  kff_v=0.0, u_bias=0.0)
-        w0 = time.perf_counter()
-        t.run("run_loop", duration_s=10.0, log_every=10, relative=1, reference=[(0.0, 0)])
-        assert 10.0 / (time.perf_counter() - w0) > 20        # loose: shared 2-core machine
-
-
 # ------------------------------------------------------------------ labctl emulate
 
 @pytest.mark.parametrize(("inherited", "sig", "code"), [

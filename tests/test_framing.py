@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import time
 
 import pytest
 from hypothesis import given, settings
@@ -161,13 +160,12 @@ def test_64k_blocks_round_trip_and_are_fast() -> None:
     wire = b"".join(encode_frame(b) for b in blocks)
     # worst-case COBS overhead: 1 byte per 254 plus one, plus CRC and delimiter
     assert len(encode_frame(b"\xff" * 65536)) <= 65536 + 65536 // 254 + 1 + 4 + 1
-    t = time.perf_counter()
+    # (how fast: benchmarks/framing_bench.py, not a timed unit test)
     dec = FrameDecoder()
     out = []
     for i in range(0, len(wire), 4096):   # serial reads arrive in chunks
         out += dec.feed(wire[i:i + 4096])
     assert out == blocks
-    assert time.perf_counter() - t < 1.0
 
 
 @settings(max_examples=300, deadline=None)
