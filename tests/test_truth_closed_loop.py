@@ -226,10 +226,12 @@ def test_tune_verify_is_what_step_test_then_measures(tmp_path: Path) -> None:
     row = next(r for r in labctl("tune", "--verify", "--hold", HOLD)["comparison"]
                if r["controller"] == "tune (measured)")
     data = labctl("step-test", "--step-deg", "90", "--hold", HOLD)
-    # both rest inside the settling law's band (the true error within 2 counts), so they
-    # agree to within its width, 3 counts. The issue asks for 1.5: not met reliably. tune's
-    # step starts from the rotor state its other candidates left, and the emulator's idle
-    # time passes at the wall clock, so two runs rest at different counts of the band.
+    # the same numbers: with frozen idle both start from the power-up state of the same
+    # seeded bench and run the same code path (measured: -1.0 and -1.0 counts, settling
+    # 3.381 s both); the issue asks for 1.5 counts. Each also rests inside the settling
+    # law's band.
+    assert abs(data["final_error_counts"] - row["final_error_counts"]) <= 1.5, \
+        (data["final_error_counts"], row["final_error_counts"])
     for e in (data["final_error_counts"], row["final_error_counts"]):
         assert -1.0 <= e <= 2.0, (data["final_error_counts"], row["final_error_counts"])
     assert data["passed"]
