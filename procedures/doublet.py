@@ -36,6 +36,9 @@ class DoubletFit:
     orientation_rad: tuple[float, float]
     residual_rel: float
     coefficients: np.ndarray | None = None  # (3, P): the two modes' residues, then a constant
+    #: correlation of the two modal frequency estimates (for the split's and the operating
+    #: frequency's uncertainty)
+    freqs_corr: float = 0.0
 
     def predict(self, freqs_hz: np.ndarray) -> np.ndarray:
         """The fitted response at ``freqs_hz`` (N, P), for plots and residual checks."""
@@ -53,6 +56,24 @@ class DoubletFit:
     @property
     def split_hz(self) -> float:
         return self.freqs_hz[1] - self.freqs_hz[0]
+
+    @property
+    def split_sigma_hz(self) -> float:
+        """Standard error of :attr:`split_hz` (the two estimates' correlation included)."""
+        s0, s1 = self.freqs_sigma_hz
+        return math.sqrt(max(s0 * s0 + s1 * s1 - 2.0 * self.freqs_corr * s0 * s1, 0.0))
+
+    @property
+    def operating_sigma_hz(self) -> float:
+        """Standard error of :attr:`operating_hz`."""
+        s0, s1 = self.freqs_sigma_hz
+        return 0.5 * math.sqrt(max(s0 * s0 + s1 * s1 + 2.0 * self.freqs_corr * s0 * s1, 0.0))
+
+    @property
+    def q_factors_sigma(self) -> tuple[float, float]:
+        """Standard errors of :attr:`q_factors` (Q = 1/(2 zeta): dQ = dzeta / (2 zeta^2))."""
+        return (self.zetas_sigma[0] / (2 * self.zetas[0] ** 2),
+                self.zetas_sigma[1] / (2 * self.zetas[1] ** 2))
 
     @property
     def operating_hz(self) -> float:
@@ -165,8 +186,10 @@ def fit_doublet(freqs_hz: np.ndarray, responses: np.ndarray) -> DoubletFit:
     try:
         cov = np.linalg.inv(J.T @ J) * s2
         sig = np.sqrt(np.clip(np.diag(cov), 0, None))
+        corr = float(cov[0, 2] / (sig[0] * sig[2])) if sig[0] > 0 and sig[2] > 0 else 0.0
     except np.linalg.LinAlgError:
         sig = np.full(4, np.nan)
+        corr = 0.0
     rel = float(np.sqrt(np.sum(r**2) / np.sum(np.abs(Yn) ** 2)))
     if rel > 0.2:
         raise CriterionNotMet(f"the doublet model does not explain the measured response "
@@ -191,5 +214,5 @@ def fit_doublet(freqs_hz: np.ndarray, responses: np.ndarray) -> DoubletFit:
                       freqs_sigma_hz=(modes[0][2], modes[1][2]),
                       zetas_sigma=(modes[0][3], modes[1][3]),
                       orientation_rad=(modes[0][4], modes[1][4]), residual_rel=rel,
-                      coefficients=coefficients)
+                      coefficients=coefficients, freqs_corr=corr)
 

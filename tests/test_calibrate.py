@@ -118,6 +118,14 @@ def test_hard_ring_with_lags_split_noise_contamination(tmp_path: Path) -> None:
         assert np.all(np.abs(fit_f - true_f) <= 0.2), (fit_f, true_f)
         assert np.all(np.abs(fit_f - true_f) <= 4 * sigma), (fit_f, true_f, sigma)
         assert abs(res.fit.split_hz - (true_f[1] - true_f[0])) <= 0.3
+        # and what it quotes for the split, the operating frequency and Q holds the truth
+        # (measured: 1.2, 0.1 and 0.8 / 0.5 standard errors off)
+        f = res.fit
+        assert abs(f.split_hz - (true_f[1] - true_f[0])) <= 4 * f.split_sigma_hz
+        assert abs(f.operating_hz - true_f.mean()) <= 4 * f.operating_sigma_hz
+        true_q = 0.5 / handle.truth()["params"]["zeta"]
+        assert all(abs(q - true_q) <= 4 * dq for q, dq in zip(f.q_factors, f.q_factors_sigma,
+                                                                strict=True))
         settle = settle_time(res.entry())
         result, params = run_calibration(bench, tmp_path, res.fit.operating_hz, settle)
         assert check_targets(result, params) == []

@@ -64,3 +64,21 @@ def test_prediction_reproduces_the_data() -> None:
     Y = synth(f, 27990, 28010, 1 / 1600, 1 / 1500, 0.4, 0.0, rng)
     fit = fit_doublet(f, Y)
     assert np.max(np.abs(fit.predict(f) - Y)) < 1e-6 * np.max(np.abs(Y))
+
+
+def test_split_operating_and_q_uncertainties_are_honest() -> None:
+    # 30 noisy fits of one planted doublet: the errors, in units of each quoted standard
+    # error, scatter with a standard deviation near 1 (measured 0.85-0.95) and none beyond 4
+    f0, split, zeta = 28000.0, 20.0, 1 / 1600
+    f = np.linspace(f0 - 150, f0 + 150, 41)
+    z: dict[str, list[float]] = {"split": [], "operating": [], "q": []}
+    for seed in range(30):
+        Y = synth(f, f0 - split / 2, f0 + split / 2, zeta, 1.2 * zeta, 0.3, 1e-3,
+                  np.random.default_rng(100 + seed))
+        fit = fit_doublet(f, Y)
+        z["split"].append((fit.split_hz - split) / fit.split_sigma_hz)
+        z["operating"].append((fit.operating_hz - f0) / fit.operating_sigma_hz)
+        z["q"].append((fit.q_factors[0] - 800.0) / fit.q_factors_sigma[0])
+    for name, values in z.items():
+        assert 0.6 <= float(np.std(values)) <= 1.5, (name, np.std(values))
+        assert max(abs(v) for v in values) < 4.0, (name, values)

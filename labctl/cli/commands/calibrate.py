@@ -87,12 +87,16 @@ def _write_resonance(s, fmt: str, res) -> list[Path]:
 def _print_resonance(fit, files: list[Path]) -> None:
     from labctl.cli.console import err
 
+    q, dq = fit.q_factors, fit.q_factors_sigma
     err.print(f"modal frequencies {fit.freqs_hz[0]:.2f} Hz and {fit.freqs_hz[1]:.2f} Hz "
               f"(+- {fit.freqs_sigma_hz[0]:.2f}, {fit.freqs_sigma_hz[1]:.2f}); split "
-              f"{fit.split_hz:.2f} Hz; Q {fit.q_factors[0]:.0f}, {fit.q_factors[1]:.0f}; "
-              f"time constant {fit.time_constant_s * 1e3:.2f} ms")
-    err.print(f"[bold]operating frequency {fit.operating_hz:.2f} Hz[/bold] (stored as the "
-              "bench's current resonance)")
+              f"{fit.split_hz:.2f} +- {fit.split_sigma_hz:.2f} Hz; Q {q[0]:.0f} +- {dq[0]:.0f}, "
+              f"{q[1]:.0f} +- {dq[1]:.0f}; time constant {fit.time_constant_s * 1e3:.2f} ms "
+              "(+- one standard error)")
+    if not fit.split_sigma_hz < abs(fit.split_hz):
+        err.print("[yellow]the split is not resolved: it is smaller than its uncertainty[/]")
+    err.print(f"[bold]operating frequency {fit.operating_hz:.2f} +- {fit.operating_sigma_hz:.2f}"
+              " Hz[/bold] (stored as the bench's current resonance)")
     for f in files:
         err.print(f"figure: {f}")
 
