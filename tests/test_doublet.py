@@ -82,3 +82,19 @@ def test_split_operating_and_q_uncertainties_are_honest() -> None:
     for name, values in z.items():
         assert 0.6 <= float(np.std(values)) <= 1.5, (name, np.std(values))
         assert max(abs(v) for v in values) < 4.0, (name, values)
+
+
+@pytest.mark.parametrize(("sigma", "unresolved"), [(0.05, False), (300.0, True)])
+def test_resonance_prints_every_figure_with_its_error_and_flags_an_unresolved_split(
+        capsys, sigma: float, unresolved: bool) -> None:
+    from labctl.cli.commands.calibrate import _print_resonance
+    from procedures.doublet import DoubletFit
+    fit = DoubletFit(freqs_hz=(28033.9, 28034.0), zetas=(1 / 3000, 1 / 3000),
+                     freqs_sigma_hz=(sigma, sigma), zetas_sigma=(1e-6, 1e-6),
+                     orientation_rad=(0.0, 1.5), residual_rel=0.01)
+    _print_resonance(fit, [])
+    text = " ".join(capsys.readouterr().err.split())
+    assert f"split 0.10 +- {math.sqrt(2) * sigma:.2f} Hz" in text
+    assert f"operating frequency 28033.95 +- {sigma / math.sqrt(2):.2f} Hz" in text
+    assert "Q 1500 +- 4, 1500 +- 4" in text        # dQ = dzeta / (2 zeta^2) = 4.5, to even
+    assert ("not resolved" in text) is unresolved
