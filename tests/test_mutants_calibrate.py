@@ -185,3 +185,58 @@ def test_levelled_amplitudes_hold_the_rms_amplitude_within_the_limit() -> None:
     assert change == pytest.approx(0.0, abs=1e-9)
     capped, change = _levelled_amplitudes(infl, cline, v, 0.45, level=True)
     assert capped.max() <= 0.45 + 1e-12 and change > 0
+
+
+def test_summary_and_stored_entry_carry_each_figure_under_its_name() -> None:
+    from procedures.calibrate import stored_entry, summary
+
+    # every figure distinct, so a field read from the wrong place shows
+    u = np.array([-1.0, 0.0, 1.0])
+    b = [TwrBound(0.0, 0.06, 0.0, 0.01, 0.05, 0.0),
+         TwrBound(1.0, 1.0, 0.9, 0.05, 0.0, 0.0),
+         TwrBound(0.0, 0.04, 0.0, 0.03, 0.01, 0.0)]
+    res = _result(u, np.array([0.012, 0.98, 0.018]), b)
+    res.line = Line(0.31, 1.02, 0.33, 0.97)
+    res.symmetric = (0.32, 1.01, 0.004)
+    res.line_sigma = {"s2": 1e-3}
+    res.points = {"plus": {"phi2": 2.1}}
+    res.before = {"twr": np.array([0.2, 0.9, 0.3])}
+    res.after["rms"] = np.array([1.5e-6, 2.0e-6, 1.25e-6])
+    res.rms_change_pct = 3.5
+    res.twr_floor = 0.002
+    res.measurements, res.verification_captures = 40, 11
+    res.influence = Influence(bf=np.array([1, 2, 3j]), bb=np.array([4, 5j, 6]), sigma=7e-9,
+                              captures=12)
+    params = CalibrateParams(freq_hz=28123.0, settle_s=0.07, confidence=0.95,
+                             gain_tolerance=0.02, contamination_tolerance=0.03,
+                             target_twr_bound=0.08)
+    s = summary(res, params)
+    assert s["line"] == {"s2": 0.31, "c2": 1.02, "s3": 0.33, "c3": 0.97}
+    assert s["line_sigma"] == {"s2": 1e-3} and s["points"] == {"plus": {"phi2": 2.1}}
+    assert s["symmetric"] == {"s": 0.32, "c": 1.01, "rms_rad": 0.004}
+    assert s["twr_at"] == {"-1": 0.012, "1": 0.018}
+    assert s["max_twr_error"] == pytest.approx(0.02)  # 1 - 0.98 at u = 0
+    assert s["twr_before_at"] == {"-1": 0.2, "1": 0.3}
+    assert (s["rms_change_pct"], s["twr_noise_floor"]) == (3.5, 0.002)
+    assert s["twr_bound_at"] == {"-1": 0.06, "1": 0.04}
+    assert s["twr_bound_along"] == [0.06, 1.0, 0.04] and s["twr_bound_u"] == [-1.0, 0.0, 1.0]
+    assert s["twr_error_bound"] == pytest.approx(0.1)
+    assert s["bound_terms"]["-1"]["dominant"] == "sensor gains"  # 0.05 of the three terms
+    assert s["bound"] == {"confidence": 0.95, "gain_tolerance": 0.02,
+                          "contamination_tolerance": 0.03, "target_twr_bound": 0.08,
+                          "why_none": None}
+    assert (s["measurements"], s["verification_captures"]) == (40, 11)
+    assert list(s["influence"]["forward"]) == [1, 2, 3j]
+    assert list(s["influence"]["backward"]) == [4, 5j, 6]
+    assert s["influence"]["noise_m"] == 7e-9
+    res.no_bound = "no resonance entry"
+    assert summary(res, params)["bound"]["why_none"] == "no resonance entry"
+
+    e = stored_entry(res, params)
+    assert {k: e[k] for k in res.calibration_entry()} == res.calibration_entry()
+    assert (e["freq_hz"], e["settle_s"]) == (28123.0, 0.07)
+    assert e["twr_at"] == {"-1": 0.012, "1": 0.018}
+    assert e["rms_at_m"] == {"-1": 1.5e-6, "1": 1.25e-6}
+    assert e["twr_bound_at"] == {"-1": 0.06, "1": 0.04}
+    assert set(e) == set(res.calibration_entry()) | {"freq_hz", "settle_s", "twr_at",
+                                                      "rms_at_m", "twr_bound_at"}

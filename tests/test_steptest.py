@@ -220,3 +220,61 @@ def test_the_verdict_names_the_overshooting_step_and_keeps_its_limits() -> None:
     v = res.verdict(StepCriteria(max_error_counts=2.0, max_overshoot_pct=over - 1.0))
     assert v["max_error_counts"] == 2.0 and v["max_overshoot_pct"] == over - 1.0
     assert len(v["failures"]) == 1 and v["failures"][0].startswith("step 1 overshot")
+
+
+# A hand-worked step of 2 rad sampled every 0.5 s: exactly 10 % of it at t = 0.5 and 90 % at
+# t = 1.5, a 10 % overshoot at t = 2, in the 2 % band (|y - 2| < 0.04) from t = 3 on.
+T_HAND = 0.5 * np.arange(11)
+Y_HAND = np.array([0.0, 0.2, 1.0, 1.8, 2.2, 2.1, 1.98, 2.0, 2.02, 1.99, 1.98])
+U_HAND = np.array([0.1, -0.7, 0.3, 0.2, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+
+def test_every_metric_of_a_hand_worked_step() -> None:
+    m = step_metrics(T_HAND, Y_HAND, 2.0, u=U_HAND)
+    assert m.rise_time_s == pytest.approx(1.0)       # 10 % and 90 % samples count as reached
+    assert m.overshoot_pct == pytest.approx(10.0)
+    assert m.peak_time_s == pytest.approx(2.0)
+    assert m.settling_time_s == pytest.approx(3.0)
+    # default tail: the last 10 % of 11 samples is the last sample alone
+    assert m.steady_state_error_rad == pytest.approx(0.02)
+    assert m.steady_state_error_counts == pytest.approx(0.02 * 16384 / (2 * math.pi))
+    # trapezoid of |2 - y| (by hand: 0.5 * (sum - (first + last) / 2) = 0.5 * 4.36)
+    assert m.iae_rad_s == pytest.approx(2.18)
+    assert m.peak_abs_u == pytest.approx(0.7)
+
+
+def test_a_tail_in_seconds_averages_the_samples_within_it() -> None:
+    # tail_s = 1 s: t >= 4.0, the last three samples 2.02, 1.99, 1.98
+    m = step_metrics(T_HAND, Y_HAND, 2.0, tail_s=1.0)
+    assert m.steady_state_error_rad == pytest.approx(2.0 - (2.02 + 1.99 + 1.98) / 3)
+    # a tail shorter than the sampling still holds the last sample
+    assert step_metrics(T_HAND, Y_HAND, 2.0, tail_s=0.1).steady_state_error_rad == \
+        pytest.approx(0.02)
+
+
+def test_without_a_loop_output_its_peak_is_undefined() -> None:
+    assert math.isnan(step_metrics(T_HAND, Y_HAND, 2.0).peak_abs_u)
+    assert math.isnan(step_metrics(T_HAND, Y_HAND, 2.0, u=np.array([])).peak_abs_u)
+
+
+def test_a_response_always_in_the_band_settles_at_once() -> None:
+    t = np.array([0.0, 0.5, 1.0, 1.5])
+    m = step_metrics(t, np.full(4, 1.01), 1.0)
+    assert m.settling_time_s == 0.0
+    # on the band's edge is outside it (0.25 and 1.25 are exact in binary)
+    edge = step_metrics(t, np.array([1.0, 1.25, 1.0, 1.0]), 1.0, settle_band=0.25)
+    assert edge.settling_time_s == 1.0
+
+
+def test_a_last_sample_of_zero_leaves_every_metric_undefined() -> None:
+    m = step_metrics(T_HAND, np.concatenate([Y_HAND[:-1], [0.0]]), 2.0, final="last")
+    for name, value in vars(m).items():
+        assert isinstance(value, float) and math.isnan(value), name
+
+
+def test_three_samples_are_enough_and_the_arrays_must_match() -> None:
+    step_metrics(np.array([0.0, 1.0, 2.0]), np.array([0.0, 1.0, 1.0]), 1.0)
+    for t, y in [(np.arange(2.0), np.arange(2.0)), (np.arange(4.0), np.arange(5.0)),
+                 (np.arange(3.0), np.arange(4.0))]:
+        with pytest.raises(InputError, match="matching time and response"):
+            step_metrics(t, y, 1.0)
