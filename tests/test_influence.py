@@ -384,3 +384,57 @@ def test_correction_without_an_admissible_step_keeps_the_point() -> None:
     # times the cap (not at twice it, so a looser admission test shows)
     r = complex(0.7 * np.sum(np.abs(bb[1:])))
     assert correct_point(infl, start, r, 0.35) is start  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("e", [0.5, -0.5])
+def test_line_does_not_take_the_short_way_through_the_all_in_phase_corner(e: float) -> None:
+    # ideal bench (metre-sized coefficients), ends at phases (e, -e) and (-e, e) mod 2 pi:
+    # the shortest torus line between them runs through (0, 0), where all three actuators
+    # are in phase and the k = 11 waves vanish; the chosen one must keep the ring moving
+    from procedures.influence import DrivePoint, Influence
+
+    bf, bb = truth((1, 1, 1), (0, 0, 0))
+    infl = Influence(bf=bf, bb=bb, sigma=math.nan, captures=3)
+    two_pi = 2 * math.pi
+    plus = DrivePoint((1.0, 1.0, 1.0), (0.0, e % two_pi, -e % two_pi), 1, 0.0)
+    minus = DrivePoint((1.0, 1.0, 1.0), (0.0, -e % two_pi, e % two_pi), -1, 0.0)
+    cl = line_through(plus, minus, infl)
+    for u, p in ((1.0, plus), (-1.0, minus)):
+        got = np.array(cl.line.phases(u))
+        assert np.allclose(np.remainder(got - p.phases[1:] + math.pi, two_pi), math.pi)
+    af, ab = cl.waves(infl, np.linspace(-1, 1, 401))
+    rms = np.sqrt(np.abs(af) ** 2 + np.abs(ab) ** 2)
+    assert rms.min() > 0.5 * rms[0]
+
+
+def test_remap_sends_the_ends_of_u_to_the_ends_of_the_line() -> None:
+    # a line measured only on v in [-0.8, 0.8] whose SWR^-1 never reaches +-1 there: u = +-1
+    # still map to the line's ends v = +-1, and inside, SWR^-1 = v is inverted exactly
+    v = np.linspace(-0.8, 0.8, 101)
+    u = np.array([-1.0, -0.2, 0.0, 0.2, 1.0])
+    out = remap(v, v, u)
+    assert out[0] == -1.0 and out[-1] == 1.0
+    assert out[1:-1] == pytest.approx(ideal_swr(u[1:-1]), abs=1e-9)
+
+
+def test_symmetric_fit_offset_is_in_0_2() -> None:
+    from labctl.core.wavemap import Line
+
+    # the paper's form with c = -0.5 (the same phases as c = 1.5)
+    s, c, rms = symmetric_fit(Line.symmetric(1 / 3, -0.5))
+    assert (s, c, rms) == pytest.approx((1 / 3, 1.5, 0.0), abs=1e-12)
+
+
+@pytest.mark.parametrize("direction", [1, -1])
+def test_best_point_reaches_the_constrained_optimum_off_the_triangle(direction: int) -> None:
+    # gains 1, 0.3, 0.3: the strongest cancelling drive within full scale has the wanted wave
+    # 0.6 sqrt 2 at a1 = 0.3 sqrt 3 (an independent constrained optimiser, SLSQP from 30
+    # starts, agrees to 1e-14). Its optimum is a corner of the two disks, which the sampled
+    # boundary approaches to ~7e-4; the a1 scan's coarse grid alone stops at ~1.7e-3.
+    from procedures.influence import Influence
+
+    bf, bb = truth((1, 0.3, 0.3), (0, 0, 0), scale=1.0)
+    p = best_point(Influence(bf=bf, bb=bb, sigma=math.nan, captures=3), direction, 1.0)
+    optimum = 0.6 * math.sqrt(2)
+    assert optimum * (1 - 1e-3) < p.wanted <= optimum * (1 + 1e-12)
+    assert p.amplitudes[0] == pytest.approx(0.3 * math.sqrt(3), abs=0.015)

@@ -240,3 +240,61 @@ def test_summary_and_stored_entry_carry_each_figure_under_its_name() -> None:
     assert e["twr_bound_at"] == {"-1": 0.06, "1": 0.04}
     assert set(e) == set(res.calibration_entry()) | {"freq_hz", "settle_s", "twr_at",
                                                       "rms_at_m", "twr_bound_at"}
+
+
+DOUBLET = ((27990.0, 5000.0), (28010.0, 5000.0))
+
+
+def test_verified_bounds_with_a_known_doublet_and_the_reasons_when_there_is_none() -> None:
+    # the k-1 term from the doublet: a bound exists, and a wider one than without k-1 terms
+    with_k1, why = verified_bounds(_sweep(1e-10, 10), CalibrateParams(doublet=DOUBLET))
+    without, _ = verified_bounds(_sweep(1e-10, 10), CalibrateParams(contamination_tolerance=0))
+    assert why == "" and with_k1 is not None and without is not None
+    assert with_k1[0].upper > without[0].upper and with_k1[0].contamination > 0
+    # a stated contamination as large as the doublet's own response can cancel it
+    none, why = verified_bounds(_sweep(1e-10, 10),
+                                CalibrateParams(doublet=DOUBLET, contamination_tolerance=1.0))
+    assert none is None and why == "the stated k-1 contamination can cancel the doublet's response"
+    _, why = verified_bounds(_sweep(1e-10, 10), CalibrateParams())
+    assert why == ("no resonance is known, and the k-1 term needs the doublet's frequencies "
+                   "and Q (run `labctl resonance`)")
+
+
+def test_verified_bounds_take_the_fallback_for_each_capture_without_its_own_noise() -> None:
+    p = CalibrateParams(contamination_tolerance=0)
+    own, _ = verified_bounds(_sweep(1e-10, 10), p)
+    fb, _ = verified_bounds(_sweep(1e-9, 10), p)
+    assert own is not None and fb is not None
+    # capture 1 has its own scatter; capture 2's is NaN (its dof notwithstanding)
+    mixed = {**_sweep(1e-10, 10), "sigma": np.array([1e-10, math.nan])}
+    got, _ = verified_bounds(mixed, p, (1e-9, 10))
+    assert got == [own[0], fb[1]]
+    # a scatter without degrees of freedom is no estimate either; one degree is
+    got, _ = verified_bounds(_sweep(1e-10, 0), p, (1e-9, 10))
+    assert got == fb
+    assert verified_bounds(_sweep(1e-10, 1), p)[0] is not None
+
+
+@pytest.mark.parametrize(("fallback", "usable"), [
+    ((math.nan, 5), False), ((1e-9, 0), False), ((1e-9, 1), True), ((math.inf, 5), False),
+])
+def test_a_fallback_needs_a_finite_noise_and_a_degree_of_freedom(
+        fallback: tuple[float, int], usable: bool) -> None:
+    bounds, why = verified_bounds(_sweep(math.nan, 0), CalibrateParams(contamination_tolerance=0),
+                                  fallback)
+    assert (bounds is not None) == usable
+    assert (why == "") == usable
+
+
+def test_the_table_keys_are_what_the_fpga_path_reads() -> None:
+    u = np.linspace(-1.0, 1.0, 3)
+    table = _result(u, ideal_twr(u)).calibration_entry()["table"]
+    assert set(table) == {"u_min", "u_max", "amplitudes", "phases_rad"}
+
+
+def test_a_dead_channel_is_reported_with_its_share_of_the_median() -> None:
+    # strengths 2, 2, 0.2 (times |1 + 0.5j|): actuator 3 drives 10 % of the median
+    with pytest.raises(HardwareError, match=r"actuator 3 \(10\.0% of the median influence\)"):
+        _check_channels(_influence((2.0, 2.0, 0.2)), 0.2)
+    with pytest.raises(HardwareError, match=r"actuator 2 \(5\.0% of the median influence\)"):
+        _check_channels(_influence((4.0, 0.2, 4.0)), 0.2)

@@ -653,3 +653,71 @@ def test_fit_ellipse_residual_is_the_geometric_distance_to_first_order() -> None
         fit = W.fit_ellipse(5 * scale + scale * r * np.cos(s), scale * r * np.sin(s))
         assert fit.residual_rms == pytest.approx(d * scale, rel=0.05)
         assert fit.center == pytest.approx((5 * scale, 0.0), abs=1e-6 * scale)
+
+
+NAN3 = [math.nan, 0.0, 0.0]
+
+
+@pytest.mark.parametrize(("call", "message"), [
+    (lambda: W.actuator_angles(2.5), r"^n must be an integer"),
+    (lambda: W.ActuatorModel.ideal(2.5), r"^n must be an integer"),
+    (lambda: W.check_wavenumber(3.5, 11), r"^n must be an integer"),
+    (lambda: W.check_wavenumber(3, 11.5), r"^k must be an integer"),
+    (lambda: W.generalized_forces(NAN3, 11), r"^F contains NaN"),
+    (lambda: W.forces_from_generalized(NAN3, 3, 11), r"^Q contains NaN"),
+    (lambda: W.modal_from_sensors(NAN3, 11), r"^s contains NaN"),
+    (lambda: W.physical_modal_from_sensors(NAN3, 11), r"^s contains NaN"),
+    (lambda: W.modal_response(NAN3, 11), r"^phases contains NaN"),
+    (lambda: W.phasor_fit([0, 1, 2, 3], [0, 1, math.nan, 3], 1.0), r"^t or x contains"),
+    (lambda: W.phasor_fit([0, 1, 2, 3], [0, 1, 2], 1.0), r"^t and x differ"),
+    (lambda: W.fit_ellipse(np.arange(6.0), [0, 1, 2, 3, 4, math.inf]), r"^x or y contains"),
+    (lambda: W.fit_ellipse(np.arange(6.0), np.arange(7.0)), r"^x and y differ"),
+])
+def test_input_errors_name_the_argument_as_the_caller_wrote_it(call, message: str) -> None:
+    """The user reads ``n``/``k``/``F``... as in the documentation, not a paraphrase."""
+    with pytest.raises(InputError, match=message):
+        call()
+
+
+def test_a_vector_needs_at_least_one_entry_and_one_entry_is_one_actuator() -> None:
+    with pytest.raises(InputError, match="must be a vector"):
+        W.generalized_forces(1.0, 11)
+    with pytest.raises(InputError, match="must be a vector"):
+        W.generalized_forces([], 11)
+    # a single entry is a vector: what is wrong with it is the number of actuators
+    with pytest.raises(InputError, match="at least 3 equally spaced"):
+        W.generalized_forces([1.0], 11)
+
+
+def test_phasor_fit_names_a_zero_frequency_as_not_positive() -> None:
+    t = np.linspace(0.0, 40.0, 50)
+    with pytest.raises(InputError, match="positive angular frequency"):
+        W.phasor_fit(t, np.cos(0.5 * t), 0.0)
+
+
+def test_fit_ellipse_exact_on_a_lopsided_arc() -> None:
+    """The top arc of a tall, narrow ellipse: the points' spread is far from symmetric (their
+    third moment in y is strongly negative), which the conditioning must not mind."""
+    s = np.linspace(math.pi / 2 - 1.3, math.pi / 2 + 1.3, 40)
+    fit = W.fit_ellipse(1.0 + 0.05 * np.cos(s), -2.0 + 3.0 * np.sin(s))
+    assert fit.center == pytest.approx((1.0, -2.0), abs=1e-9)
+    assert (fit.semi_major, fit.semi_minor) == pytest.approx((3.0, 0.05), rel=1e-9)
+    assert fit.angle == pytest.approx(math.pi / 2, abs=1e-9)
+
+
+def test_fit_ellipse_residual_on_a_tilted_offset_arc_is_the_normal_offset() -> None:
+    """Points of an arc of a tilted, off-centre ellipse pushed along its normal by +-d: the
+    Sampson distance (which needs the full gradient of the conic, mixed and linear terms
+    included) is d to first order."""
+    a, b, phi, d = 2.0, 0.5, 0.6, 1e-3
+    s = np.linspace(0.2, 4.5, 120)
+    c, sn = math.cos(phi), math.sin(phi)
+    px = 3.0 + a * np.cos(s) * c - b * np.sin(s) * sn
+    py = -2.0 + a * np.cos(s) * sn + b * np.sin(s) * c
+    nx0, ny0 = b * np.cos(s), a * np.sin(s)  # outward normal in the ellipse's own frame
+    norm = np.hypot(nx0, ny0)
+    nx, ny = (nx0 * c - ny0 * sn) / norm, (nx0 * sn + ny0 * c) / norm
+    off = d * (-1.0) ** np.arange(s.size)
+    fit = W.fit_ellipse(px + off * nx, py + off * ny)
+    assert fit.residual_rms == pytest.approx(d, rel=0.01)
+    assert fit.center == pytest.approx((3.0, -2.0), abs=1e-3)
