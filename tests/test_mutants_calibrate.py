@@ -221,7 +221,10 @@ def test_summary_and_stored_entry_carry_each_figure_under_its_name() -> None:
     assert s["twr_bound_at"] == {"-1": 0.06, "1": 0.04}
     assert s["twr_bound_along"] == [0.06, 1.0, 0.04] and s["twr_bound_u"] == [-1.0, 0.0, 1.0]
     assert s["twr_error_bound"] == pytest.approx(0.1)
-    assert s["bound_terms"]["-1"]["dominant"] == "sensor gains"  # 0.05 of the three terms
+    assert s["bound_terms"] == {
+        "-1": {"noise": 0.01, "sensor_gains": 0.05, "contamination": 0.0,
+               "dominant": "sensor gains"},
+        "1": {"noise": 0.03, "sensor_gains": 0.01, "contamination": 0.0, "dominant": "noise"}}
     assert s["bound"] == {"confidence": 0.95, "gain_tolerance": 0.02,
                           "contamination_tolerance": 0.03, "target_twr_bound": 0.08,
                           "why_none": None}
@@ -263,14 +266,14 @@ def test_verified_bounds_with_a_known_doublet_and_the_reasons_when_there_is_none
 def test_verified_bounds_take_the_fallback_for_each_capture_without_its_own_noise() -> None:
     p = CalibrateParams(contamination_tolerance=0)
     own, _ = verified_bounds(_sweep(1e-10, 10), p)
-    fb, _ = verified_bounds(_sweep(1e-9, 10), p)
+    fb, _ = verified_bounds(_sweep(1e-9, 4), p)
     assert own is not None and fb is not None
     # capture 1 has its own scatter; capture 2's is NaN (its dof notwithstanding)
     mixed = {**_sweep(1e-10, 10), "sigma": np.array([1e-10, math.nan])}
-    got, _ = verified_bounds(mixed, p, (1e-9, 10))
+    got, _ = verified_bounds(mixed, p, (1e-9, 4))
     assert got == [own[0], fb[1]]
     # a scatter without degrees of freedom is no estimate either; one degree is
-    got, _ = verified_bounds(_sweep(1e-10, 0), p, (1e-9, 10))
+    got, _ = verified_bounds(_sweep(1e-10, 0), p, (1e-9, 4))
     assert got == fb
     assert verified_bounds(_sweep(1e-10, 1), p)[0] is not None
 
@@ -283,7 +286,8 @@ def test_a_fallback_needs_a_finite_noise_and_a_degree_of_freedom(
     bounds, why = verified_bounds(_sweep(math.nan, 0), CalibrateParams(contamination_tolerance=0),
                                   fallback)
     assert (bounds is not None) == usable
-    assert (why == "") == usable
+    assert why == ("" if usable else
+                   "no noise estimate (single-window captures and no fit residual)")
 
 
 def test_the_table_keys_are_what_the_fpga_path_reads() -> None:
