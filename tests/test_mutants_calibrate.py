@@ -185,6 +185,11 @@ def test_levelled_amplitudes_hold_the_rms_amplitude_within_the_limit() -> None:
     assert change == pytest.approx(0.0, abs=1e-9)
     capped, change = _levelled_amplitudes(infl, cline, v, 0.45, level=True)
     assert capped.max() <= 0.45 + 1e-12 and change > 0
+    # each point is scaled by what its own channels allow: it reaches the level, or one of
+    # its channels is at the limit
+    at_level = np.isclose(rms(capped), 0.5 * (r[0] + r[-1]), rtol=1e-12)
+    at_limit = np.isclose(capped.max(axis=1), 0.45, rtol=1e-12)
+    assert np.all(at_level | at_limit) and np.any(at_level) and np.any(at_limit)
 
 
 def test_summary_and_stored_entry_carry_each_figure_under_its_name() -> None:
