@@ -230,7 +230,7 @@ def test_fit_sigma_is_the_residual_per_complex_amplitude_and_degree_of_freedom()
     assert infl.captures == 4
 
 
-@pytest.mark.parametrize("shape", [(5, 4), (5, 2), (3, 3, 3), (3,)])
+@pytest.mark.parametrize("shape", [(5, 4), (5, 2), (3, 3, 3), (3,), (2, 3)])
 def test_fit_refuses_drives_that_are_not_m_by_3(shape: tuple[int, ...]) -> None:
     from labctl.core.errors import InputError
 
@@ -278,9 +278,11 @@ def test_drive_point_references_the_phases_to_actuator_1() -> None:
     assert p.amplitudes == pytest.approx((0.5, 0.25, 0.0))
     assert p.phases == pytest.approx((0.0, 0.9, 0.0))
     assert (p.direction, p.wanted) == (-1, 2.5)
-    # an idle channel's phase is 0, whatever the sign of its zero
-    q = DrivePoint.from_drive(np.array([1.0, 0.5j, complex(-0.0, 0.0)]), 1, 1.0)
-    assert q.phases == pytest.approx((0.0, 1.5 * math.pi, 0.0))
+    # an idle channel's phase is 0, whatever the signs of its zero (-0 - 0j comes out of the
+    # referencing as -0 + 0j, whose angle is pi)
+    for zero in (complex(-0.0, 0.0), complex(-0.0, -0.0)):
+        q = DrivePoint.from_drive(np.array([1.0, 0.5j, zero]), 1, 1.0)
+        assert q.phases == pytest.approx((0.0, 1.5 * math.pi, 0.0))
 
 
 THETA_STAR = 3 * 2 * math.pi / 1440  # an odd sample of the 1440-point boundary search
