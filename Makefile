@@ -35,7 +35,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 # Mutation testing of the wave model and the experiment code's numerics (docs/testing.md):
-# not part of `make test`; one worker, so the machine stays usable (~30 min).
+# not part of `make test`; one worker, so the machine stays usable (~10 min; incremental after).
 mutate: $(STAMP)
 	$(BIN)/mutmut run --max-children 1
 	$(BIN)/mutmut results
