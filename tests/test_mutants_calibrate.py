@@ -185,3 +185,125 @@ def test_levelled_amplitudes_hold_the_rms_amplitude_within_the_limit() -> None:
     assert change == pytest.approx(0.0, abs=1e-9)
     capped, change = _levelled_amplitudes(infl, cline, v, 0.45, level=True)
     assert capped.max() <= 0.45 + 1e-12 and change > 0
+    # each point is scaled by what its own channels allow: it reaches the level, or one of
+    # its channels is at the limit
+    at_level = np.isclose(rms(capped), 0.5 * (r[0] + r[-1]), rtol=1e-12)
+    at_limit = np.isclose(capped.max(axis=1), 0.45, rtol=1e-12)
+    assert np.all(at_level | at_limit) and np.any(at_level) and np.any(at_limit)
+
+
+def test_summary_and_stored_entry_carry_each_figure_under_its_name() -> None:
+    from procedures.calibrate import stored_entry, summary
+
+    # every figure distinct, so a field read from the wrong place shows
+    u = np.array([-1.0, 0.0, 1.0])
+    b = [TwrBound(0.0, 0.06, 0.0, 0.01, 0.05, 0.0),
+         TwrBound(1.0, 1.0, 0.9, 0.05, 0.0, 0.0),
+         TwrBound(0.0, 0.04, 0.0, 0.03, 0.01, 0.0)]
+    res = _result(u, np.array([0.012, 0.98, 0.018]), b)
+    res.line = Line(0.31, 1.02, 0.33, 0.97)
+    res.symmetric = (0.32, 1.01, 0.004)
+    res.line_sigma = {"s2": 1e-3}
+    res.points = {"plus": {"phi2": 2.1}}
+    res.before = {"twr": np.array([0.2, 0.9, 0.3])}
+    res.after["rms"] = np.array([1.5e-6, 2.0e-6, 1.25e-6])
+    res.rms_change_pct = 3.5
+    res.twr_floor = 0.002
+    res.measurements, res.verification_captures = 40, 11
+    res.influence = Influence(bf=np.array([1, 2, 3j]), bb=np.array([4, 5j, 6]), sigma=7e-9,
+                              captures=12)
+    params = CalibrateParams(freq_hz=28123.0, settle_s=0.07, confidence=0.95,
+                             gain_tolerance=0.02, contamination_tolerance=0.03,
+                             target_twr_bound=0.08)
+    s = summary(res, params)
+    assert s["line"] == {"s2": 0.31, "c2": 1.02, "s3": 0.33, "c3": 0.97}
+    assert s["line_sigma"] == {"s2": 1e-3} and s["points"] == {"plus": {"phi2": 2.1}}
+    assert s["symmetric"] == {"s": 0.32, "c": 1.01, "rms_rad": 0.004}
+    assert s["twr_at"] == {"-1": 0.012, "1": 0.018}
+    assert s["max_twr_error"] == pytest.approx(0.02)  # 1 - 0.98 at u = 0
+    assert s["twr_before_at"] == {"-1": 0.2, "1": 0.3}
+    assert (s["rms_change_pct"], s["twr_noise_floor"]) == (3.5, 0.002)
+    assert s["twr_bound_at"] == {"-1": 0.06, "1": 0.04}
+    assert s["twr_bound_along"] == [0.06, 1.0, 0.04] and s["twr_bound_u"] == [-1.0, 0.0, 1.0]
+    assert s["twr_error_bound"] == pytest.approx(0.1)
+    assert s["bound_terms"] == {
+        "-1": {"noise": 0.01, "sensor_gains": 0.05, "contamination": 0.0,
+               "dominant": "sensor gains"},
+        "1": {"noise": 0.03, "sensor_gains": 0.01, "contamination": 0.0, "dominant": "noise"}}
+    assert s["bound"] == {"confidence": 0.95, "gain_tolerance": 0.02,
+                          "contamination_tolerance": 0.03, "target_twr_bound": 0.08,
+                          "why_none": None}
+    assert (s["measurements"], s["verification_captures"]) == (40, 11)
+    assert list(s["influence"]["forward"]) == [1, 2, 3j]
+    assert list(s["influence"]["backward"]) == [4, 5j, 6]
+    assert s["influence"]["noise_m"] == 7e-9
+    res.no_bound = "no resonance entry"
+    assert summary(res, params)["bound"]["why_none"] == "no resonance entry"
+
+    e = stored_entry(res, params)
+    assert {k: e[k] for k in res.calibration_entry()} == res.calibration_entry()
+    assert (e["freq_hz"], e["settle_s"]) == (28123.0, 0.07)
+    assert e["twr_at"] == {"-1": 0.012, "1": 0.018}
+    assert e["rms_at_m"] == {"-1": 1.5e-6, "1": 1.25e-6}
+    assert e["twr_bound_at"] == {"-1": 0.06, "1": 0.04}
+    assert set(e) == set(res.calibration_entry()) | {"freq_hz", "settle_s", "twr_at",
+                                                      "rms_at_m", "twr_bound_at"}
+
+
+DOUBLET = ((27990.0, 5000.0), (28010.0, 5000.0))
+
+
+def test_verified_bounds_with_a_known_doublet_and_the_reasons_when_there_is_none() -> None:
+    # the k-1 term from the doublet: a bound exists, and a wider one than without k-1 terms
+    with_k1, why = verified_bounds(_sweep(1e-10, 10), CalibrateParams(doublet=DOUBLET))
+    without, _ = verified_bounds(_sweep(1e-10, 10), CalibrateParams(contamination_tolerance=0))
+    assert why == "" and with_k1 is not None and without is not None
+    assert with_k1[0].upper > without[0].upper and with_k1[0].contamination > 0
+    # a stated contamination as large as the doublet's own response can cancel it
+    none, why = verified_bounds(_sweep(1e-10, 10),
+                                CalibrateParams(doublet=DOUBLET, contamination_tolerance=1.0))
+    assert none is None and why == "the stated k-1 contamination can cancel the doublet's response"
+    _, why = verified_bounds(_sweep(1e-10, 10), CalibrateParams())
+    assert why == ("no resonance is known, and the k-1 term needs the doublet's frequencies "
+                   "and Q (run `labctl resonance`)")
+
+
+def test_verified_bounds_take_the_fallback_for_each_capture_without_its_own_noise() -> None:
+    p = CalibrateParams(contamination_tolerance=0)
+    own, _ = verified_bounds(_sweep(1e-10, 10), p)
+    fb, _ = verified_bounds(_sweep(1e-9, 4), p)
+    assert own is not None and fb is not None
+    # capture 1 has its own scatter; capture 2's is NaN (its dof notwithstanding)
+    mixed = {**_sweep(1e-10, 10), "sigma": np.array([1e-10, math.nan])}
+    got, _ = verified_bounds(mixed, p, (1e-9, 4))
+    assert got == [own[0], fb[1]]
+    # a scatter without degrees of freedom is no estimate either; one degree is
+    got, _ = verified_bounds(_sweep(1e-10, 0), p, (1e-9, 4))
+    assert got == fb
+    assert verified_bounds(_sweep(1e-10, 1), p)[0] is not None
+
+
+@pytest.mark.parametrize(("fallback", "usable"), [
+    ((math.nan, 5), False), ((1e-9, 0), False), ((1e-9, 1), True), ((math.inf, 5), False),
+])
+def test_a_fallback_needs_a_finite_noise_and_a_degree_of_freedom(
+        fallback: tuple[float, int], usable: bool) -> None:
+    bounds, why = verified_bounds(_sweep(math.nan, 0), CalibrateParams(contamination_tolerance=0),
+                                  fallback)
+    assert (bounds is not None) == usable
+    assert why == ("" if usable else
+                   "no noise estimate (single-window captures and no fit residual)")
+
+
+def test_the_table_keys_are_what_the_fpga_path_reads() -> None:
+    u = np.linspace(-1.0, 1.0, 3)
+    table = _result(u, ideal_twr(u)).calibration_entry()["table"]
+    assert set(table) == {"u_min", "u_max", "amplitudes", "phases_rad"}
+
+
+def test_a_dead_channel_is_reported_with_its_share_of_the_median() -> None:
+    # strengths 2, 2, 0.2 (times |1 + 0.5j|): actuator 3 drives 10 % of the median
+    with pytest.raises(HardwareError, match=r"actuator 3 \(10\.0% of the median influence\)"):
+        _check_channels(_influence((2.0, 2.0, 0.2)), 0.2)
+    with pytest.raises(HardwareError, match=r"actuator 2 \(5\.0% of the median influence\)"):
+        _check_channels(_influence((4.0, 0.2, 4.0)), 0.2)
