@@ -86,6 +86,10 @@ def test_summary_reports_every_figure_of_the_fit() -> None:
         "damping_ratios": [1e-4, 2e-4], "split_hz": 20.0, "orientation_rad": [0.3, 1.87],
         "time_constant_s": TAU, "fit_residual_rel": 0.004, "captures": 114,
         "settle_s_recommended": 5 * TAU,
+        # uncorrelated estimates: the split's error sqrt(0.01^2 + 0.02^2), the mean's half
+        # that; dQ = dzeta / (2 zeta^2) = 1e-6 / 2e-8 and 2e-6 / 8e-8
+        "split_sigma_hz": math.sqrt(5e-4), "operating_sigma_hz": 0.5 * math.sqrt(5e-4),
+        "q_factors_sigma": [50.0, 25.0],
     }
     assert set(s) == set(expected)
     for key, value in expected.items():
