@@ -442,3 +442,20 @@ def test_power_up_loop_settings_are_the_drivers_defaults(tcp_emu) -> None:
     assert tuple(POWER_UP) == P.command("configure_loop").request.names
     C.encode_request("configure_loop", 1, **POWER_UP)         # valid on the wire
     assert tcp_emu.call(lambda d: d.loop) == dict(POWER_UP)
+
+
+def test_settle_until_still_waits_bench_time_and_gives_up_at_its_limit(tcp_emu) -> None:
+    def spin(d) -> None:
+        d.plant.w1 = d.plant.w2 = 3.0        # a rotor let go spinning: friction stops it
+        d.plant.stuck1 = d.plant.stuck2 = False
+
+    tcp_emu.call(spin)
+    t0 = tcp_emu.truth()["time_s"]
+    with pytest.raises(AssertionError, match="did not come to rest within 0.1 s"):
+        tcp_emu.settle_until_still(still_s=0.5, timeout_s=0.1)
+    waited = tcp_emu.settle_until_still(still_s=0.5)
+    after = tcp_emu.truth()
+    assert after["speed_rad_s"] == 0.0 and waited > 0.1
+    # the waiting was bench time, to the step: the first call's 0.1 s and the second's
+    # wait (the 0.5 s of stillness it required included)
+    assert after["time_s"] - t0 == pytest.approx(0.1 + waited, abs=0.051)
