@@ -391,6 +391,8 @@ def report_command(
                                       "successful run of each procedure in them)."),
     output: Path | None = typer.Option(None, "--output", "-o", help="HTML file to write "
                                        "(default: report-<time>.html next to the first run)."),
+    pdf: bool = typer.Option(False, "--pdf", help="Also write the report as a PDF (A4) beside "
+                             "the HTML page, same name with .pdf."),
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Assemble a session's figures and key numbers into one self-contained HTML page."""
@@ -406,10 +408,20 @@ def report_command(
     target = output or Path(recs[0].path).parent / f"report-{stamp}.html"
     header, warnings = session_header(recs, now.isoformat(timespec="seconds")), \
         mixed_warnings(recs)
-    write_text("--output", target, render_html(sections, f"labctl session report ({stamp})",
-                                               header, warnings))
+    title = f"labctl session report ({stamp})"
+    write_text("--output", target, render_html(sections, title, header, warnings))
     summary = {"report": str(target), "runs": sections, "header": dict(header),
                "warnings": warnings}
+    if pdf:
+        from labctl.cli.reportpdf import render_pdf
+        from labctl.core.paths import write_error
+
+        pdf_path = target.with_suffix(".pdf")
+        summary["pdf"] = str(pdf_path)
+        try:
+            summary["pdf_pages"] = render_pdf(pdf_path, sections, title, header, warnings)
+        except OSError as exc:
+            raise write_error("--pdf", pdf_path, exc) from exc
     for w in warnings:
         warn(w)
     if json_out:
@@ -421,6 +433,8 @@ def report_command(
         for f in s["figures"]:
             err.print(f"    figure: {f}")
     err.print(f"report: {target}")
+    if pdf:
+        err.print(f"pdf: {summary['pdf']} ({summary['pdf_pages']} pages)")
 
 
 def register(app: typer.Typer) -> None:
