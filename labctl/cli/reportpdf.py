@@ -72,8 +72,9 @@ def render_pdf(path: Path, sections: Sequence[dict], title: str,
 
     from labctl.cli.commands.report import caption
 
-    style = {"title": dict(size=13, weight="bold"), "head": dict(size=10, weight="bold"),
-             "warn": dict(size=7.5, color="#a05a00"), "text": dict(size=7.5)}
+    style: dict[str, dict[str, Any]] = {
+        "title": dict(size=13, weight="bold"), "head": dict(size=10, weight="bold"),
+        "warn": dict(size=7.5, color="#a05a00"), "text": dict(size=7.5)}
     rows = text_lines(sections, title, header, warnings)
     pages = 0
     with PdfPages(path) as pdf:

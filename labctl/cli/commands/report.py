@@ -8,6 +8,7 @@ procedure in it, in the order of a bench session.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -410,8 +411,8 @@ def report_command(
         mixed_warnings(recs)
     title = f"labctl session report ({stamp})"
     write_text("--output", target, render_html(sections, title, header, warnings))
-    summary = {"report": str(target), "runs": sections, "header": dict(header),
-               "warnings": warnings}
+    summary: dict[str, Any] = {"report": str(target), "runs": sections,
+                               "header": dict(header), "warnings": warnings}
     if pdf:
         from labctl.cli.reportpdf import render_pdf
         from labctl.core.paths import write_error
