@@ -5,6 +5,12 @@ from __future__ import annotations
 import base64
 import json
 import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
 
 from labctl.core.store.writer import RunStore
 
@@ -175,3 +181,59 @@ def test_report_page_structure_header_units_uncertainties_captions_warnings(tmp_
     assert any(c.startswith("Resonance search") for c in p.captions)
     assert any("different benches" in w and "emu-other" in w for w in p.warnings)
     assert any("different bench files or configurations" in w for w in p.warnings)
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def _screenshot(page: Path, png: Path, tmp: Path) -> np.ndarray:
+    """Render ``page`` in headless Chromium (1200 x 1600 viewport) and return its RGB pixels
+    (floats in [0, 1])."""
+    import matplotlib.image
+
+    assert CHROMIUM is not None
+    png.unlink(missing_ok=True)
+    res = subprocess.run(
+        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+         f"--user-data-dir={tmp / 'chromium-profile'}", f"--screenshot={png}",
+         "--window-size=1200,1600", page.resolve().as_uri()],
+        capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and png.exists(), res.stderr[-2000:]
+    pixels = matplotlib.image.imread(png)                # PNG: floats in [0, 1], RGB(A)
+    assert pixels.shape[:2] == (1600, 1200)
+    return pixels[..., :3]
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium or chromium-browser on PATH (the "
+                    "Debian package `chromium`); CI does not install it")
+def test_report_renders_in_headless_chromium_not_blank(tmp_path) -> None:
+    """Issue 15: the report as a browser shows it. Where Chromium is installed (it is not in
+    CI's install: there this test skips), a page of three runs is rendered headless and the
+    screenshot must not be blank: many distinct colours, a fair share of non-white pixels,
+    and the figures' line colour (matplotlib's C0 blue), so the inline PNGs were decoded and
+    drawn, not only the text. A blank page, an empty file or Chromium's "file not found"
+    page fails (the blue is in no page without the figures)."""
+    from typer.testing import CliRunner
+
+    from labctl.cli.app import app
+
+    out = tmp_path / "runs"
+    runs = [make_run(out, "resonance", {"operating_hz": 28035.0, "split_hz": 20.0},
+                     key=["operating_hz", "split_hz"], figure_name="response"),
+            make_run(out, "sweep", {"physical": {"c0_Nm": 3.1e-6, "c0_sigma_Nm": 7e-8}},
+                     key=["physical.c0_Nm"], figure_name="speed-u"),
+            make_run(out, "step-test", {"overshoot_pct": 4.25, "settling_time_s": 3.1},
+                     key=["overshoot_pct", "settling_time_s"], figure_name="step")]
+    page = tmp_path / "report.html"
+    res = CliRunner().invoke(app, ["report", *map(str, runs), "--output", str(page)])
+    assert res.exit_code == 0, res.stderr
+
+    rgb = _screenshot(page, tmp_path / "report.png", tmp_path)
+    q = np.round(rgb * 255).astype(np.int32)
+    colours = np.unique(q[..., 0] << 16 | q[..., 1] << 8 | q[..., 2])
+    non_white = float((rgb.min(axis=-1) < 0.9).mean())
+    c0_blue = np.array([0x1f, 0x77, 0xb4]) / 255
+    blue = int((np.abs(rgb - c0_blue).max(axis=-1) < 0.08).sum())
+    assert len(colours) >= 50, f"{len(colours)} distinct colours: a blank page?"
+    assert 0.02 < non_white < 0.9, f"{non_white:.1%} non-white pixels"
+    assert blue >= 200, f"{blue} pixels of the figures' line colour: figures not drawn?"
