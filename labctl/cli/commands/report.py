@@ -68,11 +68,13 @@ CAPTIONS = {
     "torque-speed": "Film torque against speed: Eq. 29 in physical units",
     "bode": "Plant frequency response u -> angle with the 4th-order fit (cf. Fig. 16)",
     "step": "Closed-loop position step response (cf. Fig. 17)",
-    "twr-map": "TWR over the drive phases (phi2, phi3) (cf. Fig. 9)",
-    "amplitude-map": "Wave amplitude over the drive phases",
+    "twr-map": "TWR over the drive phases (phi2, phi3) (cf. Fig. 5; unequal forces Fig. 8)",
+    "amplitude-map": "Wave amplitude over the drive phases (cf. Fig. 6; unequal forces "
+                     "Fig. 8)",
     "circumference": "Scanned wave around the circumference per radius (cf. Fig. 11)",
-    "complex-plane": "Scan points in the complex plane",
-    "twr-swr": "TWR against SWR^-1", "amplitude": "Wave amplitude along the path",
+    "complex-plane": "Scan points in the complex plane (cf. Fig. 12)",
+    "twr-swr": "TWR and SWR^-1 along u (cf. Fig. 7a; unequal forces Fig. 9a)",
+    "amplitude": "Wave amplitude along the path (cf. Fig. 7b; unequal forces Fig. 9b)",
     "torque-curve": "Squeeze-film torque against SWR^-1 (cf. Fig. 4)",
     "lift-curve": "Squeeze-film lift against gap, equilibrium with the rotor's weight",
 }
