@@ -52,3 +52,14 @@ def test_an_unwritable_pdf_is_a_clear_error(tmp_path) -> None:
     assert res.returncode == 2 and "--pdf" in res.stderr and "cannot write it" in res.stderr
     assert "Traceback" not in res.stderr
     assert (tmp_path / "r.html").exists()             # the page written first stays
+
+
+def test_a_fits_uncertainties_beside_its_fields_are_the_numbers_plus_minus() -> None:
+    from labctl.cli.commands.report import sigma_of
+    results = {"fit": {"pole_freq_hz": 3.7, "gain": 1.1, "zeros_above_poles": True,
+                       "sigma": {"pole_freq_hz": 0.012, "gain": 0.003}},
+               "physical": {"c0_Nm": 3e-6, "c0_sigma_Nm": 1.5e-7}}
+    assert sigma_of(results, "fit.pole_freq_hz") == 0.012
+    assert sigma_of(results, "fit.gain") == 0.003
+    assert sigma_of(results, "fit.zeros_above_poles") is None
+    assert sigma_of(results, "physical.c0_Nm") == 1.5e-7
