@@ -58,8 +58,10 @@ def test_a_fits_uncertainties_beside_its_fields_are_the_numbers_plus_minus() -> 
     from labctl.cli.commands.report import sigma_of
     results = {"fit": {"pole_freq_hz": 3.7, "gain": 1.1, "zeros_above_poles": True,
                        "sigma": {"pole_freq_hz": 0.012, "gain": 0.003}},
-               "physical": {"c0_Nm": 3e-6, "c0_sigma_Nm": 1.5e-7}}
+               "physical": {"c0_Nm": 3e-6, "c0_sigma_Nm": 1.5e-7},
+               "line": {"s2": 0.41, "c2": 1.12}, "line_sigma": {"s2": 3.4e-4}}
     assert sigma_of(results, "fit.pole_freq_hz") == 0.012
     assert sigma_of(results, "fit.gain") == 0.003
     assert sigma_of(results, "fit.zeros_above_poles") is None
     assert sigma_of(results, "physical.c0_Nm") == 1.5e-7
+    assert sigma_of(results, "line.s2") == 3.4e-4 and sigma_of(results, "line.c2") is None

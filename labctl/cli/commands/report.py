@@ -113,8 +113,8 @@ def units_of(key: str, value) -> str:
 
 def sigma_of(results: dict, key: str):
     """The standard uncertainty stored next to a result (``c0_sigma_Nm`` for ``c0_Nm``,
-    ``twr_sigma`` for ``twr``, ``x_sigma``, ``sigma.x`` beside a fit's ``x``), or None when
-    the run did not estimate one."""
+    ``twr_sigma`` for ``twr``, ``x_sigma``, ``sigma.x`` beside a fit's ``x``,
+    ``line_sigma.s2`` for ``line.s2``), or None when the run did not estimate one."""
     parent, _, last = key.rpartition(".")
     holder = _lookup(results, parent) if parent else results
     if not isinstance(holder, dict):
@@ -128,10 +128,13 @@ def sigma_of(results: dict, key: str):
         v = holder.get(c)
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             return v
-    # a fit's uncertainties as a dict beside its fields (tf: fit.sigma.pole_freq_hz)
-    v = holder.get("sigma", {}).get(last) if isinstance(holder.get("sigma"), dict) else None
-    if isinstance(v, (int, float)) and not isinstance(v, bool):
-        return v
+    # a fit's uncertainties as a dict beside its fields (tf: fit.sigma.pole_freq_hz), or
+    # beside the dict that holds them (calibrate: line_sigma.s2 for line.s2)
+    beside = _lookup(results, parent + "_sigma") if parent else None
+    for sigmas in (holder.get("sigma"), beside):
+        v = sigmas.get(last) if isinstance(sigmas, dict) else None
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return v
     return None
 
 
