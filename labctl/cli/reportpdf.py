@@ -19,12 +19,11 @@ _TOP, _LEFT, _STEP = 0.95, 0.06, 0.0145   # figure fractions
 
 def number_line(n: dict, with_procedure: bool = False) -> str:
     """One key number as a text row: quantity, value +- uncertainty, units."""
-    from labctl.cli.commands.report import _value
+    from labctl.cli.commands.report import uncertainty_text
 
-    sig = (_value(n["sigma"]) if n["sigma"] is not None
-           else "not estimated" if n["units"] else "-")
+    sig = uncertainty_text(n)
     proc = f"{str(n.get('procedure')):11.11s} " if with_procedure else ""
-    return f"{proc}{n['label'][:38]:38s} {n['value'][:16]:>16s} +- {sig[:13]:13s} " \
+    return f"{proc}{n['label'][:38]:38s} {n['value'][:16]:>16s} +- {sig[:16]:16s} " \
            f"{n['units'] or '-'}"
 
 
@@ -36,7 +35,7 @@ def text_lines(sections: Sequence[dict], title: str, header: Sequence[tuple[str,
     rows += [("warn", f"warning: {w}") for w in warnings]
     rows += [("text", ""), ("head", "Summary"),
              ("text", f"{'procedure':11s} {'quantity':38s} {'value':>16s}    "
-                      f"{'+-':13s} units")]
+                      f"{'+-':16s} units")]
     rows += [("text", number_line({**n, "procedure": s["procedure"]}, True))
              for s in sections for n in s["numbers"]]
     for s in sections:

@@ -79,6 +79,10 @@ CAPTIONS = {
     "lift-curve": "Squeeze-film lift against gap, equilibrium with the rotor's weight",
 }
 
+#: numbers a run chose or counted rather than measured: no uncertainty to estimate
+EXACT = {"tune": ("crossover_hz", "kp", "ki", "kd"), "sweep": ("points",),
+         "calibrate": ("measurements",)}
+
 
 def label(key: str) -> str:
     """A result key as a reader names it."""
@@ -212,8 +216,32 @@ def _number_rows(rec) -> list[dict]:
     for k in keys:
         v = _lookup(rec.results, k)
         rows.append({"key": k, "label": label(k), "value": _value(v),
-                     "sigma": sigma_of(rec.results, k), "units": units_of(k, v)})
+                     "sigma": sigma_of(rec.results, k), "units": units_of(k, v),
+                     "range": range_of(rec.results, k),
+                     "exact": k in EXACT.get(rec.procedure or "", ())})
     return rows
+
+
+def range_of(results: dict, key: str) -> list | None:
+    """The interval stored for an encoder reading (``final_error_range_counts`` for
+    ``final_error_counts``: what the quantised count allows), or None."""
+    if not key.endswith("_counts"):
+        return None
+    r = _lookup(results, key[: -len("_counts")] + "_range_counts")
+    return r if isinstance(r, list) and len(r) == 2 else None
+
+
+def uncertainty_text(n: dict) -> str:
+    """The +- column of a key number: its standard uncertainty, the interval a count allows,
+    "exact" for chosen or counted values, "not estimated" for a measured number without
+    one, "-" for text and flags."""
+    if n.get("sigma") is not None:
+        return _value(n["sigma"])
+    if n.get("range") is not None:
+        return f"range {_value(n['range'][0])} to {_value(n['range'][1])}"
+    if n.get("exact"):
+        return "exact"
+    return "not estimated" if n["units"] else "-"
 
 
 def run_section(rec) -> dict:
@@ -332,8 +360,7 @@ def _numbers_table(rows: list[dict], with_procedure: bool = False) -> str:
             + "<th>quantity</th><th>value</th><th>&plusmn;</th><th>units</th>")
     body = []
     for n in rows:
-        sig = (_value(n["sigma"]) if n["sigma"] is not None
-               else "not estimated" if n["units"] else "-")   # text and flags: no +-
+        sig = uncertainty_text(n)
         body.append("<tr class='number'>"
                     + (f"<td>{escape(str(n.get('procedure')))}</td>" if with_procedure else "")
                     + f"<th>{escape(n['label'])} <code>{escape(n['key'])}</code></th>"
