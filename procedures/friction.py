@@ -11,7 +11,9 @@ and c2 the aerodynamic drag [N m s^2/rad^2]. Two fits of it are made here:
   ``SWR^-1 = alpha0 + alpha1 w + alpha2 sign(w) w^2``, fitted per direction (the rotating
   points with w > 0, and those with w < 0, separately; alpha0 then carries the sign of the
   direction). :func:`drag_only` is the Fig. 15 dashed curve, ``alpha2 sign(w) w^2``: the
-  paper's "preserving only the quadratic term" (no Coulomb, no viscous part).
+  paper's "preserving only the quadratic term" (no Coulomb, no viscous part). The fit is
+  constrained to physical coefficients (``d alpha0, alpha1, alpha2 >= 0`` for direction d;
+  :data:`PROXY_BOUNDS`, issue 15); the unconstrained least squares is kept as a diagnostic.
 * **Physical units**: M(u) from a squeeze-film model for the wave measured at each u and
   the levitation gap where the model's lift carries the rotor's weight
   (:func:`levitation_torque`), then ordinary least squares for c0, c1, c2 over the rotating
@@ -72,6 +74,7 @@ class LinearFit:
 
 
 def _ols(X: np.ndarray, y: np.ndarray) -> LinearFit:
+    """Ordinary least squares with its covariance (:class:`LinearFit`)."""
     n, p = X.shape
     # scale the columns so the condition number reflects the data, not the units
     scale = np.sqrt(np.sum(X * X, axis=0))
@@ -94,9 +97,72 @@ def _ols(X: np.ndarray, y: np.ndarray) -> LinearFit:
     return LinearFit(coef, sigma, cov, n, math.sqrt(rss / n))
 
 
+def _nonneg_ls(X: np.ndarray, y: np.ndarray) -> tuple[LinearFit, tuple[bool, ...]]:
+    """Least squares ``y = X beta`` subject to ``beta >= 0``, and which betas are at 0.
+
+    Exact by enumeration of the active sets (p is 3 here: 8 sub-problems): the convex
+    problem's optimum is the ordinary least squares on its free columns (those with
+    beta > 0), which is feasible, and no feasible candidate has less RSS; so the feasible
+    candidate of least RSS is the optimum (among equal RSS the one with more free columns).
+
+    Uncertainties: for a free coefficient, the ordinary least-squares sigma of the model
+    with the bound coefficients fixed at 0 (``s^2 = RSS / (n - p_free)``: conditional on
+    the active set); for a coefficient at its bound NaN, since a symmetric sigma about a
+    bound is meaningless (the caller says "at the bound" instead).
+    """
+    n, p = X.shape
+    full = _ols(X, y)                       # raises when X does not determine beta
+    if np.all(full.coef >= 0):
+        return full, (False,) * p
+    best: tuple[float, int, np.ndarray] | None = None
+    for mask in range(1 << p):
+        free = [j for j in range(p) if mask >> j & 1]
+        beta = np.zeros(p)
+        if free:
+            beta[free] = np.linalg.lstsq(X[:, free], y, rcond=None)[0]
+            if np.any(beta[free] < 0):
+                continue
+        resid = y - X @ beta
+        rss = float(resid @ resid)
+        if best is None or (rss, -len(free)) < (best[0], -int(np.sum(best[2] > 0))):
+            best = (rss, mask, beta)
+    assert best is not None                 # beta = 0 is always feasible
+    rss, mask, beta = best
+    free = [j for j in range(p) if mask >> j & 1]
+    at_bound = tuple(not (mask >> j & 1) for j in range(p))
+    sigma = np.full(p, math.nan)
+    cov = np.full((p, p), math.nan)
+    if free:
+        sub = _ols(X[:, free], y)
+        beta[free] = sub.coef
+        if sub.n > len(free):
+            sigma[free] = sub.sigma
+            cov[np.ix_(free, free)] = sub.cov
+    resid = y - X @ beta
+    return LinearFit(beta, sigma, cov, n, math.sqrt(float(resid @ resid) / n)), at_bound
+
+
 # --------------------------------------------------------------------------------------------
 # the paper's proxy: SWR^-1 against speed, per direction
 # --------------------------------------------------------------------------------------------
+#: The proxy's physical bounds, per direction d: ``d alpha0 >= 0``, ``alpha1 >= 0``,
+#: ``alpha2 >= 0``. Why: SWR^-1 is the torque divided by a positive amplitude factor
+#: (``M = c_T(h) SWR^-1 (|A_f| + |A_b|)^2``), so it has the sign of M, and each term of the
+#: steady torque balance is a dissipation that opposes the motion: the bearing's Coulomb
+#: friction (power c0 |w|, so the intercept alpha0 has the sign of the direction), the
+#: viscous air drag (c1 w^2: alpha1 >= 0) and the aerodynamic drag (c2 |w|^3: alpha2 >= 0).
+#: None of them can push the rotor. With these signs SWR^-1 grows with |w| on each branch,
+#: so the Fig. 15 curve cannot fold back; a negative unconstrained alpha1 (the amplitude
+#: factor changes along u: docs/sweep.md) is the proxy's failure, not a physical drag.
+PROXY_BOUNDS = "d alpha0 >= 0, alpha1 >= 0, alpha2 >= 0"
+PROXY_NAMES = ("alpha0", "alpha1", "alpha2")
+#: The run file's word that its ``proxy`` numbers are the constrained ones.
+PROXY_NOTE = ("proxy: least squares constrained to physical coefficients "
+              f"({PROXY_BOUNDS}) since issue 15; run files without proxy_fit_constrained "
+              "stored the unconstrained fit under 'proxy'. proxy_unconstrained: the "
+              "unconstrained fit, a diagnostic only")
+
+
 @dataclass(frozen=True)
 class ProxyFit:
     """``SWR^-1 = alpha0 + alpha1 w + alpha2 sign(w) w^2`` for one direction of rotation.
@@ -106,13 +172,18 @@ class ProxyFit:
     direction : int
         +1 (w > 0) or -1 (w < 0).
     alpha, sigma : tuple of 3 floats
-        alpha0 [1], alpha1 [s/rad], alpha2 [s^2/rad^2] and their standard uncertainties.
+        alpha0 [1], alpha1 [s/rad], alpha2 [s^2/rad^2] and their standard uncertainties
+        (NaN for a coefficient at its bound, see ``at_bound``).
     n : int
         Rotating points of that direction used.
     rms : float
         RMS residual in SWR^-1.
     speed_range : tuple of 2 floats
         Smallest and largest |w| fitted, rad/s.
+    constrained : bool
+        Fitted within :data:`PROXY_BOUNDS` (False: the unconstrained diagnostic).
+    at_bound : tuple of str
+        Names of the coefficients held at their bound 0 by the constraint.
     """
 
     direction: int
@@ -121,6 +192,15 @@ class ProxyFit:
     n: int
     rms: float
     speed_range: tuple[float, float]
+    constrained: bool = False
+    at_bound: tuple[str, ...] = ()
+
+    @property
+    def unphysical(self) -> tuple[str, ...]:
+        """Names of the coefficients outside :data:`PROXY_BOUNDS` (wrong sign)."""
+        signs = (self.direction, 1, 1)
+        return tuple(n for n, a, g in zip(PROXY_NAMES, self.alpha, signs, strict=True)
+                     if g * a < 0)
 
     def __call__(self, w: Any) -> np.ndarray:
         """The fitted SWR^-1 at speeds ``w`` (rad/s)."""
@@ -129,14 +209,28 @@ class ProxyFit:
         return a0 + a1 * w + a2 * np.sign(w) * w * w
 
     def as_dict(self) -> dict[str, Any]:
-        return {"alpha0": self.alpha[0], "alpha1": self.alpha[1], "alpha2": self.alpha[2],
-                "alpha0_sigma": self.sigma[0], "alpha1_sigma": self.sigma[1],
-                "alpha2_sigma": self.sigma[2], "points": self.n, "rms": self.rms,
-                "speed_range_rad_s": list(self.speed_range)}
+        out = {"alpha0": self.alpha[0], "alpha1": self.alpha[1], "alpha2": self.alpha[2],
+               "alpha0_sigma": self.sigma[0], "alpha1_sigma": self.sigma[1],
+               "alpha2_sigma": self.sigma[2], "points": self.n, "rms": self.rms,
+               "speed_range_rad_s": list(self.speed_range), "constrained": self.constrained}
+        if self.constrained:
+            out["at_bound"] = list(self.at_bound)
+        else:
+            # the diagnostic: which coefficients have an unphysical sign (the constrained
+            # fit's differ in sign from them: 0 at the bound)
+            out["unphysical"] = list(self.unphysical)
+            out["sign_differs"] = bool(self.unphysical)
+        return out
 
 
-def fit_proxy(speed: Any, swr_inv: Any, direction: int) -> ProxyFit:
+def fit_proxy(speed: Any, swr_inv: Any, direction: int, *,
+              constrained: bool = True) -> ProxyFit:
     """Fit the paper's Eq. 29 proxy to the points of one direction.
+
+    With ``constrained`` (the default) the coefficients are kept within
+    :data:`PROXY_BOUNDS` (non-negative least squares on the columns ``d, w, d w^2``); a
+    coefficient held at 0 is named in ``at_bound`` and has a NaN sigma. Without it:
+    ordinary least squares (the diagnostic, which may come out unphysical).
 
     Parameters
     ----------
@@ -162,11 +256,18 @@ def fit_proxy(speed: Any, swr_inv: Any, direction: int) -> ProxyFit:
         raise InputError(f"Eq. 29 proxy fit, direction {d:+d}: {n} rotating points, need >= 3",
                          hint="widen the u range or add points (--points)")
     ws, ss = w[sel], s[sel]
-    X = np.stack([np.ones(n), ws, np.sign(ws) * ws * ws], axis=1)
-    f = _ols(X, ss)
+    # columns for (d alpha0, alpha1, alpha2): all three >= 0 when physical
+    X = np.stack([np.full(n, float(d)), ws, np.sign(ws) * ws * ws], axis=1)
     aw = np.abs(ws)
-    return ProxyFit(d, tuple(float(v) for v in f.coef), tuple(float(v) for v in f.sigma),
-                    n, f.rms, (float(aw.min()), float(aw.max())))
+    rng = (float(aw.min()), float(aw.max()))
+    if constrained:
+        f, bound = _nonneg_ls(X, ss)
+        names = tuple(nm for nm, b in zip(PROXY_NAMES, bound, strict=True) if b)
+    else:
+        f, names = _ols(X, ss), ()
+    alpha = (d * float(f.coef[0]), float(f.coef[1]), float(f.coef[2]))
+    return ProxyFit(d, alpha, tuple(float(v) for v in f.sigma), n, f.rms, rng,
+                    constrained, names)
 
 
 def drag_only(fit: ProxyFit, w: Any) -> np.ndarray:
@@ -441,11 +542,13 @@ class FrictionResult:
 
     dead_zone: DeadZone
     used: np.ndarray                     # bool per point: rotating, steady (fit points)
-    proxy: dict[int, ProxyFit | None]
+    proxy: dict[int, ProxyFit | None]    # constrained to PROXY_BOUNDS
     physical: PhysicalFit | None
     physical_by_direction: dict[int, PhysicalFit | None]
     levitation: Levitation | None
     notes: list[str] = field(default_factory=list)
+    #: the ordinary least-squares proxy fits: a diagnostic only (may be unphysical)
+    proxy_unconstrained: dict[int, ProxyFit | None] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         """JSON-able: dead zone, proxy fits per direction, physical fits (SI units)."""
@@ -458,6 +561,12 @@ class FrictionResult:
             "fit_points": int(np.sum(self.used)),
             "proxy": {key(d): (f.as_dict() if f is not None else None)
                       for d, f in self.proxy.items()},
+            # the stored proxy numbers changed with issue 15: say so (older run files have
+            # neither key, and their "proxy" is the unconstrained fit)
+            "proxy_fit_constrained": True,
+            "proxy_fit_note": PROXY_NOTE,
+            "proxy_unconstrained": {key(d): (f.as_dict() if f is not None else None)
+                                    for d, f in self.proxy_unconstrained.items()},
             "physical": self.physical.as_dict() if self.physical is not None else None,
             "physical_by_direction": {key(d): (f.as_dict() if f is not None else None)
                                       for d, f in self.physical_by_direction.items()},
@@ -481,6 +590,7 @@ class FrictionResult:
                 "method": "Eq. 29, film torque at the levitation gap, least squares",
                 "proxy": {("+1" if d > 0 else "-1"): (p.as_dict() if p is not None else None)
                           for d, p in self.proxy.items()},
+                "proxy_fit_constrained": True,
                 **extra}
 
 
@@ -517,12 +627,24 @@ def fit_sweep(data: dict[str, Any], stop_speed_rad_s: float, *,
         notes.append(f"not steady within the timeout (left out of the fits): u = {bad}")
     used = steady & (np.abs(w) > stop_speed_rad_s) & np.isfinite(w)
     proxy: dict[int, ProxyFit | None] = {}
+    free: dict[int, ProxyFit | None] = {}
+    swr = np.asarray(data["swr_inv"], float)
     for d in (1, -1):
         try:
-            proxy[d] = fit_proxy(w[used], np.asarray(data["swr_inv"], float)[used], d)
+            proxy[d] = fit_proxy(w[used], swr[used], d)
+            diag = fit_proxy(w[used], swr[used], d, constrained=False)
         except InputError as exc:
-            proxy[d] = None
+            proxy[d] = free[d] = None
             notes.append(exc.message)
+            continue
+        free[d] = diag
+        if diag.unphysical:
+            vals = ", ".join(f"{nm} = {diag.alpha[PROXY_NAMES.index(nm)]:.3g}"
+                             for nm in diag.unphysical)
+            notes.append(f"proxy fit, direction {d:+d}: the unconstrained least squares "
+                         f"gives {vals} (unphysical); the proxy reported is constrained "
+                         f"({PROXY_BOUNDS}), the unconstrained one is kept as a diagnostic "
+                         "(proxy_unconstrained)")
     lev = None
     phys = None
     by_dir: dict[int, PhysicalFit | None] = {}
@@ -543,4 +665,4 @@ def fit_sweep(data: dict[str, Any], stop_speed_rad_s: float, *,
                 by_dir[d] = fit_physical(w[ok], lev.torque_nm[ok], d)
             except InputError:
                 by_dir[d] = None
-    return FrictionResult(dz, used, proxy, phys, by_dir, lev, notes)
+    return FrictionResult(dz, used, proxy, phys, by_dir, lev, notes, free)

@@ -274,11 +274,15 @@ def test_planted_friction_recovered_within_10_percent(name: str, tmp_path: Path)
     stopped = np.abs(data["speed"]) <= params.stop_speed_rad_s
     assert stopped.any() and (np.abs(m[stopped]) <= 1.05 * s["stiction"]).all()
     assert (np.abs(m[~stopped]) >= 0.95 * s["c0"]).all()
-    # proxy fit per direction, with uncertainties
+    # proxy fit per direction, physical (issue 15), with uncertainties except at a bound;
+    # the unconstrained one alongside, flagged where it is unphysical
     for d in (1, -1):
-        p = res.proxy[d]
-        assert p is not None and p.n >= 4 and np.all(np.isfinite(p.sigma))
-        assert np.sign(p.alpha[0]) == d
+        p, u = res.proxy[d], res.proxy_unconstrained[d]
+        assert p is not None and p.n >= 4 and p.constrained
+        bound = [n in p.at_bound for n in ("alpha0", "alpha1", "alpha2")]
+        assert list(np.isnan(p.sigma)) == bound and not bound[2]   # the drag is determined
+        assert d * p.alpha[0] >= 0 and p.alpha[1] >= 0 and p.alpha[2] > 0
+        assert u is not None and not u.constrained and bool(p.at_bound) == bool(u.unphysical)
     if name == "B":
         assert [z["pass"] for z in res.dead_zone.by_pass] == [0, 1]
     rec = open_run(run.path)
@@ -331,3 +335,122 @@ def test_interrupted_sweep_resumes_from_its_last_point(tmp_path: Path) -> None:
         resume_state(rec2)
     with pytest.raises(InputError, match="bench"):
         resume_state(rec, "emu-someoneelse")
+
+
+# --------------------------------------------------------------------------------------------
+# issue 15: the proxy fit constrained to physical coefficients, the unconstrained diagnostic
+# --------------------------------------------------------------------------------------------
+
+#: planted proxy per direction: Coulomb intercept and drag, no viscous term (alpha1 = 0, on
+#: its bound); with this seed's noise the ordinary least squares puts alpha1 < 0 both ways
+PLANTED = (0.05, 0.0, 0.30)
+
+
+def _planted_sweep(alpha: tuple[float, ...] = PLANTED, noise: float = 0.01,
+                   seed: int = 13) -> dict[str, np.ndarray]:
+    """A 21-point sweep's points with a planted proxy (both directions) and a dead zone."""
+    u = np.linspace(-1, 1, 21)
+    w = np.where(np.abs(u) < 0.15, 0.0, 1.7 * np.sign(u) * (np.abs(u) - 0.1) / 0.9)
+    a0, a1, a2 = alpha
+    s = np.sign(w) * a0 + a1 * w + a2 * np.sign(w) * w * w \
+        + noise * np.random.default_rng(seed).standard_normal(u.size)
+    return {"u": u, "speed": w, "swr_inv": s, "steady": np.ones(u.size, bool),
+            "pass_index": np.zeros(u.size, int)}
+
+
+def test_proxy_fit_is_constrained_physical_and_keeps_the_unconstrained_as_diagnostic() -> None:
+    from scipy.optimize import lsq_linear
+
+    data = _planted_sweep()
+    res = fit_sweep(data, 0.002)
+    summ = res.summary()
+    assert summ["proxy_fit_constrained"] is True and "constrained" in summ["proxy_fit_note"]
+    w, s = data["speed"], data["swr_inv"]
+    for d, key in ((1, "+1"), (-1, "-1")):
+        c, u = res.proxy[d], res.proxy_unconstrained[d]
+        # the planted bow drives the ordinary least squares' viscous term negative ...
+        assert u.alpha[1] < 0 and u.unphysical == ("alpha1",) and not u.constrained
+        diag = summ["proxy_unconstrained"][key]
+        assert diag["sign_differs"] is True and diag["unphysical"] == ["alpha1"]
+        assert diag["alpha1"] == u.alpha[1] and diag["constrained"] is False
+        # ... the reported fit has physical signs, alpha1 held at its bound, said so (no sigma)
+        assert c.constrained and d * c.alpha[0] >= 0 and c.alpha[1] >= 0 and c.alpha[2] >= 0
+        assert c.at_bound == ("alpha1",) and c.alpha[1] == 0 and math.isnan(c.sigma[1])
+        out = summ["proxy"][key]
+        assert out["at_bound"] == ["alpha1"] and out["alpha1"] == 0.0
+        assert np.isfinite([c.sigma[0], c.sigma[2]]).all()
+        # it is the constrained optimum (scipy's bounded least squares, independently)
+        sel = res.used & (np.sign(w) == d)
+        X = np.stack([np.full(sel.sum(), d), w[sel], d * w[sel] ** 2], axis=1)
+        ref = lsq_linear(X, s[sel], bounds=(0, np.inf), method="bvls").x
+        assert c.alpha == pytest.approx((d * ref[0], ref[1], ref[2]), abs=1e-10)
+        # still fits (little more residual than the unconstrained: at most 10 %), and gives
+        # the planted truth: alpha1 exactly, the Coulomb and drag terms within 3 sigma
+        assert c.rms <= 1.1 * u.rms
+        assert c.alpha[1] == PLANTED[1]
+        assert abs(d * c.alpha[0] - PLANTED[0]) < 3 * c.sigma[0]
+        assert abs(c.alpha[2] - PLANTED[2]) < 3 * c.sigma[2]
+        # SWR^-1 grows with |w| on the branch: the Fig. 15 curve cannot fold back (the
+        # unconstrained one's slope at w = 0 is alpha1 < 0: it does)
+        grid = d * np.linspace(0, c.speed_range[1], 50)
+        assert np.all(np.diff(d * c(grid)) >= 0)
+    assert sum("unphysical" in n for n in res.notes) == 2
+    # with no bound active the constrained fit is the ordinary one, sigmas and all
+    inside = (0.05, 0.1, 0.30)
+    both = fit_sweep(_planted_sweep(inside), 0.002)
+    for d in (1, -1):
+        c, u = both.proxy[d], both.proxy_unconstrained[d]
+        assert c.alpha == u.alpha and c.sigma == u.sigma and c.at_bound == ()
+        assert not u.unphysical and both.summary()["proxy_unconstrained"]["+1"][
+            "sign_differs"] is False
+        assert abs(c.alpha[1] - inside[1]) < 3 * c.sigma[1]
+    assert not any("unphysical" in n for n in both.notes)
+
+
+def test_bounded_proxy_fit_matches_scipy_on_random_problems() -> None:
+    from scipy.optimize import lsq_linear
+
+    rng = np.random.default_rng(7)
+    w = np.linspace(0.2, 2.0, 9)
+    hit = 0
+    for _ in range(40):
+        d = int(rng.choice([-1, 1]))
+        truth = rng.normal(0.0, 0.3, 3)                       # any signs, some unphysical
+        s = d * truth[0] + truth[1] * d * w + truth[2] * d * w * w \
+            + 0.05 * rng.standard_normal(w.size)
+        f = fit_proxy(d * w, s, d)
+        X = np.stack([np.full(w.size, d), d * w, d * w * w], axis=1)
+        ref = lsq_linear(X, s, bounds=(0, np.inf), method="bvls").x
+        assert f.alpha == pytest.approx((d * ref[0], ref[1], ref[2]), abs=1e-9)
+        assert f.at_bound == tuple(n for n, v in zip(("alpha0", "alpha1", "alpha2"), ref,
+                                                     strict=True) if v <= 1e-12)
+        hit += bool(f.at_bound)
+    assert 10 <= hit < 40                       # both kinds of problem were exercised
+
+
+def test_fig15_curves_stay_in_range_and_the_diagnostic_is_labelled(tmp_path: Path) -> None:
+    from labctl.cli.commands.sweep import _speed_swr
+
+    data = _planted_sweep()
+    res = fit_sweep(data, 0.002)
+    files = _speed_swr(tmp_path / "fig", "png", data, res)
+    csv = next(f for f in files if f.suffix == ".csv")
+    rows = [ln.split(",") for ln in csv.read_text().splitlines()
+            if ln and not ln.startswith("#")][1:]
+    kinds = np.array([r[0] for r in rows])
+    x = np.array([float(r[1]) for r in rows])
+    y = np.array([float(r[2]) for r in rows])
+    assert {"fit+", "fit-", "drag_only+", "drag_only-", "unconstrained+",
+            "unconstrained-"} <= set(kinds)
+    for d, lab in ((1, "+"), (-1, "-")):
+        mine = res.used & (np.sign(data["speed"]) == d)
+        smax = np.max(np.abs(data["swr_inv"][mine]))
+        drag = kinds == f"drag_only{lab}"
+        # the drag-only line ends within the measured |SWR^-1| (<= 1), not beyond it
+        assert np.all(np.abs(x[drag]) <= smax + 1e-12) and np.all(np.abs(x) <= 1 + 1e-12)
+        assert np.max(np.abs(x[drag])) == pytest.approx(min(smax, res.proxy[d].alpha[2]
+                                                            * res.proxy[d].speed_range[1]**2))
+        # the main curve is single-valued: SWR^-1 monotone along the speed
+        fit = kinds == f"fit{lab}"
+        order = np.argsort(np.abs(y[fit]))
+        assert np.all(np.diff(d * x[fit][order]) >= 0)

@@ -56,10 +56,18 @@ def test_nominal_sweep_outputs_and_bench_state(tmp_path: Path) -> None:
     data = json.loads(res.stdout)
     lo, hi = data["dead_zone_u"]
     assert lo < 0 < hi
+    sign = {"+1": 1, "-1": -1}
+    assert data["proxy_fit_constrained"] is True and "issue 15" in data["proxy_fit_note"]
     for d in ("+1", "-1"):
         fit = data["proxy"][d]
         assert {"alpha0", "alpha1", "alpha2", "alpha0_sigma", "alpha1_sigma",
-                "alpha2_sigma"} <= set(fit)
+                "alpha2_sigma", "at_bound"} <= set(fit)
+        # physical signs (issue 15); the unconstrained fit only as the flagged diagnostic
+        assert sign[d] * fit["alpha0"] >= 0 and fit["alpha1"] >= 0 and fit["alpha2"] >= 0
+        diag = data["proxy_unconstrained"][d]
+        assert diag["constrained"] is False and diag["sign_differs"] == bool(
+            diag["unphysical"]) == (diag["alpha1"] < 0 or diag["alpha2"] < 0
+                                    or sign[d] * diag["alpha0"] < 0)
     phys = data["physical"]
     assert {"c0_Nm", "c1_Nms", "c2_Nms2", "c0_sigma_Nm", "c1_sigma_Nms",
             "c2_sigma_Nms2"} <= set(phys)
@@ -69,6 +77,7 @@ def test_nominal_sweep_outputs_and_bench_state(tmp_path: Path) -> None:
     bench_id = parse_bench(bench.read_text(), "b").emulator.bench_id
     entry = BenchState(out, bench_id).get("friction")
     assert entry["c1"] == phys["c1_Nms"] and entry["dead_zone_u"] == [lo, hi]
+    assert entry["proxy_fit_constrained"] is True and entry["proxy"] == data["proxy"]
     assert Path(entry["source"]).name == Path(data["run_file"]).name
     # raw encoder logs in the run file, every point
     with h5py.File(data["run_file"], "r") as f:
@@ -122,3 +131,33 @@ def test_cli_resumes_an_aborted_sweep(tmp_path: Path, done: int, old: bool) -> N
     assert rec.links["resumed_from"].name == run.path.name
     pts = rec.data("points")
     assert np.allclose(pts["u"], np.linspace(-1, 1, 7))
+
+
+def test_a_sweep_run_from_before_the_constrained_proxy_still_shows(tmp_path: Path) -> None:
+    """Run files written before issue 15 have no proxy_fit_constrained / proxy_unconstrained
+    (their "proxy" is the unconstrained fit): `runs show` and `report` read them as before."""
+    from typer.testing import CliRunner
+
+    from labctl.cli.app import app
+
+    old_proxy = {"alpha0": 0.2187, "alpha1": -0.4759, "alpha2": 0.5230, "alpha0_sigma": 0.13,
+                 "alpha1_sigma": 0.28, "alpha2_sigma": 0.14, "points": 10, "rms": 0.063,
+                 "speed_range_rad_s": [0.27, 1.66]}
+    run = RunStore(tmp_path / "runs").create("sweep", params={}, bench={}, bench_id="emu-x")
+    with run:
+        run.set_results({"dead_zone_u": [-0.15, 0.15], "proxy": {"+1": old_proxy,
+                                                                 "-1": None},
+                         "physical": {"c0_Nm": 3.06e-6, "c0_sigma_Nm": 4e-8,
+                                      "c1_Nms": 1.53e-5, "c1_sigma_Nms": 1e-7,
+                                      "c2_Nms2": 5.09e-6, "c2_sigma_Nms2": 5e-8},
+                         "points": 21, "notes": []},
+                        key=["physical.c0_Nm", "physical.c1_Nms", "physical.c2_Nms2", "points"])
+    rec = open_run(run.path)
+    assert "proxy_fit_constrained" not in rec.results and rec.status == "success"
+    shown = CliRunner().invoke(app, ["runs", "show", str(run.path), "--json"])
+    assert shown.exit_code == 0, shown.output
+    assert json.loads(shown.stdout)["results"]["proxy"]["+1"]["alpha1"] == -0.4759
+    page = tmp_path / "r.html"
+    rep = CliRunner().invoke(app, ["report", str(run.path), "--output", str(page)])
+    assert rep.exit_code == 0, rep.output
+    assert "1.53e-05" in page.read_text() or "15.3" in page.read_text()

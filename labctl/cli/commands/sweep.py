@@ -232,7 +232,9 @@ def _speed_u(stem: Path, fmt: str, data: dict[str, Any], res: Any, model: Any) -
 
 
 def _speed_swr(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[Path]:
-    """Fig. 15: speed against SWR^-1, proxy fits per direction, drag-only dashed."""
+    """Fig. 15: speed against SWR^-1, the constrained proxy fits per direction, drag-only
+    dashed (within the measured |SWR^-1| of that direction), and where the unconstrained
+    fit is unphysical, that one dotted as a diagnostic."""
     import numpy as np
 
     from labctl.cli import plots
@@ -247,19 +249,42 @@ def _speed_swr(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[Pat
     if np.any(~used):
         ax.plot(s[~used], w[~used], "x", ms=4, color="0.5", label="not rotating / not steady")
     kinds, xs, ys = ["point"] * int(used.sum()), list(s[used]), list(w[used])
+    free = getattr(res, "proxy_unconstrained", {}) or {}
     for d, fit in res.proxy.items():
         if fit is None:
             continue
-        ws = d * np.linspace(0.0, fit.speed_range[1], 60)
         label = "+" if d > 0 else "-"
-        ax.plot(fit(ws), ws, "-", color="C1", lw=1.2,
-                label="fit " + r"$\alpha_0 + \alpha_1\dot\theta + \alpha_2$ sign $\dot\theta^2$"
-                if d > 0 else None)
-        ax.plot(drag_only(fit, ws), ws, "--", color="C2", lw=1.2,
-                label=r"drag only, $\alpha_2$ sign $\dot\theta^2$" if d > 0 else None)
-        kinds += [f"fit{label}"] * ws.size + [f"drag_only{label}"] * ws.size
-        xs += list(fit(ws)) + list(drag_only(fit, ws))
-        ys += list(ws) * 2
+        mine = used & (np.sign(w) == d) & np.isfinite(s)
+        # SWR^-1 is at most 1 in magnitude; the drag-only line stops at the measured range
+        smax = min(1.0, float(np.max(np.abs(s[mine])))) if np.any(mine) else 1.0
+        ws = d * np.linspace(0.0, fit.speed_range[1], 60)
+        curves = [("fit", ws, fit(ws), 1.0)]
+        a2 = fit.alpha[2]
+        wd = ws if a2 <= 0 else d * np.linspace(
+            0.0, min(fit.speed_range[1], float(np.sqrt(smax / a2))), 60)
+        curves.append(("drag_only", wd, drag_only(fit, wd), smax))
+        diag = free.get(d)
+        if diag is not None and diag.unphysical:
+            wu = d * np.linspace(diag.speed_range[0], diag.speed_range[1], 60)
+            curves.append(("unconstrained", wu, diag(wu), 1.0))
+        for kind, wk, xk, lim in curves:
+            keep = np.abs(xk) <= lim + 1e-12
+            wk, xk = wk[keep], xk[keep]
+            if kind == "fit":
+                ax.plot(xk, wk, "-", color="C1", lw=1.2,
+                        label="fit " + r"$\alpha_0 + \alpha_1\dot\theta + \alpha_2$ sign "
+                        r"$\dot\theta^2$ ($\alpha_1, \alpha_2, d\,\alpha_0 \geq 0$)"
+                        if d > 0 else None)
+            elif kind == "drag_only":
+                ax.plot(xk, wk, "--", color="C2", lw=1.2,
+                        label=r"drag only, $\alpha_2$ sign $\dot\theta^2$" if d > 0 else None)
+            else:
+                ax.plot(xk, wk, ":", color="0.45", lw=1.0,
+                        label="unconstrained fit (diagnostic)"
+                        if not any(k.startswith("unconstrained") for k in kinds) else None)
+            kinds += [f"{kind}{label}"] * wk.size
+            xs += list(xk)
+            ys += list(wk)
     ax.set_xlabel(r"SWR$^{-1}$ (1)")
     ax.set_ylabel(r"steady speed $\dot\theta$ (rad/s)")
     ax.set_title(r"Steady speed against SWR$^{-1}$, Eq. 29 proxy per direction (Fig. 15)",
@@ -268,7 +293,8 @@ def _speed_swr(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[Pat
     ax.legend(fontsize=7)
     return plots.save(fig, stem, fmt, ["kind", "swr_inv", "speed_rad_s"],
                       [np.array(kinds), np.array(xs), np.array(ys)],
-                      comment="Fig. 15: measured points, proxy fits, drag-only curves")
+                      comment="Fig. 15: measured points, constrained proxy fits, drag-only "
+                              "curves, unconstrained fits (diagnostic, where unphysical)")
 
 
 def _torque_speed(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[Path]:
@@ -310,12 +336,20 @@ def _print(summ: dict[str, Any]) -> None:
     err.print("dead zone: " + (f"u in [{dz[0]:+.3f}, {dz[1]:+.3f}] (+- "
                                f"{summ['dead_zone']['resolution_u']:.3f})" if dz else "none "
                                "found on this grid"))
+    def coefs(f: dict[str, Any]) -> str:
+        bound = set(f.get("at_bound") or ())
+        return ", ".join(f"{n} = {f[n]:.4g}" + (" (at the bound)" if n in bound else
+                                                 f" +- {f[n + '_sigma']:.2g}") + unit
+                         for n, unit in (("alpha0", ""), ("alpha1", " s"),
+                                         ("alpha2", " s^2")))
+
+    free = summ.get("proxy_unconstrained") or {}
     for d, f in summ["proxy"].items():
         if f:
-            err.print(f"SWR^-1 fit, direction {d}: alpha0 = {f['alpha0']:.4g} +- "
-                      f"{f['alpha0_sigma']:.2g}, alpha1 = {f['alpha1']:.4g} +- "
-                      f"{f['alpha1_sigma']:.2g} s, alpha2 = {f['alpha2']:.4g} +- "
-                      f"{f['alpha2_sigma']:.2g} s^2 ({f['points']} points)")
+            err.print(f"SWR^-1 fit, direction {d}: {coefs(f)} ({f['points']} points)")
+        u = free.get(d)
+        if u and u.get("sign_differs"):
+            err.print(f"  [yellow]unconstrained (diagnostic)[/yellow]: {coefs(u)}")
     p = summ.get("physical")
     if p:
         err.print(f"[bold]Eq. 29: c0 = {p['c0_Nm']:.4g} +- {p['c0_sigma_Nm']:.2g} N m, "
