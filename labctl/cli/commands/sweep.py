@@ -338,8 +338,8 @@ def _print(summ: dict[str, Any]) -> None:
                                "found on this grid"))
     def coefs(f: dict[str, Any]) -> str:
         bound = set(f.get("at_bound") or ())
-        return ", ".join(f"{n} = {f[n]:.4g}" + (" (at the bound)" if n in bound else
-                                                 f" +- {f[n + '_sigma']:.2g}") + unit
+        return ", ".join(f"{n} = {f[n]:.4g}" + (f"{unit} (at the bound)" if n in bound else
+                                                 f" +- {f[n + '_sigma']:.2g}{unit}")
                          for n, unit in (("alpha0", ""), ("alpha1", " s"),
                                          ("alpha2", " s^2")))
 
