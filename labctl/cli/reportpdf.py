@@ -1,5 +1,7 @@
 """The session report as a PDF (A4 pages): the same header, warnings, summary, sections and
-figures as the HTML page (labctl/cli/commands/report.py), for a lab notebook or an e-mail.
+figures as the HTML page, for a lab notebook or an e-mail. It draws the sections that
+labctl/cli/commands/report.py assembles (numbers with their uncertainty text, figures with
+their captions) and imports nothing of it.
 
 Drawn with matplotlib's PdfPages: matplotlib is already the figures' dependency, and the
 figures are its own PNGs; an HTML-to-PDF library would need a browser engine or a CSS
@@ -8,6 +10,7 @@ renderer for a page this plain. Text is set in a monospaced font so the tables l
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -18,13 +21,11 @@ _TOP, _LEFT, _STEP = 0.95, 0.06, 0.0145   # figure fractions
 
 
 def number_line(n: dict, with_procedure: bool = False) -> str:
-    """One key number as a text row: quantity, value +- uncertainty, units."""
-    from labctl.cli.commands.report import uncertainty_text
-
-    sig = uncertainty_text(n)
+    """One key number as a text row: quantity, value +- uncertainty, units (the section's
+    ``numbers`` as the report's ``run_section`` makes them)."""
     proc = f"{str(n.get('procedure')):11.11s} " if with_procedure else ""
-    return f"{proc}{n['label'][:38]:38s} {n['value'][:16]:>16s} +- {sig[:16]:16s} " \
-           f"{n['units'] or '-'}"
+    return f"{proc}{n['label'][:38]:38s} {n['value'][:16]:>16s} +- " \
+           f"{n['uncertainty'][:16]:16s} {n['units'] or '-'}"
 
 
 def text_lines(sections: Sequence[dict], title: str, header: Sequence[tuple[str, str]],
@@ -52,8 +53,9 @@ def text_lines(sections: Sequence[dict], title: str, header: Sequence[tuple[str,
 
 
 def _num(v: Any) -> str:
-    from labctl.cli.commands.report import _value
-    return _value(v)
+    if isinstance(v, float):
+        return f"{v:.5g}" if math.isfinite(v) else "n/a"
+    return "n/a" if v is None else str(v)
 
 
 def render_pdf(path: Path, sections: Sequence[dict], title: str,
@@ -69,8 +71,6 @@ def render_pdf(path: Path, sections: Sequence[dict], title: str,
     from matplotlib.backends.backend_pdf import PdfPages
     from matplotlib.figure import Figure
 
-    from labctl.cli.commands.report import caption
-
     style: dict[str, dict[str, Any]] = {
         "title": dict(size=13, weight="bold"), "head": dict(size=10, weight="bold"),
         "warn": dict(size=7.5, color="#a05a00"), "text": dict(size=7.5)}
@@ -85,7 +85,7 @@ def render_pdf(path: Path, sections: Sequence[dict], title: str,
             pdf.savefig(fig)
             pages += 1
         for s in sections:
-            for f in s["figures"]:
+            for f, cap in zip(s["figures"], s["captions"], strict=True):
                 p = Path(f)
                 if p.suffix.lower() != ".png" or not p.exists():
                     continue
@@ -93,7 +93,7 @@ def render_pdf(path: Path, sections: Sequence[dict], title: str,
                 ax = fig.add_axes((0.06, 0.15, 0.88, 0.78))
                 ax.imshow(mpimg.imread(p))
                 ax.set_axis_off()
-                fig.text(0.5, 0.1, f"{caption(s['path'], f, str(s['procedure']))}\n{p.name}",
+                fig.text(0.5, 0.1, f"{cap}\n{p.name}",
                          ha="center", va="top", size=8, wrap=True)
                 pdf.savefig(fig)
                 pages += 1

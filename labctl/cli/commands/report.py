@@ -259,10 +259,14 @@ def run_section(rec) -> dict:
     # could name any .png or .svg, absolute or ../, and the page would carry it away)
     run_dir = Path(rec.path).parent
     figures = [a.path for a in rec.files if a.role == "figure"]
+    for n in numbers:
+        n["uncertainty"] = uncertainty_text(n)
+    inline = [str(f) for f in figures if inside(f, run_dir)]
     return {"name": rec.name, "procedure": rec.procedure, "status": rec.status,
             "start": rec.start_utc.isoformat() if rec.start_utc else None,
             "path": str(rec.path), "bench_id": rec.bench_id, "rows": rows,
-            "numbers": numbers, "figures": [str(f) for f in figures if inside(f, run_dir)],
+            "numbers": numbers, "figures": inline,
+            "captions": [caption(str(rec.path), f, str(rec.procedure)) for f in inline],
             "outside": [str(f) for f in figures if not inside(f, run_dir)],
             "comparison": rec.results.get("comparison") if rec.procedure == "tune" else None}
 

@@ -231,6 +231,39 @@ def _speed_u(stem: Path, fmt: str, data: dict[str, Any], res: Any, model: Any) -
                       comment="Fig. 14: steady speed against u")
 
 
+def _proxy_curves(d: int, fit: Any, diag: Any, smax: float) -> list[tuple[str, Any, Any]]:
+    """One direction's curves of Fig. 15 as (kind, speed, SWR^-1), each clipped to its
+    range: the constrained fit to |SWR^-1| <= 1, the drag-only line to the measured
+    ``smax``, the unconstrained fit (only where it is unphysical) to |SWR^-1| <= 1."""
+    import numpy as np
+
+    from procedures.friction import drag_only
+
+    ws = d * np.linspace(0.0, fit.speed_range[1], 60)
+    curves = [("fit", ws, fit(ws), 1.0)]
+    a2 = fit.alpha[2]
+    wd = ws if a2 <= 0 else d * np.linspace(
+        0.0, min(fit.speed_range[1], float(np.sqrt(smax / a2))), 60)
+    curves.append(("drag_only", wd, drag_only(fit, wd), smax))
+    if diag is not None and diag.unphysical:
+        wu = d * np.linspace(diag.speed_range[0], diag.speed_range[1], 60)
+        curves.append(("unconstrained", wu, diag(wu), 1.0))
+    out = []
+    for kind, wk, xk, lim in curves:
+        keep = np.abs(xk) <= lim + 1e-12
+        out.append((kind, wk[keep], xk[keep]))
+    return out
+
+
+#: Fig. 15's curve styles: line, colour, width, legend label
+_PROXY_STYLE = {
+    "fit": ("-", "C1", 1.2, "fit " + r"$\alpha_0 + \alpha_1\dot\theta + \alpha_2$ sign "
+            r"$\dot\theta^2$ ($\alpha_1, \alpha_2, d\,\alpha_0 \geq 0$)"),
+    "drag_only": ("--", "C2", 1.2, r"drag only, $\alpha_2$ sign $\dot\theta^2$"),
+    "unconstrained": (":", "0.45", 1.0, "unconstrained fit (diagnostic)"),
+}
+
+
 def _speed_swr(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[Path]:
     """Fig. 15: speed against SWR^-1, the constrained proxy fits per direction, drag-only
     dashed (within the measured |SWR^-1| of that direction), and where the unconstrained
@@ -238,7 +271,6 @@ def _speed_swr(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[Pat
     import numpy as np
 
     from labctl.cli import plots
-    from procedures.friction import drag_only
 
     plt = plots.pyplot()
     w = data["speed"]
@@ -250,39 +282,19 @@ def _speed_swr(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[Pat
         ax.plot(s[~used], w[~used], "x", ms=4, color="0.5", label="not rotating / not steady")
     kinds, xs, ys = ["point"] * int(used.sum()), list(s[used]), list(w[used])
     free = getattr(res, "proxy_unconstrained", {}) or {}
+    labelled: set[str] = set()
     for d, fit in res.proxy.items():
         if fit is None:
             continue
-        label = "+" if d > 0 else "-"
         mine = used & (np.sign(w) == d) & np.isfinite(s)
         # SWR^-1 is at most 1 in magnitude; the drag-only line stops at the measured range
         smax = min(1.0, float(np.max(np.abs(s[mine])))) if np.any(mine) else 1.0
-        ws = d * np.linspace(0.0, fit.speed_range[1], 60)
-        curves = [("fit", ws, fit(ws), 1.0)]
-        a2 = fit.alpha[2]
-        wd = ws if a2 <= 0 else d * np.linspace(
-            0.0, min(fit.speed_range[1], float(np.sqrt(smax / a2))), 60)
-        curves.append(("drag_only", wd, drag_only(fit, wd), smax))
-        diag = free.get(d)
-        if diag is not None and diag.unphysical:
-            wu = d * np.linspace(diag.speed_range[0], diag.speed_range[1], 60)
-            curves.append(("unconstrained", wu, diag(wu), 1.0))
-        for kind, wk, xk, lim in curves:
-            keep = np.abs(xk) <= lim + 1e-12
-            wk, xk = wk[keep], xk[keep]
-            if kind == "fit":
-                ax.plot(xk, wk, "-", color="C1", lw=1.2,
-                        label="fit " + r"$\alpha_0 + \alpha_1\dot\theta + \alpha_2$ sign "
-                        r"$\dot\theta^2$ ($\alpha_1, \alpha_2, d\,\alpha_0 \geq 0$)"
-                        if d > 0 else None)
-            elif kind == "drag_only":
-                ax.plot(xk, wk, "--", color="C2", lw=1.2,
-                        label=r"drag only, $\alpha_2$ sign $\dot\theta^2$" if d > 0 else None)
-            else:
-                ax.plot(xk, wk, ":", color="0.45", lw=1.0,
-                        label="unconstrained fit (diagnostic)"
-                        if not any(k.startswith("unconstrained") for k in kinds) else None)
-            kinds += [f"{kind}{label}"] * wk.size
+        for kind, wk, xk in _proxy_curves(d, fit, free.get(d), smax):
+            line, colour, lw, text = _PROXY_STYLE[kind]
+            ax.plot(xk, wk, line, color=colour, lw=lw,
+                    label=None if kind in labelled else text)
+            labelled.add(kind)
+            kinds += [f"{kind}{'+' if d > 0 else '-'}"] * wk.size
             xs += list(xk)
             ys += list(wk)
     ax.set_xlabel(r"SWR$^{-1}$ (1)")
