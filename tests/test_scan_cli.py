@@ -179,3 +179,33 @@ def test_synth_and_scan_share_the_model_defaults_and_print_them(tmp_path: Path) 
         assert row["twr_model"] == pytest.approx(t["twr"], abs=1e-6)
     code, out, err = _invoke("scan", "synth", "-o", str(tmp_path / "n.uff"))
     assert code == 0 and "planted model:" in err and "gains 1,0.8,0.6" in err, err
+
+
+def test_the_fig11_surface_is_the_fit_through_the_scanned_points(tmp_path: Path) -> None:
+    # the surface's Re W per radius band, read back from its CSV, passes through the scan's
+    # own points (their Re W, stored in the run file) within the planted 1 % noise
+    import csv
+
+    truth = _synth(tmp_path, "s.csv", "--u", "-1,1", "--noise", "0.01")
+    out = tmp_path / "runs"
+    code, stdout, err = _invoke("scan", *truth["files"], "--json", "--out", str(out))
+    assert code == 0, err
+    data = json.loads(stdout)
+    csv_file = next(Path(p) for p in data["figures"] if p.endswith("-surface.csv"))
+    assert Path(str(csv_file)[:-4] + ".png").exists()
+    rows = [r for r in csv.reader(ln for ln in csv_file.read_text().splitlines()
+                                  if not ln.startswith("#"))][1:]
+    table = np.array(rows, float)                       # setting, radius, theta, re_w
+    pts = open_run(data["run_file"]).data("points")
+    peak = np.max(np.abs(pts["W"]))
+    checked = 0
+    for setting in np.unique(table[:, 0]):
+        for radius in np.unique(table[table[:, 0] == setting, 1]):
+            band = table[(table[:, 0] == setting) & (table[:, 1] == radius)]
+            mine = (pts["setting"] == setting) & (np.abs(pts["r"] - radius) < 1e-3)
+            assert mine.sum() >= 8
+            got = np.interp(pts["theta"][mine] % (2 * np.pi), band[:, 2], band[:, 3],
+                            period=2 * np.pi)
+            assert np.max(np.abs(got - pts["W"][mine].real)) < 0.05 * peak
+            checked += 1
+    assert checked >= 2

@@ -68,7 +68,8 @@ def save(fig: Any, stem: Path, fmt: str, header: Sequence[str],
     """Lay out, write and close ``fig`` as ``<stem>.<fmt>``, with the plotted data as
     ``<stem>.csv`` beside it; returns both paths."""
     plt = pyplot()
-    fig.tight_layout()
+    if fig.get_layout_engine() is None:     # a figure laid out by its own engine keeps it
+        fig.tight_layout()
     out = with_ext(stem, fmt)
     image = io.BytesIO()
     try:

@@ -1,5 +1,6 @@
-"""Figures of ``labctl scan``: Fig. 11 (vibration along the circumference), Fig. 12 (complex
-plane with the fitted ellipse) and Fig. 13 (TWR(u), SWR^-1(u) against the model).
+"""Figures of ``labctl scan``: Fig. 11 (the vibration over the annulus as a surface in
+(theta, r), and along the circumference per radius), Fig. 12 (complex plane with the fitted
+ellipse) and Fig. 13 (TWR(u), SWR^-1(u) against the model).
 
 Each figure is written with a CSV of exactly the plotted data in long form
 (``series, ..., x, y``), like :mod:`labctl.cli.plots`. Angles are plotted in units of pi;
@@ -17,7 +18,8 @@ import numpy as np
 
 from labctl.cli.plots import pyplot, save, wrapped
 
-__all__ = ["MAX_PANELS", "circumference_figure", "complex_plane_figure", "twr_u_figure"]
+__all__ = ["MAX_PANELS", "circumference_figure", "complex_plane_figure", "surface_figure",
+           "twr_u_figure"]
 
 #: Settings shown per figure (evenly chosen when there are more).
 MAX_PANELS = 6
@@ -82,6 +84,65 @@ def circumference_figure(stem: Path, fmt: str, settings: Sequence[Any], units: s
                  fontsize=9)
     return save(fig, stem, fmt, list(rows), [np.asarray(v) for v in rows.values()],
                 comment=f"Fig. 11 data; value in {units} (SI), theta in rad")
+
+
+def radial_bands(radii: Sequence[float]) -> np.ndarray:
+    """Band edges (m) around scan radii: midway between neighbours, the outer edges half a
+    spacing beyond the first and last (2 mm either side of a single radius)."""
+    r = np.sort(np.asarray(radii, float))
+    half = np.diff(r) / 2 if r.size > 1 else np.array([2e-3])
+    return np.concatenate([[r[0] - half[0]], r[:-1] + half, [r[-1] + half[-1]]])
+
+
+def surface_figure(stem: Path, fmt: str, settings: Sequence[Any], units: str = "m"
+                   ) -> list[Path]:
+    """Fig. 11 as the paper draws it: the snapshot ``Re W(theta, r)`` (t = 0) over the annulus,
+    each scan radius's fitted expansion filling its band of r (the scan has a few radii; the
+    surface does not interpolate between them), the measured points dotted. One polar panel
+    per setting (at most ``MAX_PANELS``), one colour scale for all."""
+    plt = pyplot()
+    idx = _pick(len(settings))
+    cols = 1 if len(idx) == 1 else 2
+    rows_n = math.ceil(len(idx) / cols)
+    # constrained layout: polar axes, one shared colour bar and a suptitle, which
+    # tight_layout cannot place
+    fig = plt.figure(figsize=(4.2 * cols + 0.8, 4.0 * rows_n), dpi=150, layout="constrained")
+    scale, ulab = (1e6, "um") if units == "m" else (1.0, units)
+    theta = np.linspace(0, 2 * np.pi, 529)
+    mid = 0.5 * (theta[1:] + theta[:-1])
+    rows: dict[str, list[Any]] = {k: [] for k in ("setting", "radius_m", "theta_rad",
+                                                   "re_w")}
+    surfaces = []
+    for i in idx:
+        rings = sorted(settings[i].rings, key=lambda rf: rf.radius)
+        z = np.array([rf.model(mid).real for rf in rings])
+        surfaces.append((i, rings, z))
+        for rf, zr in zip(rings, z, strict=True):
+            rows["setting"] += [i] * mid.size
+            rows["radius_m"] += [rf.radius] * mid.size
+            rows["theta_rad"] += list(mid)
+            rows["re_w"] += list(zr)
+    vmax = max(float(np.max(np.abs(z))) for _, _, z in surfaces) * scale or 1.0
+    mesh = None
+    for n, (i, rings, z) in enumerate(surfaces):
+        ax = fig.add_subplot(rows_n, cols, n + 1, projection="polar")
+        edges = radial_bands([rf.radius for rf in rings])
+        mesh = ax.pcolormesh(theta, edges * 1e3, z * scale, cmap="RdBu_r", vmin=-vmax,
+                             vmax=vmax, shading="flat")
+        for rf in rings:
+            ax.plot(rf.theta, np.full(rf.theta.size, rf.radius * 1e3), ".", ms=1.5,
+                    color="k")
+        ax.set_ylim(0, edges[-1] * 1e3)
+        ax.set_yticks([rf.radius * 1e3 for rf in rings])
+        ax.set_yticklabels([f"{rf.radius * 1e3:.0f} mm" for rf in rings], fontsize=6)
+        ax.tick_params(axis="x", labelsize=6)
+        ax.set_title(_title(settings[i]), fontsize=8)
+    if mesh is not None:
+        fig.colorbar(mesh, ax=fig.axes, shrink=0.6, label=f"Re W ({ulab})")
+    fig.suptitle("Vibration over the annulus (Re W at t = 0; dots: scan points)", fontsize=9)
+    return save(fig, stem, fmt, list(rows), [np.asarray(v) for v in rows.values()],
+                comment=f"Fig. 11 surface: the fitted Re W per radius band; re_w in {units} "
+                        "(SI), theta in rad")
 
 
 def _ellipse_xy(e: Any, n: int = 361) -> tuple[np.ndarray, np.ndarray]:

@@ -71,6 +71,7 @@ CAPTIONS = {
     "twr-map": "TWR over the drive phases (phi2, phi3) (cf. Fig. 5; unequal forces Fig. 8)",
     "amplitude-map": "Wave amplitude over the drive phases (cf. Fig. 6; unequal forces "
                      "Fig. 8)",
+    "surface": "Scanned vibration over the annulus, (theta, r) (cf. Fig. 11)",
     "circumference": "Scanned wave around the circumference per radius (cf. Fig. 11)",
     "complex-plane": "Scan points in the complex plane (cf. Fig. 12)",
     "twr-swr": "TWR and SWR^-1 along u (cf. Fig. 7a; unequal forces Fig. 9a)",

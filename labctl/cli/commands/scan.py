@@ -219,14 +219,17 @@ def _check_process_options(cfg: Any, k: int | None, window: str | None, freq: fl
 
 def _write(run: Any, fmt: str, res: Any, unit: str, kk: int, ln: Any, g: list[float]
            ) -> list[Path]:
-    """The run's data and figures (circumference, complex plane, TWR(u) for several u)."""
+    """The run's data and figures (surface, circumference, complex plane, TWR(u) for several
+    u)."""
     from labctl.cli import scanplots
     from labctl.cli.commands.common import add_figures
     from procedures.scan import write_result
 
     write_result(run, res, unit)
-    files_out = scanplots.circumference_figure(figure_stem(run, "circumference"), fmt,
-                                               res.settings, unit)
+    files_out = scanplots.surface_figure(figure_stem(run, "surface"), fmt, res.settings,
+                                         unit)
+    files_out += scanplots.circumference_figure(figure_stem(run, "circumference"), fmt,
+                                                res.settings, unit)
     files_out += scanplots.complex_plane_figure(figure_stem(run, "complex-plane"), fmt,
                                                 res.settings, unit)
     if len(res.settings) > 1 and all(s.u is not None for s in res.settings):
