@@ -379,6 +379,7 @@ def expm_small(a: np.ndarray) -> np.ndarray:
         out = out @ out
     return out
 
+
 #: node tables, shared by every plant of this process with the same film-relevant
 #: parameters (tests and benchmarks build many plants of one bench)
 _NODE_TABLES: dict[tuple, FilmTable] = {}

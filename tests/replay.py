@@ -29,18 +29,17 @@ SESSION = (
     ("resonance",), ("calibrate",), ("sweep", "--points", "21"), ("tf",),
     ("tune", "--verify", "--choose", "measured"), ("step-test", "--hold", "15"),
 )
-#: keys whose values name files (a run's name holds its wall-clock start)
-FILE_KEYS = {"run_file", "figures", "calibration", "bench_state", "state_file", "path"}
+#: what a command names its run's files with (a run's name holds its wall-clock start)
+FILE_SUFFIXES = (".h5", ".png", ".csv", ".svg", ".pdf")
 
 
 def numbers(x: Any) -> Any:
+    """A command's printed JSON with every file name replaced by ``"<file>"``."""
     if isinstance(x, dict):
-        return {k: numbers(v) for k, v in x.items() if k not in FILE_KEYS}
+        return {k: numbers(v) for k, v in x.items()}
     if isinstance(x, list):
         return [numbers(v) for v in x]
-    if isinstance(x, str) and (x.endswith((".h5", ".png", ".csv", ".svg", ".pdf"))):
-        return "<file>"
-    return x
+    return "<file>" if isinstance(x, str) and x.endswith(FILE_SUFFIXES) else x
 
 
 def first_difference(a: Any, b: Any, where: str = "") -> str | None:

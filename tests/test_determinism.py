@@ -3,6 +3,7 @@ procedure gives the same numbers, to the last bit, whatever the machine's load."
 
 from __future__ import annotations
 
+import json
 import tempfile
 from pathlib import Path
 
@@ -14,6 +15,8 @@ from labctl.core.errors import InputError
 from labctl.core.store.writer import RunStore
 from procedures.calibrate import CalibrateParams, calibrate
 from sim.emulator import IDLE_ENV, idle_mode, start_emulator
+
+from .replay import numbers
 
 LOADED = parse_bench(BUILTIN_BENCH.read_text(), "b.toml")
 
@@ -51,22 +54,6 @@ def test_a_bad_idle_mode_is_refused_by_the_cli(labctl, tmp_path) -> None:
     assert "Traceback" not in res.stderr and not list(tmp_path.glob("*.h5"))
 
 
-def _numbers(printed: str, out: Path) -> dict:
-    """The JSON a command printed, its run's file names (they carry the wall-clock start)
-    taken out."""
-    import json
-
-    def strip(x):
-        if isinstance(x, dict):
-            return {k: strip(v) for k, v in x.items() if k not in ("run_file", "calibration",
-                                                                   "figures")}
-        if isinstance(x, list):
-            return [strip(v) for v in x]
-        return x
-
-    return strip(json.loads(printed))
-
-
 def test_three_processes_print_the_same_numbers(labctl, tmp_path) -> None:
     # three separate labctl processes, as three runs of the suite would start them: each
     # starts its own seeded emulator; every printed number is the same to the last digit
@@ -76,6 +63,6 @@ def test_three_processes_print_the_same_numbers(labctl, tmp_path) -> None:
         res = labctl("calibrate", "--freq", "28035", "--verify-points", "3", "--json",
                      "--out", str(out))
         assert res.returncode == 0, res.stderr[-2000:]
-        runs.append(_numbers(res.stdout, out))
+        runs.append(numbers(json.loads(res.stdout)))
     assert runs[0] == runs[1] == runs[2]
     assert runs[0]["twr_at"]["1"] < 0.01 and runs[0]["measurements"] > 0

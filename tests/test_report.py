@@ -32,15 +32,20 @@ def make_run(out, procedure, results, figure=True, key=None, bench_id="emu-test"
     return run.path
 
 
-def test_report_embeds_figures_and_numbers(tmp_path) -> None:
-    out = tmp_path / "runs"
+def tune_and_step(out, settling_s: float) -> tuple:
+    """A tune run (with its comparison table) and a step test, each with a figure."""
     tune = make_run(out, "tune", {"compensation": "deadzone", "crossover_hz": 0.3,
                                   "comparison": [{"controller": "tune (measured)",
                                                   "overshoot_pct": 1.5,
                                                   "settling_time_s": 3.7}]},
                     key=["compensation", "crossover_hz"])
-    step = make_run(out, "step-test", {"overshoot_pct": 4.25, "settling_time_s": float("nan")},
+    step = make_run(out, "step-test", {"overshoot_pct": 4.25, "settling_time_s": settling_s},
                     key=["overshoot_pct", "settling_time_s"])
+    return tune, step
+
+
+def test_report_embeds_figures_and_numbers(tmp_path) -> None:
+    tune, step = tune_and_step(tmp_path / "runs", float("nan"))
     page = tmp_path / "r.html"
     res = run_labctl("report", str(tune), str(step), "--output", str(page), "--json")
     assert res.returncode == 0, res.stderr

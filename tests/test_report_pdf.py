@@ -9,7 +9,7 @@ import re
 from labctl.cli.reportpdf import LINES_PER_PAGE, text_lines
 
 from .conftest import run_labctl
-from .test_report import make_run
+from .test_report import make_run, tune_and_step
 
 
 def _pages(pdf: bytes) -> int:
@@ -18,14 +18,7 @@ def _pages(pdf: bytes) -> int:
 
 
 def test_pdf_beside_the_page_with_every_number_and_one_page_per_figure(tmp_path) -> None:
-    out = tmp_path / "runs"
-    tune = make_run(out, "tune", {"compensation": "deadzone", "crossover_hz": 0.3,
-                                  "comparison": [{"controller": "tune (measured)",
-                                                  "overshoot_pct": 1.5,
-                                                  "settling_time_s": 3.7}]},
-                    key=["compensation", "crossover_hz"])
-    step = make_run(out, "step-test", {"overshoot_pct": 4.25, "settling_time_s": 2.5},
-                    key=["overshoot_pct", "settling_time_s"])
+    tune, step = tune_and_step(tmp_path / "runs", 2.5)
     page = tmp_path / "session.html"
     res = run_labctl("report", str(tune), str(step), "--output", str(page), "--pdf", "--json")
     assert res.returncode == 0, res.stderr

@@ -365,7 +365,7 @@ def _numbers_table(rows: list[dict], with_procedure: bool = False) -> str:
             + "<th>quantity</th><th>value</th><th>&plusmn;</th><th>units</th>")
     body = []
     for n in rows:
-        sig = uncertainty_text(n)
+        sig = n["uncertainty"]
         body.append("<tr class='number'>"
                     + (f"<td>{escape(str(n.get('procedure')))}</td>" if with_procedure else "")
                     + f"<th>{escape(n['label'])} <code>{escape(n['key'])}</code></th>"

@@ -281,7 +281,7 @@ def _speed_swr(stem: Path, fmt: str, data: dict[str, Any], res: Any) -> list[Pat
     if np.any(~used):
         ax.plot(s[~used], w[~used], "x", ms=4, color="0.5", label="not rotating / not steady")
     kinds, xs, ys = ["point"] * int(used.sum()), list(s[used]), list(w[used])
-    free = getattr(res, "proxy_unconstrained", {}) or {}
+    free = res.proxy_unconstrained
     labelled: set[str] = set()
     for d, fit in res.proxy.items():
         if fit is None:
