@@ -117,6 +117,71 @@ def step_metrics(t: np.ndarray, y: np.ndarray, step: float, *, u: np.ndarray | N
                        peak_abs_u=peak_u, peak_time_s=float(t[peak_i]))
 
 
+def metric_ranges(t: np.ndarray, y: np.ndarray, step: float, *, quantum: float,
+                  settle_band: float = 0.02, rise: tuple[float, float] = (0.1, 0.9),
+                  tail_s: float | None = None) -> dict[str, tuple[float, float]]:
+    """Where the true rise time, settling time, overshoot and steady-state error lie, given
+    that every sample of ``y`` is an encoder difference.
+
+    Each sample of ``y`` (a count difference, rad) is within ``quantum`` (one count) of the
+    true angle difference, and a threshold crossing lies between two samples. The bounds
+    take, for every first crossing and every last excursion, the earliest and the latest
+    sample the readings allow, widened by one sample interval; so the true figure of the
+    sampled true trace lies inside. Excursions shorter than a sample interval (1 ms at the
+    loop's default rate, against responses of ~1 s) are not seen.
+
+    Parameters
+    ----------
+    t, y, step, settle_band, rise, tail_s
+        As :func:`step_metrics` (commanded step as the final value).
+    quantum : float
+        One encoder count, rad.
+
+    Returns
+    -------
+    dict
+        ``rise_time_range_s``, ``settling_time_range_s`` (s; an upper bound of ``inf``: the
+        response may not have settled in the log), ``overshoot_range_pct`` (%),
+        ``steady_state_error_range_rad`` (rad) and ``steady_state_error_range_counts``:
+        each a (low, high) pair.
+    """
+    t = np.asarray(t, float)
+    yn = np.asarray(y, float) * math.copysign(1.0, step)
+    yfa, q = abs(step), float(quantum)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+
+    def first(mask: np.ndarray) -> float:
+        idx = np.flatnonzero(mask)
+        return float(t[idx[0]]) if idx.size else math.inf
+
+    def crossing(thr: float) -> tuple[float, float]:
+        # could the true trace be there already / must it be
+        return first(yn + q >= thr) - dt, first(yn - q >= thr)
+
+    lo_a, lo_b = crossing(rise[0] * yfa)
+    hi_a, hi_b = crossing(rise[1] * yfa)
+    rise_rng = (max(hi_a - lo_b, 0.0), hi_b - lo_a)
+    band_lo, band_hi = (1 - settle_band) * yfa, (1 + settle_band) * yfa
+    surely = np.flatnonzero((yn + q <= band_lo) | (yn - q >= band_hi))
+    maybe = np.flatnonzero((yn - q < band_lo) | (yn + q > band_hi))
+    settle_lo = float(t[surely[-1]]) if surely.size else float(t[0])
+    if not maybe.size:
+        settle_hi = float(t[0])
+    elif maybe[-1] == t.size - 1:
+        settle_hi = math.inf
+    else:
+        settle_hi = float(t[maybe[-1] + 1])
+    peak = float(np.max(yn))
+    over = tuple(max(0.0, (p - yfa) / yfa * 100.0) for p in (peak - q, peak + q))
+    n_tail = max(1, int(0.1 * t.size)) if tail_s is None else max(
+        1, int(np.sum(t >= t[-1] - tail_s)))
+    ss = float(step - np.mean(np.asarray(y, float)[-n_tail:]))
+    return {"rise_time_range_s": rise_rng, "settling_time_range_s": (settle_lo, settle_hi),
+            "overshoot_range_pct": (over[0], over[1]),
+            "steady_state_error_range_rad": (ss - q, ss + q),
+            "steady_state_error_range_counts": (ss / q - 1.0, ss / q + 1.0)}
+
+
 @dataclass(frozen=True)
 class StepParams:
     """One step test: the step, the timing and the loop settings (SI, rad)."""
@@ -165,6 +230,8 @@ class StepResult:
     final: Lasting | None = None
     pre_swing_counts: float = 0.0
     notes: tuple[str, ...] = ()
+    #: per step, where the true figures lie (:func:`metric_ranges`)
+    metric_ranges: list[dict[str, tuple[float, float]]] = field(default_factory=list)
 
     @property
     def loop_error_counts(self) -> float:
@@ -239,6 +306,7 @@ def run_steps(bench: Bench, run: RunSink, params: StepParams,
     release(bench)           # the log is on disk: end the hold, then read what lasts
     final = lasting_position(bench)
     metrics, times, errors = [], [], []
+    ranges: list[dict[str, tuple[float, float]]] = []
     counts, ref_counts = np.asarray(log.counts), np.asarray(log.ref_counts)
     for i, s in enumerate(params.steps_rad):
         t0 = params.pre_s + i * params.hold_s
@@ -248,6 +316,8 @@ def run_steps(bench: Bench, run: RunSink, params: StepParams,
                              hint="increase --hold or the loop's log rate")
         y0 = float(np.interp(t0, t, theta))
         metrics.append(step_metrics(t[sel] - t0, theta[sel] - y0, s, u=u[sel], cpr=log.cpr))
+        ranges.append(metric_ranges(t[sel] - t0, theta[sel] - y0, s,
+                                    quantum=2 * math.pi / log.cpr))
         last = int(np.flatnonzero(sel)[-1])
         errors.append(float(ref_counts[last] - counts[last]))
         times.append(t0)
@@ -255,4 +325,5 @@ def run_steps(bench: Bench, run: RunSink, params: StepParams,
     swing = float(np.ptp(counts[pre])) if np.any(pre) else 0.0
     return StepResult(t=t, ref=ref, theta=theta, u=u, metrics=metrics, step_times=times,
                       loop_errors_counts=errors, target_counts=int(ref_counts[-1]),
-                      final=final, pre_swing_counts=swing, notes=end.notes)
+                      final=final, pre_swing_counts=swing, notes=end.notes,
+                      metric_ranges=ranges)

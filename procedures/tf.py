@@ -30,15 +30,17 @@ Method (the reasoning, and what the emulator shows, is in docs/tf.md):
   ``target_counts`` encoder counts, within |u0| + U0 <= 1, the slew limit through the
   control path, ``max_amp`` and the speed-swing limit; predicted from the previous
   frequency with the double integrator's slope, corrected by re-measuring (at most
-  ``attempts`` times). Frequencies where the span cannot be reached are flagged
-  (``resolved = False``) and kept with their (larger) uncertainty.
+  ``attempts`` times). A frequency is resolved when it spans the count target or its
+  response is known to ``resolve_sigma`` (relative, default 1 %: with a turning rotor the
+  quantisation is dithered, so fewer counts still measure it); the others are flagged
+  (``resolved = False``) and kept with their larger uncertainty.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -57,6 +59,10 @@ TWO_PI = 2.0 * math.pi
 MIN_TICKS_PER_PERIOD = 20
 #: logged samples per period kept at low frequencies (the log is decimated down to this)
 SAMPLES_PER_PERIOD = 250
+#: fewest points of a planned grid: its backbone (half of them) must carry the pilot fit
+PLANNED_MIN_POINTS = 12
+#: half-width of the clusters in half-power half-bandwidths (zeta f) of the pilot's pair
+POLE_SPAN, ZERO_SPAN = 2.5, 2.0
 
 
 @dataclass(frozen=True)
@@ -66,7 +72,13 @@ class TfParams:
     Attributes
     ----------
     f_min_hz, f_max_hz, points : float, float, int
-        Log-spaced frequency list (ignored if ``freqs_hz`` is given).
+        Band and number of frequencies (ignored if ``freqs_hz`` is given).
+    grid : {"planned", "log"}
+        ``"log"``: ``points`` log-spaced over the band. ``"planned"`` (default, needs
+        ``points >= PLANNED_MIN_POINTS``; fewer fall back to ``"log"`` with a note): half
+        of them log-spaced (the backbone), then a pilot fit of the backbone locates the
+        torsional pole pair and the zero pair, and the other half is placed around them
+        (:func:`plan_clusters`); measured in that order.
     freqs_hz : tuple of float, optional
         Explicit frequencies, Hz.
     u0 : float
@@ -77,6 +89,9 @@ class TfParams:
         Largest modulation amplitude U0, and the first frequency's trial U0.
     target_counts : float
         Peak-to-peak response wanted, encoder counts.
+    resolve_sigma : float
+        A point short of ``target_counts`` still counts as resolved when ``sigma_G / |G|``
+        is at most this.
     max_swing : float
         Largest velocity amplitude as a fraction of |w0| (open loop: no speed reversal).
     pole_freq_hz, pole_damping : float
@@ -98,14 +113,16 @@ class TfParams:
     f_min_hz: float = 0.3
     f_max_hz: float = 30.0
     points: int = 20
+    grid: str = "planned"
     freqs_hz: tuple[float, ...] | None = None
     u0: float = 0.5
     closed_loop: bool = False
     kp: float = 0.5
     kd: float = 0.05
-    max_amp: float = 0.3
+    max_amp: float = 0.15
     pilot_amp: float = 0.05
     target_counts: float = 20.0
+    resolve_sigma: float = 0.01
     max_swing: float = 0.5
     pole_freq_hz: float = 3.7
     pole_damping: float = 0.03
@@ -121,11 +138,23 @@ class TfParams:
     lag: bool = True
     zeros: bool = True
 
+    @property
+    def planned(self) -> bool:
+        """Whether the frequencies are planned around the pilot's pole and zero."""
+        return (self.freqs_hz is None and self.grid == "planned"
+                and self.points >= PLANNED_MIN_POINTS)
+
+    def total_points(self) -> int:
+        """How many frequencies the measurement dwells at."""
+        return int(self.points) if self.freqs_hz is None else len(self.freqs_hz)
+
     def frequencies(self) -> np.ndarray:
-        """The frequency list, Hz, ascending."""
+        """The frequencies measured first, Hz, ascending: all of them, or (planned grid)
+        the backbone."""
         if self.freqs_hz is not None:
             return np.sort(np.asarray(self.freqs_hz, float))
-        return np.geomspace(self.f_min_hz, self.f_max_hz, int(self.points))
+        n = math.ceil(self.points / 2) if self.planned else int(self.points)
+        return np.geomspace(self.f_min_hz, self.f_max_hz, n)
 
     def discard_s(self) -> float:
         """Transient discarded at each frequency, s (``settle_tc / (zeta_p w_p)``)."""
@@ -139,6 +168,8 @@ class TfParams:
                                  "need 0 < fmin <= fmax")
             if self.points < 2 and self.f_min_hz != self.f_max_hz:
                 raise InputError(f"--points {self.points}: need at least 2 frequencies")
+        if self.grid not in ("planned", "log"):
+            raise InputError(f"--grid {self.grid!r}: choose planned or log")
         f = self.frequencies()
         if f.size == 0 or not np.all(np.isfinite(f)) or np.any(f <= 0):
             raise InputError("frequencies must be finite and > 0 Hz")
@@ -156,6 +187,8 @@ class TfParams:
                              "one FPGA operation (3600 s)", hint="raise --fmin")
         if not -1.0 < self.u0 < 1.0:
             raise InputError(f"--u0 {self.u0:g} must be inside (-1, 1)")
+        if not 0 < self.resolve_sigma < 1:
+            raise InputError(f"resolve_sigma {self.resolve_sigma:g} must be in (0, 1)")
         if not 0 < self.max_amp <= 1 or not 0 < self.pilot_amp <= 1:
             raise InputError(f"--max-amp {self.max_amp:g} and the pilot amplitude "
                              f"{self.pilot_amp:g} must be in (0, 1]")
@@ -353,6 +386,10 @@ class TfPoint:
     attempts: int
     duration_s: float
     max_amp_u: float
+    #: grid stage: 0 the backbone (or a log / explicit grid), 1 around the pole pair, 2 the zero
+    stage: int = 0
+    #: measurement order (the ``point`` column of the raw ``loop_log``)
+    dwell: int = 0
 
 
 @dataclass
@@ -361,12 +398,17 @@ class TfResult:
     fit: FrfFit | None
     u0: float
     bias_speed_rad_s: float
+    bias_speed_sigma_rad_s: float
     loop_rate_hz: float
     closed_loop: bool
     discard_s: float
     cpr: int
     notes: list[str] = field(default_factory=list)
     params: dict[str, Any] = field(default_factory=dict)
+    #: what placed a planned grid's clusters (None: log or explicit grid)
+    pilot: dict[str, Any] | None = None
+    #: the fit's statistical uncertainties (its ``sigma`` adds the model floor)
+    sigma_statistical: dict[str, float] | None = None
 
     @property
     def freqs_hz(self) -> np.ndarray:
@@ -399,16 +441,20 @@ class TfResult:
         pts = [{"freq_hz": p.freq_hz, "amp_u": p.amp_u, "mag": abs(p.demod.g),
                 "phase_rad": math.atan2(p.demod.g.imag, p.demod.g.real),
                 "sigma": p.demod.sigma_g, "span_counts": p.span_counts, "h2": p.demod.h2,
-                "h3": p.demod.h3, "resolved": p.resolved, "swing": p.swing}
+                "h3": p.demod.h3, "resolved": p.resolved, "swing": p.swing,
+                "stage": ("backbone", "pole", "zero")[p.stage], "dwell": p.dwell}
                for p in self.points]
         out: dict[str, Any] = {
             "u0": self.u0, "bias_speed_rad_s": self.bias_speed_rad_s,
+            "bias_speed_sigma_rad_s": self.bias_speed_sigma_rad_s,
             "closed_loop": self.closed_loop, "loop_rate_hz": self.loop_rate_hz,
-            "discard_s": self.discard_s, "points": pts,
+            "discard_s": self.discard_s, "points": pts, "grid_pilot": self.pilot,
             "unresolved_hz": [p.freq_hz for p in self.points if not p.resolved],
             "notes": list(self.notes)}
         if self.fit is not None:
             out["fit"] = self.fit.summary()
+            out["fit"]["sigma_statistical"] = self.sigma_statistical
+            out["fit"]["model_floor_relative"] = dict(MODEL_FLOOR)
         return out
 
 
@@ -418,7 +464,10 @@ POINT_COLUMNS: Columns = {
     "swing": "1", "h2": "1", "h3": "1", "u_h2": "1", "drift": "rad/s", "decay_rate": "1/s",
     "residual": "rad", "n_periods": ("1", "int32"), "window": "s", "duration": "s",
     "attempts": ("1", "int32"), "resolved": ("1", "int8"), "max_amp_u": "1",
+    "stage": ("1", "int8"),
 }
+#: how the progress line names a point's grid stage
+STAGE_TAGS = {0: "", 1: " (pole)", 2: " (zero)"}
 LOG_COLUMNS: Columns = {"point": ("1", "int32"), "attempt": ("1", "int32"), "t": "s",
                "counts": ("1", "int64"), "ref_counts": ("1", "int64"), "u": "1"}
 
@@ -438,9 +487,13 @@ def max_amplitude(bench: Bench, params: TfParams, freq_hz: float) -> float:
 
 
 def spin_up(bench: Bench, params: TfParams, rate_hz: float, stream: RunStream | None = None
-            ) -> float:
+            ) -> tuple[float, float]:
     """Spin to the bias speed: device-timed encoder windows until the mean speed changes by
-    less than ``spin_tol`` (relative) between windows. Returns w0, rad/s.
+    less than ``spin_tol`` (relative) between windows.
+
+    Returns w0 (the last window's mean speed, rad/s) and its standard uncertainty: the
+    change from the window before and one count over the window each taken as the
+    half-width of a uniform distribution, ``sqrt(dw^2 + (q/T)^2) / sqrt(3)`` (rad/s).
 
     Raises
     ------
@@ -474,7 +527,186 @@ def spin_up(bench: Bench, params: TfParams, rate_hz: float, stream: RunStream | 
         raise InputError(f"at u0 = {params.u0:g} the rotor turns at {speed:.3g} rad/s, near "
                          f"the speed limit {bench.limits.max_speed_rad_s:g} rad/s",
                          hint="lower |--u0|")
-    return float(speed)
+    change = abs(speed - prev) if prev is not None else abs(speed)
+    resolution = TWO_PI / log.cpr / params.spin_window_s
+    return float(speed), math.hypot(change, resolution) / math.sqrt(3.0)
+
+
+class _Dweller:
+    """One frequency's dwell, repeated until the span is reached (or a limit), recorded.
+
+    Called with a frequency, its grid stage and optionally the predicted |G| (rad per u) from
+    which the first amplitude is chosen; else it is predicted from the previous point with
+    the double integrator's slope. Accepted points accumulate in ``points``.
+    """
+
+    def __init__(self, bench: Bench, params: TfParams, log_stream: RunStream,
+                 pts_stream: RunStream, w0: float, rate: float, cpr: int, discard: float,
+                 say: Callable[[str], None]) -> None:
+        self.bench, self.params = bench, params
+        self.log_stream, self.pts_stream = log_stream, pts_stream
+        self.w0, self.rate, self.cpr, self.discard, self.say = w0, rate, cpr, discard, say
+        self.points: list[TfPoint] = []
+        self.amp = params.pilot_amp
+
+    def __call__(self, f: float, stage: int, g_pred: float | None) -> TfPoint:
+        params, fpga, cpr = self.params, self.bench.fpga, self.cpr
+        aim = 1.5 * params.target_counts
+        cap = max_amplitude(self.bench, params, f)
+        if cap <= 0:
+            raise InputError(f"{f:g} Hz: no modulation amplitude is within the limits")
+        if g_pred is None and self.points:
+            prev = self.points[-1]
+            g_pred = abs(prev.demod.g) * (prev.freq_hz / f) ** 2
+        amp = aim * math.pi / (g_pred * cpr) if g_pred else self.amp
+        amp = float(min(max(amp, 1e-4), cap))
+        n_keep = max(params.min_periods, math.ceil(params.min_window_s * f))
+        n_total = math.ceil(self.discard * f) + n_keep
+        duration = n_total / f
+        # at least SAMPLES_PER_PERIOD logged samples per period (all of them at high f)
+        every = max(1, int(self.rate / (SAMPLES_PER_PERIOD * f)))
+        index = len(self.points)
+        best: TfPoint | None = None
+        for attempt in range(params.attempts):
+            log = fpga.modulate(params.u0, amp, f, duration, closed_loop=params.closed_loop,
+                                log_every=every)
+            self.bench.check()
+            counts = unwrap_counts(log.counts, 1 << 32)
+            t = log.t_s - log.t_s[0]
+            self.log_stream.append_many(
+                point=np.full(t.size, index), attempt=np.full(t.size, attempt), t=log.t_s,
+                counts=counts, ref_counts=np.asarray(log.ref_counts, np.int64), u=log.u)
+            d = demodulate(t, counts * (TWO_PI / cpr), log.u, f, discard_s=self.discard,
+                           decay=True)
+            span = 2 * abs(d.theta) * cpr / TWO_PI
+            swing = TWO_PI * f * abs(d.theta) / abs(self.w0) if self.w0 else 0.0
+            resolved = (span >= params.target_counts
+                        or d.sigma_g <= params.resolve_sigma * abs(d.g))
+            best = TfPoint(f, amp, d, span, swing, resolved, attempt + 1, duration, cap,
+                           stage, index)
+            ok_swing = swing <= params.max_swing
+            at_cap = amp >= cap * 0.999
+            if ok_swing and (span >= params.target_counts or at_cap) and span <= 8 * aim:
+                break
+            new = amp * aim / max(span, 1e-12)
+            if not ok_swing:
+                new = min(new, amp * 0.8 * params.max_swing / swing)
+            new = float(min(max(new, 1e-4), cap))
+            if abs(new - amp) <= 1e-3 * amp:
+                break
+            amp = new
+        fpga.set_u(params.u0)
+        assert best is not None
+        self._record(best)
+        return best
+
+    def _record(self, best: TfPoint) -> None:
+        d = best.demod
+        self.pts_stream.append(
+            freq=best.freq_hz, amp_u=best.amp_u, G=d.g, sigma_G=d.sigma_g, theta=d.theta,
+            u=d.u, span_counts=best.span_counts, swing=best.swing, h2=d.h2, h3=d.h3,
+            u_h2=d.u_h2, drift=d.drift_rad_s, decay_rate=d.decay_rate,
+            residual=d.residual_rad, n_periods=d.n_periods, window=d.window_s,
+            duration=best.duration_s, attempts=best.attempts, resolved=int(best.resolved),
+            max_amp_u=best.max_amp_u, stage=best.stage)
+        self.points.append(best)
+        self.amp = best.amp_u
+        flag = "" if best.resolved else (f" (only {best.span_counts:.2g} counts, "
+                                         f"{d.sigma_g / abs(d.g):.1%})")
+        self.say(f"{best.freq_hz:.3g} Hz{STAGE_TAGS[best.stage]}: |G| {abs(d.g):.3g} rad, "
+                 f"U0 {best.amp_u:.3g}{flag}")
+
+
+def _pilot_fit(points: list[TfPoint], params: TfParams) -> FrfFit | None:
+    """The backbone's fit that places a planned grid's clusters (None: it failed): the
+    measurement's model, else (too few points for it, or no convergence) one without delay
+    and lag, which matter above the band the clusters are for."""
+    f = np.array([p.freq_hz for p in points])
+    g = np.array([p.demod.g for p in points])
+    s = np.array([p.demod.sigma_g for p in points])
+    for full in (True, False):
+        try:
+            return fit_frf(f, g, s, zeros=params.zeros, real_pole=not params.closed_loop,
+                           delay=params.delay and full, lag=params.lag and full)
+        except (InputError, ValueError, np.linalg.LinAlgError):
+            continue
+    return None
+
+
+def cluster_offsets(count: int, span: float) -> np.ndarray:
+    """Offsets of a cluster's points in half-power half-bandwidths, ascending: the centre
+    (an odd count), the two half-power points, then evenly out to +-``span``."""
+    side = np.linspace(1.0, span, count // 2) if count >= 4 else np.ones(count // 2)
+    mid = [0.0] if count % 2 else []
+    return np.concatenate([-side[::-1], mid, side])
+
+
+def plan_clusters(fit: FrfFit | None, params: TfParams, f_top: float
+                  ) -> tuple[np.ndarray, np.ndarray, dict[str, Any], list[str]]:
+    """A planned grid's second half: frequencies around the pilot fit's pole and zero pairs.
+
+    The pole pair gets half of them (the odd one), at :func:`cluster_offsets` half-power
+    half-bandwidths ``b = max(zeta_p f_p, 2 sigma(f_p))`` from the pilot's pole (an unsure
+    pilot widens its cluster) out to ``POLE_SPAN``; the zero pair the rest, out to
+    ``ZERO_SPAN`` of its own. A pair the pilot does
+    not place (no fit, outside the band, relative uncertainty above 25 %) gives its points
+    to the other; without a usable pole the prior (``pole_freq_hz``, ``pole_damping``) is
+    used. Frequencies are kept inside the band and below ``f_top`` (the loop's limit).
+
+    Returns
+    -------
+    freqs : ndarray
+        Hz, in the order to measure (ascending).
+    stages : ndarray of int
+        1 around the pole pair, 2 around the zero pair.
+    pilot : dict
+        What placed them: pole and zero frequency (Hz), damping, their source.
+    notes : list of str
+    """
+    n = params.total_points() - params.frequencies().size
+    lo, hi = params.f_min_hz, min(params.f_max_hz, f_top)
+    notes: list[str] = []
+
+    def usable(f0: float, zeta: float, sig: float) -> bool:
+        return (math.isfinite(f0) and math.isfinite(zeta) and lo <= f0 <= hi and zeta > 0
+                and math.isfinite(sig) and sig <= 0.25 * f0)
+
+    pilot: dict[str, Any] = {"source": "pilot fit of the backbone"}
+    pole = zero = None
+    if fit is not None:
+        m, sg = fit.model, fit.sigma
+        if usable(m.pole_freq_hz, m.pole_damping, sg.get("pole_freq_hz", math.inf)):
+            pole = (m.pole_freq_hz, max(m.pole_damping * m.pole_freq_hz,
+                                        2 * sg["pole_freq_hz"]))
+            pilot.update(pole_freq_hz=m.pole_freq_hz, pole_damping=m.pole_damping)
+        if m.has_zeros and usable(m.zero_freq_hz, abs(m.zero_damping),
+                                  sg.get("zero_freq_hz", math.inf)):
+            zero = (m.zero_freq_hz, max(abs(m.zero_damping) * m.zero_freq_hz,
+                                        2 * sg["zero_freq_hz"]))
+            pilot.update(zero_freq_hz=m.zero_freq_hz, zero_damping=m.zero_damping)
+    if pole is None:
+        pole = (params.pole_freq_hz, params.pole_damping * params.pole_freq_hz)
+        pilot.update(source="prior (the pilot fit did not place the pole pair)",
+                     pole_freq_hz=params.pole_freq_hz, pole_damping=params.pole_damping)
+        notes.append(f"the backbone's pilot fit did not place the torsional pole pair: the "
+                     f"planned points are around the prior {params.pole_freq_hz:g} Hz")
+    n_pole = n if zero is None else n - n // 2
+    if zero is None and params.zeros:
+        notes.append("the backbone's pilot fit did not place the zero pair: every planned "
+                     "point is around the pole pair")
+    groups = [(pole, n_pole, POLE_SPAN, 1), (zero, n - n_pole, ZERO_SPAN, 2)]
+    freqs: list[float] = []
+    stages: list[int] = []
+    for pair, count, span, stage in groups:
+        if pair is None or count <= 0:
+            continue
+        f0, b = pair
+        for c in cluster_offsets(count, span):
+            freqs.append(float(np.clip(f0 + c * b, lo, hi)))
+            stages.append(stage)
+    order = np.argsort(freqs, kind="stable")
+    return np.asarray(freqs)[order], np.asarray(stages, int)[order], pilot, notes
+
 
 
 def measure_tf(bench: Bench, run: RunSink, params: TfParams,
@@ -507,89 +739,67 @@ def measure_tf(bench: Bench, run: RunSink, params: TfParams,
     log_stream = run.stream("loop_log", LOG_COLUMNS, signal="counts", axes=["t"])
     energise(bench)
     fpga.ramp_to_u(params.u0)
-    w0 = 0.0
+    w0 = w0_sigma = 0.0
     if not params.closed_loop:
         spin = run.stream("spin_up", {"t": "s", "counts": ("1", "int64")}, signal="counts",
                           axes=["t"])
-        w0 = spin_up(bench, params, rate, spin)
+        w0, w0_sigma = spin_up(bench, params, rate, spin)
     say(f"bias speed {w0:.3g} rad/s" if not params.closed_loop else "closed loop")
-    points: list[TfPoint] = []
     notes: list[str] = []
-    amp = params.pilot_amp
-    aim = 1.5 * params.target_counts
-    for i, f in enumerate(freqs):
-        cap = max_amplitude(bench, params, float(f))
-        if cap <= 0:
-            raise InputError(f"{f:g} Hz: no modulation amplitude is within the limits")
-        if points:
-            prev = points[-1]
-            g_pred = abs(prev.demod.g) * (prev.freq_hz / f) ** 2
-            amp = aim * math.pi / (g_pred * cpr)
-        amp = float(min(max(amp, 1e-4), cap))
-        n_keep = max(params.min_periods, math.ceil(params.min_window_s * f))
-        n_total = math.ceil(discard * f) + n_keep
-        duration = n_total / f
-        # at least SAMPLES_PER_PERIOD logged samples per period (all of them at high f)
-        every = max(1, int(rate / (SAMPLES_PER_PERIOD * f)))
-        best: TfPoint | None = None
-        for attempt in range(params.attempts):
-            log = fpga.modulate(params.u0, amp, float(f), duration,
-                                closed_loop=params.closed_loop, log_every=every)
-            bench.check()
-            counts = unwrap_counts(log.counts, 1 << 32)
-            t = log.t_s - log.t_s[0]
-            log_stream.append_many(point=np.full(t.size, i), attempt=np.full(t.size, attempt),
-                                   t=log.t_s, counts=counts,
-                                   ref_counts=np.asarray(log.ref_counts, np.int64), u=log.u)
-            d = demodulate(t, counts * (TWO_PI / cpr), log.u, float(f), discard_s=discard,
-                           decay=True)
-            span = 2 * abs(d.theta) * cpr / TWO_PI
-            swing = TWO_PI * f * abs(d.theta) / abs(w0) if w0 else 0.0
-            best = TfPoint(float(f), amp, d, span, swing, span >= params.target_counts,
-                           attempt + 1, duration, cap)
-            ok_swing = swing <= params.max_swing
-            at_cap = amp >= cap * 0.999
-            if ok_swing and (span >= params.target_counts or at_cap) and span <= 8 * aim:
-                break
-            new = amp * aim / max(span, 1e-12)
-            if not ok_swing:
-                new = min(new, amp * 0.8 * params.max_swing / swing)
-            new = float(min(max(new, 1e-4), cap))
-            if abs(new - amp) <= 1e-3 * amp:
-                break
-            amp = new
-        fpga.set_u(params.u0)
-        assert best is not None
-        d = best.demod
-        pts_stream.append(freq=best.freq_hz, amp_u=best.amp_u, G=d.g, sigma_G=d.sigma_g,
-                          theta=d.theta, u=d.u, span_counts=best.span_counts,
-                          swing=best.swing, h2=d.h2, h3=d.h3, u_h2=d.u_h2,
-                          drift=d.drift_rad_s, decay_rate=d.decay_rate,
-                          residual=d.residual_rad, n_periods=d.n_periods, window=d.window_s,
-                          duration=best.duration_s, attempts=best.attempts,
-                          resolved=int(best.resolved), max_amp_u=best.max_amp_u)
-        points.append(best)
-        amp = best.amp_u
-        flag = "" if best.resolved else f" (only {best.span_counts:.2g} counts)"
-        say(f"{f:.3g} Hz: |G| {abs(d.g):.3g} rad, U0 {best.amp_u:.3g}{flag}")
+    if params.freqs_hz is None and params.grid == "planned" and not params.planned:
+        notes.append(f"a planned grid needs --points >= {PLANNED_MIN_POINTS}: "
+                     f"{params.points} log-spaced frequencies measured instead")
+    dwell = _Dweller(bench, params, log_stream, pts_stream, w0, rate, cpr, discard, say)
+    for f in freqs:
+        dwell(float(f), 0, None)
+    pilot: dict[str, Any] | None = None
+    if params.planned:
+        backbone = list(dwell.points)
+        fit = _pilot_fit(backbone, params)
+        extra, stages, pilot, why = plan_clusters(fit, params, rate / MIN_TICKS_PER_PERIOD)
+        notes += why
+        for f, stage in zip(extra, stages, strict=True):
+            g_pred = abs(complex(fit.model.response(np.array([f]))[0])) if fit else None
+            dwell(float(f), int(stage), g_pred)
+    points = sorted(dwell.points, key=lambda p: p.freq_hz)
     fpga.ramp_to_zero()
     unresolved = [p.freq_hz for p in points if not p.resolved]
     if unresolved:
         notes.append(f"{len(unresolved)} frequencies could not reach a {params.target_counts:g}"
-                     f"-count span within the limits: {', '.join(f'{x:.3g}' for x in unresolved)}"
+                     f"-count span within the limits and are known to worse than "
+                     f"{params.resolve_sigma:.0%}: {', '.join(f'{x:.3g}' for x in unresolved)}"
                      " Hz (kept, weighted by their uncertainty)")
     res = TfResult(points=points, fit=None, u0=params.u0, bias_speed_rad_s=w0,
+                   bias_speed_sigma_rad_s=w0_sigma,
                    loop_rate_hz=rate, closed_loop=params.closed_loop, discard_s=discard,
-                   cpr=cpr, notes=notes, params=asdict(params))
+                   cpr=cpr, notes=notes, params=asdict(params), pilot=pilot)
     res.fit = fit_points(res, params)
     check_discard(res, params)
     return res
 
 
+#: relative systematic error of the fitted pairs, added in quadrature to the fit's statistical
+#: uncertainty: the 4th-order model against the emulator's linearised two-inertia rotor
+#: (tests/test_tf.py) is off by 40-100 ppm in the pole frequency and 0.4-2 per mille in its
+#: damping, more than the planned grid's statistical uncertainty (10-20 ppm, 0.3-0.5 per
+#: mille); the floor is 1.5 x the largest seen. A real bench's own model error may be larger.
+MODEL_FLOOR = {"pole_freq_hz": 1.5e-4, "zero_freq_hz": 1.5e-4, "pole_damping": 3e-3,
+               "zero_damping": 3e-3}
+
+
 def fit_points(res: TfResult, params: TfParams) -> FrfFit:
-    """The 4th-order fit of a measurement (real pole when a bias speed was used)."""
-    return fit_frf(res.freqs_hz, res.g, res.sigma_g, zeros=params.zeros,
-                   real_pole=not res.closed_loop, delay=params.delay, lag=params.lag)
+    """The 4th-order fit of a measurement (real pole when a bias speed was used); the pairs'
+    uncertainties include the model floor (``MODEL_FLOOR``), the fit's own are kept in
+    ``res.sigma_statistical``."""
+    fit = fit_frf(res.freqs_hz, res.g, res.sigma_g, zeros=params.zeros,
+                  real_pole=not res.closed_loop, delay=params.delay, lag=params.lag)
+    res.sigma_statistical = dict(fit.sigma)
+    m = fit.model
+    sigma = dict(fit.sigma)
+    for k, rel in MODEL_FLOOR.items():
+        if k in sigma:
+            sigma[k] = math.hypot(sigma[k], rel * abs(getattr(m, k)))
+    return replace(fit, sigma=sigma)
 
 
 def check_discard(res: TfResult, params: TfParams) -> None:

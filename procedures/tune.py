@@ -434,6 +434,65 @@ def grid_margins(h: np.ndarray, w: np.ndarray) -> tuple[float, float, float, flo
     return gm, pm, wpc, wgc
 
 
+#: model fields sampled log-normally (positive by nature) / normally by :func:`margin_sigma`
+LOG_FIELDS = ("gain", "pole_freq_hz", "zero_freq_hz", "real_pole_rad_s", "lag_rad_s")
+LIN_FIELDS = ("pole_damping", "zero_damping", "delay_s")
+
+
+def margin_sigma(pm: PlantModel, loop: Mapping[str, Any], sigma: Mapping[str, Any],
+                 rate_hz: float, *, samples: int = 200, seed: int = 0
+                 ) -> tuple[float, float]:
+    """Standard uncertainty of a loop's gain margin (dB) and phase margin (deg) from the
+    plant fit's uncertainties, by Monte Carlo.
+
+    The design model (:meth:`PlantModel.design_model`) is drawn ``samples`` times: each
+    field with a standard uncertainty in ``sigma`` (the plant entry's, ``labctl tf``'s fit)
+    independently, log-normally with that relative uncertainty for the positive ones
+    (``LOG_FIELDS``; the small-signal gain and the rest drag pole take the fitted gain's and
+    real pole's relative uncertainty), normally for the dampings and the delay (the delay
+    kept >= 0). The fit's correlations are not stored with the plant, so they are left out.
+    Margins by :func:`grid_margins`; a margin that is infinite in some draws (no crossing)
+    gives NaN.
+
+    Returns
+    -------
+    (float, float)
+        Standard deviations of the gain margin, dB, and of the phase margin, deg; NaN when
+        nothing has an uncertainty.
+    """
+    base = pm.design_model()
+    rel = {}
+    for k in LOG_FIELDS + LIN_FIELDS:
+        sg, v = sigma.get(k), getattr(pm.model, k)
+        if isinstance(sg, (int, float)) and math.isfinite(sg) and sg > 0 and (
+                k in LIN_FIELDS or v > 0):
+            rel[k] = float(sg) if k in LIN_FIELDS else float(sg) / v
+    if not rel:
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    w = _grid()
+    w = w[w < math.pi * rate_hz]
+    wf = TWO_PI * float(loop["d_filter_hz"])
+    gms, pms = [], []
+    for _ in range(samples):
+        draw = {}
+        for k, r in rel.items():
+            v0 = getattr(base, k)
+            if k in LIN_FIELDS:
+                v = v0 + r * rng.standard_normal()
+                draw[k] = max(v, 0.0) if k == "delay_s" else v
+            elif v0 > 0:
+                draw[k] = v0 * math.exp(r * rng.standard_normal())
+        h = loop_response(replace(base, **draw), float(loop["kp"]), float(loop["ki"]),
+                          float(loop["kd"]), wf, rate_hz, w)
+        gm, pm_deg, _, _ = grid_margins(h, w)
+        gms.append(20 * math.log10(gm) if math.isfinite(gm) and gm > 0 else math.nan)
+        pms.append(pm_deg if math.isfinite(pm_deg) else math.nan)
+    g, p_ = np.asarray(gms), np.asarray(pms)
+    return (float(np.std(g)) if np.all(np.isfinite(g)) else math.nan,
+            float(np.std(p_)) if np.all(np.isfinite(p_)) else math.nan)
+
+
 # ---------------------------------------------------------------------------- prediction
 
 @dataclass

@@ -10,6 +10,7 @@ acceptance of the measured step.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -27,6 +28,7 @@ from procedures.tune import (
     best_per_compensation,
     candidate,
     design,
+    margin_sigma,
     plant_model,
     score,
     simulate_step,
@@ -170,6 +172,11 @@ class TuneResult:
                                                        c.loop["kd"])
         summary["gain_margin_db"] = c.margins.gain_margin_db
         summary["phase_margin_deg"] = c.margins.phase_margin_deg
+        # what the plant's fit uncertainty leaves of them (None: the plant has no sigma)
+        gm_s, pm_s = margin_sigma(self.model, c.loop, self.plant.get("sigma") or {},
+                                  self.params.rate_hz)
+        summary["gain_margin_sigma_db"] = gm_s if math.isfinite(gm_s) else None
+        summary["phase_margin_sigma_deg"] = pm_s if math.isfinite(pm_s) else None
         summary["crossover_hz"] = c.crossover_hz
         summary["compensation"] = c.compensation
         return summary

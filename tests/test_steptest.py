@@ -278,3 +278,50 @@ def test_three_samples_are_enough_and_the_arrays_must_match() -> None:
                  (np.arange(3.0), np.arange(4.0))]:
         with pytest.raises(InputError, match="matching time and response"):
             step_metrics(t, y, 1.0)
+
+
+@pytest.mark.parametrize("zeta, wn, counts", [(0.3, 4.0, 40), (0.7, 3.0, 60), (0.95, 2.0, 25),
+                                              (0.15, 6.0, 200)])
+def test_metric_ranges_hold_the_true_figures_of_an_encoded_response(zeta, wn, counts) -> None:
+    """A continuous response, read by an encoder (counts floored, at 1 kHz, from a random
+    phase of the count grid): the figures of the continuous true response (1 us grid) lie
+    in the ranges computed from the readings, for every offset; the ranges are tight (a
+    few samples, a count)."""
+    from procedures.steptest import metric_ranges
+
+    q = 2 * math.pi / 16384
+    step = counts * q
+    fine = np.linspace(0.0, 6.0, 6_000_001)
+    truth = step_metrics(fine, step * second_order(fine, zeta, wn), step)
+    t = fine[::1000]
+    rng = np.random.default_rng(counts)
+    widths = []
+    for offset in rng.uniform(0, q, 25):
+        theta = offset + step * second_order(t, zeta, wn)
+        y = (np.floor(theta / q) - np.floor(offset / q)) * q
+        m = step_metrics(t, y, step)
+        r = metric_ranges(t, y, step, quantum=q)
+        for name, true, seen in (("rise_time_range_s", truth.rise_time_s, m.rise_time_s),
+                                 ("settling_time_range_s", truth.settling_time_s,
+                                  m.settling_time_s),
+                                 ("overshoot_range_pct", truth.overshoot_pct,
+                                  m.overshoot_pct)):
+            lo, hi = r[name]
+            assert lo <= true <= hi, (name, lo, true, hi)
+            assert lo <= seen <= hi, (name, lo, seen, hi)
+        ss_true = step - (offset + step * second_order(t[-600:], zeta, wn)
+                          - offset).mean()
+        lo, hi = r["steady_state_error_range_rad"]
+        assert lo <= ss_true <= hi
+        assert r["steady_state_error_range_counts"] == pytest.approx((lo / q, hi / q))
+        widths.append(r["overshoot_range_pct"][1] - r["overshoot_range_pct"][0])
+    assert max(widths) <= 200 / counts + 1e-9       # +-1 count of the step, at most
+
+
+def test_metric_ranges_open_when_the_log_ends_outside_the_band() -> None:
+    from procedures.steptest import metric_ranges
+
+    t = np.linspace(0, 1, 1001)
+    r = metric_ranges(t, 0.5 * t, 1.0, quantum=1e-3)
+    assert r["settling_time_range_s"][1] == math.inf
+    assert r["rise_time_range_s"][1] == math.inf      # never surely at 90 %

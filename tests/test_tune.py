@@ -163,3 +163,40 @@ def test_the_friction_check_runs_where_it_can_change_the_choice() -> None:
     best = min(usable, key=lambda c: c.rank(params))
     assert (best.compensation, best.crossover_hz) == (d.chosen.compensation,
                                                       d.chosen.crossover_hz)
+
+
+def test_margin_sigma_agrees_with_linear_propagation_and_vanishes_without_sigma() -> None:
+    """Monte Carlo margins' spread against first-order propagation by finite differences
+    (an independent method), for small uncertainties where both must agree."""
+    from dataclasses import replace
+
+    from procedures.tune import margin_sigma
+
+    pm = linear_plant(coulomb=0.03, cpr=16384)
+    c = design(pm, TuneParams(hold_s=10.0, crossover_grid=(0.05, 0.065, 0.08))).chosen
+    loop = c.loop
+    sigma = {"gain": 0.011, "pole_freq_hz": 0.004, "pole_damping": 0.0006,
+             "zero_freq_hz": 0.05, "zero_damping": 0.003}
+    gm_s, pm_s = margin_sigma(pm, loop, sigma, 1000.0, samples=400)
+    w = np.logspace(math.log10(1e-3 * TWO_PI), math.log10(TWO_PI * 500.0), 800)
+    w = w[w < math.pi * 1000.0]
+    wf = TWO_PI * loop["d_filter_hz"]
+    base = pm.design_model()
+
+    def margins(m):
+        gm, pm_deg, _, _ = grid_margins(
+            loop_response(m, loop["kp"], loop["ki"], loop["kd"], wf, 1000.0, w), w)
+        return 20 * math.log10(gm), pm_deg
+
+    g0, p0 = margins(base)
+    var_g = var_p = 0.0
+    for k, s in sigma.items():
+        h = 1e-3 * s
+        g1, p1 = margins(replace(base, **{k: getattr(base, k) + h}))
+        var_g += ((g1 - g0) / h * s) ** 2
+        var_p += ((p1 - p0) / h * s) ** 2
+    assert gm_s == pytest.approx(math.sqrt(var_g), rel=0.2)
+    assert pm_s == pytest.approx(math.sqrt(var_p), rel=0.2)
+    assert gm_s > 0 and pm_s > 0
+    assert all(math.isnan(v) for v in margin_sigma(pm, loop, {}, 1000.0))
+    assert margin_sigma(pm, loop, sigma, 1000.0) == margin_sigma(pm, loop, sigma, 1000.0)

@@ -161,8 +161,9 @@ def step_title(source: str) -> str:
 def _step_summary(res, criteria, loop: dict, source: str, run_path: Path,
                   files: list[Path]) -> dict:
     """The step test's JSON: per step, the lasting position and the verdict."""
-    per_step = [{**m.__dict__, "loop_error_counts": e}
-                for m, e in zip(res.metrics, res.loop_errors_counts, strict=True)]
+    ranges = res.metric_ranges or [{} for _ in res.metrics]
+    per_step = [{**m.__dict__, **{k: list(v) for k, v in r.items()}, "loop_error_counts": e}
+                for m, e, r in zip(res.metrics, res.loop_errors_counts, ranges, strict=True)]
     verdict = res.verdict(criteria)
     return {**per_step[-1], "steps": per_step, "final_error_counts": res.final_error_counts,
             "final_error_range_counts": list(res.final_error_range_counts),

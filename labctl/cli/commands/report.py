@@ -82,7 +82,11 @@ CAPTIONS = {
 
 #: numbers a run chose or counted rather than measured: no uncertainty to estimate
 EXACT = {"tune": ("crossover_hz", "kp", "ki", "kd"), "sweep": ("points",),
-         "calibrate": ("measurements",)}
+         "calibrate": ("measurements",), "step-test": ("peak_abs_u",)}
+#: numbers that describe a fit, not a measured quantity: they have no uncertainty
+STATISTICS = {"tf": ("fit.rms_mag_db", "fit.rms_phase_deg", "fit.chi2_red")}
+#: a result whose uncertainty statement is a one-sided bound of the truth stored beside it
+BOUNDS = {"twr_at": ("twr_bound_at", "bound.confidence")}
 
 
 def label(key: str) -> str:
@@ -219,29 +223,80 @@ def _number_rows(rec) -> list[dict]:
         rows.append({"key": k, "label": label(k), "value": _value(v),
                      "sigma": sigma_of(rec.results, k), "units": units_of(k, v),
                      "range": range_of(rec.results, k),
-                     "exact": k in EXACT.get(rec.procedure or "", ())})
+                     "resolution": resolution_of(rec.results, k),
+                     "bound": bound_of(rec.results, k),
+                     "exact": k in EXACT.get(rec.procedure or "", ()),
+                     "statistic": k in STATISTICS.get(rec.procedure or "", ())})
     return rows
 
 
+def _stem_tail(key: str) -> tuple[str, str] | None:
+    """A result name split before its unit suffix (``rise_time``, ``_s``), or None."""
+    for suffix, _ in SUFFIX_UNITS:
+        if key.lower().endswith(suffix) and len(key) > len(suffix):
+            return key[: -len(suffix)], key[-len(suffix):]
+    return None
+
+
 def range_of(results: dict, key: str) -> list | None:
-    """The interval stored for an encoder reading (``final_error_range_counts`` for
-    ``final_error_counts``: what the quantised count allows), or None."""
-    if not key.endswith("_counts"):
+    """The interval stored for a reading: ``final_error_range_counts`` for
+    ``final_error_counts`` (what the quantised count allows), ``rise_time_range_s`` for
+    ``rise_time_s``; None if there is none."""
+    split = _stem_tail(key)
+    if split is None:
         return None
-    r = _lookup(results, key[: -len("_counts")] + "_range_counts")
+    r = _lookup(results, f"{split[0]}_range{split[1]}")
     return r if isinstance(r, list) and len(r) == 2 else None
 
 
+def resolution_of(results: dict, key: str) -> float | None:
+    """The half-width a grid allows a reading (``dead_zone.resolution_u`` for
+    ``dead_zone_u``: the edges lie within it), or None."""
+    split = _stem_tail(key)
+    if split is None:
+        return None
+    for name in (f"{split[0]}.resolution{split[1]}", f"{split[0]}_resolution{split[1]}"):
+        v = _lookup(results, name)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return float(v)
+    return None
+
+
+def bound_of(results: dict, key: str) -> tuple[float, float | None] | None:
+    """The stored bound of the truth for an estimate (``twr_bound_at.-1`` for
+    ``twr_at.-1``) and its confidence, or None (older runs have no bound)."""
+    parent, _, last = key.rpartition(".")
+    if parent not in BOUNDS:
+        return None
+    where, conf = BOUNDS[parent]
+    b = _lookup(results, f"{where}.{last}")
+    if not isinstance(b, (int, float)) or isinstance(b, bool):
+        return None
+    c = _lookup(results, conf)
+    return float(b), (float(c) if isinstance(c, (int, float)) else None)
+
+
 def uncertainty_text(n: dict) -> str:
-    """The +- column of a key number: its standard uncertainty, the interval a count allows,
-    "exact" for chosen or counted values, "not estimated" for a measured number without
-    one, "-" for text and flags."""
+    """The +- column of a key number: its standard uncertainty; the interval the readings
+    allow; a grid's resolution; the bound of the truth (one-sided); "exact" for chosen or
+    counted values; "fit statistic"; "not estimated" for a measured number without any of
+    these (older run files); "-" for text and flags."""
     if n.get("sigma") is not None:
         return _value(n["sigma"])
     if n.get("range") is not None:
-        return f"range {_value(n['range'][0])} to {_value(n['range'][1])}"
+        lo, hi = n["range"]
+        top = "unbounded" if hi is None else _value(hi)
+        return f"range {_value(lo)} to {top}"
+    if n.get("resolution") is not None:
+        edges = "edges " if n["value"].startswith("[") else ""
+        return f"{edges}within {_value(n['resolution'])} (grid resolution)"
+    if n.get("bound") is not None:
+        b, conf = n["bound"]
+        return f"true value <= {_value(b)}" + (f" ({conf:.0%} bound)" if conf else "")
     if n.get("exact"):
         return "exact"
+    if n.get("statistic"):
+        return "fit statistic"
     return "not estimated" if n["units"] else "-"
 
 

@@ -42,8 +42,8 @@ def bode_figure(stem: Path, fmt: str, freqs: Any, g: Any, sigma: Any, model: Any
     plt = plots.pyplot()
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(5.6, 5.6), dpi=150, sharex=True)
     ok = ~flagged
-    for mask, label, fmt_ in ((ok, "measured", "o"), (flagged, "below the count target",
-                                                         "s")):
+    for mask, label, fmt_ in ((ok, "measured", "o"),
+                              (flagged, "unresolved (short of the counts, sigma > 1 %)", "s")):
         if np.any(mask):
             ax1.errorbar(f[mask], mag_db[mask], yerr=20 / np.log(10) * rel[mask], fmt=fmt_,
                          ms=4, capsize=2, label=label)
@@ -52,18 +52,25 @@ def bode_figure(stem: Path, fmt: str, freqs: Any, g: Any, sigma: Any, model: Any
     if h is not None:
         ax1.plot(dense, 20 * np.log10(np.abs(h)), "k-", lw=1.2, label="fit")
         ax2.plot(dense, np.degrees(ph_m), "k-", lw=1.2, label="fit")
+        # where the fit puts the pairs (a planned grid clusters its points there)
+        pairs = [(model.pole_freq_hz, "C3", "pole pair")]
+        if model.has_zeros:
+            pairs.append((model.zero_freq_hz, "C2", "zero pair"))
+        for fr, colour, name in pairs:
+            for ax in (ax1, ax2):
+                ax.axvline(fr, color=colour, ls=":", lw=1.0, label=f"{name} {fr:.3g} Hz")
     ax1.set_xscale("log")
     ax1.set_ylabel("|theta/u| (dB re 1 rad)")
     ax2.set_ylabel("phase (deg)")
     ax2.set_xlabel("frequency (Hz)")
     for ax in (ax1, ax2):
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
+    ax1.legend(fontsize=7, loc="best")      # one legend: the phase axis shares it
     ax1.set_title(title, fontsize=9)
     model_at = model.response(f) if model is not None else np.full(f.size, np.nan)
     return plots.save(
         fig, stem, fmt,
-        ["freq_Hz", "mag_rad", "mag_dB", "phase_rad", "sigma_rad", "below_target",
+        ["freq_Hz", "mag_rad", "mag_dB", "phase_rad", "sigma_rad", "unresolved",
          "model_mag_rad", "model_phase_rad"],
         [f, np.abs(g), mag_db, ph, sig, flagged.astype(int), np.abs(model_at),
          np.angle(model_at)], comment=title)
@@ -74,10 +81,14 @@ TF_FMAX = typer.Option(30.0, "--fmax", help="Highest frequency, Hz (at most the 
 TF_FREQS = typer.Option(None, "--freqs", help="Explicit frequencies, Hz, comma "
                         "separated (instead of --fmin/--fmax/--points).",
                         show_default=False)
+TF_GRID = typer.Option("planned", "--grid", help="planned: half the points log-spaced, "
+                       "the other half around the pole and zero pairs a fit of the first "
+                       "half finds; log: all log-spaced.")
 TF_U0 = typer.Option(0.5, "--u0", help="Bias of u: sets the bias speed that keeps the "
                      "rotor out of the bearing's stiction (open loop).")
-TF_MAX_AMP = typer.Option(0.3, "--max-amp", help="Largest modulation amplitude U0 "
-                          "(units of u).")
+TF_MAX_AMP = typer.Option(0.15, "--max-amp", help="Largest modulation amplitude U0 "
+                          "(units of u); larger ones bend the response by the curvature of "
+                          "the u -> torque map.")
 TF_COUNTS = typer.Option(20.0, "--counts", help="Peak-to-peak response wanted, "
                          "encoder counts.")
 TF_CLOSED_LOOP = typer.Option(False, "--closed-loop/--open-loop", help="Measure inside "
@@ -100,7 +111,8 @@ def tf_command(
     bench_file: Path | None = BENCH_OPTION,
     fmin: float = typer.Option(0.3, "--fmin", help="Lowest frequency, Hz."),
     fmax: float = TF_FMAX,
-    points: int = typer.Option(20, "--points", help="Log-spaced frequencies."),
+    points: int = typer.Option(20, "--points", help="Frequencies (see --grid)."),
+    grid: str = TF_GRID,
     freqs: str | None = TF_FREQS,
     u0: float = TF_U0,
     max_amp: float = TF_MAX_AMP,
@@ -132,7 +144,8 @@ def tf_command(
     check_options({"--kp": kp, "--kd": kd})
     loaded = resolve_bench(bench_file)
     fl = tuple(parse_floats(freqs, "--freqs")) if freqs else None
-    params = TfParams(f_min_hz=fmin, f_max_hz=fmax, points=points, freqs_hz=fl, u0=u0,
+    params = TfParams(f_min_hz=fmin, f_max_hz=fmax, points=points, grid=grid, freqs_hz=fl,
+                      u0=u0,
                       closed_loop=closed_loop, kp=kp, kd=kd, max_amp=max_amp,
                       target_counts=counts, pole_freq_hz=pole_freq, pole_damping=pole_damping,
                       settle_tc=settle, delay=delay, lag=lag)
@@ -162,7 +175,7 @@ def _identify(s, fmt: str, params, nominal: bool, calibration: Path | None, json
     if nominal:
         err.print("[yellow]--nominal[/yellow]: driving the paper's Eq. 27 path "
                   "(uncalibrated)")
-    bar, step = progress_bar(len(params.frequencies()), "tf", untimed_first=True)
+    bar, step = progress_bar(params.total_points(), "tf", untimed_first=True)
     with bar:
         ident = identify_plant(s.bench, s.run, s.state, params, nominal=nominal,
                                calibration=calibration, progress=step)
