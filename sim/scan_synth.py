@@ -42,7 +42,8 @@ from labctl.core.waves import direction as wave_direction
 from labctl.core.waves import swr_inv as wave_swr_inv
 from labctl.core.waves import twr as wave_twr
 
-__all__ = ["SynthScan", "SynthSpec", "SettingTruth", "synthesize", "write_scan"]
+__all__ = ["SynthScan", "SynthSpec", "SettingTruth", "surface_from_truth", "synthesize",
+           "synthesize_surfaces", "write_scan"]
 
 KINDS = ("time", "frf", "cross", "spectrum", "auto", "phasor")
 
@@ -172,6 +173,25 @@ def synthesize(spec: SynthSpec) -> SynthScan:
     InputError
         For invalid parameters.
     """
+    _check(spec)
+    rng = np.random.default_rng(spec.seed)
+    act = ActuatorModel(tuple(spec.gains), tuple(spec.phase_lags))
+    if spec.phases is not None:
+        ph = [(float(a), float(b)) for a, b in spec.phases]
+        us: list[float | None] = [None] * len(ph)
+    else:
+        us = [float(v) for v in spec.u]
+        p2, p3 = spec.line.phases(np.asarray(us, dtype=float))
+        ph = list(zip(np.atleast_1d(p2).tolist(), np.atleast_1d(p3).tolist(), strict=True))
+    surfaces = []
+    for phi2, phi3 in ph:
+        C, S = modal_response(np.array([0.0, phi2, phi3]), spec.k, actuators=act)
+        A_f, A_b = (complex(z) * spec.amplitude_m for z in wave_amplitudes(C, S))
+        surfaces.append({spec.k: A_f, -spec.k: A_b})
+    return _synthesize(spec, rng, us, ph, surfaces)
+
+
+def _check(spec: SynthSpec) -> None:
     check_wavenumber(3, spec.k)
     if spec.kind not in KINDS:
         raise InputError(f"synthetic scan kind {spec.kind!r} is not one of {', '.join(KINDS)}")
@@ -182,15 +202,53 @@ def synthesize(spec: SynthSpec) -> SynthScan:
         raise InputError("points_per_ring must be >= 4 and dropped < points_per_ring")
     if not spec.noise >= 0:
         raise InputError(f"noise must be >= 0, got {spec.noise}")
+
+
+def surface_from_truth(truth: dict[str, Any], k: int) -> dict[int, complex]:
+    """The emulator's true surface as ``{m: B_m}`` with ``W(theta) = sum B_m e^{-i m theta}``
+    (m signed, > 0 toward +theta; physical metres, phase referenced to actuator 1's drive).
+
+    ``truth`` is :meth:`sim.emulator.Emulator.truth`: the k doublet's C, S, the uniform
+    amplitude and the (C, S) of the k-1 and k+1 doublets; ``C cos m theta + S sin m theta``
+    is ``(C + iS)/2 e^{-i m theta} + (C - iS)/2 e^{+i m theta}``.
+    """
+    out: dict[int, complex] = {0: complex(truth["uniform"])}
+    cont = [complex(c) for c in truth["contamination"]]
+    for m, (C, S) in ((k, (complex(truth["C"]), complex(truth["S"]))),
+                      (k - 1, (cont[0], cont[1])), (k + 1, (cont[2], cont[3]))):
+        out[m] = (C + 1j * S) / 2.0
+        out[-m] = (C - 1j * S) / 2.0
+    return out
+
+
+def synthesize_surfaces(spec: SynthSpec, surfaces: Sequence[dict[int, complex]],
+                        us: Sequence[float | None]) -> SynthScan:
+    """A synthetic vibrometer scan of given surfaces (one setting each), e.g. the emulator's
+    true surface (:func:`surface_from_truth`) along a calibrated path.
+
+    Parameters
+    ----------
+    spec : SynthSpec
+        Geometry, noise, kind and quantity (its ``u``, ``phases``, ``line``, ``gains``,
+        ``amplitude_m`` and ``contamination`` are not used: the surfaces are given).
+    surfaces : sequence of dict int -> complex
+        Per setting ``{m: B_m}``, m, physical metres.
+    us : sequence of float or None
+        The control value of each setting (its label ``u=...``).
+    """
+    _check(spec)
+    if len(surfaces) != len(us):
+        raise InputError("one control value per surface")
     rng = np.random.default_rng(spec.seed)
-    act = ActuatorModel(tuple(spec.gains), tuple(spec.phase_lags))
-    if spec.phases is not None:
-        ph = [(float(a), float(b)) for a, b in spec.phases]
-        us: list[float | None] = [None] * len(ph)
-    else:
-        us = [float(v) for v in spec.u]
-        p2, p3 = spec.line.phases(np.asarray(us, dtype=float))
-        ph = list(zip(np.atleast_1d(p2).tolist(), np.atleast_1d(p3).tolist(), strict=True))
+    return _synthesize(spec, rng, list(us), [(math.nan, math.nan)] * len(us),
+                       [dict(s) for s in surfaces])
+
+
+def _synthesize(spec: SynthSpec, rng: np.random.Generator, us: list[float | None],
+                ph: list[tuple[float, float]], surfaces: list[dict[int, complex]]
+                ) -> SynthScan:
+    """Points, records and truth of each setting's surface ``{m: B_m}`` (the k pair is
+    the truth's A_f, A_b; every other m is contamination)."""
     omega = 2 * math.pi * spec.freq_hz
     unit = _unit(spec.kind, spec.quantity)
     # Geometry: the same points for every setting (one PSV scan grid), a few dropped per ring.
@@ -212,11 +270,12 @@ def synthesize(spec: SynthSpec) -> SynthScan:
     truth: list[SettingTruth] = []
     multi = len(ph) > 1
     for i, (phi2, phi3) in enumerate(ph):
-        C, S = modal_response(np.array([0.0, phi2, phi3]), spec.k, actuators=act)
-        A_f, A_b = (complex(z) * spec.amplitude_m for z in wave_amplitudes(C, S))
+        surf = surfaces[i]
+        A_f, A_b = complex(surf.get(spec.k, 0j)), complex(surf.get(-spec.k, 0j))
         peak = abs(A_f) + abs(A_b)
-        cont = {int(m): complex(a * peak * np.exp(1j * rng.uniform(0, 2 * math.pi)))
-                for m, a in spec.contamination.items()}
+        cont = {m: complex(c) for m, c in surf.items() if abs(m) != spec.k}
+        cont.update({int(m): complex(a * peak * np.exp(1j * rng.uniform(0, 2 * math.pi)))
+                     for m, a in spec.contamination.items()})
         W = A_f * np.exp(-1j * spec.k * theta) + A_b * np.exp(1j * spec.k * theta)
         for m, c in cont.items():
             W = W + c * np.exp(-1j * m * theta)

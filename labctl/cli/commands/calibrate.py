@@ -101,6 +101,17 @@ def _print_resonance(fit, files: list[Path]) -> None:
         err.print(f"figure: {f}")
 
 
+HOLD_AT_OPTION = typer.Option(None, "--hold-at", help="Hold the calibrated path at this u "
+                              "(+1 or -1) for a vibrometer scan, recording sensor captures, "
+                              "until Ctrl-C (exit 0).", show_default=False)
+HOLD_S_OPTION = typer.Option(None, "--hold-s", help="With --hold-at: end the hold after this "
+                             "bench time, s (default: at Ctrl-C).", show_default=False)
+REFINE_WITH_OPTION = typer.Option(None, "--refine-with", help="Refine the calibration from "
+                                  "vibrometer scans (UFF or CSV) at u = +1 and u = -1: "
+                                  "repeat the option or separate files by commas.",
+                                  show_default=False)
+
+
 def calibrate_command(
     bench_file: Path | None = BENCH_OPTION,
     drive: float = typer.Option(0.5, "--drive", help="Drive amplitude per actuator at the "
@@ -124,18 +135,27 @@ def calibrate_command(
     check_amplitude: float = typer.Option(10.0, "--check-amplitude", help="With --check: "
                                           "largest change of the wave amplitude since the "
                                           "calibration, %."),
+    hold_at: float | None = HOLD_AT_OPTION,
+    hold_s: float | None = HOLD_S_OPTION,
+    refine_with: list[str] | None = REFINE_WITH_OPTION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Online TWR = 0 search: the travelling-wave points, the Eq. 28 line, the remap of u."""
     from labctl.cli import plots
+    from labctl.cli.commands import calrefine
     from labctl.cli.commands.common import bench_run
     from labctl.cli.console import emit_json
     from labctl.core.config import resolve_bench
 
     if check:
         return _check(bench_file, calibration, out, json_out, check_twr, check_amplitude)
+    if hold_at is not None:
+        return calrefine.hold(bench_file, out, hold_at, hold_s, calibration, json_out)
+    if refine_with:
+        return calrefine.refine(bench_file, out, calrefine.scan_files(refine_with),
+                                calibration, json_out)
     from labctl.core.config import check_options
 
     fmt = plots.check_format(figure_format)

@@ -333,6 +333,10 @@ SYNTH_CENTRE = typer.Option("0,0", "--centre", help="Ring centre X,Y in scan coo
                             "(m).")
 SYNTH_SPLIT = typer.Option(False, "--split", help="One file per setting "
                            "(<stem>-<i><ext>) instead of one holding all.")
+SYNTH_CALIBRATED = typer.Option(False, "--calibrated", help="Scan the emulator's true "
+                                "surface driven along the bench's current calibration (the "
+                                "bench state under --out) at each --u, instead of the wave "
+                                "model on --line (emulated benches only).")
 SYNTH_NODE_DATASET = typer.Option(15, "--node-dataset", help="UFF node dataset: 15 or "
                                   "2411.")
 
@@ -360,12 +364,15 @@ def synth_command(
     split: bool = SYNTH_SPLIT,
     node_dataset: int = SYNTH_NODE_DATASET,
     seed: int = typer.Option(0, "--seed", help="Random seed."),
+    calibrated: bool = SYNTH_CALIBRATED,
     bench: Path | None = BENCH_OPTION,
+    out: Path = OUT_OPTION,
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Write a synthetic scan of the modelled ring with planted truth (UFF 58 or CSV)."""
     import math
 
+    from labctl.cli.calscan import calibrated_scan
     from labctl.cli.console import emit_json
     from labctl.core.config import resolve_bench
     from labctl.core.errors import InputError
@@ -373,10 +380,8 @@ def synth_command(
     from sim.scan_synth import SynthSpec, synth_summary, synthesize, write_scan
 
     loaded = resolve_bench(bench)
-    st = loaded.config.stator
-    g, lag = _actuators(loaded, gains, phase_lags_deg)
+    st, (g, lag) = loaded.config.stator, _actuators(loaded, gains, phase_lags_deg)
     ph = _phases(phases) if phases else None
-    cont = _contamination(contamination) if contamination else {}
     if node_dataset not in (15, 2411):
         raise InputError(f"--node-dataset {node_dataset}: use 15 or 2411")
     c = parse_floats(centre, "--centre", 2)
@@ -386,9 +391,10 @@ def synth_command(
         phase_lags=tuple(math.radians(v) for v in lag), amplitude_m=amplitude,
         radii=tuple(parse_floats(radii, "--radii")), points_per_ring=points, dropped=dropped,
         arc=math.radians(arc_deg), centre=(c[0], c[1]), theta0=math.radians(theta0_deg),
-        noise=noise, contamination=cont, kind=kind, quantity=quantity,
+        noise=noise, contamination=_contamination(contamination) if contamination else {},
+        kind=kind, quantity=quantity,
         freq_hz=float(st["nominal_freq_Hz"]) if freq is None else freq, seed=seed)
-    scan = synthesize(spec)
+    scan = calibrated_scan(loaded, out, list(spec.u), spec) if calibrated else synthesize(spec)
     written = write_scan(scan, output, split=split, node_dataset=node_dataset)
     summ = synth_summary(scan, written, g, lag)
     if json_out:
