@@ -400,7 +400,8 @@ def synth_command(
     if json_out:
         emit_json(summ)
     else:
-        _print_synth(summ, model_text(spec.line, g, list(spec.phase_lags)))
+        _print_synth(summ, "the emulator's true surface on the bench's calibration" if
+                     calibrated else model_text(spec.line, g, list(spec.phase_lags)))
 
 
 def _print_synth(summ: dict, model: str) -> None:
