@@ -89,8 +89,12 @@ def read_scans(files: list[Path], loaded: Any) -> list[Any]:
     geom = Geometry(centre=(float(c[0]), float(c[1])),
                     theta0=math.radians(float(st.get("scan_theta0_deg", 0.0))),
                     r_in=float(st["r_in_m"]), r_out=float(st["r_out_m"]))
-    res = process_paths(files, k=k, geometry=geom, u=None,
-                        freq_hz=None, nominal_hz=float(cfg.stator["nominal_freq_Hz"]))
+    opts = {"k": k, "geometry": geom, "freq_hz": None,
+            "nominal_hz": float(cfg.stator["nominal_freq_Hz"])}
+    res = process_paths(files, u=None, **opts)
+    if len(res.settings) == 2 and all(st.u is None for st in res.settings):
+        # two unlabelled settings (a plain PSV export): the order is u = +1, then -1
+        res = process_paths(files, u=[1.0, -1.0], **opts)
     return [scan_waves(st, k) for st in res.settings]
 
 
