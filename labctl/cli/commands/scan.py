@@ -400,16 +400,16 @@ def synth_command(
     if json_out:
         emit_json(summ)
     else:
-        _print_synth(summ, "the emulator's true surface on the bench's calibration" if
-                     calibrated else model_text(spec.line, g, list(spec.phase_lags)))
+        _print_synth(summ, None if calibrated else model_text(spec.line, g, list(spec.phase_lags)))
 
 
-def _print_synth(summ: dict, model: str) -> None:
+def _print_synth(summ: dict, model: str | None) -> None:
     from labctl.cli.console import err
 
     for p in summ["files"]:
         err.print(f"wrote {p}")
-    err.print(f"planted model: {model}")
+    err.print(f"planted model: {model}" if model else "planted: the emulator's true surface "
+              "along the bench's calibration")
     for t in summ["truth"]:
         err.print(f"  u = {t['u']}: TWR {t['twr']:.4f}, SWR^-1 {t['swr_inv']:+.4f}, "
                   f"direction {t['direction']:+d}")
