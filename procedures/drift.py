@@ -79,12 +79,18 @@ def compare(rows: dict[str, dict[str, float]], cal: dict[str, Any], twr_tol: flo
         if then_rms.get(end):
             d["amplitude_change_pct"] = 100 * (r["rms_m"] / then_rms[end] - 1)
         drift[end] = d
-    worst = max(r["twr"] for r in rows.values())
+    # a vibrometer-refined calibration drives the true waves clean, so the sensors (whose
+    # gain and k-1 errors the scans corrected for) read a TWR of their own there: the
+    # tolerance is on top of what they read when it was made
+    seen = cal.get("sensor_twr_at") or {}
     amp = [abs(d["amplitude_change_pct"]) for d in drift.values()
            if "amplitude_change_pct" in d]
     missed = []
-    if not worst <= twr_tol:
-        missed.append(f"TWR {worst:.4f} at the travelling-wave ends exceeds {twr_tol}")
+    for end, r in rows.items():
+        ref = float(seen.get(end) or 0.0)
+        if not r["twr"] <= ref + twr_tol:
+            was = f" (the sensors read {ref:.4f} at this refined calibration)" if ref else ""
+            missed.append(f"TWR {r['twr']:.4f} at u = {end} exceeds {ref + twr_tol:.4f}{was}")
     if amp and not max(amp) <= amp_tol:
         missed.append(f"the wave amplitude changed by {max(amp):.1f}% since the "
                       f"calibration (tolerance {amp_tol:g}%)")

@@ -251,3 +251,22 @@ def test_ctrl_c_during_calibration_keeps_the_points_and_stores_nothing(tmp_path:
     assert rec.points("captures") >= points  # every completed capture is on disk
     loaded = parse_bench(IDEAL_RING, "b")
     assert BenchState(out, loaded.emulator.bench_id).get("calibration") is None
+
+
+def test_check_of_a_refined_calibration_judges_the_sensors_against_their_own_reading() -> None:
+    """After a vibrometer refinement the sensors read the TWR their errors make (0.04 on a
+    4 %/4 % bench while the truth is ~0.001): --check adds its tolerance to that reading,
+    and judges an unrefined calibration against the tolerance alone."""
+    from procedures.drift import compare
+
+    rows = {"-1": {"twr": 0.045, "swr_inv": 0.9, "rms_m": 1e-6},
+            "1": {"twr": 0.046, "swr_inv": -0.9, "rms_m": 1e-6}}
+    refined = {"twr_at": {"-1": 0.001, "1": 0.001}, "sensor_twr_at": {"-1": 0.040, "1": 0.041}}
+    assert not compare(rows, refined, 0.03, 10.0).drifted
+    plain = {"twr_at": {"-1": 0.001, "1": 0.001}}
+    res = compare(rows, plain, 0.03, 10.0)
+    assert res.drifted and "u = -1 exceeds 0.0300" in res.missed[0]
+    rows["1"]["twr"] = 0.075
+    res = compare(rows, refined, 0.03, 10.0)
+    assert res.drifted and len(res.missed) == 1
+    assert "0.0710 (the sensors read 0.0410" in res.missed[0]

@@ -208,6 +208,15 @@ def test_the_cli_workflow_hold_scan_refine(tmp_path: Path) -> None:
             assert truth <= 0.005 and summ["twr_scanned_before"][end] > 0.01
             assert abs(truth - est) <= 0.001 or truth / 1.5 <= est <= 1.5 * truth
             assert truth <= summ["twr_bound_at"][end]
+    # the report shows the refined calibration with its bound as the uncertainty statement
+    r = run_labctl("report", str(out), "--json")
+    assert r.returncode == 0, r.stderr
+    section = next(x for x in json.loads(r.stdout)["runs"]
+                   if x["procedure"] == "calibrate-refine")
+    twr = {n["key"]: n["uncertainty"] for n in section["numbers"]
+           if n["key"].startswith("twr_at.")}
+    assert set(twr) == {"twr_at.-1", "twr_at.1"}, section["numbers"]
+    assert all(v.startswith("true value <= ") and "99% bound" in v for v in twr.values())
     # the hold: ended by --hold-s ...
     r = run_labctl("calibrate", *common, "--hold-at", "1", "--hold-s", "1", "--json")
     assert r.returncode == 0, r.stderr

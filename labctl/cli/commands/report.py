@@ -16,7 +16,8 @@ from labctl.cli.commands.common import JSON_OPTION
 from labctl.cli.commands.guard import guarded
 
 #: the order of a bench session (unknown procedures follow, by start time)
-SESSION_ORDER = ("resonance", "calibrate", "sweep", "tf", "tune", "step-test", "move")
+SESSION_ORDER = ("resonance", "calibrate", "calibrate-hold", "calibrate-refine", "sweep", "tf",
+                 "tune", "step-test", "move")
 #: the numbers shown per procedure (dotted paths into the results), beyond the key results
 DETAILS = {
     "resonance": ("operating_hz",),
@@ -86,7 +87,7 @@ EXACT = {"tune": ("crossover_hz", "kp", "ki", "kd"), "sweep": ("points",),
 #: numbers that describe a fit, not a measured quantity: they have no uncertainty
 STATISTICS = {"tf": ("fit.rms_mag_db", "fit.rms_phase_deg", "fit.chi2_red")}
 #: a result whose uncertainty statement is a one-sided bound of the truth stored beside it
-BOUNDS = {"twr_at": ("twr_bound_at", "bound.confidence")}
+BOUNDS = {"twr_at": ("twr_bound_at", ("bound.confidence", "confidence"))}
 
 
 def label(key: str) -> str:
@@ -268,11 +269,11 @@ def bound_of(results: dict, key: str) -> tuple[float, float | None] | None:
     parent, _, last = key.rpartition(".")
     if parent not in BOUNDS:
         return None
-    where, conf = BOUNDS[parent]
+    where, confs = BOUNDS[parent]
     b = _lookup(results, f"{where}.{last}")
     if not isinstance(b, (int, float)) or isinstance(b, bool):
         return None
-    c = _lookup(results, conf)
+    c = next((v for v in (_lookup(results, x) for x in confs) if v is not None), None)
     return float(b), (float(c) if isinstance(c, (int, float)) else None)
 
 
@@ -303,7 +304,7 @@ def uncertainty_text(n: dict) -> str:
 def run_section(rec) -> dict:
     """What the page shows of one run: title, table rows, figures (PNG paths)."""
     numbers = _number_rows(rec)
-    if rec.procedure == "calibrate":
+    if rec.procedure in ("calibrate", "calibrate-refine"):
         # the estimate and the bound of the truth side by side (a text row: the bound is
         # the uncertainty statement, not a +- of the estimate)
         numbers += [{"key": "twr_bound_at", "label": label, "value": value, "sigma": None,
