@@ -65,6 +65,9 @@ from procedures.influence import (
 from procedures.twrbound import Tolerances, TwrBound, contamination_coupling, twr_bound
 
 if TYPE_CHECKING:  # pragma: no cover
+    from procedures.gap import GapEstimate, GapModel, GapTolerances
+
+if TYPE_CHECKING:  # pragma: no cover
     from numpy.typing import ArrayLike
 
     from drivers import Bench
@@ -105,6 +108,9 @@ class CalibrateParams:
     #: the working doublet ((f1 Hz, Q1), (f2 Hz, Q2)) from ``labctl resonance``: the k-1
     #: term of the bound needs it (None: no bound unless contamination_tolerance is 0)
     doublet: tuple[tuple[float, float], tuple[float, float]] | None = None
+    #: ``--gap-um``: level the path's RMS wave amplitude so that, by the film model, the
+    #: rotor floats at this gap, m (None: level to the travelling-wave ends' mean)
+    gap_m: float | None = None
 
     def tolerances(self) -> Tolerances:
         return Tolerances(self.gain_tolerance, self.contamination_tolerance, self.confidence)
@@ -127,6 +133,11 @@ class CalibrateParams:
             raise InputError(f"confidence {self.confidence!r} must be in (0, 1)")
         if not self.target_twr_bound > 0:
             raise InputError(f"--target-bound {self.target_twr_bound!r} must be > 0")
+        if self.gap_m is not None and not self.level_amplitude:
+            raise InputError("--gap-um sets the level of the path's amplitude: it cannot be "
+                             "combined with --no-level", hint="drop --no-level")
+        if self.gap_m is not None and not (math.isfinite(self.gap_m) and self.gap_m > 0):
+            raise InputError(f"--gap-um {self.gap_m * 1e6:g}: a gap must be > 0 um")
 
 
 @dataclass
@@ -150,6 +161,10 @@ class CalibrationResult:
     #: bounds of the true TWR at every verified u (None: no bound, see ``no_bound``)
     bounds: list[TwrBound] | None = None
     no_bound: str = ""
+    #: the RMS wave amplitude the path was levelled to (the drive level), m
+    level_rms_m: float = math.nan
+    #: the levitation gap along the verified path (None: no film model was given)
+    gap: GapEstimate | None = None
 
     def twr_at(self) -> dict[str, float]:
         u, t = self.after["u"], self.after["twr"]
@@ -270,9 +285,14 @@ def _check_channels(infl: Influence, ratio: float) -> None:
 
 
 def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
-              progress: Callable[[str], None] | None = None) -> CalibrationResult:
+              progress: Callable[[str], None] | None = None, *,
+              gap_model: GapModel | None = None,
+              gap_tolerances: GapTolerances | None = None) -> CalibrationResult:
     """Run the calibration on ``bench``, recording into ``run`` (a
     :class:`labctl.core.store.writer.Run`).
+
+    With ``gap_model`` (:mod:`procedures.gap`) the levitation gap along the verified path is
+    estimated (at ``gap_tolerances``), and ``params.gap_m`` sets the path's level.
 
     Raises
     ------
@@ -361,9 +381,20 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
     u = np.linspace(-1.0, 1.0, params.path_points)
     vgrid = np.linspace(-1.0, 1.0, 2001)
     v_of_u = remap(line_swr(infl, cline, vgrid), vgrid, u, params.k)
+    target = None
+    if params.gap_m is not None:
+        if gap_model is None:
+            raise InputError("--gap-um needs the film model (no lift model was given)")
+        from procedures.gap import target_rms
+        target = target_rms(gap_model, params.gap_m)
     amps, rms_change = _levelled_amplitudes(infl, cline, v_of_u, bench.limits.max_amplitude,
-                                            params.level_amplitude)
+                                            params.level_amplitude, target)
     _, phases = cline.drive(v_of_u)
+    level = _path_level(infl, amps, phases, params.level_amplitude)
+    if target is not None and gap_model is not None and level < target * (1 - 1e-6):
+        from procedures.gap import unreachable
+        raise unreachable(params.gap_m or 0.0, target, level, gap_model,
+                          bench.limits.max_amplitude)
     path = ControlPath(-1.0, 1.0, amps, phases, source=str(run.path))
     measurements = rec.total("identify", "refine+", "refine-", "line")
 
@@ -395,6 +426,15 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
         else math.nan)
     fallback = (infl.sigma, 4 * (infl.captures - 3))  # the fit's residual, if no scatter
     result.bounds, result.no_bound = verified_bounds(after, params, fallback)
+    result.level_rms_m = level
+    if gap_model is not None:
+        from procedures.gap import GapTolerances, estimate_gaps
+        sig = np.where(np.isfinite(after["sigma"]) & (after["dof"] > 0), after["sigma"],
+                       fallback[0])
+        dof = np.where(np.isfinite(after["sigma"]) & (after["dof"] > 0), after["dof"],
+                       fallback[1])
+        result.gap = estimate_gaps(gap_model, after["u"], after["A_f"], after["A_b"], sig,
+                                   dof, gap_tolerances or GapTolerances(k=params.k))
     return result
 
 
@@ -426,17 +466,27 @@ def verified_bounds(sweep: dict[str, np.ndarray], params: CalibrateParams,
             for a, b, s, d in zip(sweep["A_f"], sweep["A_b"], sig, dof, strict=True)], ""
 
 
+def _path_level(infl: Influence, amps: np.ndarray, phases: np.ndarray, level: bool) -> float:
+    """The drive level of a path: the RMS wave amplitude the fitted influence predicts
+    everywhere along it (m: its smallest value when levelled, else its mean)."""
+    d = drive_vector(amps, phases)
+    rms = np.sqrt(np.abs(d @ infl.bf) ** 2 + np.abs(d @ infl.bb) ** 2)
+    return float(np.min(rms) if level else np.mean(rms))
+
+
 def _levelled_amplitudes(infl: Influence, cline: ControlLine, v: np.ndarray, a_max: float,
-                         level: bool) -> tuple[np.ndarray, float]:
+                         level: bool, target: float | None = None
+                         ) -> tuple[np.ndarray, float]:
     """The path's drive amplitudes at ``v`` (linear between the two ends), scaled so the RMS
-    amplitude stays at its mean value at the two ends when ``level`` and the limits allow;
-    returns the amplitudes and the remaining RMS change (%, (max - min)/max) along the path."""
+    amplitude stays at ``target`` (m; default its mean value at the two ends) when ``level``
+    and the limits allow; returns the amplitudes and the remaining RMS change (%, (max -
+    min)/max) along the path."""
     amps, _ = cline.drive(v)
     af, ab = cline.waves(infl, v)
     rms = np.sqrt(np.abs(af) ** 2 + np.abs(ab) ** 2)
     scale = np.ones_like(v)
     if level:
-        ends = 0.5 * (rms[0] + rms[-1])
+        ends = 0.5 * (rms[0] + rms[-1]) if target is None else target
         scale = np.minimum(ends / rms, a_max / np.max(amps, axis=1))
     final = rms * scale
     return amps * scale[:, None], float(100 * (final.max() - final.min()) / final.max())
@@ -504,6 +554,12 @@ def stored_entry(result: CalibrationResult, params: CalibrateParams) -> dict[str
     ``labctl calibrate --check`` compares against (TWR and RMS amplitude, m, at u = +-1)."""
     after = result.after
     ends = {"-1": float(after["rms"][0]), "1": float(after["rms"][-1])}
+    from procedures.gap import level_entry, stored_waves
+
+    gap_at = result.gap.gap_at() if result.gap is not None else None
     return {**result.calibration_entry(), "freq_hz": params.freq_hz,
             "settle_s": params.settle_s, "twr_at": result.twr_at(), "rms_at_m": ends,
-            "twr_bound_at": result.twr_bound_at()}
+            "twr_bound_at": result.twr_bound_at(),
+            "level": level_entry(result.level_rms_m, params.gap_m, gap_at),
+            "waves": stored_waves(after["u"], after["A_f"], after["A_b"], after["sigma"],
+                                  after["dof"])}
