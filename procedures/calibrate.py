@@ -428,13 +428,9 @@ def calibrate(bench: Bench, run: RunSink, params: CalibrateParams,
     result.bounds, result.no_bound = verified_bounds(after, params, fallback)
     result.level_rms_m = level
     if gap_model is not None:
-        from procedures.gap import GapTolerances, estimate_gaps
-        sig = np.where(np.isfinite(after["sigma"]) & (after["dof"] > 0), after["sigma"],
-                       fallback[0])
-        dof = np.where(np.isfinite(after["sigma"]) & (after["dof"] > 0), after["dof"],
-                       fallback[1])
-        result.gap = estimate_gaps(gap_model, after["u"], after["A_f"], after["A_b"], sig,
-                                   dof, gap_tolerances or GapTolerances(k=params.k))
+        from procedures.gap import GapTolerances, sweep_gaps
+        result.gap = sweep_gaps(gap_model, after, fallback,
+                                gap_tolerances or GapTolerances(k=params.k))
     return result
 
 

@@ -21,7 +21,7 @@ part of the weight, a tilted rotor).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -134,7 +134,7 @@ class GapEstimate:
 
     def dominant(self) -> str:
         """The source that contributes most to the range (over all points)."""
-        worst = {name: float(np.nanmax(t)) if np.any(np.isfinite(t)) else 0.0
+        worst = {name: float(np.max(t)) if np.all(np.isfinite(t)) else 0.0
                  for name, t in self.terms.items()}
         return max(worst, key=lambda n: worst[n])
 
@@ -216,7 +216,8 @@ def amplitude_errors(af_m: Any, ab_m: Any, sigma_m: Any, dof: Any, tol: GapToler
     common = _normal_quantile(0.2 * alpha) * tol.gain / math.sqrt(3.0)
     beta = math.sqrt(tail_radius2(0.2 * alpha, 0) * gain_variance(tol.gain, tol.k))
     gains = common + beta * mix
-    cont = np.nan_to_num(tol.contamination_common + tol.contamination_mix * mix, nan=0.0)
+    # NaN: not known (no resonance): left out of the range, and said so
+    cont = tol.contamination_common + tol.contamination_mix * mix
     noise = np.array([math.sqrt(tail_radius2(0.4 * alpha, int(d))) * s / r
                       if math.isfinite(s) and r > 0 else 0.0
                       for s, d, r in zip(np.broadcast_to(sig, af.shape), dofs, rms,
@@ -251,8 +252,7 @@ def estimate_gaps(model: GapModel, u: Any, af_m: Any, ab_m: Any, sigma_m: Any, d
     ab = np.atleast_1d(np.asarray(ab_m, complex))
     gap, status = solve_gaps(model, af, ab)
     terms = amplitude_errors(af, ab, sigma_m, dof, tol)
-    err = sum(terms.values())
-    err = np.asarray(err, float)
+    err = np.asarray(sum(np.nan_to_num(t, nan=0.0) for t in terms.values()), float)
     low, _ = solve_gaps(model, af * (1 - err), ab * (1 - err))
     high, _ = solve_gaps(model, af * (1 + err), ab * (1 + err))
     bad = ~np.isfinite(gap)
@@ -260,6 +260,16 @@ def estimate_gaps(model: GapModel, u: Any, af_m: Any, ab_m: Any, sigma_m: Any, d
     high[bad] = math.nan
     return GapEstimate(np.atleast_1d(np.asarray(u, float)), gap, low, high, err, terms,
                        status)
+
+
+def sweep_gaps(model: GapModel, sweep: Mapping[str, np.ndarray], fallback: tuple[float, int],
+               tol: GapTolerances) -> GapEstimate:
+    """:func:`estimate_gaps` for a verification sweep (``u``, ``A_f``, ``A_b``, ``sigma``,
+    ``dof``); a capture without its own noise estimate takes ``fallback`` (noise m, dof)."""
+    own = np.isfinite(sweep["sigma"]) & (np.asarray(sweep["dof"]) > 0)
+    sig = np.where(own, sweep["sigma"], fallback[0])
+    dof = np.where(own, sweep["dof"], fallback[1])
+    return estimate_gaps(model, sweep["u"], sweep["A_f"], sweep["A_b"], sig, dof, tol)
 
 
 def target_rms(model: GapModel, gap_m: float, *, mix: float = 0.0) -> float:
@@ -382,8 +392,7 @@ def format_gap(g: float | None, lo: float | None = None, hi: float | None = None
     return f"{g * 1e6:.1f} um ({lo * 1e6:.1f}..{hi * 1e6:.1f})"
 
 
-def stored_waves(u: Sequence[float], af: Sequence[complex], ab: Sequence[complex],
-                 sigma: Sequence[float], dof: Sequence[int]) -> dict[str, list[Any]]:
+def stored_waves(u: Any, af: Any, ab: Any, sigma: Any, dof: Any) -> dict[str, list[Any]]:
     """The verified waves a calibration keeps for its gap (``bench info`` recomputes it)."""
     return {"u": [float(x) for x in u], "af_m": [float(abs(x)) for x in af],
             "ab_m": [float(abs(x)) for x in ab],
@@ -399,3 +408,25 @@ def gaps_from_entry(model: GapModel, cal: Mapping[str, Any], tol: GapTolerances
         return None
     sig = [math.nan if s is None else s for s in w["sigma_m"]]
     return estimate_gaps(model, w["u"], w["af_m"], w["ab_m"], sig, w["dof"], tol)
+
+
+def summary(est: GapEstimate | None, level_rms_m: float, gap_request_m: float | None,
+            model: GapModel | None, note: str = "") -> dict[str, Any]:
+    """The JSON of a calibration's gap: ``gap_at`` (the form of ``twr_at``, m), the range of
+    the truth at each end, the gap along the verified u, the level, and why none if none."""
+    out: dict[str, Any] = {"level_rms_m": level_rms_m if math.isfinite(level_rms_m) else None,
+                           "gap_request_m": gap_request_m,
+                           "film_table": model.source if model is not None else None,
+                           "rotor_mass_kg": model.mass_kg if model is not None else None}
+    if est is None:
+        return {**out, "gap_at": None, "gap_range_at": None, "gap_along": None,
+                "gap_note": note or "no film model"}
+    ends = est.at_ends()
+    return {**out, "gap_at": est.gap_at(),
+            "gap_range_at": {k: None if v["low_m"] is None else [v["low_m"], v["high_m"]]
+                             for k, v in ends.items()},
+            "gap_along": [None if not math.isfinite(g) else float(g) for g in est.gap_m],
+            "gap_u": est.u.tolist(), "gap_status": est.status,
+            "gap_terms": {n: float(np.max(t)) if np.all(np.isfinite(t)) else None
+                          for n, t in est.terms.items()},
+            "gap_dominant": est.dominant(), "gap_note": note or None}

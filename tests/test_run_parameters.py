@@ -52,9 +52,11 @@ def test_every_option_of_every_command_gets_si_units_or_none() -> None:
             units = entry["units"]
             if units is not None:
                 check_units(units, f"{cli_name} {name}")   # raises on deg, %, um, ...
-        names = {n.removesuffix("_rad").removesuffix("_fraction") for n in stored}
+        names = {n.removesuffix("_rad").removesuffix("_fraction").removesuffix("_m")
+                 for n in stored}
         for name in options:
-            assert name in stored or name.removesuffix("_deg").removesuffix("_pct") in names
+            assert name in stored or name.removesuffix("_deg").removesuffix("_pct") \
+                .removesuffix("_um") in names
 
 
 def test_degrees_and_percent_are_stored_in_si() -> None:

@@ -80,3 +80,42 @@ def tolerances(loaded: Any, freq_hz: float, doublet: Any):  # -> procedures.gap.
                          contamination_common=common if known else math.nan,
                          contamination_mix=mix if known else math.nan,
                          confidence=0.99, k=int(st["k"]))
+
+
+def table_or_note(loaded: Any, path: Path | None, gap_um: float | None) -> tuple[Any, str]:
+    """The film table for a command that shows the gap, or None and why (a note); refused
+    (InputError) when the gap is asked for (``gap_um``) and there is no table for it."""
+    from labctl.core.errors import InputError
+
+    if gap_um is not None and not (math.isfinite(gap_um) and gap_um > 0):
+        raise InputError(f"--gap-um {gap_um:g}: a gap must be > 0 um")
+    try:
+        return film_table(dict(loaded.config.stator), path), ""
+    except InputError as exc:
+        if gap_um is not None or path is not None:
+            raise
+        return None, f"{exc.message} ({exc.hint})"
+
+
+def print_gap(summ: dict[str, Any], err: Any) -> None:
+    """The gap lines of ``calibrate`` and ``bench info`` (stderr)."""
+    from procedures.gap import format_gap
+
+    at, rng = summ.get("gap_at"), summ.get("gap_range_at") or {}
+    if not at:
+        err.print(f"levitation gap: unknown ({summ.get('gap_note')})")
+        return
+    parts = [f"u = {k}: {format_gap(at[k], *(rng.get(k) or (None, None)))}"
+             for k in ("-1", "0", "1")]
+    err.print(f"levitation gap (film model, rotor {summ['rotor_mass_kg']:g} kg; 99 % range "
+              f"of the truth): {', '.join(parts)}")
+    terms = summ.get("gap_terms") or {}
+    if terms:
+        err.print("  amplitude error behind the range: " + ", ".join(
+            f"{n} {v * 100:.1f} %" if v is not None else f"{n} not known (no resonance: "
+            "run `labctl resonance`), left out" for n, v in terms.items())
+            + f" ({summ.get('gap_dominant')} dominates)")
+    lvl, req = summ.get("level_rms_m"), summ.get("gap_request_m")
+    if lvl is not None:
+        err.print(f"  drive level: RMS wave amplitude {lvl * 1e6:.3f} um along the path"
+                  + (f" (levelled for --gap-um {req * 1e6:g})" if req else ""))

@@ -15,6 +15,12 @@ from labctl.cli.commands.common import (
 )
 from labctl.cli.commands.guard import guarded
 
+GAP_UM_OPTION = typer.Option(None, "--gap-um", help="Level the path's RMS drive so that, by "
+                             "the film model, the rotor floats at this gap, um.")
+FILM_TABLE_OPTION = typer.Option(None, "--film-table", help="Lift/torque table of this "
+                                 "stator (`labctl sim table -o FILE`; default: the shipped "
+                                 "one, for the default stator only).")
+
 
 def resonance_command(
     bench_file: Path | None = BENCH_OPTION,
@@ -124,6 +130,8 @@ def calibrate_command(
     check_amplitude: float = typer.Option(10.0, "--check-amplitude", help="With --check: "
                                           "largest change of the wave amplitude since the "
                                           "calibration, %."),
+    gap_um: float | None = GAP_UM_OPTION,
+    film_table: Path | None = FILM_TABLE_OPTION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
@@ -136,14 +144,17 @@ def calibrate_command(
 
     if check:
         return _check(bench_file, calibration, out, json_out, check_twr, check_amplitude)
+    from labctl.cli.gapmodel import table_or_note
     from labctl.core.config import check_options
 
     fmt = plots.check_format(figure_format)
     check_options({"--freq": freq_hz})
-    with bench_run(resolve_bench(bench_file), out, "calibrate", {}) as s:
+    loaded = resolve_bench(bench_file)
+    table = table_or_note(loaded, film_table, gap_um)   # refused before the bench opens
+    with bench_run(loaded, out, "calibrate", {}) as s:
         params = _calibrate_params(s, resonance, freq_hz, drive, verify_points, level,
-                                   target_bound)
-        result, summ = _calibrate(s, fmt, params, json_out)
+                                   target_bound, gap_um)
+        result, summ = _calibrate(s, fmt, params, json_out, table)
     if json_out:
         emit_json(summ)
     else:
@@ -151,8 +162,8 @@ def calibrate_command(
 
 
 def _calibrate_params(s, resonance: Path | None, freq_hz: float | None, drive: float,
-                      verify_points: int, level: bool, target_bound: float
-                      ):  # -> CalibrateParams
+                      verify_points: int, level: bool, target_bound: float,
+                      gap_um: float | None = None):  # -> CalibrateParams
     """The search's parameters at the resonance's operating frequency (else the nominal)."""
     from labctl.cli.console import err
     from procedures.calibrate import CalibrateParams
@@ -173,15 +184,17 @@ def _calibrate_params(s, resonance: Path | None, freq_hz: float | None, drive: f
                              verify_points=verify_points, level_amplitude=level,
                              gain_tolerance=s.loaded.config.sensors["gain_tolerance"],
                              contamination_tolerance=st["contamination_tolerance"],
-                             target_twr_bound=target_bound, doublet=doublet)
+                             target_twr_bound=target_bound, doublet=doublet,
+                             gap_m=None if gap_um is None else gap_um * 1e-6)
     params.validate(s.bench.limits.max_amplitude)
     s.run.add_params(params.__dict__)   # the resolved frequency and settle time
     s.run.set_results({"params": params.__dict__})
     return params
 
 
-def _calibrate(s, fmt: str, params, json_out: bool):
+def _calibrate(s, fmt: str, params, json_out: bool, table=(None, "")):
     """Search, write, judge; the calibration stored if it meets its targets."""
+    from labctl.cli import gapmodel
     from labctl.cli.console import emit_json
     from labctl.core.errors import CriterionNotMet
     from procedures.calibrate import (
@@ -191,11 +204,17 @@ def _calibrate(s, fmt: str, params, json_out: bool):
         stored_entry,
         summary,
     )
+    from procedures.gap import summary as gap_summary
 
+    gm = None if table[0] is None else gapmodel.gap_model(
+        table[0], s.loaded.config.rotor["mass_kg"], params.freq_hz)
     bar, step = progress_bar(10 + 2 * params.verify_points, "calibrate")
     with bar:
-        result = calibrate(s.bench, s.run, params, progress=step)
-    summ = summary(result, params)
+        result = calibrate(s.bench, s.run, params, progress=step, gap_model=gm,
+                           gap_tolerances=gapmodel.tolerances(s.loaded, params.freq_hz,
+                                                              params.doublet))
+    summ = {**summary(result, params), **gap_summary(result.gap, result.level_rms_m,
+                                                      params.gap_m, gm, table[1])}
     files = _write_calibration(s, fmt, result)
     missed, over = check_targets(result, params), check_bound(result, params)
     summ.update({"run_file": str(s.run.path), "figures": [str(f) for f in files],
@@ -231,7 +250,11 @@ def _write_calibration(s, fmt: str, result) -> list[Path]:
                               ("swr_inv_after", result.after["swr_inv"], "1"),
                               ("swr_inv_before", result.before["swr_inv"], "1"),
                               ("rms_after", result.after["rms"], "m"),
-                              ("rms_before", result.before["rms"], "m")], default=True)
+                              ("rms_before", result.before["rms"], "m")]
+                       + ([("gap_model", result.gap.gap_m, "m"),
+                           ("gap_low", result.gap.low_m, "m"),
+                           ("gap_high", result.gap.high_m, "m")] if result.gap else []),
+                       default=True)
     s.run.write_nxdata("control_path", signal=("v", result.remap_v, "1"),
                        axes=[("u", result.remap_u, "1")],
                        extra=[("amplitude", result.amplitudes, "1")])
@@ -253,6 +276,7 @@ def _print_calibration(result, summ: dict) -> None:
     import numpy as np
 
     from labctl.cli.console import err
+    from labctl.cli.gapmodel import print_gap
 
     ln = result.line
     err.print(f"travelling-wave points (rad/pi): +1 at ({result.points['+1']['phi2'] / np.pi:.4f},"
@@ -268,6 +292,7 @@ def _print_calibration(result, summ: dict) -> None:
               f"{summ['twr_before_at']['1']:.4f}); max |TWR - ideal| "
               f"{summ['max_twr_error']:.4f}; RMS amplitude within {summ['rms_change_pct']:.1f}%")
     _print_bound(summ)
+    print_gap(summ, err)
     err.print(f"captures: {summ['measurements']} for the calibration, "
               f"{summ['verification_captures']} for verification")
     for f in summ["figures"]:

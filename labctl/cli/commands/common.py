@@ -105,8 +105,9 @@ def _option_value(value: Any) -> Any:
 
 def option_params(options: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """Every option of the command line, resolved (defaults included), as run parameters
-    ``{"name": {"value": ..., "units": ...}}`` in SI units: degrees become radians and
-    percentages fractions, under a name saying so (``step_deg`` -> ``step_rad``)."""
+    ``{"name": {"value": ..., "units": ...}}`` in SI units: degrees become radians,
+    percentages fractions and micrometres metres, under a name saying so (``step_deg`` ->
+    ``step_rad``, ``gap_um`` -> ``gap_m``)."""
     import math
 
     from labctl.core.store.hdf5 import units_from_name
@@ -119,6 +120,13 @@ def option_params(options: dict[str, Any]) -> dict[str, dict[str, Any]]:
                 value = float(value)
             except ValueError:
                 pass
+        if name.endswith("_um") and isinstance(value, (int, float)) \
+                and not isinstance(value, bool):  # micrometres at the CLI, metres on disk
+            out[name[:-3] + "_m"] = {"value": value * 1e-6, "units": "m"}
+            continue
+        if name.endswith("_um"):
+            out[name[:-3] + "_m"] = {"value": value, "units": "m"}
+            continue
         stem = name[:-4] if name.endswith(("_deg", "_pct")) else name
         units = ("deg" if name.endswith("_deg") else "%" if name.endswith("_pct")
                  else OPTION_UNITS.get(name) or units_from_name(name, value))
