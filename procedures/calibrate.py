@@ -557,5 +557,6 @@ def stored_entry(result: CalibrationResult, params: CalibrateParams) -> dict[str
             "settle_s": params.settle_s, "twr_at": result.twr_at(), "rms_at_m": ends,
             "twr_bound_at": result.twr_bound_at(),
             "level": level_entry(result.level_rms_m, params.gap_m, gap_at),
+            "doublet": params.doublet,
             "waves": stored_waves(after["u"], after["A_f"], after["A_b"], after["sigma"],
                                   after["dof"])}

@@ -119,3 +119,27 @@ def print_gap(summ: dict[str, Any], err: Any) -> None:
     if lvl is not None:
         err.print(f"  drive level: RMS wave amplitude {lvl * 1e6:.3f} um along the path"
                   + (f" (levelled for --gap-um {req * 1e6:g})" if req else ""))
+
+
+def stored_gap(loaded: Any, entry: dict[str, Any] | None, path: Path | None) -> dict[str, Any]:
+    """The gap of a stored calibration, from its verified waves (nothing is driven): the
+    summary of :func:`procedures.gap.summary`, with ``gap_note`` saying why when unknown."""
+    from procedures.gap import gaps_from_entry, summary
+
+    level = (entry or {}).get("level") or {}
+    rms, req = level.get("rms_m"), level.get("gap_request_m")
+    rms = math.nan if rms is None else float(rms)
+    if entry is None:
+        return summary(None, rms, req, None, "no calibration")
+    table, note = table_or_note(loaded, path, None)
+    if table is None:
+        return summary(None, rms, req, None, note)
+    st = loaded.config.stator
+    freq = float(entry.get("freq_hz") or st["nominal_freq_Hz"])
+    doublet = entry.get("doublet")
+    model = gap_model(table, loaded.config.rotor["mass_kg"], freq)
+    est = gaps_from_entry(model, entry, tolerances(
+        loaded, freq, tuple(tuple(d) for d in doublet) if doublet else None))
+    return summary(est, rms, req, model, "" if est is not None else
+                   "the calibration stores no verified waves (made by an earlier labctl): "
+                   "re-run `labctl calibrate`")

@@ -7,7 +7,7 @@ from typing import Any
 
 import typer
 
-from labctl.cli.commands.common import BENCH_OPTION, JSON_OPTION, OUT_OPTION
+from labctl.cli.commands.common import BENCH_OPTION, FILM_TABLE_OPTION, JSON_OPTION, OUT_OPTION
 from labctl.cli.commands.guard import guarded
 
 app = typer.Typer(no_args_is_help=True)
@@ -56,6 +56,7 @@ def check(
 def info(
     bench: Path | None = BENCH_OPTION,
     out: Path = OUT_OPTION,
+    film_table: Path | None = FILM_TABLE_OPTION,
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Identify every device of the bench: FPGA (serial number = bench id), protocol,
@@ -63,10 +64,12 @@ def info(
     whether the FPGA holds its control path.
 
     Read-only: it only identifies and reads the devices (nothing is switched, loaded or
-    ramped). A device that does not answer is named with its port (exit code 3).
+    ramped). A device that does not answer is named with its port (exit code 3). The
+    levitation gap is the film model's for the calibration's stored verified waves.
     """
     from labctl.cli.benchctx import open_bench
     from labctl.cli.console import emit_json, err
+    from labctl.cli.gapmodel import stored_gap
     from labctl.core.config import resolve_bench
 
     loaded = resolve_bench(bench)
@@ -75,6 +78,8 @@ def info(
         entry = how["calibration_entry"]
         data["calibration"] = b.describe_calibration(entry) if entry is not None else None
     data["ports"] = how["ports"]
+    data["gap"] = stored_gap(loaded, entry, film_table)
+    data["gap_at"] = data["gap"]["gap_at"]
     if json_out:
         emit_json(data)
         return
@@ -126,6 +131,9 @@ def _print_info(data: dict, err: Any) -> None:
                   f"holds {held_text}")
     else:
         err.print(f"Current calibration: none; the FPGA holds {held_text}")
+    if cal:
+        from labctl.cli.gapmodel import print_gap
+        print_gap(data["gap"], err)
     for note in data["notes"]:
         err.print(f"  note: {note}")
 

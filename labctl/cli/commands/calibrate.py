@@ -9,6 +9,7 @@ import typer
 from labctl.cli.commands.common import (
     BENCH_OPTION,
     FIGURE_FORMAT_OPTION,
+    FILM_TABLE_OPTION,
     JSON_OPTION,
     OUT_OPTION,
     progress_bar,
@@ -17,9 +18,6 @@ from labctl.cli.commands.guard import guarded
 
 GAP_UM_OPTION = typer.Option(None, "--gap-um", help="Level the path's RMS drive so that, by "
                              "the film model, the rotor floats at this gap, um.")
-FILM_TABLE_OPTION = typer.Option(None, "--film-table", help="Lift/torque table of this "
-                                 "stator (`labctl sim table -o FILE`; default: the shipped "
-                                 "one, for the default stator only).")
 
 
 def resonance_command(

@@ -76,6 +76,10 @@ def parse_floats(text: str, option: str, count: int | None = None) -> list[float
 #: SI units of options whose name does not end in its unit (``span_hz``, ``hold_s`` do);
 #: "deg" and "%" values are stored converted (rad, fraction) under ``<name>_rad`` /
 #: ``<name>_fraction`` (see :func:`option_params`).
+FILM_TABLE_OPTION = typer.Option(None, "--film-table", help="Lift/torque table of this "
+                                 "stator for the levitation gap (`labctl sim table -o "
+                                 "FILE`; default: the shipped one, default stator only).")
+
 OPTION_UNITS = {
     "drive": "1", "kp": "1/rad", "ki": "1/(rad s)", "kd": "s/rad", "d_filter": "Hz",
     "rate": "Hz", "af": "m", "ab": "m", "amplitude": "m", "h0": "m", "h_min": "m",
