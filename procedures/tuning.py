@@ -205,6 +205,22 @@ def _plant(bench: Bench, run: RunSink, state: BenchState, plant_run: Any, fricti
     return plant, friction, plant_model(plant, friction, sweep, cpr=bench.fpga.encoder_cpr)
 
 
+def _check_levels(state: BenchState, plant: dict[str, Any], friction: dict[str, Any] | None,
+                  report: Callable[[str], None]) -> dict[str, Any] | None:
+    """Refuse a plant or friction measured at another drive level than the current
+    calibration's (:func:`procedures.gap.check_level`); warn when a level is unknown.
+    Returns the plant's drive level (None: unknown)."""
+    from procedures.gap import check_level
+
+    cal = state.get("calibration")
+    for role, entry, remedy in (("plant", plant, "labctl tf"),
+                                ("friction", friction, "labctl sweep")):
+        warning = check_level(entry, role, cal, remedy)
+        if warning:
+            report(f"warning: {warning}")
+    return plant.get("drive_level")
+
+
 def _choose_measured(bench: Bench, run: RunSink, state: BenchState, d: Design,
                      pm: PlantModel, params: TuneParams, report: Callable[[str], None]
                      ) -> dict[str, StepResult]:
@@ -245,6 +261,7 @@ def tune(bench: Bench, run: RunSink, state: BenchState, params: TuneParams, *,
         Called with a line of text at each stage (plant model, measured candidates).
     """
     plant, friction, pm = _plant(bench, run, state, plant_run, friction_run)
+    level = _check_levels(state, plant, friction, report)
     report(f"plant: K {pm.model.gain:.4g} rad/s^2 per u at u0, small-signal "
            f"{pm.small_signal_gain:.4g}; poles {pm.model.pole_freq_hz:.3f} Hz, "
            f"zeros {pm.model.zero_freq_hz:.3f} Hz; Coulomb friction at u = "
@@ -254,6 +271,7 @@ def tune(bench: Bench, run: RunSink, state: BenchState, params: TuneParams, *,
                 if choose == "measured" else {})
     entry = d.controller_entry()
     entry["chosen_by"] = choose
+    entry["drive_level"] = level      # the drive its plant and friction were measured at
     run.provide("controller", entry, state=state)
     result = TuneResult(params, plant, friction, pm, d, entry, choose, measured=measured)
     # robustness of the stored design, predicted (tests plant the same on emulators)

@@ -143,3 +143,18 @@ def stored_gap(loaded: Any, entry: dict[str, Any] | None, path: Path | None) -> 
     return summary(est, rms, req, model, "" if est is not None else
                    "the calibration stores no verified waves (made by an earlier labctl): "
                    "re-run `labctl calibrate`")
+
+
+def gap_line(results: dict[str, Any]) -> str | None:
+    """One line of text for the gap a run stored: a calibration's ``gap_at`` (with the range
+    of the truth), a sweep's ``gap_range_m``; None when it stored neither."""
+    from procedures.gap import format_gap
+
+    at, rng = results.get("gap_at"), results.get("gap_range_at") or {}
+    if at:
+        return ", ".join(f"u = {k}: {format_gap(at.get(k), *(rng.get(k) or (None, None)))}"
+                         for k in ("-1", "0", "1"))
+    span = results.get("gap_range_m")
+    if span:
+        return f"{span[0] * 1e6:.1f}..{span[1] * 1e6:.1f} um along the swept u"
+    return None

@@ -39,6 +39,12 @@ def _loop_settings(bench, state, run, kp, ki, kd, d_filter, rate) -> tuple[dict,
         loop = {**toml, **given}
         source = f"{', '.join(given)} from the command line, the rest from {source}"
     elif (entry := run.use("controller", state)) is not None:
+        from labctl.cli.console import err
+        from procedures.gap import check_level
+
+        warning = check_level(entry, "controller", state.get("calibration"), "labctl tune")
+        if warning:
+            err.print(f"[yellow]warning[/yellow]: {warning}")
         if float(entry.get("deadzone", 0.0)) > 0 and "rest_band" not in entry:
             raise InputError(f"the bench's controller ({entry.get('source')}) compensates "
                              "friction with the old dead-zone inversion, which hunts at rest",

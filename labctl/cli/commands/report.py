@@ -253,6 +253,9 @@ def run_section(rec) -> dict:
         # the uncertainty statement, not a +- of the estimate)
         numbers += [{"key": "twr_bound_at", "label": label, "value": value, "sigma": None,
                      "units": ""} for label, value in calibrate_rows(rec.results)]
+    if rec.procedure in ("calibrate", "sweep") and (gap := gap_text(rec.results)):
+        numbers.append({"key": "gap_at", "label": "levitation gap (film model)",
+                        "value": gap, "sigma": None, "units": ""})
     rows = [(n["key"], n["value"]) for n in numbers]
     from labctl.core.paths import inside
 
@@ -319,6 +322,14 @@ def mixed_warnings(recs: list) -> list[str]:
                    + "; ".join(f"{', '.join(names)}" for names in confs.values())
                    + " (compare them with `labctl runs show`)")
     return out
+
+
+def gap_text(results: dict) -> str | None:
+    """The levitation gap of a calibration (at u = -1, 0, 1, with the range of the truth)
+    or a sweep (its range along u); None for runs that store none."""
+    from labctl.cli.gapmodel import gap_line
+
+    return gap_line(results)
 
 
 def calibrate_rows(results: dict) -> list[tuple[str, str]]:

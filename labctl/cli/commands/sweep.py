@@ -369,6 +369,10 @@ def _print(summ: dict[str, Any]) -> None:
                   f"c2 = {p['c2_Nms2']:.4g} +- {p['c2_sigma_Nms2']:.2g} N m s^2[/bold]"
                   + (" (stored as the bench's friction)" if summ.get("friction_stored")
                      else ""))
+    span = summ.get("gap_range_m")
+    if span:
+        err.print(f"levitation gap (film model, rotor {summ.get('rotor_mass_kg')} kg): "
+                  f"{span[0] * 1e6:.1f}..{span[1] * 1e6:.1f} um along the swept u")
     for note in summ.get("notes", []):
         err.print(f"[yellow]note[/yellow]: {note}")
     for f in summ.get("figures", []):

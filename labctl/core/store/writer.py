@@ -299,6 +299,10 @@ class Run:
         self._links: dict[str, dict[str, str]] = {}
         self._files: list[dict[str, str]] = []
         self._pending_state: list[tuple[BenchState, str, dict[str, Any]]] = []
+        #: the ``level`` of the calibration this run used (``use("calibration")``): every
+        #: other value it provides records it as ``drive_level`` (the drive it was measured
+        #: at; ``procedures.gap.check_level``). Unset: no calibration used.
+        self._drive_level: dict[str, Any] | None | bool = False
         self._streams: dict[str, Stream] = {}
         self._old_sigterm: Any = None
         self._sigterm_installed = False
@@ -774,10 +778,15 @@ class Run:
 
         The value is stored in ``/entry/provides/<role>`` (so ``--<role> RUN`` can use it
         later); with ``state`` it also becomes the bench's current ``role`` when the run closes
-        with status ``success`` (a failed or aborted run never changes the bench state).
+        with status ``success`` (a failed or aborted run never changes the bench state). A run
+        that used a calibration adds its ``level`` to every other value as ``drive_level``
+        (None: that calibration records none), unless the value names its own.
         """
         self._check_open()
         check_role(role)
+        if role not in ("calibration", "resonance") and self._drive_level is not False \
+                and "drive_level" not in value:
+            value = {**value, "drive_level": self._drive_level}
         data = to_jsonable(dict(value), f"provides['{role}']")
         text = json.dumps(data, allow_nan=False)
         with self._writing(2 * len(text), f"the run's {role}"):
@@ -829,6 +838,8 @@ class Run:
                                  f"{option} RUN")
             return None
         self.link(role, entry["source"])
+        if role == "calibration":
+            self._drive_level = entry.get("level")
         return entry
 
 
