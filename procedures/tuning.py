@@ -188,14 +188,17 @@ class TuneResult:
                 f"{p.max_error_counts:g}); the design is stored")
 
 
-def _plant(bench: Bench, run: RunSink, state: BenchState, plant_run: Any, friction_run: Any
+def _plant(bench: Bench, run: RunSink, state: BenchState, plant_run: Any, friction_run: Any,
+           report: Callable[[str], None] = lambda msg: None
            ) -> tuple[dict[str, Any], dict[str, Any] | None, PlantModel]:
-    """The plant and friction entries the run uses, and the plant model built from them."""
+    """The plant and friction entries the run uses (refused when measured at another drive
+    level than the current calibration's), and the plant model built from them."""
     from labctl.core.errors import InputError
     from labctl.core.store.reader import open_run
 
     plant = run.use("plant", state, plant_run, required=True)
     friction = run.use("friction", state, friction_run)
+    _check_levels(state, plant, friction, report)
     sweep = None
     if friction is not None and friction.get("source"):
         try:
@@ -206,10 +209,9 @@ def _plant(bench: Bench, run: RunSink, state: BenchState, plant_run: Any, fricti
 
 
 def _check_levels(state: BenchState, plant: dict[str, Any], friction: dict[str, Any] | None,
-                  report: Callable[[str], None]) -> dict[str, Any] | None:
+                  report: Callable[[str], None]) -> None:
     """Refuse a plant or friction measured at another drive level than the current
-    calibration's (:func:`procedures.gap.check_level`); warn when a level is unknown.
-    Returns the plant's drive level (None: unknown)."""
+    calibration's (:func:`procedures.gap.check_level`); warn when a level is unknown."""
     from procedures.gap import check_level
 
     cal = state.get("calibration")
@@ -218,7 +220,6 @@ def _check_levels(state: BenchState, plant: dict[str, Any], friction: dict[str, 
         warning = check_level(entry, role, cal, remedy)
         if warning:
             report(f"warning: {warning}")
-    return plant.get("drive_level")
 
 
 def _choose_measured(bench: Bench, run: RunSink, state: BenchState, d: Design,
@@ -260,8 +261,7 @@ def tune(bench: Bench, run: RunSink, state: BenchState, params: TuneParams, *,
     report : callable
         Called with a line of text at each stage (plant model, measured candidates).
     """
-    plant, friction, pm = _plant(bench, run, state, plant_run, friction_run)
-    level = _check_levels(state, plant, friction, report)
+    plant, friction, pm = _plant(bench, run, state, plant_run, friction_run, report)
     report(f"plant: K {pm.model.gain:.4g} rad/s^2 per u at u0, small-signal "
            f"{pm.small_signal_gain:.4g}; poles {pm.model.pole_freq_hz:.3f} Hz, "
            f"zeros {pm.model.zero_freq_hz:.3f} Hz; Coulomb friction at u = "
@@ -271,7 +271,8 @@ def tune(bench: Bench, run: RunSink, state: BenchState, params: TuneParams, *,
                 if choose == "measured" else {})
     entry = d.controller_entry()
     entry["chosen_by"] = choose
-    entry["drive_level"] = level      # the drive its plant and friction were measured at
+    # the drive its plant and friction were measured at (checked against the calibration's)
+    entry["drive_level"] = plant.get("drive_level")
     run.provide("controller", entry, state=state)
     result = TuneResult(params, plant, friction, pm, d, entry, choose, measured=measured)
     # robustness of the stored design, predicted (tests plant the same on emulators)
