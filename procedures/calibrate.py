@@ -559,4 +559,4 @@ def stored_entry(result: CalibrationResult, params: CalibrateParams) -> dict[str
             "level": level_entry(result.level_rms_m, params.gap_m, gap_at),
             "doublet": params.doublet,
             "waves": stored_waves(after["u"], after["A_f"], after["A_b"], after["sigma"],
-                                  after["dof"])}
+                                  after["dof"]) if "A_f" in after else None}

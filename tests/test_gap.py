@@ -93,7 +93,7 @@ def test_gap_estimate_within_5_percent_of_the_truth_over_the_drive_range(
             for g, lo, hi, t in zip(est.gap_m, est.low_m, est.high_m, truth, strict=True):
                 assert abs(g / t - 1) <= 0.05, (mass, drive, g, t)
                 assert lo <= t <= hi, (mass, drive, lo, t, hi)   # the stated range holds it
-            # measured (mass 0.03): drive 0.25 -1.3..-0.5 %, drive 0.8 -1.0..-0.3 %
+            # measured (mass 0.03): drive 0.25 -1.6..-0.3 %, drive 0.8 -1.1..-0.2 %
             assert set(est.gap_at()) == {"-1", "0", "1"}
 
 
@@ -159,7 +159,7 @@ def test_calibrate_gap_um_puts_the_true_gap_within_5_percent(tmp_path: Path) -> 
             energise_calibrated(b, state)
             truth = _true_gaps(b, s.handle, (-1.0, 0.0, 1.0))
         for t in truth:
-            assert abs(t / 60e-6 - 1) <= 0.05, truth    # measured: 60.3..60.6 um
+            assert abs(t / 60e-6 - 1) <= 0.05, truth    # measured: 60.26..61.16 um
         # a controller tuned at another level is refused by step-test (exit 2, with the fix)
         state.set("controller", {"kp": 1.0, "ki": 0.0, "kd": 0.5,
                                  "drive_level": {"rms_m": cal["level"]["rms_m"] * 1.5}},

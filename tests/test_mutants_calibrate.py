@@ -247,7 +247,11 @@ def test_summary_and_stored_entry_carry_each_figure_under_its_name() -> None:
     assert e["rms_at_m"] == {"-1": 1.5e-6, "1": 1.25e-6}
     assert e["twr_bound_at"] == {"-1": 0.06, "1": 0.04}
     assert set(e) == set(res.calibration_entry()) | {"freq_hz", "settle_s", "twr_at",
-                                                      "rms_at_m", "twr_bound_at"}
+                                                      "rms_at_m", "twr_bound_at", "level",
+                                                      "doublet", "waves"}
+    # issue 17: the drive level (no film model here: no gap) and the verified waves
+    assert e["level"]["gap_request_m"] is None and e["level"]["gap_at_m"] is None
+    assert e["waves"] is None and e["doublet"] is None
 
 
 DOUBLET = ((27990.0, 5000.0), (28010.0, 5000.0))
