@@ -35,7 +35,6 @@ from procedures.twrbound import gain_variance, tail_radius2
 #: which friction, plant and controller results no longer hold for the current calibration
 #: (the film torque goes as the amplitude squared: 3 % on the level is ~6 % on the torque)
 LEVEL_RTOL = 0.03
-#: two-sided normal quantiles by tail probability (no scipy in this module)
 _SQRT2 = math.sqrt(2.0)
 
 

@@ -206,3 +206,14 @@ def test_another_stator_needs_its_own_film_table() -> None:
     with pytest.raises(InputError) as exc:
         film_table({"r_in_m": 0.04, "r_out_m": 0.075, "k": 11}, None)
     assert "--film-table" in exc.value.hint and "labctl sim table" in exc.value.hint
+
+
+def test_the_report_row_names_the_gap_of_a_calibration_and_of_a_sweep() -> None:
+    from labctl.cli.commands.report import gap_text
+
+    cal = {"gap_at": {"-1": 61e-6, "0": 60e-6, "1": None},
+           "gap_range_at": {"-1": [59e-6, 63e-6], "0": [58e-6, 62e-6], "1": None}}
+    assert gap_text(cal) == ("u = -1: 61.0 um (59.0..63.0), u = 0: 60.0 um (58.0..62.0), "
+                             "u = 1: unknown")
+    assert gap_text({"gap_range_m": [61.2e-6, 63.04e-6]}) == "61.2..63.0 um along the swept u"
+    assert gap_text({"twr_at": {}}) is None          # a run from before the gap: no row
