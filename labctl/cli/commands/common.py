@@ -76,6 +76,10 @@ def parse_floats(text: str, option: str, count: int | None = None) -> list[float
 #: SI units of options whose name does not end in its unit (``span_hz``, ``hold_s`` do);
 #: "deg" and "%" values are stored converted (rad, fraction) under ``<name>_rad`` /
 #: ``<name>_fraction`` (see :func:`option_params`).
+FILM_TABLE_OPTION = typer.Option(None, "--film-table", help="Lift/torque table of this "
+                                 "stator for the levitation gap (`labctl sim table -o "
+                                 "FILE`; default: the shipped one, default stator only).")
+
 OPTION_UNITS = {
     "drive": "1", "kp": "1/rad", "ki": "1/(rad s)", "kd": "s/rad", "d_filter": "Hz",
     "rate": "Hz", "af": "m", "ab": "m", "amplitude": "m", "h0": "m", "h_min": "m",
@@ -105,8 +109,9 @@ def _option_value(value: Any) -> Any:
 
 def option_params(options: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """Every option of the command line, resolved (defaults included), as run parameters
-    ``{"name": {"value": ..., "units": ...}}`` in SI units: degrees become radians and
-    percentages fractions, under a name saying so (``step_deg`` -> ``step_rad``)."""
+    ``{"name": {"value": ..., "units": ...}}`` in SI units: degrees become radians,
+    percentages fractions and micrometres metres, under a name saying so (``step_deg`` ->
+    ``step_rad``, ``gap_um`` -> ``gap_m``)."""
     import math
 
     from labctl.core.store.hdf5 import units_from_name
@@ -119,6 +124,13 @@ def option_params(options: dict[str, Any]) -> dict[str, dict[str, Any]]:
                 value = float(value)
             except ValueError:
                 pass
+        if name.endswith("_um") and isinstance(value, (int, float)) \
+                and not isinstance(value, bool):  # micrometres at the CLI, metres on disk
+            out[name[:-3] + "_m"] = {"value": value * 1e-6, "units": "m"}
+            continue
+        if name.endswith("_um"):
+            out[name[:-3] + "_m"] = {"value": value, "units": "m"}
+            continue
         stem = name[:-4] if name.endswith(("_deg", "_pct")) else name
         units = ("deg" if name.endswith("_deg") else "%" if name.endswith("_pct")
                  else OPTION_UNITS.get(name) or units_from_name(name, value))
