@@ -97,6 +97,31 @@ def test_gap_estimate_within_5_percent_of_the_truth_over_the_drive_range(
             assert set(est.gap_at()) == {"-1", "0", "1"}
 
 
+def test_gap_estimate_off_the_film_table_frequency(tmp_path: Path) -> None:
+    """At a drive frequency other than the table's (the built-in bench runs at its measured
+    resonance, not the nominal 28 kHz) the gap follows the table's similarity: judged by
+    the truth on a ring resonant 300 Hz above the table's frequency (a mapping of the gap
+    range the wrong way round once made every such gap a touch-down)."""
+    freq = FREQ + 300.0
+    text = (STATED.format(mass=0.03) + PLANTED.format(mass=0.03)).replace(
+        "freq_offset_Hz = 0.0", "freq_offset_Hz = 300.0")
+    loaded = parse_bench(text, "t.toml")
+    model = gap_model(film_table(dict(loaded.config.stator), None), 0.03, freq)
+    with emulated_or_real(loaded, quiet=True) as (url, _amp, handle), \
+            SerialBench(loaded.config, fpga_url=url, handle_signals=False) as bench:
+        run = RunStore(tmp_path).create("calibrate", params={}, bench={},
+                                        bench_id=bench.bench_id)
+        with run:
+            result = calibrate(bench, run, CalibrateParams(
+                freq_hz=freq, drive=0.5, verify_points=3, verify_before=False),
+                gap_model=model, gap_tolerances=tolerances(loaded, freq, None))
+        est = result.gap
+        assert est is not None and est.status == ["ok"] * 3, est.status
+        truth = _true_gaps(bench, handle, est.u)
+        for g, lo, hi, t in zip(est.gap_m, est.low_m, est.high_m, truth, strict=True):
+            assert abs(g / t - 1) <= 0.05 and lo <= t <= hi, (lo, g, t, hi)
+
+
 class Served:
     """An emulated bench on TCP and a real-bench file naming its port (the CLI's view)."""
 

@@ -57,12 +57,13 @@ def gap_model(table: Any, mass_kg: float, freq_hz: float):  # -> procedures.gap.
         lift, torque = table.forces(af_m, ab_m, gap_m, freq_hz=freq_hz, outside="nan")
         af, ab, gap = np.broadcast_arrays(np.abs(np.asarray(af_m)), np.abs(np.asarray(ab_m)),
                                           np.asarray(gap_m, float))
-        corner = (af + ab > table.closure_max * gap) & (gap * scale >= table.h0[0]) \
-            & (gap * scale <= table.h0[-1])
+        corner = (af + ab > table.closure_max * gap) & (gap / scale >= table.h0[0]) \
+            & (gap / scale <= table.h0[-1])
         return np.where(np.isnan(lift) & corner, np.inf, lift), torque
 
-    lo = float(table.h0[0]) / scale * (1 + 1e-9)
-    hi = float(table.h0[-1]) / scale * (1 - 1e-9)
+    # the table's gap h_eq = gap sqrt(f_table / f) (sim.table's similarity): gap = h_eq scale
+    lo = float(table.h0[0]) * scale * (1 + 1e-9)
+    hi = float(table.h0[-1]) * scale * (1 - 1e-9)
     return GapModel(film, float(mass_kg), (lo, hi), str(table.path))
 
 
