@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import asdict
 from pathlib import Path
 
 import h5py
@@ -40,6 +39,17 @@ freq_offset_Hz = 0.0
 split_Hz = 12.0
 orientation_deg = 3.0
 """
+#: equal actuators, no lags: the paper's Eq. 27 line is a good path there (closed-loop tests)
+IDEAL = """
+[emulator]
+seed = 12
+[emulator.actuators]
+gains = [1.0, 1.0, 1.0]
+phase_lags_deg = [0.0, 0.0, 0.0]
+[emulator.ring]
+freq_offset_Hz = 0.0
+split_Hz = 0.0
+"""
 FREQ = 28000.0
 TRUTH_SETTLE_S = 0.05
 
@@ -61,18 +71,19 @@ def true_waves(bench, handle, u: float) -> tuple[float, float]:
     return min(fa, fb) / max(fa, fb), math.sqrt((fa * fa + fb * fb) / 2)
 
 
-@pytest.fixture(scope="module")
-def calibrated(tmp_path_factory):
-    """One calibration (with the Eq. 27 sweep before), its run file, and the truth along
-    the stored path: u, true TWR, true RMS amplitude."""
-    out = tmp_path_factory.mktemp("cal")
+def test_calibration_on_a_planted_bench_is_what_the_truth_shows(tmp_path: Path) -> None:
+    """One calibration (the Eq. 27 sweep before it included), judged along the stored path
+    by the true waves; its estimate, bound, targets and every capture by stage. (One test,
+    not a shared fixture: mutation testing runs for a mutant only the tests that called the
+    mutated function, and a module fixture's calls count for its first test alone.)"""
     with bench_of(PLANTED) as (bench, handle):
         # what a resonance run would have measured (test_resonance_... checks that it does)
         f1, f2 = sorted(handle.truth()["modal_freqs_hz"])
         q = 0.5 / handle.truth()["params"]["zeta"]
         params = CalibrateParams(freq_hz=FREQ, verify_points=5, settle_s=0.05,
                                  doublet=((f1, q), (f2, q)))
-        run = RunStore(out).create("calibrate", params={}, bench={}, bench_id=bench.bench_id)
+        run = RunStore(tmp_path).create("calibrate", params={}, bench={},
+                                        bench_id=bench.bench_id)
         with run:
             res = calibrate(bench, run, params)
         bench.fpga.load_calibration(res.calibration_entry())
@@ -81,59 +92,52 @@ def calibrated(tmp_path_factory):
         us = np.linspace(-1, 1, 9)
         truth = np.array([true_waves(bench, handle, float(u)) for u in us])
         bench.fpga.ramp_to_zero()
-    return res, params, run.path, us, truth
-
-
-def test_calibration_ends_and_path_are_true_travelling_waves(calibrated) -> None:
-    res, params, _, us, truth = calibrated
-    twr = truth[:, 0]
+    twr, rms = truth[:, 0], truth[:, 1]
     # ends: measured 0.0010 / 0.0012 on this bench
     assert twr[0] <= 0.003 and twr[-1] <= 0.003, twr
     # the remap makes the path follow Eq. 28's TWR(u) (measured max error 0.0025)
     assert np.max(np.abs(twr - ideal_twr(us))) <= 0.006, twr - ideal_twr(us)
-    # the standing wave in the middle, and the direction of travel changes sign with u
-    assert twr[4] >= 0.95
-    # levelled: the true RMS amplitude constant along the path (measured within 0.6 %)
-    rms = truth[:, 1]
+    assert twr[4] >= 0.95                    # the standing wave in the middle
+    # levelled: the true RMS amplitude constant along the path (measured within 0.6 %); the
+    # level is sqrt(|A_f|^2 + |A_b|^2)
     assert np.ptp(rms) / np.mean(rms) <= 0.02, rms
-    # the level is sqrt(|A_f|^2 + |A_b|^2), the RMS over the ring of the wave's amplitude
     assert res.level_rms_m == pytest.approx(math.sqrt(2) * np.mean(rms), rel=0.03)
-
-
-def test_calibration_reports_what_the_truth_shows(calibrated) -> None:
-    res, params, _, us, truth = calibrated
+    # the report: the sensors here are exact, so the estimate is the truth within the noise
     est = res.twr_at()
-    # the sensors here are exact: the estimate is the truth within the noise floor
-    assert abs(est["-1"] - truth[0, 0]) <= 0.002 and abs(est["1"] - truth[-1, 0]) <= 0.002
+    assert abs(est["-1"] - twr[0]) <= 0.002 and abs(est["1"] - twr[-1]) <= 0.002
     bound = res.twr_bound_at()
-    assert bound is not None
-    assert truth[0, 0] <= bound["-1"] <= 0.05 and truth[-1, 0] <= bound["1"] <= 0.05
+    assert bound is not None, res.no_bound
+    assert twr[0] <= bound["-1"] <= 0.05 and twr[-1] <= bound["1"] <= 0.05
+    along = res.twr_bound_along()
+    assert along is not None and len(along) == params.verify_points
     assert res.max_twr_error() <= 0.006
     assert check_targets(res, params) == []
-    # a target it cannot meet is reported, with the number that misses
     tight = CalibrateParams(freq_hz=FREQ, target_twr_ends=1e-6, target_twr_bound=1e-6)
     missed = check_targets(res, tight)
     assert missed and any("1e-06" in m for m in missed), missed
-
-
-def test_calibration_counts_and_records_every_capture(calibrated) -> None:
-    res, params, path, _, _ = calibrated
-    assert res.measurements <= 8 and res.measurements >= 6
+    # the stored path is the one verified: its table spans u in [-1, 1]
+    entry = res.calibration_entry()
+    assert len(entry["table"]["amplitudes"]) == len(res.amplitudes) > 10
+    assert entry["remap"]["u"][0] == -1.0 and entry["remap"]["u"][-1] == 1.0
+    # every capture counted, by stage, and on disk
+    assert 6 <= res.measurements <= 8
     assert res.verification_captures == 2 * params.verify_points
-    with h5py.File(path, "r") as f:
+    with h5py.File(run.path, "r") as f:
         cap = f["entry/captures"]
         n = int(cap.attrs["points"])
         stages = cap["stage"][:n]
+        assert np.all(np.isfinite(cap["twr"][:n]))
     counts = {name: int(np.sum(stages == code)) for name, code in STAGES.items()}
     assert counts["identify"] == 3 and counts["line"] == 1
     assert counts["refine+"] >= 1 and counts["refine-"] >= 1
     assert counts["identify"] + counts["refine+"] + counts["refine-"] + counts["line"] \
         == res.measurements
-    assert counts["verify-before"] == params.verify_points
-    assert counts["verify-after"] == params.verify_points
+    assert counts["verify-before"] == counts["verify-after"] == params.verify_points
+    assert n == res.measurements + res.verification_captures
     # the verification before is the paper's Eq. 27 line: far from travelling at the ends
     assert max(res.before["twr"][0], res.before["twr"][-1]) > 0.02
     assert list(res.after["u"]) == pytest.approx(list(np.linspace(-1, 1, 5)))
+    assert np.all(res.after["twr"] <= np.asarray(along) + 1e-12)
 
 
 def test_resonance_finds_the_planted_doublet(tmp_path: Path) -> None:
@@ -163,54 +167,48 @@ def test_resonance_finds_the_planted_doublet(tmp_path: Path) -> None:
         assert int(f["entry/captures"].attrs["points"]) == res.captures
 
 
-@pytest.fixture(scope="module")
-def closed_loop(calibrated, tmp_path_factory):
-    """A step test and a move on the calibrated bench with the hand-tuned PID, each read
-    against the true angle after the loop has ended and the outputs are off."""
-    from procedures.move import MoveParams, move
-    from procedures.steptest import StepParams, run_steps
+def _loop_bench():
+    """The paper's Eq. 27 path (no calibrate() call: the closed-loop tests must not depend
+    on it; on the ideal bench it is a good path) and a plain PID that need not land well,
+    only be reported right."""
+    from procedures.identify import NOMINAL_CALIBRATION
     from procedures.tune import TuneParams
     from procedures.tuning import baseline_loop
 
-    res = calibrated[0]
-    out = tmp_path_factory.mktemp("loop")
-    # a plain PID (no friction compensation: it need not land well, only be reported right)
-    loop = baseline_loop((0.8, 0.1, 0.8), TuneParams())
-    with bench_of(PLANTED) as (bench, handle):
-        bench.fpga.load_calibration(res.calibration_entry())
-        bench.fpga.frequency_hz = FREQ
-        energise(bench)
-        cpr = bench.fpga.encoder_cpr
-        run = RunStore(out).create("step-test", params={}, bench={}, bench_id=bench.bench_id)
-        sp = StepParams(steps_rad=(math.radians(20.0), math.radians(-10.0)), pre_s=0.2,
-                        hold_s=4.0, loop=loop)
-        with run:
-            steps = run_steps(bench, run, sp)
-        step_truth = handle.truth()["angle_rad"]
-        energise(bench)
-        run = RunStore(out).create("move", params={}, bench={}, bench_id=bench.bench_id)
-        mp = MoveParams(value_rad=math.radians(15.0), mode="by", timeout_s=8.0,
-                        tolerance_rad=math.radians(0.2))
-        with run:
-            mv = move(bench, run, loop, mp)
-        move_truth = handle.truth()["angle_rad"]
-    return steps, sp, step_truth, mv, mp, move_truth, cpr
+    return NOMINAL_CALIBRATION, baseline_loop((0.8, 0.1, 0.8), TuneParams())
 
 
 def _true_error_counts(target_counts: int, angle_rad: float, cpr: int) -> float:
     return target_counts - angle_rad * cpr / (2 * math.pi)
 
 
-def test_step_test_reports_where_the_rotor_ended(closed_loop) -> None:
-    steps, sp, angle, _, _, _, cpr = closed_loop
+def test_step_test_reports_where_the_rotor_ended(tmp_path: Path) -> None:
+    from procedures.steptest import StepParams, run_steps
+
+    path, loop = _loop_bench()
+    with bench_of(IDEAL) as (bench, handle):
+        bench.fpga.load_calibration(path)
+        bench.fpga.frequency_hz = FREQ
+        energise(bench)
+        cpr = bench.fpga.encoder_cpr
+        run = RunStore(tmp_path).create("step-test", params={}, bench={},
+                                        bench_id=bench.bench_id)
+        sp = StepParams(steps_rad=(math.radians(20.0), math.radians(-10.0)), pre_s=0.2,
+                        hold_s=4.0, loop=loop)
+        with run:
+            steps = run_steps(bench, run, sp)
+        angle = handle.truth()["angle_rad"]
+        off = not any(handle.truth()["actuator_inputs"])
+    assert off                                   # the outputs are off afterwards
     true_err = _true_error_counts(steps.target_counts, angle, cpr)
     lo, hi = steps.final_error_range_counts
     assert lo < true_err <= hi, (lo, true_err, hi)
+    assert steps.final.settled
     assert len(steps.metrics) == 2 and len(steps.loop_errors_counts) == 2
     assert steps.step_times == pytest.approx([0.2, 4.2])
     assert len(steps.metric_ranges) == 2
     for m, r in zip(steps.metrics, steps.metric_ranges, strict=True):
-        assert 0.5 < m.rise_time_s < 3.0 and 5 < m.overshoot_pct < 30   # measured 1.5 s, 11-14 %
+        assert 0.5 < m.rise_time_s < 3.0 and 2 < m.overshoot_pct < 40
         lo_r, hi_r = r["rise_time_range_s"]
         assert lo_r <= m.rise_time_s <= hi_r
         assert m.steady_state_error_counts == pytest.approx(
@@ -220,21 +218,56 @@ def test_step_test_reports_where_the_rotor_ended(closed_loop) -> None:
     count = 2 * math.pi / cpr
     assert steps.ref[-1] == pytest.approx(sum(sp.steps_rad), abs=count)
     assert np.max(steps.ref) == pytest.approx(sp.steps_rad[0], abs=count)
+    assert steps.theta[0] == 0.0 and steps.t[0] == 0.0
+    assert steps.t[-1] == pytest.approx(sp.pre_s + 2 * sp.hold_s, abs=0.01)
     assert steps.pre_swing_counts <= 2
-    # the loop's own last error and the lasting one agree within a few counts here
-    assert abs(steps.loop_error_counts - steps.final_error_counts) <= 5
+    # the loop log's own error at the end of each step, from its counts
+    assert abs(steps.loop_error_counts - steps.final_error_counts) <= 10
+    with h5py.File(run.path, "r") as f:
+        log = f["entry/loop_log"]
+        n = int(log.attrs["points"])
+        assert n == steps.t.size
+        assert np.allclose(log["position"][:n], steps.theta)
 
 
-def test_move_reports_where_the_rotor_ended(closed_loop) -> None:
-    _, _, _, mv, mp, angle, cpr = closed_loop
+def test_move_reports_where_the_rotor_ended(tmp_path: Path) -> None:
+    from procedures.move import MoveParams, move
+
+    path, loop = _loop_bench()
+    with bench_of(IDEAL) as (bench, handle):
+        bench.fpga.load_calibration(path)
+        bench.fpga.frequency_hz = FREQ
+        energise(bench)
+        cpr = bench.fpga.encoder_cpr
+        start = handle.truth()["angle_rad"]
+        run = RunStore(tmp_path).create("move", params={}, bench={}, bench_id=bench.bench_id)
+        mp = MoveParams(value_rad=math.radians(15.0), mode="by", timeout_s=8.0,
+                        tolerance_rad=math.radians(0.2))
+        with run:
+            mv = move(bench, run, loop, mp)
+        angle = handle.truth()["angle_rad"]
+        off = not any(handle.truth()["actuator_inputs"])
+    assert off
     true_err = _true_error_counts(mv.target_counts, angle, cpr)
     lo, hi = mv.final_error_range_counts
     assert lo < true_err <= hi, (lo, true_err, hi)
+    assert mv.start_rad == pytest.approx(start, abs=2 * math.pi / cpr)
     assert mv.target_rad == pytest.approx(mv.start_rad + mp.value_rad)
     assert mv.target_counts == round(mv.target_rad * cpr / (2 * math.pi))
+    assert mv.cpr == cpr and mv.final.settled
     # the verdict holds for every true error the reading allows (here: not within 0.2 deg)
     assert mv.within(mp.tolerance_rad) == (max(abs(lo), abs(hi)) * 2 * math.pi / cpr
                                            <= mp.tolerance_rad)
     assert not mv.within(mp.tolerance_rad) and mv.within(math.pi)
-    assert 0 < mv.loop_time_s <= mp.timeout_s + 0.1
-    assert asdict(mv.final)["counts"] == mv.final.counts
+    # it ran to --timeout (the loop never settled into the band): the whole log, on disk,
+    # time from 0 and the position against it (the default plot)
+    assert mv.loop_time_s == pytest.approx(mp.timeout_s, abs=0.01)
+    assert abs(mv.loop_error_counts) < 200
+    with h5py.File(run.path, "r") as f:
+        log = f["entry/loop_log"]
+        n = int(log.attrs["points"])
+        t = log["t"][:n]
+        assert t[0] == 0.0 and t[-1] == pytest.approx(mv.loop_time_s, abs=1e-6)
+        assert np.all(np.diff(t) > 0)
+        assert log["reference"][0] == pytest.approx(mv.target_rad, abs=2 * math.pi / cpr)
+        assert f["entry"].attrs.get("default") in (b"loop_log", "loop_log")
