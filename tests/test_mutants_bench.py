@@ -49,7 +49,12 @@ phase_lags_deg = [0.0, 0.0, 0.0]
 [emulator.ring]
 freq_offset_Hz = 0.0
 split_Hz = 0.0
+[emulator.rotor]
+initial_angle_rad = 0.7
 """
+#: the planted bench with little noise: its floor (2 sigma / |A|) is far below what the
+#: predicted point reaches, so the refinement takes Newton steps
+NEWTON = PLANTED + "[emulator.sensors]\nnoise_m = 2e-10\n"
 FREQ = 28000.0
 TRUTH_SETTLE_S = 0.05
 
@@ -84,8 +89,9 @@ def test_calibration_on_a_planted_bench_is_what_the_truth_shows(tmp_path: Path) 
                                  doublet=((f1, q), (f2, q)))
         run = RunStore(tmp_path).create("calibrate", params={}, bench={},
                                         bench_id=bench.bench_id)
+        said: list[str] = []
         with run:
-            res = calibrate(bench, run, params)
+            res = calibrate(bench, run, params, progress=said.append)
         bench.fpga.load_calibration(res.calibration_entry())
         bench.fpga.frequency_hz = FREQ
         energise(bench)
@@ -138,6 +144,95 @@ def test_calibration_on_a_planted_bench_is_what_the_truth_shows(tmp_path: Path) 
     assert max(res.before["twr"][0], res.before["twr"][-1]) > 0.02
     assert list(res.after["u"]) == pytest.approx(list(np.linspace(-1, 1, 5)))
     assert np.all(res.after["twr"] <= np.asarray(along) + 1e-12)
+    # one progress line per capture, naming its stage
+    assert len(said) == n and sum(m.startswith("identify:") for m in said) == 3
+    # the identification drives one actuator at a time at the drive level, phase 0
+    ident = stages == STAGES["identify"]
+    with h5py.File(run.path, "r") as f:
+        amp, ph = f["entry/captures/amplitude"][:n][ident], f["entry/captures/phase"][:n][ident]
+        units = {k: f["entry/captures"][k].attrs["units"] for k in ("phase", "A_f", "u")}
+    assert np.allclose(amp, params.drive * np.eye(3)) and np.allclose(ph, 0.0)
+    assert {k: (v.decode() if isinstance(v, bytes) else v) for k, v in units.items()} == \
+        {"phase": "rad", "A_f": "m", "u": "1"}
+    # the verification sweeps: every column, finite, the sensors' RMS the truth's here
+    for sweep in (res.before, res.after):
+        for key in ("u", "twr", "swr_inv", "rms", "A_f", "A_b", "sigma", "dof"):
+            assert len(sweep[key]) == params.verify_points, key
+        assert np.all(np.isfinite(sweep["rms"])) and np.all(sweep["sigma"] > 0)
+        assert np.all(np.asarray(sweep["dof"]) > 0) and sweep["dof"].dtype.kind == "i"
+    rms_true = np.interp(res.after["u"], us, rms)
+    assert np.allclose(res.after["rms"], math.sqrt(2) * rms_true, rtol=0.03)
+    assert res.after["swr_inv"][0] < -0.9 and res.after["swr_inv"][-1] > 0.9
+    assert abs(res.after["swr_inv"][2]) < 0.1
+    # the travelling-wave points as found, with their uncertainties and captures
+    for end, stage in (("+1", "refine+"), ("-1", "refine-")):
+        pt = res.points[end]
+        assert pt["captures"] == counts[stage]
+        assert 0 <= pt["twr"] <= 0.003
+        assert all(0 < pt[k] <= 1 for k in ("a1", "a2", "a3"))
+        assert all(-math.pi <= pt[k] <= 2 * math.pi for k in ("phi2", "phi3"))
+        assert all(0 < pt[k] < 0.1 for k in ("phi2_sigma", "phi3_sigma", "a2_sigma",
+                                              "a3_sigma"))
+    assert res.points["+1"]["phi2"] != res.points["-1"]["phi2"]
+    assert 0 < res.twr_floor < 0.003
+    assert all(0 < v < 0.01 for v in res.line_sigma.values())
+    # what the bench state stores: the verified waves, the level
+    from procedures.calibrate import stored_entry
+
+    st = stored_entry(res, params)
+    w = st["waves"]
+    assert w["u"] == pytest.approx(list(res.after["u"]))
+    assert w["af_m"] == pytest.approx(list(np.abs(res.after["A_f"])))
+    assert w["ab_m"] == pytest.approx(list(np.abs(res.after["A_b"])))
+    assert w["sigma_m"] == pytest.approx(list(res.after["sigma"]))
+    assert w["dof"] == [int(d) for d in res.after["dof"]]
+    assert st["level"]["rms_m"] == pytest.approx(res.level_rms_m)
+    assert st["level"]["gap_request_m"] is None and st["level"]["gap_at_m"] is None
+
+
+def test_calibration_newton_steps_and_the_gap_level(tmp_path: Path) -> None:
+    """Refinement asked for a TWR below any floor stops at the floor or the Newton limit and
+    lands on true travelling waves; and ``gap_m`` levels the path so that the true gap is
+    the one asked for (the film model's lift balance)."""
+    from labctl.cli.gapmodel import film_table, gap_model
+
+    loaded = parse_bench(NEWTON, "mutants.toml")
+    model = gap_model(film_table(dict(loaded.config.stator), None),
+                      float(loaded.config.rotor["mass_kg"]), FREQ)
+    with bench_of(NEWTON) as (bench, handle):
+        params = CalibrateParams(freq_hz=FREQ, verify_points=3, settle_s=0.05,
+                                 verify_before=False, refine_twr=1e-7, max_newton=3,
+                                 gap_m=80e-6)
+        run = RunStore(tmp_path).create("calibrate", params={}, bench={},
+                                        bench_id=bench.bench_id)
+        with run:
+            res = calibrate(bench, run, params, gap_model=model)
+        bench.fpga.load_calibration(res.calibration_entry())
+        bench.fpga.frequency_hz = FREQ
+        energise(bench)
+        ends = [true_waves(bench, handle, u)[0] for u in (-1.0, 1.0)]
+        bench.fpga.ramp_to_u(0.0)
+        capture_current(bench, 11, settle_s=TRUTH_SETTLE_S)
+        gap = handle.truth()["gap_m"]
+        bench.fpga.ramp_to_zero()
+    assert max(ends) <= 0.003, ends
+    with h5py.File(run.path, "r") as f:
+        n = int(f["entry/captures"].attrs["points"])
+        stages = f["entry/captures/stage"][:n]
+        twr = f["entry/captures/twr"][:n]
+    steps = 0
+    for stage in ("refine+", "refine-"):
+        t = twr[stages == STAGES[stage]]
+        # below refine_twr only the floor (2 sigma / |A|, sigma the influence fit's
+        # residual) or the Newton limit stops it; on the emulator the predicted point is
+        # already within the floor, so a correction is rare (docs/testing.md)
+        assert 1 <= len(t) <= params.max_newton + 1, t
+        assert np.all(t[1:] <= max(t[0], 0.003)), t
+        assert t[-1] <= 2.5 * res.twr_floor or len(t) == params.max_newton + 1, t
+        steps += len(t)
+    assert res.measurements == 3 + steps + 1
+    assert gap == pytest.approx(80e-6, rel=0.05)
+    assert res.gap is not None and res.gap.gap_at()["0"] == pytest.approx(80e-6, rel=0.02)
 
 
 def test_resonance_finds_the_planted_doublet(tmp_path: Path) -> None:
@@ -223,11 +318,24 @@ def test_step_test_reports_where_the_rotor_ended(tmp_path: Path) -> None:
     assert steps.pre_swing_counts <= 2
     # the loop log's own error at the end of each step, from its counts
     assert abs(steps.loop_error_counts - steps.final_error_counts) <= 10
+    assert steps.u.shape == steps.t.shape and isinstance(steps.notes, tuple)
+    for i, (m, r) in enumerate(zip(steps.metrics, steps.metric_ranges, strict=True)):
+        # times from each step's own start; ranges a few samples and +-1 count wide
+        assert 0 < m.peak_time_s < sp.hold_s, (i, m.peak_time_s)
+        lo_r, hi_r = r["rise_time_range_s"]
+        assert hi_r - lo_r <= 0.05
+        lo_e, hi_e = r["steady_state_error_range_counts"]
+        assert hi_e - lo_e == pytest.approx(2.0)
     with h5py.File(run.path, "r") as f:
         log = f["entry/loop_log"]
         n = int(log.attrs["points"])
         assert n == steps.t.size
         assert np.allclose(log["position"][:n], steps.theta)
+        assert {k: log[k].attrs["units"] for k in ("t", "reference", "position", "u")} == \
+            {"t": b"s", "reference": b"rad", "position": b"rad", "u": b"1"}
+        pre = log["t"][:n] < sp.pre_s
+        counts = np.round(log["position"][:n][pre] * cpr / (2 * math.pi))
+    assert steps.pre_swing_counts == pytest.approx(float(np.ptp(counts)), abs=1.0)
 
 
 def test_move_reports_where_the_rotor_ended(tmp_path: Path) -> None:
@@ -271,3 +379,10 @@ def test_move_reports_where_the_rotor_ended(tmp_path: Path) -> None:
         assert np.all(np.diff(t) > 0)
         assert log["reference"][0] == pytest.approx(mv.target_rad, abs=2 * math.pi / cpr)
         assert f["entry"].attrs.get("default") in (b"loop_log", "loop_log")
+        assert {k: log[k].attrs["units"] for k in ("t", "reference", "position", "u")} == \
+            {"t": b"s", "reference": b"rad", "position": b"rad", "u": b"1"}
+        assert log.attrs["signal"] in (b"position", "position")
+        assert [a.decode() if isinstance(a, bytes) else a for a in log.attrs["axes"]] == ["t"]
+    # the target is absolute (the rotor started at 0.7 rad): by 15 deg from there
+    assert mv.start_rad == pytest.approx(0.7, abs=0.01)
+    assert isinstance(mv.notes, tuple)
