@@ -22,6 +22,8 @@ if TYPE_CHECKING:  # pragma: no cover - the same names, for the type checker
         LoopSettings,
         RestSettings,
         SensorCapture,
+        TrackingSettings,
+        TrackStatus,
     )
     from drivers.interface import Bench, BenchAmplifiers, BenchEncoder, BenchFpga
     from drivers.limits import Limits
@@ -52,6 +54,8 @@ _HOME = {
     "PortBusyError": "drivers.transport",
     "Position": "drivers.encoder",
     "SensorCapture": "drivers.fpga",
+    "TrackingSettings": "drivers.fpga",
+    "TrackStatus": "drivers.fpga",
     "SerialBench": "drivers.bench",
     "emergency_off": "drivers.bench",
     "unwrap_counts": "drivers.encoder",
@@ -79,6 +83,8 @@ __all__ = [
     "Position",
     "RestSettings",
     "SensorCapture",
+    "TrackingSettings",
+    "TrackStatus",
     "SerialBench",
     "emergency_off",
     "unwrap_counts",

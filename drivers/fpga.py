@@ -42,7 +42,8 @@ from labctl.core.errors import HardwareError, InputError
 
 CAPABILITY_NAMES = {P.CAP_DRIVE: "drive", P.CAP_SENSORS: "sensors", P.CAP_ENCODER: "encoder",
                     P.CAP_LOOP: "position loop", P.CAP_AMPLIFIER: "amplifier",
-                    P.CAP_LOOP_REST: "loop rest", P.CAP_OP_WATCHDOG: "op watchdog"}
+                    P.CAP_LOOP_REST: "loop rest", P.CAP_OP_WATCHDOG: "op watchdog",
+                    P.CAP_TRACK: "track"}
 #: Amplitude of the control path when a calibration names none (fraction of full scale;
 #: lowered to the bench's limit if that is smaller).
 DEFAULT_PATH_AMPLITUDE = 0.5
@@ -229,6 +230,75 @@ class RestSettings:
         """The rest fields of a loop dict (a controller entry), then ``overrides``."""
         base = {k: loop[k] for k in REST_OFF if k in loop}
         return cls(**{**base, **overrides})
+
+
+@dataclass(frozen=True)
+class TrackingSettings:
+    """The frequency tracker's configuration (``configure_tracking``, capability ``track``).
+
+    The detector's reference comes from a calibration (``procedures.tracking``): per doublet
+    mode j the sensor weights ``w[j]`` (modal coordinate ``m_j = w[j] . X`` of the sensor
+    phasors X, 1), the drive weights ``b[j]`` (the response ``b[j] . d`` the calibration
+    predicts for drive phasors d, m per unit drive), its half-bandwidth ``hbw_hz[j]`` (Hz)
+    and its detuning at the reference ``detune[j] = (ref_hz - f_j)/hbw_j`` (1). Loop: type
+    2 with gains ``kp`` (1/s) and ``ki`` (1/s^2), frequency slew ``slew_hz_per_s``, lock range
+    ``ref_hz +- range_hz``, lost below ``min_ratio`` of the predicted response amplitude; one
+    update per ``n_periods`` drive periods.
+    """
+
+    ref_hz: float
+    w: np.ndarray                 # (2, n_sensors) complex
+    b: np.ndarray                 # (2, n_channels) complex, m
+    hbw_hz: tuple[float, float]
+    detune: tuple[float, float]
+    range_hz: float = 50.0
+    slew_hz_per_s: float = 5.0
+    kp: float = 4.0
+    ki: float = 4.0
+    n_periods: int = 128
+    min_ratio: float = 0.5
+
+    def request_fields(self, enable: bool = True) -> dict[str, Any]:
+        """The ``configure_tracking`` request fields."""
+        coefs = np.zeros(int(np.size(self.w)), P.COMMANDS["configure_tracking"].request.dtype)
+        w, b = np.asarray(self.w, complex).ravel(), np.asarray(self.b, complex).ravel()
+        coefs["w_re"], coefs["w_im"], coefs["b_re"], coefs["b_im"] = w.real, w.imag, b.real, \
+            b.imag
+        return dict(enable=enable, ref_hz=self.ref_hz, range_hz=self.range_hz,
+                    slew_hz_per_s=self.slew_hz_per_s, kp=self.kp, ki=self.ki,
+                    n_periods=self.n_periods, min_ratio=self.min_ratio,
+                    hbw1_hz=self.hbw_hz[0], hbw2_hz=self.hbw_hz[1], detune1=self.detune[0],
+                    detune2=self.detune[1], coefs=coefs)
+
+    @classmethod
+    def from_reference(cls, ref: Mapping[str, Any], **overrides: Any) -> TrackingSettings:
+        """From a calibration's stored ``tracking`` reference (real/imaginary lists)."""
+        w = np.asarray(ref["w_re"], float) + 1j * np.asarray(ref["w_im"], float)
+        b = np.asarray(ref["b_re"], float) + 1j * np.asarray(ref["b_im"], float)
+        return cls(ref_hz=float(ref["ref_hz"]), w=w, b=b,
+                   hbw_hz=(float(ref["hbw_hz"][0]), float(ref["hbw_hz"][1])),
+                   detune=(float(ref["detune"][0]), float(ref["detune"][1])), **overrides)
+
+
+@dataclass(frozen=True)
+class TrackStatus:
+    """The tracker now (``track_status``): state (``protocol.TrackState`` name, lower
+    case), why it lost lock (``TrackLoss`` name), the drive frequency (Hz), the last
+    detector error (Hz), the loop's rate integrator (Hz/s), the response ratio (1), the
+    updates since it was configured and its reference frequency (Hz)."""
+
+    state: str
+    reason: str
+    freq_hz: float
+    error_hz: float
+    rate_hz_per_s: float
+    ratio: float
+    updates: int
+    ref_hz: float
+
+    @property
+    def lost(self) -> bool:
+        return self.state == "lost"
 
 
 @dataclass(frozen=True)
@@ -479,6 +549,8 @@ class Fpga(Device):
         self._u = 0.0
         #: The rest settings last sent (None: the device's power-up ones).
         self.rest_settings: RestSettings | None = None
+        #: The tracker settings last sent (None: off).
+        self.tracking: TrackingSettings | None = None
         #: Records per chunk of each bulk read, as the line allowed last (see _read_all).
         self._read_chunk: dict[str, int] = {}
         #: Called with the device's text on an AMP_FAULT; returns the channels' description.
@@ -757,8 +829,13 @@ class Fpga(Device):
         st = done.status
         if st != P.Status.OK:
             name = st.name if isinstance(st, P.Status) else f"code {st}"
-            if st in (P.Status.ENCODER_LOST, P.Status.AMP_FAULT):
+            if st in (P.Status.ENCODER_LOST, P.Status.AMP_FAULT, P.Status.TRACK_LOST):
                 self._outputs_on = False
+            if st == P.Status.TRACK_LOST:
+                raise HardwareError(f"{cmd} on {self.port}: the frequency tracker lost lock; "
+                                    "the device switched the outputs off",
+                                    hint="`labctl calibrate --check` tells whether the ring "
+                                    "drifted out of the tracker's range; recalibrate")
             if st == P.Status.AMP_FAULT:
                 which = self.describe_amp_fault() if self.describe_amp_fault else ""
                 raise HardwareError(f"{cmd} on {self.port} ended by an amplifier fault"
@@ -948,6 +1025,45 @@ class Fpga(Device):
         self._request("configure_rest", **asdict(settings))
         self.rest_settings = settings
         return settings
+
+    @property
+    def has_tracking(self) -> bool:
+        """The firmware has the frequency tracker (capability ``track``)."""
+        return self.identity.has(P.CAP_TRACK)
+
+    def configure_tracking(self, settings: TrackingSettings | None) -> None:
+        """Start the frequency tracker from the present drive frequency (``settings``), or
+        stop it (None: the frequency stays where the tracker left it).
+
+        Raises
+        ------
+        HardwareError
+            If the firmware lacks the capability (:attr:`has_tracking`).
+        """
+        if not self.has_tracking:
+            raise HardwareError(f"the FPGA on {self.port} (firmware {self.identity.firmware}) "
+                                "has no frequency tracker",
+                                hint="run with --no-track, or update the FPGA firmware")
+        if settings is None:
+            dt = P.COMMANDS["configure_tracking"].request.dtype
+            self._request("configure_tracking", enable=False, ref_hz=28000.0, range_hz=1.0,
+                          slew_hz_per_s=1.0, kp=0.0, ki=0.0, n_periods=128, min_ratio=0.0,
+                          hbw1_hz=1.0, hbw2_hz=1.0, detune1=0.0, detune2=0.0,
+                          coefs=np.zeros(0, dt))
+        else:
+            self._request("configure_tracking", **settings.request_fields())
+        self.tracking = settings
+
+    def track_status(self) -> TrackStatus | None:
+        """The tracker's state (None on a firmware without one)."""
+        if not self.has_tracking:
+            return None
+        r = self._request("track_status")
+        return TrackStatus(state=P.TrackState(int(r["state"])).name.lower(),
+                           reason=P.TrackLoss(int(r["reason"])).name.lower(),
+                           freq_hz=float(r["freq_hz"]), error_hz=float(r["error_hz"]),
+                           rate_hz_per_s=float(r["rate_hz_per_s"]), ratio=float(r["ratio"]),
+                           updates=int(r["updates"]), ref_hz=float(r["ref_hz"]))
 
     def modulate(self, u0: float, amp_u: float, freq_hz: float, duration_s: float, *,
                  closed_loop: bool = False, log_every: int = 1) -> LoopLog:

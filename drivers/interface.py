@@ -15,7 +15,15 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 
 from drivers.encoder import EncoderLog, Position
-from drivers.fpga import ControlPath, LoopLog, LoopSettings, RestSettings, SensorCapture
+from drivers.fpga import (
+    ControlPath,
+    LoopLog,
+    LoopSettings,
+    RestSettings,
+    SensorCapture,
+    TrackingSettings,
+    TrackStatus,
+)
 from drivers.limits import Limits
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -93,6 +101,16 @@ class BenchFpga(Protocol):
 
     def configure_rest(self, settings: RestSettings) -> RestSettings:
         """Send the rest band and loop end (protocol 1.1)."""
+
+    @property
+    def has_tracking(self) -> bool:
+        """The firmware has the frequency tracker (capability ``track``)."""
+
+    def configure_tracking(self, settings: TrackingSettings | None) -> None:
+        """Start the frequency tracker (None: stop it)."""
+
+    def track_status(self) -> TrackStatus | None:
+        """The tracker now (None without the capability)."""
 
 
 class BenchAmplifiers(Protocol):

@@ -83,6 +83,7 @@ class Status(IntEnum):
     WATCHDOG = 11         # no host traffic within the watchdog time: outputs turned off
     AMP_FAULT = 12        # an amplifier fault (over-current, dead channel, trip)
     INTERNAL = 13         # device internal error
+    TRACK_LOST = 14       # the frequency tracker lost lock: outputs turned off (capability 128)
 
 
 class OpState(IntEnum):
@@ -125,6 +126,26 @@ CAP_LOOP_REST = 32
 #: the watchdog also runs during long operations (one expiring ends the operation with
 #: ``WATCHDOG``, outputs off); without it the watchdog is held while an operation runs
 CAP_OP_WATCHDOG = 64
+#: the frequency tracker (``configure_tracking`` 0x16, ``track_status`` 0x17, status
+#: ``TRACK_LOST``): a compatible addition within 1.1, announced by this bit alone
+CAP_TRACK = 128
+
+
+class TrackState(IntEnum):
+    """State of the frequency tracker (``track_status.state``)."""
+
+    OFF = 0       # not configured, or switched off
+    TRACKING = 1  # enabled and updating
+    WAITING = 2   # enabled, but the outputs are off or the drive is below the tracker's floor
+    LOST = 3      # lock lost: outputs off, drive commands refused until configure_tracking
+
+
+class TrackLoss(IntEnum):
+    """Why the tracker lost lock (``track_status.reason``)."""
+
+    NONE = 0
+    RANGE = 1      # the frequency would leave ref_hz +- range_hz
+    AMPLITUDE = 2  # the response fell below min_ratio of the reference's prediction
 
 
 class ProtocolError(HardwareError):
@@ -400,6 +421,15 @@ def _chk_rest(f: Mapping[str, Any]) -> str | None:
     return None
 
 
+def _chk_track(f: Mapping[str, Any]) -> str | None:
+    n = len(f["coefs"])
+    if n % 2:
+        return f"coefs needs 2 x n_sensors records (mode-major), got {n}"
+    if f["enable"] and n == 0:
+        return "enable = 1 needs the detector's coefs (2 x n_sensors records)"
+    return None
+
+
 def _chk_run_loop(f: Mapping[str, Any]) -> str | None:
     ref = f["reference"]
     if not 1 <= len(ref) <= MAX_REFERENCE_POINTS:
@@ -450,6 +480,13 @@ _LOOP = (f"rate_hz:f8{_rng(FL.LOOP_RATE_HZ)} kp:f8{_G} ki:f8{_G} kd:f8{_G} "
 _REST = ("rest_band:f8[0,0.1] rest_exit:f8[0,0.1] rest_still:u16[0,10000] "
          "nudge_rate:f8[0,100] brake_decel:f8[0,10000] brake_u:f8[0,1] brake_hyst:f8[0.01,1] "
          "end_mode:u8{0,1,2} settle_s:f8[0,60]")
+_TRACK = ("enable:bool ref_hz:f8[1000,100000] range_hz:f8[0.1,1000] "
+          "slew_hz_per_s:f8[0.001,100] kp:f8[0,1000] ki:f8[0,10000] "
+          "n_periods:u32[16,100000] min_ratio:f8[0,1] hbw1_hz:f8[0.01,1000] "
+          "hbw2_hz:f8[0.01,1000] detune1:f8[-10,10] detune2:f8[-10,10] "
+          "| coefs= w_re:f8[-1e3,1e3] w_im:f8[-1e3,1e3] b_re:f8[-1,1] b_im:f8[-1,1]")
+_TRACK_STATUS = ("state:u8 reason:u8 freq_hz:f8 error_hz:f8 rate_hz_per_s:f8 ratio:f8 "
+                 "updates:u32 ref_hz:f8")
 _AMP = ("enabled:bool gain_v:f8 v_max:f8 | channels= enabled:bool over_current:bool "
         "dead:bool tripped:bool voltage_v:f8 current_a:f8")
 
@@ -481,6 +518,10 @@ _TABLE: tuple[Command, ...] = (
     _c(0x15, "modulate", L, "u0:f8[-1,1] amp_u:f8[0,1] freq_hz:f8[0.001,500] "
        "closed_loop:bool duration_s:f8[0.001,3600] log_every:u16[1,10000]", _ACK,
        _chk_modulate, "u = u0 + amp_u sin(2 pi f t), open loop or added to the loop"),
+    _c(0x16, "configure_tracking", I, _TRACK, "", _chk_track,
+       doc="frequency tracker: reference, detector, loop gains, lock range (capability 128)"),
+    _c(0x17, "track_status", I, "", _TRACK_STATUS,
+       doc="frequency tracker state, tracked frequency, last error (capability 128)"),
     _c(0x20, "configure_loop", I, _LOOP, "", _chk_loop, doc="position loop settings"),
     _c(0x21, "run_loop", L, "duration_s:f8[0.001,3600] log_every:u16[1,10000] relative:bool "
        "| reference= t_s:f8[0,3600] ref_counts:i32", _ACK, _chk_run_loop,

@@ -108,6 +108,9 @@ class CalibrateParams:
     #: the working doublet ((f1 Hz, Q1), (f2 Hz, Q2)) from ``labctl resonance``: the k-1
     #: term of the bound needs it (None: no bound unless contamination_tolerance is 0)
     doublet: tuple[tuple[float, float], tuple[float, float]] | None = None
+    #: the doublet modes' shape directions in the (C, S) plane, rad (``labctl resonance``):
+    #: with ``doublet`` they make the frequency tracker's reference (None: no tracking)
+    orientation: tuple[float, float] | None = None
     #: ``--gap-um``: level the path's RMS wave amplitude so that, by the film model, the
     #: rotor floats at this gap, m (None: level to the travelling-wave ends' mean)
     gap_m: float | None = None
@@ -553,7 +556,11 @@ def stored_entry(result: CalibrationResult, params: CalibrateParams) -> dict[str
     from procedures.gap import level_entry, stored_waves
 
     gap_at = result.gap.gap_at() if result.gap is not None else None
-    return {**result.calibration_entry(), "freq_hz": params.freq_hz,
+    from procedures.tracking import reference
+
+    tracking = reference(result.influence, params.freq_hz, params.doublet, params.orientation,
+                         params.k)
+    return {**result.calibration_entry(), "freq_hz": params.freq_hz, "tracking": tracking,
             "settle_s": params.settle_s, "twr_at": result.twr_at(), "rms_at_m": ends,
             "twr_bound_at": result.twr_bound_at(),
             "level": level_entry(result.level_rms_m, params.gap_m, gap_at),

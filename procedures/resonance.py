@@ -67,7 +67,8 @@ class ResonanceResult:
         f = self.fit
         return {"operating_hz": f.operating_hz, "modal_freqs_hz": list(f.freqs_hz),
                 "q_factors": list(f.q_factors), "split_hz": f.split_hz,
-                "time_constant_s": f.time_constant_s}
+                "time_constant_s": f.time_constant_s,
+                "orientation_rad": list(f.orientation_rad)}
 
 
 def measure_response(bench: Bench, run_stream: RunStream, params: ResonanceParams,

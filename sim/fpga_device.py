@@ -46,6 +46,7 @@ from sim.operations import (
     sensor_capture,
 )
 from sim.plant import IDLE_DT, MAX_DT, Plant, PlantParams, plant_params
+from sim.tracker import Tracker
 
 ST = P.Status
 MODEL = "labctl-emu"
@@ -115,8 +116,14 @@ class Device:
         self.loop_rest = bool(params.get("firmware", {}).get("loop_rest", True))
         firmware = params.get("firmware", {})
         self.op_watchdog = bool(firmware.get("op_watchdog", True))
+        self.track = bool(firmware.get("track", True))
         self.capabilities = (CAPABILITIES | (P.CAP_LOOP_REST if self.loop_rest else 0)
-                             | (P.CAP_OP_WATCHDOG if self.op_watchdog else 0))
+                             | (P.CAP_OP_WATCHDOG if self.op_watchdog else 0)
+                             | (P.CAP_TRACK if self.track else 0))
+        #: the frequency tracker (None: off) and the state of the last one (track_status)
+        self.tracker: Tracker | None = None
+        self.track_last: dict[str, Any] | None = None
+        self._track_rng = np.random.default_rng([self.prm.seed, 3])
         self.rest: dict[str, Any] = dict(REST_OFF)
         self.end_mode = P.EndMode.KEEP
         self.settle_s = 0.0
@@ -364,6 +371,8 @@ class Device:
         self.end_hold()
         self.freq = float(req["freq_hz"])
         self.plant.set_frequency(self.freq)
+        if self.tracker is not None:
+            self.tracker.freq = self.freq
 
     def _cmd_set_drive(self, req: P.Message, payload: bytes) -> None:
         self._not_busy()
@@ -391,6 +400,7 @@ class Device:
             self.outputs_off()
             return
         self._not_busy()
+        self._lost_refuse()
         if self.freq <= 0:
             raise Refused(ST.NOT_READY, "no drive frequency (send set_frequency first)")
         self.outputs = True
@@ -571,6 +581,7 @@ class Device:
         return math.inf
 
     def _needs_outputs(self) -> None:
+        self._lost_refuse()
         if self.path is None:
             raise Refused(ST.NOT_READY, "no control path loaded (send load_path first)")
         if not self.outputs:
@@ -584,6 +595,7 @@ class Device:
         self.end_hold()
         if self.freq <= 0:
             raise Refused(ST.NOT_READY, "no drive frequency (send set_frequency first)")
+        self._lost_refuse()
         n_per, reps = int(req["n_periods"]), int(req["repeats"])
         duration = n_per * reps / self.freq
         if duration > MAX_OP_S:
@@ -656,6 +668,78 @@ class Device:
         return self._start(req, dur, records,
                            lambda op: loop_run(self, op, ticks, every, np.array([0.0]), hold,
                                                mod))
+
+    # ---------------------------------------------------------------- tracker
+
+    def _cmd_configure_tracking(self, req: P.Message, payload: bytes) -> None:
+        if not self.track:
+            raise Refused(ST.UNKNOWN_COMMAND, "this firmware has no frequency tracker")
+        self._not_busy()
+        if not req["enable"]:
+            self._track_off()
+            return
+        if len(req["coefs"]) != 2 * self.n:
+            raise Refused(ST.BAD_VALUE, f"coefs has {len(req['coefs'])} records, the device "
+                                        f"needs 2 x {self.n} (mode-major, sensor-minor)")
+        if self.freq <= 0:
+            raise Refused(ST.NOT_READY, "no drive frequency (send set_frequency first)")
+        if abs(self.freq - float(req["ref_hz"])) > float(req["range_hz"]):
+            raise Refused(ST.BAD_VALUE, f"the drive frequency {self.freq:.3f} Hz is outside "
+                                        f"ref_hz +- range_hz")
+        self.tracker = Tracker(req.fields, self.n, self.freq)
+        self.track_last = None
+        self.plant.set_hook(self._track_tick, self.tracker.period_s())
+
+    def _track_off(self) -> None:
+        if self.tracker is not None:
+            self.track_last = self.tracker.status()
+            self.track_last["state"] = int(P.TrackState.OFF)
+        self.tracker = None
+        self.plant.set_hook(None)
+
+    def _cmd_track_status(self, req: P.Message, payload: bytes) -> dict:
+        if not self.track:
+            raise Refused(ST.UNKNOWN_COMMAND, "this firmware has no frequency tracker")
+        if self.tracker is not None:
+            return self.tracker.status()
+        if self.track_last is not None:
+            return dict(self.track_last, freq_hz=self.freq)
+        return dict(state=0, reason=0, freq_hz=self.freq, error_hz=0.0, rate_hz_per_s=0.0,
+                    ratio=0.0, updates=0, ref_hz=0.0)
+
+    def _lost_refuse(self) -> None:
+        last = self.track_last
+        if last is not None and last["state"] == int(P.TrackState.LOST):
+            raise Refused(ST.TRACK_LOST, "the frequency tracker lost lock ("
+                          + P.TrackLoss(last["reason"]).name.lower()
+                          + "); configure_tracking first")
+
+    def _track_tick(self) -> None:
+        """One detector window of the tracker (called by the plant's hook)."""
+        tr, plant = self.tracker, self.plant
+        if tr is None:
+            return
+        C, S, x0, cont = plant.surface()
+        x = plant.sensor_phasors(C, S, x0, cont) * plant._sensor_gains
+        sigma = self.prm.noise_m / math.sqrt(2.0 * tr.n_periods)
+        x = x + sigma * (self._track_rng.standard_normal(self.n)
+                         + 1j * self._track_rng.standard_normal(self.n))
+        amp, ph = self._commanded()
+        f = tr.update(plant.t, x, np.asarray(amp, float), np.asarray(ph, float),
+                      self.outputs)
+        if tr.state == P.TrackState.LOST:
+            self.track_last = tr.status()
+            self.tracker = None
+            plant.hook = None
+            plant.hook_next = math.inf
+            if self.op_running:
+                self._finish(ST.TRACK_LOST)
+            self.outputs_off()
+            return
+        if f != self.freq:
+            self.freq = f
+            plant.set_frequency(f)
+        plant.hook_period = tr.period_s()
 
     # ---------------------------------------------------------------- reads
 

@@ -497,6 +497,11 @@ class Plant(_StateBase):
         self.gap = prm.touchdown_gap
         self.torque = 0.0
         self.contact_torque = 0.0
+        #: a device function called whenever plant time passes ``hook_next`` (then every
+        #: ``hook_period`` s): the FPGA's frequency tracker; None: none
+        self.hook: Callable[[], None] | None = None
+        self.hook_period = 0.0
+        self.hook_next = math.inf
         self._update_film()
 
     # the stepped state lives in the C base type, outside __dict__: copies and pickles carry
@@ -505,6 +510,7 @@ class Plant(_StateBase):
         state = dict(self.__dict__)
         state["_stepped"] = {k: getattr(self, k) for k in _STEPPED}
         state["_kfilm"] = None
+        state["hook"] = None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -516,6 +522,19 @@ class Plant(_StateBase):
         self._kfilm = _UNBOUND
 
     # ------------------------------------------------------------------ inputs
+
+    def set_hook(self, fn: Callable[[], None] | None, period_s: float = 0.0) -> None:
+        """Call ``fn()`` every ``period_s`` of plant time from now (after the step that
+        reaches it; None removes it). Steps then stop at the hook's times."""
+        self.hook = fn
+        self.hook_period = float(period_s)
+        self.hook_next = self.t + period_s if fn is not None else math.inf
+
+    def _run_hook(self) -> None:
+        if self.hook is not None and self.t >= self.hook_next - 1e-12:
+            nxt = self.hook_next + self.hook_period
+            self.hook_next = nxt if nxt > self.t else self.t + self.hook_period
+            self.hook()
 
     def set_frequency(self, freq_hz: float) -> None:
         """Drive frequency (phase-continuous: the envelopes carry over), Hz."""
@@ -614,7 +633,8 @@ class Plant(_StateBase):
         call)."""
         # the common case first: kernel bound to this film and frequency, rotor
         # discretisation at hand (-1: it is not)
-        if (self.kernel and self._kfilm is self._film and self._kfreq == self.freq
+        if (self.hook is None and self.kernel and self._kfilm is self._film
+                and self._kfreq == self.freq
                 and self._krun(self.x, self.q, dt, n, self.freq > 0.0) >= 0):
             return
         self._kernel_run(dt, n)
@@ -628,6 +648,21 @@ class Plant(_StateBase):
         ``a1, a2, a0`` then the inputs' sum; the inputs as float64); ``enc``: the encoder
         angle after each step (rad, >= n float64).
         """
+        if self.hook is not None:
+            i = 0
+            while i < n:
+                m = n - i if self.hook is None else \
+                    min(n - i, max(1, math.ceil((self.hook_next - self.t) / dt - 1e-9)))
+                self._kernel_steps(dt, m, acc, inputs, None if enc is None else enc[i:i + m])
+                i += m
+                self._run_hook()
+            return
+        self._kernel_steps(dt, n, acc, inputs, enc)
+
+    def _kernel_steps(self, dt: float, n: int, acc: np.ndarray | None = None,
+                      inputs: np.ndarray | None = None, enc: np.ndarray | None = None
+                      ) -> None:
+        """:meth:`_kernel_run` without the hook."""
         if not self.kernel or (self.freq > 0.0 and self._film is None):
             if acc is not None or enc is not None:
                 raise RuntimeError("capture accumulators and angle records need the kernel")
@@ -661,7 +696,8 @@ class Plant(_StateBase):
     def batches(self) -> bool:
         """Multi-step kernel calls reproduce the Python steps (:meth:`encoder_grid`): the
         kernel is on and the ring does not drift (its coefficients then change with t)."""
-        return self.kernel and not self.prm.drift and not (self.freq > 0.0 and self._film is None)
+        return (self.kernel and not self.prm.drift and self.hook is None
+                and not (self.freq > 0.0 and self._film is None))
 
     def _krun_mats(self, dt: float, n: int, acc: np.ndarray | None,
                    inputs: np.ndarray | None, enc: np.ndarray | None) -> None:
@@ -936,6 +972,7 @@ class Plant(_StateBase):
             a0 += s0 * dt + (x0 - s0) * (1.0 - e0) / l0
             acc_in += self.inputs * dt
             self._step_py(dt)
+            self._run_hook()
             yield
         return a1, a2, a0, acc_in
 

@@ -83,6 +83,8 @@ class FakeBoard:
         self.op_id = 0
         self.end_status = P.Status.OK   # how the next long operation ends
         self.realtime = False           # clock follows the wall clock (threaded tests)
+        self.track = False              # capability 128: the frequency tracker
+        self.tracking: dict | None = None
         self._t0 = time.monotonic_ns()
         self.lock = threading.Lock()
 
@@ -112,7 +114,8 @@ class FakeBoard:
         out: dict = {}
         if name == "identify":
             out = dict(model="fake-fpga", serial="FAKE-0001", firmware="t1", proto_major=1,
-                       proto_minor=0, capabilities=31 | P.CAP_OP_WATCHDOG, n_channels=3,
+                       proto_minor=0, capabilities=31 | P.CAP_OP_WATCHDOG
+                       | (P.CAP_TRACK if self.track else 0), n_channels=3,
                        n_sensors=3, encoder_cpr=CPR)
         elif name == "status":
             op = self.op or {}
@@ -157,6 +160,16 @@ class FakeBoard:
             self.loop = dict(f)
         elif name == "get_position":
             out = dict(counts=self.position(), encoder_ok=self.encoder_ok)
+        elif name in ("configure_tracking", "track_status"):
+            if not self.track:
+                return self._err(req, P.Status.UNKNOWN_COMMAND, "no tracker")
+            if name == "configure_tracking":
+                self.tracking = dict(f) if f["enable"] else None
+            else:
+                on = self.tracking is not None
+                out = dict(state=1 if on else 0, reason=0, freq_hz=self.freq + 0.25,
+                           error_hz=-0.01, rate_hz_per_s=0.5, ratio=0.99, updates=7,
+                           ref_hz=self.tracking["ref_hz"] if on else 0.0)
         elif name in ("capture_sensors", "capture_encoder", "modulate", "run_loop"):
             return self._long(req)
         elif name in ("read_sensors", "read_encoder_log", "read_loop_log"):
@@ -693,3 +706,74 @@ def test_tcp_board_serves_threads() -> None:
             assert fpga.status().freq_hz == 0.0 and time.monotonic() - t0 < 1
     finally:
         srv.close()
+
+
+# ------------------------------------------------------------------ frequency tracker
+
+def _tracking_settings():
+    from drivers.fpga import TrackingSettings
+
+    w = np.array([[1 + 2j, 0.5j, -1.0], [0.1, 0.2 - 1j, 0.0]])
+    b = np.array([[3e-6 - 1e-6j, 1e-6, 2e-6j], [1e-7, -1e-6, 0.0]])
+    return TrackingSettings(ref_hz=28035.0, w=w, b=b, hbw_hz=(20.0, 20.5),
+                            detune=(0.5, -0.5), range_hz=50.0)
+
+
+def test_tracking_commands_send_exact_bytes(board_link) -> None:
+    board, fpga, sent = make_fpga(board_link)
+    board.track = True
+    fpga.identity = fpga.identify()
+    assert fpga.has_tracking and "track" in fpga.identity.capability_names
+    fpga.frequency_hz = 28035.0
+    fpga.configure_tracking(_tracking_settings())
+    req = payloads(sent)[-1]
+    assert req[:16] == hdr(req[2] | req[3] << 8, 0x16)
+    head = struct.pack("<BdddddIdddddI", 1, 28035.0, 50.0, 5.0, 4.0, 4.0, 128, 0.5, 20.0,
+                       20.5, 0.5, -0.5, 6)
+    recs = b"".join(struct.pack("<dddd", w.real, w.imag, b.real, b.imag) for w, b in zip(
+        [1 + 2j, 0.5j, -1.0, 0.1, 0.2 - 1j, 0.0],
+        [3e-6 - 1e-6j, 1e-6, 2e-6j, 1e-7, -1e-6, 0.0], strict=True))
+    assert req[16:] == head + recs
+    assert len(req) - 16 == 89 + 6 * 32          # the offsets of docs/protocol.md
+    st = fpga.track_status()
+    assert payloads(sent)[-1][4] == 0x17 and len(payloads(sent)[-1]) == 16
+    assert st is not None and st.state == "tracking" and st.freq_hz == 28035.25
+    assert st.rate_hz_per_s == 0.5 and st.updates == 7 and not st.lost
+    fpga.configure_tracking(None)
+    req = payloads(sent)[-1]
+    assert req[4] == 0x16 and req[16] == 0 and req[-4:] == struct.pack("<I", 0)
+    assert board.tracking is None and fpga.track_status().state == "off"
+
+
+def test_a_device_without_the_tracker(board_link) -> None:
+    from procedures.tracking import track_choice
+
+    board, fpga, sent = make_fpga(board_link)
+    assert not fpga.has_tracking
+    n = len(sent)
+    with pytest.raises(HardwareError, match="no frequency tracker"):
+        fpga.configure_tracking(_tracking_settings())
+    assert fpga.track_status() is None
+    assert len(sent) == n                       # nothing went to the device
+
+    class _Bench:
+        pass
+
+    bench = _Bench()
+    bench.fpga = fpga  # type: ignore[attr-defined]
+    cal = {"tracking": {"ref_hz": 28035.0}}
+    choice = track_choice(None, cal, bench)     # type: ignore[arg-type]
+    assert not choice.on and "no frequency tracker" in choice.note
+    old = track_choice(None, {"line": {}}, bench)  # type: ignore[arg-type]
+    assert not old.on and "without a tracking reference" in old.note
+    assert not track_choice(False, cal, bench).on  # type: ignore[arg-type]
+
+
+def test_an_operation_ended_by_a_loss_of_lock(board_link) -> None:
+    board, fpga, sent = make_fpga(board_link)
+    fpga.frequency_hz = 28e3
+    fpga.output_enable(True)
+    board.end_status = P.Status.TRACK_LOST
+    with pytest.raises(HardwareError, match="lost lock") as exc:
+        fpga.capture_sensors(64)
+    assert exc.value.exit_code == 3 and not fpga.outputs_on

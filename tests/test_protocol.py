@@ -269,6 +269,13 @@ VALID = {
     "run_loop": {"duration_s": 3.0, "log_every": 2, "relative": False,
                  "reference": [(0.0, 0), (1.0, 1000), (1.0, 2000)]},
     "capture_encoder": {"rate_hz": 1000.0, "duration_s": 2.0},
+    "configure_tracking": {"enable": True, "ref_hz": 28035.0, "range_hz": 50.0,
+                           "slew_hz_per_s": 5.0, "kp": 4.0, "ki": 4.0, "n_periods": 128,
+                           "min_ratio": 0.5, "hbw1_hz": 20.0, "hbw2_hz": 20.1,
+                           "detune1": 0.5, "detune2": -0.5,
+                           "coefs": [(1.0, 2.0, 3e-6, -1e-6), (0.0, 0.5, 1e-6, 0.0),
+                                     (-1.0, 0.0, 0.0, 2e-6), (0.1, 0.0, 1e-7, 0.0),
+                                     (0.2, -1.0, -1e-6, 0.0), (0.0, 0.0, 0.0, 0.0)]},
 }
 
 

@@ -210,6 +210,9 @@ SCHEMA: dict[str, dict[str, Key | dict[str, Key]]] = {
             "op_watchdog": Key("bool", True, "the FPGA's watchdog also runs during long "
                                "operations (capability op_watchdog); false emulates a "
                                "firmware that holds it while an operation runs"),
+            "track": Key("bool", True, "the FPGA has the frequency tracker (capability "
+                         "track: configure_tracking, track_status); false emulates a "
+                         "firmware without it"),
         },
         "faults": {
             "corrupt_rate": Key("float", 0.0, "fraction of reply bytes flipped on the wire "

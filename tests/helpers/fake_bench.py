@@ -23,6 +23,8 @@ from drivers import (
     RestSettings,
     SensorCapture,
     SerialBench,
+    TrackingSettings,
+    TrackStatus,
 )
 from labctl.core.config import BenchConfig
 from labctl.core.sink import RunSink
@@ -106,6 +108,16 @@ class FakeFpga:
 
     def configure_rest(self, settings: RestSettings) -> RestSettings:
         return settings
+
+    @property
+    def has_tracking(self) -> bool:
+        return False
+
+    def configure_tracking(self, settings: TrackingSettings | None) -> None:
+        raise AssertionError("the fake FPGA has no tracker")
+
+    def track_status(self) -> TrackStatus | None:
+        return None
 
 
 def _empty_log() -> LoopLog:

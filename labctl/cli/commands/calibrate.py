@@ -199,7 +199,9 @@ def _calibrate_params(s, resonance: Path | None, freq_hz: float | None, drive: f
     if res_entry and len(res_entry.get("modal_freqs_hz", [])) == 2:
         doublet = tuple((float(f), float(q)) for f, q in zip(
             res_entry["modal_freqs_hz"], res_entry["q_factors"], strict=True))
+    orient = (res_entry or {}).get("orientation_rad")
     params = CalibrateParams(k=st["k"], freq_hz=float(freq), drive=drive,
+                             orientation=tuple(orient) if orient else None,
                              settle_s=settle_time(res_entry),
                              verify_points=verify_points, level_amplitude=level,
                              gain_tolerance=s.loaded.config.sensors["gain_tolerance"],

@@ -1,0 +1,142 @@
+"""Frequency tracking: the reference a calibration stores, and switching the FPGA's tracker
+on for a run (docs/tracking.md).
+
+The calibration holds at the frequency where it was made; the ring's doublet drifts
+(temperature, load). The FPGA's tracker (capability ``track``, docs/protocol.md
+``configure_tracking``) moves the drive frequency so that each doublet mode keeps the phase
+it had, relative to its drive, at the calibration: that restores the calibrated modal
+responses, hence the TWR along the whole path. Its detector is the reference built here
+from what the calibration identified (the influence, drive -> waves) and what the resonance
+fitted (the modes' frequencies, Q and shapes): per mode the sensor weights that give its
+modal coordinate, the drive weights that predict it, its half-bandwidth and its detuning
+at the operating frequency. Nothing of the emulator's truth is used.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from labctl.core.waves import physical_modal_from_sensors
+
+if TYPE_CHECKING:  # pragma: no cover
+    from drivers import Bench, TrackStatus
+    from procedures.influence import Influence
+
+#: the tracker's loop (docs/tracking.md): type 2, natural frequency sqrt(ki) = 2 rad/s,
+#: damping kp / (2 sqrt(ki)) = 1; lock range and slew; update window
+LOOP = {"kp": 4.0, "ki": 4.0, "slew_hz_per_s": 5.0, "n_periods": 128, "min_ratio": 0.5}
+#: the lock range in half-bandwidths of the doublet (2.5 x 20 Hz = 50 Hz on the bench)
+RANGE_HBW = 2.5
+
+
+def reference(infl: Influence, freq_hz: float,
+              doublet: tuple[tuple[float, float], tuple[float, float]] | None,
+              orientation_rad: tuple[float, float] | None, k: int) -> dict[str, Any] | None:
+    """The tracking reference of a calibration (JSON-able), or None without a doublet
+    with mode shapes (a resonance measured by an earlier labctl).
+
+    Parameters
+    ----------
+    infl : Influence
+        The calibration's identified influence (m per unit drive).
+    freq_hz : float
+        The calibration's operating frequency, Hz.
+    doublet : ((f1, Q1), (f2, Q2)) or None
+        The resonance's modes, Hz and 1.
+    orientation_rad : (o1, o2) or None
+        The modes' shape directions in the (C, S) plane, rad (``labctl resonance``).
+    k : int
+        Working wavenumber.
+    """
+    if doublet is None or orientation_rad is None:
+        return None
+    (f1, q1), (f2, q2) = doublet
+    o1, o2 = orientation_rad
+    E = np.array([[math.cos(o1), math.cos(o2)], [math.sin(o1), math.sin(o2)]])
+    if abs(np.linalg.det(E)) < 0.2:     # modes not resolved apart: no modal detector
+        return None
+    Einv = np.linalg.inv(E)
+    cs = physical_modal_from_sensors(np.eye(3), k)[:, :2].T       # (C, S) = cs @ X
+    w = Einv @ cs
+    bf, bb = np.asarray(infl.bf, complex), np.asarray(infl.bb, complex)
+    b = Einv @ np.vstack([bf + bb, -1j * (bf - bb)])
+    hbw = (f1 / (2 * q1), f2 / (2 * q2))
+    detune = ((freq_hz - f1) / hbw[0], (freq_hz - f2) / hbw[1])
+    return {"ref_hz": float(freq_hz), "w_re": w.real.tolist(), "w_im": w.imag.tolist(),
+            "b_re": b.real.tolist(), "b_im": b.imag.tolist(), "hbw_hz": list(hbw),
+            "detune": list(detune), "range_hz": RANGE_HBW * min(hbw)}
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """Whether a run tracks, and why not (``note``)."""
+
+    on: bool
+    note: str = ""
+    ref_hz: float = math.nan
+
+
+def track_choice(requested: bool | None, cal: dict[str, Any] | None, bench: Bench) -> Tracking:
+    """Resolve ``--track/--no-track``: default on when the calibration has a tracking
+    reference and the FPGA a tracker; off, with the reason, otherwise. Asking for it
+    (``True``) where it cannot be is the same note (the run goes on untracked)."""
+    if requested is False:
+        return Tracking(False)
+    ref = (cal or {}).get("tracking")
+    if cal is None:
+        return Tracking(False, "no calibration: the frequency is not tracked")
+    if ref is None:
+        return Tracking(False, "the calibration was stored without a tracking reference "
+                        "(made by an earlier labctl, or without a resonance): the frequency "
+                        "is not tracked; re-run `labctl resonance` and `labctl calibrate`")
+    if not bench.fpga.has_tracking:
+        return Tracking(False, "the FPGA firmware has no frequency tracker: the frequency "
+                        "is not tracked")
+    return Tracking(True, ref_hz=float(ref["ref_hz"]))
+
+
+def start(bench: Bench, cal: dict[str, Any], choice: Tracking) -> None:
+    """Switch the FPGA's tracker on from the calibration's reference (after the drive
+    frequency is set; no-op when ``choice`` is off)."""
+    if not choice.on:
+        return
+    from drivers import TrackingSettings
+
+    ref = cal["tracking"]
+    bench.fpga.configure_tracking(TrackingSettings.from_reference(
+        ref, range_hz=float(ref.get("range_hz", 50.0)), **LOOP))
+
+
+def stop(bench: Bench, choice: Tracking) -> None:
+    """Switch the tracker off again (no-op when it was not on)."""
+    if choice.on:
+        bench.fpga.configure_tracking(None)
+
+
+def frequency_now(bench: Bench, choice: Tracking) -> float:
+    """The drive frequency now (the tracked one), Hz; raises the loss of lock
+    (``HardwareError``, exit 3) if the tracker lost it."""
+    if not choice.on:
+        return float(bench.fpga.frequency_hz)
+    st = bench.fpga.track_status()
+    check_lock(st)
+    return float(st.freq_hz) if st is not None else float(bench.fpga.frequency_hz)
+
+
+def check_lock(st: TrackStatus | None) -> None:
+    """Raise ``HardwareError`` (exit 3) if the tracker lost lock."""
+    from labctl.core.errors import HardwareError
+
+    if st is not None and st.lost:
+        why = {"range": "the frequency would leave the lock range",
+               "amplitude": "the ring's response fell below half its predicted amplitude"
+               }.get(st.reason, st.reason)
+        raise HardwareError(f"the frequency tracker lost lock ({why}); the FPGA switched the "
+                            "outputs off",
+                            hint="`labctl calibrate --check` reports the drift since the "
+                            "calibration; recalibrate (`labctl resonance`, `labctl "
+                            "calibrate`)")
