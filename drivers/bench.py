@@ -272,6 +272,10 @@ class SerialBench:
             return
         for t in self.transports:
             t.request("set_watchdog", timeout_s=self.watchdog_s)
+        if self.fpga.has_tracking:
+            # a tracker left on by an earlier host: every command starts untracked (a
+            # resonance or a calibration's identification must hold the frequency it sets)
+            self.fpga.configure_tracking(None)
         st = self.fpga.sync()
         if st.outputs_enabled:
             # someone left the drive on: its amplitude is unknown, ramp down from full scale
@@ -384,6 +388,8 @@ class SerialBench:
             step("ramp to zero", fpga.ramp_down_from_worst)
         step("outputs off", lambda: ft.request("output_enable", enable=False))
         fpga.note_outputs_off()
+        if fpga.tracking is not None:
+            step("tracker off", lambda: fpga.configure_tracking(None))
         amps = getattr(self, "amplifiers", None)
         if amps is not None:
             step("amplifiers off", lambda: amps.transport.request("amp_enable", enable=False))

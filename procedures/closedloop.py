@@ -37,7 +37,7 @@ LOOP_KEYS = tuple(f.name for f in fields(LoopSettings))
 REST_KEYS = tuple(REST_OFF)
 
 
-def energise_calibrated(bench: Bench, state: BenchState) -> None:
+def energise_calibrated(bench: Bench, state: BenchState, track: bool = False) -> None:
     """Energise for a closed loop: at the calibration's frequency, on its control path.
 
     Parameters
@@ -47,6 +47,9 @@ def energise_calibrated(bench: Bench, state: BenchState) -> None:
     state : BenchState
         The bench's state: the drive frequency is its calibration's ``freq_hz`` (Hz), else
         the bench file's nominal frequency.
+    track : bool
+        Switch the FPGA's frequency tracker on from the loaded calibration's reference
+        (``--track``, resolved by the command: :func:`procedures.tracking.track_choice`).
 
     Raises
     ------
@@ -61,6 +64,9 @@ def energise_calibrated(bench: Bench, state: BenchState) -> None:
     bench.fpga.frequency_hz = float(cal.get("freq_hz") or
                                     bench.config.stator["nominal_freq_Hz"])
     energise(bench)
+    from procedures.tracking import engage
+
+    engage(bench, track)
 
 
 @dataclass(frozen=True)

@@ -104,16 +104,17 @@ class FrictionSweep:
 
 
 def _load_path(bench: Bench, run: RunSink, state: BenchState, nominal: bool,
-               calibration: Any) -> str:
-    """Load the control path to sweep; returns its source."""
+               calibration: Any) -> tuple[str, dict[str, Any]]:
+    """Load the control path to sweep; returns its source and the calibration entry ({}:
+    Eq. 27)."""
     if nominal:
         bench.fpga.load_calibration({"line": {"s2": EQ27.s2, "c2": EQ27.c2, "s3": EQ27.s3,
                                               "c3": EQ27.c3}}, source=NOMINAL_SOURCE)
-        return NOMINAL_SOURCE
+        return NOMINAL_SOURCE, {}
     cal = run.use("calibration", state, calibration, required=True)
     source = str(cal.get("source"))
     bench.fpga.load_calibration(cal, source=source)
-    return source
+    return source, cal
 
 
 def measure_friction(bench: Bench, run: RunSink, state: BenchState, params: SweepParams,
@@ -139,7 +140,8 @@ def measure_friction(bench: Bench, run: RunSink, state: BenchState, params: Swee
     progress : callable, optional
         Called with a message after every point.
     """
-    source = _load_path(bench, run, state, nominal, calibration)
-    data = sweep(bench, run, params, progress=progress, completed=completed or None)
+    source, cal = _load_path(bench, run, state, nominal, calibration)
+    data = sweep(bench, run, params, progress=progress, completed=completed or None,
+                 calibration=cal)
     fit = fit_sweep(data, params.stop_speed_rad_s, film=film, mass_kg=mass_kg)
     return FrictionSweep(data, fit, source, params, mass_kg)

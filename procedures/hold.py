@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from labctl.core.errors import InputError
+from procedures import tracking
 from procedures.capture import CAPTURE_COLUMNS, MAX_PERIODS, capture_current, capture_row
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -34,6 +35,8 @@ class HoldParams:
     settle_s: float = 0.05
     k: int = 11
     windows: int = 8
+    #: follow the ring's resonance with the FPGA's tracker (``--track``, resolved)
+    track: bool = False
 
     def validate(self) -> None:
         if not (math.isfinite(self.u) and -1.0 <= self.u <= 1.0):
@@ -66,11 +69,14 @@ def hold_at(bench: Bench, run: RunSink, params: HoldParams,
     until Ctrl-C or ``duration_s`` of bench time; the outputs are off on return.
 
     The bench must be energised at the calibration's frequency with its control path loaded
-    (:func:`procedures.closedloop.energise_calibrated`).
+    (:func:`procedures.closedloop.energise_calibrated`). With ``params.track`` the FPGA's
+    tracker holds the calibrated operating point (``hold.freq_hz``: the drive frequency at
+    each capture); a loss of lock ends the hold with a ``HardwareError`` (exit 3).
     """
     params.validate()
-    stream = run.stream("hold", {"u": "1", **CAPTURE_COLUMNS}, signal="twr", axes=["t"],
-                        default=True)
+    stream = run.stream("hold", {"u": "1", **CAPTURE_COLUMNS, "freq_hz": "Hz"}, signal="twr",
+                        axes=["t"], default=True)
+    track = tracking.engage(bench, params.track)
     bench.fpga.ramp_to_u(params.u)
     af: list[complex] = []
     ab: list[complex] = []
@@ -87,7 +93,8 @@ def hold_at(bench: Bench, run: RunSink, params: HoldParams,
             settle = params.interval_s       # device-timed wait between two captures
             t0 = cap.t_s if math.isnan(t0) else t0
             t_last = cap.t_s
-            stream.append(u=params.u, **capture_row(cap))
+            stream.append(u=params.u, **capture_row(cap),
+                          freq_hz=tracking.frequency_now(bench, track))
             af.append(cap.A_f)
             ab.append(cap.A_b)
             if cap.t_s - t0 >= params.duration_s:

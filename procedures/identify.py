@@ -75,17 +75,18 @@ class PlantIdentification:
 
 
 def _drive_path(bench: Bench, run: RunSink, state: BenchState, nominal: bool,
-                calibration: Any) -> float:
-    """Load the control path to drive; returns the drive frequency, Hz."""
+                calibration: Any) -> tuple[float, dict[str, Any]]:
+    """Load the control path to drive; returns the drive frequency, Hz, and the
+    calibration entry ({}: Eq. 27)."""
     st = bench.config.stator
     if nominal:
         bench.fpga.load_calibration(NOMINAL_CALIBRATION, source=NOMINAL_SOURCE)
         res_entry = state.get("resonance")
-        return float((res_entry or {}).get("operating_hz") or st["nominal_freq_Hz"])
+        return float((res_entry or {}).get("operating_hz") or st["nominal_freq_Hz"]), {}
     cal = run.use("calibration", state, calibration, required=True)
     if calibration is not None:
         bench.fpga.load_calibration(cal, source=str(calibration))
-    return float(cal.get("freq_hz") or st["nominal_freq_Hz"])
+    return float(cal.get("freq_hz") or st["nominal_freq_Hz"]), cal
 
 
 def identify_plant(bench: Bench, run: RunSink, state: BenchState, params: TfParams, *,
@@ -107,9 +108,9 @@ def identify_plant(bench: Bench, run: RunSink, state: BenchState, params: TfPara
     progress : callable, optional
         Called with a message at the spin-up and after every frequency.
     """
-    drive_hz = _drive_path(bench, run, state, nominal, calibration)
+    drive_hz, cal = _drive_path(bench, run, state, nominal, calibration)
     bench.fpga.frequency_hz = drive_hz
-    result = measure_tf(bench, run, params, progress=progress)
+    result = measure_tf(bench, run, params, progress=progress, calibration=cal)
     source = (NOMINAL_SOURCE if nominal
               else (bench.calibration or {}).get("source", str(calibration)))
     return PlantIdentification(result, drive_hz, source)

@@ -28,6 +28,7 @@ from procedures.closedloop import (
     wait_still_held,
     worst_error,
 )
+from procedures.tracking import frequency_now
 
 if TYPE_CHECKING:  # pragma: no cover
     from drivers import Bench
@@ -129,7 +130,8 @@ def move(bench: Bench, run: RunSink, loop: dict[str, Any], params: MoveParams,
     end = configure(bench, loop, settle_s=0.0 if params.hold else SETTLE_S)
     # the default plot: position against time (not time against the sample index)
     stream = run.stream("loop_log", {"t": "s", "reference": "rad", "position": "rad",
-                                     "u": "1"}, signal="position", axes=["t"], default=True)
+                                     "u": "1", "freq_hz": "Hz"}, signal="position",
+                        axes=["t"], default=True)
     say(f"moving from {math.degrees(start):.2f} deg to {math.degrees(target):.2f} deg"
         + ("; holding until Ctrl-C" if params.hold else ""))
     t_off = 0.0
@@ -137,8 +139,10 @@ def move(bench: Bench, run: RunSink, loop: dict[str, Any], params: MoveParams,
         log = run_closed(bench, [(0.0, target)], HOLD_CHUNK_S if params.hold
                          else params.timeout_s, end, relative=False)
         bench.check()
+        # freq_hz: the drive frequency at the end of each chunk (tracked or fixed)
         stream.append_many({"t": log.t_s - log.t_s[0] + t_off, "reference": log.ref_rad,
-                            "position": log.theta_rad, "u": np.asarray(log.u)})
+                            "position": log.theta_rad, "u": np.asarray(log.u),
+                            "freq_hz": np.full(len(log.t_s), frequency_now(bench))})
         t_off += float(log.t_s[-1] - log.t_s[0])
         if not params.hold:
             break

@@ -29,6 +29,7 @@ from procedures.closedloop import (
     wait_still,
     worst_error,
 )
+from procedures.tracking import frequency_now
 
 if TYPE_CHECKING:  # pragma: no cover
     from drivers import Bench
@@ -301,8 +302,11 @@ def run_steps(bench: Bench, run: RunSink, params: StepParams,
     theta = log.theta_rad - log.theta_rad[0]
     ref = log.ref_rad - log.ref_rad[0]
     u = np.asarray(log.u)
-    stream = run.stream("loop_log", {"t": "s", "reference": "rad", "position": "rad", "u": "1"})
-    stream.append_many({"t": t, "reference": ref, "position": theta, "u": u})
+    stream = run.stream("loop_log", {"t": "s", "reference": "rad", "position": "rad", "u": "1",
+                                     "freq_hz": "Hz"})
+    # the drive frequency at the end of the run (tracked, or the calibration's)
+    stream.append_many({"t": t, "reference": ref, "position": theta, "u": u,
+                        "freq_hz": np.full(t.size, frequency_now(bench))})
     release(bench)           # the log is on disk: end the hold, then read what lasts
     final = lasting_position(bench)
     metrics, times, errors = [], [], []

@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from labctl.core.errors import InputError
+from procedures import tracking
 from procedures.capture import capture_current, energise
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -69,6 +70,7 @@ POINT_COLUMNS: dict[str, Any] = {
     "rms": ("m", "float64"),
     "t": ("s", "float64"),
     "resumed": ("1", "bool"),
+    "freq_hz": ("Hz", "float64"),
 }
 ENCODER_COLUMNS: dict[str, Any] = {
     "point": ("1", "int32"),
@@ -120,6 +122,8 @@ class SweepParams:
     stop_speed_rad_s: float = 0.002
     velocity_window_s: float = 0.05
     n_periods: int = 2800
+    #: follow the ring's resonance with the FPGA's tracker (``--track``, resolved)
+    track: bool = False
 
     def validate(self) -> None:
         """Refuse settings out of range (InputError naming the option)."""
@@ -301,7 +305,8 @@ def resume_state(record: Any, bench_id: str | None = None
 
 def sweep(bench: Bench, run: RunSink, params: SweepParams,
           progress: Callable[[str], None] | None = None, *,
-          completed: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
+          completed: Mapping[str, Any] | None = None,
+          calibration: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
     """Run the sweep on ``bench``, recording into ``run`` (a :class:`labctl.core.store.writer.Run`).
 
     Parameters
@@ -318,6 +323,9 @@ def sweep(bench: Bench, run: RunSink, params: SweepParams,
         copied (``resumed = True``; their raw logs stay in the linked run), the rotor is
         brought back to the last one's steady state (a window log with point index -1), and
         the sweep continues with the next point of the schedule.
+    calibration : dict, optional
+        The calibration swept (its tracking reference, with ``params.track``; default the
+        bench's loaded one).
 
     Returns
     -------
@@ -337,7 +345,9 @@ def sweep(bench: Bench, run: RunSink, params: SweepParams,
     if completed:
         n = len(completed["u"])
         for i in range(n):
-            row: dict[str, Any] = {c: np.asarray(completed[c][i]) for c in POINT_COLUMNS
+            # an earlier labctl's points have no freq_hz: NaN (not recorded)
+            row: dict[str, Any] = {c: np.asarray(completed[c][i]) if c in completed
+                                   else np.asarray(np.nan) for c in POINT_COLUMNS
                                    if c != "resumed"}
             row["resumed"] = True
             pts.append(**row)
@@ -358,6 +368,7 @@ def sweep(bench: Bench, run: RunSink, params: SweepParams,
     bench.fpga.frequency_hz = params.freq_hz
     try:
         energise(bench)
+        track = tracking.engage(bench, params.track, calibration)
         if start:
             # restore the rotor's history: the dead zone is hysteretic, so continue from the
             # last completed point's steady state, not from rest
@@ -373,7 +384,8 @@ def sweep(bench: Bench, run: RunSink, params: SweepParams,
                    "spread": st.spread, "change": st.change, "residual": st.residual,
                    "steady": st.steady, "windows": st.windows, "settle_time": st.settle_time,
                    "x": cap.x, "A_f": cap.A_f, "A_b": cap.A_b, "swr_inv": cap.swr_inv,
-                   "twr": cap.twr, "rms": cap.rms, "t": cap.t_s, "resumed": False}
+                   "twr": cap.twr, "rms": cap.rms, "t": cap.t_s, "resumed": False,
+                   "freq_hz": tracking.frequency_now(bench, track)}
             pts.append(**row)
             rows.append(row)
             flag = "" if st.steady else f" (not steady after {st.settle_time:.3g} s)"

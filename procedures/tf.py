@@ -47,6 +47,7 @@ import numpy as np
 
 from drivers import LoopSettings, unwrap_counts
 from labctl.core.errors import HardwareError, InputError
+from procedures import tracking
 from procedures.capture import energise
 from procedures.frf_fit import FrfFit, fit_frf
 
@@ -137,6 +138,8 @@ class TfParams:
     delay: bool = True
     lag: bool = True
     zeros: bool = True
+    #: follow the ring's resonance with the FPGA's tracker (``--track``, resolved)
+    track: bool = False
 
     @property
     def planned(self) -> bool:
@@ -464,7 +467,7 @@ POINT_COLUMNS: Columns = {
     "swing": "1", "h2": "1", "h3": "1", "u_h2": "1", "drift": "rad/s", "decay_rate": "1/s",
     "residual": "rad", "n_periods": ("1", "int32"), "window": "s", "duration": "s",
     "attempts": ("1", "int32"), "resolved": ("1", "int8"), "max_amp_u": "1",
-    "stage": ("1", "int8"),
+    "stage": ("1", "int8"), "freq_hz": "Hz",
 }
 #: how the progress line names a point's grid stage
 STAGE_TAGS = {0: "", 1: " (pole)", 2: " (zero)"}
@@ -548,6 +551,7 @@ class _Dweller:
         self.w0, self.rate, self.cpr, self.discard, self.say = w0, rate, cpr, discard, say
         self.points: list[TfPoint] = []
         self.amp = params.pilot_amp
+        self.track = tracking.Tracking(False)
 
     def __call__(self, f: float, stage: int, g_pred: float | None) -> TfPoint:
         params, fpga, cpr = self.params, self.bench.fpga, self.cpr
@@ -608,7 +612,8 @@ class _Dweller:
             u_h2=d.u_h2, drift=d.drift_rad_s, decay_rate=d.decay_rate,
             residual=d.residual_rad, n_periods=d.n_periods, window=d.window_s,
             duration=best.duration_s, attempts=best.attempts, resolved=int(best.resolved),
-            max_amp_u=best.max_amp_u, stage=best.stage)
+            max_amp_u=best.max_amp_u, stage=best.stage,
+            freq_hz=tracking.frequency_now(self.bench, self.track))
         self.points.append(best)
         self.amp = best.amp_u
         flag = "" if best.resolved else (f" (only {best.span_counts:.2g} counts, "
@@ -710,12 +715,15 @@ def plan_clusters(fit: FrfFit | None, params: TfParams, f_top: float
 
 
 def measure_tf(bench: Bench, run: RunSink, params: TfParams,
-               progress: Callable[[str], None] | None = None) -> TfResult:
+               progress: Callable[[str], None] | None = None,
+               calibration: dict[str, Any] | None = None) -> TfResult:
     """Sine-dwell at every frequency, then the 4th-order fit; records every dwell.
 
     The bench must have a control path loaded (a calibration, or Eq. 27 knowingly) and a
     drive frequency set. Streams: ``points`` (one row per accepted frequency), ``loop_log``
     (every raw modulation log: t, counts, u), ``spin_up`` (the bias-speed encoder log).
+    With ``params.track`` the FPGA's tracker holds the operating point of ``calibration``
+    (default the bench's loaded one); ``points.freq_hz`` is the drive frequency.
     """
     say = progress or (lambda _m: None)
     fpga = bench.fpga
@@ -738,6 +746,7 @@ def measure_tf(bench: Bench, run: RunSink, params: TfParams,
     pts_stream = run.stream("points", POINT_COLUMNS, signal="G", axes=["freq"])
     log_stream = run.stream("loop_log", LOG_COLUMNS, signal="counts", axes=["t"])
     energise(bench)
+    track = tracking.engage(bench, params.track, calibration)
     fpga.ramp_to_u(params.u0)
     w0 = w0_sigma = 0.0
     if not params.closed_loop:
@@ -750,6 +759,7 @@ def measure_tf(bench: Bench, run: RunSink, params: TfParams,
         notes.append(f"a planned grid needs --points >= {PLANNED_MIN_POINTS}: "
                      f"{params.points} log-spaced frequencies measured instead")
     dwell = _Dweller(bench, params, log_stream, pts_stream, w0, rate, cpr, discard, say)
+    dwell.track = track
     for f in freqs:
         dwell(float(f), 0, None)
     pilot: dict[str, Any] | None = None

@@ -87,8 +87,9 @@ def track_choice(requested: bool | None, cal: dict[str, Any] | None, bench: Benc
     if requested is False:
         return Tracking(False)
     ref = (cal or {}).get("tracking")
-    if cal is None:
-        return Tracking(False, "no calibration: the frequency is not tracked")
+    if not cal:
+        return Tracking(False, "no calibration: the frequency is not tracked"
+                        if requested else "")
     if ref is None:
         return Tracking(False, "the calibration was stored without a tracking reference "
                         "(made by an earlier labctl, or without a resonance): the frequency "
@@ -97,6 +98,17 @@ def track_choice(requested: bool | None, cal: dict[str, Any] | None, bench: Benc
         return Tracking(False, "the FPGA firmware has no frequency tracker: the frequency "
                         "is not tracked")
     return Tracking(True, ref_hz=float(ref["ref_hz"]))
+
+
+def engage(bench: Bench, track: bool, cal: dict[str, Any] | None = None) -> Tracking:
+    """Switch the tracker on from ``cal`` (default the bench's loaded calibration) when
+    ``track`` (a choice the command resolved with :func:`track_choice`) and ``cal`` has a
+    reference; after the drive frequency is set."""
+    cal = bench.calibration if cal is None else cal
+    choice = Tracking(bool(track) and bool((cal or {}).get("tracking")))
+    if choice.on:
+        start(bench, cal or {}, choice)
+    return choice
 
 
 def start(bench: Bench, cal: dict[str, Any], choice: Tracking) -> None:
@@ -117,10 +129,11 @@ def stop(bench: Bench, choice: Tracking) -> None:
         bench.fpga.configure_tracking(None)
 
 
-def frequency_now(bench: Bench, choice: Tracking) -> float:
-    """The drive frequency now (the tracked one), Hz; raises the loss of lock
-    (``HardwareError``, exit 3) if the tracker lost it."""
-    if not choice.on:
+def frequency_now(bench: Bench, choice: Tracking | None = None) -> float:
+    """The drive frequency now (the tracked one, when the tracker runs), Hz; raises the
+    loss of lock (``HardwareError``, exit 3) if the tracker lost it. ``choice`` off: the
+    fixed frequency, without asking the tracker."""
+    if choice is not None and not choice.on:
         return float(bench.fpga.frequency_hz)
     st = bench.fpga.track_status()
     check_lock(st)

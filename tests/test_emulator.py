@@ -88,8 +88,8 @@ def test_every_command_over_pty_and_tcp(emu, tmp_path) -> None:
         ident = t.request("identify")
         assert ident["serial"] == emu.serial_number == resolve_bench(None).emulator.bench_id
         assert ident["model"] == "labctl-emu" and ident["encoder_cpr"] == 16384
-        # 1.1: loop_rest, op_watchdog
-        assert ident["capabilities"] == 127 and ident["n_channels"] == 3
+        # 1.1: loop_rest, op_watchdog, track
+        assert ident["capabilities"] == 255 and ident["n_channels"] == 3
         st0 = t.request("status")
         assert not st0["outputs_enabled"] and st0["op_state"] == 0 and st0["freq_hz"] == 0
         t.request("set_watchdog", timeout_s=30.0)
@@ -112,6 +112,18 @@ def test_every_command_over_pty_and_tcp(emu, tmp_path) -> None:
                   settle_s=0.0)                 # protocol 1.0's law and loop end
         pos0 = t.request("get_position")
         assert pos0["encoder_ok"]
+        # the tracker (capability 128): on, one capture tracked, off
+        coefs = [(1.0, 0.0, 1e-6, 0.0)] * 3 + [(0.0, 1.0, 0.0, 1e-6)] * 3
+        trk = dict(ref_hz=28035.0, range_hz=50.0, slew_hz_per_s=5.0, kp=4.0, ki=4.0,
+                   n_periods=128, min_ratio=0.0, hbw1_hz=20.0, hbw2_hz=20.0, detune1=0.5,
+                   detune2=-0.5)
+        t.request("configure_tracking", enable=1, coefs=coefs, **trk)
+        t.run("capture_sensors", n_periods=2800, repeats=1)
+        ts = t.request("track_status")
+        assert ts["state"] == 1 and ts["updates"] >= 20 and ts["ref_hz"] == 28035.0
+        t.request("configure_tracking", enable=0, coefs=[], **trk)
+        assert t.request("track_status")["state"] == 0
+        t.request("set_frequency", freq_hz=28035.0)
         # long operations: capture_sensors, capture_encoder, modulate, run_loop
         used.update(["capture_sensors", "capture_encoder", "modulate", "run_loop"])
         ack, done = t.run("capture_sensors", n_periods=280, repeats=4)

@@ -248,7 +248,8 @@ def test_summary_and_stored_entry_carry_each_figure_under_its_name() -> None:
     assert e["twr_bound_at"] == {"-1": 0.06, "1": 0.04}
     assert set(e) == set(res.calibration_entry()) | {"freq_hz", "settle_s", "twr_at",
                                                       "rms_at_m", "twr_bound_at", "level",
-                                                      "doublet", "waves"}
+                                                      "doublet", "waves", "tracking"}
+    assert e["tracking"] is None     # no doublet with mode shapes: no tracking reference
     # issue 17: the drive level (no film model here: no gap) and the verified waves
     assert e["level"]["gap_request_m"] is None and e["level"]["gap_at_m"] is None
     assert e["waves"] is None and e["doublet"] is None

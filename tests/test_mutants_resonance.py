@@ -66,7 +66,7 @@ def test_validate_rejects_outside_each_range(kw: dict[str, float]) -> None:
 def test_entry_holds_what_calibrate_reads() -> None:
     e = _result().entry()
     assert set(e) == {"operating_hz", "modal_freqs_hz", "q_factors", "split_hz",
-                      "time_constant_s"}
+                      "time_constant_s", "orientation_rad"}
     assert e["operating_hz"] == pytest.approx(28000.0)
     assert e["modal_freqs_hz"] == [27990.0, 28010.0]
     assert e["q_factors"] == pytest.approx([5000.0, 2500.0])  # Q = 1 / (2 zeta)

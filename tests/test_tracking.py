@@ -169,3 +169,47 @@ def test_a_firmware_without_the_tracker(tmp_path: Path) -> None:
         assert not choice.on and "no frequency tracker" in choice.note
         with pytest.raises(DeviceError, match="UNKNOWN_COMMAND"):
             bench.fpga.transport.request("track_status")
+
+
+def test_the_commands_track_by_default_and_say_why_not(tmp_path: Path) -> None:
+    """resonance + calibrate store a reference; `calibrate --hold-at` then tracks by default
+    (run parameter, ``freq_hz`` column); a calibration stored without a
+    reference (an earlier labctl) holds the fixed frequency, with a note; --track
+    outside --hold-at is refused (exit 2)."""
+    import json
+
+    from labctl.core.benchstate import BenchState
+    from labctl.core.store.reader import open_run
+
+    from .conftest import run_labctl
+
+    from labctl.core.config import resolve_bench
+
+    out = tmp_path / "runs"
+    common = ["--out", str(out)]
+    # the built-in bench's resonance as `labctl resonance` measures it (saves its run)
+    state = BenchState(out, resolve_bench(None).emulator.bench_id)
+    state.set("resonance", {"operating_hz": 28035.0, "modal_freqs_hz": [28025.0, 28045.0],
+                            "q_factors": [700.0, 700.0], "split_hz": 20.0,
+                            "time_constant_s": 7.96e-3, "orientation_rad": [0.382, 1.955]},
+              source=tmp_path / "resonance.h5")
+    r = run_labctl("calibrate", *common, "--verify-points", "3", "--json")
+    assert r.returncode == 0, r.stderr
+    cal_run = json.loads(r.stdout)["calibration"]
+    r = run_labctl("calibrate", *common, "--hold-at", "1", "--hold-s", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    hold = json.loads(r.stdout)
+    assert hold["tracked"] is True and "note" not in r.stderr
+    rec = open_run(hold["run_file"])
+    f = rec.data("hold")["freq_hz"]
+    assert len(f) == hold["captures"] and all(abs(x - 28035.0) < 1.0 for x in f)
+    assert "track" in rec.params
+    # a calibration entry of an earlier labctl: no reference
+    entry = {k: v for k, v in (state.get("calibration") or {}).items()
+             if k not in ("tracking", "source", "source_relative", "time")}
+    state.set("calibration", entry, source=cal_run)
+    r = run_labctl("calibrate", *common, "--hold-at", "1", "--hold-s", "0.5", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["tracked"] is False, r.stderr
+    assert "without a tracking reference" in r.stderr
+    r = run_labctl("calibrate", *common, "--track", "--check")
+    assert r.returncode == 2 and "--hold-at" in r.stderr and "Traceback" not in r.stderr

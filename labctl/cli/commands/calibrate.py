@@ -12,6 +12,7 @@ from labctl.cli.commands.common import (
     FILM_TABLE_OPTION,
     JSON_OPTION,
     OUT_OPTION,
+    TRACK_OPTION,
     progress_bar,
 )
 from labctl.cli.commands.guard import guarded
@@ -146,6 +147,7 @@ def calibrate_command(
     refine_with: list[str] | None = REFINE_WITH_OPTION,
     gap_um: float | None = GAP_UM_OPTION,
     film_table: Path | None = FILM_TABLE_OPTION,
+    track: bool | None = TRACK_OPTION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
@@ -157,10 +159,11 @@ def calibrate_command(
     from labctl.cli.console import emit_json
     from labctl.core.config import resolve_bench
 
+    _no_track(track, hold_at)
     if check:
         return _check(bench_file, calibration, out, json_out, check_twr, check_amplitude)
     if hold_at is not None:
-        return calrefine.hold(bench_file, out, hold_at, hold_s, calibration, json_out)
+        return calrefine.hold(bench_file, out, hold_at, hold_s, calibration, json_out, track)
     if refine_with:
         return calrefine.refine(bench_file, out, calrefine.scan_files(refine_with),
                                 calibration, json_out)
@@ -212,6 +215,17 @@ def _calibrate_params(s, resonance: Path | None, freq_hz: float | None, drive: f
     s.run.add_params(params.__dict__)   # the resolved frequency and settle time
     s.run.set_results({"params": params.__dict__})
     return params
+
+
+def _no_track(track: bool | None, hold_at: float | None) -> None:
+    """``--track`` outside ``--hold-at``: refused (the identification and the check hold the
+    frequency they set)."""
+    from labctl.core.errors import InputError
+
+    if track and hold_at is None:
+        raise InputError("--track applies to `labctl calibrate --hold-at` only: the "
+                         "identification and --check run at the calibration's own fixed "
+                         "frequency", hint="drop --track")
 
 
 def _calibrate(s, fmt: str, params, json_out: bool, table=(None, "")):

@@ -29,11 +29,11 @@ def _calibration(s: Any, calibration: Path | None) -> dict[str, Any]:
 
 
 def hold(bench_file: Path | None, out: Path, u: float, hold_s: float | None,
-         calibration: Path | None, json_out: bool) -> None:
+         calibration: Path | None, json_out: bool, track: bool | None = None) -> None:
     """Hold the calibrated path at u until Ctrl-C (or ``--hold-s``): exit 0, status success."""
     import math
 
-    from labctl.cli.commands.common import bench_run
+    from labctl.cli.commands.common import bench_run, resolve_track
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
     from procedures.hold import HoldParams, hold_at
@@ -46,12 +46,13 @@ def hold(bench_file: Path | None, out: Path, u: float, hold_s: float | None,
                    {"hold_at": u, "duration_s": params.duration_s}) as s:
         entry = _calibration(s, calibration)
         params = HoldParams(u=u, duration_s=params.duration_s, k=params.k,
-                            settle_s=float(entry.get("settle_s") or 0.05))
+                            settle_s=float(entry.get("settle_s") or 0.05),
+                            track=resolve_track(track, s.bench, entry))
         res = hold_at(s.bench, s.run, params, say=lambda m: err.print(m))
         summ = {"u": u, "captures": res.captures, "held_s": res.held_s, "ended": res.ended,
                 "sensor_twr": res.twr, "sensor_A_f": res.A_f, "sensor_A_b": res.A_b,
                 "rms_m": res.rms_m, "calibration": entry.get("source"),
-                "run_file": str(s.run.path)}
+                "tracked": params.track, "run_file": str(s.run.path)}
         s.run.set_results(summ, key=["u", "captures", "held_s", "sensor_twr"])
     if json_out:
         emit_json(summ)

@@ -32,6 +32,24 @@ JSON_OPTION = typer.Option(
 FIGURE_FORMAT_OPTION = typer.Option(
     "png", "--figure-format", help="Figure file format: png, svg or pdf."
 )
+TRACK_OPTION = typer.Option(
+    None, "--track/--no-track", help="Hold the calibrated operating point while the ring's "
+    "resonance drifts, with the FPGA's frequency tracker (default: on when the calibration "
+    "has a tracking reference and the FPGA a tracker; docs/tracking.md).", show_default=False,
+)
+
+
+def resolve_track(requested: bool | None, bench: Any, cal: dict[str, Any] | None = None
+                  ) -> bool:
+    """``--track/--no-track`` on this bench: whether the run tracks; the reason it does
+    not (a calibration without a reference, a firmware without a tracker) on stderr."""
+    from labctl.cli.console import err
+    from procedures.tracking import track_choice
+
+    choice = track_choice(requested, bench.calibration if cal is None else cal, bench)
+    if choice.note:
+        err.print(f"[yellow]note[/yellow]: {choice.note}")
+    return choice.on
 
 
 #: A valid value of each comma-list option, for the hint of a bad one (an option not listed

@@ -11,6 +11,7 @@ from labctl.cli.commands.common import (
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
     OUT_OPTION,
+    TRACK_OPTION,
 )
 from labctl.cli.commands.guard import guarded
 
@@ -72,6 +73,7 @@ def step_test_command(
     rate: float | None = typer.Option(None, "--rate", help="Loop rate, Hz (default 1000)."),
     max_error: float = MAX_ERROR_OPTION,
     max_overshoot: float = MAX_OVERSHOOT_OPTION,
+    track: bool | None = TRACK_OPTION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
@@ -81,7 +83,11 @@ def step_test_command(
     import math
 
     from labctl.cli import plots
-    from labctl.cli.commands.common import bench_run, parse_floats, require_calibration
+    from labctl.cli.commands.common import (
+        bench_run,
+        parse_floats,
+        resolve_track,
+    )
     from labctl.cli.console import emit_json, err
     from labctl.core.config import check_options, resolve_bench
     from procedures.closedloop import energise_calibrated
@@ -93,11 +99,7 @@ def step_test_command(
     criteria = StepCriteria(max_error, max_overshoot)
     StepParams(steps_rad=steps, pre_s=pre_s, hold_s=hold_s, loop={}).validate()
 
-    def checked(bench, _state) -> dict:
-        _check_reach(steps, bench.fpga.encoder_cpr)
-        require_calibration(bench, out)           # refused: no run file is left
-        return {"steps_rad": list(steps), "pre_s": pre_s, "hold_s": hold_s}
-
+    checked = _step_params(steps, pre_s, hold_s, out)
     with bench_run(resolve_bench(bench_file), out, "step-test", checked) as s:
         run = s.run
         loop, source = _loop_settings(s.bench, s.state, run, kp, ki, kd, d_filter, rate)
@@ -106,7 +108,7 @@ def step_test_command(
         run.set_results({"params": params.__dict__, "gains_from": source})
         if s.info.get("calibration"):
             run.link("calibration", s.info["calibration"])
-        energise_calibrated(s.bench, s.state)
+        energise_calibrated(s.bench, s.state, resolve_track(track, s.bench))
         res = run_steps(s.bench, run, params, progress=lambda m: err.print(m))
         files = _step_outputs(s, res, fmt, source)
         summary = _step_summary(res, criteria, loop, source, run.path, files)
@@ -117,6 +119,18 @@ def step_test_command(
     else:
         _print_steps(res, summary, steps, loop, source, files)
     _verdict(summary["criteria"])
+
+
+def _step_params(steps: tuple[float, ...], pre_s: float, hold_s: float, out: Path):
+    """The step test's run parameters once the bench is open (refused: no run file)."""
+    from labctl.cli.commands.common import require_calibration
+
+    def checked(bench, _state) -> dict:
+        _check_reach(steps, bench.fpga.encoder_cpr)
+        require_calibration(bench, out)           # refused: no run file is left
+        return {"steps_rad": list(steps), "pre_s": pre_s, "hold_s": hold_s}
+
+    return checked
 
 
 def loop_entries(loop: dict) -> dict:
@@ -229,13 +243,14 @@ def move_command(
                                         "accepted, degrees, at least one encoder count "
                                         "(exit 4 beyond it)."),
     bench_file: Path | None = BENCH_OPTION,
+    track: bool | None = TRACK_OPTION,
     out: Path = OUT_OPTION,
     json_out: bool = JSON_OPTION,
 ) -> None:
     """Position the rotor with the current controller (the everyday use of the motor)."""
     import math
 
-    from labctl.cli.commands.common import bench_run, require_calibration
+    from labctl.cli.commands.common import bench_run, require_calibration, resolve_track
     from labctl.cli.console import emit_json, err
     from labctl.core.config import resolve_bench
     from labctl.core.errors import CriterionNotMet
@@ -253,7 +268,7 @@ def move_command(
     with bench_run(resolve_bench(bench_file), out, "move", recorded) as s:
         loop, source = _loop_settings(s.bench, s.state, s.run, None, None, None, None, None)
         s.run.add_params({**loop_entries(loop), "gains_from": source})
-        energise_calibrated(s.bench, s.state)
+        energise_calibrated(s.bench, s.state, resolve_track(track, s.bench))
         res = move(s.bench, s.run, loop, params, say=lambda m: err.print(f"{m} ({source})"))
         summary = _move_summary(res, params, source, s.run.path)
         s.run.set_results(summary, key=["final_rad", "final_error_counts", "within"])

@@ -20,6 +20,7 @@ from labctl.cli.commands.common import (
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
     OUT_OPTION,
+    TRACK_OPTION,
     progress_bar,
 )
 from labctl.cli.commands.guard import guarded
@@ -65,6 +66,7 @@ def sweep_command(
     calibration: Path | None = SWEEP_CALIBRATION,
     nominal: bool = SWEEP_NOMINAL,
     resume: Path | None = SWEEP_RESUME,
+    track: bool | None = TRACK_OPTION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
@@ -75,7 +77,6 @@ def sweep_command(
     from labctl.cli.console import emit_json
     from labctl.core.config import resolve_bench
     from labctl.core.errors import InputError
-    from procedures.friction_sweep import prepare_sweep
     from procedures.sweep import SweepParams
 
     fmt = plots.check_format(figure_format)
@@ -93,13 +94,8 @@ def sweep_command(
     loaded = resolve_bench(bench_file)
     mass = float(loaded.config.rotor["mass_kg"])
     prepared: list = []
-
-    def run_params(bench, state) -> dict:
-        prepared[:] = prepare_sweep(bench, state, params, record, nominal=nominal,
-                                    calibration=calibration)
-        return {**prepared[0].as_dict(), "nominal": nominal, "rotor_mass_kg": mass,
-                "resumed_from": str(resume) if resume else None}
-
+    run_params = _run_params(prepared, params, record, nominal, calibration, track, mass,
+                             resume)
     with bench_run(loaded, out, "sweep", run_params) as s:
         if resume is not None:
             s.run.link("resumed_from", resume)
@@ -108,6 +104,27 @@ def sweep_command(
         emit_json(summ)
     else:
         _print(summ)
+
+
+def _run_params(prepared: list, params: Any, record: Any, nominal: bool,
+                calibration: Path | None, track: bool | None, mass: float,
+                resume: Path | None) -> Any:
+    """The run's parameters once the bench is open: the sweep prepared on it (into
+    ``prepared``: its parameters, tracking resolved, and the points already done)."""
+    from dataclasses import replace
+
+    from labctl.cli.commands.common import resolve_track
+    from procedures.friction_sweep import prepare_sweep
+
+    def run_params(bench, state) -> dict:
+        p, done = prepare_sweep(bench, state, params, record, nominal=nominal,
+                                calibration=calibration)
+        prepared[:] = (replace(p, track=False if nominal else resolve_track(track, bench)),
+                       done)
+        return {**prepared[0].as_dict(), "nominal": nominal, "rotor_mass_kg": mass,
+                "resumed_from": str(resume) if resume else None}
+
+    return run_params
 
 
 def _interruptible(s: Any, *args: Any) -> dict[str, Any]:

@@ -12,6 +12,7 @@ from labctl.cli.commands.common import (
     FIGURE_FORMAT_OPTION,
     JSON_OPTION,
     OUT_OPTION,
+    TRACK_OPTION,
     parse_floats,
     progress_bar,
 )
@@ -127,6 +128,7 @@ def tf_command(
     lag: bool = TF_LAG,
     nominal: bool = TF_NOMINAL,
     calibration: Path | None = TF_CALIBRATION,
+    track: bool | None = TRACK_OPTION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
@@ -137,7 +139,6 @@ def tf_command(
     from labctl.cli.console import emit_json
     from labctl.core.config import check_options, resolve_bench
     from labctl.core.errors import InputError
-    from procedures.identify import require_calibration
     from procedures.tf import TfParams
 
     fmt = plots.check_format(figure_format)
@@ -154,16 +155,31 @@ def tf_command(
     if nominal and calibration is not None:
         raise InputError("--nominal and --calibration exclude each other")
 
-    def run_params(bench, state) -> dict:
-        require_calibration(state, nominal, calibration)
-        return dict(params.__dict__)
-
-    with bench_run(loaded, out, "tf", run_params) as s:
-        ident, files, summ = _identify(s, fmt, params, nominal, calibration, json_out)
+    held = [params]
+    with bench_run(loaded, out, "tf", _run_params(held, nominal, calibration, track)) as s:
+        ident, files, summ = _identify(s, fmt, held[0], nominal, calibration, json_out)
     if json_out:
         emit_json(summ)
     else:
         _print(ident, files)
+
+
+def _run_params(held: list, nominal: bool, calibration: Path | None, track: bool | None):
+    """The run's parameters once the bench is open (``held[0]``: the dwell's parameters
+    with ``--track`` resolved on this bench)."""
+    from dataclasses import replace
+
+    from labctl.cli.commands.common import resolve_track
+    from procedures.identify import require_calibration
+
+    params = held[0]
+
+    def run_params(bench, state) -> dict:
+        require_calibration(state, nominal, calibration)
+        held[0] = replace(params, track=not nominal and resolve_track(track, bench))
+        return dict(held[0].__dict__)
+
+    return run_params
 
 
 def _identify(s, fmt: str, params, nominal: bool, calibration: Path | None, json_out: bool):
