@@ -179,11 +179,10 @@ def test_the_commands_track_by_default_and_say_why_not(tmp_path: Path) -> None:
     import json
 
     from labctl.core.benchstate import BenchState
+    from labctl.core.config import resolve_bench
     from labctl.core.store.reader import open_run
 
     from .conftest import run_labctl
-
-    from labctl.core.config import resolve_bench
 
     out = tmp_path / "runs"
     common = ["--out", str(out)]
