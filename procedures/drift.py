@@ -47,10 +47,24 @@ class DriftResult:
     twr_tol: float
     amp_tol: float
     missed: list[str] = field(default_factory=list)
+    #: the ring's resonance drift since the calibration, Hz (None: the calibration has no
+    #: tracking reference), what tracking covers (its lock range, Hz), and the TWR at the
+    #: ends at the tracked frequency (calibrated + drift; None: not measured)
+    drift_hz: float | None = None
+    range_hz: float | None = None
+    tracked_twr: dict[str, float] | None = None
+    #: why a re-calibration is advised (empty: it is not)
+    advice: list[str] = field(default_factory=list)
 
     @property
     def drifted(self) -> bool:
         return bool(self.missed)
+
+    @property
+    def recalibrate_advised(self) -> bool:
+        """Recalibrate: the TWR bound above its target where tracking would hold the ring,
+        or a drift beyond what tracking covers (without a tracking reference: drifted)."""
+        return bool(self.advice) if self.drift_hz is not None else self.drifted
 
     @property
     def mean_rms_m(self) -> float:
@@ -63,7 +77,10 @@ class DriftResult:
         return {"calibration": self.source, "twr_at": {k: v["twr"] for k, v in rows.items()},
                 "rms_m": {k: v["rms_m"] for k, v in rows.items()}, "drift": self.drift,
                 "twr_tolerance": self.twr_tol, "amplitude_tolerance_pct": self.amp_tol,
-                "drifted": self.drifted, "run_file": run_file, "captures": 2}
+                "drifted": self.drifted, "drift_hz": self.drift_hz,
+                "tracking_range_hz": self.range_hz, "twr_tracked_at": self.tracked_twr,
+                "recalibrate_advised": self.recalibrate_advised, "advice": self.advice,
+                "run_file": run_file, "captures": 2 + (2 if self.tracked_twr else 0)}
 
 
 def compare(rows: dict[str, dict[str, float]], cal: dict[str, Any], twr_tol: float,
@@ -99,7 +116,8 @@ def compare(rows: dict[str, dict[str, float]], cal: dict[str, Any], twr_tol: flo
 
 
 def check_calibration(bench: Bench, run: RunSink, state: BenchState, calibration: Any = None,
-                      *, twr_tol: float = 0.03, amp_tol: float = 10.0) -> DriftResult:
+                      *, twr_tol: float = 0.03, amp_tol: float = 10.0,
+                      target_bound: float = 0.05) -> DriftResult:
     """Capture the waves at u = -1 and u = +1 and compare them with the calibration's.
 
     Parameters
@@ -112,6 +130,11 @@ def check_calibration(bench: Bench, run: RunSink, state: BenchState, calibration
         Largest TWR accepted at the ends (1).
     amp_tol : float
         Largest change of the RMS wave amplitude since the calibration, %.
+    target_bound : float
+        Largest accepted bound of the true TWR at the ends (1): with a tracking reference
+        the ends are measured again at the calibrated frequency plus the drift (what the
+        tracker holds), and the calibration's bound there, raised by any rise of the TWR
+        since, is judged against it.
     """
     cal = run.use("calibration", state, calibration, required=True)
     if calibration is not None:
@@ -119,10 +142,44 @@ def check_calibration(bench: Bench, run: RunSink, state: BenchState, calibration
     stator = bench.config.stator
     bench.fpga.frequency_hz = float(cal.get("freq_hz", stator["nominal_freq_Hz"]))
     energise(bench)
-    rows = {}
+    ref = cal.get("tracking")
+    rows, errs = _ends(bench, cal, ref)
+    res = compare(rows, cal, twr_tol, amp_tol)
+    if ref is None or not errs:
+        return res
+    res.drift_hz = -float(np.mean(errs))
+    res.range_hz = float(ref.get("range_hz", 50.0))
+    if abs(res.drift_hz) > res.range_hz:
+        res.advice.append(f"the ring drifted {res.drift_hz:+.1f} Hz since the calibration, "
+                          f"beyond what tracking covers (+-{res.range_hz:.1f} Hz)")
+        return res
+    bench.fpga.frequency_hz = float(cal["freq_hz"]) + res.drift_hz
+    tracked, _ = _ends(bench, cal, None)
+    res.tracked_twr = {e: r["twr"] for e, r in tracked.items()}
+    for end, r in tracked.items():
+        then = (cal.get("twr_at") or {}).get(end)
+        b0 = (cal.get("twr_bound_at") or {}).get(end)
+        bound = (b0 if b0 is not None else r["twr"]) + max(0.0, r["twr"] - (then or 0.0))
+        if not bound <= target_bound:
+            res.advice.append(f"at the tracked frequency the bound of the true TWR at u = "
+                              f"{end} is {bound:.4f} (target <= {target_bound:g})")
+    return res
+
+
+def _ends(bench: Bench, cal: dict[str, Any], ref: dict[str, Any] | None
+          ) -> tuple[dict[str, dict[str, float]], list[float]]:
+    """The waves at u = -1 and +1 at the present frequency, and (with the tracking
+    reference ``ref``) the detector's frequency error there, Hz."""
+    from procedures.tracking import detuning_hz
+
+    rows, errs = {}, []
+    k = bench.config.stator["k"]
     for u in (-1.0, 1.0):
         bench.fpga.ramp_to_u(u)
-        cap = capture_current(bench, stator["k"], settle_s=float(cal.get("settle_s", 0.1)))
+        cap = capture_current(bench, k, settle_s=float(cal.get("settle_s", 0.1)))
         rows[f"{u:+.0f}".replace("+", "")] = {"twr": cap.twr, "swr_inv": cap.swr_inv,
                                               "rms_m": cap.rms}
-    return compare(rows, cal, twr_tol, amp_tol)
+        if ref is not None and bench.fpga.path is not None:
+            amps, phases = bench.fpga.path.at(u)
+            errs.append(detuning_hz(ref, cap.x, amps, phases)[0])
+    return rows, errs

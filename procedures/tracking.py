@@ -71,6 +71,31 @@ def reference(infl: Influence, freq_hz: float,
             "detune": list(detune), "range_hz": RANGE_HBW * min(hbw)}
 
 
+def detuning_hz(ref: dict[str, Any], x: np.ndarray, amplitudes: np.ndarray,
+                phases: np.ndarray) -> tuple[float, float]:
+    """The tracker's detector on the host, for a settled capture: the drive frequency's
+    error relative to the (drifted) modes, Hz (positive: above the reference operating
+    point), and the response ratio (1), from the sensor phasors ``x`` (m) at the drive
+    (``amplitudes``, ``phases`` rad). The same arithmetic as the FPGA's (docs/protocol.md,
+    ``configure_tracking``), without its envelope lag; at the reference frequency the error
+    is minus the drift of the ring since the calibration."""
+    w = np.asarray(ref["w_re"], float) + 1j * np.asarray(ref["w_im"], float)
+    b = np.asarray(ref["b_re"], float) + 1j * np.asarray(ref["b_im"], float)
+    m = w @ np.asarray(x, complex)
+    p = b @ (np.asarray(amplitudes, float) * np.exp(-1j * np.asarray(phases, float)))
+    mag = np.abs(p)
+    num = den = 0.0
+    for j in range(2):
+        if mag[j] < 0.05 * mag.max():
+            continue
+        a = math.atan(ref["detune"][j]) - float(np.angle(m[j] / p[j]))
+        a = max(-1.4, min(1.4, a))
+        num += mag[j] ** 2 * ref["hbw_hz"][j] * (math.tan(a) - ref["detune"][j])
+        den += mag[j] ** 2
+    ratio = math.sqrt(float(np.sum(np.abs(m) ** 2) / np.sum(mag ** 2)))
+    return num / den, ratio
+
+
 @dataclass(frozen=True)
 class Tracking:
     """Whether a run tracks, and why not (``note``)."""

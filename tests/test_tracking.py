@@ -80,6 +80,28 @@ def plant_drift(handle, rate: float) -> None:
     handle.call(go)
 
 
+def plant_shift(handle, hz: float) -> None:
+    """Every natural frequency of the ring ``hz`` above the calibration's, no drift."""
+    def go(dev) -> None:
+        p = dev.plant
+        base = getattr(dev, "_undrifted", p.prm)
+        dev._undrifted = base
+        new = dataclasses.replace(base, f1=base.f1 + hz, f2=base.f2 + hz, fu=base.fu + hz)
+        p.prm = dev.prm = new
+        p._kfreq, p._coef_key = math.nan, None
+    handle.call(go)
+
+
+class _Use:
+    """The one RunSink member ``check_calibration`` uses: the calibration to check."""
+
+    def __init__(self, cal: dict) -> None:
+        self.cal = cal
+
+    def use(self, role, state, path, required=False):
+        return self.cal
+
+
 def true_wave(handle) -> tuple[float, float, dict]:
     t = handle.truth()
     fa, fb = abs(t["A_f"]), abs(t["A_b"])
@@ -135,6 +157,7 @@ def test_tracking_holds_the_calibration_while_the_ring_drifts(name: str, tmp_pat
         assert tracked["rms_pct"] <= 2.0, tracked
         assert tracked["freq_err_hz"] <= 0.5, tracked
         if name != "second":
+            check_drift(bench, handle, cal, params)
             return
         # loss of lock: a lock range of 1 Hz, the ring drifting on: exit 3, outputs off
         from drivers import TrackingSettings
@@ -155,6 +178,24 @@ def test_tracking_holds_the_calibration_while_the_ring_drifts(name: str, tmp_pat
         st = bench.fpga.track_status()
         assert st is not None and st.lost and st.reason == "range"
         assert abs(st.freq_hz - params.freq_hz) <= 1.0
+
+
+def check_drift(bench, handle, cal, params) -> None:
+    """`calibrate --check` on a ring 12 Hz warmer: the drift estimated within 0.5 Hz,
+    drifted at the fixed frequency but no re-calibration advised (tracking covers it); 70 Hz:
+    beyond the lock range (50 Hz), re-calibration advised."""
+    from procedures.drift import check_calibration
+
+    entry = {**cal, "source": "cal.h5"}
+    for shift, advised in ((12.0, False), (70.0, True)):
+        plant_shift(handle, shift)
+        res = check_calibration(bench, _Use(entry), None, twr_tol=0.03)  # type: ignore[arg-type]
+        assert res.drift_hz == pytest.approx(shift, abs=0.5), res
+        assert res.drifted and res.recalibrate_advised is advised, res.advice
+        if not advised:
+            assert res.tracked_twr is not None and max(res.tracked_twr.values()) <= 0.02
+    bench.safe_off()
+    plant_shift(handle, 0.0)
 
 
 def test_a_firmware_without_the_tracker(tmp_path: Path) -> None:

@@ -381,7 +381,8 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
                                 amp_tol=amp_tol)
         summ = res.summary(str(s.run.path))
         _write_check(s.run, res)
-        s.run.set_results(summ, key=["twr_at.-1", "twr_at.1", "drifted"])
+        s.run.set_results(summ, key=["twr_at.-1", "twr_at.1", "drifted", "drift_hz",
+                                     "recalibrate_advised"])
     if json_out:
         emit_json(summ)
     else:
@@ -393,12 +394,31 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
                      else "no bound")
             err.print(f"u = {end}: TWR {d['twr_now']:.4f} (at calibration {then}, {bound})"
                       f"{amp_txt}")
-        verdict = "DRIFTED: " + "; ".join(res.missed) if res.missed else "ok"
-        err.print(f"calibration {res.source}: {verdict}"
-                  f" (RMS amplitude {res.mean_rms_m * 1e6:.3f} um)")
-    if res.missed:
-        raise CriterionNotMet("the calibration has drifted: " + "; ".join(res.missed),
-                              hint="run `labctl calibrate` again")
+        _print_check(res)
+    if res.recalibrate_advised:
+        what = ("re-calibration advised: " + "; ".join(res.advice) if res.advice
+                else "the calibration has drifted: " + "; ".join(res.missed))
+        raise CriterionNotMet(what,
+                              hint="run `labctl resonance` and `labctl calibrate` again")
+
+
+def _print_check(res) -> None:
+    """The check's verdict lines (stderr)."""
+    from labctl.cli.console import err
+
+    verdict = "DRIFTED: " + "; ".join(res.missed) if res.missed else "ok"
+    err.print(f"calibration {res.source}: {verdict}"
+              f" (RMS amplitude {res.mean_rms_m * 1e6:.3f} um)")
+    if res.drift_hz is None:
+        err.print("drift of the resonance: unknown (the calibration has no tracking "
+                  "reference)")
+        return
+    twr = ", ".join(f"u = {e}: {t:.4f}" for e, t in (res.tracked_twr or {}).items())
+    err.print(f"drift of the resonance since the calibration {res.drift_hz:+.2f} Hz "
+              f"(tracking covers +-{res.range_hz:.1f} Hz)"
+              + (f"; TWR at the tracked frequency {twr}" if twr else ""))
+    err.print("re-calibration advised: " + "; ".join(res.advice) if res.advice
+              else "re-calibration not needed: tracking holds the calibrated operating point")
 
 
 def _write_check(run, res) -> None:
