@@ -151,6 +151,7 @@ def test_tracking_holds_the_calibration_while_the_ring_drifts(name: str, tmp_pat
         # measured (built-in / second): untracked, worst true TWR 0.388 / 0.281 and RMS
         # amplitude -34 % / -39 %; tracked, TWR 0.0030 / 0.0026, RMS within 0.30 % / 0.16 %,
         # frequency within 0.027 / 0.018 Hz of the calibrated point + the drift
+        print(f"\n{name}: untracked {fixed}\n{name}: tracked {tracked}")   # pytest -s
         assert fixed["drift_hz"] == pytest.approx(30.0, abs=0.5)   # + the ramps
         assert fixed["twr"] > 0.2 and fixed["rms_pct"] > 10, fixed
         assert tracked["twr"] <= 0.02, tracked
@@ -190,6 +191,8 @@ def check_drift(bench, handle, cal, params) -> None:
     for shift, advised in ((12.0, False), (70.0, True)):
         plant_shift(handle, shift)
         res = check_calibration(bench, _Use(entry), None, twr_tol=0.03)  # type: ignore[arg-type]
+        print(f"check, {shift:g} Hz planted: drift_hz {res.drift_hz:.3f}, tracked TWR "
+              f"{res.tracked_twr}, advised {res.recalibrate_advised}")
         assert res.drift_hz == pytest.approx(shift, abs=0.5), res
         assert res.drifted and res.recalibrate_advised is advised, res.advice
         if not advised:
@@ -253,3 +256,47 @@ def test_the_commands_track_by_default_and_say_why_not(tmp_path: Path) -> None:
     assert "without a tracking reference" in r.stderr
     r = run_labctl("calibrate", *common, "--track", "--check")
     assert r.returncode == 2 and "--hold-at" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_sweep_and_a_tf_run_under_drift(tmp_path: Path) -> None:
+    """Friction (Eq. 29) and the torsional plant measured while the ring drifts 0.5 Hz/s,
+    tracked: c0, c1, c2 within 10 % and the pole and zero pairs within 3 % of the planted
+    values (as without drift, tests/test_sweep.py and tests/test_tf.py)."""
+    from procedures.friction import fit_sweep
+    from procedures.sweep import SweepParams, sweep
+    from procedures.tf import TfParams, measure_tf
+    from tests.test_sweep import BENCH, SETS, _film
+
+    s = SETS["A"]
+    text = BENCH.format(**s) + "[emulator.sensors]\nencoder_bits = 20\n"
+    with calibrated(text, tmp_path) as (bench, handle, cal, params):
+        plant_drift(handle, DRIFT_HZ_S)
+        t0 = handle.truth()["time_s"]
+        sp = SweepParams(points=15, freq_hz=params.freq_hz, window_s=0.5, track=True)
+        with RunStore(tmp_path).create("sweep", params=sp.as_dict(), bench={}) as run:
+            data = sweep(bench, run, sp, calibration=cal)
+        # measured: 45 s of drift (22 Hz), c0 -0.7 %, c1 -1.0 %, c2 -0.6 %
+        assert handle.truth()["time_s"] - t0 > 30
+        assert data["freq_hz"][-1] - data["freq_hz"][0] > 10          # it followed
+        f = fit_sweep(data, sp.stop_speed_rad_s, film=_film(bench, params.freq_hz),
+                      mass_kg=s["mass"]).physical
+        assert f is not None
+        print(f"\nsweep under drift, tracked: c0 {f.c0 / s['c0'] - 1:+.2%}, c1 "
+              f"{f.c1 / s['c1'] - 1:+.2%}, c2 {f.c2 / s['c2'] - 1:+.2%}")
+        for got, want in ((f.c0, s["c0"]), (f.c1, s["c1"]), (f.c2, s["c2"])):
+            assert abs(got / want - 1) < 0.10, (got, want)
+        plant_drift(handle, DRIFT_HZ_S)        # from the calibration's ring again
+        bench.fpga.frequency_hz = params.freq_hz
+        with RunStore(tmp_path).create("tf", params={}, bench={}) as run:
+            res = measure_tf(bench, run, TfParams(points=6, settle_tc=4.0, min_window_s=2.0,
+                                                  track=True), calibration=cal)
+        truth = handle.truth()
+        # measured: 90 s of drift (45 Hz), pole -0.08 %, zero -0.14 %
+        assert truth["modal_freqs_hz"][0] - cal["tracking"]["ref_hz"] > 20
+        m = res.fit.model if res.fit is not None else None
+        assert m is not None
+        tp = truth["params"]
+        print(f"tf under drift, tracked: pole {m.pole_freq_hz / tp['pole_freq'] - 1:+.2%}, "
+              f"zero {m.zero_freq_hz / tp['zero_freq'] - 1:+.2%}")
+        assert m.pole_freq_hz == pytest.approx(truth["params"]["pole_freq"], rel=0.03)
+        assert m.zero_freq_hz == pytest.approx(truth["params"]["zero_freq"], rel=0.03)
