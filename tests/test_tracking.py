@@ -291,7 +291,7 @@ def test_a_sweep_and_a_tf_run_under_drift(tmp_path: Path) -> None:
             res = measure_tf(bench, run, TfParams(points=6, settle_tc=4.0, min_window_s=2.0,
                                                   track=True), calibration=cal)
         truth = handle.truth()
-        # measured: 90 s of drift (45 Hz), pole -0.08 %, zero -0.14 %
+        # measured: 90 s of drift (45 Hz), pole -0.08 %, zero -0.17 %
         assert truth["modal_freqs_hz"][0] - cal["tracking"]["ref_hz"] > 20
         m = res.fit.model if res.fit is not None else None
         assert m is not None
