@@ -12,6 +12,7 @@ from labctl.cli.commands.common import (
     FILM_TABLE_OPTION,
     JSON_OPTION,
     OUT_OPTION,
+    TRACK_OPTION,
     progress_bar,
 )
 from labctl.cli.commands.guard import guarded
@@ -146,6 +147,7 @@ def calibrate_command(
     refine_with: list[str] | None = REFINE_WITH_OPTION,
     gap_um: float | None = GAP_UM_OPTION,
     film_table: Path | None = FILM_TABLE_OPTION,
+    track: bool | None = TRACK_OPTION,
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
     json_out: bool = JSON_OPTION,
@@ -157,10 +159,11 @@ def calibrate_command(
     from labctl.cli.console import emit_json
     from labctl.core.config import resolve_bench
 
+    _no_track(track, hold_at)
     if check:
         return _check(bench_file, calibration, out, json_out, check_twr, check_amplitude)
     if hold_at is not None:
-        return calrefine.hold(bench_file, out, hold_at, hold_s, calibration, json_out)
+        return calrefine.hold(bench_file, out, hold_at, hold_s, calibration, json_out, track)
     if refine_with:
         return calrefine.refine(bench_file, out, calrefine.scan_files(refine_with),
                                 calibration, json_out)
@@ -199,7 +202,9 @@ def _calibrate_params(s, resonance: Path | None, freq_hz: float | None, drive: f
     if res_entry and len(res_entry.get("modal_freqs_hz", [])) == 2:
         doublet = tuple((float(f), float(q)) for f, q in zip(
             res_entry["modal_freqs_hz"], res_entry["q_factors"], strict=True))
+    orient = (res_entry or {}).get("orientation_rad")
     params = CalibrateParams(k=st["k"], freq_hz=float(freq), drive=drive,
+                             orientation=tuple(orient) if orient else None,
                              settle_s=settle_time(res_entry),
                              verify_points=verify_points, level_amplitude=level,
                              gain_tolerance=s.loaded.config.sensors["gain_tolerance"],
@@ -210,6 +215,17 @@ def _calibrate_params(s, resonance: Path | None, freq_hz: float | None, drive: f
     s.run.add_params(params.__dict__)   # the resolved frequency and settle time
     s.run.set_results({"params": params.__dict__})
     return params
+
+
+def _no_track(track: bool | None, hold_at: float | None) -> None:
+    """``--track`` outside ``--hold-at``: refused (the identification and the check hold the
+    frequency they set)."""
+    from labctl.core.errors import InputError
+
+    if track and hold_at is None:
+        raise InputError("--track applies to `labctl calibrate --hold-at` only: the "
+                         "identification and --check run at the calibration's own fixed "
+                         "frequency", hint="drop --track")
 
 
 def _calibrate(s, fmt: str, params, json_out: bool, table=(None, "")):
@@ -365,7 +381,8 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
                                 amp_tol=amp_tol)
         summ = res.summary(str(s.run.path))
         _write_check(s.run, res)
-        s.run.set_results(summ, key=["twr_at.-1", "twr_at.1", "drifted"])
+        s.run.set_results(summ, key=["twr_at.-1", "twr_at.1", "drifted", "drift_hz",
+                                     "recalibrate_advised"])
     if json_out:
         emit_json(summ)
     else:
@@ -377,12 +394,31 @@ def _check(bench_file: Path | None, calibration: Path | None, out: Path,
                      else "no bound")
             err.print(f"u = {end}: TWR {d['twr_now']:.4f} (at calibration {then}, {bound})"
                       f"{amp_txt}")
-        verdict = "DRIFTED: " + "; ".join(res.missed) if res.missed else "ok"
-        err.print(f"calibration {res.source}: {verdict}"
-                  f" (RMS amplitude {res.mean_rms_m * 1e6:.3f} um)")
-    if res.missed:
-        raise CriterionNotMet("the calibration has drifted: " + "; ".join(res.missed),
-                              hint="run `labctl calibrate` again")
+        _print_check(res)
+    if res.recalibrate_advised:
+        what = ("re-calibration advised: " + "; ".join(res.advice) if res.advice
+                else "the calibration has drifted: " + "; ".join(res.missed))
+        raise CriterionNotMet(what,
+                              hint="run `labctl resonance` and `labctl calibrate` again")
+
+
+def _print_check(res) -> None:
+    """The check's verdict lines (stderr)."""
+    from labctl.cli.console import err
+
+    verdict = "DRIFTED: " + "; ".join(res.missed) if res.missed else "ok"
+    err.print(f"calibration {res.source}: {verdict}"
+              f" (RMS amplitude {res.mean_rms_m * 1e6:.3f} um)")
+    if res.drift_hz is None:
+        err.print("drift of the resonance: unknown (the calibration has no tracking "
+                  "reference)")
+        return
+    twr = ", ".join(f"u = {e}: {t:.4f}" for e, t in (res.tracked_twr or {}).items())
+    err.print(f"drift of the resonance since the calibration {res.drift_hz:+.2f} Hz "
+              f"(tracking covers +-{res.range_hz:.1f} Hz)"
+              + (f"; TWR at the tracked frequency {twr}" if twr else ""))
+    err.print("re-calibration advised: " + "; ".join(res.advice) if res.advice
+              else "re-calibration not needed: tracking holds the calibrated operating point")
 
 
 def _write_check(run, res) -> None:
