@@ -525,7 +525,9 @@ def _calibration_summary(entry: Mapping[str, Any], path: ControlPath) -> dict[st
     return {"source": str(entry.get("source", "")), "time": entry.get("time"),
             "line": dict(entry["line"]), "path_crc": f"{path.crc():08x}",
             "path_points": path.n_points,
-            "amplitude_range": [float(path.amplitudes.min()), float(path.amplitudes.max())]}
+            "amplitude_range": [float(path.amplitudes.min()), float(path.amplitudes.max())],
+            # the frequency tracker's reference (None: a calibration stored without one)
+            "tracking": entry.get("tracking")}
 
 
 #: How long ``labctl bench off`` waits for a SIGTERMed holder of the port to let it go, s.

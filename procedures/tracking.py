@@ -28,7 +28,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 #: the tracker's loop (docs/tracking.md): type 2, natural frequency sqrt(ki) = 2 rad/s,
 #: damping kp / (2 sqrt(ki)) = 1; lock range and slew; update window
-LOOP = {"kp": 4.0, "ki": 4.0, "slew_hz_per_s": 5.0, "n_periods": 128, "min_ratio": 0.5}
+LOOP = {"kp": 4.0, "ki": 4.0, "slew_hz_per_s": 5.0, "n_periods": 1024, "min_ratio": 0.5}
 #: the lock range in half-bandwidths of the doublet (2.5 x 20 Hz = 50 Hz on the bench)
 RANGE_HBW = 2.5
 

@@ -440,8 +440,8 @@ LIN_FIELDS = ("pole_damping", "zero_damping", "delay_s")
 
 
 def margin_sigma(pm: PlantModel, loop: Mapping[str, Any], sigma: Mapping[str, Any],
-                 rate_hz: float, *, samples: int = 200, seed: int = 0
-                 ) -> tuple[float, float]:
+                 rate_hz: float, *, samples: int = 200, seed: int = 0,
+                 delay_max_s: float = 0.1) -> tuple[float, float]:
     """Standard uncertainty of a loop's gain margin (dB) and phase margin (deg) from the
     plant fit's uncertainties, by Monte Carlo.
 
@@ -449,8 +449,11 @@ def margin_sigma(pm: PlantModel, loop: Mapping[str, Any], sigma: Mapping[str, An
     field with a standard uncertainty in ``sigma`` (the plant entry's, ``labctl tf``'s fit)
     independently, log-normally with that relative uncertainty for the positive ones
     (``LOG_FIELDS``; the small-signal gain and the rest drag pole take the fitted gain's and
-    real pole's relative uncertainty), normally for the dampings and the delay (the delay
-    kept >= 0). The fit's correlations are not stored with the plant, so they are left out.
+    real pole's relative uncertainty; a relative uncertainty above 1 is taken as 1), normally
+    for the dampings and the delay (the delay kept within the fit's own bounds, ``[0,
+    delay_max_s]``: ``labctl tf`` fits it below one period of its highest frequency, and an
+    unidentified delay can come with a sigma of seconds). The fit's correlations are not
+    stored with the plant, so they are left out.
     Margins by :func:`grid_margins`; a margin that is infinite in some draws (no crossing)
     gives NaN.
 
@@ -466,7 +469,9 @@ def margin_sigma(pm: PlantModel, loop: Mapping[str, Any], sigma: Mapping[str, An
         sg, v = sigma.get(k), getattr(pm.model, k)
         if isinstance(sg, (int, float)) and math.isfinite(sg) and sg > 0 and (
                 k in LIN_FIELDS or v > 0):
-            rel[k] = float(sg) if k in LIN_FIELDS else float(sg) / v
+            # a fit that leaves a positive field unidentified (sigma above its value, e.g. a
+            # lag at the fit's bound) draws it within a factor e per sigma, not beyond
+            rel[k] = float(sg) if k in LIN_FIELDS else min(float(sg) / v, 1.0)
     if not rel:
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
@@ -480,7 +485,7 @@ def margin_sigma(pm: PlantModel, loop: Mapping[str, Any], sigma: Mapping[str, An
             v0 = getattr(base, k)
             if k in LIN_FIELDS:
                 v = v0 + r * rng.standard_normal()
-                draw[k] = max(v, 0.0) if k == "delay_s" else v
+                draw[k] = min(max(v, 0.0), delay_max_s) if k == "delay_s" else v
             elif v0 > 0:
                 draw[k] = v0 * math.exp(r * rng.standard_normal())
         h = loop_response(replace(base, **draw), float(loop["kp"]), float(loop["ki"]),

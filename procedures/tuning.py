@@ -173,8 +173,9 @@ class TuneResult:
         summary["gain_margin_db"] = c.margins.gain_margin_db
         summary["phase_margin_deg"] = c.margins.phase_margin_deg
         # what the plant's fit uncertainty leaves of them (None: the plant has no sigma)
+        top = (self.plant.get("freq_range_hz") or [0.0, 10.0])[-1]
         gm_s, pm_s = margin_sigma(self.model, c.loop, self.plant.get("sigma") or {},
-                                  self.params.rate_hz)
+                                  self.params.rate_hz, delay_max_s=1.0 / max(top, 1e-3))
         summary["gain_margin_sigma_db"] = gm_s if math.isfinite(gm_s) else None
         summary["phase_margin_sigma_deg"] = pm_s if math.isfinite(pm_s) else None
         summary["crossover_hz"] = c.crossover_hz

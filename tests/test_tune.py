@@ -199,4 +199,11 @@ def test_margin_sigma_agrees_with_linear_propagation_and_vanishes_without_sigma(
     assert pm_s == pytest.approx(math.sqrt(var_p), rel=0.2)
     assert gm_s > 0 and pm_s > 0
     assert all(math.isnan(v) for v in margin_sigma(pm, loop, {}, 1000.0))
+    # an unidentified field (a lag at the fit's bound, sigma 1e4 times its value) is drawn
+    # within a factor e per sigma: finite margins, no overflow
+    wild = {**sigma, "lag_rad_s": 1e4 * MODEL.lag_rad_s}
+    assert all(math.isfinite(v) for v in margin_sigma(pm, loop, wild, 1000.0))
+    # ... and an unidentified delay (sigma 3 s, seen on the bench) within the fit's bound
+    gm_w, pm_w = margin_sigma(pm, loop, {**sigma, "delay_s": 3.0}, 1000.0, delay_max_s=1 / 30)
+    assert pm_w < 5.0 and gm_w < 3.0
     assert margin_sigma(pm, loop, sigma, 1000.0) == margin_sigma(pm, loop, sigma, 1000.0)
