@@ -325,3 +325,38 @@ def test_metric_ranges_open_when_the_log_ends_outside_the_band() -> None:
     r = metric_ranges(t, 0.5 * t, 1.0, quantum=1e-3)
     assert r["settling_time_range_s"][1] == math.inf
     assert r["rise_time_range_s"][1] == math.inf      # never surely at 90 %
+
+
+@pytest.mark.parametrize("sign, scale", [(1.0, 1.0), (-1.0, 1.0), (1.0, 0.5)])
+def test_metric_ranges_by_hand(sign: float, scale: float) -> None:
+    """A 12-sample step of 100 counts, worked out by hand: rise thresholds 10 / 90 counts,
+    band 98..102, peak 104 (each reading within one count of the truth, one sample of 1 s
+    between crossings). Mirrored for a negative step; the same in half-size counts."""
+    from procedures.steptest import metric_ranges
+
+    t = np.arange(12.0)
+    y = np.array([0, 5, 30, 60, 90, 100, 104, 101, 100, 99, 100, 100.0]) * sign * scale
+    step, q = 100.0 * sign * scale, scale
+    r = metric_ranges(t, y, step, quantum=q)
+    # 10 %: could be crossed by sample 2 (t 1..2), must be; 90 %: could at 4, must at 5
+    assert r["rise_time_range_s"] == pytest.approx((1.0, 4.0))
+    # last surely outside the band: sample 6 (104); last possibly: 6 as well -> t[7]
+    assert r["settling_time_range_s"] == pytest.approx((6.0, 7.0))
+    assert r["overshoot_range_pct"] == pytest.approx((3.0, 5.0))
+    # the tail: the last 10 % (one sample, 100): error 0 +- 1 count
+    assert r["steady_state_error_range_rad"] == pytest.approx((-q, q))
+    assert r["steady_state_error_range_counts"] == pytest.approx((-1.0, 1.0))
+    m = step_metrics(t, y, step)
+    assert 1.0 <= m.rise_time_s <= 4.0 and 6.0 <= m.settling_time_s <= 7.0
+    # the last 3 s (samples 8..11, mean 99.75): 0.25 counts short
+    r3 = metric_ranges(t, y, step, quantum=q, tail_s=3.0)
+    assert r3["steady_state_error_range_counts"] == pytest.approx(
+        (0.25 * sign - 1.0, 0.25 * sign + 1.0))
+    # never surely at 90 %, never settled: open upper bounds
+    flat = np.where(t < 4, y, 0.8 * step)
+    r_open = metric_ranges(t, flat, step, quantum=q)
+    assert r_open["rise_time_range_s"][1] == math.inf
+    assert r_open["settling_time_range_s"] == (pytest.approx(11.0), math.inf)
+    # inside the band from the first sample: settled at t[0] either way
+    still = np.full(t.size, step)
+    assert metric_ranges(t, still, step, quantum=q)["settling_time_range_s"] == (0.0, 0.0)
