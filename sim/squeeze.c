@@ -246,7 +246,8 @@ static void swap(double **a, double **b)
 
 /* The kernel: n_periods periods from q (in/out); sums over the last period's levels. */
 static void run(const problem *pb, work *w, double *q, double *sum_p, double *sum_h3q,
-                double *sum_pdh, int n_periods, double inner_tol, int inner_max, stats *st)
+                double *sum_pdh, int n_periods, double inner_tol, int inner_max, double *traj,
+                int use_traj, stats *st)
 {
     const int nth = pb->nth, ni = pb->ni, fixed = inner_tol < 0.0;
     const size_t a = (size_t)ni * nth;
@@ -287,11 +288,25 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                     w->di_r[k] = pg * (cr[i * nth + j] + cr[(i + 1) * nth + j]);
                 }
             }
-            /* initial guess: linear extrapolation from levels n-1, n (plain Q^n at n = 0) */
-            int extrap = n > 0;
-            for (size_t k = 0; k < a && extrap; k++)
-                if (!(2.0 * q[k] - w->qprev[k] > 0.0)) extrap = 0;
-            for (size_t k = 0; k < a; k++) w->qn[k] = extrap ? 2.0 * q[k] - w->qprev[k] : q[k];
+            /* initial guess: from the stored trajectory (traj[n+1] + Q^n - traj[n]), else linear
+             * extrapolation from levels n-1, n (plain Q^n at n = 0); Q^n if not positive */
+            if (traj != NULL && (use_traj || period > 0)) {
+                const double *t0 = traj + (size_t)n * a, *t1 = t0 + a;
+                int ok = 1;
+                for (size_t k = 0; k < a; k++) {
+                    double v = t1[k] + (q[k] - t0[k]);
+                    w->qn[k] = v;
+                    if (!(v > 0.0)) ok = 0;
+                }
+                if (!ok) memcpy(w->qn, q, a * sizeof(double));
+            } else {
+                int extrap = n > 0;
+                for (size_t k = 0; k < a && extrap; k++)
+                    if (!(2.0 * q[k] - w->qprev[k] > 0.0)) extrap = 0;
+                for (size_t k = 0; k < a; k++)
+                    w->qn[k] = extrap ? 2.0 * q[k] - w->qprev[k] : q[k];
+            }
+            if (traj != NULL) memcpy(traj + (size_t)n * a, q, a * sizeof(double));
             int it = 0, nshift = 1;
             double shifts[MAX_SHIFTS];
             for (;;) {
@@ -359,6 +374,7 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
             swap(&w->hn, &w->h1);
             swap(&w->wf, &w->wf1);
         }
+        if (traj != NULL) memcpy(traj + (size_t)pb->nsteps * a, q, a * sizeof(double));
     }
 }
 
@@ -377,7 +393,8 @@ static int get_buf(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writable, c
 
 PyDoc_STRVAR(period_map_doc,
 "period_map(rho, r_node, r_face, q, sum_p, sum_h3q, sum_pdh, nth, dtheta, dphi, sigma,\n"
-"           af_re, af_im, ab_re, ab_im, nsteps, n_periods, inner_tol, inner_max)\n"
+"           af_re, af_im, ab_re, ab_im, nsteps, n_periods, inner_tol, inner_max,\n"
+"           traj=None, use_traj=0)\n"
 "--\n\n"
 "Integrate n_periods periods of the nondimensional squeeze-film scheme from Q = q.\n\n"
 "rho, r_node: (M+1,) radial nodes and mode shape; r_face: (M,) mode shape at faces;\n"
@@ -386,19 +403,21 @@ PyDoc_STRVAR(period_map_doc,
 "Returns (status, inner_total, inner_peak, inner_res); status 0 ok, 1 a step's Newton/ADI\n"
 "iteration did not reach inner_tol in inner_max corrections, 2 Q became <= 0 or not finite.\n"
 "inner_tol < 0: exactly inner_max corrections per step. The GIL is released while running.\n"
+"traj: ((nsteps+1)*(M-1)*nth,) or None, overwritten with the last period's levels; use_traj:\n"
+"predict each step from the trajectory traj holds on entry (from the 2nd period on always).\n"
 "Inputs are validated by sim.squeeze; see sim/squeeze_ref.py for the scheme.");
 
 static PyObject *py_period_map(PyObject *self, PyObject *args)
 {
     (void)self;
-    PyObject *o_rho, *o_rn, *o_rf, *o_q, *o_sp, *o_sh, *o_sd;
+    PyObject *o_rho, *o_rn, *o_rf, *o_q, *o_sp, *o_sh, *o_sd, *o_tr = Py_None;
     problem pb;
-    int n_periods, inner_max;
+    int n_periods, inner_max, use_traj = 0;
     double inner_tol;
-    if (!PyArg_ParseTuple(args, "OOOOOOOidddddddiidi", &o_rho, &o_rn, &o_rf, &o_q, &o_sp,
+    if (!PyArg_ParseTuple(args, "OOOOOOOidddddddiidi|Oi", &o_rho, &o_rn, &o_rf, &o_q, &o_sp,
                           &o_sh, &o_sd, &pb.nth, &pb.dtheta, &pb.dphi, &pb.sigma, &pb.af_re,
                           &pb.af_im, &pb.ab_re, &pb.ab_im, &pb.nsteps, &n_periods, &inner_tol,
-                          &inner_max))
+                          &inner_max, &o_tr, &use_traj))
         return NULL;
     Py_buffer b_rho;
     if (PyObject_GetBuffer(o_rho, &b_rho, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) return NULL;
@@ -412,14 +431,15 @@ static PyObject *py_period_map(PyObject *self, PyObject *args)
     pb.M = (int)(np1 - 1);
     pb.ni = pb.M - 1;
     Py_ssize_t a = (Py_ssize_t)pb.ni * pb.nth;
-    Py_buffer views[7];
-    PyObject *objs[7] = {o_rho, o_rn, o_rf, o_q, o_sp, o_sh, o_sd};
-    Py_ssize_t sizes[7] = {np1, np1, pb.M, a, a, a, a};
-    const char *names[7] = {"rho", "r_node", "r_face", "q", "sum_p", "sum_h3q", "sum_pdh"};
+    Py_buffer views[8];
+    PyObject *objs[8] = {o_rho, o_rn, o_rf, o_q, o_sp, o_sh, o_sd, o_tr};
+    Py_ssize_t sizes[8] = {np1, np1, pb.M, a, a, a, a, (Py_ssize_t)(pb.nsteps + 1) * a};
+    const char *names[8] = {"rho", "r_node", "r_face", "q", "sum_p", "sum_h3q", "sum_pdh", "traj"};
+    int nviews = (o_tr == Py_None) ? 7 : 8;
     int got = 0;
-    for (; got < 7; got++)
+    for (; got < nviews; got++)
         if (get_buf(objs[got], &views[got], sizes[got], got >= 3, names[got]) != 0) break;
-    if (got < 7) {
+    if (got < nviews) {
         for (int i = 0; i < got; i++) PyBuffer_Release(&views[i]);
         return NULL;
     }
@@ -433,11 +453,12 @@ static PyObject *py_period_map(PyObject *self, PyObject *args)
     alloc_failed = work_alloc(&w, &pb);
     if (!alloc_failed) {
         run(&pb, &w, (double *)views[3].buf, (double *)views[4].buf, (double *)views[5].buf,
-            (double *)views[6].buf, n_periods, inner_tol, inner_max, &st);
+            (double *)views[6].buf, n_periods, inner_tol, inner_max,
+            nviews == 8 ? (double *)views[7].buf : NULL, use_traj, &st);
         free(w.block);
     }
     Py_END_ALLOW_THREADS
-    for (int i = 0; i < 7; i++) PyBuffer_Release(&views[i]);
+    for (int i = 0; i < nviews; i++) PyBuffer_Release(&views[i]);
     if (alloc_failed) return PyErr_NoMemory();
     return Py_BuildValue("(ilid)", st.status, st.inner_total, st.inner_peak, st.inner_res);
 }

@@ -104,6 +104,11 @@ class SqueezeResult:
     local_shear_Pa : ndarray
         Period- and theta-averaged Poiseuille shear -(h / 2r) dp/dtheta on the rotor at the
         interior radii ``rho[1:-1] * r_out``, Pa (positive toward +theta).
+    state : dict
+        The periodic states at tau = 0 (nondimensional Q = (p/p_a)^2 at the interior nodes)
+        for a warm start of a neighbouring solve (``solve(..., initial=result)``): ``"rho"``,
+        ``"q"`` of the main grid and ``"rho_c"``, ``"q_c"`` of the error estimate's coarse
+        grid (absent without the estimate).
     """
 
     lift_N: float
@@ -124,6 +129,7 @@ class SqueezeResult:
     mean_p: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
     mean_h3p2: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
     local_shear_Pa: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    state: dict = field(default_factory=dict, repr=False)
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready scalars (no arrays)."""
@@ -376,13 +382,20 @@ def c_kernel_available() -> bool:
 
 
 def period_map(prob: DiscreteProblem, q: np.ndarray, n_periods: int = 1,
-               inner_tol: float = 1e-11, inner_max: int = 30, kernel: str = "c"):
+               inner_tol: float = 1e-11, inner_max: int = 30, kernel: str = "c",
+               traj: np.ndarray | None = None, use_traj: bool = False):
     """Integrate whole periods from ``Q = q``: same contract as :func:`sim.squeeze_ref.period_map`.
 
     ``kernel`` is ``"c"`` (sim._squeeze, GIL released) or ``"numpy"`` (sim.squeeze_ref).
+    ``traj`` (C-contiguous float64, shape ``(nsteps + 1,) + prob.shape``, in/out) and
+    ``use_traj``: the trajectory predictor (see :func:`sim.squeeze_ref.period_map`).
     """
+    if traj is not None and (traj.shape != (prob.nsteps + 1,) + prob.shape
+                             or traj.dtype != np.float64 or not traj.flags.c_contiguous):
+        raise ValueError("traj must be a C-contiguous float64 array of shape (nsteps + 1, "
+                         "M - 1, nth)")
     if kernel == "numpy":
-        return squeeze_ref.period_map(prob, q, n_periods, inner_tol, inner_max)
+        return squeeze_ref.period_map(prob, q, n_periods, inner_tol, inner_max, traj, use_traj)
     if kernel != "c":
         raise InputError(f"kernel = {kernel!r} must be 'c' or 'numpy'")
     from sim import _squeeze
@@ -396,7 +409,7 @@ def period_map(prob: DiscreteProblem, q: np.ndarray, n_periods: int = 1,
         qc, sums["P"], sums["H3Q"], sums["PdH"], int(prob.nth), float(prob.dtheta),
         float(prob.dphi), float(prob.sigma), float(prob.af.real), float(prob.af.imag),
         float(prob.ab.real), float(prob.ab.imag), int(prob.nsteps), int(n_periods),
-        float(inner_tol), int(inner_max))
+        float(inner_tol), int(inner_max), traj, int(bool(use_traj)))
     stats = {"status": status, "inner_total": total, "inner_peak": peak, "inner_res": res}
     return qc, sums, stats
 
@@ -418,8 +431,108 @@ def initial_state(prob: DiscreteProblem) -> np.ndarray:
     return np.ones(prob.shape)
 
 
+def slow_mode_operator(prob: DiscreteProblem, q: np.ndarray):
+    """Sparse period-mean flux response to a mass perturbation (the slow-mode model).
+
+    At large squeeze numbers the slowest modes of the period map are perturbations of the gas
+    mass ``m = P H`` that stay nearly constant through a period (the mean pressure diffusing in
+    from the open edges). A perturbation ``dm`` changes Q at level n by ``2 P^n dm / H^n``; with
+    Boyle's law over the period (``P^n H^n = m``, the infinite-sigma anchor) that is
+    ``2 m dm / (H^n)^2``, and the mass gained over one period is ``2 pi S dm`` with
+
+        S = (1/N) sum_n A(H^n) diag(2 m / (H^n)^2),
+
+    the period mean of the discrete operator of :func:`sim.squeeze_ref.apply_operator`
+    (``m`` from the state ``q`` at tau = 0). Returns S as a ``scipy.sparse`` CSC matrix on the
+    interior unknowns (row-major ``(i, j)``).
+    """
+    import scipy.sparse as sparse
+
+    g, wr, wt = squeeze_ref._geometry(prob)
+    bn, bf = squeeze_ref.wave_phasors(prob)
+    n = prob.nsteps
+    tau = 2.0 * np.pi * np.arange(n) / n
+    e_re, e_im = np.cos(tau)[:, None], np.sin(tau)[:, None]
+    wn = e_re * bn.real - e_im * bn.imag  # (N, nth)
+    wf = e_re * bf.real - e_im * bf.imag
+    rn = prob.r_node[1:-1][None, :, None]
+    hn = 1.0 - rn * wn[:, None, :]  # (N, ni, nth)
+    hr = 1.0 - prob.r_face[None, :, None] * wn[:, None, :]  # (N, M, nth)
+    ht = 1.0 - rn * wf[:, None, :]
+    m = np.sqrt(q) * hn[0]
+    v = 2.0 * m[None] / (hn * hn)  # dQ^n / dm
+    cr = hr * hr * hr
+    ct = ht * ht * ht
+    ni, nth = prob.shape
+    # radial face f (0..ni) between interior nodes f-1 (left) and f (right)
+    crl = np.zeros((ni + 1, nth))
+    crr = np.zeros((ni + 1, nth))
+    crl[1:] = np.mean(cr[:, 1:] * v, axis=0)
+    crr[:-1] = np.mean(cr[:, :-1] * v, axis=0)
+    crl *= wr
+    crr *= wr
+    ctl = wt * np.mean(ct * v, axis=0)  # theta face j+1/2 times v at node j
+    ctr = wt * np.mean(ct * np.roll(v, -1, axis=2), axis=0)  # ... at node j+1
+    idx = np.arange(ni * nth).reshape(ni, nth)
+    gg = np.broadcast_to(g, (ni, nth))
+    rows, cols, vals = [], [], []
+
+    def add(r: np.ndarray, c: np.ndarray, val: np.ndarray) -> None:
+        rows.append(r.ravel())
+        cols.append(c.ravel())
+        vals.append(val.ravel())
+
+    # out_i = g_i (flux_{i+1} - flux_i), flux_f = crr_f dm_right - crl_f dm_left
+    add(idx, idx, -gg * (crl[1:] + crr[:-1]))
+    add(idx[1:], idx[:-1], (gg * crl[:-1])[1:])
+    add(idx[:-1], idx[1:], (gg * crr[1:])[:-1])
+    if nth > 1:  # out_j += ft_j - ft_{j-1}, ft_j = ctr_j dm_{j+1} - ctl_j dm_j
+        add(idx, idx, -ctl - np.roll(ctr, 1, axis=1))
+        add(idx, np.roll(idx, -1, axis=1), ctr)
+        add(idx, np.roll(idx, 1, axis=1), np.roll(ctl, 1, axis=1))
+    return sparse.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(ni * nth, ni * nth))
+
+
+class SlowModePreconditioner:
+    """Approximate inverse of ``I - dPhi/dQ`` (period map Phi) from the slow-mode model.
+
+    With the model of :func:`slow_mode_operator` the slow modes gain ``2 pi S dm`` of mass per
+    period, so the mass correction that cancels a period residual ``f`` (in Q) is
+    ``dm = -(2 pi S)^-1 H f / (2 P)``; fast modes are left to the period map itself (they decay
+    within a period). ``__call__(x, f)`` returns ``f + (2 P / H) dm`` (all at tau = 0). It is
+    exact for neither, and only a preconditioner: the accepted state is still the fixed point
+    of the period map to ``tol``.
+    """
+
+    def __init__(self, prob: DiscreteProblem, q: np.ndarray):
+        from scipy.sparse.linalg import splu
+
+        bn, _ = squeeze_ref.wave_phasors(prob)
+        self.h = 1.0 - prob.r_node[1:-1, None] * bn.real[None, :]  # H at tau = 0
+        self.lu = splu(slow_mode_operator(prob, q))
+
+    def __call__(self, x: np.ndarray, f: np.ndarray) -> np.ndarray:
+        p = np.sqrt(x)
+        dm = self.lu.solve((self.h * f / (2.0 * p)).ravel()).reshape(f.shape)
+        return f - (2.0 * p / self.h) * dm / (2.0 * np.pi)
+
+
+#: squeeze numbers above which the slow-mode preconditioner is used (below it the slowest
+#: modes decay within a few periods and the model, built on Boyle's law, does not help)
+PRECOND_MIN_SIGMA = 1500.0
+#: period-map evaluations between rebuilds of the preconditioner (the state changes)
+PRECOND_REFRESH = 3
+#: inexact periods: step tolerance = max(inner_tol, INEXACT_FACTOR * last period residual)
+INEXACT_FACTOR = 1e-3
+INEXACT_MAX = 1e-6
+#: periods after which a preconditioned iteration that has not converged drops the model
+#: (plain Anderson from there; never needed on the bench's range, a safety net)
+PRECOND_GIVE_UP = 60
+
+
 def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_periods: int = 400,
-                          accel: str = "anderson", depth: int = 8, kernel: str = "c",
+                          accel: str = "precond", depth: int = 8, kernel: str = "c",
                           inner_tol: float | None = None, inner_max: int = 40,
                           q0: np.ndarray | None = None) -> SteadyState:
     """Fixed point ``Q = Phi(Q)`` of the period map, accelerated.
@@ -428,31 +541,64 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
     ----------
     prob : DiscreteProblem
     tol : float
-        Accept when max |Phi(Q) - Q| <= tol (Q = (p/p_a)^2).
+        Accept when max |Phi(Q) - Q| <= tol (Q = (p/p_a)^2), on a period integrated with the
+        step tolerance ``inner_tol``.
     max_periods : int
         Period-map evaluations allowed before :class:`SolverDidNotConverge`.
-    accel : {"anderson", "none"}
-        Anderson acceleration (type II, ``depth`` last differences, safeguarded) or plain
-        period-after-period integration.
+    accel : {"precond", "anderson", "none"}
+        ``"precond"`` (default): Anderson acceleration (type II, ``depth`` last differences,
+        safeguarded to Q > 0) of the period map preconditioned by the slow-mode model
+        (:class:`SlowModePreconditioner`, for sigma >= ``PRECOND_MIN_SIGMA``), inexact periods
+        while far from the fixed point (step tolerance ``max(inner_tol, 1e-3 residual)``, at
+        most 1e-6) and each step started from the previous period's trajectory. The same fixed
+        point as ``"anderson"`` (the previous solver: plain Anderson, exact periods, linear
+        extrapolation) to the tolerance; ``"none"`` is period-after-period integration.
     kernel : {"c", "numpy"}
     inner_tol, inner_max
         Step-iteration tolerance (default tol / 20, at most 1e-11) and cap.
     q0 : array, optional
-        Starting state (default ambient pressure).
+        Starting state (default ambient pressure), e.g. a neighbouring solution.
     """
+    if accel not in ("precond", "anderson", "none"):
+        raise InputError(f"accel = {accel!r} must be 'precond', 'anderson' or 'none'")
     if inner_tol is None:
         inner_tol = min(1e-11, tol / 20.0)
     x = initial_state(prob) if q0 is None else np.array(q0, dtype=float)
+    new = accel == "precond"
+    precond = None
+    use_pc = new and prob.sigma >= PRECOND_MIN_SIGMA
+    traj = np.empty((prob.nsteps + 1,) + prob.shape) if new else None
+    use_traj = False
     history: list[float] = []
     d_f: list[np.ndarray] = []
     d_g: list[np.ndarray] = []
     f_prev = g_prev = None
+    last_good: np.ndarray | None = None
+    restarted = False
     iterations = 0
     for periods in range(1, max_periods + 1):
-        g, sums, stats = period_map(prob, x, 1, inner_tol, inner_max, kernel)
+        step_tol = inner_tol
+        if new and history:
+            step_tol = max(inner_tol, min(INEXACT_MAX, INEXACT_FACTOR * history[-1]))
+        g, sums, stats = period_map(prob, x, 1, step_tol, inner_max, kernel, traj, use_traj)
         iterations += stats["inner_total"]
         if stats["status"] != squeeze_ref.STATUS_OK:
-            why = {1: f"a time step's Newton/ADI iteration missed {inner_tol:g} in {inner_max} "
+            if new and last_good is None and q0 is not None and not restarted:
+                # the given start (a neighbour, a coarser grid) is too far: start from ambient
+                history.append(float("inf"))
+                x = initial_state(prob)
+                restarted = True
+                continue
+            if new and last_good is not None and x is not last_good:
+                # an extrapolated state the steps cannot follow: restart from the last period
+                history.append(float("inf"))
+                x = last_good
+                d_f.clear()
+                d_g.clear()
+                f_prev = g_prev = None
+                use_traj = False
+                continue
+            why = {1: f"a time step's Newton/ADI iteration missed {step_tol:g} in {inner_max} "
                       "corrections", 2: "the pressure became non-positive or non-finite"}
             raise SolverDidNotConverge(
                 f"squeeze-film solver failed in period {periods}: "
@@ -461,36 +607,46 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
                              "inner_res": stats["inner_res"], "residual_history": history,
                              "grid": _grid_dict(prob), "sigma": prob.sigma},
                 hint="refine the grid (nsteps, nr), or reduce the amplitude")
+        use_traj = new
+        last_good = g
         f = g - x
         res = float(np.max(np.abs(f)))
         history.append(res)
-        if res <= tol:
+        if res <= tol and step_tol <= inner_tol:
             return SteadyState(x, sums, periods, iterations, res, history)
-        if accel == "anderson" and depth > 0:
-            if f_prev is not None:
-                d_f.append(f - f_prev)
-                d_g.append(g - g_prev)
-                if len(d_f) > depth:
-                    d_f.pop(0)
-                    d_g.pop(0)
-            f_prev, g_prev = f, g
-            if d_f:
-                mat_f = np.stack([v.ravel() for v in d_f], axis=1)
-                gamma = np.linalg.lstsq(mat_f, f.ravel(), rcond=1e-12)[0]
-                x_new = g - (np.stack([v.ravel() for v in d_g], axis=1) @ gamma).reshape(g.shape)
-                # safeguard: a mixed state must stay physical (Q > 0); else restart plainly
-                if not (np.all(np.isfinite(x_new)) and np.min(x_new) > 0.05):
-                    x_new = g
-                    d_f.clear()
-                    d_g.clear()
-                    f_prev = g_prev = None
-                x = x_new
-            else:
-                x = g
-        elif accel in ("none", "anderson"):
+        if accel == "none" or depth <= 0:
             x = g
+            continue
+        if use_pc and periods >= PRECOND_GIVE_UP:
+            use_pc = False
+            d_f.clear()
+            d_g.clear()
+            f_prev = g_prev = None
+        if use_pc:
+            if precond is None or periods % PRECOND_REFRESH == 0:
+                precond = SlowModePreconditioner(prob, g)
+            f = precond(x, f)
+            g = x + f
+        if f_prev is not None:
+            d_f.append(f - f_prev)
+            d_g.append(g - g_prev)
+            if len(d_f) > depth:
+                d_f.pop(0)
+                d_g.pop(0)
+        f_prev, g_prev = f, g
+        if d_f:
+            mat_f = np.stack([v.ravel() for v in d_f], axis=1)
+            gamma = np.linalg.lstsq(mat_f, f.ravel(), rcond=1e-12)[0]
+            x_new = g - (np.stack([v.ravel() for v in d_g], axis=1) @ gamma).reshape(g.shape)
         else:
-            raise InputError(f"accel = {accel!r} must be 'anderson' or 'none'")
+            x_new = g
+        # safeguard: a mixed state must stay physical (Q > 0); else restart plainly
+        if not (np.all(np.isfinite(x_new)) and np.min(x_new) > 0.05):
+            x_new = g if (np.all(np.isfinite(g)) and np.min(g) > 0.05) else last_good
+            d_f.clear()
+            d_g.clear()
+            f_prev = g_prev = None
+        x = x_new
     raise SolverDidNotConverge(
         f"squeeze-film solver did not reach periodic steady state in {max_periods} periods "
         f"(residual {history[-1]:.3g} > tol {tol:.3g})",
@@ -560,8 +716,8 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
           nth: int | None = None, radial_profile: Any = None, tangential_velocity: bool = False,
           tol: float = 1e-9, *, nsteps: int | None = None, error_estimate: bool = True,
           plate_thickness: float = 5e-3, full_annulus: bool = False, max_periods: int = 400,
-          accel: str = "anderson", kernel: str = "c",
-          edge_fraction: float = 0.5) -> SqueezeResult:
+          accel: str = "precond", kernel: str = "c",
+          edge_fraction: float = 0.5, initial: SqueezeResult | None = None) -> SqueezeResult:
     """Period-averaged squeeze-film lift and torque at periodic steady state.
 
     Parameters
@@ -598,6 +754,10 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
         Driver controls (see :func:`periodic_steady_state`).
     edge_fraction : float
         Share of radial intervals in the edge layers (:func:`radial_grid`); 0 = uniform grid.
+    initial : SqueezeResult, optional
+        A neighbouring solution (e.g. the previous node of a table) whose periodic states
+        start this solve's iterations (interpolated if the grids differ). Only the start
+        changes: the result is the same fixed point to the tolerance ``tol``.
 
     Returns
     -------
@@ -621,13 +781,27 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
         raise InputError(f"edge_fraction = {edge_fraction!r} must be in [0, 0.95)",
                          hint="0 gives a uniform radial grid, 0.5 is the default")
     prob = _discrete(s, nr_, nth_, ns_, n_wl, edge_fraction)
+    prob_c = _coarse_problem(s, nr_, nth_, ns_, edge_fraction) if error_estimate else None
+    warm = initial.state if (initial is not None and accel == "precond" and n_wl == 1) else {}
+    state: dict[str, np.ndarray] = {"rho": prob.rho}
+    q0 = _transfer(warm["q"], warm["rho"], prob) if "q" in warm else None
+    ss_c = None
+    if prob_c is not None:
+        # the error estimate's coarse solve first: its state (interpolated) starts the main
+        # solve unless a neighbour's does
+        q0_c = _transfer(warm["q_c"], warm["rho_c"], prob_c) if "q_c" in warm else None
+        ss_c = periodic_steady_state(prob_c, tol=tol, max_periods=max_periods, accel=accel,
+                                     kernel=kernel, q0=q0_c)
+        state.update(rho_c=prob_c.rho, q_c=ss_c.q)
+        if q0 is None and accel == "precond" and n_wl == 1:
+            q0 = _transfer(ss_c.q, prob_c.rho, prob)
     ss = periodic_steady_state(prob, tol=tol, max_periods=max_periods, accel=accel,
-                               kernel=kernel)
+                               kernel=kernel, q0=q0)
+    state["q"] = ss.q
     lift, torque, tang = _forces(s, prob, ss, n_wl, tangential_velocity, plate_thickness)
     err_l = err_t = float("nan")
     if error_estimate:
-        err_l, err_t = _richardson(s, nr_, nth_, ns_, lift, torque, tol, max_periods, accel,
-                                   kernel, edge_fraction)
+        err_l, err_t = _richardson(s, prob_c, ss_c, lift, torque)
     area = math.pi * (s.r_out**2 - s.r_in**2)
     layer = edge_layer_width(s.sigma) * s.r_out
     grid = {"nr": nr_, "nth": nth_, "nsteps": ns_, "edge_layer_m": layer,
@@ -639,7 +813,30 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
         error_estimate=max(err_l, err_t) if error_estimate else float("nan"),
         error_lift=err_l, error_torque=err_t, sigma=s.sigma, torque_tangential_Nm=tang,
         rho=prob.rho, mean_p=ss.sums["P"] / prob.nsteps, mean_h3p2=ss.sums["H3Q"] / prob.nsteps,
-        local_shear_Pa=_local_shear(s, prob, ss))
+        local_shear_Pa=_local_shear(s, prob, ss), state=state)
+
+
+def _transfer(q: np.ndarray, rho: np.ndarray, prob: DiscreteProblem) -> np.ndarray | None:
+    """A state ``q`` on radial nodes ``rho`` (one wavelength) moved onto ``prob``'s grid.
+
+    Linear interpolation in rho (Q = 1 at both edges), trigonometric in theta; None when the
+    domains do not match (a full annulus) or the result is not a usable start (Q <= 0.05).
+    """
+    if q.shape[1] == prob.nth:
+        q_th = q
+    elif prob.nth > 1 and q.shape[1] > 1 and prob.nth % q.shape[1] == 0:
+        coef = np.fft.rfft(q, axis=1)
+        q_th = np.fft.irfft(coef * (prob.nth / q.shape[1]), n=prob.nth, axis=1)
+    else:
+        return None
+    if q.shape[0] == prob.shape[0] and np.array_equal(rho, prob.rho):
+        out = q_th
+    else:
+        full = np.vstack([np.ones((1, q_th.shape[1])), q_th, np.ones((1, q_th.shape[1]))])
+        out = np.stack([np.interp(prob.rho[1:-1], rho, full[:, j])
+                        for j in range(q_th.shape[1])], axis=1)
+    out = np.ascontiguousarray(out)
+    return out if (np.all(np.isfinite(out)) and np.min(out) > 0.05) else None
 
 
 def _local_shear(s: _Setup, prob: DiscreteProblem, ss: SteadyState) -> np.ndarray:
@@ -651,19 +848,24 @@ def _local_shear(s: _Setup, prob: DiscreteProblem, ss: SteadyState) -> np.ndarra
     return s.h0 * s.pa * pdh / (2.0 * prob.rho[1:-1] * s.r_out * extent)
 
 
-def _richardson(s: _Setup, nr: int, nth: int, ns: int, lift: float, torque: float, tol: float,
-                max_periods: int, accel: str, kernel: str,
-                edge_fraction: float) -> tuple[float, float]:
-    """Relative error estimates of lift and torque from a grid coarser by 2 (order 2)."""
+def _coarse_problem(s: _Setup, nr: int, nth: int, ns: int,
+                    edge_fraction: float) -> DiscreteProblem | None:
+    """The error estimate's grid, coarser by 2 in r, theta and time (None if it cannot
+    resolve the edge layers: no estimate)."""
     nr_c = max(nr // 2, MIN_NR)
     nth_c = 1 if s.k == 0 else max(nth // 2, MIN_NTH)
     ns_c = max(ns // 2, MIN_NSTEPS)
     try:
-        prob_c = _discrete(s, nr_c, nth_c, ns_c, 1, edge_fraction)
-    except InputError:  # the coarse grid cannot resolve the edge layers: no estimate
+        return _discrete(s, nr_c, nth_c, ns_c, 1, edge_fraction)
+    except InputError:
+        return None
+
+
+def _richardson(s: _Setup, prob_c: DiscreteProblem | None, ss_c: SteadyState | None,
+                lift: float, torque: float) -> tuple[float, float]:
+    """Relative error estimates of lift and torque from a grid coarser by 2 (order 2)."""
+    if prob_c is None or ss_c is None:
         return float("nan"), float("nan")
-    ss_c = periodic_steady_state(prob_c, tol=tol, max_periods=max_periods, accel=accel,
-                                 kernel=kernel)
     lift_c, torque_c, _ = _forces(s, prob_c, ss_c, 1, False, 0.0)
     err_l = abs(lift - lift_c) / (3.0 * abs(lift)) if lift != 0 else float("inf")
     # torque that vanishes by symmetry (standing wave) is exact: compare with the lift x lever

@@ -196,7 +196,8 @@ def adi_shifts(d: np.ndarray, di_r: np.ndarray, di_t: np.ndarray) -> np.ndarray:
 
 
 def period_map(prob: DiscreteProblem, q: np.ndarray, n_periods: int = 1,
-               inner_tol: float = 1e-11, inner_max: int = 30):
+               inner_tol: float = 1e-11, inner_max: int = 30,
+               traj: np.ndarray | None = None, use_traj: bool = False):
     """Integrate ``n_periods`` periods from ``Q(tau=0) = q``.
 
     Parameters
@@ -211,6 +212,17 @@ def period_map(prob: DiscreteProblem, q: np.ndarray, n_periods: int = 1,
         value means "exactly ``inner_max`` corrections per step, no test" (fixed-count mode).
     inner_max : int
         Maximum corrections per step.
+    traj : (nsteps + 1, M-1, nth) array, optional
+        Trajectory store, modified in place: on return ``traj[n]`` is Q at level n of the last
+        period integrated (``traj[nsteps]`` its end state).
+    use_traj : bool
+        Predict each step's start from the trajectory ``traj`` holds on entry (a previous
+        period from a nearby state): ``Q^{n+1} ~ traj[n+1] + (Q^n - traj[n])``, instead of the
+        linear extrapolation from levels n-1, n (from the second period of a call on, the
+        previous period's trajectory is used whenever ``traj`` is given). Changes only the
+        iteration's starting point (the converged step is the same to ``inner_tol``); near
+        periodic steady state it starts each step within the period-to-period change and saves
+        corrections.
 
     Returns
     -------
@@ -253,10 +265,16 @@ def period_map(prob: DiscreteProblem, q: np.ndarray, n_periods: int = 1,
             lo_t = -half * np.roll(ct, 1, axis=1)
             up_t = -half * ct
             di_t = half * (ct + np.roll(ct, 1, axis=1))
-            # initial guess: linear extrapolation from levels n-1, n (plain Q^n at n = 0)
-            qn = q.copy() if n == 0 else 2.0 * q - q_prev
+            # initial guess: from the stored trajectory, else linear extrapolation from levels
+            # n-1, n (plain Q^n at n = 0); Q^n itself if the guess is not positive
+            if traj is not None and (use_traj or _period > 0):
+                qn = traj[n + 1] + (q - traj[n])
+            else:
+                qn = q.copy() if n == 0 else 2.0 * q - q_prev
             if not np.min(qn) > 0.0:
                 qn = q.copy()
+            if traj is not None:
+                traj[n] = q  # the old level n is not needed any more
             it = 0
             while True:
                 pq = np.sqrt(qn)
@@ -291,4 +309,6 @@ def period_map(prob: DiscreteProblem, q: np.ndarray, n_periods: int = 1,
             if stats["status"] != STATUS_OK:
                 return qn, sums, stats
             q_prev, q, hn, wf = q, qn, h1, wf1
+        if traj is not None:
+            traj[prob.nsteps] = q
     return q, sums, stats
