@@ -519,12 +519,14 @@ class SlowModePreconditioner:
 
 
 #: squeeze numbers above which the slow-mode preconditioner is used (below it the slowest
-#: modes decay within a few periods and the model, built on Boyle's law, does not help)
-PRECOND_MIN_SIGMA = 1500.0
+#: modes decay within a few periods and the model, built on Boyle's law, does not help:
+#: measured at 30 um, sigma 2.4e3, closure 0.9, it took 23 periods against 17 without)
+PRECOND_MIN_SIGMA = 3000.0
 #: period-map evaluations between rebuilds of the preconditioner (the state changes)
 PRECOND_REFRESH = 3
-#: inexact periods: step tolerance = max(inner_tol, INEXACT_FACTOR * last period residual)
-INEXACT_FACTOR = 1e-3
+#: inexact periods: step tolerance = max(inner_tol, INEXACT_FACTOR * last period residual),
+#: at most INEXACT_MAX (1e-3 saved more corrections but cost Anderson periods at closure 0.9)
+INEXACT_FACTOR = 1e-5
 INEXACT_MAX = 1e-6
 #: periods after which a preconditioned iteration that has not converged drops the model
 #: (plain Anderson from there; never needed on the bench's range, a safety net)
@@ -549,7 +551,7 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
         ``"precond"`` (default): Anderson acceleration (type II, ``depth`` last differences,
         safeguarded to Q > 0) of the period map preconditioned by the slow-mode model
         (:class:`SlowModePreconditioner`, for sigma >= ``PRECOND_MIN_SIGMA``), inexact periods
-        while far from the fixed point (step tolerance ``max(inner_tol, 1e-3 residual)``, at
+        while far from the fixed point (step tolerance ``max(inner_tol, 1e-5 residual)``, at
         most 1e-6) and each step started from the previous period's trajectory. The same fixed
         point as ``"anderson"`` (the previous solver: plain Anderson, exact periods, linear
         extrapolation) to the tolerance; ``"none"`` is period-after-period integration.

@@ -202,46 +202,86 @@ def table_points(spec: TableSpec) -> list[dict[str, Any]]:
     return pts
 
 
-def solve_entry(point: Mapping[str, Any]) -> dict[str, Any]:
-    """Solve one table node (module level: picklable for processes and Dask workers).
+def table_chains(spec: TableSpec) -> list[list[dict[str, Any]]]:
+    """The table's nodes in chains of neighbours, each solved in order with warm starts.
 
-    Returns ``index``, ``lift_N``, ``torque_Nm``, ``error_lift``, ``error_torque``,
-    ``periods``, ``wall_s``, ``ok`` and, when the solver failed, ``error`` (the message).
+    One chain per gap (the solver grid depends on the gap only through sigma, so a chain
+    shares its grid), its nodes snaking through (closure, SWR^-1) so that each node starts
+    from its neighbour's periodic state (:func:`solve_chain`). Chains are ordered expensive
+    first (small gaps). The chains, not the nodes, are the units of parallel work, so that
+    serial, local-process and Dask runs compute exactly the same table.
+    """
+    by_gap: dict[int, list[dict[str, Any]]] = {}
+    for p in table_points(spec):
+        by_gap.setdefault(p["index"][0], []).append(p)
+    chains = []
+    for i in sorted(by_gap):
+        pts = by_gap[i]
+        pts.sort(key=lambda p: (p["index"][1],
+                                p["index"][2] if p["index"][1] % 2 == 0 else -p["index"][2]))
+        chains.append(pts)
+    return chains
+
+
+def solve_entry(point: Mapping[str, Any], initial: Any = None) -> tuple[dict[str, Any], Any]:
+    """Solve one table node, optionally warm-started from a neighbour's ``SqueezeResult``.
+
+    Returns (the node's record, the solver result or None when it failed). The record has
+    ``index``, ``lift_N``, ``torque_Nm``, ``error_lift``, ``error_torque``, ``periods``,
+    ``wall_s``, ``ok`` and, when the solver failed, ``error`` (the message).
     """
     from sim.squeeze import SolverDidNotConverge, solve
 
     kw = {key: v for key, v in point.items() if key != "index"}
     out: dict[str, Any] = {"index": tuple(point["index"])}
     try:
-        r = solve(**kw, error_estimate=True)
+        r = solve(**kw, error_estimate=True, initial=initial)
     except (SolverDidNotConverge, InputError) as exc:
         nan = float("nan")
         out.update(ok=False, error=exc.message, lift_N=nan, torque_Nm=nan, error_lift=nan,
                    error_torque=nan, periods=-1, wall_s=nan)
-        return out
+        return out, None
     out.update(ok=True, lift_N=r.lift_N, torque_Nm=r.torque_Nm, error_lift=r.error_lift,
                error_torque=r.error_torque, periods=r.periods, wall_s=r.wall_s)
-    return out
+    return out, r
 
 
-def _run_local(points: list[dict], workers: int, progress: Callable[[int], None]) -> list[dict]:
+def solve_chain(chain: list[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Solve a chain of neighbouring nodes in order, each warm-started from the previous
+    solution (module level: picklable for processes and Dask workers).
+
+    A warm start changes only where the iterations begin: each node is the same fixed point
+    to the solver's tolerance as a cold solve (1e-9 on Q per period; measured against cold
+    solves in docs/simulator.md). A failed node restarts the chain cold.
+    """
+    results = []
+    previous = None
+    for point in chain:
+        record, previous = solve_entry(point, previous)
+        results.append(record)
+    return results
+
+
+def _run_local(chains: list[list[dict]], workers: int,
+               progress: Callable[[int], None]) -> list[dict]:
     if workers <= 0:
         workers = os.cpu_count() or 1
-    workers = max(1, min(workers, len(points)))
+    workers = max(1, min(workers, len(chains)))
     if workers == 1:
         results = []
-        for p in points:
-            results.append(solve_entry(p))
-            progress(1)
+        for chain in chains:
+            results.extend(solve_chain(chain))
+            progress(len(chain))
         return results
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     results = []
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(solve_entry, p) for p in points]
+        futures = [pool.submit(solve_chain, chain) for chain in chains]
         for fut in as_completed(futures):
-            results.append(fut.result())
-            progress(1)
+            done = fut.result()
+            results.extend(done)
+            progress(len(done))
     return results
 
 
@@ -254,7 +294,8 @@ def dask_missing_error() -> InputError:
                            "too")
 
 
-def _run_dask(points: list[dict], scheduler: Any, progress: Callable[[int], None]) -> list[dict]:
+def _run_dask(chains: list[list[dict]], scheduler: Any,
+              progress: Callable[[int], None]) -> list[dict]:
     try:
         from dask.distributed import Client, as_completed
     except ImportError:
@@ -269,11 +310,12 @@ def _run_dask(points: list[dict], scheduler: Any, progress: Callable[[int], None
                               "`dask worker tcp://HOST:8786`, or omit --scheduler") from None
     try:
         # pure=False: every node is a distinct solve (no deduplication by argument hashing)
-        futures = client.map(solve_entry, points, pure=False)
+        futures = client.map(solve_chain, chains, pure=False)
         results = []
         for fut in as_completed(futures):
-            results.append(fut.result())
-            progress(1)
+            done = fut.result()
+            results.extend(done)
+            progress(len(done))
         return results
     finally:
         if own:
@@ -312,7 +354,8 @@ def compute_table(spec: TableSpec, *, workers: int = 0, scheduler: Any = None,
         Dask scheduler address (``tcp://HOST:PORT``) or a connected client: run the nodes on
         that cluster instead of local processes.
     progress : callable, optional
-        Called with the number of nodes just finished (1) after each node.
+        Called with the number of nodes just finished after each chain (the nodes of one
+        gap, :func:`table_chains`).
 
     Returns
     -------
@@ -320,13 +363,13 @@ def compute_table(spec: TableSpec, *, workers: int = 0, scheduler: Any = None,
         ``failures`` lists the nodes the solver refused or could not converge (their values
         are NaN); :func:`write_table` refuses an incomplete table.
     """
-    points = table_points(spec)
+    chains = table_chains(spec)
     tick = progress or (lambda n: None)
     t0 = time.perf_counter()
     if scheduler is None:
-        results = _run_local(points, workers, tick)
+        results = _run_local(chains, workers, tick)
     else:
-        results = _run_dask(points, scheduler, tick)
+        results = _run_dask(chains, scheduler, tick)
     h0, c, s = spec.axes()
     shape = (h0.size, c.size, s.size)
     arrays = {name: np.full(shape, np.nan) for name in
