@@ -50,7 +50,7 @@ typedef struct {
 typedef struct {
     double *g, *wr, *wt, *bn_re, *bn_im, *bf_re, *bf_im, *wn, *wf, *wf1;
     double *hn, *h1, *cr, *ct, *cr1, *ct1;
-    double *p, *qn, *qprev, *cst, *res, *d, *y, *delta, *op, *flux;
+    double *p, *pn, *qn, *qprev, *cst, *res, *d, *y, *delta, *op, *flux;
     double *lo_r, *up_r, *di_r, *cp_r;
     double *lo_t, *up_t, *di_t, *cp_t, *u_t, *v_t, *x_t, *rhs_t;
     double *block;
@@ -61,8 +61,8 @@ static int work_alloc(work *w, const problem *pb)
     size_t ni = (size_t)pb->ni, M = (size_t)pb->M, nth = (size_t)pb->nth;
     size_t a = ni * nth, f = M * nth;
     size_t total = ni + M + ni + 7 * nth + 2 * a + 2 * f + 2 * a   /* geometry, levels */
-                   + 10 * a + f                                    /* step arrays */
-                   + 4 * a + 8 * nth;                              /* solver */
+                   + 11 * a + f                                    /* step arrays */
+                   + 4 * a + 7 * a + nth;                          /* solver */
     double *b = (double *)malloc(total * sizeof(double));
     if (b == NULL) return -1;
     w->block = b;
@@ -72,11 +72,11 @@ static int work_alloc(work *w, const problem *pb)
     TAKE(w->wn, nth); TAKE(w->wf, nth); TAKE(w->wf1, nth);
     TAKE(w->hn, a); TAKE(w->h1, a); TAKE(w->cr, f); TAKE(w->cr1, f);
     TAKE(w->ct, a); TAKE(w->ct1, a);
-    TAKE(w->p, a); TAKE(w->qn, a); TAKE(w->qprev, a); TAKE(w->cst, a); TAKE(w->res, a); TAKE(w->d, a);
+    TAKE(w->p, a); TAKE(w->pn, a); TAKE(w->qn, a); TAKE(w->qprev, a); TAKE(w->cst, a); TAKE(w->res, a); TAKE(w->d, a);
     TAKE(w->y, a); TAKE(w->delta, a); TAKE(w->op, a); TAKE(w->di_r, a); TAKE(w->flux, f);
     TAKE(w->lo_r, a); TAKE(w->up_r, a); TAKE(w->cp_r, a); TAKE(w->di_t, a);
-    TAKE(w->lo_t, nth); TAKE(w->up_t, nth); TAKE(w->cp_t, nth); TAKE(w->u_t, nth);
-    TAKE(w->v_t, nth); TAKE(w->x_t, nth); TAKE(w->rhs_t, nth);
+    TAKE(w->lo_t, a); TAKE(w->up_t, a); TAKE(w->cp_t, a); TAKE(w->u_t, a);
+    TAKE(w->v_t, a); TAKE(w->x_t, a); TAKE(w->rhs_t, a); (void)nth;
 #undef TAKE
     return 0;
 }
@@ -186,30 +186,45 @@ static void solve_radial(const problem *pb, work *w, const double *lo, const dou
     }
 }
 
-/* Periodic tridiagonal solve of one row of length n >= 3 (see solve_periodic_rows). */
-static void solve_periodic(int n, const double *lo, const double *di, const double *up,
+/* Periodic tridiagonal solves of all ni rows of length n >= 3 at once (solve_periodic_rows in
+ * squeeze_ref.py): the same arithmetic, row by row, as one solve per row, but with the loop over
+ * rows inside the loop over j, so that the rows' independent recurrences overlap in the
+ * pipeline instead of each waiting on its own division chain. Arrays are (ni, n) row-major. */
+static void solve_periodic(int ni, int n, const double *lo, const double *di, const double *up,
                            const double *rhs, double *cp, double *u, double *v, double *x)
 {
-    int m = n - 1;
-    double inv = 1.0 / di[0];
-    cp[0] = up[0] * inv;
-    u[0] = rhs[0] * inv;
-    v[0] = -lo[0] * inv;
+    const int m = n - 1;
+    for (int i = 0; i < ni; i++) {
+        size_t k = (size_t)i * n;
+        double inv = 1.0 / di[k];
+        cp[k] = up[k] * inv;
+        u[k] = rhs[k] * inv;
+        v[k] = -lo[k] * inv;
+    }
     for (int j = 1; j < m; j++) {
-        inv = 1.0 / (di[j] - lo[j] * cp[j - 1]);
-        cp[j] = up[j] * inv;
-        u[j] = (rhs[j] - lo[j] * u[j - 1]) * inv;
-        double vr = (j == m - 1) ? -up[m - 1] : 0.0;
-        v[j] = (vr - lo[j] * v[j - 1]) * inv;
+        for (int i = 0; i < ni; i++) {
+            size_t k = (size_t)i * n + j;
+            double inv = 1.0 / (di[k] - lo[k] * cp[k - 1]);
+            cp[k] = up[k] * inv;
+            u[k] = (rhs[k] - lo[k] * u[k - 1]) * inv;
+            double vr = (j == m - 1) ? -up[(size_t)i * n + m - 1] : 0.0;
+            v[k] = (vr - lo[k] * v[k - 1]) * inv;
+        }
     }
     for (int j = m - 2; j >= 0; j--) {
-        u[j] = u[j] - cp[j] * u[j + 1];
-        v[j] = v[j] - cp[j] * v[j + 1];
+        for (int i = 0; i < ni; i++) {
+            size_t k = (size_t)i * n + j;
+            u[k] = u[k] - cp[k] * u[k + 1];
+            v[k] = v[k] - cp[k] * v[k + 1];
+        }
     }
-    double xl = (rhs[m] - up[m] * u[0] - lo[m] * u[m - 1])
-                / (di[m] + up[m] * v[0] + lo[m] * v[m - 1]);
-    for (int j = 0; j < m; j++) x[j] = u[j] + xl * v[j];
-    x[m] = xl;
+    for (int i = 0; i < ni; i++) {
+        size_t r = (size_t)i * n;
+        double xl = (rhs[r + m] - up[r + m] * u[r] - lo[r + m] * u[r + m - 1])
+                    / (di[r + m] + up[r + m] * v[r] + lo[r + m] * v[r + m - 1]);
+        for (int j = 0; j < m; j++) x[r + j] = u[r + j] + xl * v[r + j];
+        x[r + m] = xl;
+    }
 }
 
 /* Peaceman-Rachford shift cycle (see adi_shifts in squeeze_ref.py): geometric shifts over
@@ -261,19 +276,22 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
         memset(sum_pdh, 0, a * sizeof(double));
         levels(pb, w, 0, w->hn, w->cr, w->ct, w->wf);
         for (int n = 0; n < pb->nsteps; n++) {
+            /* after the first step, sqrt(Q^n) and A(H^n) Q^n are those of the previous step's
+             * last residual evaluation (the same arithmetic on the same values: reused) */
+            const int reuse = n > 0;
             for (int i = 0; i < ni; i++) {
                 double mrn = -pb->r_node[i + 1];
                 for (int j = 0; j < nth; j++) {
                     size_t k = (size_t)i * nth + j;
                     int jm = (j == 0) ? nth - 1 : j - 1;
-                    double pk = sqrt(q[k]), h = w->hn[k];
+                    double pk = reuse ? w->pn[k] : sqrt(q[k]), h = w->hn[k];
                     w->p[k] = pk;
                     sum_p[k] += pk;
                     sum_h3q[k] += h * h * h * q[k];
                     sum_pdh[k] += pk * (mrn * (w->wf[j] - w->wf[jm]));
                 }
             }
-            apply_operator(pb, w, q, w->cr, w->ct, w->op);
+            if (!reuse) apply_operator(pb, w, q, w->cr, w->ct, w->op);
             for (size_t k = 0; k < a; k++) w->cst[k] = w->hn[k] * w->p[k] + half * w->op[k];
             levels(pb, w, n + 1, w->h1, w->cr1, w->ct1, w->wf1);
             swap(&w->cr, &w->cr1);
@@ -315,6 +333,7 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                 for (size_t k = 0; k < a; k++) {
                     double pq = sqrt(w->qn[k]);
                     double r = w->cst[k] + half * w->op[k] - w->h1[k] * pq;
+                    w->pn[k] = pq;
                     w->res[k] = r;
                     w->d[k] = w->h1[k] / (2.0 * pq);
                     double ar = fabs(r);
@@ -337,16 +356,18 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                     for (int i = 0; i < ni; i++) {
                         const double *ci = ct + (size_t)i * nth;
                         const double *di = w->d + (size_t)i * nth, *yi = w->y + (size_t)i * nth;
+                        double *lo = w->lo_t + (size_t)i * nth, *up = w->up_t + (size_t)i * nth;
+                        double *xt = w->x_t + (size_t)i * nth, *rh = w->rhs_t + (size_t)i * nth;
                         for (int j = 0; j < nth; j++) {
                             int jm = (j == 0) ? nth - 1 : j - 1;
-                            w->lo_t[j] = -half * ci[jm];
-                            w->up_t[j] = -half * ci[j];
-                            w->x_t[j] = rp * di[j] + half * (ci[j] + ci[jm]);
-                            w->rhs_t[j] = r2 * di[j] * yi[j];
+                            lo[j] = -half * ci[jm];
+                            up[j] = -half * ci[j];
+                            xt[j] = rp * di[j] + half * (ci[j] + ci[jm]);
+                            rh[j] = r2 * di[j] * yi[j];
                         }
-                        solve_periodic(nth, w->lo_t, w->x_t, w->up_t, w->rhs_t, w->cp_t,
-                                       w->u_t, w->v_t, w->delta + (size_t)i * nth);
                     }
+                    solve_periodic(ni, nth, w->lo_t, w->x_t, w->up_t, w->rhs_t, w->cp_t,
+                                   w->u_t, w->v_t, w->delta);
                 } else {
                     for (size_t k = 0; k < a; k++) w->delta[k] = w->y[k];
                 }
