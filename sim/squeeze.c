@@ -306,6 +306,15 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                     w->di_r[k] = pg * (cr[i * nth + j] + cr[(i + 1) * nth + j]);
                 }
             }
+            /* theta off-diagonals of the step (fixed through its corrections) */
+            for (int i = 0; i < ni && nth > 1; i++) {
+                const double *ci = ct + (size_t)i * nth;
+                double *lo = w->lo_t + (size_t)i * nth, *up = w->up_t + (size_t)i * nth;
+                for (int j = 0; j < nth; j++) {
+                    lo[j] = -half * ci[(j == 0) ? nth - 1 : j - 1];
+                    up[j] = -half * ci[j];
+                }
+            }
             /* initial guess: from the stored trajectory (traj[n+1] + Q^n - traj[n]), else linear
              * extrapolation from levels n-1, n (plain Q^n at n = 0); Q^n if not positive */
             if (traj != NULL && (use_traj || period > 0)) {
@@ -356,12 +365,9 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                     for (int i = 0; i < ni; i++) {
                         const double *ci = ct + (size_t)i * nth;
                         const double *di = w->d + (size_t)i * nth, *yi = w->y + (size_t)i * nth;
-                        double *lo = w->lo_t + (size_t)i * nth, *up = w->up_t + (size_t)i * nth;
                         double *xt = w->x_t + (size_t)i * nth, *rh = w->rhs_t + (size_t)i * nth;
                         for (int j = 0; j < nth; j++) {
                             int jm = (j == 0) ? nth - 1 : j - 1;
-                            lo[j] = -half * ci[jm];
-                            up[j] = -half * ci[j];
                             xt[j] = rp * di[j] + half * (ci[j] + ci[jm]);
                             rh[j] = r2 * di[j] * yi[j];
                         }
