@@ -24,6 +24,7 @@ The numerical kernel is ``sim._squeeze`` (C); ``sim.squeeze_ref`` is the same sc
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -193,6 +194,11 @@ def radial_grid(rho_in: float, nr: int, sigma: float, edge_fraction: float = 0.5
     return rho
 
 
+#: the same grid for the main solve, its error estimate and a table chain's neighbours: the
+#: bisection costs ~1 ms, so keep the last few
+_radial_grid_cached = functools.lru_cache(maxsize=32)(radial_grid)
+
+
 def default_grid(sigma: float, amplitude_ratio: float, k: int) -> tuple[int, int, int]:
     """Default (nr, nth, nsteps) for lift and torque within ~1 % (see docs/simulator.md).
 
@@ -347,7 +353,7 @@ def _grid_counts(s: _Setup, nr, nth, nsteps) -> tuple[int, int, int]:
 
 def _discrete(s: _Setup, nr: int, nth: int, nsteps: int, n_wavelengths: int = 1,
               edge_fraction: float = 0.5) -> DiscreteProblem:
-    rho = radial_grid(s.r_in / s.r_out, nr, s.sigma, edge_fraction)
+    rho = _radial_grid_cached(s.r_in / s.r_out, nr, s.sigma, edge_fraction).copy()
     layer = edge_layer_width(s.sigma)
     dr_min = float(np.min(np.diff(rho)))
     if dr_min > layer:

@@ -880,7 +880,9 @@ def compare_with_solver(table: FilmTable, points: Iterable[tuple[float, float, f
                         "freq": table.freq, "mu": table.mu, "pa": table.pa,
                         "nr": int(table.attrs["nr"]), "nth": int(table.attrs["nth"]),
                         "nsteps": int(table.attrs["nsteps"]), "tol": float(table.attrs["tol"])})
-    solved = sorted(_run_local(entries, workers, lambda n: None), key=lambda r: r["index"])
+    # independent points: one-node chains (cold solves)
+    solved = sorted(_run_local([[e] for e in entries], workers, lambda n: None),
+                    key=lambda r: r["index"])
     rows = []
     for e, r in zip(entries, solved, strict=True):
         lift_t, torque_t = table.forces(e["af"], e["ab"], e["h0"])

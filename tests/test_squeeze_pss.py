@@ -1,0 +1,191 @@
+"""The periodic-steady-state driver (issue 16): trajectory predictor (C = NumPy spec), the
+slow-mode preconditioner, inexact early periods, warm starts, and the table's chains.
+
+Every new piece changes only where the iterations start or how they are accelerated, so the
+checks are: the same fixed point as the previous driver (plain Anderson) to the tolerance,
+and the C kernel doing exactly what its NumPy specification does.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim import squeeze_ref
+from sim import table as ft
+from sim.squeeze import (
+    SlowModePreconditioner,
+    _discrete,
+    _setup,
+    _transfer,
+    period_map,
+    periodic_steady_state,
+    slow_mode_operator,
+    solve,
+)
+
+R_IN, R_OUT, K, F = 0.05, 0.075, 11, 28000.0
+MU, PA = 1.81e-5, 101325.0
+
+
+def _prob(h0, af, ab, k=K, nr=12, nth=8, nsteps=24, profile=None):
+    s = _setup(R_IN, R_OUT, h0, af, ab, k, F, MU, PA, profile)
+    return _discrete(s, nr, nth, nsteps)
+
+
+@pytest.mark.parametrize("case", [
+    dict(h0=20e-6, af=2e-6 + 1e-6j, ab=0.7e-6 - 0.2e-6j, k=11, nth=8),
+    dict(h0=150e-6, af=50e-6, ab=20e-6j, k=3, nth=9),
+    dict(h0=20e-6, af=8e-6j, ab=0, k=0, nth=1),
+])
+@pytest.mark.parametrize("inner", [(-1.0, 3), (1e-11, 40)])
+def test_trajectory_predictor_c_matches_numpy(case, inner) -> None:
+    profile = (np.linspace(R_IN, R_OUT, 7), [0.8, 0.9, 1.0, 1.05, 1.0, 0.95, 0.9])
+    prob = _prob(case["h0"], case["af"], case["ab"], case["k"], nth=case["nth"],
+                 profile=profile)
+    rng = np.random.default_rng(2)
+    q0 = 1.0 + 0.05 * rng.random(prob.shape)
+    traj0 = 1.0 + 0.05 * rng.random((prob.nsteps + 1,) + prob.shape)
+    for use in (False, True):
+        tc, tn = traj0.copy(), traj0.copy()
+        qc, sc, stc = period_map(prob, q0, 2, inner[0], inner[1], "c", tc, use)
+        qn, sn, stn = period_map(prob, q0, 2, inner[0], inner[1], "numpy", tn, use)
+        assert stc["status"] == stn["status"] == 0
+        assert stc["inner_total"] == stn["inner_total"]
+        assert np.max(np.abs(qc - qn)) < 1e-12
+        assert np.max(np.abs(tc - tn)) < 1e-12
+        assert np.array_equal(tc[-1], qc)  # the end state is the last level
+        for name in ("P", "H3Q", "PdH"):
+            assert np.max(np.abs(sc[name] - sn[name])) < 1e-12 * prob.nsteps
+
+
+def test_trajectory_predictor_saves_corrections_near_steady_state() -> None:
+    prob = _prob(20e-6, 4e-6, 1e-6, nr=16, nth=12, nsteps=48)
+    ss = periodic_steady_state(prob, tol=1e-11)
+    traj = np.empty((prob.nsteps + 1,) + prob.shape)
+    period_map(prob, ss.q, 1, 1e-11, 40, "c", traj)
+    x = ss.q * (1.0 + 1e-7)
+    _, _, plain = period_map(prob, x, 1, 1e-11, 40, "c")
+    qa, _, pred = period_map(prob, x, 1, 1e-11, 40, "c", traj.copy(), True)
+    qb, _, _ = period_map(prob, x, 1, 1e-11, 40, "c")
+    assert pred["inner_total"] < 0.6 * plain["inner_total"]
+    assert np.max(np.abs(qa - qb)) < 1e-9  # only the start of each step changed
+
+
+def test_slow_mode_operator_is_the_period_mean_of_the_discrete_operator() -> None:
+    prob = _prob(10e-6, 3e-6, 1e-6, nr=10, nth=8, nsteps=16)
+    rng = np.random.default_rng(3)
+    q = 1.0 + 0.3 * rng.random(prob.shape)
+    dm = rng.standard_normal(prob.shape)
+    got = (slow_mode_operator(prob, q) @ dm.ravel()).reshape(prob.shape)
+    g, wr, wt = squeeze_ref._geometry(prob)
+    bn, bf = squeeze_ref.wave_phasors(prob)
+    h_first = squeeze_ref._levels(prob, 0, bn, bf)[0]
+    m = np.sqrt(q) * h_first
+    want = np.zeros(prob.shape)
+    for n in range(prob.nsteps):
+        hn, cr, ct, _ = squeeze_ref._levels(prob, n, bn, bf)
+        v = 2.0 * m / hn**2
+        # A(H^n) applied to v dm, without the Q = 1 boundary values (a perturbation)
+        want += (squeeze_ref.apply_operator(v * dm, wr * cr, wt * ct, g)
+                 - squeeze_ref.apply_operator(np.zeros(prob.shape), wr * cr, wt * ct, g))
+    want /= prob.nsteps
+    assert np.max(np.abs(got - want)) < 1e-12 * np.max(np.abs(want))
+
+
+def test_preconditioner_cancels_a_slow_mass_residual() -> None:
+    """For a pure mass residual f = (2P/H) 2 pi S dm the model returns about dm's Q image."""
+    prob = _prob(5e-6, 1e-6, 0.0, nr=16, nth=8, nsteps=24)
+    q = np.ones(prob.shape)
+    pc = SlowModePreconditioner(prob, q)
+    dm = np.sin(np.pi * (prob.rho[1:-1] - prob.rho[0]) / (1 - prob.rho[0]))[:, None] \
+        * np.ones((1, prob.nth)) * 1e-3
+    s_dm = (slow_mode_operator(prob, q) @ dm.ravel()).reshape(prob.shape)
+    f = (2.0 / pc.h) * 2.0 * np.pi * s_dm  # the period's Q residual of a slow mass mode
+    step = pc(q, f)
+    assert np.allclose(step - f, -(2.0 / pc.h) * dm, rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize("case", [
+    dict(h0=20e-6, af=2e-6, ab=0.0),         # reference-like, preconditioned
+    dict(h0=50e-6, af=6e-6, ab=2e-6),        # below PRECOND_MIN_SIGMA
+    dict(h0=5e-6, af=2.5e-6, ab=1.5e-6),     # sigma 8.5e4, closure 0.8
+    dict(h0=20e-6, af=6e-6j, ab=0, k=0),     # piston
+])
+def test_new_driver_reaches_the_previous_fixed_point(case) -> None:
+    kw = dict(nr=16, nth=12, nsteps=32, error_estimate=False, tol=1e-10, max_periods=2000)
+    k = case.pop("k", K)
+    args = (R_IN, R_OUT, case["h0"], case["af"], case["ab"], k, F)
+    new = solve(*args, **kw)
+    old = solve(*args, **kw, accel="anderson")
+    assert new.lift_N == pytest.approx(old.lift_N, rel=2e-7)
+    assert new.torque_Nm == pytest.approx(old.torque_Nm, rel=2e-7, abs=1e-12)
+    assert new.periods <= old.periods + 2
+
+
+def test_preconditioner_cuts_the_periods_at_small_gaps() -> None:
+    args = (R_IN, R_OUT, 5e-6, 1e-6, 0.0, K, F)
+    kw = dict(nr=16, nth=12, nsteps=32, error_estimate=False)
+    new, old = solve(*args, **kw), solve(*args, **kw, accel="anderson")
+    assert new.periods * 4 < old.periods  # measured 8 against 65
+
+
+def test_warm_start_from_a_neighbour_same_fixed_point() -> None:
+    kw = dict(nr=16, nth=12, nsteps=32, tol=1e-10)
+    nb = solve(R_IN, R_OUT, 20e-6, 3e-6, 1e-6, K, F, **kw)
+    cold = solve(R_IN, R_OUT, 20e-6, 3.5e-6, 0.5e-6, K, F, **kw)
+    warm = solve(R_IN, R_OUT, 20e-6, 3.5e-6, 0.5e-6, K, F, **kw, initial=nb)
+    assert warm.lift_N == pytest.approx(cold.lift_N, rel=1e-8)
+    assert warm.torque_Nm == pytest.approx(cold.torque_Nm, rel=1e-8)
+    assert warm.error_estimate == pytest.approx(cold.error_estimate, rel=1e-5)
+    # from another gap: another radial grid, interpolated
+    other = solve(R_IN, R_OUT, 25e-6, 3e-6, 1e-6, K, F, **kw)
+    moved = solve(R_IN, R_OUT, 20e-6, 3.5e-6, 0.5e-6, K, F, **kw, initial=other)
+    assert moved.lift_N == pytest.approx(cold.lift_N, rel=1e-8)
+
+
+def test_transfer_copies_shared_nodes_and_interpolates_between() -> None:
+    fine = _prob(20e-6, 2e-6, 0, nr=16, nth=12)
+    coarse = _prob(20e-6, 2e-6, 0, nr=8, nth=6)
+    assert np.allclose(fine.rho[::2], coarse.rho, rtol=0, atol=1e-15)
+    phi_c = np.arange(6) * coarse.dphi
+    rho_c = coarse.rho[1:-1, None]
+    q_c = 1.0 + 0.2 * (rho_c - coarse.rho[0]) * (1 - rho_c) * (1 + 0.5 * np.cos(phi_c))
+    q_f = _transfer(q_c, coarse.rho, fine)
+    assert q_f is not None and q_f.shape == fine.shape
+    assert np.allclose(q_f[1::2, ::2], q_c, rtol=0, atol=1e-14)  # shared nodes
+    # one harmonic in theta is interpolated exactly (at a shared radius)
+    phi_f = np.arange(12) * fine.dphi
+    a = 0.2 * (coarse.rho[1] - coarse.rho[0]) * (1 - coarse.rho[1])
+    assert np.allclose(q_f[1], 1 + a * (1 + 0.5 * np.cos(phi_f)), rtol=0, atol=1e-14)
+    # linear in rho between the coarse nodes
+    w = (fine.rho[1] - coarse.rho[0]) / (coarse.rho[1] - coarse.rho[0])
+    assert np.allclose(q_f[0], (1 - w) + w * q_f[1], rtol=0, atol=1e-14)
+    assert _transfer(np.full(coarse.shape, 0.01), coarse.rho, fine) is None  # not a start
+
+
+def test_a_start_the_steps_cannot_follow_falls_back_to_ambient() -> None:
+    prob = _prob(20e-6, 4e-6, 0.0, nr=12, nth=8, nsteps=24)
+    wild = np.ones(prob.shape)
+    wild[::2, ::2] = 1e3  # a checkerboard the first step's correction cannot keep positive
+    _, _, st = period_map(prob, wild, 1, 1e-11, 40)
+    assert st["status"] == squeeze_ref.STATUS_NONPOSITIVE
+    ss = periodic_steady_state(prob, q0=wild)
+    ref = periodic_steady_state(prob)
+    assert np.max(np.abs(ss.q - ref.q)) < 1e-7
+    assert math.isinf(ss.history[0])
+
+
+def test_table_chains_cover_every_node_once_as_neighbours() -> None:
+    spec = ft.TableSpec()
+    chains = ft.table_chains(spec)
+    idx = [p["index"] for ch in chains for p in ch]
+    assert len(idx) == len(set(idx)) == 15 * 8 * 6
+    for ch in chains:
+        assert len({p["index"][0] for p in ch}) == 1  # one gap per chain
+        for a, b in zip(ch, ch[1:], strict=False):
+            step = np.abs(np.subtract(b["index"], a["index"]))
+            assert step.sum() == 1  # neighbours: one index apart
+    assert [ch[0]["h0"] for ch in chains] == sorted(ch[0]["h0"] for ch in chains)
