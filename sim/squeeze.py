@@ -415,7 +415,8 @@ def period_map(prob: DiscreteProblem, q: np.ndarray, n_periods: int = 1,
         qc, sums["P"], sums["H3Q"], sums["PdH"], int(prob.nth), float(prob.dtheta),
         float(prob.dphi), float(prob.sigma), float(prob.af.real), float(prob.af.imag),
         float(prob.ab.real), float(prob.ab.imag), int(prob.nsteps), int(n_periods),
-        float(inner_tol), int(inner_max), traj, int(bool(use_traj)))
+        float(inner_tol), int(inner_max),
+        *(() if traj is None else (traj, int(bool(use_traj)))))  # the plain call without
     stats = {"status": status, "inner_total": total, "inner_peak": peak, "inner_res": res}
     return qc, sums, stats
 
@@ -437,8 +438,9 @@ def initial_state(prob: DiscreteProblem) -> np.ndarray:
     return np.ones(prob.shape)
 
 
-def slow_mode_operator(prob: DiscreteProblem, q: np.ndarray):
-    """Sparse period-mean flux response to a mass perturbation (the slow-mode model).
+def slow_mode_operator(prob: DiscreteProblem,
+                       q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Period-mean flux response to a mass perturbation (the slow-mode model), in blocks.
 
     At large squeeze numbers the slowest modes of the period map are perturbations of the gas
     mass ``m = P H`` that stay nearly constant through a period (the mean pressure diffusing in
@@ -449,11 +451,15 @@ def slow_mode_operator(prob: DiscreteProblem, q: np.ndarray):
         S = (1/N) sum_n A(H^n) diag(2 m / (H^n)^2),
 
     the period mean of the discrete operator of :func:`sim.squeeze_ref.apply_operator`
-    (``m`` from the state ``q`` at tau = 0). Returns S as a ``scipy.sparse`` CSC matrix on the
-    interior unknowns (row-major ``(i, j)``).
-    """
-    import scipy.sparse as sparse
+    (``m`` from the state ``q`` at tau = 0; ``dm = 0`` on both edges).
 
+    Returns
+    -------
+    lower, diag, upper : arrays (ni, nth), (ni, nth, nth), (ni, nth)
+        S as a block-tridiagonal matrix over the radial index: row block i is
+        ``lower[i] * dm[i-1] + diag[i] @ dm[i] + upper[i] * dm[i+1]`` (the radial couplings
+        are diagonal in theta; ``lower[0]`` and ``upper[-1]`` multiply the edges' zeros).
+    """
     g, wr, wt = squeeze_ref._geometry(prob)
     bn, bf = squeeze_ref.wave_phasors(prob)
     n = prob.nsteps
@@ -470,34 +476,67 @@ def slow_mode_operator(prob: DiscreteProblem, q: np.ndarray):
     cr = hr * hr * hr
     ct = ht * ht * ht
     ni, nth = prob.shape
-    # radial face f (0..ni) between interior nodes f-1 (left) and f (right)
+    # radial face f (0..ni) between interior nodes f-1 (left) and f (right):
+    # flux_f = crr_f dm_f - crl_f dm_{f-1}, row i = g_i (flux_{i+1} - flux_i)
     crl = np.zeros((ni + 1, nth))
     crr = np.zeros((ni + 1, nth))
     crl[1:] = np.mean(cr[:, 1:] * v, axis=0)
     crr[:-1] = np.mean(cr[:, :-1] * v, axis=0)
     crl *= wr
     crr *= wr
-    ctl = wt * np.mean(ct * v, axis=0)  # theta face j+1/2 times v at node j
-    ctr = wt * np.mean(ct * np.roll(v, -1, axis=2), axis=0)  # ... at node j+1
-    idx = np.arange(ni * nth).reshape(ni, nth)
-    gg = np.broadcast_to(g, (ni, nth))
-    rows, cols, vals = [], [], []
+    gi = g[:, 0][:, None]
+    lower = gi * crl[:-1]
+    upper = gi * crr[1:]
+    diag = np.zeros((ni, nth, nth))
+    jj = np.arange(nth)
+    diag[:, jj, jj] = -gi * (crl[1:] + crr[:-1])
+    if nth > 1:  # theta face j+1/2: ft_j = ctr_j dm_{j+1} - ctl_j dm_j, row j += ft_j - ft_{j-1}
+        ctl = wt * np.mean(ct * v, axis=0)
+        ctr = wt * np.mean(ct * np.roll(v, -1, axis=2), axis=0)
+        diag[:, jj, jj] += -ctl - np.roll(ctr, 1, axis=1)
+        diag[:, jj, (jj + 1) % nth] += ctr
+        diag[:, jj, (jj - 1) % nth] += np.roll(ctl, 1, axis=1)
+    return lower, diag, upper
 
-    def add(r: np.ndarray, c: np.ndarray, val: np.ndarray) -> None:
-        rows.append(r.ravel())
-        cols.append(c.ravel())
-        vals.append(val.ravel())
 
-    # out_i = g_i (flux_{i+1} - flux_i), flux_f = crr_f dm_right - crl_f dm_left
-    add(idx, idx, -gg * (crl[1:] + crr[:-1]))
-    add(idx[1:], idx[:-1], (gg * crl[:-1])[1:])
-    add(idx[:-1], idx[1:], (gg * crr[1:])[:-1])
-    if nth > 1:  # out_j += ft_j - ft_{j-1}, ft_j = ctr_j dm_{j+1} - ctl_j dm_j
-        add(idx, idx, -ctl - np.roll(ctr, 1, axis=1))
-        add(idx, np.roll(idx, -1, axis=1), ctr)
-        add(idx, np.roll(idx, 1, axis=1), np.roll(ctl, 1, axis=1))
-    return sparse.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                             shape=(ni * nth, ni * nth))
+def block_tridiagonal_matvec(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray,
+                             x: np.ndarray) -> np.ndarray:
+    """``S x`` for the blocks of :func:`slow_mode_operator` (x of shape (ni, nth))."""
+    out = np.einsum("ijk,ik->ij", diag, x)
+    out[1:] += lower[1:] * x[:-1]
+    out[:-1] += upper[:-1] * x[1:]
+    return out
+
+
+class BlockTridiagonalLU:
+    """Block Thomas factorisation of a block-tridiagonal matrix with diagonal off-blocks.
+
+    No pivoting between blocks: ``-S`` is a weighted diffusion operator (weakly diagonally
+    dominant, strictly in the rows next to the edges), for which block elimination is stable.
+    Cost: ni inversions of nth x nth blocks (~1 ms for 31 x 32), a solve 2 ni block products.
+    NumPy only: the solver needs no SciPy (whose import costs ~0.4 s per process).
+    """
+
+    def __init__(self, lower: np.ndarray, diag: np.ndarray, upper: np.ndarray):
+        ni = diag.shape[0]
+        self.lower = lower
+        self.inv = np.empty_like(diag)
+        self.cprime = np.empty_like(diag)  # M_i^-1 U_i
+        for i in range(ni):
+            block = diag[i] if i == 0 else diag[i] - lower[i][:, None] * self.cprime[i - 1]
+            self.inv[i] = np.linalg.inv(block)
+            self.cprime[i] = self.inv[i] * upper[i][None, :]
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """x with S x = b (b of shape (ni, nth))."""
+        ni = b.shape[0]
+        y = np.empty_like(b)
+        y[0] = self.inv[0] @ b[0]
+        for i in range(1, ni):
+            y[i] = self.inv[i] @ (b[i] - self.lower[i] * y[i - 1])
+        for i in range(ni - 2, -1, -1):
+            y[i] -= self.cprime[i] @ y[i + 1]
+        return y
 
 
 class SlowModePreconditioner:
@@ -512,15 +551,13 @@ class SlowModePreconditioner:
     """
 
     def __init__(self, prob: DiscreteProblem, q: np.ndarray):
-        from scipy.sparse.linalg import splu
-
         bn, _ = squeeze_ref.wave_phasors(prob)
         self.h = 1.0 - prob.r_node[1:-1, None] * bn.real[None, :]  # H at tau = 0
-        self.lu = splu(slow_mode_operator(prob, q))
+        self.lu = BlockTridiagonalLU(*slow_mode_operator(prob, q))
 
     def __call__(self, x: np.ndarray, f: np.ndarray) -> np.ndarray:
         p = np.sqrt(x)
-        dm = self.lu.solve((self.h * f / (2.0 * p)).ravel()).reshape(f.shape)
+        dm = self.lu.solve(self.h * f / (2.0 * p))
         return f - (2.0 * p / self.h) * dm / (2.0 * np.pi)
 
 

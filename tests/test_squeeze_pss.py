@@ -16,10 +16,12 @@ import pytest
 from sim import squeeze_ref
 from sim import table as ft
 from sim.squeeze import (
+    BlockTridiagonalLU,
     SlowModePreconditioner,
     _discrete,
     _setup,
     _transfer,
+    block_tridiagonal_matvec,
     period_map,
     periodic_steady_state,
     slow_mode_operator,
@@ -79,7 +81,7 @@ def test_slow_mode_operator_is_the_period_mean_of_the_discrete_operator() -> Non
     rng = np.random.default_rng(3)
     q = 1.0 + 0.3 * rng.random(prob.shape)
     dm = rng.standard_normal(prob.shape)
-    got = (slow_mode_operator(prob, q) @ dm.ravel()).reshape(prob.shape)
+    got = block_tridiagonal_matvec(*slow_mode_operator(prob, q), dm)
     g, wr, wt = squeeze_ref._geometry(prob)
     bn, bf = squeeze_ref.wave_phasors(prob)
     h_first = squeeze_ref._levels(prob, 0, bn, bf)[0]
@@ -95,6 +97,27 @@ def test_slow_mode_operator_is_the_period_mean_of_the_discrete_operator() -> Non
     assert np.max(np.abs(got - want)) < 1e-12 * np.max(np.abs(want))
 
 
+@pytest.mark.parametrize("nth", [8, 1])
+def test_block_thomas_solves_the_slow_mode_system(nth) -> None:
+    prob = _prob(8e-6, 3e-6, 1e-6, k=K if nth > 1 else 0, nr=10, nth=nth, nsteps=16)
+    blocks = slow_mode_operator(prob, 1.0 + 0.2 * np.random.default_rng(4).random(prob.shape))
+    lower, diag, upper = blocks
+    ni, n = prob.shape
+    dense = np.zeros((ni * n, ni * n))
+    for i in range(ni):
+        dense[i * n:(i + 1) * n, i * n:(i + 1) * n] = diag[i]
+        if i > 0:
+            dense[i * n:(i + 1) * n, (i - 1) * n:i * n] = np.diag(lower[i])
+        if i < ni - 1:
+            dense[i * n:(i + 1) * n, (i + 1) * n:(i + 2) * n] = np.diag(upper[i])
+    x = np.random.default_rng(5).standard_normal(prob.shape)
+    assert np.allclose(block_tridiagonal_matvec(*blocks, x).ravel(), dense @ x.ravel(),
+                       rtol=0, atol=1e-12 * np.abs(dense).max())
+    b = dense @ x.ravel()
+    assert np.allclose(BlockTridiagonalLU(*blocks).solve(b.reshape(prob.shape)), x,
+                       rtol=0, atol=1e-9)
+
+
 def test_preconditioner_cancels_a_slow_mass_residual() -> None:
     """For a pure mass residual f = (2P/H) 2 pi S dm the model returns about dm's Q image."""
     prob = _prob(5e-6, 1e-6, 0.0, nr=16, nth=8, nsteps=24)
@@ -102,7 +125,7 @@ def test_preconditioner_cancels_a_slow_mass_residual() -> None:
     pc = SlowModePreconditioner(prob, q)
     dm = np.sin(np.pi * (prob.rho[1:-1] - prob.rho[0]) / (1 - prob.rho[0]))[:, None] \
         * np.ones((1, prob.nth)) * 1e-3
-    s_dm = (slow_mode_operator(prob, q) @ dm.ravel()).reshape(prob.shape)
+    s_dm = block_tridiagonal_matvec(*slow_mode_operator(prob, q), dm)
     f = (2.0 / pc.h) * 2.0 * np.pi * s_dm  # the period's Q residual of a slow mass mode
     step = pc(q, f)
     assert np.allclose(step - f, -(2.0 / pc.h) * dm, rtol=1e-9, atol=1e-15)
