@@ -801,8 +801,10 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
         Share of radial intervals in the edge layers (:func:`radial_grid`); 0 = uniform grid.
     initial : SqueezeResult, optional
         A neighbouring solution (e.g. the previous node of a table) whose periodic states
-        start this solve's iterations (interpolated if the grids differ). Only the start
-        changes: the result is the same fixed point to the tolerance ``tol``.
+        start this solve's iterations (interpolated if the grids differ; with the error
+        estimate, the main grid starts from the neighbour's state plus the coarse grid's change
+        from the neighbour to this point). Only the start changes: the result is the same
+        fixed point to the tolerance ``tol``.
 
     Returns
     -------
@@ -840,6 +842,12 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
         state.update(rho_c=prob_c.rho, q_c=ss_c.q)
         if q0 is None and accel == "precond" and n_wl == 1:
             q0 = _transfer(ss_c.q, prob_c.rho, prob)
+        elif q0 is not None and q0_c is not None:
+            # the neighbour's fine state plus the coarse grid's change from the neighbour
+            # to this point: the grids' own difference cancels
+            dq = _transfer_delta(ss_c.q - q0_c, prob_c.rho, prob)
+            if dq is not None and np.min(q0 + dq) > 0.05:
+                q0 = q0 + dq
     ss = periodic_steady_state(prob, tol=tol, max_periods=max_periods, accel=accel,
                                kernel=kernel, q0=q0)
     state["q"] = ss.q
@@ -861,7 +869,8 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
         local_shear_Pa=_local_shear(s, prob, ss), state=state)
 
 
-def _transfer(q: np.ndarray, rho: np.ndarray, prob: DiscreteProblem) -> np.ndarray | None:
+def _transfer(q: np.ndarray, rho: np.ndarray, prob: DiscreteProblem,
+              check: bool = True) -> np.ndarray | None:
     """A state ``q`` on radial nodes ``rho`` (one wavelength) moved onto ``prob``'s grid.
 
     Linear interpolation in rho (Q = 1 at both edges), trigonometric in theta; None when the
@@ -881,7 +890,13 @@ def _transfer(q: np.ndarray, rho: np.ndarray, prob: DiscreteProblem) -> np.ndarr
         out = np.stack([np.interp(prob.rho[1:-1], rho, full[:, j])
                         for j in range(q_th.shape[1])], axis=1)
     out = np.ascontiguousarray(out)
-    return out if (np.all(np.isfinite(out)) and np.min(out) > 0.05) else None
+    return out if (not check or (np.all(np.isfinite(out)) and np.min(out) > 0.05)) else None
+
+
+def _transfer_delta(dq: np.ndarray, rho: np.ndarray, prob: DiscreteProblem) -> np.ndarray | None:
+    """A change of state (zero on both edges) moved onto ``prob``'s grid like :func:`_transfer`."""
+    moved = _transfer(dq + 1.0, rho, prob, check=False)
+    return None if moved is None else moved - 1.0
 
 
 def _local_shear(s: _Setup, prob: DiscreteProblem, ss: SteadyState) -> np.ndarray:
