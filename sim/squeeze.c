@@ -228,7 +228,7 @@ static void solve_periodic(int ni, int n, const double *lo, const double *di, co
 }
 
 /* Peaceman-Rachford shift cycle (see adi_shifts in squeeze_ref.py): geometric shifts over
- * [1/2, beta], beta = 1/2 + 2 min(max di_r/D, max di_t/D), about one per factor e^2. di_t must hold
+ * [1/2, beta], beta = 1/2 + 2 min(max di_r/D, max di_t/D), about one per factor e. di_t must hold
  * the theta diagonal half (ct_j + ct_{j-1}) here: it is computed on the fly. */
 static int adi_shifts(const problem *pb, const work *w, double half, double *shifts)
 {
@@ -245,7 +245,7 @@ static int adi_shifts(const problem *pb, const work *w, double half, double *shi
         }
     }
     double alpha = 0.5, beta = alpha + 2.0 * (mr < mt ? mr : mt);
-    int count = (int)ceil(log(beta / alpha) / 2.0);
+    int count = (int)ceil(log(beta / alpha));
     if (count < 1) count = 1;
     if (count > MAX_SHIFTS) count = MAX_SHIFTS;
     for (int j = 0; j < count; j++) shifts[j] = alpha * pow(beta / alpha, (j + 0.5) / count);
