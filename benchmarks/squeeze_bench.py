@@ -1,14 +1,26 @@
 """Squeeze-film solver benchmark: writes the "squeeze-film-solver" section of docs/benchmarks.md.
 
-Run: ``.venv/bin/python benchmarks/squeeze_bench.py`` (about 3-4 minutes on 2 cores).
-Everything compared is measured side by side in this one run.
+Run: ``.venv/bin/python benchmarks/squeeze_bench.py [--old-kernel PATH]`` (about 5 minutes on
+2 cores). Everything compared is measured side by side in this one run, the old and the new
+path alternating, median of 3.
+
+The previous solver is ``solve(..., accel="anderson")`` (plain Anderson on exact periods, no
+warm start) on the previous C kernel: give ``--old-kernel`` the ``_squeeze*.so`` built from an
+earlier commit (e.g. ``git worktree add /tmp/old d9ae05b && make -C /tmp/old venv``, then
+``/tmp/old/sim/_squeeze.cpython-311-x86_64-linux-gnu.so``); without it the previous driver runs
+on today's kernel (that isolates the driver's share of the gain).
 """
 
 from __future__ import annotations
 
+import argparse
+import importlib.util
+import os
+import statistics
 import sys
 import time
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 
@@ -17,9 +29,59 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "benchmarks")]
 
 from _report import write_section  # noqa: E402
 
+import sim  # noqa: E402
 from sim.squeeze import _discrete, _setup, period_map, solve  # noqa: E402
 
 REF = dict(r_in=0.05, r_out=0.075, h0=20e-6, af=2e-6, ab=0.0, k=11, freq=28000.0)
+MIXED = {**REF, "h0": 50e-6, "af": 6e-6, "ab": 2e-6}
+KERNELS: dict[str, ModuleType] = {}
+
+
+def _load_kernel(path: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location("_squeeze", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _use(which: str) -> None:
+    """Switch sim._squeeze to the "old" or "new" kernel (forked workers inherit it)."""
+    sys.modules["sim._squeeze"] = KERNELS[which]
+    sim._squeeze = KERNELS[which]  # type: ignore[attr-defined]
+
+
+def _side_by_side(old, new, reps: int = 3) -> tuple[list, list]:
+    """Run ``old()`` and ``new()`` alternately ``reps`` times (old on the old kernel)."""
+    a, b = [], []
+    for _ in range(reps):
+        _use("old")
+        a.append(old())
+        _use("new")
+        b.append(new())
+    return a, b
+
+
+def _median_wall(results) -> float:
+    return statistics.median(r.wall_s for r in results)
+
+
+def _solver_rows(name: str, case: dict, fine) -> list[str]:
+    """Old vs new solve at one case: with and without the error estimate, accuracy."""
+    rows = []
+    for est in (True, False):
+        old, new = _side_by_side(lambda e=est: solve(**case, accel="anderson", error_estimate=e),
+                                 lambda e=est: solve(**case, error_estimate=e))
+        to, tn = _median_wall(old), _median_wall(new)
+        o, n = old[-1], new[-1]
+        label = "default `solve` (with the error estimate)" if est else "no error estimate"
+        rows.append(
+            f"| {name}, {label} | {to * 1e3:.0f} ms ({o.periods} periods) | "
+            f"{tn * 1e3:.0f} ms ({n.periods} periods) | **{to / tn:.1f}x** | "
+            f"{o.lift_N / fine.lift_N - 1:+.2%} / {o.torque_Nm / fine.torque_Nm - 1:+.2%} | "
+            f"{n.lift_N / fine.lift_N - 1:+.2%} / {n.torque_Nm / fine.torque_Nm - 1:+.2%} | "
+            f"{abs(n.lift_N / o.lift_N - 1):.1e} / {abs(n.torque_Nm / o.torque_Nm - 1):.1e} |")
+    return rows
 
 
 def _per_period(prob, kernel: str, periods: int) -> float:
@@ -118,13 +180,13 @@ def _mol_section(r_default, fine) -> list[str]:
             f"{per_period_ours * 1e3:.1f} ms for the C kernel "
             f"({per_period_mol / per_period_ours:.0f}x). The rest of the gain is periods: "
             f"{ref_row[4]['periods']} periods of plain integration to reach 1 % against "
-            f"{ref_row[2].periods} Anderson-accelerated ones. At sigma ~5e3 the slowest mode "
+            f"{ref_row[2].periods} accelerated ones. At sigma ~5e3 the slowest mode "
             "(the mean pressure diffusing in from the open edges) still decays by ~10 % per "
             "period, so period-after-period integration is not yet hopeless. It becomes so as "
             "the gap shrinks: the decay time grows ~ sigma (MOL periods to 1 %: "
             + ", ".join(str(r[4]["periods"]) for r in rows) + " for sigma "
-            + ", ".join(f"{r[2].sigma:.2g}" for r in rows) + ") while the Anderson-accelerated "
-            "periods grow more slowly ("
+            + ", ".join(f"{r[2].sigma:.2g}" for r in rows) + ") while the accelerated "
+            "periods do not (slow-mode preconditioner: "
             + ", ".join(str(r[2].periods) for r in rows) + "), so the ratio passes 100x at "
             "the small gaps of the bench's range, as the table shows. (Both run on the same "
             "clustered grid, so the grid's own advantage over a uniform one is not counted in "
@@ -132,8 +194,74 @@ def _mol_section(r_default, fine) -> list[str]:
     return out
 
 
+def _fig4(accel: str) -> float:
+    from labctl.cli.commands.sim import _map_points, swr_amplitudes
+
+    jobs = []
+    for v in np.linspace(0, 1, 11):
+        a_f, a_b = swr_amplitudes(float(v), 2e-6, False)
+        jobs.append({**REF, "af": a_f, "ab": a_b, "accel": accel})
+    t = time.perf_counter()
+    _map_points(jobs, 2, "fig4")
+    return time.perf_counter() - t
+
+
 def main() -> None:
-    lines = []
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--old-kernel", help="_squeeze*.so of the previous solver")
+    parser.add_argument("--no-mol", action="store_true", help="skip the method-of-lines rows")
+    args = parser.parse_args()
+    from sim import _squeeze
+
+    KERNELS["new"] = _squeeze
+    KERNELS["old"] = _load_kernel(args.old_kernel) if args.old_kernel else _squeeze
+    old_desc = ("the kernel of the previous commit (`--old-kernel`)" if args.old_kernel
+                else "today's kernel")
+    load0 = os.getloadavg()
+    solve(**REF)  # imports, caches
+    lines = [f"Load average when the run started: {load0[0]:.1f} (1 min), {load0[1]:.1f} (5 min) "
+             "on 2 cores: other jobs slow both columns alike, compare the ratios.", ""]
+    # 0. old vs new at the issue's two cases, against grid-converged values
+    fine_ref = solve(**REF, nr=64, nth=64, nsteps=128, error_estimate=False, tol=1e-10)
+    fine_mix = solve(**MIXED, nr=64, nth=64, nsteps=128, error_estimate=False, tol=1e-10)
+    lines += [
+        "### New periodic-steady-state solver against the previous one", "",
+        f"Previous: `accel=\"anderson\"` (Anderson(8) on exact periods from ambient) on "
+        f"{old_desc}; new: the default (slow-mode preconditioned Anderson, inexact early "
+        "periods, trajectory predictor, coarse-grid start). Same grid (32 x 24 x 48), same "
+        "discrete scheme, tol 1e-9; errors against 64 x 64 x 128 (tol 1e-10). Median of 3, "
+        "alternating.", "",
+        "| case | previous | new | speed-up | previous: lift / torque error | new: lift / "
+        "torque error | new vs previous |", "|---|---|---|---|---|---|---|"]
+    lines += _solver_rows("20 um, A_f 2 um", REF, fine_ref)
+    lines += _solver_rows("50 um, A_f 6 um, A_b 2 um", MIXED, fine_mix)
+    for name, case in (("5 um, A_f 1 um", {**REF, "h0": 5e-6, "af": 1e-6}),
+                       ("200 um, A_f 60, A_b 30 um", {**REF, "h0": 200e-6, "af": 60e-6,
+                                                       "ab": 30e-6})):
+        fine = solve(**case, nr=64, nth=48, nsteps=96, error_estimate=False, tol=1e-10)
+        lines += _solver_rows(name, case, fine)[:1]
+    # Fig. 4
+    t_old, t_new = _side_by_side(lambda: _fig4("anderson"), lambda: _fig4("precond"))
+    lines += ["", f"Fig. 4 curve (21 points of SWR^-1, 11 solved by symmetry, 2 processes, "
+              f"with error estimates, `_map_points` as `labctl sim torque-curve`): previous "
+              f"{statistics.median(t_old):.2f} s, new {statistics.median(t_new):.2f} s "
+              f"({statistics.median(t_old) / statistics.median(t_new):.1f}x).", ""]
+    # the film table
+    from sim import table as ft
+
+    shipped = ft.default_table()
+    t = time.perf_counter()
+    data = ft.compute_table(ft.TableSpec(), workers=2)
+    t_table = time.perf_counter() - t
+    d_lift = float(np.max(np.abs(data.lift / shipped.lift - 1)))
+    d_torque = float(np.max(np.abs(data.torque / shipped.torque - 1)))
+    lines += [f"`sim table` default (720 solves, 32 x 32 x 64 with error estimates, 2 "
+              f"processes, chains of neighbours with warm starts): {t_table:.1f} s (the shipped "
+              f"table, made by the previous solver, recorded "
+              f"{float(shipped.attrs['wall_total_s']):.0f} s). Against the shipped table: lift "
+              f"within {d_lift:.1e}, torque within {d_torque:.1e} (relative, max over the 720 "
+              "nodes; the largest, at 5 um and the smallest closure, is the previous solver's: "
+              "docs/simulator.md).", ""]
     # 1. reference case, default grid
     walls = []
     for _ in range(3):
@@ -150,7 +278,7 @@ def main() -> None:
         f"default grid nr x nth x nsteps = {g['nr']} x {g['nth']} x {g['nsteps']} "
         f"(sigma = {r.sigma:.0f}).", "",
         "| quantity | value |", "|---|---|",
-        f"| wall time to periodic steady state (C, Anderson, no error estimate) | "
+        f"| wall time to periodic steady state (C, default driver, no error estimate) | "
         f"{r_noerr.wall_s * 1e3:.0f} ms ({r_noerr.periods} periods) |",
         f"| wall time with the Richardson error estimate (default `solve`) | "
         f"{min(walls) * 1e3:.0f} ms (best of 3) |",
@@ -174,26 +302,18 @@ def main() -> None:
               "operations per sweep), so its cost is dominated by interpreter overhead.", ""]
     # 3. accelerated vs plain period-after-period
     plain = solve(**REF, error_estimate=False, accel="none", max_periods=5000)
+    anderson = solve(**REF, error_estimate=False, accel="anderson")
     lines += ["| periodic steady state (tol 1e-9 on Delta Q per period) | periods | wall |",
               "|---|---|---|",
-              f"| Anderson(8) on the period map | {r_noerr.periods} | "
-              f"{r_noerr.wall_s * 1e3:.0f} ms |",
+              f"| new default (preconditioned, from ambient without the coarse start) | "
+              f"{r_noerr.periods} | {r_noerr.wall_s * 1e3:.0f} ms |",
+              f"| Anderson(8) on the period map | {anderson.periods} | "
+              f"{anderson.wall_s * 1e3:.0f} ms |",
               f"| plain integration period after period | {plain.periods} | "
               f"{plain.wall_s * 1e3:.0f} ms |", ""]
     # 4. method of lines (scipy BDF) at equal accuracy: the reference case and smaller gaps
-    lines += _mol_section(r_noerr, fine)
-    # 5. Fig. 4 curve, 21 points (11 solved, mirrored), 2 worker processes
-    from labctl.cli.commands.sim import _map_points, swr_amplitudes
-
-    jobs = []
-    for v in np.linspace(0, 1, 11):
-        a_f, a_b = swr_amplitudes(float(v), 2e-6, False)
-        jobs.append({**REF, "af": a_f, "ab": a_b})
-    t = time.perf_counter()
-    _map_points(jobs, 2, "fig4")
-    t_curve = time.perf_counter() - t
-    lines += [f"Fig. 4 curve (21 points of SWR^-1, 11 solved by symmetry, 2 processes, with "
-              f"error estimates): {t_curve:.2f} s.", ""]
+    if not args.no_mol:
+        lines += _mol_section(r_noerr, fine)
     # 6. cost against grid size
     lines += ["| grid nr x nth | ms per period | ns per point per correction |", "|---|---|---|"]
     for nr, nth in ((32, 24), (64, 24), (128, 24), (32, 48), (64, 48), (128, 96)):
@@ -201,8 +321,12 @@ def main() -> None:
         tp = _per_period(p, "c", 5)
         lines.append(f"| {nr} x {nth} | {tp * 1e3:.2f} | "
                      f"{tp / ((nr - 1) * nth * 48 * 6) * 1e9:.1f} |")
+    load1 = os.getloadavg()
+    lines += ["", f"Load average at the end: {load1[0]:.1f} (1 min)."]
+    cmd = "benchmarks/squeeze_bench.py" + (" --old-kernel OLD.so" if args.old_kernel else "")
     write_section("squeeze-film-solver", "## Squeeze-film solver\n\n"
-                  "Script: `benchmarks/squeeze_bench.py`.\n\n" + "\n".join(lines))
+                  f"Command: `.venv/bin/python {cmd}` (see the script's docstring for OLD.so)."
+                  "\n\n" + "\n".join(lines))
     print("\n".join(lines))
 
 
