@@ -438,8 +438,8 @@ def initial_state(prob: DiscreteProblem) -> np.ndarray:
     return np.ones(prob.shape)
 
 
-def slow_mode_operator(prob: DiscreteProblem,
-                       q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def slow_mode_operator(prob: DiscreteProblem, q: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Period-mean flux response to a mass perturbation (the slow-mode model), in blocks.
 
     At large squeeze numbers the slowest modes of the period map are perturbations of the gas
@@ -451,7 +451,9 @@ def slow_mode_operator(prob: DiscreteProblem,
         S = (1/N) sum_n A(H^n) diag(2 m / (H^n)^2),
 
     the period mean of the discrete operator of :func:`sim.squeeze_ref.apply_operator`
-    (``m`` from the state ``q`` at tau = 0; ``dm = 0`` on both edges).
+    (``m`` from the state ``q`` at tau = 0; ``dm = 0`` on both edges). ``m`` only scales the
+    columns, ``S = S0 diag(m)``: without ``q`` this returns ``S0`` (``m = 1``), which
+    :class:`SlowModePreconditioner` factorises once per solve.
 
     Returns
     -------
@@ -471,7 +473,7 @@ def slow_mode_operator(prob: DiscreteProblem,
     hn = 1.0 - rn * wn[:, None, :]  # (N, ni, nth)
     hr = 1.0 - prob.r_face[None, :, None] * wn[:, None, :]  # (N, M, nth)
     ht = 1.0 - rn * wf[:, None, :]
-    m = np.sqrt(q) * hn[0]
+    m = np.ones(prob.shape) if q is None else np.sqrt(q) * hn[0]
     v = 2.0 * m[None] / (hn * hn)  # dQ^n / dm
     cr = hr * hr * hr
     ct = ht * ht * ht
@@ -545,28 +547,28 @@ class SlowModePreconditioner:
     With the model of :func:`slow_mode_operator` the slow modes gain ``2 pi S dm`` of mass per
     period, so the mass correction that cancels a period residual ``f`` (in Q) is
     ``dm = -(2 pi S)^-1 H f / (2 P)``; fast modes are left to the period map itself (they decay
-    within a period). ``__call__(x, f)`` returns ``f + (2 P / H) dm`` (all at tau = 0). It is
+    within a period). ``__call__(x, f)`` returns ``f + (2 P / H) dm`` (all at tau = 0, S for
+    the mass of ``x``; one factorisation of ``S0`` per problem, ~1-2 ms). It is
     exact for neither, and only a preconditioner: the accepted state is still the fixed point
     of the period map to ``tol``.
     """
 
-    def __init__(self, prob: DiscreteProblem, q: np.ndarray):
+    def __init__(self, prob: DiscreteProblem):
         bn, _ = squeeze_ref.wave_phasors(prob)
         self.h = 1.0 - prob.r_node[1:-1, None] * bn.real[None, :]  # H at tau = 0
-        self.lu = BlockTridiagonalLU(*slow_mode_operator(prob, q))
+        self.lu = BlockTridiagonalLU(*slow_mode_operator(prob))  # S0: S = S0 diag(m)
 
     def __call__(self, x: np.ndarray, f: np.ndarray) -> np.ndarray:
         p = np.sqrt(x)
-        dm = self.lu.solve(self.h * f / (2.0 * p))
-        return f - (2.0 * p / self.h) * dm / (2.0 * np.pi)
+        m = p * self.h  # the mass of the state x: S's columns scale with it
+        dm = self.lu.solve(self.h * f / (2.0 * p)) / (2.0 * np.pi * m)
+        return f - (2.0 * p / self.h) * dm
 
 
 #: squeeze numbers above which the slow-mode preconditioner is used (below it the slowest
 #: modes decay within a few periods and the model, built on Boyle's law, does not help:
 #: measured at 30 um, sigma 2.4e3, closure 0.9, it took 23 periods against 17 without)
 PRECOND_MIN_SIGMA = 3000.0
-#: period-map evaluations between rebuilds of the preconditioner (the state changes)
-PRECOND_REFRESH = 3
 #: inexact periods: step tolerance = max(inner_tol, INEXACT_FACTOR * last period residual),
 #: at most INEXACT_MAX (1e-3 saved more corrections but cost Anderson periods at closure 0.9)
 INEXACT_FACTOR = 1e-5
@@ -668,8 +670,8 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
             d_g.clear()
             f_prev = g_prev = None
         if use_pc:
-            if precond is None or periods % PRECOND_REFRESH == 0:
-                precond = SlowModePreconditioner(prob, g)
+            if precond is None:
+                precond = SlowModePreconditioner(prob)
             f = precond(x, f)
             g = x + f
         if f_prev is not None:

@@ -186,8 +186,9 @@ def adi_shifts(d: np.ndarray, di_r: np.ndarray, di_t: np.ndarray) -> np.ndarray:
     For commuting operators a shift r damps an error mode by
     ``|r - lx| |r - ly| / ((r + lx) (r + ly))``: modes beyond the smaller bound are damped by
     the other factor, so geometric shifts over [1/2, min(beta_x, beta_y)], about one per factor
-    e (one per e^2 converged too, but took ~15 % more corrections at sigma 50-1000), suffice. One shift (the plain factorisation) when one direction is not stiff (large
-    squeeze numbers); several where both are (small squeeze numbers, fine grids).
+    e, suffice (one per e^2 converged too, but took ~15 % more corrections at sigma 50-1000).
+    One shift (the plain factorisation) when one direction is not stiff (large squeeze
+    numbers); several where both are (small squeeze numbers, fine grids).
     """
     alpha = 0.5
     beta = alpha + 2.0 * min(float(np.max(di_r / d)), float(np.max(di_t / d)))

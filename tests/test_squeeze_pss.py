@@ -122,7 +122,7 @@ def test_preconditioner_cancels_a_slow_mass_residual() -> None:
     """For a pure mass residual f = (2P/H) 2 pi S dm the model returns about dm's Q image."""
     prob = _prob(5e-6, 1e-6, 0.0, nr=16, nth=8, nsteps=24)
     q = np.ones(prob.shape)
-    pc = SlowModePreconditioner(prob, q)
+    pc = SlowModePreconditioner(prob)
     dm = np.sin(np.pi * (prob.rho[1:-1] - prob.rho[0]) / (1 - prob.rho[0]))[:, None] \
         * np.ones((1, prob.nth)) * 1e-3
     s_dm = block_tridiagonal_matvec(*slow_mode_operator(prob, q), dm)
