@@ -241,10 +241,13 @@ def test_resonance_finds_the_planted_doublet(tmp_path: Path) -> None:
     with bench_of(PLANTED) as (bench, handle):
         run = RunStore(tmp_path).create("resonance", params={}, bench={},
                                         bench_id=bench.bench_id)
-        params = ResonanceParams(coarse_points=15, fine_points=15)
+        # a band narrow enough that the fine band's width is the doublet's (split plus 6
+        # half-power widths, 132 Hz), not 4 coarse steps (114 Hz)
+        params = ResonanceParams(span_hz=400.0, coarse_points=15, fine_points=15)
         with run:
             res = find_resonance(bench, run, params)
         truth = handle.truth()
+        handle_modal_gain = truth["params"]["modal_gain"]
         f_true = sorted(truth["modal_freqs_hz"])
         q_true = truth["params"]["zeta"]
         on = bench.fpga.frequency_hz
@@ -257,9 +260,37 @@ def test_resonance_finds_the_planted_doublet(tmp_path: Path) -> None:
     assert on == pytest.approx(fit.operating_hz)
     assert f_true[0] < fit.operating_hz < f_true[1]
     assert res.captures == 2 * (params.coarse_points + params.fine_points)
+    assert res.freqs_hz.size == params.coarse_points + params.fine_points
+    assert res.responses.shape[1] == 4          # C, S for each of the two drive patterns
     assert np.all(np.diff(res.freqs_hz) >= 0) and res.responses.shape[0] == res.freqs_hz.size
     with h5py.File(run.path, "r") as f:
-        assert int(f["entry/captures"].attrs["points"]) == res.captures
+        cap = f["entry/captures"]
+        assert int(cap.attrs["points"]) == res.captures
+        freq = cap["freq"][: res.captures]
+        pattern = cap["pattern"][: res.captures]
+        units = (cap["freq"].attrs["units"], cap["pattern"].attrs["units"])
+        t_cap = cap["t"][: res.captures]
+    assert units == (b"Hz", b"1")
+    # the coarse grid: the band, as asked, each frequency twice (two drive patterns)
+    coarse = np.linspace(params.centre_hz - params.span_hz / 2,
+                         params.centre_hz + params.span_hz / 2, params.coarse_points)
+    n_c = 2 * params.coarse_points
+    for p in (0, 1):
+        assert np.allclose(np.sort(freq[:n_c][pattern[:n_c] == p]), coarse)
+    # the fine band: centred on the doublet, its split plus 3 half-power widths either side
+    fine = np.unique(freq[n_c:])
+    width = max((f_true[1] - f_true[0]) + 6 * max(f_true) * q_true,
+                4 * params.span_hz / (params.coarse_points - 1))
+    assert np.mean([fine.min(), fine.max()]) == pytest.approx(fit.operating_hz, abs=2.0)
+    assert np.ptp(fine) == pytest.approx(width, rel=0.1)
+    # settled 7 ring time constants at each fine step (56 ms), not seconds
+    fine_s = float(t_cap[-1] - t_cap[n_c])
+    assert fine_s < 0.3 * params.fine_points, fine_s
+    # responses per unit drive: the peaks are of the ring's modal gain (the two modes 12 Hz
+    # apart share the pattern: measured 0.76 of it)
+    for j in (0, 2):
+        peak = np.max(np.abs(res.responses[:, j:j + 2]))
+        assert 0.5 * handle_modal_gain < peak < 1.2 * handle_modal_gain, (j, peak)
 
 
 def _loop_bench():
