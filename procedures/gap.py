@@ -29,7 +29,7 @@ import numpy as np
 
 from labctl.core.errors import InputError
 from procedures.friction import FilmModel, levitation_torque
-from procedures.twrbound import gain_variance, tail_radius2
+from procedures.twrbound import doublet_responses, gain_variance, tail_radius2
 
 #: relative difference of the drive level (the calibrated path's RMS wave amplitude) above
 #: which friction, plant and controller results no longer hold for the current calibration
@@ -165,11 +165,7 @@ def contamination_common(tol: float, freq_hz: float,
         return 0.0
     if doublet is None:
         return math.nan
-    w = 2.0 * math.pi * freq_hz
-    h = []
-    for f, q in doublet:
-        wj = 2.0 * math.pi * f
-        h.append((wj * wj / q) / (wj * wj - w * w + 1j * wj * w / q))
+    h = doublet_responses(freq_hz, doublet)
     g = abs(0.5 * (h[0] + h[1]))
     return tol / (g - tol) if g > tol else math.inf
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -86,6 +87,18 @@ def gain_variance(tol: float, k: int, n: int = 3) -> float:
     return 2.0 * lam * tol * tol / (total * total)
 
 
+def doublet_responses(freq_hz: float, doublet: Any) -> list[complex]:
+    """Each doublet mode's response at ``freq_hz`` in units of its magnitude at resonance
+    (|h| = 1 there): ``(w_j^2 / Q_j) / (w_j^2 - w^2 + i w_j w / Q_j)``; ``doublet`` is
+    ``((f1, Q1), (f2, Q2))``, Hz."""
+    w = 2.0 * math.pi * freq_hz
+    out = []
+    for f, q in doublet:
+        wj = 2.0 * math.pi * f
+        out.append((wj * wj / q) / (wj * wj - w * w + 1j * wj * w / q))
+    return out
+
+
 def contamination_coupling(tol: float, freq_hz: float,
                            doublet: tuple[tuple[float, float], tuple[float, float]] | None
                            ) -> float:
@@ -110,12 +123,7 @@ def contamination_coupling(tol: float, freq_hz: float,
         return 0.0
     if doublet is None:
         return math.inf
-    w = 2.0 * math.pi * freq_hz
-    h = []
-    for f, q in doublet:
-        wj = 2.0 * math.pi * f
-        # the modal response in units of its value's magnitude at resonance (|h| = 1 there)
-        h.append((wj * wj / q) / (wj * wj - w * w + 1j * wj * w / q))
+    h = doublet_responses(freq_hz, doublet)
     g, dg = 0.5 * (h[0] + h[1]), 0.5 * (h[0] - h[1])
     den = abs(h[0] * h[1]) - tol * abs(g)
     return tol * abs(dg) / den if den > 0 else math.inf

@@ -293,15 +293,21 @@ def test_resonance_finds_the_planted_doublet(tmp_path: Path) -> None:
         assert 0.5 * handle_modal_gain < peak < 1.2 * handle_modal_gain, (j, peak)
 
 
-def _loop_bench():
-    """The paper's Eq. 27 path (no calibrate() call: the closed-loop tests must not depend
-    on it; on the ideal bench it is a good path) and a plain PID that need not land well,
-    only be reported right."""
+@contextlib.contextmanager
+def _on_eq27_path():
+    """The ideal bench energised on the paper's Eq. 27 path (no calibrate() call: the
+    closed-loop tests must not depend on it; on the ideal bench it is a good path), and a
+    plain PID that need not land well, only be reported right: (bench, handle, loop, cpr)."""
     from procedures.identify import NOMINAL_CALIBRATION
     from procedures.tune import TuneParams
     from procedures.tuning import baseline_loop
 
-    return NOMINAL_CALIBRATION, baseline_loop((0.8, 0.1, 0.8), TuneParams())
+    with bench_of(IDEAL) as (bench, handle):
+        bench.fpga.load_calibration(NOMINAL_CALIBRATION)
+        bench.fpga.frequency_hz = FREQ
+        energise(bench)
+        yield bench, handle, baseline_loop((0.8, 0.1, 0.8), TuneParams()), \
+            bench.fpga.encoder_cpr
 
 
 def _true_error_counts(target_counts: int, angle_rad: float, cpr: int) -> float:
@@ -311,12 +317,7 @@ def _true_error_counts(target_counts: int, angle_rad: float, cpr: int) -> float:
 def test_step_test_reports_where_the_rotor_ended(tmp_path: Path) -> None:
     from procedures.steptest import StepParams, run_steps
 
-    path, loop = _loop_bench()
-    with bench_of(IDEAL) as (bench, handle):
-        bench.fpga.load_calibration(path)
-        bench.fpga.frequency_hz = FREQ
-        energise(bench)
-        cpr = bench.fpga.encoder_cpr
+    with _on_eq27_path() as (bench, handle, loop, cpr):
         run = RunStore(tmp_path).create("step-test", params={}, bench={},
                                         bench_id=bench.bench_id)
         sp = StepParams(steps_rad=(math.radians(20.0), math.radians(-10.0)), pre_s=0.2,
@@ -372,12 +373,7 @@ def test_step_test_reports_where_the_rotor_ended(tmp_path: Path) -> None:
 def test_move_reports_where_the_rotor_ended(tmp_path: Path) -> None:
     from procedures.move import MoveParams, move
 
-    path, loop = _loop_bench()
-    with bench_of(IDEAL) as (bench, handle):
-        bench.fpga.load_calibration(path)
-        bench.fpga.frequency_hz = FREQ
-        energise(bench)
-        cpr = bench.fpga.encoder_cpr
+    with _on_eq27_path() as (bench, handle, loop, cpr):
         start = handle.truth()["angle_rad"]
         run = RunStore(tmp_path).create("move", params={}, bench={}, bench_id=bench.bench_id)
         mp = MoveParams(value_rad=math.radians(15.0), mode="by", timeout_s=8.0,
