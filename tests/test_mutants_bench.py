@@ -150,10 +150,16 @@ def test_calibration_on_a_planted_bench_is_what_the_truth_shows(tmp_path: Path) 
     ident = stages == STAGES["identify"]
     with h5py.File(run.path, "r") as f:
         amp, ph = f["entry/captures/amplitude"][:n][ident], f["entry/captures/phase"][:n][ident]
-        units = {k: f["entry/captures"][k].attrs["units"] for k in ("phase", "A_f", "u")}
+        units = {k: f["entry/captures"][k].attrs["units"]
+                 for k in ("stage", "amplitude", "phase", "A_f", "u")}
+        u_cap = f["entry/captures/u"][:n]
     assert np.allclose(amp, params.drive * np.eye(3)) and np.allclose(ph, 0.0)
     assert {k: (v.decode() if isinstance(v, bytes) else v) for k, v in units.items()} == \
-        {"phase": "rad", "A_f": "m", "u": "1"}
+        {"stage": "1", "amplitude": "1", "phase": "rad", "A_f": "m", "u": "1"}
+    # each verification capture records the u it was driven at; the others have none
+    for stage in ("verify-before", "verify-after"):
+        assert list(u_cap[stages == STAGES[stage]]) == pytest.approx(list(res.after["u"]))
+    assert np.all(np.isnan(u_cap[stages <= STAGES["line"]]))
     # the verification sweeps: every column, finite, the sensors' RMS the truth's here
     for sweep in (res.before, res.after):
         for key in ("u", "twr", "swr_inv", "rms", "A_f", "A_b", "sigma", "dof"):
@@ -188,6 +194,16 @@ def test_calibration_on_a_planted_bench_is_what_the_truth_shows(tmp_path: Path) 
     assert w["dof"] == [int(d) for d in res.after["dof"]]
     assert st["level"]["rms_m"] == pytest.approx(res.level_rms_m)
     assert st["level"]["gap_request_m"] is None and st["level"]["gap_at_m"] is None
+    assert st["tracking"] is None                   # no mode shapes: no tracking reference
+    # with the modes' shape directions (labctl resonance), the calibration's reference
+    from dataclasses import replace
+
+    from procedures.tracking import reference
+
+    shaped = replace(params, orientation=(0.05, 0.05 + math.pi / 2))
+    tracking = stored_entry(res, shaped)["tracking"]
+    assert tracking is not None and tracking["ref_hz"] == FREQ
+    assert tracking == reference(res.influence, FREQ, params.doublet, shaped.orientation, 11)
 
 
 def test_calibration_newton_steps_and_the_gap_level(tmp_path: Path) -> None:
@@ -231,6 +247,11 @@ def test_calibration_newton_steps_and_the_gap_level(tmp_path: Path) -> None:
         assert t[-1] <= 2.5 * res.twr_floor or len(t) == params.max_newton + 1, t
         steps += len(t)
     assert res.measurements == 3 + steps + 1
+    assert res.verification_captures == params.verify_points      # no verification before
+    from procedures.calibrate import stored_entry
+
+    level = stored_entry(res, params)["level"]
+    assert level["gap_request_m"] == 80e-6 and level["gap_at_m"] == res.gap.gap_at()
     assert gap == pytest.approx(80e-6, rel=0.05)
     assert res.gap is not None and res.gap.gap_at()["0"] == pytest.approx(80e-6, rel=0.02)
 
@@ -294,15 +315,16 @@ def test_resonance_finds_the_planted_doublet(tmp_path: Path) -> None:
 
 
 @contextlib.contextmanager
-def _on_eq27_path():
-    """The ideal bench energised on the paper's Eq. 27 path (no calibrate() call: the
-    closed-loop tests must not depend on it; on the ideal bench it is a good path), and a
-    plain PID that need not land well, only be reported right: (bench, handle, loop, cpr)."""
+def _on_eq27_path(extra: str = ""):
+    """The ideal bench (plus ``extra`` bench text) energised on the paper's Eq. 27 path (no
+    calibrate() call: the closed-loop tests must not depend on it; on the ideal bench it is
+    a good path), and a plain PID that need not land well, only be reported right:
+    (bench, handle, loop, cpr)."""
     from procedures.identify import NOMINAL_CALIBRATION
     from procedures.tune import TuneParams
     from procedures.tuning import baseline_loop
 
-    with bench_of(IDEAL) as (bench, handle):
+    with bench_of(IDEAL + extra) as (bench, handle):
         bench.fpga.load_calibration(NOMINAL_CALIBRATION)
         bench.fpga.frequency_hz = FREQ
         energise(bench)
@@ -317,7 +339,10 @@ def _true_error_counts(target_counts: int, angle_rad: float, cpr: int) -> float:
 def test_step_test_reports_where_the_rotor_ended(tmp_path: Path) -> None:
     from procedures.steptest import StepParams, run_steps
 
-    with _on_eq27_path() as (bench, handle, loop, cpr):
+    # an encoder of 8192 counts, not the default 16384: the counts are the bench's
+    with _on_eq27_path("[emulator.sensors]\nencoder_bits = 13\n") as (bench, handle, loop,
+                                                                       cpr):
+        assert cpr == 8192
         run = RunStore(tmp_path).create("step-test", params={}, bench={},
                                         bench_id=bench.bench_id)
         sp = StepParams(steps_rad=(math.radians(20.0), math.radians(-10.0)), pre_s=0.2,
@@ -358,21 +383,31 @@ def test_step_test_reports_where_the_rotor_ended(tmp_path: Path) -> None:
         assert hi_r - lo_r <= 0.05
         lo_e, hi_e = r["steady_state_error_range_counts"]
         assert hi_e - lo_e == pytest.approx(2.0)
+        # +-1 count of this encoder; the settling range in the step's own time (this PID
+        # does not settle into 2 %: open above, from the step's last sample outside)
+        lo_r, hi_r = r["steady_state_error_range_rad"]
+        assert hi_r - lo_r == pytest.approx(2 * count)
+        lo_s, hi_s = r["settling_time_range_s"]
+        assert 0 <= lo_s < sp.hold_s and (math.isnan(m.settling_time_s)
+                                          or lo_s <= m.settling_time_s <= hi_s), (i, lo_s)
     with h5py.File(run.path, "r") as f:
         log = f["entry/loop_log"]
         n = int(log.attrs["points"])
         assert n == steps.t.size
         assert np.allclose(log["position"][:n], steps.theta)
-        assert {k: log[k].attrs["units"] for k in ("t", "reference", "position", "u")} == \
-            {"t": b"s", "reference": b"rad", "position": b"rad", "u": b"1"}
+        assert {k: log[k].attrs["units"] for k in log} == \
+            {"t": b"s", "reference": b"rad", "position": b"rad", "u": b"1", "freq_hz": b"Hz"}
         pre = log["t"][:n] < sp.pre_s
         counts = np.round(log["position"][:n][pre] * cpr / (2 * math.pi))
     assert steps.pre_swing_counts == pytest.approx(float(np.ptp(counts)), abs=1.0)
 
 
-def test_move_reports_where_the_rotor_ended(tmp_path: Path) -> None:
+def test_move_reports_where_the_rotor_ended(tmp_path: Path, monkeypatch) -> None:
+    import procedures.move as pm
     from procedures.move import MoveParams, move
 
+    waits: list[dict] = []
+    monkeypatch.setattr(pm, "wait_still_held", lambda _bench, **kw: waits.append(kw))
     with _on_eq27_path() as (bench, handle, loop, cpr):
         start = handle.truth()["angle_rad"]
         run = RunStore(tmp_path).create("move", params={}, bench={}, bench_id=bench.bench_id)
@@ -397,6 +432,7 @@ def test_move_reports_where_the_rotor_ended(tmp_path: Path) -> None:
     # it ran to --timeout (the loop never settled into the band): the whole log, on disk,
     # time from 0 and the position against it (the default plot)
     assert mv.loop_time_s == pytest.approx(mp.timeout_s, abs=0.01)
+    assert waits == []            # ended by --timeout: landed without waiting held
     assert abs(mv.loop_error_counts) < 200
     with h5py.File(run.path, "r") as f:
         log = f["entry/loop_log"]
@@ -406,10 +442,95 @@ def test_move_reports_where_the_rotor_ended(tmp_path: Path) -> None:
         assert np.all(np.diff(t) > 0)
         assert log["reference"][0] == pytest.approx(mv.target_rad, abs=2 * math.pi / cpr)
         assert f["entry"].attrs.get("default") in (b"loop_log", "loop_log")
-        assert {k: log[k].attrs["units"] for k in ("t", "reference", "position", "u")} == \
-            {"t": b"s", "reference": b"rad", "position": b"rad", "u": b"1"}
+        assert {k: log[k].attrs["units"] for k in log} == \
+            {"t": b"s", "reference": b"rad", "position": b"rad", "u": b"1", "freq_hz": b"Hz"}
         assert log.attrs["signal"] in (b"position", "position")
         assert [a.decode() if isinstance(a, bytes) else a for a in log.attrs["axes"]] == ["t"]
     # the target is absolute (the rotor started at 0.7 rad): by 15 deg from there
     assert mv.start_rad == pytest.approx(0.7, abs=0.01)
     assert isinstance(mv.notes, tuple)
+
+
+def _resting(loop: dict, cpr: int, band_counts: float) -> dict:
+    """``loop`` with a rest band: the device ends the loop once the rotor has rested in it."""
+    q = 2 * math.pi / cpr
+    return {**loop, "rest_band": band_counts * q, "rest_exit": 3 * band_counts * q,
+            "rest_still": 50}
+
+
+def test_move_that_settles_before_the_timeout_waits_held(tmp_path: Path,
+                                                         monkeypatch) -> None:
+    """A loop that comes to rest (here in a wide band: this PID stops ~60 counts short)
+    ends before --timeout; the device then keeps it closed until the count stands still,
+    and only then lands it. The move's log is the run's default plot even after another."""
+    import procedures.move as pm
+    from procedures.closedloop import wait_still_held
+
+    waits: list[dict] = []
+
+    def recorded(bench, **kw):
+        waits.append(kw)
+        # frozen idle: the count cannot change between requests, so a short still time
+        # gives the same answer as HELD_STILL_S at a fraction of its wall time
+        return wait_still_held(bench, **{**kw, "still_s": 0.05})
+
+    monkeypatch.setattr(pm, "wait_still_held", recorded)
+    with _on_eq27_path() as (bench, handle, loop, cpr):
+        run = RunStore(tmp_path).create("move", params={}, bench={}, bench_id=bench.bench_id)
+        mp = pm.MoveParams(value_rad=math.radians(15.0), mode="by", timeout_s=8.0)
+        with run:
+            run.stream("before", {"x": "1"}).append_many({"x": np.zeros(2)})
+            mv = pm.move(bench, run, _resting(loop, cpr, 80.0), mp)
+        angle = handle.truth()["angle_rad"]
+        off = not any(handle.truth()["actuator_inputs"])
+    assert off and mv.final.settled
+    lo, hi = mv.final_error_range_counts
+    assert lo < _true_error_counts(mv.target_counts, angle, cpr) <= hi
+    assert abs(mv.final_error_counts) <= 80 + 2          # rested in the band, landed there
+    assert mv.loop_time_s < mp.timeout_s - 1.0            # measured 2.8 s
+    assert waits == [{"still_s": pm.HELD_STILL_S, "timeout_s": pm.HELD_TIMEOUT_S}]
+    with h5py.File(run.path, "r") as f:
+        assert f["entry"].attrs.get("default") in (b"loop_log", "loop_log")
+
+
+def test_move_hold_holds_until_interrupted(tmp_path: Path, monkeypatch) -> None:
+    """``--hold``: the loop holds the target in consecutive operations (shortened here to
+    4 s) without a settle end, the log continuous across them, until Ctrl-C; the device
+    holds the rotor where the log says it is."""
+    import procedures.move as pm
+
+    monkeypatch.setattr(pm, "HOLD_CHUNK_S", 4.0)
+    with _on_eq27_path() as (bench, handle, loop, cpr):
+        checks = 0
+        check = bench.check
+
+        def interrupt_third() -> None:     # Ctrl-C during the fourth operation
+            nonlocal checks
+            check()
+            checks += 1
+            if checks == 4:
+                raise KeyboardInterrupt
+
+        bench.check = interrupt_third
+        run = RunStore(tmp_path).create("move", params={}, bench={}, bench_id=bench.bench_id)
+        # a rest band the rotor reaches (see the test above) and a --timeout unlike the chunk
+        mp = pm.MoveParams(value_rad=math.radians(15.0), mode="by", timeout_s=1.0, hold=True)
+        with pytest.raises(KeyboardInterrupt), run:
+            pm.move(bench, run, _resting(loop, cpr, 80.0), mp)
+        angle = handle.truth()["angle_rad"]
+        with h5py.File(run.path, "r") as f:
+            log = f["entry/loop_log"]
+            n = int(log.attrs["points"])
+            t, pos = log["t"][:n], log["position"][:n]
+            target = float(log["reference"][0])
+        bench.check = check
+        bench.fpga.ramp_to_zero()
+    assert checks == 4
+    # three whole operations on disk (the fourth was interrupted before it was stored), on
+    # one time axis (each join repeats a time: the device's time between them is not known)
+    assert t[0] == 0.0 and np.all(np.diff(t) >= 0) and np.sum(np.diff(t) == 0) == 2
+    assert t[-1] == pytest.approx(3 * 4.0, abs=0.01)
+    # held: the rotor is where the loop last read it, near the target
+    assert abs(angle - pos[-1]) <= 2 * 2 * math.pi / cpr
+    assert abs(angle - target) <= 82 * 2 * math.pi / cpr
+

@@ -50,6 +50,9 @@ def test_validate_accepts_the_edges_of_every_range() -> None:
     CalibrateParams(drive=0.5, n_periods=64, capture_windows=8).validate(0.5)
     CalibrateParams(n_periods=1, capture_windows=1, settle_s=0.0, verify_points=3,
                     confidence=0.5).validate(1.0)
+    # --no-level alone (no --gap-um) is valid; a gap of 1 nm is a gap
+    CalibrateParams(level_amplitude=False).validate(0.5)
+    CalibrateParams(gap_m=1e-9).validate(0.5)
 
 
 @pytest.mark.parametrize("kw", [
@@ -57,6 +60,8 @@ def test_validate_accepts_the_edges_of_every_range() -> None:
     {"n_periods": 65, "capture_windows": 1}, {"settle_s": -1e-9}, {"settle_s": math.inf},
     {"verify_points": 2}, {"capture_windows": 0}, {"n_periods": 60, "capture_windows": 8},
     {"confidence": 0.0}, {"confidence": 1.0}, {"target_twr_bound": 0.0},
+    {"gap_m": 0.0}, {"gap_m": math.inf}, {"gap_m": -1e-6},
+    {"gap_m": 80e-6, "level_amplitude": False},
 ])
 def test_validate_refuses_outside_every_range(kw: dict) -> None:
     with pytest.raises(InputError):

@@ -360,3 +360,43 @@ def test_metric_ranges_by_hand(sign: float, scale: float) -> None:
     # inside the band from the first sample: settled at t[0] either way
     still = np.full(t.size, step)
     assert metric_ranges(t, still, step, quantum=q)["settling_time_range_s"] == (0.0, 0.0)
+
+
+def test_metric_ranges_at_exact_thresholds_on_short_and_long_logs() -> None:
+    """Readings exactly one count from a threshold (integer counts against thresholds of a
+    100-count step land there often) count as possibly and surely across it; one-, two-
+    and three-sample logs; the tail's sample count from the log's length. Worked by hand."""
+    from procedures.steptest import metric_ranges
+
+    t = np.arange(12.0)
+    # 9 + 1 = 10 (may be at 10 %), 11 - 1 = 10 (must be), 89 + 1 = 90, 91 - 1 = 90; 103 - 1
+    # = 102 (surely above the band) is the last reading outside it; the last reading 99
+    a = np.array([0, 9, 11, 50, 89, 91, 97, 103, 101, 100, 100, 99.0])
+    r = metric_ranges(t, a, 100.0, quantum=1.0)
+    # 10 %: could at t 1 (minus a sample), must at 2; 90 %: could at 4 - 1, must at 5
+    assert r["rise_time_range_s"] == pytest.approx((1.0, 5.0))
+    assert r["settling_time_range_s"] == pytest.approx((7.0, 8.0))
+    assert r["overshoot_range_pct"] == pytest.approx((2.0, 4.0))
+    # the tail is one sample (10 % of 12): 99, one count short
+    assert r["steady_state_error_range_counts"] == pytest.approx((0.0, 2.0))
+    # a tail of 0.5 s holds one sample as well
+    assert metric_ranges(t, a, 100.0, quantum=1.0, tail_s=0.5)[
+        "steady_state_error_range_counts"] == pytest.approx((0.0, 2.0))
+    # 97 + 1 = 98 (surely below the band) as the last reading outside it
+    b = np.array([0, 9, 11, 50, 89, 91, 103, 97, 99, 100, 100, 100.0])
+    assert metric_ranges(t, b, 100.0, quantum=1.0)["settling_time_range_s"] == \
+        pytest.approx((7.0, 8.0))
+    # 20 samples: the tail is the last two (100, 99): 0.5 counts short
+    c = np.concatenate([a[:9], np.full(9, 100.0), [100.0, 99.0]])
+    assert metric_ranges(np.arange(20.0), c, 100.0, quantum=1.0)[
+        "steady_state_error_range_counts"] == pytest.approx((-0.5, 1.5))
+    # one sample: no sample interval to widen by
+    one = metric_ranges(np.array([0.0]), np.array([100.0]), 100.0, quantum=1.0)
+    assert one["rise_time_range_s"] == (0.0, 0.0)
+    # two samples, 1 s apart: the crossings lie somewhere in that second
+    two = metric_ranges(np.array([0.0, 1.0]), np.array([0.0, 100.0]), 100.0, quantum=1.0)
+    assert two["rise_time_range_s"] == pytest.approx((0.0, 1.0))
+    # three: only the last reading is surely at 90 %
+    three = metric_ranges(np.arange(3.0), np.array([0.0, 50.0, 100.0]), 100.0, quantum=1.0)
+    assert three["rise_time_range_s"] == pytest.approx((0.0, 2.0))
+    assert three["steady_state_error_range_counts"] == pytest.approx((-1.0, 1.0))
