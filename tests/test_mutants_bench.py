@@ -216,13 +216,23 @@ def test_calibration_newton_steps_and_the_gap_level(tmp_path: Path) -> None:
     model = gap_model(film_table(dict(loaded.config.stator), None),
                       float(loaded.config.rotor["mass_kg"]), FREQ)
     with bench_of(NEWTON) as (bench, handle):
+        # --periods 32 in 4 windows (not the defaults): what each capture asks the device for
         params = CalibrateParams(freq_hz=FREQ, verify_points=3, settle_s=0.05,
                                  verify_before=False, refine_twr=1e-7, max_newton=3,
-                                 gap_m=80e-6)
+                                 gap_m=80e-6, n_periods=32, capture_windows=4)
+        asked: list[int] = []
+        capture_sensors = bench.fpga.capture_sensors
+
+        def recorded(periods: int, windows: int):
+            asked.append(periods)
+            return capture_sensors(periods, windows)
+
+        bench.fpga.capture_sensors = recorded
         run = RunStore(tmp_path).create("calibrate", params={}, bench={},
                                         bench_id=bench.bench_id)
         with run:
             res = calibrate(bench, run, params, gap_model=model)
+        bench.fpga.capture_sensors = capture_sensors
         bench.fpga.load_calibration(res.calibration_entry())
         bench.fpga.frequency_hz = FREQ
         energise(bench)
@@ -248,6 +258,10 @@ def test_calibration_newton_steps_and_the_gap_level(tmp_path: Path) -> None:
         steps += len(t)
     assert res.measurements == 3 + steps + 1
     assert res.verification_captures == params.verify_points      # no verification before
+    # every capture integrated windows of 32 / 4 drive periods (4 kept, after the settle)
+    assert len(asked) == res.measurements + res.verification_captures
+    assert set(asked) == {8}
+    assert list(res.after["dof"]) == [4 * (4 - 1)] * params.verify_points
     from procedures.calibrate import stored_entry
 
     level = stored_entry(res, params)["level"]
