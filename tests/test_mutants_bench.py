@@ -123,7 +123,7 @@ def test_calibration_on_a_planted_bench_is_what_the_truth_shows(tmp_path: Path) 
     assert missed and any("1e-06" in m for m in missed), missed
     # the stored path is the one verified: its table spans u in [-1, 1]
     entry = res.calibration_entry()
-    assert len(entry["table"]["amplitudes"]) == len(res.amplitudes) > 10
+    assert len(entry["table"]["amplitudes"]) == len(res.amplitudes) == params.path_points
     assert entry["remap"]["u"][0] == -1.0 and entry["remap"]["u"][-1] == 1.0
     # every capture counted, by stage, and on disk
     assert 6 <= res.measurements <= 8
@@ -149,11 +149,21 @@ def test_calibration_on_a_planted_bench_is_what_the_truth_shows(tmp_path: Path) 
     # the identification drives one actuator at a time at the drive level, phase 0
     ident = stages == STAGES["identify"]
     with h5py.File(run.path, "r") as f:
-        amp, ph = f["entry/captures/amplitude"][:n][ident], f["entry/captures/phase"][:n][ident]
+        cap_amp, cap_ph = f["entry/captures/amplitude"][:n], f["entry/captures/phase"][:n]
+        amp, ph = cap_amp[ident], cap_ph[ident]
         units = {k: f["entry/captures"][k].attrs["units"]
                  for k in ("stage", "amplitude", "phase", "A_f", "u")}
         u_cap = f["entry/captures/u"][:n]
     assert np.allclose(amp, params.drive * np.eye(3)) and np.allclose(ph, 0.0)
+    # the line is checked in its middle (one check), at the drive the line gives there
+    line_amp, line_ph = res.control.drive(np.array([0.0]))
+    assert np.allclose(cap_amp[stages == STAGES["line"]], line_amp)
+    assert np.allclose(cap_ph[stages == STAGES["line"]], line_ph)
+    # each refinement capture records the drive it was taken at: the point as reported
+    for end, stage in (("+1", "refine+"), ("-1", "refine-")):
+        pt = res.points[end]
+        assert np.allclose(cap_amp[stages == STAGES[stage]][-1], [pt["a1"], pt["a2"], pt["a3"]])
+        assert np.allclose(cap_ph[stages == STAGES[stage]][-1][1:], [pt["phi2"], pt["phi3"]])
     assert {k: (v.decode() if isinstance(v, bytes) else v) for k, v in units.items()} == \
         {"stage": "1", "amplitude": "1", "phase": "rad", "A_f": "m", "u": "1"}
     # each verification capture records the u it was driven at; the others have none
@@ -182,6 +192,14 @@ def test_calibration_on_a_planted_bench_is_what_the_truth_shows(tmp_path: Path) 
     assert res.points["+1"]["phi2"] != res.points["-1"]["phi2"]
     assert 0 < res.twr_floor < 0.003
     assert all(0 < v < 0.01 for v in res.line_sigma.values())
+    # the line's coefficients (units of 2 pi) from both points' phase uncertainties
+    sig = {c: math.hypot(res.points["+1"][f"phi{c}_sigma"], res.points["-1"][f"phi{c}_sigma"])
+           / (2 * math.pi) for c in "23"}
+    assert res.line_sigma == pytest.approx({"s2": sig["2"], "c2": sig["2"], "s3": sig["3"],
+                                            "c3": sig["3"]})
+    # levelling changed the path's RMS amplitude by a finite amount (the unlevelled path's
+    # spread; measured ~10 %)
+    assert 0 < abs(res.rms_change_pct) < 50
     # what the bench state stores: the verified waves, the level
     from procedures.calibrate import stored_entry
 
@@ -219,7 +237,8 @@ def test_calibration_newton_steps_and_the_gap_level(tmp_path: Path) -> None:
         # --periods 32 in 4 windows (not the defaults): what each capture asks the device for
         params = CalibrateParams(freq_hz=FREQ, verify_points=3, settle_s=0.05,
                                  verify_before=False, refine_twr=1e-7, max_newton=3,
-                                 gap_m=80e-6, n_periods=32, capture_windows=4)
+                                 gap_m=80e-6, n_periods=32, capture_windows=4,
+                                 line_checks=2)
         asked: list[int] = []
         capture_sensors = bench.fpga.capture_sensors
 
@@ -246,6 +265,8 @@ def test_calibration_newton_steps_and_the_gap_level(tmp_path: Path) -> None:
         n = int(f["entry/captures"].attrs["points"])
         stages = f["entry/captures/stage"][:n]
         twr = f["entry/captures/twr"][:n]
+        line = stages == STAGES["line"]
+        line_drive = f["entry/captures/amplitude"][:n][line], f["entry/captures/phase"][:n][line]
     steps = 0
     for stage in ("refine+", "refine-"):
         t = twr[stages == STAGES[stage]]
@@ -255,8 +276,13 @@ def test_calibration_newton_steps_and_the_gap_level(tmp_path: Path) -> None:
         assert 1 <= len(t) <= params.max_newton + 1, t
         assert np.all(t[1:] <= max(t[0], 0.003)), t
         assert t[-1] <= 2.5 * res.twr_floor or len(t) == params.max_newton + 1, t
+        # and here it is the floor (2 sigma / |A| of the capture) that stops it
+        assert len(t) < params.max_newton + 1, t
         steps += len(t)
-    assert res.measurements == 3 + steps + 1
+    assert res.measurements == 3 + steps + 2
+    # two line checks: at v = -0.5 and +0.5 along the line
+    want = res.control.drive(np.array([-0.5, 0.5]))
+    assert np.allclose(line_drive[0], want[0]) and np.allclose(line_drive[1], want[1])
     assert res.verification_captures == params.verify_points      # no verification before
     # every capture integrated windows of 32 / 4 drive periods (4 kept, after the settle)
     assert len(asked) == res.measurements + res.verification_captures
