@@ -35,10 +35,12 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 # Mutation testing of the wave model and the experiment code's numerics (docs/testing.md):
-# not part of `make test`; one worker, so the machine stays usable (~10 min; incremental after).
+# not part of `make test`; one worker, so the machine stays usable (~35 min from empty;
+# incremental after). Then every survivor must be listed with its reason in docs/testing.md.
 mutate: $(STAMP)
 	$(BIN)/mutmut run --max-children 1
 	$(BIN)/mutmut results
+	$(BIN)/python tests/mutants_listed.py
 
 # the audit's five planted bugs, re-planted one at a time in a copy: each must fail its tests
 replant: $(STAMP)
