@@ -30,7 +30,7 @@ def listed(text: str) -> set[str]:
     """The mutant names the listing section names (up to the next section of its level)."""
     start = text.index(SECTION)
     end = text.find("\n### ", start + len(SECTION))
-    names = set()
+    names: set[str] = set()
     for line in text[start:end if end > 0 else None].splitlines():
         m = ITEM.match(line)
         if m:
@@ -38,11 +38,11 @@ def listed(text: str) -> set[str]:
     return names
 
 
-def not_killed(results: str) -> set[str]:
-    out = set()
+def by_status(results: str, statuses: set[str]) -> set[str]:
+    out: set[str] = set()
     for line in results.splitlines():
         name, sep, status = line.strip().rpartition(": ")
-        if sep and status.strip() in NOT_KILLED:
+        if sep and status.strip() in statuses:
             out.add(name)
     return out
 
@@ -57,7 +57,11 @@ def main(argv: list[str] | None = None) -> int:
         mutmut = Path(sys.executable).parent / "mutmut"
         results = subprocess.run([str(mutmut), "results"], cwd=ROOT, check=True,
                                  capture_output=True, text=True).stdout
-    alive, doc = not_killed(results), listed(DOC.read_text())
+    unchecked = by_status(results, {"not checked"})
+    if unchecked:
+        print(f"{len(unchecked)} mutants not checked: the run is incomplete (mutmut run)")
+        return 1
+    alive, doc = by_status(results, NOT_KILLED), listed(DOC.read_text())
     missing, stale = sorted(alive - doc), sorted(doc - alive)
     for name in missing:
         print(f"not listed in docs/testing.md: {name}")
