@@ -30,9 +30,15 @@ def listed(text: str) -> set[str]:
     """The mutant names the listing section names (up to the next section of its level)."""
     start = text.index(SECTION)
     end = text.find("\n### ", start + len(SECTION))
-    names: set[str] = set()
+    items: list[str] = []
     for line in text[start:end if end > 0 else None].splitlines():
-        m = ITEM.match(line)
+        if line.startswith("- "):
+            items.append(line)
+        elif line.startswith("  ") and items:      # an item's continuation line
+            items[-1] += " " + line.strip()
+    names: set[str] = set()
+    for item in items:
+        m = ITEM.match(item)
         if m:
             names.update(f"{m.group(1)}__mutmut_{int(n)}" for n in m.group(2).split(","))
     return names
