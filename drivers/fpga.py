@@ -547,6 +547,7 @@ class Fpga(Device):
         self._ramp_from = np.zeros(n)    # where the last ramp started (worst case mid-ramp)
         self._mode = P.DriveMode.DIRECT
         self._u = 0.0
+        self._pending_ramp: tuple[float, float] | None = None   # (u, ramp_s), not waited
         #: The rest settings last sent (None: the device's power-up ones).
         self.rest_settings: RestSettings | None = None
         #: The tracker settings last sent (None: off).
@@ -811,14 +812,42 @@ class Fpga(Device):
         self._ramp_from = self._drive.copy()
         self._drive, self._mode, self._u = a, P.DriveMode.PATH, float(u)
 
-    def ramp_to_u(self, u: float) -> None:
+    def ramp_to_u(self, u: float, *, wait: bool = True) -> None:
         """Ramp (direct drive, at the slew limit) to the path's drive at ``u``, then switch
-        to the path there: the slew-safe way to enter path mode with outputs on."""
+        to the path there: the slew-safe way to enter path mode with outputs on.
+
+        With ``wait=False`` the ramp is started and not waited for (waiting is a device
+        operation, which would make the last operation's log unreadable);
+        :meth:`finish_ramp` later waits for it and enters the path.
+        """
         if self.path is None:
             self._check_u(u)
         a, p = self.path.at(float(u))   # type: ignore[union-attr]
-        self.set_drive(a, p)
-        self.set_u(u)
+        ramp_s = self.set_drive(a, p, wait=wait)
+        if wait or ramp_s <= 0 or not self._outputs_on:
+            self.set_u(u)
+        else:
+            self._pending_ramp = (float(u), ramp_s)
+
+    def finish_ramp(self) -> None:
+        """Wait for a ramp started by ``ramp_to_u(u, wait=False)``, then drive from the
+        path at that ``u`` (nothing to do if none is pending)."""
+        pending, self._pending_ramp = self._pending_ramp, None
+        if pending is not None:
+            u, ramp_s = pending
+            self.wait_ramp(ramp_s)
+            self.set_u(u)
+
+    def _after_loop(self) -> None:
+        """Take the drive the device's loop left (its u moved through the path while it
+        ran) as the host's idea of the drive: the next ramp's slew bound starts there."""
+        if self.path is None or self._mode != P.DriveMode.PATH:
+            return
+        st = self.status_record()
+        if st.drive_mode != P.DriveMode.PATH:
+            return
+        a, _ = self.path.at(float(np.clip(st.u, -1.0, 1.0)))
+        self._drive, self._ramp_from, self._u = a, a.copy(), float(st.u)
 
     # ---- long operations ---------------------------------------------------------------------
     def _run(self, cmd: str, **fields_: Any) -> tuple[P.Message, P.Message]:
@@ -1082,6 +1111,7 @@ class Fpga(Device):
         ack, done = self._run("modulate", u0=float(u0), amp_u=float(amp_u),
                               freq_hz=float(freq_hz), closed_loop=bool(closed_loop),
                               duration_s=float(duration_s), log_every=int(log_every))
+        self._after_loop()
         return self._loop_log(ack, done)
 
     def run_loop(self, reference: Sequence[tuple[float, float]] | np.ndarray,
@@ -1122,12 +1152,14 @@ class Fpga(Device):
                 and float(duration_s) > UNGUARDED_LOOP_S:
             rec = self._run_loop_chained(np.stack([ref[:, 0], counts], axis=1),
                                          float(duration_s), bool(relative), int(log_every))
+            self._after_loop()
             if on_done is not None:
                 on_done()
             return self._as_loop_log(rec)
         ack, done = self._run("run_loop", duration_s=float(duration_s),
                               log_every=int(log_every), relative=bool(relative),
                               reference={"t_s": ref[:, 0], "ref_counts": counts.astype(np.int32)})
+        self._after_loop()
         if on_done is not None:
             on_done()       # before the (long) log read: e.g. end a 1.0 loop's stale u
         return self._loop_log(ack, done)

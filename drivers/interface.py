@@ -75,8 +75,12 @@ class BenchFpga(Protocol):
     def set_u(self, u: float) -> None:
         """Drive from the control path at ``u`` (a step above the slew limit is refused)."""
 
-    def ramp_to_u(self, u: float) -> None:
-        """Ramp to the path's drive at ``u``, then drive from the path there."""
+    def ramp_to_u(self, u: float, *, wait: bool = True) -> None:
+        """Ramp to the path's drive at ``u``, then drive from the path there (``wait=False``:
+        start the ramp only; :meth:`finish_ramp` ends it)."""
+
+    def finish_ramp(self) -> None:
+        """Wait for a ramp ``ramp_to_u(wait=False)`` started, then enter the path."""
 
     def capture_sensors(self, n_periods: int, repeats: int = 1) -> SensorCapture:
         """Complex sensor amplitudes over ``repeats`` x ``n_periods`` drive periods, m."""

@@ -118,8 +118,14 @@ def run_closed(bench: Bench, reference: Sequence[tuple[float, float]], duration_
                end: LoopEnd, *, relative: bool) -> LoopLog:
     """``run_loop`` that never leaves a stale u: held by the device (1.1) or zeroed by the
     host as soon as the device reports the end (1.0)."""
-    on_done = None if end.how == "hold" else (lambda: bench.fpga.ramp_to_u(0.0))
-    return bench.fpga.run_loop(reference, duration_s, relative=relative, on_done=on_done)
+    if end.how == "hold":
+        return bench.fpga.run_loop(reference, duration_s, relative=relative)
+    # the ramp to u = 0 starts before the log is read and is waited for after: waiting
+    # is a device operation, which would leave the loop's log unreadable
+    log = bench.fpga.run_loop(reference, duration_s, relative=relative,
+                              on_done=lambda: bench.fpga.ramp_to_u(0.0, wait=False))
+    bench.fpga.finish_ramp()
+    return log
 
 
 def release(bench: Bench) -> None:

@@ -158,3 +158,27 @@ def test_the_drive_goes_off_slowly_enough_for_the_rotor_to_land_in_place(
     else:
         assert abs(shift) < bound, shift
         assert took >= land_s
+
+
+
+def test_a_1_0_loop_ended_away_from_u0_is_zeroed_and_its_log_still_read(bench_on) -> None:
+    """The host's end of a 1.0 loop ramps u to 0 at the slew limit while the log is read.
+    Waiting for that ramp is a device operation: started before the read, it made the
+    loop's log unreadable (NO_DATA: not the last operation). And the host must take the
+    drive the loop left as the ramp's start, or it skips the ramp (a jump of the drive)."""
+    with bench_on("\n[emulator.firmware]\nloop_rest = false\n") as (bench, h):
+        end = configure(bench, dict(LoopSettings.from_controller(bench.config.controller)
+                                    .__dict__, **PUSHY))
+        bench.fpga.ramp_to_u(0.0)
+        ramps: list[float] = []
+        set_drive = bench.fpga.set_drive
+        bench.fpga.set_drive = lambda *a, **kw: ramps.append(set_drive(*a, **kw)) or ramps[-1]
+        # ended 20 ms after a 0.2 rad step: the loop's u is still far from 0
+        log = run_closed(bench, [(0.0, 0.0), (0.05, 0.0), (0.05, 0.2)], 0.07, end,
+                         relative=True)
+        assert abs(float(log.u[-1])) > 0.05, "the loop must end away from u = 0"
+        assert len(log.counts) >= 60
+        truth = h.truth()["drive"]
+        assert truth["u"] == 0.0 and truth["mode"] == "path"
+        assert not bench.fpga.status().ramping
+        assert len(ramps) == 1 and ramps[0] > 0      # ramped from where the loop left it

@@ -80,7 +80,10 @@ class FakeFpga:
     def set_u(self, u: float) -> None:
         pass
 
-    def ramp_to_u(self, u: float) -> None:
+    def ramp_to_u(self, u: float, *, wait: bool = True) -> None:
+        pass
+
+    def finish_ramp(self) -> None:
         pass
 
     def capture_sensors(self, n_periods: int, repeats: int = 1) -> SensorCapture:
