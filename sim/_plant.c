@@ -728,10 +728,537 @@ static PyObject *py_cexp(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
     return Py_BuildValue("(dd)", r.re, r.im);
 }
 
+/* ------------------------------------------------------------------ the position loop
+ *
+ * drivers/looplaw.py (LoopLaw.tick, _integrate, _pid, _tick_settle) and the tick of
+ * sim.operations.loop_run (encoder, reference, loop law, path interpolation, log record,
+ * settle end, plant step) are the specification; the same arithmetic in the same order, so a
+ * loop run here is bit for bit the Python one (tests/test_loop_kernel.py).
+ *
+ * law: the LoopLaw's slots as float64 (bools 0/1, ints as exact doubles), in this order
+ * (sim.operations.LAW_FIELDS). */
+enum {
+    L_T, L_KP, L_KI, L_KD, L_KAW, L_AW, L_A, L_U_LO, L_U_HI, L_DZD, L_DZB, L_KFF, L_BIAS,
+    L_INTEG, L_DERIV, L_THETA_PREV, L_LAST_U, L_LAST_UDZ, L_REST_IN, L_REST_OUT, L_RESTING,
+    L_STILL, L_STILL_N, L_NRATE, L_FINE, L_NUDGING, L_N_THETA, L_N_DIR, L_N_U, L_N_FAIL,
+    L_N_NEED, L_REF_PREV, L_ACOAST, L_UBRAKE, L_V, L_K, L_KA, L_TH_A, L_Q, L_BHYS, L_BRAKING,
+    L_LEN
+};
+
+/* the loop-run constants (sim.operations._LoopKernel builds them) */
+enum {
+    R_T, R_TO_RAD, R_CPR2PI, R_BETA, R_U0, R_UM, R_WM, R_MODE, R_DTS, R_NSUB, R_EVERY, R_T0,
+    R_SETTLE, R_T_LAST, R_HOOK, R_HOOK_NEXT, R_U_FIRST, R_INV_DU, R_LAST_J, R_RING, R_NREF,
+    R_LEN
+};
+/* R_MODE: run_loop, closed-loop modulation (added to u_raw), open-loop modulation (u) */
+#define MODE_LOOP 0
+#define MODE_CLOSED 1
+#define MODE_OPEN 2
+
+/* the loop state carried between calls: tick index, reference segment, ticks rested, records
+ * written, and the last tick's reference (counts), u, counts and modal forces */
+enum { IO_I, IO_SEG, IO_RESTED, IO_NLOG, IO_REF, IO_U, IO_COUNTS, IO_Q, IO_LEN = IO_Q + 6 };
+
+/* why a call returned */
+#define K_DONE 0        /* i reached i_end */
+#define K_HOOK 1        /* the plant's hook is due (after tick i - 1's step) */
+#define K_SETTLED 2     /* the loop rested settle ticks: the run ends (record and step done) */
+#define K_PYTHON 3      /* tick i needs Python (a reference segment of zero length) */
+#define K_NO_MATS (-1)  /* mats lacks the rotor discretisation for dts: nothing was done */
+
+typedef struct {
+    double T, kp, ki, kd, kaw, a, u_lo, u_hi, dzd, dzb, kff, bias;
+    double integ, deriv, theta_prev, last_u, last_udz;
+    double rest_in, rest_out, nrate, n_theta, n_dir, n_u, n_need, ref_prev;
+    double acoast, ubrake, v, th_a, q, bhys;
+    long long aw, still, still_n, n_fail, k, ka;
+    int resting, fine, nudging, braking;
+} loop_law;
+
+static void law_load(loop_law *L, const double *b)
+{
+    L->T = b[L_T];
+    L->kp = b[L_KP];
+    L->ki = b[L_KI];
+    L->kd = b[L_KD];
+    L->kaw = b[L_KAW];
+    L->aw = (long long)b[L_AW];
+    L->a = b[L_A];
+    L->u_lo = b[L_U_LO];
+    L->u_hi = b[L_U_HI];
+    L->dzd = b[L_DZD];
+    L->dzb = b[L_DZB];
+    L->kff = b[L_KFF];
+    L->bias = b[L_BIAS];
+    L->integ = b[L_INTEG];
+    L->deriv = b[L_DERIV];
+    L->theta_prev = b[L_THETA_PREV];
+    L->last_u = b[L_LAST_U];
+    L->last_udz = b[L_LAST_UDZ];
+    L->rest_in = b[L_REST_IN];
+    L->rest_out = b[L_REST_OUT];
+    L->resting = b[L_RESTING] != 0.0;
+    L->still = (long long)b[L_STILL];
+    L->still_n = (long long)b[L_STILL_N];
+    L->nrate = b[L_NRATE];
+    L->fine = b[L_FINE] != 0.0;
+    L->nudging = b[L_NUDGING] != 0.0;
+    L->n_theta = b[L_N_THETA];
+    L->n_dir = b[L_N_DIR];
+    L->n_u = b[L_N_U];
+    L->n_fail = (long long)b[L_N_FAIL];
+    L->n_need = b[L_N_NEED];
+    L->ref_prev = b[L_REF_PREV];
+    L->acoast = b[L_ACOAST];
+    L->ubrake = b[L_UBRAKE];
+    L->v = b[L_V];
+    L->k = (long long)b[L_K];
+    L->ka = (long long)b[L_KA];
+    L->th_a = b[L_TH_A];
+    L->q = b[L_Q];
+    L->bhys = b[L_BHYS];
+    L->braking = b[L_BRAKING] != 0.0;
+}
+
+/* the state a tick changes (the rest are settings) */
+static void law_store(const loop_law *L, double *b)
+{
+    b[L_INTEG] = L->integ;
+    b[L_DERIV] = L->deriv;
+    b[L_THETA_PREV] = L->theta_prev;
+    b[L_LAST_U] = L->last_u;
+    b[L_LAST_UDZ] = L->last_udz;
+    b[L_RESTING] = L->resting;
+    b[L_STILL] = (double)L->still;
+    b[L_FINE] = L->fine;
+    b[L_NUDGING] = L->nudging;
+    b[L_N_THETA] = L->n_theta;
+    b[L_N_DIR] = L->n_dir;
+    b[L_N_U] = L->n_u;
+    b[L_N_FAIL] = (double)L->n_fail;
+    b[L_N_NEED] = L->n_need;
+    b[L_REF_PREV] = L->ref_prev;
+    b[L_V] = L->v;
+    b[L_K] = (double)L->k;
+    b[L_KA] = (double)L->ka;
+    b[L_TH_A] = L->th_a;
+    b[L_BRAKING] = L->braking;
+}
+
+static inline double clip(double x, double lo, double hi)
+{
+    return x < lo ? lo : (x > hi ? hi : x);
+}
+
+/* LoopLaw._integrate */
+static inline void law_integrate(loop_law *L, double e)
+{
+    const double T = L->T;
+    if (L->aw == 1) {
+        const double lu = L->last_u, ld = L->last_udz;
+        if (!((lu >= L->u_hi && ld > L->u_hi && e > 0) ||
+              (lu <= L->u_lo && ld < L->u_lo && e < 0)))
+            L->integ = L->integ + L->ki * e * T;
+    }
+    else {
+        L->integ = L->integ + L->ki * e * T;
+        if (L->aw == 2) L->integ = L->integ + L->kaw * (L->last_u - L->last_udz) * T;
+    }
+}
+
+/* LoopLaw._pid: PID + Coulomb feed-forward deadzone sign(e) */
+static inline double law_pid(loop_law *L, double e, double dref, double extra)
+{
+    law_integrate(L, e);
+    const double u_raw = L->kp * e + L->integ + L->deriv + L->kff * dref + L->bias + extra;
+    const double u_dz = u_raw + (e > 0.0 ? L->dzd : (e < 0.0 ? -L->dzd : 0.0));
+    const double u = clip(u_dz, L->u_lo, L->u_hi);
+    L->last_u = u;
+    L->last_udz = u_dz;
+    return u;
+}
+
+/* LoopLaw._tick_settle: the settling law */
+static double law_settle(loop_law *L, double e, double theta, double dref, double extra)
+{
+    const double T = L->T, q = L->q, a = L->a;
+    double u;
+    L->resting = 0;
+    const int moved = theta != L->theta_prev;
+    L->deriv = a * L->deriv - (1.0 - a) * L->kd * (theta - L->theta_prev) / T;
+    L->theta_prev = theta;
+    L->still = moved ? 0 : L->still + 1;
+    L->k += 1;
+    if (moved) {
+        const long long n = L->k - L->ka;
+        if (n >= 10 || (theta - L->th_a) * L->v <= 0.0) {
+            L->v = (theta - L->th_a) / ((double)n * T);
+            L->ka = L->k;
+            L->th_a = theta;
+        }
+    }
+    else {
+        const double lim = q / ((double)L->still * T);
+        if (L->v > lim) L->v = lim;
+        else if (L->v < -lim) L->v = -lim;
+    }
+    const double ref = e + theta;
+    if ((ref != L->ref_prev && fabs(ref - L->ref_prev) > 1e-9) || dref != 0.0) {
+        L->fine = L->nudging = 0;
+        L->still = 0;
+    }
+    L->ref_prev = ref;
+    if (!L->fine) {
+        if (L->still < L->still_n) {
+            u = law_pid(L, e, dref, extra);
+            const double v = L->v;
+            const double curve = L->acoast * (e > 0.0 ? e : -e) * (L->braking ? L->bhys : 1.0);
+            const int on = L->acoast > 0.0 && e * v > 0.0 && v * v >= curve;
+            L->braking = on;
+            if (on) {
+                if (e > 0.0) {
+                    if (u > L->bias - L->ubrake) u = L->bias - L->ubrake;
+                }
+                else if (u < L->bias + L->ubrake) {
+                    u = L->bias + L->ubrake;
+                }
+                L->last_u = L->last_udz = u;
+            }
+            return u;
+        }
+        L->fine = 1;
+        L->integ = 0.0;
+    }
+    const double ec = e - 0.5 * q;
+    const double ae = ec < 0.0 ? -ec : ec;
+    if (L->nudging) {
+        if ((theta - L->n_theta) * L->n_dir < L->n_need) {
+            L->n_u = L->n_u + L->nrate;
+            u = clip(L->n_dir * L->n_u + L->bias, L->u_lo, L->u_hi);
+            L->last_u = L->last_udz = u;
+            return u;
+        }
+        L->nudging = 0;
+        if (ae > L->rest_out) {
+            L->fine = 0;
+            L->integ = 0.0;
+            return law_pid(L, e, dref, extra);
+        }
+    }
+    else if (ae > L->rest_in && L->still >= L->still_n) {
+        const double d = ec > 0.0 ? 1.0 : -1.0;
+        if (theta == L->n_theta && d == L->n_dir) {
+            L->n_fail += 1;
+        }
+        else {
+            L->n_fail = 0;
+            L->n_u = L->dzd;
+        }
+        L->nudging = 1;
+        L->n_theta = theta;
+        L->n_dir = d;
+        L->n_need = ((double)L->n_fail + 0.5) * q;
+        u = d * L->n_u + L->bias;
+        L->last_u = L->last_udz = u;
+        return u;
+    }
+    u = L->bias;
+    L->last_u = L->last_udz = u;
+    L->resting = ae <= L->rest_in;
+    return u;
+}
+
+/* LoopLaw.tick; the caller has checked dzb != 0 (Python divides by it and would raise) */
+static inline double law_tick(loop_law *L, double e, double theta, double dref, double extra)
+{
+    if (L->rest_in > 0.0) return law_settle(L, e, theta, dref, extra);
+    const double T = L->T, a = L->a;
+    law_integrate(L, e);
+    L->deriv = a * L->deriv - (1.0 - a) * L->kd * (theta - L->theta_prev) / T;
+    L->theta_prev = theta;
+    const double u_raw = L->kp * e + L->integ + L->deriv + L->kff * dref + L->bias + extra;
+    const double c = u_raw / L->dzb;
+    const double u_dz = u_raw + L->dzd * (c < -1.0 ? -1.0 : (c > 1.0 ? 1.0 : c));
+    const double u = clip(u_dz, L->u_lo, L->u_hi);
+    L->last_u = u;
+    L->last_udz = u_dz;
+    return u;
+}
+
+static int get_i64(PyObject *obj, Py_buffer *view, const char *name)
+{
+    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) != 0)
+        return -1;
+    if (view->itemsize != 8 || view->format == NULL ||
+        (strcmp(view->format, "q") != 0 && strcmp(view->format, "l") != 0)) {
+        PyErr_Format(PyExc_ValueError, "%s: expected contiguous int64 values", name);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+PyDoc_STRVAR(ltick_doc,
+"_ltick(law, e, theta, dref, extra) -> u\n--\n\n"
+"One LoopLaw.tick in C on the law's slots (float64, sim.operations.LAW_FIELDS order,\n"
+"updated in place): for the tests, which compare it with drivers.looplaw tick by tick.");
+
+static PyObject *py_ltick(PyObject *unused, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)unused;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "_ltick(law, e, theta, dref, extra)");
+        return NULL;
+    }
+    const double e = PyFloat_AsDouble(args[1]), theta = PyFloat_AsDouble(args[2]);
+    const double dref = PyFloat_AsDouble(args[3]), extra = PyFloat_AsDouble(args[4]);
+    if (PyErr_Occurred()) return NULL;
+    Py_buffer v;
+    if (get_f64(args[0], &v, 1, "law") != 0) return NULL;
+    if (v.len != L_LEN * (Py_ssize_t)sizeof(double)) {
+        PyBuffer_Release(&v);
+        PyErr_SetString(PyExc_ValueError, "_ltick: law has the wrong length");
+        return NULL;
+    }
+    loop_law L;
+    law_load(&L, (const double *)v.buf);
+    if (L.rest_in <= 0.0 && L.dzb == 0.0) {
+        PyBuffer_Release(&v);
+        PyErr_SetString(PyExc_ZeroDivisionError, "_ltick: dz_band = 0");
+        return NULL;
+    }
+    const double u = law_tick(&L, e, theta, dref, extra);
+    law_store(&L, (double *)v.buf);
+    PyBuffer_Release(&v);
+    return PyFloat_FromDouble(u);
+}
+
+/* one log record (and truth sample) of tick i at time t */
+static inline void log_record(long long *li, double *lu, double *tr, Py_ssize_t n, double t0,
+                              double t, double ref_c, double counts, double u, const state *s,
+                              double b1, double b)
+{
+    li[3 * n] = (long long)nearbyint((t0 + t) * 1e9);  /* round(): half to even */
+    li[3 * n + 1] = (long long)nearbyint(ref_c);
+    li[3 * n + 2] = (long long)counts;
+    lu[n] = u;
+    if (tr != NULL) {
+        tr[4 * n] = s->t;
+        tr[4 * n + 1] = b1 * s->th1 + b * s->th2;
+        tr[4 * n + 2] = s->th1;
+        tr[4 * n + 3] = u;
+    }
+}
+
+PyDoc_STRVAR(kloop_doc,
+"_kloop(x, q, law, run, forces, ref, io, log_i, log_u, trace, i_end) -> int\n--\n\n"
+"Ticks io[0] .. i_end - 1 of sim.operations.loop_run in C: encoder, reference, loop law\n"
+"(law: LAW_FIELDS, updated), path interpolation of forces (float64 rows q1, q2, q0 as re,\n"
+"im), log records (log_i int64 rows t_ns, ref_counts, counts; log_u; trace float64 rows\n"
+"t, encoder angle, disk angle, u, or None) from record io[3] on, the settle end and nsub\n"
+"plant steps of dts per tick, with the modal forces q of the start. run: the run's\n"
+"constants, ref: the reference times then counts, io: the carried state (updated). The\n"
+"interpreter lock is released while it ticks. Returns 0 (reached i_end), 1 (the plant's\n"
+"hook is due), 2 (settled: the run ends), 3 (tick io[0] needs Python) or -1 (mats has no\n"
+"row for dts: nothing done).");
+
+static PyObject *PlantState_kloop(PlantState *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "_kloop takes 11 arguments");
+        return NULL;
+    }
+    const long long i_end = PyLong_AsLongLong(args[10]);
+    if (PyErr_Occurred()) return NULL;
+    Py_buffer v[8];
+    int got = 0, err = 0;
+    /* law, run, forces, ref, io (float64), log_i (int64), log_u, trace (float64) */
+    static const char *names[8] = {"law", "run", "forces", "ref", "io", "log_i", "log_u",
+                                   "trace"};
+    static const int writable[8] = {1, 0, 0, 0, 1, 1, 1, 1};
+    for (; got < 8; got++) {
+        PyObject *o = args[2 + got];
+        int r;
+        if (got == 5) r = get_i64(o, &v[got], names[got]);
+        else if (got == 7) r = opt_f64(o, &v[got], 1, names[got]);
+        else r = get_f64(o, &v[got], writable[got], names[got]);
+        if (r != 0) {
+            err = 1;
+            break;
+        }
+    }
+    PyObject *result = NULL;
+    if (err) goto done;
+    double *lawb = (double *)v[0].buf, *io = (double *)v[4].buf, *lu = (double *)v[6].buf;
+    const double *run = (const double *)v[1].buf, *fq = (const double *)v[2].buf;
+    const double *refb = (const double *)v[3].buf;
+    long long *li = (long long *)v[5].buf;
+    double *tr = (double *)v[7].buf;
+    const Py_ssize_t n_forces = v[2].len / (6 * (Py_ssize_t)sizeof(double));
+    const Py_ssize_t cap = v[6].len / (Py_ssize_t)sizeof(double);
+    if (v[0].len != L_LEN * (Py_ssize_t)sizeof(double) ||
+        v[1].len != R_LEN * (Py_ssize_t)sizeof(double) ||
+        v[4].len != IO_LEN * (Py_ssize_t)sizeof(double) || v[5].len != 3 * v[6].len ||
+        (tr != NULL && v[7].len != 4 * v[6].len)) {
+        PyErr_SetString(PyExc_ValueError, "_kloop: buffer sizes do not match the layout");
+        goto done;
+    }
+    const Py_ssize_t nref = (Py_ssize_t)run[R_NREF];
+    const long long last_j = (long long)run[R_LAST_J];
+    const long long every = (long long)run[R_EVERY], nsub = (long long)run[R_NSUB];
+    const int mode = (int)run[R_MODE], ring = run[R_RING] != 0.0, hook = run[R_HOOK] != 0.0;
+    long long i = (long long)io[IO_I];
+    if (nref < 1 || v[3].len != 2 * nref * (Py_ssize_t)sizeof(double) || last_j < 0 ||
+        last_j + 2 > n_forces || every < 1 || nsub < 1 || i < 0 ||
+        (Py_ssize_t)io[IO_NLOG] + (i_end - i) / every + 2 > cap) {
+        PyErr_SetString(PyExc_ValueError, "_kloop: bad run constants or log too short");
+        goto done;
+    }
+    loop_law L;
+    law_load(&L, lawb);
+    if (L.rest_in <= 0.0 && L.dzb == 0.0 && mode != MODE_OPEN) {
+        PyErr_SetString(PyExc_ZeroDivisionError, "_kloop: dz_band = 0");
+        goto done;
+    }
+    const double dts = run[R_DTS];
+    const double *pg = find_mats(self, dts);
+    if (pg == NULL) {
+        result = PyLong_FromLong(K_NO_MATS);
+        goto done;
+    }
+    consts c;
+    state s;
+    if (begin(self, args[0], args[1], ring, &c, &s) != 0) goto done;
+    double *coef = self->coef;
+    if (ring) update_exponentials(coef, dts);
+    const cplx g[3] = {{coef[0], coef[1]}, {coef[COEF_MODE], coef[COEF_MODE + 1]},
+                       {coef[2 * COEF_MODE], coef[2 * COEF_MODE + 1]}};
+    const double T = run[R_T], to_rad = run[R_TO_RAD], cpr2pi = run[R_CPR2PI];
+    const double b = run[R_BETA], b1 = 1.0 - b, u0 = run[R_U0], um = run[R_UM];
+    const double wm = run[R_WM], t0 = run[R_T0], t_last = run[R_T_LAST];
+    const double u_first = run[R_U_FIRST], inv_du = run[R_INV_DU];
+    const double hook_at = run[R_HOOK_NEXT] - 1e-12;    /* Plant._run_hook's test */
+    const long long settle = (long long)run[R_SETTLE];
+    const double *trf = refb, *crf = refb + nref;
+    Py_ssize_t seg = (Py_ssize_t)io[IO_SEG], n_log = (Py_ssize_t)io[IO_NLOG];
+    long long rested = (long long)io[IO_RESTED];
+    double ref_c = io[IO_REF], u = io[IO_U], counts = io[IO_COUNTS];
+    cplx q[3];
+    for (int k = 0; k < 3; k++) {
+        q[k].re = io[IO_Q + 2 * k];
+        q[k].im = io[IO_Q + 2 * k + 1];
+    }
+    int status = K_DONE, bad_u = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (; i < i_end; i++) {
+        const double t = (double)i * T;
+        counts = floor((b1 * s.th1 + b * s.th2) * cpr2pi);
+        if (mode == MODE_OPEN) {
+            u = clip(u0 + um * sin(wm * t), -1.0, 1.0);
+            ref_c = 0.0;
+        }
+        else {
+            double slope;
+            while (seg + 1 < nref && trf[seg + 1] <= t) seg++;
+            if (seg + 1 < nref) {
+                const double ta = trf[seg], tb = trf[seg + 1];
+                if (tb - ta == 0.0) {       /* Python raises ZeroDivisionError here */
+                    status = K_PYTHON;
+                    break;
+                }
+                slope = (crf[seg + 1] - crf[seg]) / (tb - ta);
+                ref_c = crf[seg] + slope * (t - ta);
+            }
+            else {
+                slope = 0.0;
+                ref_c = crf[seg];
+            }
+            const double theta = counts * to_rad;
+            u = law_tick(&L, ref_c * to_rad - theta, theta, slope * to_rad,
+                         mode == MODE_CLOSED ? u0 + um * sin(wm * t) : 0.0);
+        }
+        /* the path at u (LoopTicker.drive): j = int(x), which truncates toward 0 */
+        const double xu = (u - u_first) * inv_du;
+        if (!isfinite(xu)) {                /* a NaN u: Python's int() raises */
+            bad_u = 1;
+            break;
+        }
+        long long j;
+        double w;
+        if (xu <= -1.0) {                   /* int(x) < 0 */
+            j = 0;
+            w = 0.0;
+        }
+        else if (xu >= (double)(last_j + 1)) {  /* int(x) > last_j */
+            j = last_j;
+            w = 1.0;
+        }
+        else {
+            j = (long long)xu;
+            w = xu - (double)j;
+        }
+        for (int k = 0; k < 3; k++) {
+            const cplx a0 = {fq[6 * j + 2 * k], fq[6 * j + 2 * k + 1]};
+            const cplx a1 = {fq[6 * (j + 1) + 2 * k], fq[6 * (j + 1) + 2 * k + 1]};
+            q[k] = c_sum(a0, c_scale(c_diff(a1, a0), w));
+        }
+        if (i % every == 0) log_record(li, lu, tr, n_log++, t0, t, ref_c, counts, u, &s, b1, b);
+        int end_run = 0;
+        if (settle && t >= t_last) {
+            rested = L.resting ? rested + 1 : 0;
+            if (rested >= settle) {
+                if (i % every)
+                    log_record(li, lu, tr, n_log++, t0, t, ref_c, counts, u, &s, b1, b);
+                end_run = 1;
+            }
+        }
+        for (int k = 0; k < 3; k++) c.s[k] = c_prod(g[k], q[k]);
+        for (long long m = 0; m < nsub; m++) step(&c, coef, pg, dts, &s);
+        if (end_run) {
+            i++;
+            status = K_SETTLED;
+            break;
+        }
+        if (hook && s.t >= hook_at) {
+            i++;
+            status = K_HOOK;
+            break;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    law_store(&L, lawb);
+    io[IO_I] = (double)i;
+    io[IO_SEG] = (double)seg;
+    io[IO_RESTED] = (double)rested;
+    io[IO_NLOG] = (double)n_log;
+    io[IO_REF] = ref_c;
+    io[IO_U] = u;
+    io[IO_COUNTS] = counts;
+    for (int k = 0; k < 3; k++) {
+        io[IO_Q + 2 * k] = q[k].re;
+        io[IO_Q + 2 * k + 1] = q[k].im;
+    }
+    if (end(self, args[0], &s, ring) != 0) goto done;
+    if (bad_u) {
+        PyErr_SetString(PyExc_ValueError, "loop kernel: u is not a number");
+        goto done;
+    }
+    result = PyLong_FromLong(status);
+done:
+    for (int k = 0; k < got; k++) {
+        if (k == 7) opt_release(&v[k]);
+        else PyBuffer_Release(&v[k]);
+    }
+    return result;
+}
+
 static PyMethodDef state_methods[] = {
     {"_kbind", (PyCFunction)(void (*)(void))PlantState_kbind, METH_FASTCALL, kbind_doc},
     {"_krun", (PyCFunction)(void (*)(void))PlantState_krun, METH_FASTCALL, krun_doc},
     {"_kgrid", (PyCFunction)(void (*)(void))PlantState_kgrid, METH_FASTCALL, kgrid_doc},
+    {"_kloop", (PyCFunction)(void (*)(void))PlantState_kloop, METH_FASTCALL, kloop_doc},
+    {"_ltick", (PyCFunction)(void (*)(void))py_ltick, METH_FASTCALL | METH_STATIC, ltick_doc},
     {NULL, NULL, 0, NULL},
 };
 

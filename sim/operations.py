@@ -10,8 +10,9 @@ device only through :class:`Host`.
 from __future__ import annotations
 
 import math
+import operator
 import time
-from collections.abc import Callable, Generator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -274,13 +275,187 @@ class LoopTicker:
         self.plant.steps(self.dts, self.nsub)
 
 
+#: the :class:`~drivers.looplaw.LoopLaw` slots in the order the loop kernel
+#: (``sim._plant``'s ``_kloop``/``_ltick``) reads and writes them as float64 (bools 0/1, ints
+#: as exact doubles): the same names as ``LoopLaw.__slots__`` (tests/test_loop_kernel.py)
+LAW_FIELDS = ("T", "kp", "ki", "kd", "kaw", "aw", "a", "u_lo", "u_hi", "dzd", "dzb", "kff",
+              "bias", "integ", "deriv", "theta_prev", "last_u", "last_udz", "rest_in",
+              "rest_out", "resting", "still", "still_n", "nrate", "fine", "nudging", "n_theta",
+              "n_dir", "n_u", "n_fail", "n_need", "ref_prev", "acoast", "ubrake", "v", "k", "ka",
+              "th_a", "q", "bhys", "braking")
+#: the law state a tick changes, with its Python type (the settings are never written back)
+_LAW_STATE = (("integ", float), ("deriv", float), ("theta_prev", float), ("last_u", float),
+              ("last_udz", float), ("resting", bool), ("still", int), ("fine", bool),
+              ("nudging", bool), ("n_theta", float), ("n_dir", float), ("n_u", float),
+              ("n_fail", int), ("n_need", float), ("ref_prev", float), ("v", float),
+              ("k", int), ("ka", int), ("th_a", float), ("braking", bool))
+_LAW_STATE_AT = tuple((LAW_FIELDS.index(name), name, kind) for name, kind in _LAW_STATE)
+_law_get = operator.attrgetter(*LAW_FIELDS)
+
+
+def law_pack(law: LoopLaw) -> np.ndarray:
+    """The law's slots as the kernel's float64 buffer (:data:`LAW_FIELDS` order)."""
+    return np.array(_law_get(law), float)
+
+
+def law_unpack(law: LoopLaw, buf: np.ndarray) -> None:
+    """Write the state the kernel changed in ``buf`` back into ``law`` (Python types)."""
+    vals = buf.tolist()
+    for at, name, kind in _LAW_STATE_AT:
+        setattr(law, name, kind(vals[at]))
+
+
+class LoopLog:
+    """A loop operation's log: ``(time ns, reference counts, counts, u)`` records in
+    preallocated arrays, which the loop kernel fills in place, read in bulk
+    (:meth:`columns`). Records the Python ticks append wait in a list until the next
+    kernel call or read moves them into the arrays, in order."""
+
+    def __init__(self, capacity: int) -> None:
+        self.ints = np.zeros((max(1, capacity), 3), np.int64)   # t_ns, ref_counts, counts
+        self.u = np.zeros(max(1, capacity))
+        self.n = 0
+        self._pending: list[tuple[int, int, int, float]] = []
+
+    def __len__(self) -> int:
+        return self.n + len(self._pending)
+
+    def append(self, rec: tuple[int, int, int, float]) -> None:
+        """One record from a Python tick."""
+        self._pending.append(rec)
+
+    def reserve(self, more: int) -> None:
+        """Room for ``more`` records after the present ones (the pending ones moved in)."""
+        self.flush(more)
+
+    def flush(self, more: int = 0) -> None:
+        """Move the pending records into the arrays (growing them to hold ``more``)."""
+        k = len(self._pending)
+        need = self.n + k + more
+        if need > len(self.u):
+            size = max(need, 2 * len(self.u))
+            ints, u = np.zeros((size, 3), np.int64), np.zeros(size)
+            ints[:self.n], u[:self.n] = self.ints[:self.n], self.u[:self.n]
+            self.ints, self.u = ints, u
+        if k:
+            self.ints[self.n:self.n + k] = [r[:3] for r in self._pending]
+            self.u[self.n:self.n + k] = [r[3] for r in self._pending]
+            self.n += k
+            self._pending = []
+
+    def columns(self, lo: int, hi: int) -> dict[str, np.ndarray]:
+        """Records ``lo:hi`` as the ``read_loop_log`` block's columns (views)."""
+        self.flush()
+        ints = self.ints[lo:hi]
+        return {"t_ns": ints[:, 0], "ref_counts": ints[:, 1], "counts": ints[:, 2],
+                "u": self.u[lo:hi]}
+
+    def __getitem__(self, sl: slice) -> list[tuple[int, int, int, float]]:
+        c = self.columns(*sl.indices(len(self))[:2])
+        return list(zip(*(c[k].tolist() for k in ("t_ns", "ref_counts", "counts", "u")),
+                        strict=True))
+
+    def __iter__(self) -> Iterator[tuple[int, int, int, float]]:
+        return iter(self[0:len(self)])
+
+
+#: layout of the kernel's run constants (``_kloop``'s ``run``, sim/_plant.c R_*)
+_R = {k: i for i, k in enumerate(
+    ("T", "to_rad", "cpr2pi", "beta", "u0", "um", "wm", "mode", "dts", "nsub", "every", "t0",
+     "settle", "t_last", "hook", "hook_next", "u_first", "inv_du", "last_j", "ring", "nref"))}
+#: the kernel's carried state (``io``): tick, segment, rested, records, ref, u, counts, q
+_IO_LEN = 13
+#: ``_kloop``'s returns
+_K_DONE, _K_HOOK, _K_SETTLED, _K_PYTHON = 0, 1, 2, 3
+
+
+class _LoopKernel:
+    """Stretches of :func:`loop_run`'s ticks in the plant kernel (``_kloop``): the same
+    ticks, in C, many per call. The Python tick of :func:`loop_run` is its specification."""
+
+    def __init__(self, ticker: LoopTicker, every: int, tr: list[float], cr: list[float],
+                 mod: tuple[float, float, float, bool] | None, settle_ticks: int,
+                 t0: float, log: LoopLog, trace: list | None) -> None:
+        f, plant = ticker.forces, ticker.plant
+        self.ticker, self.plant, self.log, self.trace = ticker, plant, log, trace
+        self.every = every
+        # the fine path's modal forces as rows (q1, q2, q0 as re, im): the same values
+        self.forces = np.ascontiguousarray(
+            np.array([f.q1, f.q2, f.q0], complex).T).view(np.float64)
+        self.ref = np.array(tr + cr, float)
+        mode = 0 if mod is None else (1 if mod[3] else 2)
+        run = np.zeros(len(_R))
+        vals = dict(T=ticker.T, to_rad=ticker.to_rad, cpr2pi=ticker.cpr2pi, beta=ticker.beta,
+                    u0=mod[0] if mod else 0.0, um=mod[1] if mod else 0.0,
+                    wm=2.0 * math.pi * mod[2] if mod else 0.0, mode=mode, dts=ticker.dts,
+                    nsub=ticker.nsub, every=every, t0=t0, settle=settle_ticks,
+                    t_last=tr[-1], u_first=f.u_first, inv_du=f.inv_du, last_j=f.n - 2,
+                    nref=len(tr))
+        for k, v in vals.items():
+            run[_R[k]] = v
+        self.run = run
+        self.io = np.zeros(_IO_LEN)
+        self.closed = mod is None or mod[3]
+        self._tr: np.ndarray | None = None     # truth samples, rows as the log's
+
+    def usable(self) -> bool:
+        """The kernel can run the next ticks exactly as the Python tick would: the plant's
+        kernel is on with a ring that does not drift, the encoder reads, the path cannot trip
+        an amplifier (the device must then check every tick), the plant's hook (the frequency
+        tracker) falls between ticks, and the law divides by a non-zero dz_band."""
+        plant, law = self.plant, self.ticker.law
+        return (plant.loop_kernel and plant.kernel and not plant.prm.drift
+                and not (plant.freq > 0.0 and plant._film is None) and plant.encoder_ok
+                and not self.ticker.forces.risky
+                and (plant.hook is None or self.ticker.nsub == 1)
+                and (not self.closed or law.rest_in > 0.0 or law.dzb != 0.0))
+
+    def ticks(self, i: int, i_end: int, seg: int, rested: int, ref_c: float
+              ) -> tuple[int, int, int, int, float]:
+        """Ticks ``i .. i_end - 1`` (fewer when the plant's hook is due, the run settles or a
+        tick needs Python); returns ``(status, next tick, seg, rested, ref_c)``."""
+        plant, ticker, log, run, io = self.plant, self.ticker, self.log, self.run, self.io
+        law = ticker.law
+        lawb = law_pack(law)
+        ring = plant.freq > 0.0
+        plant.loop_prepare(ticker.dts)
+        run[_R["ring"]] = ring
+        run[_R["hook"]] = plant.hook is not None
+        run[_R["hook_next"]] = plant.hook_next if plant.hook is not None else 0.0
+        log.reserve((i_end - i) // self.every + 2)
+        io[:7] = (i, seg, rested, log.n, ref_c, ticker.host.u, ticker.host.last_counts)
+        trace = self.trace
+        tr = None
+        if trace is not None:
+            if self._tr is None or len(self._tr) != len(log.u):
+                self._tr = np.zeros((len(log.u), 4))
+            tr = self._tr
+        n0 = log.n
+        status = plant._kloop(plant.x, plant.q, lawb, run, self.forces, self.ref, io,
+                              log.ints, log.u, tr, i_end)
+        if status < 0:
+            raise RuntimeError("loop kernel: no rotor discretisation for the tick's step")
+        law_unpack(law, lawb)
+        i_next = int(io[0])
+        log.n = int(io[3])
+        if trace is not None and tr is not None and log.n > n0:
+            trace.extend(map(tuple, tr[n0:log.n].tolist()))
+        if i_next > i:
+            v = io[7:13].tolist()
+            plant.q = (complex(v[0], v[1]), complex(v[2], v[3]), complex(v[4], v[5]))
+            ticker.host.u = float(io[5])
+            ticker.host.last_counts = int(io[6])
+        return status, i_next, int(io[1]), int(io[2]), float(io[4])
+
+
 def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarray,
              c_ref: np.ndarray, mod: tuple[float, float, float, bool] | None,
              law: LoopLaw | None = None) -> OpBody:
     """The position loop (``run_loop``), or open/closed modulation (``modulate``).
 
     Each tick: read the encoder, compute u, drive the path at u for one tick, log a
-    (time ns, reference counts, counts, u) record every ``every`` ticks.
+    (time ns, reference counts, counts, u) record every ``every`` ticks (into a
+    :class:`LoopLog`, ``op.data``, set up at once).
 
     Parameters
     ----------
@@ -296,8 +471,18 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
 
     With ``host.settle_s`` > 0 a ``run_loop`` ends early once the reference has reached its
     last point and the loop has rested for ``settle_s``. The loop's state and last
-    reference stay in ``op.extra`` (``ticker``, ``ref_counts``) for a hold.
+    reference stay in ``op.extra`` (``ticker``, ``ref_counts``) for a hold. Stretches of
+    ticks run in the plant kernel (``_LoopKernel``) when it can run them exactly as the
+    Python tick here does (:attr:`sim.plant.Plant.loop_kernel`), else tick by tick here.
     """
+    op.data = LoopLog(-(-ticks // every) + 1)
+    return _loop_body(host, op, ticks, every, t_ref, c_ref, mod, law)
+
+
+def _loop_body(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarray,
+               c_ref: np.ndarray, mod: tuple[float, float, float, bool] | None,
+               law: LoopLaw | None) -> OpBody:
+    """The generator of :func:`loop_run`."""
     ticker = LoopTicker(host, law)
     plant, T = host.plant, ticker.T
     closed = mod is None or mod[3]
@@ -335,7 +520,25 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
     # first tick of a stretch, the kernel is called directly (-1: it lacked a discretisation)
     krun = plant._krun if plant.batches else None
     x_env, ring, fresh = plant.x, plant.freq > 0.0, True
-    for i in range(ticks):
+    kern = _LoopKernel(ticker, every, tr, cr, mod, settle_ticks, t0, data, trace) \
+        if plant.loop_kernel and plant.kernel else None
+    i = 0
+    while i < ticks:
+        if kern is not None and kern.usable():
+            # the ticks up to the next yield in C (they end early for the tracker's hook,
+            # the settle end, or a tick that needs the Python below)
+            stop = min(ticks, (i // per_yield + 1) * per_yield)
+            status, i, seg, rested, ref_c = kern.ticks(i, stop, seg, rested, ref_c)
+            op.extra["ref_counts"] = ref_c
+            if status == _K_HOOK or status == _K_SETTLED:
+                plant._run_hook()
+                if status == _K_SETTLED:
+                    return
+            if i == stop and i % per_yield == 0:
+                yield
+            fresh = True
+            if status != _K_PYTHON:
+                continue
         t = i * T
         if not plant.encoder_ok:
             counts = host.last_counts
@@ -402,3 +605,4 @@ def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarra
         if i % per_yield == per_yield - 1:
             yield
             fresh = True
+        i += 1

@@ -450,6 +450,10 @@ class Plant(_StateBase):
         self.prm = prm
         #: step with the C kernel (sim._plant); False: the Python specification
         self.kernel = _KERNEL_BUILT and (USE_KERNEL if kernel is None else bool(kernel))
+        #: with :attr:`kernel` on, the position loop runs stretches of ticks in the kernel
+        #: (sim.operations.loop_run); False: tick by tick in Python (the loop law of
+        #: drivers.looplaw) around one kernel call per tick
+        self.loop_kernel = True
         # the kernel's buffers (sim/_plant.c has the layouts): constants + film table (bound
         # per table), envelope coefficients (G, lambda, exp(-lambda dt), dt) for the
         # frequency _kfreq (NaN: recomputed every step, the ring drifts), rotor
@@ -691,6 +695,14 @@ class Plant(_StateBase):
             if self.freq > 0.0:
                 self._kset_coef(self._coefficients(dt), dt)
             self._kfreq = self.freq
+
+    def loop_prepare(self, dt: float) -> None:
+        """Ready the kernel for loop ticks of steps ``dt`` (s): the film binding, the envelope
+        coefficients and the rotor discretisation, as :meth:`steps` would before its first
+        kernel call (sim.operations.loop_run's kernel stretches)."""
+        self._kernel_prepare(dt)
+        if not (self._kmats[:, 0] == round(dt * 1e9)).any():
+            self._kadd_mats(dt)
 
     @property
     def batches(self) -> bool:
