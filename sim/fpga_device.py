@@ -37,6 +37,7 @@ from drivers.looplaw import POWER_UP, REST_OFF
 from sim.amplifier_rack import AmplifierRack
 from sim.control_path import LoadedPath, PathForces, path_forces
 from sim.operations import (
+    LoopLog,
     LoopTicker,
     OpBody,
     Operation,
@@ -779,10 +780,9 @@ class Device:
     def _cmd_read_loop_log(self, req: P.Message, payload: bytes) -> dict:
         op = self._readable(req, "run_loop|modulate")
         lo, hi = self._slice(req, op, "read_loop_log")
-        rec = op.data[lo:hi]
-        return dict(op_id=op.op_id, offset=lo, total=len(op.data),
-                    records={"t_ns": [r[0] for r in rec], "ref_counts": [r[1] for r in rec],
-                             "counts": [r[2] for r in rec], "u": [r[3] for r in rec]})
+        log: LoopLog = op.data       # loop_run's, set up when the operation started
+        # the log's arrays, column by column (no Python object per record)
+        return dict(op_id=op.op_id, offset=lo, total=len(log), records=log.columns(lo, hi))
 
     # ================================================================== truth
 
