@@ -3,12 +3,14 @@ the plant stepped in Python and by the C kernel side by side.
 
 Run: .venv/bin/python benchmarks/emulator_bench.py   (writes its section of docs/benchmarks.md)
 
-Two built-in emulated benches are started on ptys in this process, one whose plant steps in
-Python (``sim.plant.USE_KERNEL = False``: the specification, the emulator before the kernel)
-and one with the C kernel ``sim._plant``. Each is driven through
-drivers.transport.Transport exactly as a procedure would; each case times one long operation
-(request to op_done, plus the bulk read of its log), the two emulators alternating repeat by
-repeat so that a change of the machine's load hits both.
+Built-in emulated benches are started on ptys in this process: one whose plant steps in
+Python (``sim.plant.USE_KERNEL = False``: the specification, the emulator before the kernel),
+one with the C kernel ``sim._plant``, and for the closed-loop cases a third with the C plant
+but the position loop ticked in Python (``Plant.loop_kernel = False``: the emulator before
+the loop kernel). Each is driven through drivers.transport.Transport exactly as a procedure
+would; each case times one long operation (request to op_done, plus the bulk read of its
+log), the emulators alternating repeat by repeat so that a change of the machine's load hits
+all of them.
 """
 
 from __future__ import annotations
@@ -36,8 +38,12 @@ from sim.emulator import start_emulator  # noqa: E402
 REPEATS = 5
 LOOP = dict(rate_hz=1000.0, kp=2.0, ki=0.5, kd=0.2, d_filter_hz=50.0, antiwindup=1, kaw=0.0,
             u_min=-1.0, u_max=1.0, deadzone=0.0, dz_band=0.05, kff_v=0.0, u_bias=0.0)
-#: the two emulators: plant stepped in Python (kernel off) and by the C kernel
-KERNELS = {"Python": False, "C kernel": True}
+#: the emulators: (plant kernel, loop kernel): plant stepped in Python (kernel off), the C
+#: plant with the loop ticked in Python, the C kernel with the loop's stretches in C
+KERNELS = {"Python": (False, False), "C plant, Python loop": (True, False),
+           "C kernel": (True, True)}
+#: the emulator run only for the loop cases (elsewhere it is the C kernel itself)
+LOOP_ONLY = "C plant, Python loop"
 
 
 def setup(t: Transport) -> None:
@@ -110,7 +116,7 @@ def main() -> None:
     load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as lock_dir, contextlib.ExitStack() as stack:
         links = {}
-        for label, kernel in KERNELS.items():
+        for label, (kernel, loop) in KERNELS.items():
             sim.plant.USE_KERNEL = kernel       # the emulator's plant is built now
             try:
                 h = stack.enter_context(start_emulator(loaded.emulator, loaded.config.stator,
@@ -118,48 +124,66 @@ def main() -> None:
             finally:
                 sim.plant.USE_KERNEL = True
             assert h.device.plant.kernel is kernel
+            h.call(lambda d, on=loop: setattr(d.plant, "loop_kernel", on))
             links[label] = stack.enter_context(Transport(h.url, timeout=2.0,
                                                          lock_dir=lock_dir))
             setup(links[label])
         for name, case in CASES.items():
             for _ in range(REPEATS):
                 for label, t in links.items():
+                    if label == LOOP_ONLY and name not in TARGETS:
+                        continue
                     w0 = time.perf_counter()
                     emulated = case(t)
                     ratios.setdefault((name, label), []).append(
                         emulated / (time.perf_counter() - w0))
             line = ", ".join(f"{label} {statistics.median(ratios[(name, label)]):.0f}x"
-                             for label in KERNELS)
-            print(f"{name}: {line}")
-    py, c = KERNELS
+                             for label in KERNELS if (name, label) in ratios)
+            print(f"{name}: {line}", flush=True)
+    py, mid, c = KERNELS
     lines = ["## Emulator speed", "",
-             "Command: `.venv/bin/python benchmarks/emulator_bench.py` (two built-in emulated "
+             "Command: `.venv/bin/python benchmarks/emulator_bench.py` (built-in emulated "
              "benches on ptys in one process, driven through `drivers.transport.Transport`: "
              "one whose plant steps in Python, `sim.plant.USE_KERNEL = False`, the emulator "
-             "before the kernel, and one with the C kernel `sim._plant`; the two alternate "
-             f"repeat by repeat; median and min of {REPEATS}). Emulated seconds per wall "
-             "second, from the request to `op_done` plus the bulk read of the log. Load "
-             f"average of the machine when the run started: {load:.1f} (other jobs slow "
-             "both columns alike; compare the speed-ups).", "",
-             f"| operation | {py} (median) | {c} (median) | {c} (min) | speed-up | target |",
-             "|---|---|---|---|---|---|"]
+             "before the kernel; one with the C kernel `sim._plant`; and for the closed loop "
+             "one with the C plant but the loop ticked in Python, `Plant.loop_kernel = False`, "
+             "the emulator before the loop kernel; they alternate repeat by repeat; median and "
+             f"min of {REPEATS}). Emulated seconds per wall second, from the request to "
+             "`op_done` plus the bulk read of the log. Load average of the machine when the "
+             f"run started: {load:.1f} (other jobs slow every column alike; compare the "
+             "speed-ups).", "",
+             f"| operation | {py} (median) | {mid} (median) | {c} (median) | {c} (min) "
+             f"| speed-up over {py} | over the Python loop | target |",
+             "|---|---|---|---|---|---|---|---|"]
     for name in CASES:
-        mp, mc = (statistics.median(ratios[(name, k)]) for k in KERNELS)
+        mp, mc = (statistics.median(ratios[(name, k)]) for k in (py, c))
         target = TARGETS.get(name, 300.0)
-        lines.append(f"| {name} | {mp:.0f}x | {mc:.0f}x | {min(ratios[(name, c)]):.0f}x "
-                     f"| {mc / mp:.1f} | {target:.0f}x: {'met' if mc >= target else 'not met'} |")
+        if (name, mid) in ratios:
+            mm = statistics.median(ratios[(name, mid)])
+            mid_cells = f"{mm:.0f}x | ", f" | {mc / mm:.1f}"
+        else:
+            mid_cells = "- | ", " | -"
+        lines.append(f"| {name} | {mp:.0f}x | {mid_cells[0]}{mc:.0f}x "
+                     f"| {min(ratios[(name, c)]):.0f}x | {mc / mp:.1f}{mid_cells[1]} "
+                     f"| {target:.0f}x: {'met' if mc >= target else 'not met'} |")
     lines += ["", "Target: at least 300x for captures and ramps, 200x for the 1 kHz closed "
               "loop. The kernel steps the physics (ring envelopes, film lookup, two-inertia "
               "rotor with an exact discretisation and frictions) bit for bit as the Python "
               "specification (tests/test_plant_kernel.py), many steps per call where the "
-              "drive is held (captures, idle); the loop calls it once per tick, around the "
-              "Python loop law (drivers/looplaw.py). What bounds each case now: the loop's "
-              "Python tick (law, path interpolation, log record; ~8 us on this machine, the "
-              "kernel's step ~0.5 us) and the bulk read of its 20 000 records; the 20 kHz "
-              "capture's 100 000 log records (their creation and the read through the codec, "
-              "~60 ms in process); a ramp's drive, evaluated by the device before every 1 ms "
-              "step (sim/fpga_device.py, ~50-80 us a step); and, for every case, the host's "
-              "and the emulator's threads sharing one interpreter lock in this process."]
+              "drive is held (captures, idle); the position loop runs in it too, a stretch of "
+              "ticks per call up to the next point where the device may answer a request "
+              "(the loop law of drivers/looplaw.py, the reference, the path's modal forces, "
+              "the log records into preallocated arrays, the plant steps; bit for bit the "
+              "Python tick, tests/test_loop_kernel.py), and the loop log is read back column "
+              "by column. What bounds each case now: for the closed loop, the device's set-up "
+              "of each run (the path's modal forces and the amplifiers' current check on its "
+              "fine grid, sim/control_path.py, ~10 ms) and the read of the 20 000 records "
+              "through the codec and the pty; the 20 kHz capture's 100 000 log records (their "
+              "creation and the read through the codec, ~60 ms in process); a ramp's drive, "
+              "evaluated by the device before every 1 ms step (sim/fpga_device.py, ~50-80 us "
+              "a step); and, for every case, the host's and the emulator's threads sharing "
+              "one interpreter lock in this process (the loop kernel releases it while it "
+              "ticks)."]
     write_section("emulator", "\n".join(lines))
 
 

@@ -363,6 +363,7 @@ class LoopLog:
 _R = {k: i for i, k in enumerate(
     ("T", "to_rad", "cpr2pi", "beta", "u0", "um", "wm", "mode", "dts", "nsub", "every", "t0",
      "settle", "t_last", "hook", "hook_next", "u_first", "inv_du", "last_j", "ring", "nref"))}
+_R_RING, _R_HOOK, _R_HOOK_NEXT = _R["ring"], _R["hook"], _R["hook_next"]
 #: the kernel's carried state (``io``): tick, segment, rested, records, ref, u, counts, q
 _IO_LEN = 13
 #: ``_kloop``'s returns
@@ -397,6 +398,17 @@ class _LoopKernel:
         self.io = np.zeros(_IO_LEN)
         self.closed = mod is None or mod[3]
         self._tr: np.ndarray | None = None     # truth samples, rows as the log's
+        # the law's state lives in this buffer while stretch follows stretch (packing and
+        # unpacking it costs as much as ~50 ticks in C); sync() hands it back to the law
+        self._lawb = law_pack(ticker.law)
+        self._in_c = False
+
+    def sync(self) -> None:
+        """Write the law's state from the kernel's buffer back into the LoopLaw (before a
+        Python tick, and when the run ends: a held loop goes on from it)."""
+        if self._in_c:
+            law_unpack(self.ticker.law, self._lawb)
+            self._in_c = False
 
     def usable(self) -> bool:
         """The kernel can run the next ticks exactly as the Python tick would: the plant's
@@ -415,13 +427,16 @@ class _LoopKernel:
         """Ticks ``i .. i_end - 1`` (fewer when the plant's hook is due, the run settles or a
         tick needs Python); returns ``(status, next tick, seg, rested, ref_c)``."""
         plant, ticker, log, run, io = self.plant, self.ticker, self.log, self.run, self.io
-        law = ticker.law
-        lawb = law_pack(law)
-        ring = plant.freq > 0.0
+        if not self._in_c:
+            self._lawb = law_pack(ticker.law)
+            self._in_c = True
+        lawb = self._lawb
         plant.loop_prepare(ticker.dts)
-        run[_R["ring"]] = ring
-        run[_R["hook"]] = plant.hook is not None
-        run[_R["hook_next"]] = plant.hook_next if plant.hook is not None else 0.0
+        run[_R_RING] = plant.freq > 0.0
+        if plant.hook is not None:
+            run[_R_HOOK], run[_R_HOOK_NEXT] = 1.0, plant.hook_next
+        else:
+            run[_R_HOOK] = 0.0
         log.reserve((i_end - i) // self.every + 2)
         io[:7] = (i, seg, rested, log.n, ref_c, ticker.host.u, ticker.host.last_counts)
         trace = self.trace
@@ -431,21 +446,22 @@ class _LoopKernel:
                 self._tr = np.zeros((len(log.u), 4))
             tr = self._tr
         n0 = log.n
-        status = plant._kloop(plant.x, plant.q, lawb, run, self.forces, self.ref, io,
-                              log.ints, log.u, tr, i_end)
-        if status < 0:
-            raise RuntimeError("loop kernel: no rotor discretisation for the tick's step")
-        law_unpack(law, lawb)
-        i_next = int(io[0])
-        log.n = int(io[3])
+        args = (plant.x, plant.q, lawb, run, self.forces, self.ref, io, log.ints, log.u, tr,
+                i_end)
+        status = plant._kloop(*args)
+        if status < 0:               # it lacks the rotor discretisation for the step
+            plant._kadd_mats(ticker.dts)
+            status = plant._kloop(*args)
+        v = io.tolist()
+        i_next = int(v[0])
+        log.n = int(v[3])
         if trace is not None and tr is not None and log.n > n0:
             trace.extend(map(tuple, tr[n0:log.n].tolist()))
         if i_next > i:
-            v = io[7:13].tolist()
-            plant.q = (complex(v[0], v[1]), complex(v[2], v[3]), complex(v[4], v[5]))
-            ticker.host.u = float(io[5])
-            ticker.host.last_counts = int(io[6])
-        return status, i_next, int(io[1]), int(io[2]), float(io[4])
+            plant.q = (complex(v[7], v[8]), complex(v[9], v[10]), complex(v[11], v[12]))
+            ticker.host.u = v[5]
+            ticker.host.last_counts = int(v[6])
+        return status, i_next, int(v[1]), int(v[2]), v[4]
 
 
 def loop_run(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndarray,
@@ -523,86 +539,92 @@ def _loop_body(host: Host, op: Operation, ticks: int, every: int, t_ref: np.ndar
     kern = _LoopKernel(ticker, every, tr, cr, mod, settle_ticks, t0, data, trace) \
         if plant.loop_kernel and plant.kernel else None
     i = 0
-    while i < ticks:
-        if kern is not None and kern.usable():
-            # the ticks up to the next yield in C (they end early for the tracker's hook,
-            # the settle end, or a tick that needs the Python below)
-            stop = min(ticks, (i // per_yield + 1) * per_yield)
-            status, i, seg, rested, ref_c = kern.ticks(i, stop, seg, rested, ref_c)
-            op.extra["ref_counts"] = ref_c
-            if status == _K_HOOK or status == _K_SETTLED:
-                plant._run_hook()
-                if status == _K_SETTLED:
+    try:
+        while i < ticks:
+            if kern is not None and kern.usable():
+                # the ticks up to the next yield in C (they end early for the tracker's hook,
+                # the settle end, or a tick that needs the Python below)
+                stop = min(ticks, (i // per_yield + 1) * per_yield)
+                status, i, seg, rested, ref_c = kern.ticks(i, stop, seg, rested, ref_c)
+                op.extra["ref_counts"] = ref_c
+                if status == _K_HOOK or status == _K_SETTLED:
+                    plant._run_hook()
+                    if status == _K_SETTLED:
+                        return
+                if i == stop and i % per_yield == 0:
+                    yield
+                fresh = True
+                if status != _K_PYTHON:
+                    continue
+            if kern is not None:
+                kern.sync()              # a Python tick next: the law from the kernel's state
+            t = i * T
+            if not plant.encoder_ok:
+                counts = host.last_counts
+                if closed:
+                    host.encoder_lost(op)
                     return
-            if i == stop and i % per_yield == 0:
-                yield
-            fresh = True
-            if status != _K_PYTHON:
-                continue
-        t = i * T
-        if not plant.encoder_ok:
-            counts = host.last_counts
-            if closed:
-                host.encoder_lost(op)
-                return
-        else:
-            counts = math.floor((b1 * plant.th1 + b * plant.th2) * cpr2pi)
-            host.last_counts = counts
-        if open_loop:
-            u = u0 + um * math.sin(wm * t)
-            u = -1.0 if u < -1.0 else (1.0 if u > 1.0 else u)
-            ref_c = 0.0
-        else:
-            # piecewise-linear reference: segment containing t (steps: equal times)
-            while seg + 1 < nref and tr[seg + 1] <= t:
-                seg += 1
-            if seg + 1 < nref:
-                ta, tb = tr[seg], tr[seg + 1]
-                slope = (cr[seg + 1] - cr[seg]) / (tb - ta)
-                ref_c = cr[seg] + slope * (t - ta)
             else:
-                slope = 0.0
-                ref_c = cr[seg]
-            theta = counts * to_rad
-            u = tick(ref_c * to_rad - theta, theta, slope * to_rad,
-                     u0 + um * math.sin(wm * t) if mod is not None else 0.0)
-        # drive the path at u for the tick (LoopTicker.drive)
-        host.u = u
-        x = (u - u_first) * inv_du
-        j = int(x)
-        if j < 0:
-            j, w = 0, 0.0
-        elif j > last_j:
-            j, w = last_j, 1.0
-        else:
-            w = x - j
-        plant.q = q = (q1[j] + w * (q1[j + 1] - q1[j]), q2[j] + w * (q2[j + 1] - q2[j]),
-                       q0[j] + w * (q0[j + 1] - q0[j]))
-        if risky:
-            host.apply_drive()      # evaluates currents; may end the drive AMP_FAULT
-            if not op.running:
-                return
-        if i % every == 0:
-            # ns(t0 + t) and int(round(ref_c)): t0 + t >= 0, and round() of a float is an int
-            data.append((round((t0 + t) * 1e9), round(ref_c), counts, u))
-            if trace is not None:
-                trace.append((plant.t, plant.encoder_angle, plant.th1, u))
-        op.extra["ref_counts"] = ref_c
-        if settle_ticks and t >= t_last:
-            rested = rested + 1 if law.resting else 0
-            if rested >= settle_ticks:
-                if i % every:
-                    data.append((round((t0 + t) * 1e9), round(ref_c), counts, u))
-                    if trace is not None:
-                        trace.append((plant.t, plant.encoder_angle, plant.th1, u))
+                counts = math.floor((b1 * plant.th1 + b * plant.th2) * cpr2pi)
+                host.last_counts = counts
+            if open_loop:
+                u = u0 + um * math.sin(wm * t)
+                u = -1.0 if u < -1.0 else (1.0 if u > 1.0 else u)
+                ref_c = 0.0
+            else:
+                # piecewise-linear reference: segment containing t (steps: equal times)
+                while seg + 1 < nref and tr[seg + 1] <= t:
+                    seg += 1
+                if seg + 1 < nref:
+                    ta, tb = tr[seg], tr[seg + 1]
+                    slope = (cr[seg + 1] - cr[seg]) / (tb - ta)
+                    ref_c = cr[seg] + slope * (t - ta)
+                else:
+                    slope = 0.0
+                    ref_c = cr[seg]
+                theta = counts * to_rad
+                u = tick(ref_c * to_rad - theta, theta, slope * to_rad,
+                         u0 + um * math.sin(wm * t) if mod is not None else 0.0)
+            # drive the path at u for the tick (LoopTicker.drive)
+            host.u = u
+            x = (u - u_first) * inv_du
+            j = int(x)
+            if j < 0:
+                j, w = 0, 0.0
+            elif j > last_j:
+                j, w = last_j, 1.0
+            else:
+                w = x - j
+            plant.q = q = (q1[j] + w * (q1[j + 1] - q1[j]), q2[j] + w * (q2[j + 1] - q2[j]),
+                           q0[j] + w * (q0[j + 1] - q0[j]))
+            if risky:
+                host.apply_drive()      # evaluates currents; may end the drive AMP_FAULT
+                if not op.running:
+                    return
+            if i % every == 0:
+                # ns(t0 + t) and int(round(ref_c)): t0 + t >= 0, and round() of a float is an int
+                data.append((round((t0 + t) * 1e9), round(ref_c), counts, u))
+                if trace is not None:
+                    trace.append((plant.t, plant.encoder_angle, plant.th1, u))
+            op.extra["ref_counts"] = ref_c
+            if settle_ticks and t >= t_last:
+                rested = rested + 1 if law.resting else 0
+                if rested >= settle_ticks:
+                    if i % every:
+                        data.append((round((t0 + t) * 1e9), round(ref_c), counts, u))
+                        if trace is not None:
+                            trace.append((plant.t, plant.encoder_angle, plant.th1, u))
+                    steps(dts, nsub)
+                    return
+            if fresh or krun is None or risky:
+                steps(dts, nsub)          # checks the kernel's bindings (or steps in Python)
+                x_env, fresh = plant.x, False
+            elif krun(x_env, q, dts, nsub, ring) < 0:
                 steps(dts, nsub)
-                return
-        if fresh or krun is None or risky:
-            steps(dts, nsub)          # checks the kernel's bindings (or steps in Python)
-            x_env, fresh = plant.x, False
-        elif krun(x_env, q, dts, nsub, ring) < 0:
-            steps(dts, nsub)
-        if i % per_yield == per_yield - 1:
-            yield
-            fresh = True
-        i += 1
+            if i % per_yield == per_yield - 1:
+                yield
+                fresh = True
+            i += 1
+    finally:
+        if kern is not None:
+            kern.sync()          # the law gets its state back: a hold goes on from it

@@ -697,12 +697,12 @@ class Plant(_StateBase):
             self._kfreq = self.freq
 
     def loop_prepare(self, dt: float) -> None:
-        """Ready the kernel for loop ticks of steps ``dt`` (s): the film binding, the envelope
-        coefficients and the rotor discretisation, as :meth:`steps` would before its first
-        kernel call (sim.operations.loop_run's kernel stretches)."""
-        self._kernel_prepare(dt)
-        if not (self._kmats[:, 0] == round(dt * 1e9)).any():
-            self._kadd_mats(dt)
+        """Ready the kernel for loop ticks of steps ``dt`` (s): the film binding and the
+        envelope coefficients, as :meth:`steps` checks them before a kernel call
+        (sim.operations.loop_run's kernel stretches; a rotor discretisation the kernel lacks
+        it reports, and :meth:`_kadd_mats` supplies it)."""
+        if self._kfilm is not self._film or self._kfreq != self.freq:
+            self._kernel_prepare(dt)
 
     @property
     def batches(self) -> bool:
