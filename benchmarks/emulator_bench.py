@@ -177,7 +177,7 @@ def main() -> None:
               "Python tick, tests/test_loop_kernel.py), and the loop log is read back column "
               "by column. What bounds each case now: for the closed loop, the device's set-up "
               "of each run (the path's modal forces and the amplifiers' current check on its "
-              "fine grid, sim/control_path.py, ~10 ms) and the read of the 20 000 records "
+              "fine grid, sim/control_path.py, 2-10 ms) and the read of the 20 000 records "
               "through the codec and the pty; the 20 kHz capture's 100 000 log records (their "
               "creation and the read through the codec, ~60 ms in process); a ramp's drive, "
               "evaluated by the device before every 1 ms step (sim/fpga_device.py, ~50-80 us "

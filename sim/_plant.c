@@ -18,6 +18,12 @@
  * (_kbind): the constants and the film table (cfg), the envelope coefficients (coef) and
  * the rotor discretisations (mats); layouts below, built by sim/plant.py.
  *
+ * The position loop (_kloop) runs stretches of sim.operations.loop_run's ticks here too: the
+ * loop law of drivers/looplaw.py, the reference, the path's modal forces, the log records and
+ * the plant steps, with the same arithmetic in the same order (tests/test_loop_kernel.py),
+ * the interpreter lock released while it ticks; the Python tick stays the specification and
+ * the fallback.
+ *
  * Buffer protocol only (no NumPy headers).
  */
 #define PY_SSIZE_T_CLEAN

@@ -59,7 +59,9 @@ arithmetic in the same order, bit for bit (tests/test_plant_kernel.py), for N st
 with the inputs held: :meth:`Plant.step`, :meth:`Plant.steps`, :meth:`Plant.advance`,
 :meth:`Plant.capture_iter` and :meth:`Plant.encoder_grid` use it when it is built and
 :attr:`Plant.kernel` is on (:func:`kernel_available`; ``LABCTL_PLANT_KERNEL=0`` in the
-environment turns it off for a process), else the Python steps.
+environment turns it off for a process), else the Python steps. With the kernel on, the
+position loop (sim.operations.loop_run) also runs its ticks in the kernel, many per call
+(:attr:`Plant.loop_kernel`; the Python loop law of drivers/looplaw.py is the specification).
 """
 
 from __future__ import annotations
