@@ -89,9 +89,32 @@ def ramp(t: Transport) -> float:
     return 1.0
 
 
+#: the frequency tracker as the procedures run it (drivers.fpga.TrackingSettings' 128-period
+#: detector window, a window every 4.6 ms), arbitrary detector weights and no loss of lock
+TRACK = dict(enable=1, ref_hz=28035.0, range_hz=50.0, slew_hz_per_s=5.0, kp=4.0, ki=4.0,
+             n_periods=128, min_ratio=0.0, hbw1_hz=20.0, hbw2_hz=20.5, detune1=0.5,
+             detune2=-0.5,
+             coefs=[(1.0, 2.0, 3e-6, -1e-6), (0.0, 0.5, 1e-6, 0.0), (-1.0, 0.0, 0.0, 2e-6),
+                    (0.1, 0.0, 1e-7, 0.0), (0.2, -1.0, -1e-6, 0.0), (0.0, 0.0, 0.0, 0.0)])
+
+
+def tracked_loop(t: Transport) -> float:
+    """A 2 s run_loop with the frequency tracker on (its windows end the loop kernel's
+    stretches and run in Python); the tracker off and the frequency back afterwards."""
+    t.request("configure_tracking", **TRACK)
+    case = operation("run_loop", dict(duration_s=2.0, log_every=1, relative=1,
+                                      reference=[(0.0, 0), (0.5, 0), (0.5, 500)]),
+                     "read_loop_log")
+    emulated = case(t)
+    t.request("configure_tracking", **dict(TRACK, enable=0))
+    t.request("set_frequency", freq_hz=28035.0)
+    return emulated
+
+
 #: issue 16's targets (emulated s per wall s): 200x for the closed loop, 300x for the rest
 TARGETS = {"run_loop 1 kHz, 20 s (PID, log every tick)": 200.0,
-           "modulate closed loop 1 kHz, 20 s": 200.0}
+           "modulate closed loop 1 kHz, 20 s": 200.0,
+           "run_loop 1 kHz, 2 s, frequency tracker on (128 periods)": 200.0}
 
 CASES: dict[str, Callable[[Transport], float]] = {
     "run_loop 1 kHz, 20 s (PID, log every tick)": operation(
@@ -100,6 +123,7 @@ CASES: dict[str, Callable[[Transport], float]] = {
     "modulate closed loop 1 kHz, 20 s": operation(
         "modulate", dict(u0=0.0, amp_u=0.2, freq_hz=3.7, closed_loop=1, duration_s=20.0,
                          log_every=1), "read_loop_log"),
+    "run_loop 1 kHz, 2 s, frequency tracker on (128 periods)": tracked_loop,
     "capture_encoder 1 kHz, 20 s": operation(
         "capture_encoder", dict(rate_hz=1000.0, duration_s=20.0), "read_encoder_log"),
     "capture_encoder 20 kHz, 5 s": operation(
@@ -178,7 +202,11 @@ def main() -> None:
               "by column. What bounds each case now: for the closed loop, the device's set-up "
               "of each run (the path's modal forces and the amplifiers' current check on its "
               "fine grid, sim/control_path.py, 2-10 ms) and the read of the 20 000 records "
-              "through the codec and the pty; the 20 kHz capture's 100 000 log records (their "
+              "through the codec and the pty; with the frequency tracker on, its detector "
+              "windows, every 4.6 ms of bench time, each ~1 ms of Python (sim/tracker.py's "
+              "update, the device's window in sim/fpga_device.py, and the new frequency's "
+              "film-table blend and kernel binding in sim/plant.py), which the loop kernel "
+              "cannot batch over; the 20 kHz capture's 100 000 log records (their "
               "creation and the read through the codec, ~60 ms in process); a ramp's drive, "
               "evaluated by the device before every 1 ms step (sim/fpga_device.py, ~50-80 us "
               "a step); and, for every case, the host's and the emulator's threads sharing "
