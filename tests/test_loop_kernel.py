@@ -399,3 +399,27 @@ def test_closed_loop_step_metrics_agree_with_and_without_the_kernel(tmp_path) ->
             assert agree(getattr(m, name), getattr(ref, name), 0.01), (k, name)
         for col in ("t_s", "ref_counts", "counts", "u"):
             assert np.array_equal(getattr(logs[k], col), getattr(logs[(True, True)], col)), k
+
+
+def test_a_tick_the_kernel_cannot_do_is_the_python_ticks() -> None:
+    """A reference whose first segment has zero length and lies ahead (the protocol refuses
+    such a reference, t_s[0] must be 0; here planted past it): Python divides by zero there,
+    so the kernel hands the tick over and the operation ends INTERNAL alike."""
+    from drivers import protocol as P
+    from sim.operations import Operation, loop_run
+
+    out = []
+    for lk in (True, False):
+        d, req = device(lk)
+        op = Operation(99, P.COMMANDS["run_loop"], 1, d.plant.t, 0.3, 300)
+        d.op = op
+        op.gen = loop_run(d, op, 300, 1, np.array([0.1, 0.1, 0.2]),
+                          np.array([0.0, 50.0, 80.0]), None)
+        while op.running:
+            end = op.run_slice(lambda d=d: d.plant.t, math.inf, math.inf)
+            if end is not None:
+                op.end(end)
+        out.append((op.status, op.extra.get("error"), list(op.data), d.plant.t))
+    assert out[0] == out[1]
+    assert out[0][0] == P.Status.INTERNAL and "ZeroDivisionError" in out[0][1]
+    assert out[0][2] == []
