@@ -181,7 +181,14 @@ def test_a_step_beyond_the_limits_saturates_without_windup(tuned) -> None:
 
 def test_losing_the_encoder_during_a_step_stops_the_outputs(tuned) -> None:
     def lose(handle) -> None:
-        time.sleep(0.3)
+        # once the step's loop runs (in bench time: the emulator runs the 200 s hold in well
+        # under a second of wall time, so a fixed wall-clock delay may come after it)
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            op = handle.truth()["op"]
+            if op is not None and op["cmd"] == "run_loop" and op["state"] == "running":
+                break
+            time.sleep(0.002)
         handle.faults.encoder_loss(True)
 
     with pytest.raises(HardwareError, match="encoder"):
