@@ -59,7 +59,9 @@ arithmetic in the same order, bit for bit (tests/test_plant_kernel.py), for N st
 with the inputs held: :meth:`Plant.step`, :meth:`Plant.steps`, :meth:`Plant.advance`,
 :meth:`Plant.capture_iter` and :meth:`Plant.encoder_grid` use it when it is built and
 :attr:`Plant.kernel` is on (:func:`kernel_available`; ``LABCTL_PLANT_KERNEL=0`` in the
-environment turns it off for a process), else the Python steps.
+environment turns it off for a process), else the Python steps. With the kernel on, the
+position loop (sim.operations.loop_run) also runs its ticks in the kernel, many per call
+(:attr:`Plant.loop_kernel`; the Python loop law of drivers/looplaw.py is the specification).
 """
 
 from __future__ import annotations
@@ -450,6 +452,10 @@ class Plant(_StateBase):
         self.prm = prm
         #: step with the C kernel (sim._plant); False: the Python specification
         self.kernel = _KERNEL_BUILT and (USE_KERNEL if kernel is None else bool(kernel))
+        #: with :attr:`kernel` on, the position loop runs stretches of ticks in the kernel
+        #: (sim.operations.loop_run); False: tick by tick in Python (the loop law of
+        #: drivers.looplaw) around one kernel call per tick
+        self.loop_kernel = True
         # the kernel's buffers (sim/_plant.c has the layouts): constants + film table (bound
         # per table), envelope coefficients (G, lambda, exp(-lambda dt), dt) for the
         # frequency _kfreq (NaN: recomputed every step, the ring drifts), rotor
@@ -691,6 +697,14 @@ class Plant(_StateBase):
             if self.freq > 0.0:
                 self._kset_coef(self._coefficients(dt), dt)
             self._kfreq = self.freq
+
+    def loop_prepare(self, dt: float) -> None:
+        """Ready the kernel for loop ticks of steps ``dt`` (s): the film binding and the
+        envelope coefficients, as :meth:`steps` checks them before a kernel call
+        (sim.operations.loop_run's kernel stretches; a rotor discretisation the kernel lacks
+        it reports, and :meth:`_kadd_mats` supplies it)."""
+        if self._kfilm is not self._film or self._kfreq != self.freq:
+            self._kernel_prepare(dt)
 
     @property
     def batches(self) -> bool:
