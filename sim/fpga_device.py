@@ -24,6 +24,7 @@ control path :mod:`sim.control_path`.
 
 from __future__ import annotations
 
+import cmath
 import math
 import time
 from collections.abc import Callable
@@ -36,7 +37,10 @@ from drivers import protocol as P
 from drivers.looplaw import POWER_UP, REST_OFF
 from sim.amplifier_rack import AmplifierRack
 from sim.control_path import LoadedPath, PathForces, path_forces
+from sim import operations
 from sim.operations import (
+    HOOK_MARGIN,
+    EncoderLog,
     LoopTicker,
     OpBody,
     Operation,
@@ -45,7 +49,7 @@ from sim.operations import (
     ns,
     sensor_capture,
 )
-from sim.plant import IDLE_DT, MAX_DT, Plant, PlantParams, plant_params
+from sim.plant import BATCH_S, IDLE_DT, MAX_DT, Plant, PlantParams, plant_params
 from sim.tracker import Tracker
 
 ST = P.Status
@@ -56,6 +60,15 @@ FIRMWARE = "sim-1.0"
 CAPABILITIES = P.CAP_DRIVE | P.CAP_SENSORS | P.CAP_ENCODER | P.CAP_LOOP | P.CAP_AMPLIFIER
 #: longest long operation, device time, s
 MAX_OP_S = 3600.0
+#: idle time is stepped in stretches this long (s) until the plant is settled, then jumped
+SETTLE_S = 0.05
+#: settled: the envelopes and the film the same to this, relative, a stretch apart (they
+#: converge to their held-drive values to the last bits)
+SETTLE_TOL = 1e-12
+#: settled: the rotor's speeds and twist the same to this, relative, a stretch apart (a
+#: turning rotor's steady speed wanders at ~1e-10 from the rounding of its growing angles;
+#: at 1e-8 per stretch the speed left to settle moves the angle by well under a count)
+SETTLE_TOL_ROTOR = 1e-8
 
 
 class Refused(Exception):
@@ -100,6 +113,8 @@ class Device:
         self.realtime = realtime
         self.idle = idle
         self.clock = clock
+        #: the bulk paths (sim.operations.FAST when the device is built)
+        self.fast = operations.FAST
         n = self.prm.n
         self.n = n
         # drive
@@ -124,6 +139,8 @@ class Device:
         self.tracker: Tracker | None = None
         self.track_last: dict[str, Any] | None = None
         self._track_rng = np.random.default_rng([self.prm.seed, 3])
+        self._track_inputs: np.ndarray | None = None
+        self._track_cont = (0j, 0j, 0j, 0j)
         self.rest: dict[str, Any] = dict(REST_OFF)
         self.end_mode = P.EndMode.KEEP
         self.settle_s = 0.0
@@ -181,6 +198,12 @@ class Device:
         if self.holding is not None:
             duration = self._advance_hold(duration)
         while self.ramp is not None and duration > 1e-12:
+            if self.fast:
+                left = self._idle_ramp_steps(duration)
+                if left < duration:
+                    duration = left
+                    self._end_ramp_if_done()
+                    continue
             dt = min(MAX_DT, duration)
             self.apply_drive()
             plant.step(dt)
@@ -188,7 +211,113 @@ class Device:
             self._end_ramp_if_done()
         if duration > 1e-12:
             self.apply_drive()
-            plant.advance(duration, IDLE_DT if duration > 1.0 else MAX_DT)
+            max_dt = IDLE_DT if duration > 1.0 else MAX_DT
+            if self.fast:
+                self._advance_settled(duration, max_dt)
+            else:
+                plant.advance(duration, max_dt)
+
+    def _idle_ramp_steps(self, duration: float) -> float:
+        """The steps of :meth:`_advance_idle`'s ramp loop (``min(MAX_DT, left)`` each) while
+        the ramp runs, up to :data:`sim.plant.BATCH_S` of them and not up to the tracker's
+        next window, their drive from :meth:`ramp_drive` in one pass; returns the idle time
+        left (``duration`` itself when no step could go this way)."""
+        plant = self.plant
+        assert self.ramp is not None
+        end = self.ramp[0] + self.ramp[1] - 1e-12
+        stop = plant.hook_next - HOOK_MARGIN if plant.hook is not None else math.inf
+        t, left = plant.t, duration
+        ts: list[float] = []
+        dts: list[float] = []
+        lefts: list[float] = []
+        while left > 1e-12 and t < end and len(ts) < int(BATCH_S / MAX_DT):
+            dt = min(MAX_DT, left)
+            if t + dt >= stop:
+                break
+            ts.append(t)
+            dts.append(dt)
+            t += dt
+            left -= dt
+            lefts.append(left)
+        if not ts:
+            return duration
+        qs, inputs, ok = self.ramp_drive(ts)
+        if ok == 0:
+            return duration
+        hook, plant.hook = plant.hook, None        # no step reaches the window
+        try:
+            run = operations._step_runner(plant)
+            for k in range(ok):
+                run(qs[k], dts[k])
+        finally:
+            plant.hook = hook
+        plant.q, plant.inputs = qs[ok - 1], inputs[ok - 1]
+        return lefts[ok - 1]
+
+    def _advance_settled(self, duration: float, max_dt: float) -> None:
+        """:meth:`Plant.advance` over ``duration`` s with the drive held, at a cost that does
+        not grow with it: stepped in stretches of :data:`SETTLE_S` until one leaves the
+        plant settled (:meth:`_settled`), the rest then jumped in one go, whole steps of
+        ``max_dt``: the envelopes by their exact solution for a held drive, the rotor at
+        rest or turning at its constant speed; the last partial stretch is stepped. The
+        tracker's windows (a hook) and a drifting ring (it never settles) step the whole
+        interval."""
+        plant = self.plant
+        if plant.hook is not None or self.prm.drift:
+            plant.advance(duration, max_dt)
+            return
+        while duration > 2 * SETTLE_S:
+            before = self._settle_state()
+            plant.advance(SETTLE_S, max_dt)
+            duration -= SETTLE_S
+            if self._settled(before, self._settle_state()):
+                n = math.floor((duration - SETTLE_S) / max_dt)
+                if n > 0:
+                    jump = n * max_dt
+                    if plant.freq > 0.0:
+                        # X(t + T) = X_ss + (X - X_ss) e^{-lambda T}, X_ss = G Q (sim.plant)
+                        x = plant.x
+                        for j, (g, _e, lam) in enumerate(plant._coefficients(max_dt)):
+                            ss = g * plant.q[j]
+                            x[j] = ss + (x[j] - ss) * cmath.exp(-lam * jump)
+                    # both inertias turn at the one steady speed (their own speeds differ
+                    # by the torsional pair's rounding noise: over a long jump that would
+                    # twist the hub), the momentum-weighted mean of theirs
+                    prm = self.prm
+                    turn = (prm.j1 * plant.w1 + prm.j2 * plant.w2) / (prm.j1 + prm.j2) * jump
+                    plant.t += jump
+                    plant.th1 += turn
+                    plant.th2 += turn
+                    duration -= jump
+                break
+        plant.advance(duration, max_dt)
+
+    def _settle_state(self) -> tuple:
+        p = self.plant
+        x1, x2 = p.x[0], p.x[1]
+        power = 0.5 * (abs(x1) ** 2 + abs(x2) ** 2)
+        return (tuple(p.x), power, p.w1, p.w2, p.th1 - p.th2, p.gap, p.torque,
+                p.contact_torque, p.stuck1, p.stuck2, abs(p.th1) + abs(p.th2))
+
+    @staticmethod
+    def _settled(a: tuple, b: tuple) -> bool:
+        """Two :meth:`_settle_state` snapshots a stretch apart show a settled plant: the
+        film the same to :data:`SETTLE_TOL` relative, the speeds and the hub's twist to
+        :data:`SETTLE_TOL_ROTOR`, the frictions' sticking unchanged, and the envelopes the
+        same to :data:`SETTLE_TOL` too, or so small that the film is at its floor (no wave:
+        its torque is exactly zero) at both."""
+        def same(u: complex | float, v: complex | float, tol: float = SETTLE_TOL) -> bool:
+            return abs(u - v) <= tol * max(abs(u), abs(v))
+
+        ring = (all(same(u, v) for u, v in zip(a[0], b[0], strict=True))
+                or (a[1] <= 1e-20 and b[1] <= 1e-20))
+        # the twist is a difference of two angles: it carries their rounding (~1e-16 of
+        # each per step, a random walk), which grows as they do
+        twist = abs(a[4] - b[4]) <= SETTLE_TOL_ROTOR * max(abs(a[4]), abs(b[4])) + 1e-14 * b[10]
+        return (ring and twist and same(a[2], b[2], SETTLE_TOL_ROTOR)
+                and same(a[3], b[3], SETTLE_TOL_ROTOR)
+                and all(same(u, v) for u, v in zip(a[5:8], b[5:8], strict=True))
+                and a[8:10] == b[8:10])
 
     def _advance_hold(self, duration: float) -> float:
         """Tick the held loop over ``duration`` s of idle time; returns the time left over
@@ -289,6 +418,40 @@ class Device:
         if self.ramp is not None:
             self.apply_drive()
             self._end_ramp_if_done()
+
+    def ramp_drive(self, ts: list[float]) -> tuple[list[tuple[complex, complex, complex]],
+                                                   np.ndarray, int]:
+        """The running ramp's drive at step start times ``ts`` (s), in one pass: what
+        :meth:`ramp_step` would hand the plant before each of those steps.
+
+        Returns the modal forces (modes 1, 2, uniform) and actuator inputs (K x n) of each
+        step and ``ok``: the steps ``ts[:ok]`` may take them; the first step that starts
+        where the ramp ends (the device then switches to the target) or whose drive would
+        trip a channel's current, and every later one, must go through :meth:`ramp_step`.
+        """
+        assert self.ramp is not None
+        t0, dur, a0, p0, a1, p1 = self.ramp
+        tt = np.asarray(ts, float)
+        ok = int(np.searchsorted(tt >= t0 + dur - 1e-12, True))  # ts ascend
+        tt = tt[:ok]
+        w = np.minimum(1.0, np.maximum(0.0, (tt - t0) / dur))[:, None]
+        dp = (p1 - p0 + np.pi) % (2 * np.pi) - np.pi
+        amp = a0 + w * (a1 - a0)
+        ph = p0 + w * dp
+        rack = self.rack
+        # AmplifierRack.over_limit for every step: the channels that pass a current
+        on = self.outputs and rack.enabled
+        live = np.array([on and not rack._latched(r) for r in range(self.n)])
+        carry = np.array([not rack.dead[r] for r in range(self.n)])
+        cur = np.where(carry, np.where(live, amp * rack.gain_v, 0.0) * rack.a_per_v, 0.0)
+        hit = np.flatnonzero((cur > rack.overcurrent_a).any(axis=1))
+        if hit.size:
+            ok = int(hit[0])
+        inputs = self.channel_mask() * amp[:ok] * np.exp(-1j * ph[:ok])
+        # the per-step product of Plant.set_inputs, in the same order (not a matrix product,
+        # whose blocked sums round differently)
+        q = np.einsum("kr,jr->kj", inputs, self.plant._force3)
+        return [(a, b, c) for a, b, c in q.tolist()], inputs, ok
 
     # ================================================================== requests
 
@@ -719,14 +882,18 @@ class Device:
         tr, plant = self.tracker, self.plant
         if tr is None:
             return
-        C, S, x0, cont = plant.surface()
-        x = plant.sensor_phasors(C, S, x0, cont) * plant._sensor_gains
         sigma = self.prm.noise_m / math.sqrt(2.0 * tr.n_periods)
-        x = x + sigma * (self._track_rng.standard_normal(self.n)
-                         + 1j * self._track_rng.standard_normal(self.n))
         amp, ph = self._commanded()
-        f = tr.update(plant.t, x, np.asarray(amp, float), np.asarray(ph, float),
-                      self.outputs)
+        if self.fast:
+            f = tr.update(plant.t, self._track_phasors(sigma), np.asarray(amp, float).tolist(),
+                          np.asarray(ph, float).tolist(), self.outputs)
+        else:
+            C, S, x0, cont = plant.surface()
+            x = plant.sensor_phasors(C, S, x0, cont) * plant._sensor_gains
+            x = x + sigma * (self._track_rng.standard_normal(self.n)
+                             + 1j * self._track_rng.standard_normal(self.n))
+            f = tr.update_reference(plant.t, x, np.asarray(amp, float), np.asarray(ph, float),
+                                    self.outputs)
         if tr.state == P.TrackState.LOST:
             self.track_last = tr.status()
             self.tracker = None
@@ -740,6 +907,30 @@ class Device:
             self.freq = f
             plant.set_frequency(f)
         plant.hook_period = tr.period_s()
+
+    def _track_phasors(self, sigma: float) -> list[complex]:
+        """The sensor phasors of a detector window, with noise of rms ``sigma`` (m): what
+        Plant.surface and Plant.sensor_phasors give, times the sensor gains, on Python
+        scalars (the contamination modes' forces kept while the inputs are the same
+        object: Plant.set_inputs makes a new one whenever they change)."""
+        plant = self.plant
+        if plant.inputs is not self._track_inputs:
+            q = plant.modal_forces(plant.inputs).tolist()
+            cm, g = self.prm.contamination, self.prm.modal_gain
+            self._track_cont = (g * (cm[0] * q[3]), g * (cm[0] * q[4]), g * (cm[1] * q[5]),
+                                g * (cm[1] * q[6]))
+            self._track_inputs = plant.inputs
+        c0, c1, c2, c3 = self._track_cont
+        x1, x2, x0 = plant.x
+        c, s = plant._cos_kpsi, plant._sin_kpsi
+        C = x1 * c - x2 * s
+        S = x1 * s + x2 * c
+        z = self._track_rng.standard_normal(2 * self.n).tolist()
+        n = self.n
+        return [(C * ck + S * sk + x0 + c0 * cm + c1 * sm + c2 * cp + c3 * sp) * gain
+                + sigma * (z[r] + 1j * z[n + r])
+                for r, ((ck, sk, cm, sm, cp, sp), gain)
+                in enumerate(zip(plant._sensor_trig, self.prm.sensor_gains, strict=True))]
 
     # ---------------------------------------------------------------- reads
 
@@ -772,6 +963,10 @@ class Device:
     def _cmd_read_encoder_log(self, req: P.Message, payload: bytes) -> dict:
         op = self._readable(req, "capture_encoder")
         lo, hi = self._slice(req, op, "read_encoder_log")
+        if isinstance(op.data, EncoderLog):
+            t_ns, counts = op.data.columns(lo, hi)
+            return dict(op_id=op.op_id, offset=lo, total=len(op.data),
+                        records={"t_ns": t_ns, "counts": counts})
         rec = op.data[lo:hi]
         return dict(op_id=op.op_id, offset=lo, total=len(op.data),
                     records={"t_ns": [r[0] for r in rec], "counts": [r[1] for r in rec]})

@@ -10,8 +10,9 @@ device only through :class:`Host`.
 from __future__ import annotations
 
 import math
+import os
 import time
-from collections.abc import Callable, Generator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -24,6 +25,75 @@ from sim.plant import BATCH_S, MAX_DT, Plant, PlantParams
 
 ST = P.Status
 OpBody = Generator[None, None, None]
+
+#: new devices take the bulk paths: encoder logs kept as NumPy columns, set_drive ramps
+#: evaluated for many steps at once, captures batched in the kernel between the frequency
+#: tracker's windows, the tracker's window on Python scalars and idle time jumped once the
+#: plant is settled (sim.fpga_device.Device.fast). False (or ``LABCTL_EMULATOR_FAST=0`` in
+#: the environment): the step-by-step paths these replace, the reference of
+#: tests/test_emulator_fast.py
+FAST = os.environ.get("LABCTL_EMULATOR_FAST", "1") != "0"
+#: the bulk paths stop this far (s) before the tracker's next window, so that no step of a
+#: batch reaches it (the step that does runs the old way, then the window)
+HOOK_MARGIN = 1e-9
+
+
+class EncoderLog:
+    """The records of a ``capture_encoder`` as NumPy columns: (time ns, counts) int64.
+
+    Appended to in blocks (:meth:`add`) or one record at a time (:meth:`append`); reads
+    take column slices (:meth:`columns`). Iterating gives ``(t_ns, counts)`` tuples of
+    ints, as the list of tuples it replaces (the step-by-step path keeps that list).
+    """
+
+    def __init__(self) -> None:
+        self._parts: list[tuple[np.ndarray, np.ndarray]] = []
+        self._one: list[tuple[int, int]] = []
+        self._n = 0
+        self._cols: tuple[np.ndarray, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return self._n
+
+    def _flush(self) -> None:
+        if self._one:
+            t, c = zip(*self._one, strict=True)
+            self._parts.append((np.array(t, np.int64), np.array(c, np.int64)))
+            self._one = []
+
+    def add(self, t_ns: np.ndarray, counts: np.ndarray) -> None:
+        """Append records: times (ns) and counts, int64 arrays of one length."""
+        self._flush()
+        self._parts.append((t_ns, counts))
+        self._n += len(t_ns)
+        self._cols = None
+
+    def append(self, rec: tuple[int, int]) -> None:
+        """Append one ``(t_ns, counts)`` record."""
+        self._one.append(rec)
+        self._n += 1
+        self._cols = None
+
+    def columns(self, lo: int = 0, hi: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Records ``lo:hi``: (times ns, counts) int64 arrays (views of the log)."""
+        if self._cols is None:
+            self._flush()
+            if self._parts:
+                t = np.concatenate([a for a, _ in self._parts])
+                c = np.concatenate([b for _, b in self._parts])
+            else:
+                t = c = np.zeros(0, np.int64)
+            self._parts = [(t, c)]
+            self._cols = (t, c)
+        t, c = self._cols
+        return t[lo:hi], c[lo:hi]
+
+    def __getitem__(self, k: slice) -> list[tuple[int, int]]:
+        t, c = self.columns(k.start or 0, k.stop)
+        return list(zip(t.tolist(), c.tolist(), strict=True))
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        return iter(self[0:self._n])
 
 
 def ns(t: float) -> int:
@@ -114,9 +184,18 @@ class Host(Protocol):
     ramp: Any
     #: long operations are paced to the wall clock (step by step: no batches of steps)
     realtime: bool
+    #: the bulk paths (:data:`FAST`) are on
+    fast: bool
 
     def ramp_step(self) -> None:
         """Advance a running ``set_drive`` ramp to the present time."""
+
+    def ramp_drive(self, ts: list[float]) -> tuple[list[tuple[complex, complex, complex]],
+                                                   np.ndarray, int]:
+        """The running ramp's drive at the step start times ``ts`` (s) in one pass: the
+        modal forces and actuator inputs of each step, and how many steps from the first
+        may take them (the step where the ramp ends or a current would trip, and those
+        after it, must go through :meth:`ramp_step`)."""
 
     def apply_drive(self) -> None:
         """Evaluate the drive now (may end the operation ``AMP_FAULT``)."""
@@ -147,12 +226,34 @@ def encoder_capture(host: Host, op: Operation, rate: float, n: int) -> OpBody:
     beta = host.prm.beta
     t0 = plant.t
     per = math.ceil(rate * MAX_DT - 1e-9)     # samples per physics step
+    fast = host.fast and not host.realtime
+    if fast:
+        op.data = EncoderLog()
     j = 0
     while j < n:
         if not plant.encoder_ok:
             host.encoder_lost(op)
             return
-        if host.ramp is None and not host.realtime and plant.batches:
+        if fast:
+            # batches up to the tracker's next window (none: the whole batch); the interval
+            # that reaches the window runs the step-by-step way below, then the window
+            limit = _before_hook(plant, t0, rate, j, per)
+            if limit > 0:
+                hook, plant.hook = plant.hook, None   # no step of the batch reaches it
+                try:
+                    if host.ramp is None and plant.batches:
+                        k = _encoder_batch(plant, op, t0, rate, j, n, per, cpr2pi, limit)
+                    elif host.ramp is not None:
+                        k = _encoder_ramp_batch(host, op, t0, rate, j, n, per, cpr2pi, limit)
+                    else:
+                        k = j
+                finally:
+                    plant.hook = hook
+                if k > j:
+                    j = k
+                    yield
+                    continue
+        elif host.ramp is None and not host.realtime and plant.batches:
             # no ramp: the drive is held, so the kernel steps a batch of samples exactly as
             # the loop below does (the same steps), one yield per batch (not when paced to
             # the wall clock: a batch would run ahead of it)
@@ -180,28 +281,57 @@ def encoder_capture(host: Host, op: Operation, rate: float, n: int) -> OpBody:
         th_b = (1.0 - beta) * plant.th1 + beta * plant.th2
         ts = t0 + (j + np.arange(m)) / rate
         th = th_a + (th_b - th_a) / (t_b - t_a) * (ts - t_a)
-        op.data.extend(zip(np.rint(ts * 1e9).astype(np.int64).tolist(),
-                           np.floor(th * cpr2pi).astype(np.int64).tolist(),
-                           strict=True))
+        _add_records(op, np.rint(ts * 1e9).astype(np.int64), np.floor(th * cpr2pi).astype(np.int64))
         j += m
         yield
 
 
-def _encoder_batch(plant: Plant, op: Operation, t0: float, rate: float, j: int, n: int,
-                   per: int, cpr2pi: float) -> int:
-    """Samples ``j..`` of an encoder capture (at most :data:`BATCH_S` of them) from
-    :meth:`Plant.encoder_grid`, appended to ``op.data`` as the sample loop of
-    :func:`encoder_capture` computes them (the same arithmetic, vectorised); returns the
-    next sample index."""
+def _add_records(op: Operation, t_ns: np.ndarray, counts: np.ndarray) -> None:
+    """Append encoder records (int64 columns) to ``op.data``: an :class:`EncoderLog` (the
+    bulk path) or the list of tuples."""
+    if isinstance(op.data, EncoderLog):
+        op.data.add(t_ns, counts)
+    else:
+        op.data.extend(zip(t_ns.tolist(), counts.tolist(), strict=True))
+
+
+def _before_hook(plant: Plant, t0: float, rate: float, j: int, per: int) -> int:
+    """How many sample intervals (``per <= 1``) or blocks (``per > 1``) of an encoder
+    capture from sample ``j`` end before the plant's hook (the tracker's next window), with
+    :data:`HOOK_MARGIN` to spare; a large number when there is no hook."""
+    if plant.hook is None:
+        return 1 << 62
+    x = (plant.hook_next - HOOK_MARGIN - t0) * rate - j
     if per <= 1:
-        m = min(n - j, max(1, int(BATCH_S * rate)))
+        # interval k ends at t0 + (k + 1)/rate
+        return max(0, math.ceil(x) - 1)
+    return max(0, math.ceil(x / per) - 1)
+
+
+def _encoder_batch(plant: Plant, op: Operation, t0: float, rate: float, j: int, n: int,
+                   per: int, cpr2pi: float, limit: int = 1 << 62) -> int:
+    """Samples ``j..`` of an encoder capture (at most :data:`BATCH_S` of them, at most
+    ``limit`` intervals or blocks) from :meth:`Plant.encoder_grid`, appended to ``op.data``
+    as the sample loop of :func:`encoder_capture` computes them (the same arithmetic,
+    vectorised); returns the next sample index."""
+    if per <= 1:
+        m = min(n - j, max(1, int(BATCH_S * rate)), limit)
         t, th, _ = plant.encoder_grid(t0, rate, j, m, per)
-        op.data.extend(zip(np.maximum(np.rint(t * 1e9), 0.0).astype(np.int64).tolist(),
-                           np.floor(th * cpr2pi).astype(np.int64).tolist(), strict=True))
+        _add_records(op, np.maximum(np.rint(t * 1e9), 0.0).astype(np.int64),
+                     np.floor(th * cpr2pi).astype(np.int64))
         return j + m
-    blocks = min(-(-(n - j) // per), max(1, int(BATCH_S * rate / per)))
+    blocks = min(-(-(n - j) // per), max(1, int(BATCH_S * rate / per)), limit)
     t_a, th_a, th_b = plant.encoder_grid(t0, rate, j, blocks, per)
     assert th_b is not None
+    return _block_records(op, t0, rate, j, n, per, cpr2pi, t_a, th_a, th_b)
+
+
+def _block_records(op: Operation, t0: float, rate: float, j: int, n: int, per: int,
+                   cpr2pi: float, t_a: np.ndarray, th_a: np.ndarray, th_b: np.ndarray) -> int:
+    """The records of blocks of ``per`` samples from sample ``j``, each block one step from
+    plant time ``t_a`` (angle ``th_a``) to ``t0 + (j + per)/rate`` (angle ``th_b``),
+    appended to ``op.data``; returns the next sample index."""
+    blocks = len(t_a)
     # each block: interpolate linearly between its two ends (see encoder_capture)
     t_b = t0 + (j + per * np.arange(blocks) + per) / rate
     slope = (th_b - th_a) / (t_b - t_a)
@@ -209,9 +339,94 @@ def _encoder_batch(plant: Plant, op: Operation, t0: float, rate: float, j: int, 
     b = (k - j) // per
     ts = t0 + k / rate
     th = th_a[b] + slope[b] * (ts - t_a[b])
-    op.data.extend(zip(np.rint(ts * 1e9).astype(np.int64).tolist(),
-                       np.floor(th * cpr2pi).astype(np.int64).tolist(), strict=True))
+    _add_records(op, np.rint(ts * 1e9).astype(np.int64), np.floor(th * cpr2pi).astype(np.int64))
     return int(k[-1]) + 1
+
+
+def _step_runner(plant: Plant) -> Callable[[tuple[complex, complex, complex], float], None]:
+    """A function stepping ``plant`` once by ``dt`` with modal forces ``q``: straight into
+    the kernel where :attr:`Plant.batches` holds (nothing changes its film or frequency
+    between two calls: the first goes through :meth:`Plant.steps`, which binds them), else
+    through :meth:`Plant.steps`."""
+    steps = plant.steps
+    if not plant.batches:
+        def run(q: tuple[complex, complex, complex], dt: float) -> None:
+            plant.q = q
+            steps(dt, 1)
+        return run
+    krun, x, ring = plant._krun, plant.x, plant.freq > 0.0
+    fresh = [True]
+
+    def run_kernel(q: tuple[complex, complex, complex], dt: float) -> None:
+        if fresh[0] or krun(x, q, dt, 1, ring) < 0:
+            plant.q = q
+            steps(dt, 1)        # binds the film and coefficients, or adds the rotor's matrices
+            fresh[0] = False
+    return run_kernel
+
+
+def _encoder_ramp_batch(host: Host, op: Operation, t0: float, rate: float, j: int, n: int,
+                        per: int, cpr2pi: float, limit: int) -> int:
+    """Samples ``j..`` of an encoder capture while a ``set_drive`` ramp runs (at most
+    :data:`BATCH_S` of them, at most ``limit`` intervals or blocks): the steps of the
+    sample loop of :func:`encoder_capture`, planned first (their start times as the plant
+    accumulates them), their drive evaluated in one pass (:meth:`Host.ramp_drive`), then
+    stepped one by one with it. Whole intervals (blocks) only: the one where the ramp ends
+    or a current would trip is left to the sample loop. Returns the next sample index."""
+    plant = host.plant
+    b = host.prm.beta
+    b1 = 1.0 - b
+    t = plant.t
+    ts: list[float] = []
+    dts: list[float] = []
+    ends: list[int] = []          # steps planned up to the end of each interval (block)
+    if per <= 1:
+        for k in range(j + 1, j + min(n - j, max(1, int(BATCH_S * rate)), limit) + 1):
+            t_next = t0 + k / rate
+            while t_next - t > 1e-12:
+                dt = min(MAX_DT, t_next - t)
+                ts.append(t)
+                dts.append(dt)
+                t += dt
+            ends.append(len(ts))
+    else:
+        blocks = min(-(-(n - j) // per), max(1, int(BATCH_S * rate / per)), limit)
+        for i in range(blocks):
+            dt = t0 + (j + per * i + per) / rate - t
+            ts.append(t)
+            dts.append(dt)
+            t += dt
+            ends.append(len(ts))
+    qs, inputs, ok = host.ramp_drive(ts)
+    run = _step_runner(plant)
+    k = 0
+    t_a: list[float] = []
+    th_a: list[float] = []
+    th_b: list[float] = []
+    done = 0
+    for e in ends:
+        if e > ok:
+            break
+        done += 1
+        th = b1 * plant.th1 + b * plant.th2
+        if per <= 1:
+            op.data.append((ns(plant.t), math.floor(th * cpr2pi)))
+        else:
+            t_a.append(plant.t)
+            th_a.append(th)
+        while k < e:
+            run(qs[k], dts[k])
+            k += 1
+        if per > 1:
+            th_b.append(b1 * plant.th1 + b * plant.th2)
+    if k:
+        plant.q, plant.inputs = qs[k - 1], inputs[k - 1]    # as apply_drive left them
+    if per <= 1:
+        return j + done
+    if not t_a:
+        return j
+    return _block_records(op, t0, rate, j, n, per, cpr2pi, np.array(t_a), np.array(th_a),
+                          np.array(th_b))
 
 
 class LoopTicker:

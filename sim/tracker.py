@@ -76,6 +76,13 @@ class Tracker:
         self.updates = 0
         self.p_model = np.zeros(2, complex)
         self.t_last: float | None = None
+        # the per-window constants of update() as Python scalars: with n = 3 sensors and two
+        # modes, complex arithmetic on scalars costs a fraction of NumPy's per-call overhead
+        self._w_rows = [row.tolist() for row in self.w]
+        self._b_rows = [row.tolist() for row in self.b]
+        self._lam = [2 * math.pi * self.hbw[j] * complex(1.0, self.detune[j]) for j in (0, 1)]
+        self._atan_detune = [math.atan(self.detune[j]) for j in (0, 1)]
+        self._pm = [0j, 0j]
 
     def period_s(self) -> float:
         """The detector window at the present frequency, s."""
@@ -84,14 +91,63 @@ class Tracker:
     def reset_model(self) -> None:
         """The outputs went off: the modelled response decays to zero from now."""
         self.p_model[:] = 0.0
+        self._pm = [0j, 0j]
         self.t_last = None
 
-    def update(self, t: float, x: np.ndarray, amp: np.ndarray, phase: np.ndarray,
-               outputs: bool) -> float:
+    def update(self, t: float, x: Any, amp: Any, phase: Any, outputs: bool) -> float:
         """One detector window ending at device time ``t`` (s) with sensor phasors ``x``
-        (m) and the drive the FPGA outputs (amplitudes, phases); returns the new drive
-        frequency (Hz). Sets :attr:`state` ``LOST`` on a loss of lock (the frequency is
-        then left where it was)."""
+        (m) and the drive the FPGA outputs (amplitudes, phases; sequences of n); returns the
+        new drive frequency (Hz). Sets :attr:`state` ``LOST`` on a loss of lock (the
+        frequency is then left where it was).
+
+        The arithmetic of :meth:`update_reference` on Python scalars (the device calls this
+        every window, ~27 times per second of bench time): the same results to rounding
+        (tests/test_emulator_fast.py).
+        """
+        dt = self.period_s() if self.t_last is None else max(t - self.t_last, 0.0)
+        self.t_last = t
+        if not outputs:
+            self.reset_model()
+            self.state = P.TrackState.WAITING
+            return self.freq
+        amp = [float(a) for a in amp]
+        d = [a * cmath.exp(-1j * float(ph)) for a, ph in zip(amp, phase, strict=True)]
+        pm = self._pm
+        mags = [0.0, 0.0]
+        for j in (0, 1):
+            p = sum(bb * dd for bb, dd in zip(self._b_rows[j], d, strict=True))
+            pm[j] = p + (pm[j] - p) * cmath.exp(-self._lam[j] * dt)
+            mags[j] = abs(pm[j])
+        self.p_model[0], self.p_model[1] = pm
+        if math.sqrt(sum(a * a for a in amp) / len(amp)) < MIN_DRIVE:
+            self.state = P.TrackState.WAITING
+            return self.freq
+        xs = [complex(v) for v in x]
+        m = [sum(ww * xx for ww, xx in zip(self._w_rows[j], xs, strict=True)) for j in (0, 1)]
+        top = max(mags)
+        if top <= 0.0:
+            self.state = P.TrackState.WAITING
+            return self.freq
+        self.state = P.TrackState.TRACKING
+        num = den = 0.0
+        for j in (0, 1):
+            if mags[j] < MIN_MODE * top:
+                continue
+            a = self._atan_detune[j] - cmath.phase(m[j] / pm[j])
+            a = max(-MAX_PHASE, min(MAX_PHASE, a))
+            e_j = self.hbw[j] * (math.tan(a) - self.detune[j])
+            wgt = mags[j] ** 2
+            num += wgt * e_j
+            den += wgt
+        e = num / den
+        self.error = e
+        self.ratio = math.sqrt((abs(m[0]) ** 2 + abs(m[1]) ** 2) / (mags[0] ** 2 + mags[1] ** 2))
+        return self._loop(e, dt)
+
+    def update_reference(self, t: float, x: np.ndarray, amp: np.ndarray, phase: np.ndarray,
+                         outputs: bool) -> float:
+        """:meth:`update` in NumPy: the tracker as first written (the reference the
+        fast-path tests compare with; ``sim.operations.FAST = False`` selects it)."""
         dt = self.period_s() if self.t_last is None else max(t - self.t_last, 0.0)
         self.t_last = t
         if not outputs:
@@ -103,6 +159,7 @@ class Tracker:
         for j in range(2):
             lam = 2 * math.pi * self.hbw[j] * complex(1.0, self.detune[j])
             self.p_model[j] = p[j] + (self.p_model[j] - p[j]) * cmath.exp(-lam * dt)
+        self._pm = self.p_model.tolist()
         if math.sqrt(float(np.mean(amp * amp))) < MIN_DRIVE:
             self.state = P.TrackState.WAITING
             return self.freq
@@ -126,6 +183,11 @@ class Tracker:
         e = num / den
         self.error = e
         self.ratio = math.sqrt(float(np.sum(np.abs(m) ** 2)) / float(np.sum(mag ** 2)))
+        self._pm = self.p_model.tolist()
+        return self._loop(e, dt)
+
+    def _loop(self, e: float, dt: float) -> float:
+        """The loop's update from the detector output ``e`` (Hz) over ``dt`` (s)."""
         self.updates += 1
         if self.ratio < self.min_ratio:
             self.state, self.reason = P.TrackState.LOST, P.TrackLoss.AMPLITUDE
