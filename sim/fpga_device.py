@@ -35,9 +35,9 @@ import numpy as np
 from drivers import codec as C
 from drivers import protocol as P
 from drivers.looplaw import POWER_UP, REST_OFF
+from sim import operations
 from sim.amplifier_rack import AmplifierRack
 from sim.control_path import LoadedPath, PathForces, path_forces
-from sim import operations
 from sim.operations import (
     HOOK_MARGIN,
     EncoderLog,

@@ -245,12 +245,15 @@ def test_idle_jump_is_the_fine_steps(drive: str) -> None:
     if drive == "off":
         rf("output_enable", enable=0)
         rs("output_enable", enable=0)
-    for gap in (0.7, 40.0, 3.3):
+    nf, ns = counted_steps(df), counted_steps(ds)
+    for gap in (0.7, 90.0, 300.0, 3.3):
         for c in clocks:
             c.now += gap
         for r in (rf, rs):
             r("get_position")
         same_truth(df, ds)
+        assert rf("get_position")["counts"] == rs("get_position")["counts"]
+    assert nf["steps"] < ns["steps"] / 10          # the fast one jumped
     if drive == "off":
         rf("output_enable", enable=1)
         rs("output_enable", enable=1)
