@@ -1,14 +1,17 @@
-"""Emulated seconds per wall second of the bench emulator, through the real wire path, with
-the plant stepped in Python and by the C kernel side by side.
+"""Emulated seconds per wall second of the bench emulator, through the real wire path: the
+plant stepped in Python, by the C kernel on the step-by-step paths, and by the C kernel on
+the bulk paths, side by side.
 
 Run: .venv/bin/python benchmarks/emulator_bench.py   (writes its section of docs/benchmarks.md)
 
-Two built-in emulated benches are started on ptys in this process, one whose plant steps in
-Python (``sim.plant.USE_KERNEL = False``: the specification, the emulator before the kernel)
-and one with the C kernel ``sim._plant``. Each is driven through
+Three built-in emulated benches are started on ptys in this process: one whose plant steps
+in Python (``sim.plant.USE_KERNEL = False``: the specification, the emulator before the
+kernel), one with the C kernel ``sim._plant`` on the step-by-step paths
+(``sim.operations.FAST = False``: the emulator before issue 16's bulk paths) and one with
+the kernel and the bulk paths (the default). Each is driven through
 drivers.transport.Transport exactly as a procedure would; each case times one long operation
-(request to op_done, plus the bulk read of its log), the two emulators alternating repeat by
-repeat so that a change of the machine's load hits both.
+(request to op_done, plus the bulk read of its log), the emulators alternating repeat by
+repeat so that a change of the machine's load hits all.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).parent))
 from _report import write_section  # noqa: E402
 
+import sim.operations  # noqa: E402
 import sim.plant  # noqa: E402
 from drivers.transport import Transport  # noqa: E402
 from labctl.core.config import resolve_bench  # noqa: E402
@@ -36,8 +40,17 @@ from sim.emulator import start_emulator  # noqa: E402
 REPEATS = 5
 LOOP = dict(rate_hz=1000.0, kp=2.0, ki=0.5, kd=0.2, d_filter_hz=50.0, antiwindup=1, kaw=0.0,
             u_min=-1.0, u_max=1.0, deadzone=0.0, dz_band=0.05, kff_v=0.0, u_bias=0.0)
-#: the two emulators: plant stepped in Python (kernel off) and by the C kernel
-KERNELS = {"Python": False, "C kernel": True}
+#: the emulators: (plant stepped by the C kernel, bulk paths): Python and step paths, C
+#: kernel and step paths, C kernel and bulk paths
+KERNELS = {"Python": (False, False), "C kernel, step paths": (True, False),
+           "C kernel, bulk paths": (True, True)}
+#: a frequency tracker for the tracking case (its coefficients need not match the ring: no
+#: loss of lock by amplitude, a wide range)
+TRACK = dict(enable=1, ref_hz=28035.0, range_hz=200.0, slew_hz_per_s=2.0, kp=0.3, ki=0.5,
+             n_periods=1036, min_ratio=0.0, hbw1_hz=9.0, hbw2_hz=9.5, detune1=0.2,
+             detune2=-0.3,
+             coefs=[(0.8, 0.1, 0.5, -0.2), (-0.3, 0.4, 0.1, 0.3), (0.2, -0.6, -0.4, 0.1),
+                    (0.1, 0.7, 0.2, 0.2), (0.5, -0.2, -0.3, 0.4), (-0.6, 0.1, 0.3, -0.1)])
 
 
 def setup(t: Transport) -> None:
@@ -83,6 +96,19 @@ def ramp(t: Transport) -> float:
     return 1.0
 
 
+def tracked(case: Callable[[Transport], float]) -> Callable[[Transport], float]:
+    """``case`` with the frequency tracker on (a window every ~37 ms), back at the same
+    frequency after it."""
+    def run(t: Transport) -> float:
+        t.request("configure_tracking", **TRACK)
+        try:
+            return case(t)
+        finally:
+            t.request("configure_tracking", **{**TRACK, "enable": 0})
+            t.request("set_frequency", freq_hz=28035.0)
+    return run
+
+
 #: issue 16's targets (emulated s per wall s): 200x for the closed loop, 300x for the rest
 TARGETS = {"run_loop 1 kHz, 20 s (PID, log every tick)": 200.0,
            "modulate closed loop 1 kHz, 20 s": 200.0}
@@ -101,27 +127,35 @@ CASES: dict[str, Callable[[Transport], float]] = {
     "capture_sensors 100 x 1000 periods (3.6 s)": operation(
         "capture_sensors", dict(n_periods=1000, repeats=100), None),
     "set_drive ramp 1 s, waited (capture_encoder 200 Hz)": ramp,
+    "capture_encoder 1 kHz, 5 s, tracker on": tracked(operation(
+        "capture_encoder", dict(rate_hz=1000.0, duration_s=5.0), "read_encoder_log")),
+    "capture_sensors 20 x 1000 periods, tracker on": tracked(operation(
+        "capture_sensors", dict(n_periods=1000, repeats=20), None)),
 }
 
 
 def main() -> None:
+    # --only TEXT: the cases whose name contains TEXT, printed, docs/benchmarks.md untouched
+    only = sys.argv[sys.argv.index("--only") + 1] if "--only" in sys.argv else None
+    cases = {k: v for k, v in CASES.items() if only is None or only in k}
     loaded = resolve_bench(None)
     ratios: dict[tuple[str, str], list[float]] = {}
     load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as lock_dir, contextlib.ExitStack() as stack:
         links = {}
-        for label, kernel in KERNELS.items():
-            sim.plant.USE_KERNEL = kernel       # the emulator's plant is built now
+        for label, (kernel, fast) in KERNELS.items():
+            # the emulator's plant and device are built now
+            sim.plant.USE_KERNEL, sim.operations.FAST = kernel, fast
             try:
                 h = stack.enter_context(start_emulator(loaded.emulator, loaded.config.stator,
                                                        port="pty"))
             finally:
-                sim.plant.USE_KERNEL = True
-            assert h.device.plant.kernel is kernel
+                sim.plant.USE_KERNEL, sim.operations.FAST = True, True
+            assert h.device.plant.kernel is kernel and h.device.fast is fast
             links[label] = stack.enter_context(Transport(h.url, timeout=2.0,
                                                          lock_dir=lock_dir))
             setup(links[label])
-        for name, case in CASES.items():
+        for name, case in cases.items():
             for _ in range(REPEATS):
                 for label, t in links.items():
                     w0 = time.perf_counter()
@@ -131,35 +165,50 @@ def main() -> None:
             line = ", ".join(f"{label} {statistics.median(ratios[(name, label)]):.0f}x"
                              for label in KERNELS)
             print(f"{name}: {line}")
-    py, c = KERNELS
+    if only is not None:
+        return
+    py, cs, c = KERNELS
     lines = ["## Emulator speed", "",
-             "Command: `.venv/bin/python benchmarks/emulator_bench.py` (two built-in emulated "
-             "benches on ptys in one process, driven through `drivers.transport.Transport`: "
-             "one whose plant steps in Python, `sim.plant.USE_KERNEL = False`, the emulator "
-             "before the kernel, and one with the C kernel `sim._plant`; the two alternate "
-             f"repeat by repeat; median and min of {REPEATS}). Emulated seconds per wall "
-             "second, from the request to `op_done` plus the bulk read of the log. Load "
-             f"average of the machine when the run started: {load:.1f} (other jobs slow "
-             "both columns alike; compare the speed-ups).", "",
-             f"| operation | {py} (median) | {c} (median) | {c} (min) | speed-up | target |",
-             "|---|---|---|---|---|---|"]
+             "Command: `.venv/bin/python benchmarks/emulator_bench.py` (three built-in "
+             "emulated benches on ptys in one process, driven through "
+             "`drivers.transport.Transport`: one whose plant steps in Python, "
+             "`sim.plant.USE_KERNEL = False`, the emulator before the kernel; one with the C "
+             "kernel `sim._plant` on the step-by-step paths, `sim.operations.FAST = False`, "
+             "the emulator before issue 16's bulk paths; one with the kernel and the bulk "
+             "paths, the default; they alternate repeat by repeat; median and min of "
+             f"{REPEATS}). Emulated seconds per wall second, from the request to `op_done` "
+             "plus the bulk read of the log. Load average of the machine when the run "
+             f"started: {load:.1f} (other jobs slow every column alike; compare the "
+             "speed-ups).", "",
+             f"| operation | {py} (median) | {cs} (median) | {c} (median) | {c} (min) "
+             "| bulk / step paths | target |",
+             "|---|---|---|---|---|---|---|"]
     for name in CASES:
-        mp, mc = (statistics.median(ratios[(name, k)]) for k in KERNELS)
+        mp, ms, mc = (statistics.median(ratios[(name, k)]) for k in KERNELS)
         target = TARGETS.get(name, 300.0)
-        lines.append(f"| {name} | {mp:.0f}x | {mc:.0f}x | {min(ratios[(name, c)]):.0f}x "
-                     f"| {mc / mp:.1f} | {target:.0f}x: {'met' if mc >= target else 'not met'} |")
+        lines.append(f"| {name} | {mp:.0f}x | {ms:.0f}x | {mc:.0f}x "
+                     f"| {min(ratios[(name, c)]):.0f}x | {mc / ms:.1f} "
+                     f"| {target:.0f}x: {'met' if mc >= target else 'not met'} |")
     lines += ["", "Target: at least 300x for captures and ramps, 200x for the 1 kHz closed "
               "loop. The kernel steps the physics (ring envelopes, film lookup, two-inertia "
               "rotor with an exact discretisation and frictions) bit for bit as the Python "
               "specification (tests/test_plant_kernel.py), many steps per call where the "
               "drive is held (captures, idle); the loop calls it once per tick, around the "
-              "Python loop law (drivers/looplaw.py). What bounds each case now: the loop's "
-              "Python tick (law, path interpolation, log record; ~8 us on this machine, the "
-              "kernel's step ~0.5 us) and the bulk read of its 20 000 records; the 20 kHz "
-              "capture's 100 000 log records (their creation and the read through the codec, "
-              "~60 ms in process); a ramp's drive, evaluated by the device before every 1 ms "
-              "step (sim/fpga_device.py, ~50-80 us a step); and, for every case, the host's "
-              "and the emulator's threads sharing one interpreter lock in this process."]
+              "Python loop law (drivers/looplaw.py). The bulk paths "
+              "(tests/test_emulator_fast.py compares them with the step paths): encoder "
+              "logs kept as NumPy columns (the 20 kHz capture's 100 000 records were Python "
+              "tuples, built and read one by one); a ramp's drive evaluated for all the "
+              "steps of a stretch in one NumPy pass (it was evaluated before every 1 ms "
+              "step, ~50 us each), the steps still one kernel call each; captures batched "
+              "in the kernel up to each window of the frequency tracker (with the tracker "
+              "on they stepped sample by sample in Python) and the window itself on Python "
+              "scalars. What bounds each case now: the loop's Python tick (law, path "
+              "interpolation, log record) and the bulk read of its 20 000 records; the "
+              "20 kHz capture's 19 reads of 5 461 records through the pty (1.2 MB); a "
+              "ramp's ~1 000 kernel calls, one per step (~2 us each with the Python "
+              "around them); the tracker's 27 windows per second; and, for every case, the "
+              "host's and the emulator's threads sharing one interpreter lock in this "
+              "process."]
     write_section("emulator", "\n".join(lines))
 
 

@@ -65,6 +65,7 @@ environment turns it off for a process), else the Python steps.
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 import os
 from collections.abc import Callable, Generator
@@ -270,15 +271,29 @@ class FilmTable:
     def __init__(self, freq_hz: float, gap: np.ndarray, torque_per_p: np.ndarray,
                  contact: np.ndarray, r_eff: float) -> None:
         self.freq = float(freq_hz)
-        self.logp = np.linspace(self.LOG_P_MIN, self.LOG_P_MAX, self.N_P)
-        self.dlogp = float(self.logp[1] - self.logp[0])
+        self.logp = _LOGP
+        self.dlogp = _DLOGP
         self._arrays = (np.asarray(gap, float), np.asarray(torque_per_p, float),
                         np.asarray(contact, float))
-        # lists: the plant's per-step lookup indexes them (faster than NumPy scalars)
-        self.gap = self._arrays[0].tolist()
-        self.torque_per_p = self._arrays[1].tolist()   # torque = this * D
-        self.contact = self._arrays[2].tolist()        # contact friction torque, N m
         self.r_eff = r_eff
+
+    # lists: the plant's per-step Python lookup indexes them (faster than NumPy scalars);
+    # made when first read: the kernel reads the arrays, and a frequency tracker blends a
+    # new table every detector window
+    @functools.cached_property
+    def gap(self) -> list[float]:
+        """Equilibrium gap per P node, m."""
+        return self._arrays[0].tolist()
+
+    @functools.cached_property
+    def torque_per_p(self) -> list[float]:
+        """Film torque per unit D per P node (torque = this * D), N m / m^2."""
+        return self._arrays[1].tolist()
+
+    @functools.cached_property
+    def contact(self) -> list[float]:
+        """Contact friction torque per P node, N m."""
+        return self._arrays[2].tolist()
 
     @classmethod
     def build(cls, prm: PlantParams, freq_hz: float, n_gaps: int = 33,
@@ -355,6 +370,12 @@ class FilmTable:
                 c[i] + w * (c[i + 1] - c[i]))
 
 
+#: the film tables' grid of log P and its step (one for every table: read-only)
+_LOGP = np.linspace(FilmTable.LOG_P_MIN, FilmTable.LOG_P_MAX, FilmTable.N_P)
+_LOGP.flags.writeable = False
+_DLOGP = float(_LOGP[1] - _LOGP[0])
+
+
 #: rotor discretisations (Phi, Gamma) by rotor parameters and step (ns), process-wide
 _ROTOR_CACHE: dict[tuple, tuple] = {}
 
@@ -385,10 +406,22 @@ def expm_small(a: np.ndarray) -> np.ndarray:
 _NODE_TABLES: dict[tuple, FilmTable] = {}
 
 
+#: the last parameters' film key, as (the parameters object, its key), replaced whole (a
+#: frequency tracker asks for a new table every detector window, and the key sorts the
+#: stator's table)
+_last_film_key: tuple[Any, tuple] = (None, ())
+
+
 def _film_key(prm: PlantParams) -> tuple:
+    global _last_film_key
+    last = _last_film_key
+    if last[0] is prm:
+        return last[1]
     st = prm.stator
-    return (prm.touchdown_gap, prm.mass, prm.mu_air, prm.p_a, prm.contact_mu, prm.r_in,
-            prm.r_out, prm.nominal_freq, tuple(sorted((k, repr(v)) for k, v in st.items())))
+    key = (prm.touchdown_gap, prm.mass, prm.mu_air, prm.p_a, prm.contact_mu, prm.r_in,
+           prm.r_out, prm.nominal_freq, tuple(sorted((k, repr(v)) for k, v in st.items())))
+    _last_film_key = (prm, key)
+    return key
 
 
 def film_table_at(prm: PlantParams, freq_hz: float) -> FilmTable:
