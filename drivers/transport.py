@@ -326,6 +326,12 @@ class Transport:
                 self._fd: int | None = self.port.fileno()
             except (AttributeError, OSError, ValueError):
                 self._fd = None   # loop:// has no file descriptor
+            # a plain serial device (a tty or pty): its bytes are the descriptor's, so a
+            # read after select takes them with one os.read (pyserial's read selects
+            # again first: a second system call for every chunk of a bulk reply, ~4 kB on
+            # a pty); URL handlers (socket://, rfc2217://) keep pyserial's read
+            self._raw_fd = (self._fd if type(self.port).__module__ == "serial.serialposix"
+                            else None)
             if wire_log is not None:
                 self._wire = open(wire_log, "a", encoding="utf-8")  # noqa: SIM115
                 self._wire.write(f"# {datetime.now(timezone.utc).isoformat()} open {url}\n")
@@ -646,7 +652,18 @@ class Transport:
                 ready, _, _ = select.select([self._fd], [], [], max(wait, 0.0))
                 if not ready:
                     return b""
-                return port.read(1 << 16)
+                if self._raw_fd is None:
+                    return port.read(1 << 16)
+                try:
+                    data = os.read(self._raw_fd, 1 << 16)
+                except BlockingIOError:
+                    return b""
+                if not data:
+                    # readable but nothing: the other end is gone (pyserial's words)
+                    raise self._serial.SerialException(
+                        "device reports readiness to read but returned no data "
+                        "(device disconnected or multiple access on port?)")
+                return data
             # loop:// has no descriptor: block in pyserial for the first byte
             port.timeout = max(wait, 0.0)
             first = port.read(1)
