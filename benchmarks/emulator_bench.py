@@ -24,6 +24,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,11 +47,11 @@ KERNELS = {"Python": (False, False), "C kernel, step paths": (True, False),
            "C kernel, bulk paths": (True, True)}
 #: a frequency tracker for the tracking case (its coefficients need not match the ring: no
 #: loss of lock by amplitude, a wide range)
-TRACK = dict(enable=1, ref_hz=28035.0, range_hz=200.0, slew_hz_per_s=2.0, kp=0.3, ki=0.5,
-             n_periods=1036, min_ratio=0.0, hbw1_hz=9.0, hbw2_hz=9.5, detune1=0.2,
-             detune2=-0.3,
-             coefs=[(0.8, 0.1, 0.5, -0.2), (-0.3, 0.4, 0.1, 0.3), (0.2, -0.6, -0.4, 0.1),
-                    (0.1, 0.7, 0.2, 0.2), (0.5, -0.2, -0.3, 0.4), (-0.6, 0.1, 0.3, -0.1)])
+TRACK: dict[str, Any] = dict(
+    enable=1, ref_hz=28035.0, range_hz=200.0, slew_hz_per_s=2.0, kp=0.3, ki=0.5,
+    n_periods=1036, min_ratio=0.0, hbw1_hz=9.0, hbw2_hz=9.5, detune1=0.2, detune2=-0.3,
+    coefs=[(0.8, 0.1, 0.5, -0.2), (-0.3, 0.4, 0.1, 0.3), (0.2, -0.6, -0.4, 0.1),
+           (0.1, 0.7, 0.2, 0.2), (0.5, -0.2, -0.3, 0.4), (-0.6, 0.1, 0.3, -0.1)])
 
 
 def setup(t: Transport) -> None:
@@ -96,17 +97,22 @@ def ramp(t: Transport) -> float:
     return 1.0
 
 
-def tracked(case: Callable[[Transport], float]) -> Callable[[Transport], float]:
-    """``case`` with the frequency tracker on (a window every ~37 ms), back at the same
-    frequency after it."""
-    def run(t: Transport) -> float:
+class Tracked:
+    """``case`` with the frequency tracker on (a window every ~37 ms): configured before
+    the timed part, switched off (and the frequency set back) after it."""
+
+    def __init__(self, case: Callable[[Transport], float]) -> None:
+        self.case = case
+
+    def __call__(self, t: Transport) -> float:
+        return self.case(t)
+
+    def before(self, t: Transport) -> None:
         t.request("configure_tracking", **TRACK)
-        try:
-            return case(t)
-        finally:
-            t.request("configure_tracking", **{**TRACK, "enable": 0})
-            t.request("set_frequency", freq_hz=28035.0)
-    return run
+
+    def after(self, t: Transport) -> None:
+        t.request("configure_tracking", **{**TRACK, "enable": 0})
+        t.request("set_frequency", freq_hz=28035.0)
 
 
 #: issue 16's targets (emulated s per wall s): 200x for the closed loop, 300x for the rest
@@ -127,9 +133,9 @@ CASES: dict[str, Callable[[Transport], float]] = {
     "capture_sensors 100 x 1000 periods (3.6 s)": operation(
         "capture_sensors", dict(n_periods=1000, repeats=100), None),
     "set_drive ramp 1 s, waited (capture_encoder 200 Hz)": ramp,
-    "capture_encoder 1 kHz, 5 s, tracker on": tracked(operation(
+    "capture_encoder 1 kHz, 5 s, tracker on": Tracked(operation(
         "capture_encoder", dict(rate_hz=1000.0, duration_s=5.0), "read_encoder_log")),
-    "capture_sensors 20 x 1000 periods, tracker on": tracked(operation(
+    "capture_sensors 20 x 1000 periods, tracker on": Tracked(operation(
         "capture_sensors", dict(n_periods=1000, repeats=20), None)),
 }
 
@@ -158,10 +164,14 @@ def main() -> None:
         for name, case in cases.items():
             for _ in range(REPEATS):
                 for label, t in links.items():
+                    if hasattr(case, "before"):
+                        case.before(t)
                     w0 = time.perf_counter()
                     emulated = case(t)
                     ratios.setdefault((name, label), []).append(
                         emulated / (time.perf_counter() - w0))
+                    if hasattr(case, "after"):
+                        case.after(t)
             line = ", ".join(f"{label} {statistics.median(ratios[(name, label)]):.0f}x"
                              for label in KERNELS)
             print(f"{name}: {line}")
