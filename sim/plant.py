@@ -273,8 +273,10 @@ class FilmTable:
         self.freq = float(freq_hz)
         self.logp = _LOGP
         self.dlogp = _DLOGP
-        self._arrays = (np.asarray(gap, float), np.asarray(torque_per_p, float),
-                        np.asarray(contact, float))
+        # the three columns as the rows of one array: a blend is three array operations
+        self._stack = np.vstack([np.asarray(gap, float), np.asarray(torque_per_p, float),
+                                 np.asarray(contact, float)])
+        self._arrays = (self._stack[0], self._stack[1], self._stack[2])
         self.r_eff = r_eff
 
     # lists: the plant's per-step Python lookup indexes them (faster than NumPy scalars);
@@ -353,7 +355,7 @@ class FilmTable:
     def blend(cls, a: FilmTable, b: FilmTable, freq_hz: float) -> FilmTable:
         """Linear interpolation in frequency between the tables ``a`` and ``b``."""
         w = (freq_hz - a.freq) / (b.freq - a.freq) if b.freq != a.freq else 0.0
-        g, t, c = ((1.0 - w) * x + w * y for x, y in zip(a._arrays, b._arrays, strict=True))
+        g, t, c = (1.0 - w) * a._stack + w * b._stack     # elementwise: row by row alike
         return cls(freq_hz, g, t, c, a.r_eff)
 
     def lookup(self, p: float) -> tuple[float, float, float]:
