@@ -793,3 +793,131 @@ PyMODINIT_FUNC PyInit__plant(void)
     }
     return m;
 }
+
+/* ==================================================================== ramp_run (issue 16)
+ * A second module in this shared object, sim._plant_ramp (sim/operations.py loads it with
+ * importlib from sim._plant's file): ramp_run steps a PlantState through steps whose modal
+ * forces differ from step to step (a set_drive ramp's drive, evaluated by the device for
+ * many steps at once). Each step is what _krun(x, q_k, dt_k, 1, ring) does, bit for bit:
+ * the steady states G_j q_kj (as begin()), the exponentials for dt_k, then step(). Kept
+ * in its own block (and module) so that the kernel above stays as it is.
+ */
+
+PyDoc_STRVAR(ramp_run_doc,
+"ramp_run(state, x, qs, dts, ring, enc, tout) -> int\n--\n\n"
+"Step the PlantState state len(dts) times: step k by dts[k] s with the modal forces\n"
+"qs[k] (qs: float64, 6 per step: re, im of q1, q2, q0), as _krun(x, q_k, dts[k], 1,\n"
+"ring) would; enc, tout (writable float64, >= len(dts)): the encoder angle and the\n"
+"time after each step. Stops before a step whose rotor discretisation mats lacks;\n"
+"returns the steps done.");
+
+static PyObject *ramp_run(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "ramp_run(state, x, qs, dts, ring, enc, tout)");
+        return NULL;
+    }
+    if (!PyObject_TypeCheck(args[0], &PlantStateType)) {
+        PyErr_SetString(PyExc_TypeError, "ramp_run: state must be a sim._plant.PlantState");
+        return NULL;
+    }
+    PlantState *self = (PlantState *)args[0];
+    const int ring = PyObject_IsTrue(args[4]);
+    if (ring < 0) return NULL;
+    Py_buffer v_q, v_dt;
+    if (get_f64(args[2], &v_q, 0, "qs") != 0) return NULL;
+    if (get_f64(args[3], &v_dt, 0, "dts") != 0) {
+        PyBuffer_Release(&v_q);
+        return NULL;
+    }
+    Py_buffer v_enc, v_t;
+    if (get_f64(args[5], &v_enc, 1, "enc") != 0) {
+        PyBuffer_Release(&v_q);
+        PyBuffer_Release(&v_dt);
+        return NULL;
+    }
+    if (get_f64(args[6], &v_t, 1, "tout") != 0) {
+        PyBuffer_Release(&v_q);
+        PyBuffer_Release(&v_dt);
+        PyBuffer_Release(&v_enc);
+        return NULL;
+    }
+    const Py_ssize_t n = v_dt.len / (Py_ssize_t)sizeof(double);
+    if (v_q.len != 6 * n * (Py_ssize_t)sizeof(double) ||
+        v_enc.len < n * (Py_ssize_t)sizeof(double) || v_t.len < n * (Py_ssize_t)sizeof(double)) {
+        PyErr_SetString(PyExc_ValueError, "ramp_run: qs needs 6 values per step, enc and "
+                                          "tout one");
+        PyBuffer_Release(&v_q);
+        PyBuffer_Release(&v_dt);
+        PyBuffer_Release(&v_enc);
+        PyBuffer_Release(&v_t);
+        return NULL;
+    }
+    double *enc = (double *)v_enc.buf, *tout = (double *)v_t.buf;
+    const double *qs = (const double *)v_q.buf, *dts = (const double *)v_dt.buf;
+    /* begin() with the first step's forces (or none): constants, state, envelopes */
+    PyObject *q0 = Py_BuildValue("(DDD)", &(Py_complex){n ? qs[0] : 0.0, n ? qs[1] : 0.0},
+                                 &(Py_complex){n ? qs[2] : 0.0, n ? qs[3] : 0.0},
+                                 &(Py_complex){n ? qs[4] : 0.0, n ? qs[5] : 0.0});
+    if (q0 == NULL) {
+        PyBuffer_Release(&v_q);
+        PyBuffer_Release(&v_dt);
+        PyBuffer_Release(&v_enc);
+        PyBuffer_Release(&v_t);
+        return NULL;
+    }
+    consts c;
+    state s;
+    const int bad = begin(self, args[1], q0, ring, &c, &s);
+    Py_DECREF(q0);
+    if (bad != 0) {
+        PyBuffer_Release(&v_q);
+        PyBuffer_Release(&v_dt);
+        PyBuffer_Release(&v_enc);
+        PyBuffer_Release(&v_t);
+        return NULL;
+    }
+    const double b1 = 1.0 - c.beta, b = c.beta;
+    double *coef = self->coef;
+    Py_ssize_t k = 0;
+    for (; k < n; k++) {
+        const double dt = dts[k];
+        const double *pg = find_mats(self, dt);
+        if (pg == NULL) break;
+        for (int j = 0; j < 3; j++) {
+            const double *m = coef + COEF_MODE * j;
+            const cplx g = {m[0], m[1]};
+            const cplx q = {qs[6 * k + 2 * j], qs[6 * k + 2 * j + 1]};
+            c.s[j] = c_prod(g, q);
+        }
+        if (ring) update_exponentials(coef, dt);
+        step(&c, coef, pg, dt, &s);
+        enc[k] = b1 * s.th1 + b * s.th2;
+        tout[k] = s.t;
+    }
+    PyBuffer_Release(&v_q);
+    PyBuffer_Release(&v_dt);
+    PyBuffer_Release(&v_enc);
+    PyBuffer_Release(&v_t);
+    if (end(self, args[1], &s, ring) != 0) return NULL;
+    return PyLong_FromSsize_t(k);
+}
+
+static PyMethodDef ramp_methods[] = {
+    {"ramp_run", (PyCFunction)(void (*)(void))ramp_run, METH_FASTCALL, ramp_run_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef ramp_module = {
+    PyModuleDef_HEAD_INIT, "_plant_ramp",
+    "A set_drive ramp's steps in the plant kernel (sim._plant), each with its own drive.", -1,
+    ramp_methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__plant_ramp(void)
+{
+    if (PyType_Ready(&PlantStateType) < 0) return NULL;
+    return PyModule_Create(&ramp_module);
+}
+/* ================================================================ end of ramp_run block */

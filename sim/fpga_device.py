@@ -246,12 +246,10 @@ class Device:
             return duration
         hook, plant.hook = plant.hook, None        # no step reaches the window
         try:
-            run = operations._step_runner(plant)
-            for k in range(ok):
-                run(qs[k], dts[k])
+            operations.ramp_steps(plant, qs[:ok], dts[:ok])
         finally:
             plant.hook = hook
-        plant.q, plant.inputs = qs[ok - 1], inputs[ok - 1]
+        plant.inputs = inputs[ok - 1]
         return lefts[ok - 1]
 
     def _advance_settled(self, duration: float, max_dt: float) -> None:
@@ -419,13 +417,12 @@ class Device:
             self.apply_drive()
             self._end_ramp_if_done()
 
-    def ramp_drive(self, ts: list[float]) -> tuple[list[tuple[complex, complex, complex]],
-                                                   np.ndarray, int]:
+    def ramp_drive(self, ts: list[float]) -> tuple[np.ndarray, np.ndarray, int]:
         """The running ramp's drive at step start times ``ts`` (s), in one pass: what
         :meth:`ramp_step` would hand the plant before each of those steps.
 
-        Returns the modal forces (modes 1, 2, uniform) and actuator inputs (K x n) of each
-        step and ``ok``: the steps ``ts[:ok]`` may take them; the first step that starts
+        Returns the modal forces (K x 3: modes 1, 2, uniform) and actuator inputs (K x n) of
+        each step and ``ok``: the steps ``ts[:ok]`` may take them; the first step that starts
         where the ramp ends (the device then switches to the target) or whose drive would
         trip a channel's current, and every later one, must go through :meth:`ramp_step`.
         """
@@ -451,7 +448,7 @@ class Device:
         # the per-step product of Plant.set_inputs, in the same order (not a matrix product,
         # whose blocked sums round differently)
         q = np.einsum("kr,jr->kj", inputs, self.plant._force3)
-        return [(a, b, c) for a, b, c in q.tolist()], inputs, ok
+        return q, inputs, ok
 
     # ================================================================== requests
 

@@ -190,10 +190,9 @@ class Host(Protocol):
     def ramp_step(self) -> None:
         """Advance a running ``set_drive`` ramp to the present time."""
 
-    def ramp_drive(self, ts: list[float]) -> tuple[list[tuple[complex, complex, complex]],
-                                                   np.ndarray, int]:
+    def ramp_drive(self, ts: list[float]) -> tuple[np.ndarray, np.ndarray, int]:
         """The running ramp's drive at the step start times ``ts`` (s) in one pass: the
-        modal forces and actuator inputs of each step, and how many steps from the first
+        modal forces (K x 3) and actuator inputs of each step, and how many steps from the first
         may take them (the step where the ramp ends or a current would trip, and those
         after it, must go through :meth:`ramp_step`)."""
 
@@ -343,26 +342,60 @@ def _block_records(op: Operation, t0: float, rate: float, j: int, n: int, per: i
     return int(k[-1]) + 1
 
 
-def _step_runner(plant: Plant) -> Callable[[tuple[complex, complex, complex], float], None]:
-    """A function stepping ``plant`` once by ``dt`` with modal forces ``q``: straight into
-    the kernel where :attr:`Plant.batches` holds (nothing changes its film or frequency
-    between two calls: the first goes through :meth:`Plant.steps`, which binds them), else
-    through :meth:`Plant.steps`."""
-    steps = plant.steps
-    if not plant.batches:
-        def run(q: tuple[complex, complex, complex], dt: float) -> None:
-            plant.q = q
-            steps(dt, 1)
-        return run
-    krun, x, ring = plant._krun, plant.x, plant.freq > 0.0
-    fresh = [True]
+def _load_ramp_run() -> Callable[..., int] | None:
+    """``ramp_run`` of the kernel's second module (sim/_plant.c, its last block), loaded
+    from sim._plant's shared object; None when that is not built (or predates it)."""
+    try:
+        import importlib.machinery
+        import importlib.util
 
-    def run_kernel(q: tuple[complex, complex, complex], dt: float) -> None:
-        if fresh[0] or krun(x, q, dt, 1, ring) < 0:
-            plant.q = q
-            steps(dt, 1)        # binds the film and coefficients, or adds the rotor's matrices
-            fresh[0] = False
-    return run_kernel
+        import sim._plant as kernel
+
+        name = "sim._plant_ramp"
+        loader = importlib.machinery.ExtensionFileLoader(name, kernel.__file__)
+        spec = importlib.util.spec_from_file_location(name, kernel.__file__, loader=loader)
+        if spec is None:
+            return None
+        mod = importlib.util.module_from_spec(spec)
+        loader.exec_module(mod)
+        return mod.ramp_run
+    except (ImportError, AttributeError, OSError):
+        return None
+
+
+_RAMP_RUN = _load_ramp_run()
+
+
+def ramp_steps(plant: Plant, q: np.ndarray, dts: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    """Step ``plant`` once by each of ``dts`` (s) with the modal forces of that step
+    (``q``, K x 3 complex), as :meth:`Plant.steps` (``dt``, 1) after setting ``plant.q``
+    would, step by step; returns the encoder angle (rad) and the plant time (s) after each
+    step. With the kernel (where :attr:`Plant.batches` holds: nothing changes its film or
+    frequency between the steps) all but the first step, which binds them, go in one call
+    of the kernel's ``ramp_run``."""
+    n = len(dts)
+    enc, tout = np.empty(n), np.empty(n)
+    b = plant.prm.beta
+    b1 = 1.0 - b
+    ql = q.tolist()
+    k = 0
+    batched = plant.batches and _RAMP_RUN is not None
+    qa = np.ascontiguousarray(q, complex).view(np.float64).reshape(-1) if batched else None
+    da = np.asarray(dts, float)
+    while k < n:
+        # one step the ordinary way: the first (binds the kernel) and any step whose
+        # rotor discretisation the kernel lacks (Plant.steps hands it over)
+        plant.q = tuple(ql[k])
+        plant.steps(dts[k], 1)
+        enc[k], tout[k] = b1 * plant.th1 + b * plant.th2, plant.t
+        k += 1
+        if batched and k < n:
+            assert qa is not None and _RAMP_RUN is not None
+            k += _RAMP_RUN(plant, plant.x, qa[6 * k:], da[k:], plant.freq > 0.0, enc[k:],
+                           tout[k:])
+    if n:
+        plant.q = tuple(ql[n - 1])
+    return enc, tout
 
 
 def _encoder_ramp_batch(host: Host, op: Operation, t0: float, rate: float, j: int, n: int,
@@ -371,7 +404,7 @@ def _encoder_ramp_batch(host: Host, op: Operation, t0: float, rate: float, j: in
     :data:`BATCH_S` of them, at most ``limit`` intervals or blocks): the steps of the
     sample loop of :func:`encoder_capture`, planned first (their start times as the plant
     accumulates them), their drive evaluated in one pass (:meth:`Host.ramp_drive`), then
-    stepped one by one with it. Whole intervals (blocks) only: the one where the ramp ends
+    stepped with it (:func:`ramp_steps`). Whole intervals (blocks) only: the one where the ramp ends
     or a current would trip is left to the sample loop. Returns the next sample index."""
     plant = host.plant
     b = host.prm.beta
@@ -397,36 +430,28 @@ def _encoder_ramp_batch(host: Host, op: Operation, t0: float, rate: float, j: in
             dts.append(dt)
             t += dt
             ends.append(len(ts))
-    qs, inputs, ok = host.ramp_drive(ts)
-    run = _step_runner(plant)
-    k = 0
-    t_a: list[float] = []
-    th_a: list[float] = []
-    th_b: list[float] = []
+    q, inputs, ok = host.ramp_drive(ts)
+    # whole intervals (blocks) only: those whose steps all take the bulk drive
     done = 0
-    for e in ends:
-        if e > ok:
-            break
+    while done < len(ends) and ends[done] <= ok:
         done += 1
-        th = b1 * plant.th1 + b * plant.th2
-        if per <= 1:
-            op.data.append((ns(plant.t), math.floor(th * cpr2pi)))
-        else:
-            t_a.append(plant.t)
-            th_a.append(th)
-        while k < e:
-            run(qs[k], dts[k])
-            k += 1
-        if per > 1:
-            th_b.append(b1 * plant.th1 + b * plant.th2)
-    if k:
-        plant.q, plant.inputs = qs[k - 1], inputs[k - 1]    # as apply_drive left them
-    if per <= 1:
-        return j + done
-    if not t_a:
+    if done == 0:
         return j
-    return _block_records(op, t0, rate, j, n, per, cpr2pi, np.array(t_a), np.array(th_a),
-                          np.array(th_b))
+    last = ends[done - 1]
+    t_start, th_start = plant.t, b1 * plant.th1 + b * plant.th2
+    enc, tout = ramp_steps(plant, q[:last], dts[:last])
+    plant.inputs = inputs[last - 1]                     # as apply_drive left them
+    # the state at each interval's (block's) start: after the step before it
+    tl, el = tout.tolist(), enc.tolist()
+    starts = [0] + ends[:done - 1]
+    t_a = [tl[i - 1] if i else t_start for i in starts]
+    th_a = np.array([el[i - 1] if i else th_start for i in starts])
+    if per <= 1:
+        _add_records(op, np.array([ns(t) for t in t_a], np.int64),
+                     np.floor(th_a * cpr2pi).astype(np.int64))
+        return j + done
+    th_b = enc[np.array(ends[:done]) - 1]
+    return _block_records(op, t0, rate, j, n, per, cpr2pi, np.array(t_a), th_a, th_b)
 
 
 class LoopTicker:

@@ -285,3 +285,28 @@ def test_a_requests_idle_cost_does_not_grow_with_the_idle_time(drive: str) -> No
     assert counts[(True, 2000.0)] <= counts[(True, 10.0)] + 20
     # the step-by-step idle grows with the idle time (so this test can tell them apart)
     assert counts[(False, 2000.0)] > 100 * counts[(False, 10.0)] / 10 > 1000
+
+
+def test_the_kernels_ramp_run_steps_as_single_kernel_steps() -> None:
+    """sim._plant_ramp.ramp_run (the last block of sim/_plant.c), the steps of a ramp with a
+    drive per step: the same state, bit for bit, as one Plant.steps(dt, 1) per step."""
+    import copy
+
+    from sim import plant as plant_mod
+
+    if not plant_mod.kernel_available():
+        pytest.skip("the plant kernel is not built")
+    assert operations._RAMP_RUN is not None
+    d, _ = device(True)
+    a = d.plant
+    b = copy.deepcopy(a)
+    rng = np.random.default_rng(7)
+    k = 300
+    q = (rng.uniform(0.1, 0.6, (k, 3)) * np.exp(1j * rng.uniform(-3, 3, (k, 3))))
+    dts = [1e-3] * 100 + [0.7e-3] * 50 + [1e-3] * 150       # a new step: mats handed over
+    enc, tout = operations.ramp_steps(a, q, dts)
+    for i in range(k):
+        b.q = tuple(q[i].tolist())
+        b.steps(dts[i], 1)
+        assert enc[i] == (1 - b.prm.beta) * b.th1 + b.prm.beta * b.th2 and tout[i] == b.t
+    assert a.truth() == b.truth()
