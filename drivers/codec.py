@@ -12,6 +12,7 @@ The same functions serve both ends: the host uses :func:`encode_request` and
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 import zlib
@@ -46,6 +47,14 @@ from labctl.core.errors import InputError
 
 # --------------------------------------------------------------------------- values
 
+@functools.cache
+def _int_range(dtype: Any) -> tuple[int, int]:
+    """The range of an integer dtype (np.iinfo, built once per type: every request and
+    reply checks its integer fields, and np.iinfo costs microseconds each time)."""
+    info = np.iinfo(np.dtype(dtype))
+    return int(info.min), int(info.max)
+
+
 def _check_value(f: Field, value: Any) -> tuple[Any, str | None]:
     """Coerce one fixed-field value; return (value, error message or None)."""
     t = f.type
@@ -73,8 +82,8 @@ def _check_value(f: Field, value: Any) -> tuple[Any, str | None]:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         return value, f"expected an integer, got {value!r}"
     x = int(value)
-    info = np.iinfo(np.dtype(f.dtype))
-    if not info.min <= x <= info.max:
+    lo, hi = _int_range(f.dtype)
+    if not lo <= x <= hi:
         return x, f"{x} does not fit {t}"
     if f.choices is not None and x not in f.choices:
         return x, f"{x} not in {f.describe_range()}"
@@ -141,15 +150,16 @@ def _check_block(layout: Layout, arr: np.ndarray) -> str | None:
 def _validate(cmd: Command, fields: Mapping[str, Any]) -> tuple[dict[str, Any], str | None]:
     """Coerce and range-check request fields; return (fields, first problem or None)."""
     layout = cmd.request
-    missing = [n for n in layout.names if n not in fields]
-    extra = [n for n in fields if n not in layout.names]
+    names = layout.names        # a property that builds the tuple: once per message
+    missing = [n for n in names if n not in fields]
+    extra = [n for n in fields if n not in names]
     if missing or extra:
         parts = []
         if missing:
             parts.append("missing " + ", ".join(missing))
         if extra:
             parts.append("unknown " + ", ".join(extra))
-        want = ", ".join(layout.names) or "no fields"
+        want = ", ".join(names) or "no fields"
         return dict(fields), "; ".join(parts) + f" (takes {want})"
     out: dict[str, Any] = {}
     for f in layout.fields:
@@ -318,8 +328,9 @@ def decode_request(payload: bytes) -> Message:
 
 def _encode_body(c: Command, fields: Mapping[str, Any]) -> bytes:
     layout = c.reply
-    missing = [n for n in layout.names if n not in fields]
-    extra = [n for n in fields if n not in layout.names]
+    names = layout.names
+    missing = [n for n in names if n not in fields]
+    extra = [n for n in fields if n not in names]
     if missing or extra:
         raise InputError(f"{c.name} reply: missing {missing}, unknown {extra}")
     values: dict[str, Any] = {}
