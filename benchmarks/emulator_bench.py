@@ -143,6 +143,9 @@ CASES: dict[str, Callable[[Transport], float]] = {
 def main() -> None:
     # --only TEXT: the cases whose name contains TEXT, printed, docs/benchmarks.md untouched
     only = sys.argv[sys.argv.index("--only") + 1] if "--only" in sys.argv else None
+    global REPEATS
+    if "--repeats" in sys.argv:      # --repeats N: the median and min of N (default 5)
+        REPEATS = int(sys.argv[sys.argv.index("--repeats") + 1])
     cases = {k: v for k, v in CASES.items() if only is None or only in k}
     loaded = resolve_bench(None)
     ratios: dict[tuple[str, str], list[float]] = {}
@@ -209,16 +212,22 @@ def main() -> None:
               "logs kept as NumPy columns (the 20 kHz capture's 100 000 records were Python "
               "tuples, built and read one by one); a ramp's drive evaluated for all the "
               "steps of a stretch in one NumPy pass (it was evaluated before every 1 ms "
-              "step, ~50 us each), the steps still one kernel call each; captures batched "
-              "in the kernel up to each window of the frequency tracker (with the tracker "
-              "on they stepped sample by sample in Python) and the window itself on Python "
-              "scalars. What bounds each case now: the loop's Python tick (law, path "
-              "interpolation, log record) and the bulk read of its 20 000 records; the "
-              "20 kHz capture's 19 reads of 5 461 records through the pty (1.2 MB); a "
-              "ramp's ~1 000 kernel calls, one per step (~2 us each with the Python "
-              "around them); the tracker's 27 windows per second; and, for every case, the "
-              "host's and the emulator's threads sharing one interpreter lock in this "
-              "process."]
+              "step, ~50 us each) and those steps run in one kernel call "
+              "(`sim._plant_ramp.ramp_run`, bit for bit one call per step); captures "
+              "batched in the kernel up to each window of the frequency tracker (with the "
+              "tracker on they stepped sample by sample in Python) and the window itself on "
+              "Python scalars, its film table blended in three array operations; idle time "
+              "jumped once the plant is settled (a request's cost no longer grows with the "
+              "idle time before it); the host reads a pty with one system call per chunk. "
+              "What bounds each case now: the loop's Python tick (law, path interpolation, "
+              "log record) and the bulk read of its 20 000 records; the 20 kHz capture's "
+              "1.2 MB through the pty, ~4 kB per read, each a wake-up of both threads "
+              "(~60-90 ms of its wall time at this load, against ~10 ms of emulation); a "
+              "waited ramp's five request round trips (set_drive, capture_encoder and its "
+              "op_done, the log read, status: ~1-2 ms each at this load, the emulation "
+              "~1 ms); the tracker's 27 windows per second (~60 us each: noise, film blend, "
+              "the kernel rebound to the new frequency); and, for every case, the host's and "
+              "the emulator's threads sharing one interpreter lock in this process."]
     write_section("emulator", "\n".join(lines))
 
 
