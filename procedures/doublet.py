@@ -9,6 +9,19 @@ and rotated by the actuators' and ring's imperfections):
 with complex residue vectors R_{m,r} in C^2 and a constant c_r (far-off modes). Given the
 poles (w_m, zeta_m) the residues are linear, so the fit is variable projection: scipy's
 ``least_squares`` over the four pole parameters, residues by linear least squares inside.
+
+A stepped sweep need not wait for each step's transient to die out (:class:`Windows`). A
+capture of W consecutive windows right after a step sees mode m's slow envelope X (x = Re(X
+e^{iwt})) relax as ``X' = -lambda_m (X - X_ss)``, ``lambda_m = (w_m^2 - w^2 + 2 i zeta_m w_m
+w)/(2 i w + 2 zeta_m w_m)`` (~ ``zeta_m w_m - i (w_m - w)``, the ring's own time constant
+``1/(zeta_m w_m)``; x'' + 2 zeta_m w_m x' + w_m^2 x = F with X'' neglected). Window j's mean
+is then ``y_ss + sum_m a_m K_m(j)``, ``K_m(j)`` the mean of ``e^{-lambda_m t}`` over the
+window, with ``a_m`` whatever the envelope held when the capture started: a nuisance
+(complex, per capture, per mode), so no assumption on the host's timing or on the previous
+step is needed. Projecting each capture's windows off the two ``K_m`` leaves the steady
+response ``y_ss`` (weighted by how much of the constant survives the projection: little
+for a capture much shorter than the ring's time constant) and a residual that measures the
+poles through the transient's shape as well.
 """
 
 from __future__ import annotations
@@ -19,6 +32,68 @@ from dataclasses import dataclass
 import numpy as np
 
 from labctl.core.errors import CriterionNotMet, InputError
+
+
+@dataclass(frozen=True)
+class Windows:
+    """Every window of each capture of a stepped sweep (for the transient model).
+
+    Attributes
+    ----------
+    values : array (N, W, P) of complex
+        Window j of the captures at frequency i: the same components as ``responses``
+        (per unit drive). Captures with fewer than W windows are padded (``mask``).
+    mask : array (N, W) of bool
+        Which windows were measured. Each capture's windows start with the capture, right
+        after its frequency step (any time before is the nuisance state's), and follow one
+        another without a gap.
+    window_s : array (N,)
+        Length of one window, s.
+    """
+
+    values: np.ndarray
+    mask: np.ndarray
+    window_s: np.ndarray
+
+    def __post_init__(self) -> None:
+        v, m = np.shape(self.values), np.shape(self.mask)
+        if len(v) != 3 or v[:2] != m or np.shape(self.window_s) != v[:1]:
+            raise InputError(f"Windows: values {v}, mask {m} and window_s "
+                             f"{np.shape(self.window_s)} do not match (N, W, P), (N, W), (N,)")
+        if np.any(np.sum(self.mask, axis=1) < 4):
+            raise InputError("Windows: every capture needs at least 4 windows (two transient "
+                             "terms and the steady response, and one to spare)")
+
+    def take(self, order: np.ndarray) -> Windows:
+        return Windows(np.asarray(self.values)[order], np.asarray(self.mask)[order],
+                       np.asarray(self.window_s)[order])
+
+
+def _steady(w: np.ndarray, p: np.ndarray, win: Windows, Y: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each capture's steady response free of both modes' transients, for poles ``p``.
+
+    Returns ``(y_ss (N, P), weight (N,), rest (N, W, P))``: the steady estimate, the squared
+    norm of the constant left by the projection (y_ss has the variance of one window over
+    it), and what the transient terms leave unexplained.
+    """
+    mask = np.asarray(win.mask, float)
+    n_w = mask.shape[1]
+    T = np.asarray(win.window_s, float)[:, None]
+    t0 = T * np.arange(n_w)[None, :]
+    cols = []
+    for wm, zm in ((p[0], p[1]), (p[2], p[3])):
+        lam = ((wm**2 - w**2 + 2j * zm * wm * w) / (2j * w + 2 * zm * wm))[:, None]
+        lt = lam * T
+        cols.append(np.exp(-lam * t0) * (-np.expm1(-lt) / lt) * mask)
+    q, _ = np.linalg.qr(np.stack(cols, axis=-1))               # (N, W, 2), per capture
+    one = mask.astype(complex)
+    u = one - np.einsum("nwk,nk->nw", q, np.einsum("nwk,nw->nk", q.conj(), one))
+    Yp = Y - np.einsum("nwk,nkp->nwp", q, np.einsum("nwk,nwp->nkp", q.conj(), Y))
+    weight = np.maximum(np.sum(np.abs(u) ** 2, axis=1), 1e-300)
+    y_ss = np.einsum("nw,nwp->np", u.conj(), Yp) / weight[:, None]
+    rest = Yp - u[:, :, None] * y_ss[:, None, :]
+    return y_ss, weight, rest
 
 
 @dataclass(frozen=True)
@@ -126,7 +201,8 @@ def _initial_poles(f: np.ndarray, Y: np.ndarray) -> list[np.ndarray]:
     return starts
 
 
-def fit_doublet(freqs_hz: np.ndarray, responses: np.ndarray) -> DoubletFit:
+def fit_doublet(freqs_hz: np.ndarray, responses: np.ndarray, windows: Windows | None = None,
+                start: DoubletFit | None = None) -> DoubletFit:
     """Fit the doublet to measured responses.
 
     Parameters
@@ -136,7 +212,15 @@ def fit_doublet(freqs_hz: np.ndarray, responses: np.ndarray) -> DoubletFit:
     responses : array (N, P) of complex
         Response components at each frequency: for each drive pattern its physical (C, S)
         (P = 2 x number of patterns), m per unit drive. Two patterns that excite both modes
-        (e.g. actuator 1 alone and actuator 2 alone) suffice.
+        (e.g. actuator 1 alone and actuator 2 alone) suffice. With ``windows``: what the
+        plain model starts from (e.g. each capture's last window).
+    windows : Windows, optional
+        Every window of every capture: then each capture's transient is part of the model
+        (module docstring) and needs no settling. Without it every response is taken as
+        settled.
+    start : DoubletFit, optional
+        Start from these poles only (an earlier fit of the same doublet), instead of the
+        several starting points guessed from the response's peaks.
 
     Returns
     -------
@@ -157,21 +241,36 @@ def fit_doublet(freqs_hz: np.ndarray, responses: np.ndarray) -> DoubletFit:
         raise InputError(f"responses must be (len(freqs), P), got {Y.shape} for {f.size} freqs")
     if f.size < 8:
         raise InputError(f"need at least 8 frequencies to fit a doublet, got {f.size}")
-    order = np.argsort(f)
+    order = np.argsort(f, kind="stable")
     f, Y = f[order], Y[order]
+    win = windows.take(order) if windows is not None else None
     w = 2 * np.pi * f
     scale = float(np.sqrt(np.mean(np.abs(Y) ** 2)))
     Yn = Y / scale
+    Wn = np.asarray(win.values, complex) / scale if win is not None else None
+
+    def fit_at(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(residues, residual vector, the data fitted, its weights) at poles ``p``."""
+        if win is None or Wn is None:
+            coef, r = _solve_residues(w, Yn, p)
+            return coef, np.concatenate([r.real.ravel(), r.imag.ravel()]), Yn, np.ones(w.size)
+        y_ss, weight, rest = _steady(w, p, win, Wn)
+        sw = np.sqrt(weight)[:, None]
+        B = _basis(w, p)
+        coef, *_ = np.linalg.lstsq(B * sw, y_ss * sw, rcond=None)
+        r2 = (y_ss - B @ coef) * sw
+        return coef, np.concatenate([r2.real.ravel(), r2.imag.ravel(), rest.real.ravel(),
+                                     rest.imag.ravel()]), y_ss, weight
 
     def resid(q: np.ndarray) -> np.ndarray:
-        p = np.array([2 * np.pi * q[0], q[1], 2 * np.pi * q[2], q[3]])
-        _, r = _solve_residues(w, Yn, p)
-        return np.concatenate([r.real.ravel(), r.imag.ravel()])
+        return fit_at(np.array([2 * np.pi * q[0], q[1], 2 * np.pi * q[2], q[3]]))[1]
 
     lo = [f[0] - (f[-1] - f[0]), 1e-6, f[0] - (f[-1] - f[0]), 1e-6]
     hi = [f[-1] + (f[-1] - f[0]), 0.2, f[-1] + (f[-1] - f[0]), 0.2]
     best = None
-    for q0 in _initial_poles(f, Yn):
+    starts = _initial_poles(f, Yn) if start is None else [
+        np.array([start.freqs_hz[0], start.zetas[0], start.freqs_hz[1], start.zetas[1]])]
+    for q0 in starts:
         q0 = np.clip(q0, np.array(lo) * 1.0000001, np.array(hi) * 0.9999999)
         sol = least_squares(resid, q0, bounds=(lo, hi), x_scale=[f[-1] - f[0], 1e-4] * 2,
                             method="trf")
@@ -180,7 +279,11 @@ def fit_doublet(freqs_hz: np.ndarray, responses: np.ndarray) -> DoubletFit:
     assert best is not None
     q = best.x
     r = best.fun
-    dof = max(r.size - 4 - 2 * 3 * Y.shape[1], 1)
+    # real data less the poles, the residues and constants, and (windows) the two
+    # transient states per capture and component
+    n_data = Y.size if win is None else int(np.sum(win.mask)) * Y.shape[1]
+    nuisance = 0 if win is None else 2 * Y.size
+    dof = max(2 * (n_data - nuisance - 3 * Y.shape[1]) - 4, 1)
     s2 = float(r @ r) / dof
     J = best.jac
     try:
@@ -190,14 +293,17 @@ def fit_doublet(freqs_hz: np.ndarray, responses: np.ndarray) -> DoubletFit:
     except np.linalg.LinAlgError:
         sig = np.full(4, np.nan)
         corr = 0.0
-    rel = float(np.sqrt(np.sum(r**2) / np.sum(np.abs(Yn) ** 2)))
+    p = np.array([2 * np.pi * q[0], q[1], 2 * np.pi * q[2], q[3]])
+    coef, _, fitted, weight = fit_at(p)
+    # the steady responses the model had to explain (windows: as each capture estimates
+    # them, weighted as the fit weighs them), against what it makes of them
+    sw = np.sqrt(weight)[:, None]
+    rel = float(np.linalg.norm((fitted - _basis(w, p) @ coef) * sw) / np.linalg.norm(fitted * sw))
     if rel > 0.2:
         raise CriterionNotMet(f"the doublet model does not explain the measured response "
                               f"(relative residual {rel:.0%})",
                               hint="widen the frequency band around the resonance, or check "
                               "that the ring responds (amplifiers on, sensors connected)")
-    p = np.array([2 * np.pi * q[0], q[1], 2 * np.pi * q[2], q[3]])
-    coef, _ = _solve_residues(w, Yn, p)
     orient = []
     for m in range(2):
         R = coef[m].reshape(-1, 2)  # per pattern: residue vector in (C, S)

@@ -17,9 +17,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from labctl.core.errors import InputError
-from procedures.capture import MAX_PERIODS, capture_row, capture_waves, energise
-from procedures.doublet import DoubletFit, fit_doublet
+from labctl.core.errors import CriterionNotMet, InputError
+from labctl.core.waves import physical_modal_from_sensors, wave_amplitudes
+from procedures.capture import MAX_PERIODS, WaveCapture, capture_row, energise
+from procedures.doublet import DoubletFit, Windows, fit_doublet
 
 if TYPE_CHECKING:  # pragma: no cover
     from drivers import Bench
@@ -27,8 +28,10 @@ if TYPE_CHECKING:  # pragma: no cover
 
 PATTERNS = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
 
-#: settle of the fine sweep, time constants of the slower mode (from the coarse fit)
-FINE_SETTLE_TC = 7.0
+#: fewest windows of a capture: two transient terms, the steady response, one to spare
+MIN_WINDOWS = 4
+#: the fine sweep's settle whatever the coarse fit says (a bad coarse fit must not stall it), s
+MAX_FINE_SETTLE_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,7 @@ class ResonanceParams:
     drive: float = 0.3
     settle_s: float = 0.1  # before the doublet is known: 2.2 time constants of a Q ~ 4000 ring
     n_periods: int = MAX_PERIODS
+    fine_settle_tc: float = 7.0
 
     def validate(self, max_drive: float) -> None:
         if not 0 < self.drive <= max_drive:
@@ -73,23 +77,56 @@ class ResonanceResult:
 
 def measure_response(bench: Bench, run_stream: RunStream, params: ResonanceParams,
                      freqs: np.ndarray, settle_s: float,
-                     progress: Callable[[str], None]) -> np.ndarray:
-    """Modal responses (C, S) per unit drive of both patterns at each frequency.
+                     progress: Callable[[str], None], *,
+                     patterns: tuple[int, ...] = (0, 1)) -> tuple[np.ndarray, Windows]:
+    """Modal responses (C, S) per unit drive of both patterns at each frequency: each
+    capture's last window, and all its windows (for the fit's transient model).
 
     Patterns are the outer loop: stepping the frequency needs no amplitude ramp (the drive is
-    phase-continuous), so the slew limit costs two ramps per sweep, not two per frequency.
+    phase-continuous), so the slew limit costs one ramp per pattern, not one per frequency.
+    Successive patterns sweep in opposite directions, so each starts where the last ended.
+    Each capture is one device operation of consecutive windows that starts with the
+    frequency step: ``settle_s`` of them, then one more, at least :data:`MIN_WINDOWS` in all.
     """
-    out = np.zeros((freqs.size, 2 * len(PATTERNS)), complex)
-    for j, pat in enumerate(PATTERNS):
-        amps = np.asarray(pat) * params.drive
-        for i, f in enumerate(freqs):
-            bench.fpga.frequency_hz = float(f)
-            cap = capture_waves(bench, params.k, amps, np.zeros(3), settle_s=settle_s,
-                                n_periods=params.n_periods)
-            run_stream.append(freq=float(f), pattern=j, **capture_row(cap))
-            out[i, 2 * j:2 * j + 2] = (cap.C / params.drive, cap.S / params.drive)
+    n_w = max(MIN_WINDOWS, math.ceil(settle_s * freqs.max() / params.n_periods - 1e-9) + 1)
+    values = np.zeros((freqs.size, n_w, 2 * len(PATTERNS)), complex)
+    window = np.zeros(freqs.size)
+    for n, j in enumerate(patterns):
+        order = range(freqs.size) if n % 2 == 0 else range(freqs.size - 1, -1, -1)
+        bench.fpga.set_drive(np.asarray(PATTERNS[j]) * params.drive, np.zeros(3))
+        for i in order:
+            f = float(freqs[i])
+            bench.fpga.frequency_hz = f
+            cap = bench.fpga.capture_sensors(params.n_periods, n_w)
+            bench.check()
+            xs = np.asarray(cap.x, complex)
+            cs = physical_modal_from_sensors(xs, params.k)[:, :2] / params.drive
+            values[i, :, 2 * j:2 * j + 2] = cs
+            window[i] = params.n_periods / float(cap.freq_hz or f)
+            run_stream.append(freq=f, pattern=j, **capture_row(_wave_capture(xs[-1], params.k,
+                                                                             cap.t_end_s)))
             progress(f"pattern {j + 1}, {f:.1f} Hz")
-    return out
+    mask = np.ones(values.shape[:2], bool)
+    return values[:, -1, :], Windows(values=values, mask=mask, window_s=window)
+
+
+def _wave_capture(x: np.ndarray, k: int, t_s: float) -> WaveCapture:
+    """The waves of one window's sensor amplitudes ``x`` (m), for the run file's row."""
+    C, S, eta0 = physical_modal_from_sensors(x, k)
+    A_f, A_b = wave_amplitudes(C, S)
+    return WaveCapture(x=x, C=complex(C), S=complex(S), eta0=complex(eta0), A_f=complex(A_f),
+                       A_b=complex(A_b), t_s=float(t_s))
+
+
+def fine_band(first: DoubletFit, coarse: np.ndarray, points: int,
+              span_hz: float) -> np.ndarray:
+    """The fine frequencies: the doublet (split) and 3 half-power widths either side of it,
+    at least 4 coarse steps (a coarse fit that underrates the width still leaves the band
+    around both modes), at most the coarse span."""
+    lw = max(first.freqs_hz[1] * first.zetas[1], first.freqs_hz[0] * first.zetas[0])
+    width = max(first.freqs_hz[1] - first.freqs_hz[0], 0.0) + 6 * lw
+    width = min(max(width, 4 * (coarse[1] - coarse[0])), span_hz)
+    return np.linspace(first.operating_hz - width / 2, first.operating_hz + width / 2, points)
 
 
 def find_resonance(bench: Bench, run: RunSink, params: ResonanceParams,
@@ -104,25 +141,44 @@ def find_resonance(bench: Bench, run: RunSink, params: ResonanceParams,
                          params.centre_hz + params.span_hz / 2, params.coarse_points)
     bench.fpga.frequency_hz = float(coarse[0])  # outputs need a frequency before they go on
     energise(bench)
-    y_coarse = measure_response(bench, stream, params, coarse, params.settle_s, say)
-    first = fit_doublet(coarse, y_coarse)
-    # fine band: the doublet and a few linewidths either side
-    width = max(first.freqs_hz[1] - first.freqs_hz[0], 0.0) + \
-        6 * max(first.freqs_hz[1] * first.zetas[1], first.freqs_hz[0] * first.zetas[0])
-    width = min(max(width, 4 * (coarse[1] - coarse[0])), params.span_hz)
-    fine = np.linspace(first.operating_hz - width / 2, first.operating_hz + width / 2,
-                       params.fine_points)
-    # 7 time constants (e^-7 = 0.1 % of a step's transient left): with 5, a seeded hard ring
-    # fitted 14 + 14 points 0.15 Hz (4 sigma) off, once idle time no longer added settling
-    settle = max(FINE_SETTLE_TC * first.time_constant_s, 1e-3)
-    y_fine = measure_response(bench, stream, params, fine, settle, say)
+    y_coarse, w_coarse = measure_response(bench, stream, params, coarse, params.settle_s, say)
+    first = _coarse_fit(coarse, y_coarse, w_coarse)
+    fine = fine_band(first, coarse, params.fine_points, params.span_hz)
+    settle = min(max(params.fine_settle_tc * first.time_constant_s, 1e-3), MAX_FINE_SETTLE_S)
+    # pattern 2 is on, at the coarse band's start: sweep it first, upwards
+    y_fine, w_fine = measure_response(bench, stream, params, fine, settle, say,
+                                      patterns=(1, 0))
     freqs = np.concatenate([coarse, fine])
     y = np.vstack([y_coarse, y_fine])
-    fit = fit_doublet(freqs, y)
+    fit = fit_doublet(freqs, y, _join(w_coarse, w_fine), start=first)
     bench.fpga.frequency_hz = fit.operating_hz
     order = np.argsort(freqs)
     return ResonanceResult(fit=fit, freqs_hz=freqs[order], responses=y[order],
                            captures=2 * freqs.size)
+
+
+def _join(a: Windows, b: Windows) -> Windows:
+    """Two sweeps' windows as one (the shorter captures padded, masked)."""
+    n_w = max(a.values.shape[1], b.values.shape[1])
+
+    def pad(x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x, np.zeros((x.shape[0], n_w - x.shape[1]) + x.shape[2:],
+                                           x.dtype)], axis=1)
+
+    return Windows(values=np.concatenate([pad(a.values), pad(b.values)]),
+                   mask=np.concatenate([pad(a.mask), pad(b.mask)]),
+                   window_s=np.concatenate([a.window_s, b.window_s]))
+
+
+def _coarse_fit(freqs: np.ndarray, y: np.ndarray, windows: Windows) -> DoubletFit:
+    """The coarse sweep's doublet, transients included: started from the settled model's
+    fit to the last windows (several starting points, cheap), or, where a short settle left
+    too much transient for that model (a high-Q ring), from the usual starting points."""
+    try:
+        start: DoubletFit | None = fit_doublet(freqs, y)
+    except CriterionNotMet:
+        start = None
+    return fit_doublet(freqs, y, windows, start=start)
 
 
 def summary(res: ResonanceResult) -> dict[str, Any]:
