@@ -33,6 +33,9 @@ import numpy as np
 
 from labctl.core.errors import CriterionNotMet, InputError
 
+#: starting points iterated with the transient model (the best of the guesses by their cost)
+WINDOW_STARTS = 2
+
 
 @dataclass(frozen=True)
 class Windows:
@@ -270,8 +273,12 @@ def fit_doublet(freqs_hz: np.ndarray, responses: np.ndarray, windows: Windows | 
     best = None
     starts = _initial_poles(f, Yn) if start is None else [
         np.array([start.freqs_hz[0], start.zetas[0], start.freqs_hz[1], start.zetas[1]])]
+    starts = [np.clip(q0, np.array(lo) * 1.0000001, np.array(hi) * 0.9999999) for q0 in starts]
+    if win is not None and len(starts) > WINDOW_STARTS:
+        # the transient model costs more per step: iterate from the best few guesses only
+        starts.sort(key=lambda q0: float(np.sum(resid(q0) ** 2)))
+        starts = starts[:WINDOW_STARTS]
     for q0 in starts:
-        q0 = np.clip(q0, np.array(lo) * 1.0000001, np.array(hi) * 0.9999999)
         sol = least_squares(resid, q0, bounds=(lo, hi), x_scale=[f[-1] - f[0], 1e-4] * 2,
                             method="trf")
         if best is None or sol.cost < best.cost:

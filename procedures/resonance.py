@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from labctl.core.errors import CriterionNotMet, InputError
+from labctl.core.errors import InputError
 from labctl.core.waves import physical_modal_from_sensors, wave_amplitudes
 from procedures.capture import MAX_PERIODS, WaveCapture, capture_row, energise
 from procedures.doublet import DoubletFit, Windows, fit_doublet
@@ -41,12 +41,19 @@ class ResonanceParams:
     k: int = 11
     centre_hz: float = 28000.0
     span_hz: float = 1000.0
-    coarse_points: int = 26
-    fine_points: int = 31
+    coarse_points: int = 16
+    fine_points: int = 15
     drive: float = 0.3
-    settle_s: float = 0.1  # before the doublet is known: 2.2 time constants of a Q ~ 4000 ring
+    #: each coarse capture, s: its windows follow the step's transient, which the fit models,
+    #: so this need not outlast the ring's time constant (unknown yet: 8 ms at the default
+    #: Q 700, 45 ms at Q 4000)
+    settle_s: float = 0.01
+    #: drive periods per window
     n_periods: int = MAX_PERIODS
-    fine_settle_tc: float = 7.0
+    #: each fine capture, in time constants of the slower mode (from the coarse fit): two
+    #: leave e^-2 = 14 % of a step's transient in the last window, the rest of it is the
+    #: transient's shape, which measures the poles too
+    fine_settle_tc: float = 2.0
 
     def validate(self, max_drive: float) -> None:
         if not 0 < self.drive <= max_drive:
@@ -142,7 +149,7 @@ def find_resonance(bench: Bench, run: RunSink, params: ResonanceParams,
     bench.fpga.frequency_hz = float(coarse[0])  # outputs need a frequency before they go on
     energise(bench)
     y_coarse, w_coarse = measure_response(bench, stream, params, coarse, params.settle_s, say)
-    first = _coarse_fit(coarse, y_coarse, w_coarse)
+    first = fit_doublet(coarse, y_coarse, w_coarse)
     fine = fine_band(first, coarse, params.fine_points, params.span_hz)
     settle = min(max(params.fine_settle_tc * first.time_constant_s, 1e-3), MAX_FINE_SETTLE_S)
     # pattern 2 is on, at the coarse band's start: sweep it first, upwards
@@ -168,17 +175,6 @@ def _join(a: Windows, b: Windows) -> Windows:
     return Windows(values=np.concatenate([pad(a.values), pad(b.values)]),
                    mask=np.concatenate([pad(a.mask), pad(b.mask)]),
                    window_s=np.concatenate([a.window_s, b.window_s]))
-
-
-def _coarse_fit(freqs: np.ndarray, y: np.ndarray, windows: Windows) -> DoubletFit:
-    """The coarse sweep's doublet, transients included: started from the settled model's
-    fit to the last windows (several starting points, cheap), or, where a short settle left
-    too much transient for that model (a high-Q ring), from the usual starting points."""
-    try:
-        start: DoubletFit | None = fit_doublet(freqs, y)
-    except CriterionNotMet:
-        start = None
-    return fit_doublet(freqs, y, windows, start=start)
 
 
 def summary(res: ResonanceResult) -> dict[str, Any]:

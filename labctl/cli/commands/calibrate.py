@@ -26,8 +26,8 @@ def resonance_command(
     centre_hz: float | None = typer.Option(None, "--centre", help="Centre of the band, Hz "
                                            "(default: the bench's nominal frequency)."),
     span_hz: float = typer.Option(1000.0, "--span", help="Width of the coarse band, Hz."),
-    coarse_points: int = typer.Option(26, "--coarse-points", help="Frequencies, coarse pass."),
-    fine_points: int = typer.Option(31, "--fine-points", help="Frequencies, fine pass."),
+    coarse_points: int = typer.Option(16, "--coarse-points", help="Frequencies, coarse pass."),
+    fine_points: int = typer.Option(15, "--fine-points", help="Frequencies, fine pass."),
     drive: float = typer.Option(0.3, "--drive", help="Drive amplitude, fraction of full scale."),
     out: Path = OUT_OPTION,
     figure_format: str = FIGURE_FORMAT_OPTION,
@@ -54,6 +54,11 @@ def resonance_command(
         params.validate(bench.limits.max_amplitude)
         return params.__dict__
 
+    # the fit's optimiser and the figure's plotting, loaded before the bench is opened: a
+    # second of imports is not bench time (the run file's bench_time; docs/benchmarks.md)
+    import scipy.optimize  # noqa: F401
+
+    plots.pyplot()
     with bench_run(loaded, out, "resonance", run_params) as s:
         bar, step = progress_bar(2 * (params.coarse_points + params.fine_points), "resonance")
         with bar:
