@@ -266,7 +266,7 @@ def test_resonance_finds_the_planted_doublet(tmp_path: Path) -> None:
     with h5py.File(run.path, "r") as f:
         cap = f["entry/captures"]
         assert int(cap.attrs["points"]) == res.captures
-        freq = cap["freq"][: res.captures]
+        freq = cap["freq"][: res.captures]       # in measuring order
         pattern = cap["pattern"][: res.captures]
         units = (cap["freq"].attrs["units"], cap["pattern"].attrs["units"])
         t_cap = cap["t"][: res.captures]
@@ -283,9 +283,27 @@ def test_resonance_finds_the_planted_doublet(tmp_path: Path) -> None:
                 4 * params.span_hz / (params.coarse_points - 1))
     assert np.mean([fine.min(), fine.max()]) == pytest.approx(fit.operating_hz, abs=2.0)
     assert np.ptp(fine) == pytest.approx(width, rel=0.1)
-    # settled 7 ring time constants at each fine step (56 ms), not seconds
-    fine_s = float(t_cap[-1] - t_cap[n_c])
-    assert fine_s < 0.3 * params.fine_points, fine_s
+    # each capture is its step's transient and then one window: the coarse ones 10 ms (5
+    # windows of 64 periods, then the kept one), the fine ones 2 time constants of the ring
+    # (16 ms: 7 windows + 1, or 8 + 1 as the coarse fit's time constant rounds), of the
+    # slower mode as the coarse fit found it; with frozen idle nothing else passes between
+    # two captures' ends within a sweep
+    tau = 1.0 / (q_true * 2 * np.pi * f_true[0])
+    window = 64 / freq
+    per = np.diff(t_cap) / window[1:]
+    coarse_w = per[: params.coarse_points - 1]                 # pattern 1's coarse sweep
+    fine_w = per[n_c: n_c + params.fine_points - 1]             # pattern 2's fine sweep
+    assert np.allclose(coarse_w, 6, atol=0.02), coarse_w
+    want = math.ceil(params.fine_settle_tc * tau / float(window[n_c:].min()) - 1e-9) + 1
+    assert want == 8 and np.allclose(fine_w, np.round(fine_w), atol=0.02), fine_w
+    assert np.all((np.round(fine_w) >= want) & (np.round(fine_w) <= want + 1)), (fine_w, want)
+    assert np.ptp(np.round(fine_w)) == 0, fine_w            # one settle for the whole sweep
+    # the patterns: coarse 1 up then 2 down, fine 2 up then 1 down (one ramp fewer)
+    assert list(pattern[[0, n_c - 1, n_c, -1]]) == [0, 1, 1, 0]
+    assert np.all(np.diff(freq[:params.coarse_points]) > 0)
+    assert np.all(np.diff(freq[params.coarse_points:n_c]) < 0)
+    assert np.all(np.diff(freq[n_c:n_c + params.fine_points]) > 0)
+    assert np.all(np.diff(freq[n_c + params.fine_points:]) < 0)
     # responses per unit drive: the peaks are of the ring's modal gain (the two modes 12 Hz
     # apart share the pattern: measured 0.76 of it)
     for j in (0, 2):
