@@ -99,6 +99,17 @@ def _steady(w: np.ndarray, p: np.ndarray, win: Windows, Y: np.ndarray
     return y_ss, weight, rest
 
 
+def steady_responses(fit: DoubletFit, freqs_hz: np.ndarray, windows: Windows) -> np.ndarray:
+    """What each capture of ``windows`` says the settled response is, at the poles of
+    ``fit``: its windows with both modes' transients projected out (N, P), as the fit saw
+    them. For figures and the run file: a capture's last window still holds what is left of
+    its step's transient."""
+    p = np.array([2 * np.pi * fit.freqs_hz[0], fit.zetas[0],
+                  2 * np.pi * fit.freqs_hz[1], fit.zetas[1]])
+    return _steady(2 * np.pi * np.asarray(freqs_hz, float), p, windows,
+                   np.asarray(windows.values, complex))[0]
+
+
 @dataclass(frozen=True)
 class DoubletFit:
     """Modal parameters of the doublet (SI: Hz, rad), with standard errors.

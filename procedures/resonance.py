@@ -20,7 +20,7 @@ import numpy as np
 from labctl.core.errors import InputError
 from labctl.core.waves import physical_modal_from_sensors, wave_amplitudes
 from procedures.capture import MAX_PERIODS, WaveCapture, capture_row, energise
-from procedures.doublet import DoubletFit, Windows, fit_doublet
+from procedures.doublet import DoubletFit, Windows, fit_doublet, steady_responses
 
 if TYPE_CHECKING:  # pragma: no cover
     from drivers import Bench
@@ -70,7 +70,9 @@ class ResonanceParams:
 class ResonanceResult:
     fit: DoubletFit
     freqs_hz: np.ndarray
-    responses: np.ndarray  # (N, 4): C, S per unit drive for the two patterns
+    #: (N, 4): C, S per unit drive for the two patterns, settled (the transient each
+    #: capture's windows show projected out at the fitted poles)
+    responses: np.ndarray
     captures: int
 
     def entry(self) -> dict[str, Any]:
@@ -157,10 +159,13 @@ def find_resonance(bench: Bench, run: RunSink, params: ResonanceParams,
                                       patterns=(1, 0))
     freqs = np.concatenate([coarse, fine])
     y = np.vstack([y_coarse, y_fine])
-    fit = fit_doublet(freqs, y, _join(w_coarse, w_fine), start=first)
+    windows = _join(w_coarse, w_fine)
+    fit = fit_doublet(freqs, y, windows, start=first)
     bench.fpga.frequency_hz = fit.operating_hz
     order = np.argsort(freqs)
-    return ResonanceResult(fit=fit, freqs_hz=freqs[order], responses=y[order],
+    # the settled responses the fit explained, not the last windows (their transient left)
+    return ResonanceResult(fit=fit, freqs_hz=freqs[order],
+                           responses=steady_responses(fit, freqs, windows)[order],
                            captures=2 * freqs.size)
 
 

@@ -89,6 +89,11 @@ def test_the_doublet_within_a_tenth_of_a_hertz_in_under_5_s_of_bench_time(
     # measured 1.18 s (built-in, second 1.25, low-Q 0.98): captures, settles, ramps
     assert bench_s is not None and 0.5 < bench_s <= 5.0, bench_s
     assert res.captures == 2 * (16 + 15)
+    # the responses stored and plotted are the settled ones the fit explained: within the
+    # noise of its model (measured 0.2-0.6 % of the peak; a capture's last window, with
+    # what is left of its step's transient, is off by up to 20 %)
+    peak = np.abs(res.responses).max()
+    assert np.abs(res.responses - fit.predict(res.freqs_hz)).max() <= 0.02 * peak
 
 
 def test_the_search_spends_its_bench_time_on_its_captures(tmp_path: Path) -> None:
