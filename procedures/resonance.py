@@ -3,9 +3,14 @@
 The drive frequency is stepped across a band around the nominal frequency, coarse then fine.
 At each frequency two drive patterns (actuator 1 alone, actuator 2 alone) are captured, which
 excite both modes of the doublet whatever its orientation; their physical modal responses
-(C, S) per unit drive are fitted by :func:`procedures.doublet.fit_doublet`. The recommended
-operating frequency is midway between the two modes (equal response of both), and every
-later capture settles for 5 modal time constants of the slower mode.
+(C, S) per unit drive are fitted by :func:`procedures.doublet.fit_doublet`. Each step is
+one capture of consecutive windows that starts with the step, and the fit models the step's
+transient in them (:class:`procedures.doublet.Windows`): the coarse captures last 10 ms
+whatever the ring, the fine ones 2 time constants of the slower mode as the coarse fit
+found it, instead of settling 5-12 time constants each (1.2 s of bench time on the built-in
+bench, not 9.3 s; docs/calibration.md). The recommended operating frequency is midway
+between the two modes (equal response of both), and every later capture (other
+procedures) settles for 5 modal time constants of the slower mode.
 """
 
 from __future__ import annotations
