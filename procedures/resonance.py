@@ -101,6 +101,9 @@ def measure_response(bench: Bench, run_stream: RunStream, params: ResonanceParam
     Successive patterns sweep in opposite directions, so each starts where the last ended.
     Each capture is one device operation of consecutive windows that starts with the
     frequency step: ``settle_s`` of them, then one more, at least :data:`MIN_WINDOWS` in all.
+    The windows must follow one another without a gap: at most :data:`MAX_FINE_SETTLE_S`
+    and a window, a capture stays one operation even where the driver splits longer ones
+    (a firmware without the op watchdog, at 1 s).
     """
     n_w = max(MIN_WINDOWS, math.ceil(settle_s * freqs.max() / params.n_periods - 1e-9) + 1)
     values = np.zeros((freqs.size, n_w, 2 * len(PATTERNS)), complex)
