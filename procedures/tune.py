@@ -23,9 +23,9 @@ The design (:func:`design`):
    ``e^{i(-pi + PM)}``. With ``C = kp + ki/s + kd s/(1 + s/w_f)`` (the device's filtered
    derivative), ``w_f`` a fixed multiple of ``w_c`` and ``ki = kp w_c / beta`` (or 0) this is
    linear in (kp, kd): solved exactly (:func:`pid_for_crossover`). Gain and phase margins come
-   from python-control's ``margin`` (:func:`loop_margins`) for the design plant and for the
-   robustness set (torsional resonance shifted by +-20 %, gain from K(u0) to the small-signal
-   gain).
+   from python-control's ``margin`` algorithm (:func:`loop_margins`) for the design plant and
+   for the robustness set (torsional resonance shifted by +-20 %, gain from K(u0) to the
+   small-signal gain).
 2. **Friction compensation**, three candidates: none (PD), the settling law
    (``deadzone``: protocol 1.1's rest band, :func:`settle_law`: a Coulomb feed-forward
    toward the target, a braking curve, rest with u = 0 within +-2 counts and
@@ -328,17 +328,57 @@ def pid_for_crossover(g_wc: complex, wc: float, pm_deg: float, *, d_filter: floa
     return float(kp), float(ki), float(kd)
 
 
+@dataclass(frozen=True)
+class StateSpace:
+    """A continuous-time SISO system ``x' = A x + B u``, ``y = C x + D u`` (NumPy arrays)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: float
+
+    @staticmethod
+    def of_tf(num: Sequence[float], den: Sequence[float]) -> StateSpace:
+        """The controllable canonical realisation of a proper ``num(s)/den(s)``
+        (coefficients from the highest power)."""
+        den_a = np.asarray(den, float)
+        num_a = np.asarray(num, float) / den_a[0]
+        den_a = den_a / den_a[0]
+        n = den_a.size - 1
+        num_a = np.concatenate([np.zeros(n + 1 - num_a.size), num_a])
+        d = float(num_a[0])
+        a = np.zeros((n, n))
+        a[0, :] = -den_a[1:]
+        a[1:, :-1] = np.eye(n - 1)
+        b = np.zeros((n, 1))
+        b[0, 0] = 1.0
+        c = (num_a[1:] - d * den_a[1:]).reshape(1, n)
+        return StateSpace(a, b, c, d)
+
+    def then(self, other: StateSpace) -> StateSpace:
+        """This system followed by ``other`` (series connection)."""
+        n1, n2 = self.A.shape[0], other.A.shape[0]
+        a = np.zeros((n1 + n2, n1 + n2))
+        a[:n1, :n1] = self.A
+        a[n1:, :n1] = other.B @ self.C
+        a[n1:, n1:] = other.A
+        b = np.vstack([self.B, other.B * self.D])
+        c = np.hstack([other.D * self.C, other.C])
+        return StateSpace(a, b, c, other.D * self.D)
+
+    def closed_loop_poles(self) -> np.ndarray:
+        """Poles of the unity negative feedback loop around this system, rad/s."""
+        return np.linalg.eigvals(self.A - self.B @ self.C / (1.0 + self.D))
+
+
 def loop_ss(model: FrfModel, kp: float, ki: float, kd: float, wf: float, rate_hz: float
-            ) -> Any:
-    """The open loop ``C G e^{-s T/2}`` as a python-control state-space system, built as a
-    series of first- and second-order factors (one polynomial of the whole loop spans ~20
-    decades of coefficients: its roots and its canonical realisation are unreliable here);
-    the hold's delay as a first-order Pade approximant."""
-    import control
-
-    def tf(num: Sequence[float], den: Sequence[float]) -> Any:
-        return control.ss(control.tf(list(num), list(den)))
-
+            ) -> StateSpace:
+    """The open loop ``C G e^{-s T/2}`` in state space, built as a series of first- and
+    second-order factors (one polynomial of the whole loop spans ~20 decades of
+    coefficients: its roots and its canonical realisation are unreliable here); the hold's
+    delay as a first-order Pade approximant. (NumPy alone: python-control's import costs
+    ~1 s of every ``labctl tune``; tests compare the poles with python-control's.)"""
+    tf = StateSpace.of_tf
     # PID: (kd' s^2 + b1 s + b0) / (s (1 + s/wf)) with the filtered derivative
     if ki > 0:
         c = tf([kp / wf + kd, kp + ki / wf, ki], [1.0 / wf, 1.0, 0.0])
@@ -355,11 +395,11 @@ def loop_ss(model: FrfModel, kp: float, ki: float, kd: float, wf: float, rate_hz
     if model.lag_rad_s > 0:
         parts.append(tf([model.lag_rad_s], [1.0, model.lag_rad_s]))
     delay = 0.5 / rate_hz + model.delay_s
-    pn, pd = control.pade(delay, 1)
-    parts.append(tf(pn, pd))
+    # first-order Pade (python-control's pade(delay, 1)): (1 - s d/2) / (1 + s d/2)
+    parts.append(tf([-delay / 2.0, 1.0], [delay / 2.0, 1.0]))
     sys = parts[0]
     for p_ in parts[1:]:
-        sys = control.series(sys, p_)
+        sys = sys.then(p_)
     return sys
 
 
@@ -373,7 +413,7 @@ def loop_response(model: FrfModel, kp: float, ki: float, kd: float, wf: float, r
 
 @dataclass(frozen=True)
 class Margins:
-    """Stability margins of one loop (python-control ``margin``) and its closed-loop poles."""
+    """Stability margins of one loop (python-control's ``margin`` algorithm) and its stability."""
 
     gain_margin_db: float
     phase_margin_deg: float
@@ -388,23 +428,67 @@ def _grid() -> np.ndarray:
 
 def loop_margins(model: FrfModel, kp: float, ki: float, kd: float, wf: float,
                  rate_hz: float, *, fast: bool = False) -> Margins:
-    """Margins of ``C G`` with python-control's ``margin`` on the loop's frequency response
-    (800 log-spaced points, 1 mHz to 500 Hz, interpolated by ``margin``), or with
+    """Margins of ``C G`` with python-control's ``margin`` algorithm (:func:`frd_margins`)
+    on the loop's frequency response (800 log-spaced points, 1 mHz to 500 Hz), or with
     :func:`grid_margins` (``fast``: the screening of candidates; same numbers to ~0.1 dB,
     tested); ``stable`` from the eigenvalues of the closed loop (:func:`loop_ss`)."""
-    import control
-
     w = _grid()
     w = w[w < math.pi * rate_hz]
     h = loop_response(model, kp, ki, kd, wf, rate_hz, w)
     if fast:
         gm, pm, wcg, wcp = grid_margins(h, w)
     else:
-        gm, pm, wcg, wcp = control.margin(control.frd(h, w))
-    poles = np.linalg.eigvals(control.feedback(loop_ss(model, kp, ki, kd, wf, rate_hz), 1).A)
+        gm, pm, wcg, wcp = frd_margins(h, w)
+    poles = loop_ss(model, kp, ki, kd, wf, rate_hz).closed_loop_poles()
     stable = bool(np.all(poles.real < 0))
     gm_db = 20 * math.log10(gm) if gm and math.isfinite(gm) and gm > 0 else math.inf
     return Margins(float(gm_db), float(pm), float(wcg), float(wcp), stable)
+
+
+def frd_margins(h: np.ndarray, w: np.ndarray) -> tuple[float, float, float, float]:
+    """``(gm, pm_deg, w_phase_crossover, w_gain_crossover)`` of a loop response sampled at
+    ``w`` (rad/s, increasing): python-control 0.10's ``margin(frd(h, w))``, step by step
+    (its smoothing spline through the samples, Brent's method on the spline for the -180 deg
+    and the unity-gain crossings, the crossing nearest 0 dB / 0 deg taken), without
+    importing python-control (~1 s); tests compare the two."""
+    from scipy.interpolate import splev, splprep
+    from scipy.optimize import brentq
+
+    tck, _ = splprep(u=w, x=[h.real, h.imag], w=1.0 / (np.abs(h) + 0.001), s=0.0,
+                     k=3 if w.size > 3 else w.size - 1)
+
+    def resp(x: Any) -> Any:
+        re, im = splev(x, tck, der=0)
+        return re + 1.0j * im
+
+    def arg(x: Any) -> Any:
+        return np.angle(-resp(x))
+
+    def mod(x: Any) -> Any:
+        return np.abs(resp(x)) - 1
+
+    idx = np.where(np.diff(np.sign(arg(w))))[0]
+    idx = idx[np.real(resp(w[idx])) <= 0]
+    w_180 = np.array([brentq(arg, w[i], w[i + 1]) for i in idx])
+    idx = np.where(np.diff(np.sign(mod(w))))[0]
+    wc = np.array([brentq(mod, w[i], w[i + 1]) for i in idx])
+    with np.errstate(all="ignore"):    # |L| = 0 gives an infinite margin
+        gms = 1.0 / np.abs(resp(w_180)) if w_180.size else np.zeros(0)
+    pms = np.remainder(np.angle(resp(wc), deg=True), 360.0) - 180.0 if wc.size \
+        else np.zeros(0)
+    if gms.size and not np.isinf(gms).all():
+        with np.errstate(all="ignore"):
+            lg = np.abs(np.log(gms))
+        i_g = int(np.flatnonzero(lg == np.min(lg))[0])
+        gm, wpc = float(gms[i_g]), float(w_180[i_g])
+    else:
+        gm, wpc = math.inf, math.nan
+    if pms.size:
+        i_p = int(np.flatnonzero(np.abs(pms) == np.amin(np.abs(pms)))[0])
+        pm, wgc = float(pms[i_p]), float(wc[i_p])
+    else:
+        pm, wgc = math.inf, math.nan
+    return gm, pm, wpc, wgc
 
 
 def grid_margins(h: np.ndarray, w: np.ndarray) -> tuple[float, float, float, float]:
@@ -765,7 +849,7 @@ def score(m: StepMetrics, params: TuneParams) -> tuple[int, float]:
 def candidate(pm: PlantModel, params: TuneParams, wc_hz: float, compensation: str, *,
               fast: bool = False) -> Candidate | None:
     """Design one candidate at crossover ``wc_hz``; None if the PID cannot reach it.
-    ``fast``: margins by :func:`grid_margins` (screening) instead of python-control."""
+    ``fast``: margins by :func:`grid_margins` (screening) instead of :func:`frd_margins`."""
     wc = TWO_PI * wc_hz
     wf = params.d_filter_ratio * wc
     model = pm.design_model()
@@ -887,7 +971,7 @@ def design(pm: PlantModel, params: TuneParams,
                     pm.scaled(friction=params.friction_check), c.loop, params.step_rad,
                     pre_s=params.pre_s, hold_s=params.hold_s).metrics
     best = min(usable, key=lambda c: c.rank(params))
-    # the reported margins of the chosen design: python-control's margin
+    # the reported margins of the chosen design: python-control's margin algorithm
     final = candidate(pm, params, best.crossover_hz, best.compensation)
     if final is not None:
         final.prediction, final.friction_check = best.prediction, best.friction_check

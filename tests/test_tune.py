@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,10 +12,13 @@ from procedures.frf_fit import FrfModel
 from procedures.tune import (
     PlantModel,
     TuneParams,
+    _grid,
     design,
+    frd_margins,
     grid_margins,
     loop_margins,
     loop_response,
+    loop_ss,
     pid_for_crossover,
     plant_model,
     simulate_step,
@@ -69,6 +73,52 @@ def test_grid_margins_agree_with_python_control_and_the_analytic_case() -> None:
     slow = loop_margins(MODEL, kp, ki, kd, TWO_PI * 1.8, 1000.0)
     assert fast.gain_margin_db == pytest.approx(slow.gain_margin_db, abs=0.1)
     assert fast.phase_margin_deg == pytest.approx(slow.phase_margin_deg, abs=0.1)
+
+
+def _python_control_loop(control, model: FrfModel, kp: float, ki: float, kd: float,
+                         wf: float, rate_hz: float):
+    """The open loop as python-control builds it (what loop_ss replaced)."""
+    def tf(num, den):
+        return control.ss(control.tf(list(num), list(den)))
+
+    if ki > 0:
+        sys = tf([kp / wf + kd, kp + ki / wf, ki], [1.0 / wf, 1.0, 0.0])
+    else:
+        sys = tf([kp / wf + kd, kp], [1.0 / wf, 1.0])
+    wp, wz = TWO_PI * model.pole_freq_hz, TWO_PI * model.zero_freq_hz
+    for num, den in (([model.gain], [1.0, 0.0]), ([1.0], [1.0, model.real_pole_rad_s]),
+                     ([wp * wp / (wz * wz), 2 * model.zero_damping * wz * wp * wp / (wz * wz),
+                       wp * wp], [1.0, 2 * model.pole_damping * wp, wp * wp]),
+                     ([model.lag_rad_s], [1.0, model.lag_rad_s]),
+                     control.pade(0.5 / rate_hz + model.delay_s, 1)):
+        sys = control.series(sys, tf(num, den))
+    return sys
+
+
+@pytest.mark.parametrize(("wc_hz", "ratio", "res_scale", "gain_scale"), [
+    (0.1, None, 1.0, 1.0), (0.3, 8.0, 1.0, 1.0), (0.6, None, 0.8, 2.0), (0.45, 8.0, 1.2, 0.5),
+    (1.5, None, 1.0, 1.0), (1.2, 8.0, 0.8, 1.0), (0.03, 8.0, 1.0, 3.0)])
+def test_margins_and_poles_are_python_controls(wc_hz, ratio, res_scale, gain_scale) -> None:
+    # frd_margins and loop_ss replace python-control's margin(frd(h, w)) and its state
+    # space (its import costs ~1 s of every labctl tune): the same numbers, stable or not
+    control = pytest.importorskip("control")
+    model = replace(MODEL, pole_freq_hz=MODEL.pole_freq_hz * res_scale,
+                    zero_freq_hz=MODEL.zero_freq_hz * res_scale, gain=MODEL.gain * gain_scale,
+                    delay_s=0.002)
+    wc, wf = TWO_PI * wc_hz, TWO_PI * wc_hz * 6
+    g = complex(MODEL.response(wc_hz)[()]) * np.exp(-0.5j * wc / 1000.0)
+    kp, ki, kd = pid_for_crossover(g, wc, 60.0, d_filter=wf, integral_ratio=ratio)
+    w = _grid()
+    w = w[w < math.pi * 1000.0]
+    h = loop_response(model, kp, ki, kd, wf, 1000.0, w)
+    np.testing.assert_array_equal(np.asarray(frd_margins(h, w)),
+                                  np.asarray(control.margin(control.frd(h, w)), float))
+    # closed-loop poles: the same set, whatever the realisation
+    ref = _python_control_loop(control, model, kp, ki, kd, wf, 1000.0)
+    want = np.sort_complex(np.linalg.eigvals(control.feedback(ref, 1).A))
+    got = np.sort_complex(loop_ss(model, kp, ki, kd, wf, 1000.0).closed_loop_poles())
+    np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-9)
+    assert bool(np.all(got.real < 0)) == bool(np.all(want.real < 0))
 
 
 def test_too_high_a_crossover_is_unstable_at_the_resonance() -> None:
