@@ -621,9 +621,27 @@ def _torsion_discrete(model: FrfModel, T: float) -> tuple[np.ndarray, np.ndarray
     return e[:2, :2], e[:2, 2], np.array([b0, b1]), d0
 
 
+def _count_bound(ad: np.ndarray, bd: np.ndarray, cvec: np.ndarray, d0: float,
+                 x: tuple[float, float], theta_r: float) -> tuple[float, float] | None:
+    """``(y_inf, amp)`` of the torsional filter's output with its input held at
+    ``theta_r`` from state ``x``: every later output is within ``amp`` of ``y_inf`` (the
+    modal decomposition, each mode's magnitude never grows); None if a mode does not decay.
+    """
+    xi = np.linalg.solve(np.eye(2) - ad, bd * theta_r)
+    lam, v = np.linalg.eig(ad)
+    if not np.all(np.abs(lam) < 1.0):
+        return None
+    coef = (cvec @ v) * np.linalg.solve(v, np.asarray(x) - xi)
+    return float(cvec @ xi + d0 * theta_r), float(np.sum(np.abs(coef)))
+
+
+#: ticks of the loop law run ahead per check of a speculated rest (:func:`simulate_step`)
+_REST_CHUNK = 1000
+
+
 def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
-                  pre_s: float = 0.5, hold_s: float = 10.0, theta0_counts: float = 0.5
-                  ) -> Prediction:
+                  pre_s: float = 0.5, hold_s: float = 10.0, theta0_counts: float = 0.5,
+                  rest_shortcut: bool = True) -> Prediction:
     """Predict one step on the FPGA's loop: the device law tick by tick (docs/protocol.md,
     0x20: P on the error, clamped or back-calculated integral, filtered derivative on the
     measurement, dead-zone compensation, output limits), the encoder's floor quantisation,
@@ -638,10 +656,26 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
         The step, rad, applied at ``pre_s``.
     theta0_counts : float
         Starting angle in counts (fraction: where within a count the rotor rests).
+    rest_shortcut : bool
+        Once the rotor sticks after the step, run only the loop law ahead on the count it
+        stands on, and keep that if the plant provably stays put under those drives (below);
+        else go on tick by tick. The same result, bit for bit (tested), in a fraction of the
+        time: most of a 15 s hold is spent at rest.
 
     Returns
     -------
     Prediction
+
+    Notes
+    -----
+    The rest shortcut's proof, from a tick where the rotor is stuck (w = 0) after the step
+    (the reference constant): with the count held, the law's drives u_k are what it would
+    compute; the lagged acceleration is a convex combination of its last value and A(u_k),
+    so the rotor stays stuck while ``max(|acc|, |A(u_k)|) <= stiction`` (checked with a
+    1e-9 relative margin, far above the rounding of the recursion); the angle then stands
+    still and the torsional filter's output converges to ``y_inf`` within the sum of its
+    modes' magnitudes ``amp`` (:func:`_count_bound`): the count holds if that interval,
+    widened by 1e-6 count, lies inside it.
     """
     from drivers import LoopSettings
 
@@ -676,17 +710,32 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
     counts0 = math.floor(y0 / to_rad)
     step_c = round(step_rad / to_rad)
     # the device's own law, state at rest on counts0 (the reference steps have no slope)
-    tick = LoopLaw({**cfg, "kff_v": 0.0, **rest, "count_rad": to_rad}, counts0 * to_rad).tick
+    law = LoopLaw({**cfg, "kff_v": 0.0, **rest, "count_rad": to_rad}, counts0 * to_rad)
+    tick = law.tick
     t_out = np.empty(ticks)
     ref_out = np.empty(ticks)
     th_out = np.empty(ticks)
     u_out = np.empty(ticks)
     n_pre = int(round(pre_s * rate))
-    for i in range(ticks):
+    # the rest shortcut (Notes): off without finite drags (w = 0 must give net = acc)
+    next_try = n_pre if rest_shortcut and math.isfinite(b1) and math.isfinite(b2) \
+        else ticks
+    a_arr, u_arr = np.asarray(aa, float), np.asarray(au, float)
+    i = 0
+    while i < ticks:
         y = c_0 * x1 + c_1 * x2 + d0 * theta_r
         counts = math.floor(y / to_rad)
         ref = (counts0 + (step_c if i >= n_pre else 0)) * to_rad
         theta = counts * to_rad
+        if stuck and i >= next_try:
+            done, next_try, law = _rest_ahead(
+                law, i, ticks, ref, theta, counts, acc, fs, to_rad, u_arr, a_arr,
+                _count_bound(ad, bd, cvec, d0, (x1, x2), theta_r), u_out)
+            tick = law.tick
+            if done:
+                t_out[i:] = np.arange(i, ticks) * T
+                ref_out[i:], th_out[i:] = ref, theta
+                break
         u = tick(ref - theta, theta)
         t_out[i], ref_out[i], th_out[i], u_out[i] = i * T, ref, theta, u
         # plant over one tick, u held: lag, rigid body with friction, torsional filter
@@ -713,6 +762,7 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
         n1 = a11 * x1 + a12 * x2 + g1 * theta_r
         x2 = a21 * x1 + a22 * x2 + g2 * theta_r
         x1 = n1
+        i += 1
     t0 = n_pre * T
     sel = t_out >= t0
     th = th_out - th_out[0]
@@ -720,6 +770,53 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
     y0 = float(np.interp(t0, t_out, th))
     met = step_metrics(t_out[sel] - t0, th[sel] - y0, step_c * to_rad, u=u_out[sel], cpr=cpr)
     return Prediction(t_out, ref_rel, th, u_out, met, t0)
+
+
+def _rest_ahead(law: LoopLaw, i: int, ticks: int, ref: float, theta: float, counts: int,
+                acc: float, stiction: float, q: float, grid_u: np.ndarray,
+                grid_a: np.ndarray, bound: tuple[float, float] | None, u_out: np.ndarray
+                ) -> tuple[bool, int, LoopLaw]:
+    """The rest shortcut of :func:`simulate_step` from tick ``i`` (rotor stuck): the law
+    run ahead on the held count (until the settling law rests: then its u_bias to the end),
+    its drives written to ``u_out[i:]``, checked chunk by chunk.
+
+    Returns
+    -------
+    (bool, int, LoopLaw)
+        Whether the rest held to the end; the next tick to try again; the law to go on
+        with (the one run ahead if the rest held, else a copy of its state at ``i``).
+    """
+    import copy
+
+    if bound is None:
+        return False, ticks, law
+    y_inf, amp = bound
+    widen = amp * (1.0 + 1e-9) + 1e-6 * q
+    if not (counts * q <= y_inf - widen and y_inf + widen < (counts + 1) * q):
+        return False, i + 50, law          # still ringing near a count's edge: later
+    saved = copy.copy(law)
+    tick = law.tick
+    peak = abs(acc)
+    e = ref - theta
+    start, size = i, 16     # short chunks first: a rotor about to move costs little
+    while start < ticks:
+        stop = min(start + size, ticks)
+        size = min(2 * size, _REST_CHUNK)
+        for j in range(start, stop):
+            u_out[j] = tick(e, theta)
+            if law.resting:
+                # the settling law at rest on a count that holds gives u_bias every tick
+                # after (drivers/looplaw.py: FINE, no nudge inside the band, no new target)
+                u_out[j + 1:] = u_out[j]
+                stop = ticks
+                break
+        # the ends of the static curve held, as the tick-by-tick plant holds them
+        peak = max(peak, float(np.max(np.abs(np.interp(u_out[start:stop], grid_u,
+                                                      grid_a)))))
+        if not peak * (1.0 + 1e-9) <= stiction:
+            return False, stop, saved      # a drive that may break the rotor away
+        start = stop
+    return True, ticks, law
 
 
 # ---------------------------------------------------------------------------- the design

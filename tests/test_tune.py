@@ -257,3 +257,36 @@ def test_margin_sigma_agrees_with_linear_propagation_and_vanishes_without_sigma(
     gm_w, pm_w = margin_sigma(pm, loop, {**sigma, "delay_s": 3.0}, 1000.0, delay_max_s=1 / 30)
     assert pm_w < 5.0 and gm_w < 3.0
     assert margin_sigma(pm, loop, sigma, 1000.0) == margin_sigma(pm, loop, sigma, 1000.0)
+
+
+def test_the_rest_shortcut_gives_the_tick_by_tick_prediction_bit_for_bit(monkeypatch) -> None:
+    # every compensation, nominal and with the friction doubled (nudges that break the rotor
+    # away): the law run ahead on a held count is kept only where the plant provably stays
+    # put, so the prediction is the tick-by-tick one exactly; both ends of the shortcut (held
+    # to the end, given up and rolled back) must occur for the comparison to mean something
+    import procedures.tune as tune
+
+    outcomes: list[str] = []
+    run_ahead = tune._rest_ahead
+
+    def spy(law, *args):
+        out = run_ahead(law, *args)
+        outcomes.append("held" if out[0] else "rolled back" if out[2] is not law else "no")
+        return out
+
+    monkeypatch.setattr(tune, "_rest_ahead", spy)
+    pm = linear_plant(coulomb=0.03, cpr=16384)
+    params = TuneParams(hold_s=8.0, crossover_grid=(0.05, 0.08, 0.13))
+    d = design(pm, params)
+    loops = [c.loop for c in d.candidates if c.prediction is not None]
+    assert {c.compensation for c in d.candidates if c.prediction is not None} == {
+        "none", "deadzone", "integral"}
+    for plant in (pm, pm.scaled(friction=2.0)):
+        for loop in loops:
+            fast = simulate_step(plant, loop, params.step_rad, hold_s=params.hold_s)
+            slow = simulate_step(plant, loop, params.step_rad, hold_s=params.hold_s,
+                                 rest_shortcut=False)
+            for name in ("t", "ref", "theta", "u"):
+                np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
+            assert fast.metrics == slow.metrics
+    assert {"held", "rolled back"} <= set(outcomes)
