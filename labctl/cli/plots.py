@@ -18,13 +18,44 @@ import numpy as np
 FORMATS = ("png", "svg", "pdf")
 
 
+class _Figures:
+    """The part of ``matplotlib.pyplot`` labctl's figures use (``subplots``, ``figure``,
+    ``rcParams``, ``close``), on ``matplotlib.figure.Figure`` with an Agg canvas: figures are
+    only ever saved to files, and pyplot's import and figure registry cost every command
+    for nothing."""
+
+    #: plt.subplots' keywords that go to the subplots (the rest make the figure)
+    _SUBPLOT_KW = ("sharex", "sharey", "squeeze", "width_ratios", "height_ratios",
+                   "subplot_kw", "gridspec_kw")
+
+    def __init__(self) -> None:
+        import matplotlib
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        self.rcParams = matplotlib.rcParams
+        self._figure, self._canvas = Figure, FigureCanvasAgg
+
+    def figure(self, **kwargs: Any) -> Any:
+        """A new figure (``pyplot.figure``'s keywords) on its own Agg canvas."""
+        fig = self._figure(**kwargs)
+        self._canvas(fig)
+        return fig
+
+    def subplots(self, nrows: int = 1, ncols: int = 1, **kwargs: Any) -> tuple[Any, Any]:
+        """``pyplot.subplots``: a figure and its axes."""
+        sub = {k: kwargs.pop(k) for k in self._SUBPLOT_KW if k in kwargs}
+        fig = self.figure(**kwargs)
+        return fig, fig.subplots(nrows, ncols, **sub)
+
+    @staticmethod
+    def close(fig: Any) -> None:
+        """Nothing to release: no pyplot registry holds the figure."""
+
+
 def pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    """The figure factory of every labctl figure (:class:`_Figures`, pyplot's interface)."""
+    return _Figures()
 
 
 def with_ext(stem: Path, ext: str) -> Path:
@@ -51,6 +82,12 @@ def csv_text(header: Sequence[str], columns: Sequence[np.ndarray], comment: str 
         fh.write(f"# {line}\n")
     w = csv.writer(fh)
     w.writerow(header)
+    if cols and all(c.dtype.kind in "fiub" for c in cols) and len({c.size for c in cols}) == 1:
+        # numbers only (nothing to quote): one %-format per row, as csv.writer would write
+        # them (floats %.12g, integers and booleans as str), several times faster
+        fmt = ",".join("%.12g" if c.dtype.kind == "f" else "%s" for c in cols)
+        fh.writelines(fmt % row + "\r\n" for row in zip(*(c.tolist() for c in cols), strict=True))
+        return fh.getvalue()
     for row in zip(*cols, strict=True):
         w.writerow([f"{v:.12g}" if isinstance(v, (float, np.floating)) else v for v in row])
     return fh.getvalue()
@@ -67,15 +104,27 @@ def save(fig: Any, stem: Path, fmt: str, header: Sequence[str],
          columns: Sequence[np.ndarray], comment: str = "") -> list[Path]:
     """Lay out, write and close ``fig`` as ``<stem>.<fmt>``, with the plotted data as
     ``<stem>.csv`` beside it; returns both paths."""
-    plt = pyplot()
-    if fig.get_layout_engine() is None:     # a figure laid out by its own engine keeps it
+    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    own_layout = fig.get_layout_engine() is not None
+    if not own_layout:                      # a figure laid out by its own engine keeps it
         fig.tight_layout()
     out = with_ext(stem, fmt)
     image = io.BytesIO()
-    try:
+    rc = matplotlib.rcParams
+    if (fmt == "png" and not own_layout and isinstance(fig.canvas, FigureCanvasAgg)
+            and rc["savefig.bbox"] is None and rc["savefig.dpi"] == "figure"
+            and rc["savefig.facecolor"] == rc["savefig.edgecolor"] == "auto"
+            and not rc["savefig.transparent"]):
+        # the PNG savefig writes with the default savefig settings (the figure's dpi and
+        # colours, no tight box), without its second draw: savefig draws a figure whose
+        # layout was ever set (tight_layout leaves a placeholder) once with rendering off
+        # before the real draw, and the legends' "best" place and the ticks are laid out
+        # twice. Tests compare the bytes with savefig's.
+        fig.canvas.print_png(image)
+    else:
         fig.savefig(image, format=fmt)
-    finally:
-        plt.close(fig)
     write_file(out, image.getvalue())
     return [out, write_csv(with_ext(stem, "csv"), header, columns, comment=comment)]
 
