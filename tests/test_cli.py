@@ -15,12 +15,33 @@ from .conftest import ROOT, run_labctl
 
 
 def test_startup_imports_no_heavy_modules() -> None:
-    code = ("import sys, labctl.cli.app; "
-            "print(','.join(m for m in ('numpy', 'scipy', 'h5py', 'matplotlib', 'serial') "
-            "if m in sys.modules))")
+    # the whole app built (every command module imported, as `labctl --help` does)
+    code = ("import sys, labctl.cli.app; labctl.cli.app.app; "
+            "print(','.join(m for m in ('numpy', 'scipy', 'h5py', 'matplotlib', 'serial', "
+            "'typer.rich_utils', 'rich.markdown') if m in sys.modules and "
+            "type(sys.modules[m]).__name__ != '_LazyModule'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=ROOT, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_a_command_imports_only_its_own_command_module() -> None:
+    from labctl.cli.app import COMMANDS, command_of
+
+    assert command_of(["--debug", "--wire-log", "w.log", "tune", "--verify"]) == "tune"
+    assert command_of(["--wire-log=w.log", "runs", "list"]) == "runs"
+    for argv in ([], ["--help"], ["-h", "tune"], ["--version"], ["tunee"]):
+        assert command_of(argv) is None          # the whole app answers (help, suggestions)
+    code = ("import json, sys; sys.argv = ['labctl', 'runs', 'list', '--help']\n"
+            "from labctl.cli.app import main\n"
+            "try:\n    main()\nexcept SystemExit:\n    pass\n"
+            "print(json.dumps([m.rsplit('.', 1)[1] for m in sys.modules "
+            "if m.startswith('labctl.cli.commands.')]), file=sys.stderr)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, check=True)
+    loaded = set(json.loads(out.stderr.strip().splitlines()[-1]))
+    assert "runs" in loaded and "list" in out.stdout
+    assert not loaded & (set(COMMANDS.values()) - {"runs"})
 
 
 def test_help_and_version() -> None:

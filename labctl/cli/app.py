@@ -7,24 +7,19 @@ scipy, h5py and matplotlib are imported inside the command bodies that need them
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import typer
-import typer.rich_utils
 
 from labctl import __version__
 from labctl.cli.commands.guard import state as _state
 
-app = typer.Typer(
-    name="labctl",
-    help="Lab instrument and calibration tool for a contactless rotary ultrasonic motor.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-    context_settings={"help_option_names": ["-h", "--help"]},
-)
+#: The whole app (every command), built on first use: ``from labctl.cli.app import app``.
+app: typer.Typer
 
 
 def _usage_error(exc: Any) -> None:
@@ -45,8 +40,25 @@ def _usage_error(exc: Any) -> None:
                   highlight=False, soft_wrap=True)
 
 
-# typer looks this hook up when it reports a usage error (typer.core._main)
-typer.rich_utils.rich_format_error = _usage_error
+def _rich_utils_lazily() -> ModuleType:
+    """``typer.rich_utils``, loaded on its first use (help, errors): its import (rich's
+    markdown and more) cost ~0.1-0.2 s of every command, which uses neither."""
+    name = "typer.rich_utils"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.find_spec(name)
+    assert spec is not None and spec.loader is not None
+    spec.loader = importlib.util.LazyLoader(spec.loader)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    typer.rich_utils = module   # type: ignore[attr-defined]  # `from . import rich_utils`
+    return module
+
+
+# typer looks this hook up when it reports a usage error (typer.core._main); set on the lazy
+# module, it outlives the module's load (importlib.util.LazyLoader keeps what was set)
+_rich_utils_lazily().rich_format_error = _usage_error
 
 
 def _version(value: bool) -> None:
@@ -55,7 +67,6 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
-@app.callback()
 def _root(
     debug: bool = typer.Option(False, "--debug", help="Show tracebacks of errors."),
     version: bool = typer.Option(
@@ -72,44 +83,70 @@ def _root(
     _state["wire_log"] = wire_log
 
 
-def _register() -> None:
-    from labctl.cli.commands import (
-        bench,
-        calibrate,
-        control,
-        emulate,
-        model,
-        report,
-        runs,
-        scan,
-        sim,
-        sweep,
-        tf,
-        tune,
+#: Each command (top-level name) and the module that registers it, in the order of a bench
+#: session (the order of ``labctl --help``); groups are added as sub-apps.
+COMMANDS = {"map": "model", "path": "model", "resonance": "calibrate",
+            "calibrate": "calibrate", "sweep": "sweep", "tf": "tf", "tune": "tune",
+            "step-test": "control", "move": "control", "scan": "scan", "emulate": "emulate",
+            "report": "report", "runs": "runs", "bench": "bench", "sim": "sim"}
+_GROUPS = {"runs": "List and inspect run files.",
+           "bench": "Bench description files and devices.",
+           "sim": "Squeeze-film simulator: lift and torque (Eqs. 19-21)."}
+
+
+def build(modules: list[str] | None = None) -> typer.Typer:
+    """The labctl app with the commands of ``modules`` (all if None)."""
+    import importlib
+
+    root = typer.Typer(
+        name="labctl",
+        help="Lab instrument and calibration tool for a contactless rotary ultrasonic motor.",
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+        context_settings={"help_option_names": ["-h", "--help"]},
     )
-
-    # top-level commands in the order of a bench session
-    model.register(app)
-    calibrate.register(app)
-    sweep.register(app)
-    tf.register(app)
-    tune.register(app)
-    control.register(app)
-    scan.register(app)
-    emulate.register(app)
-    report.register(app)
-    app.add_typer(runs.app, name="runs", help="List and inspect run files.")
-    app.add_typer(bench.app, name="bench", help="Bench description files and devices.")
-    app.add_typer(sim.app, name="sim", help="Squeeze-film simulator: lift and torque "
-                  "(Eqs. 19-21).")
+    root.callback()(_root)
+    for name in dict.fromkeys(COMMANDS.values()):
+        if modules is not None and name not in modules:
+            continue
+        module = importlib.import_module(f"labctl.cli.commands.{name}")
+        if name in _GROUPS:
+            root.add_typer(module.app, name=name, help=_GROUPS[name])
+        else:
+            module.register(root)
+    return root
 
 
-_register()
+def __getattr__(name: str) -> Any:
+    if name == "app":
+        globals()["app"] = whole = build()
+        return whole
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def command_of(argv: list[str]) -> str | None:
+    """The top-level command ``argv`` runs (after the root options), or None (help,
+    version, no command, an unknown word: the whole app answers those)."""
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--wire-log":
+            i += 2
+        elif arg == "--debug" or arg.startswith("--wire-log="):
+            i += 1
+        elif arg.startswith("-"):
+            return None
+        else:
+            return arg if arg in COMMANDS else None
+    return None
 
 
 def main() -> None:
-    """Console-script entry point."""
-    app(prog_name="labctl")
+    """Console-script entry point: only the module of the command run is imported (the
+    others' options cost ~0.1 s of every command)."""
+    command = command_of(sys.argv[1:])
+    build([COMMANDS[command]] if command else None)(prog_name="labctl")
 
 
 if __name__ == "__main__":  # pragma: no cover
