@@ -632,3 +632,22 @@ def test_bench_time_is_the_device_clock_between_start_and_close(tmp_path: Path) 
     rec2 = open_run(run2.path)
     assert rec2.status == "success" and rec2.bench_time_s is None
     assert rec2.summary()["bench_time_s"] is None
+
+
+def test_software_versions_are_the_installed_distributions() -> None:
+    # found without importlib.metadata (its import costs every run file ~0.1 s), same answer
+    import importlib.metadata
+    import subprocess
+    import sys
+
+    from labctl.core.store.writer import distribution_version
+
+    for name in ("scipy", "numpy", "h5py"):
+        assert distribution_version(name) == importlib.metadata.version(name)
+    assert distribution_version("no_such_package_here") == "not installed"
+    code = ("import sys\nfrom labctl.core.store.writer import distribution_version\n"
+            "v = distribution_version('scipy')\n"
+            "print(v, 'scipy' in sys.modules, 'importlib.metadata' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == [importlib.metadata.version("scipy"), "False", "False"]

@@ -1024,18 +1024,44 @@ class RunStore:
 
 
 def _software_versions() -> dict[str, str]:
-    """Python, numpy and scipy versions for provenance (scipy from its metadata: it is not
-    imported for this; "not installed" if absent)."""
-    import importlib.metadata
+    """Python, numpy and scipy versions for provenance (scipy's without importing it for
+    this; "not installed" if absent)."""
     import platform
 
     import numpy as np
 
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "scipy": distribution_version("scipy")}
+
+
+def distribution_version(name: str) -> str:
+    """The installed version of the distribution of package ``name`` ("not installed" if
+    absent): the imported package's ``__version__``, else the name of its ``.dist-info``
+    beside it, else its metadata (importlib.metadata: its import and its scan of every
+    installed distribution cost ~50-100 ms of each run file)."""
+    import importlib.util
+
+    version = getattr(sys.modules.get(name), "__version__", None)
+    if isinstance(version, str):
+        return version
     try:
-        scipy = importlib.metadata.version("scipy")
+        spec = importlib.util.find_spec(name)      # finds, does not import
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None:
+        return "not installed"
+    for where in spec.submodule_search_locations or ():
+        infos = list(Path(where).parent.glob(f"{name}-*.dist-info"))
+        found = re.fullmatch(re.escape(name) + r"-(.+)\.dist-info", infos[0].name) \
+            if len(infos) == 1 else None
+        if found:
+            return found.group(1)
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version(name)
     except importlib.metadata.PackageNotFoundError:
-        scipy = "not installed"
-    return {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy}
+        return "not installed"
 
 
 def _init_file(f: Any, path: Path, procedure: str, start: _dt.datetime,
