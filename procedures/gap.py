@@ -23,13 +23,14 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from labctl.core.errors import InputError
-from procedures.friction import FilmModel, levitation_torque
-from procedures.twrbound import doublet_responses, gain_variance, tail_radius2
+
+if TYPE_CHECKING:
+    from procedures.friction import FilmModel
 
 #: relative difference of the drive level (the calibrated path's RMS wave amplitude) above
 #: which friction, plant and controller results no longer hold for the current calibration
@@ -165,6 +166,8 @@ def contamination_common(tol: float, freq_hz: float,
         return 0.0
     if doublet is None:
         return math.nan
+    from procedures.twrbound import doublet_responses
+
     h = doublet_responses(freq_hz, doublet)
     g = abs(0.5 * (h[0] + h[1]))
     return tol / (g - tol) if g > tol else math.inf
@@ -172,6 +175,9 @@ def contamination_common(tol: float, freq_hz: float,
 
 def solve_gaps(model: GapModel, af_m: Any, ab_m: Any) -> tuple[np.ndarray, list[str]]:
     """Equilibrium gaps (m) for the waves ``af_m``, ``ab_m`` (m) and each one's status."""
+    # imported here: the level check, which every closed-loop command runs, needs neither
+    from procedures.friction import levitation_torque
+
     af = np.abs(np.atleast_1d(np.asarray(af_m, complex))).astype(float)
     ab = np.abs(np.atleast_1d(np.asarray(ab_m, complex))).astype(float)
     lev = levitation_torque(model.film, af, ab, model.mass_kg, gap_range=model.gap_range_m)
@@ -207,6 +213,8 @@ def amplitude_errors(af_m: Any, ab_m: Any, sigma_m: Any, dof: Any, tol: GapToler
     rms = np.sqrt(p)
     with np.errstate(invalid="ignore", divide="ignore"):
         mix = np.where(p > 0, af * ab / p, 0.0)
+    from procedures.twrbound import gain_variance, tail_radius2
+
     alpha = 1.0 - tol.confidence
     common = _normal_quantile(0.2 * alpha) * tol.gain / math.sqrt(3.0)
     beta = math.sqrt(tail_radius2(0.2 * alpha, 0) * gain_variance(tol.gain, tol.k))
