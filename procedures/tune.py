@@ -47,6 +47,7 @@ required margins over the whole robustness set.
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 from bisect import bisect_right
 from collections.abc import Callable, Mapping, Sequence
@@ -596,9 +597,11 @@ class Prediction:
     step_time_s: float
 
 
+@functools.lru_cache(maxsize=64)
 def _torsion_discrete(model: FrfModel, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                             float]:
-    """ZOH state space of the unit-DC-gain torsional filter F(s) for a step T."""
+    """ZOH state space of the unit-DC-gain torsional filter F(s) for a step T (read-only
+    arrays, cached: a design predicts tens of steps on a few models)."""
     from scipy.linalg import expm
 
     wp = TWO_PI * model.pole_freq_hz
@@ -618,7 +621,10 @@ def _torsion_discrete(model: FrfModel, T: float) -> tuple[np.ndarray, np.ndarray
     m[:2, :2] = a
     m[:2, 2:] = b
     e = expm(m * T)
-    return e[:2, :2], e[:2, 2], np.array([b0, b1]), d0
+    out = e[:2, :2].copy(), e[:2, 2].copy(), np.array([b0, b1])
+    for a_ in out:
+        a_.setflags(write=False)
+    return (*out, d0)
 
 
 def _count_bound(ad: np.ndarray, bd: np.ndarray, cvec: np.ndarray, d0: float,
