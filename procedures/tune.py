@@ -23,9 +23,9 @@ The design (:func:`design`):
    ``e^{i(-pi + PM)}``. With ``C = kp + ki/s + kd s/(1 + s/w_f)`` (the device's filtered
    derivative), ``w_f`` a fixed multiple of ``w_c`` and ``ki = kp w_c / beta`` (or 0) this is
    linear in (kp, kd): solved exactly (:func:`pid_for_crossover`). Gain and phase margins come
-   from python-control's ``margin`` (:func:`loop_margins`) for the design plant and for the
-   robustness set (torsional resonance shifted by +-20 %, gain from K(u0) to the small-signal
-   gain).
+   from python-control's ``margin`` algorithm (:func:`loop_margins`) for the design plant and
+   for the robustness set (torsional resonance shifted by +-20 %, gain from K(u0) to the
+   small-signal gain).
 2. **Friction compensation**, three candidates: none (PD), the settling law
    (``deadzone``: protocol 1.1's rest band, :func:`settle_law`: a Coulomb feed-forward
    toward the target, a braking curve, rest with u = 0 within +-2 counts and
@@ -47,6 +47,7 @@ required margins over the whole robustness set.
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 from bisect import bisect_right
 from collections.abc import Callable, Mapping, Sequence
@@ -328,17 +329,57 @@ def pid_for_crossover(g_wc: complex, wc: float, pm_deg: float, *, d_filter: floa
     return float(kp), float(ki), float(kd)
 
 
+@dataclass(frozen=True)
+class StateSpace:
+    """A continuous-time SISO system ``x' = A x + B u``, ``y = C x + D u`` (NumPy arrays)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: float
+
+    @staticmethod
+    def of_tf(num: Sequence[float], den: Sequence[float]) -> StateSpace:
+        """The controllable canonical realisation of a proper ``num(s)/den(s)``
+        (coefficients from the highest power)."""
+        den_a = np.asarray(den, float)
+        num_a = np.asarray(num, float) / den_a[0]
+        den_a = den_a / den_a[0]
+        n = den_a.size - 1
+        num_a = np.concatenate([np.zeros(n + 1 - num_a.size), num_a])
+        d = float(num_a[0])
+        a = np.zeros((n, n))
+        a[0, :] = -den_a[1:]
+        a[1:, :-1] = np.eye(n - 1)
+        b = np.zeros((n, 1))
+        b[0, 0] = 1.0
+        c = (num_a[1:] - d * den_a[1:]).reshape(1, n)
+        return StateSpace(a, b, c, d)
+
+    def then(self, other: StateSpace) -> StateSpace:
+        """This system followed by ``other`` (series connection)."""
+        n1, n2 = self.A.shape[0], other.A.shape[0]
+        a = np.zeros((n1 + n2, n1 + n2))
+        a[:n1, :n1] = self.A
+        a[n1:, :n1] = other.B @ self.C
+        a[n1:, n1:] = other.A
+        b = np.vstack([self.B, other.B * self.D])
+        c = np.hstack([other.D * self.C, other.C])
+        return StateSpace(a, b, c, other.D * self.D)
+
+    def closed_loop_poles(self) -> np.ndarray:
+        """Poles of the unity negative feedback loop around this system, rad/s."""
+        return np.linalg.eigvals(self.A - self.B @ self.C / (1.0 + self.D))
+
+
 def loop_ss(model: FrfModel, kp: float, ki: float, kd: float, wf: float, rate_hz: float
-            ) -> Any:
-    """The open loop ``C G e^{-s T/2}`` as a python-control state-space system, built as a
-    series of first- and second-order factors (one polynomial of the whole loop spans ~20
-    decades of coefficients: its roots and its canonical realisation are unreliable here);
-    the hold's delay as a first-order Pade approximant."""
-    import control
-
-    def tf(num: Sequence[float], den: Sequence[float]) -> Any:
-        return control.ss(control.tf(list(num), list(den)))
-
+            ) -> StateSpace:
+    """The open loop ``C G e^{-s T/2}`` in state space, built as a series of first- and
+    second-order factors (one polynomial of the whole loop spans ~20 decades of
+    coefficients: its roots and its canonical realisation are unreliable here); the hold's
+    delay as a first-order Pade approximant. (NumPy alone: python-control's import costs
+    ~1 s of every ``labctl tune``; tests compare the poles with python-control's.)"""
+    tf = StateSpace.of_tf
     # PID: (kd' s^2 + b1 s + b0) / (s (1 + s/wf)) with the filtered derivative
     if ki > 0:
         c = tf([kp / wf + kd, kp + ki / wf, ki], [1.0 / wf, 1.0, 0.0])
@@ -355,11 +396,11 @@ def loop_ss(model: FrfModel, kp: float, ki: float, kd: float, wf: float, rate_hz
     if model.lag_rad_s > 0:
         parts.append(tf([model.lag_rad_s], [1.0, model.lag_rad_s]))
     delay = 0.5 / rate_hz + model.delay_s
-    pn, pd = control.pade(delay, 1)
-    parts.append(tf(pn, pd))
+    # first-order Pade (python-control's pade(delay, 1)): (1 - s d/2) / (1 + s d/2)
+    parts.append(tf([-delay / 2.0, 1.0], [delay / 2.0, 1.0]))
     sys = parts[0]
     for p_ in parts[1:]:
-        sys = control.series(sys, p_)
+        sys = sys.then(p_)
     return sys
 
 
@@ -373,7 +414,7 @@ def loop_response(model: FrfModel, kp: float, ki: float, kd: float, wf: float, r
 
 @dataclass(frozen=True)
 class Margins:
-    """Stability margins of one loop (python-control ``margin``) and its closed-loop poles."""
+    """Stability margins of one loop (python-control's ``margin`` algorithm) and its stability."""
 
     gain_margin_db: float
     phase_margin_deg: float
@@ -388,23 +429,67 @@ def _grid() -> np.ndarray:
 
 def loop_margins(model: FrfModel, kp: float, ki: float, kd: float, wf: float,
                  rate_hz: float, *, fast: bool = False) -> Margins:
-    """Margins of ``C G`` with python-control's ``margin`` on the loop's frequency response
-    (800 log-spaced points, 1 mHz to 500 Hz, interpolated by ``margin``), or with
+    """Margins of ``C G`` with python-control's ``margin`` algorithm (:func:`frd_margins`)
+    on the loop's frequency response (800 log-spaced points, 1 mHz to 500 Hz), or with
     :func:`grid_margins` (``fast``: the screening of candidates; same numbers to ~0.1 dB,
     tested); ``stable`` from the eigenvalues of the closed loop (:func:`loop_ss`)."""
-    import control
-
     w = _grid()
     w = w[w < math.pi * rate_hz]
     h = loop_response(model, kp, ki, kd, wf, rate_hz, w)
     if fast:
         gm, pm, wcg, wcp = grid_margins(h, w)
     else:
-        gm, pm, wcg, wcp = control.margin(control.frd(h, w))
-    poles = np.linalg.eigvals(control.feedback(loop_ss(model, kp, ki, kd, wf, rate_hz), 1).A)
+        gm, pm, wcg, wcp = frd_margins(h, w)
+    poles = loop_ss(model, kp, ki, kd, wf, rate_hz).closed_loop_poles()
     stable = bool(np.all(poles.real < 0))
     gm_db = 20 * math.log10(gm) if gm and math.isfinite(gm) and gm > 0 else math.inf
     return Margins(float(gm_db), float(pm), float(wcg), float(wcp), stable)
+
+
+def frd_margins(h: np.ndarray, w: np.ndarray) -> tuple[float, float, float, float]:
+    """``(gm, pm_deg, w_phase_crossover, w_gain_crossover)`` of a loop response sampled at
+    ``w`` (rad/s, increasing): python-control 0.10's ``margin(frd(h, w))``, step by step
+    (its smoothing spline through the samples, Brent's method on the spline for the -180 deg
+    and the unity-gain crossings, the crossing nearest 0 dB / 0 deg taken), without
+    importing python-control (~1 s); tests compare the two."""
+    from scipy.interpolate import splev, splprep
+    from scipy.optimize import brentq
+
+    tck, _ = splprep(u=w, x=[h.real, h.imag], w=1.0 / (np.abs(h) + 0.001), s=0.0,
+                     k=3 if w.size > 3 else w.size - 1)
+
+    def resp(x: Any) -> Any:
+        re, im = splev(x, tck, der=0)
+        return re + 1.0j * im
+
+    def arg(x: Any) -> Any:
+        return np.angle(-resp(x))
+
+    def mod(x: Any) -> Any:
+        return np.abs(resp(x)) - 1
+
+    idx = np.where(np.diff(np.sign(arg(w))))[0]
+    idx = idx[np.real(resp(w[idx])) <= 0]
+    w_180 = np.array([brentq(arg, w[i], w[i + 1]) for i in idx])
+    idx = np.where(np.diff(np.sign(mod(w))))[0]
+    wc = np.array([brentq(mod, w[i], w[i + 1]) for i in idx])
+    with np.errstate(all="ignore"):    # |L| = 0 gives an infinite margin
+        gms = 1.0 / np.abs(resp(w_180)) if w_180.size else np.zeros(0)
+    pms = np.remainder(np.angle(resp(wc), deg=True), 360.0) - 180.0 if wc.size \
+        else np.zeros(0)
+    if gms.size and not np.isinf(gms).all():
+        with np.errstate(all="ignore"):
+            lg = np.abs(np.log(gms))
+        i_g = int(np.flatnonzero(lg == np.min(lg))[0])
+        gm, wpc = float(gms[i_g]), float(w_180[i_g])
+    else:
+        gm, wpc = math.inf, math.nan
+    if pms.size:
+        i_p = int(np.flatnonzero(np.abs(pms) == np.amin(np.abs(pms)))[0])
+        pm, wgc = float(pms[i_p]), float(wc[i_p])
+    else:
+        pm, wgc = math.inf, math.nan
+    return gm, pm, wpc, wgc
 
 
 def grid_margins(h: np.ndarray, w: np.ndarray) -> tuple[float, float, float, float]:
@@ -512,9 +597,11 @@ class Prediction:
     step_time_s: float
 
 
+@functools.lru_cache(maxsize=64)
 def _torsion_discrete(model: FrfModel, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                             float]:
-    """ZOH state space of the unit-DC-gain torsional filter F(s) for a step T."""
+    """ZOH state space of the unit-DC-gain torsional filter F(s) for a step T (read-only
+    arrays, cached: a design predicts tens of steps on a few models)."""
     from scipy.linalg import expm
 
     wp = TWO_PI * model.pole_freq_hz
@@ -534,12 +621,33 @@ def _torsion_discrete(model: FrfModel, T: float) -> tuple[np.ndarray, np.ndarray
     m[:2, :2] = a
     m[:2, 2:] = b
     e = expm(m * T)
-    return e[:2, :2], e[:2, 2], np.array([b0, b1]), d0
+    out = e[:2, :2].copy(), e[:2, 2].copy(), np.array([b0, b1])
+    for a_ in out:
+        a_.setflags(write=False)
+    return (*out, d0)
+
+
+def _count_bound(ad: np.ndarray, bd: np.ndarray, cvec: np.ndarray, d0: float,
+                 x: tuple[float, float], theta_r: float) -> tuple[float, float] | None:
+    """``(y_inf, amp)`` of the torsional filter's output with its input held at
+    ``theta_r`` from state ``x``: every later output is within ``amp`` of ``y_inf`` (the
+    modal decomposition, each mode's magnitude never grows); None if a mode does not decay.
+    """
+    xi = np.linalg.solve(np.eye(2) - ad, bd * theta_r)
+    lam, v = np.linalg.eig(ad)
+    if not np.all(np.abs(lam) < 1.0):
+        return None
+    coef = (cvec @ v) * np.linalg.solve(v, np.asarray(x) - xi)
+    return float(cvec @ xi + d0 * theta_r), float(np.sum(np.abs(coef)))
+
+
+#: ticks of the loop law run ahead per check of a speculated rest (:func:`simulate_step`)
+_REST_CHUNK = 1000
 
 
 def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
-                  pre_s: float = 0.5, hold_s: float = 10.0, theta0_counts: float = 0.5
-                  ) -> Prediction:
+                  pre_s: float = 0.5, hold_s: float = 10.0, theta0_counts: float = 0.5,
+                  rest_shortcut: bool = True) -> Prediction:
     """Predict one step on the FPGA's loop: the device law tick by tick (docs/protocol.md,
     0x20: P on the error, clamped or back-calculated integral, filtered derivative on the
     measurement, dead-zone compensation, output limits), the encoder's floor quantisation,
@@ -554,10 +662,26 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
         The step, rad, applied at ``pre_s``.
     theta0_counts : float
         Starting angle in counts (fraction: where within a count the rotor rests).
+    rest_shortcut : bool
+        Once the rotor sticks after the step, run only the loop law ahead on the count it
+        stands on, and keep that if the plant provably stays put under those drives (below);
+        else go on tick by tick. The same result, bit for bit (tested), in a fraction of the
+        time: most of a 15 s hold is spent at rest.
 
     Returns
     -------
     Prediction
+
+    Notes
+    -----
+    The rest shortcut's proof, from a tick where the rotor is stuck (w = 0) after the step
+    (the reference constant): with the count held, the law's drives u_k are what it would
+    compute; the lagged acceleration is a convex combination of its last value and A(u_k),
+    so the rotor stays stuck while ``max(|acc|, |A(u_k)|) <= stiction`` (checked with a
+    1e-9 relative margin, far above the rounding of the recursion); the angle then stands
+    still and the torsional filter's output converges to ``y_inf`` within the sum of its
+    modes' magnitudes ``amp`` (:func:`_count_bound`): the count holds if that interval,
+    widened by 1e-6 count, lies inside it.
     """
     from drivers import LoopSettings
 
@@ -592,17 +716,32 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
     counts0 = math.floor(y0 / to_rad)
     step_c = round(step_rad / to_rad)
     # the device's own law, state at rest on counts0 (the reference steps have no slope)
-    tick = LoopLaw({**cfg, "kff_v": 0.0, **rest, "count_rad": to_rad}, counts0 * to_rad).tick
+    law = LoopLaw({**cfg, "kff_v": 0.0, **rest, "count_rad": to_rad}, counts0 * to_rad)
+    tick = law.tick
     t_out = np.empty(ticks)
     ref_out = np.empty(ticks)
     th_out = np.empty(ticks)
     u_out = np.empty(ticks)
     n_pre = int(round(pre_s * rate))
-    for i in range(ticks):
+    # the rest shortcut (Notes): off without finite drags (w = 0 must give net = acc)
+    next_try = n_pre if rest_shortcut and math.isfinite(b1) and math.isfinite(b2) \
+        else ticks
+    a_arr, u_arr = np.asarray(aa, float), np.asarray(au, float)
+    i = 0
+    while i < ticks:
         y = c_0 * x1 + c_1 * x2 + d0 * theta_r
         counts = math.floor(y / to_rad)
         ref = (counts0 + (step_c if i >= n_pre else 0)) * to_rad
         theta = counts * to_rad
+        if stuck and i >= next_try:
+            done, next_try, law = _rest_ahead(
+                law, i, ticks, ref, theta, counts, acc, fs, to_rad, u_arr, a_arr,
+                _count_bound(ad, bd, cvec, d0, (x1, x2), theta_r), u_out)
+            tick = law.tick
+            if done:
+                t_out[i:] = np.arange(i, ticks) * T
+                ref_out[i:], th_out[i:] = ref, theta
+                break
         u = tick(ref - theta, theta)
         t_out[i], ref_out[i], th_out[i], u_out[i] = i * T, ref, theta, u
         # plant over one tick, u held: lag, rigid body with friction, torsional filter
@@ -629,6 +768,7 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
         n1 = a11 * x1 + a12 * x2 + g1 * theta_r
         x2 = a21 * x1 + a22 * x2 + g2 * theta_r
         x1 = n1
+        i += 1
     t0 = n_pre * T
     sel = t_out >= t0
     th = th_out - th_out[0]
@@ -636,6 +776,53 @@ def simulate_step(pm: PlantModel, loop: Mapping[str, Any], step_rad: float, *,
     y0 = float(np.interp(t0, t_out, th))
     met = step_metrics(t_out[sel] - t0, th[sel] - y0, step_c * to_rad, u=u_out[sel], cpr=cpr)
     return Prediction(t_out, ref_rel, th, u_out, met, t0)
+
+
+def _rest_ahead(law: LoopLaw, i: int, ticks: int, ref: float, theta: float, counts: int,
+                acc: float, stiction: float, q: float, grid_u: np.ndarray,
+                grid_a: np.ndarray, bound: tuple[float, float] | None, u_out: np.ndarray
+                ) -> tuple[bool, int, LoopLaw]:
+    """The rest shortcut of :func:`simulate_step` from tick ``i`` (rotor stuck): the law
+    run ahead on the held count (until the settling law rests: then its u_bias to the end),
+    its drives written to ``u_out[i:]``, checked chunk by chunk.
+
+    Returns
+    -------
+    (bool, int, LoopLaw)
+        Whether the rest held to the end; the next tick to try again; the law to go on
+        with (the one run ahead if the rest held, else a copy of its state at ``i``).
+    """
+    import copy
+
+    if bound is None:
+        return False, ticks, law
+    y_inf, amp = bound
+    widen = amp * (1.0 + 1e-9) + 1e-6 * q
+    if not (counts * q <= y_inf - widen and y_inf + widen < (counts + 1) * q):
+        return False, i + 50, law          # still ringing near a count's edge: later
+    saved = copy.copy(law)
+    tick = law.tick
+    peak = abs(acc)
+    e = ref - theta
+    start, size = i, 16     # short chunks first: a rotor about to move costs little
+    while start < ticks:
+        stop = min(start + size, ticks)
+        size = min(2 * size, _REST_CHUNK)
+        for j in range(start, stop):
+            u_out[j] = tick(e, theta)
+            if law.resting:
+                # the settling law at rest on a count that holds gives u_bias every tick
+                # after (drivers/looplaw.py: FINE, no nudge inside the band, no new target)
+                u_out[j + 1:] = u_out[j]
+                stop = ticks
+                break
+        # the ends of the static curve held, as the tick-by-tick plant holds them
+        peak = max(peak, float(np.max(np.abs(np.interp(u_out[start:stop], grid_u,
+                                                      grid_a)))))
+        if not peak * (1.0 + 1e-9) <= stiction:
+            return False, stop, saved      # a drive that may break the rotor away
+        start = stop
+    return True, ticks, law
 
 
 # ---------------------------------------------------------------------------- the design
@@ -765,7 +952,7 @@ def score(m: StepMetrics, params: TuneParams) -> tuple[int, float]:
 def candidate(pm: PlantModel, params: TuneParams, wc_hz: float, compensation: str, *,
               fast: bool = False) -> Candidate | None:
     """Design one candidate at crossover ``wc_hz``; None if the PID cannot reach it.
-    ``fast``: margins by :func:`grid_margins` (screening) instead of python-control."""
+    ``fast``: margins by :func:`grid_margins` (screening) instead of :func:`frd_margins`."""
     wc = TWO_PI * wc_hz
     wf = params.d_filter_ratio * wc
     model = pm.design_model()
@@ -887,7 +1074,7 @@ def design(pm: PlantModel, params: TuneParams,
                     pm.scaled(friction=params.friction_check), c.loop, params.step_rad,
                     pre_s=params.pre_s, hold_s=params.hold_s).metrics
     best = min(usable, key=lambda c: c.rank(params))
-    # the reported margins of the chosen design: python-control's margin
+    # the reported margins of the chosen design: python-control's margin algorithm
     final = candidate(pm, params, best.crossover_hz, best.compensation)
     if final is not None:
         final.prediction, final.friction_check = best.prediction, best.friction_check
