@@ -5,19 +5,26 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SOURCES := pyproject.toml setup.py $(wildcard sim/*.c)
 
-.PHONY: run test lint venv bench clean mutate replant
+.PHONY: run test lint venv bench clean mutate replant bytecode
 
 $(STAMP): $(SOURCES)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev,dask]'
 	touch $(STAMP)
+	$(MAKE) --no-print-directory bytecode
+
+# Every labctl process would otherwise compile the project's ~100 modules from source where
+# bytecode is not written (PYTHONDONTWRITEBYTECODE): up to ~0.4 s a command. Stale files are
+# harmless (Python checks the source's time stamp), so `make run` refreshes them each time.
+bytecode:
+	@$(BIN)/python -m compileall -q labctl procedures drivers sim >/dev/null
 
 venv: $(STAMP)
 
 # The main job, on the built-in emulated bench: the whole bench session (~40 s), then one
 # HTML page of it. The sweep uses a reduced grid (21 points instead of 41) to keep it short.
-run: $(STAMP)
+run: $(STAMP) bytecode
 	$(BIN)/labctl resonance
 	$(BIN)/labctl calibrate
 	$(BIN)/labctl sweep --points 21
