@@ -7,7 +7,9 @@
  *     (P H)_tau = A(H) Q,   P = sqrt(Q),   Q = 1 on both radial edges, periodic in theta,
  * conservative vertex-centred finite volumes in space, Crank-Nicolson in time, each step solved
  * by Newton on sqrt(Q) with an approximately factorised ADI correction (tridiagonal solves in
- * rho, periodic tridiagonal solves in theta), iterated until the step residual is small.
+ * rho, periodic tridiagonal solves in theta), iterated until the step residual is small. The
+ * Newton diagonal is frozen at the step's first iterate, so each ADI shift's two tridiagonal
+ * factorisations are made once per step and reused by the later corrections of the cycle.
  *
  * Python validates every input (sim/squeeze.py); this file only re-checks array sizes.
  * The GIL is released while the kernel runs.
@@ -31,6 +33,13 @@
 #define STATUS_NONPOSITIVE 2
 #define STATUS_NOMEM 3
 #define MAX_SHIFTS 32
+/* the frozen Newton diagonal is refreshed (and the factorisations redone) once the corrections
+ * since it was taken add up to this relative change of Q (sum of max|delta| / min Q): a step
+ * that starts far from its solution (early periods, closure ~0.9) would converge slowly on a
+ * stale diagonal */
+#ifndef CHORD_DRIFT
+#define CHORD_DRIFT 1e-2
+#endif
 
 typedef struct {
     int M, ni, nth, nsteps;
@@ -53,6 +62,11 @@ typedef struct {
     double *p, *pn, *qn, *qprev, *cst, *res, *d, *y, *delta, *op, *flux;
     double *lo_r, *up_r, *di_r, *cp_r;
     double *lo_t, *up_t, *di_t, *cp_t, *u_t, *v_t, *x_t, *rhs_t;
+    /* the step's factorisations, one per ADI shift (D is frozen through a step's corrections,
+     * so each shift's two factorisations are made once per step and reused by the cycle):
+     * radial Thomas cp and 1/pivot, theta periodic Thomas cp, 1/pivot, the second solution v
+     * and the closing denominator of each row */
+    double *f_cp_r, *f_inv_r, *f_cp_t, *f_inv_t, *f_v_t, *f_den_t;
     double *block;
 } work;
 
@@ -62,7 +76,8 @@ static int work_alloc(work *w, const problem *pb)
     size_t a = ni * nth, f = M * nth;
     size_t total = ni + M + ni + 7 * nth + 2 * a + 2 * f + 2 * a   /* geometry, levels */
                    + 11 * a + f                                    /* step arrays */
-                   + 4 * a + 7 * a + nth;                          /* solver */
+                   + 4 * a + 7 * a + nth                           /* solver */
+                   + (size_t)MAX_SHIFTS * (5 * a + ni);            /* factorisations */
     double *b = (double *)malloc(total * sizeof(double));
     if (b == NULL) return -1;
     w->block = b;
@@ -77,6 +92,9 @@ static int work_alloc(work *w, const problem *pb)
     TAKE(w->lo_r, a); TAKE(w->up_r, a); TAKE(w->cp_r, a); TAKE(w->di_t, a);
     TAKE(w->lo_t, a); TAKE(w->up_t, a); TAKE(w->cp_t, a); TAKE(w->u_t, a);
     TAKE(w->v_t, a); TAKE(w->x_t, a); TAKE(w->rhs_t, a); (void)nth;
+    TAKE(w->f_cp_r, MAX_SHIFTS * a); TAKE(w->f_inv_r, MAX_SHIFTS * a);
+    TAKE(w->f_cp_t, MAX_SHIFTS * a); TAKE(w->f_inv_t, MAX_SHIFTS * a);
+    TAKE(w->f_v_t, MAX_SHIFTS * a); TAKE(w->f_den_t, MAX_SHIFTS * ni);
 #undef TAKE
     return 0;
 }
@@ -159,23 +177,36 @@ static void apply_operator(const problem *pb, work *w, const double *q, const do
     }
 }
 
-/* Thomas algorithm down the radial index, all theta columns at once. */
-static void solve_radial(const problem *pb, work *w, const double *lo, const double *di,
-                         const double *up, const double *rhs, double *x)
+/* Thomas algorithm down the radial index, all theta columns at once (solve_tridiag_columns in
+ * squeeze_ref.py), split into the factorisation (cp and the reciprocal pivots, rhs-free) and the
+ * solve: the same arithmetic as one pass, so that a factorisation serves every correction of a
+ * step that uses its shift. */
+static void factor_radial(const problem *pb, const double *lo, const double *di, const double *up,
+                          double *cp, double *inv)
 {
     const int nth = pb->nth, ni = pb->ni;
-    double *cp = w->cp_r;
     for (int j = 0; j < nth; j++) {
-        double inv = 1.0 / di[j];
-        cp[j] = up[j] * inv;
-        x[j] = rhs[j] * inv;
+        inv[j] = 1.0 / di[j];
+        cp[j] = up[j] * inv[j];
     }
     for (int i = 1; i < ni; i++) {
         for (int j = 0; j < nth; j++) {
             size_t k = (size_t)i * nth + j;
-            double inv = 1.0 / (di[k] - lo[k] * cp[k - nth]);
-            cp[k] = up[k] * inv;
-            x[k] = (rhs[k] - lo[k] * x[k - nth]) * inv;
+            inv[k] = 1.0 / (di[k] - lo[k] * cp[k - nth]);
+            cp[k] = up[k] * inv[k];
+        }
+    }
+}
+
+static void solve_radial(const problem *pb, const double *lo, const double *cp, const double *inv,
+                         const double *rhs, double *x)
+{
+    const int nth = pb->nth, ni = pb->ni;
+    for (int j = 0; j < nth; j++) x[j] = rhs[j] * inv[j];
+    for (int i = 1; i < ni; i++) {
+        for (int j = 0; j < nth; j++) {
+            size_t k = (size_t)i * nth + j;
+            x[k] = (rhs[k] - lo[k] * x[k - nth]) * inv[k];
         }
     }
     for (int i = ni - 2; i >= 0; i--) {
@@ -189,39 +220,64 @@ static void solve_radial(const problem *pb, work *w, const double *lo, const dou
 /* Periodic tridiagonal solves of all ni rows of length n >= 3 at once (solve_periodic_rows in
  * squeeze_ref.py): the same arithmetic, row by row, as one solve per row, but with the loop over
  * rows inside the loop over j, so that the rows' independent recurrences overlap in the
- * pipeline instead of each waiting on its own division chain. Arrays are (ni, n) row-major. */
-static void solve_periodic(int ni, int n, const double *lo, const double *di, const double *up,
-                           const double *rhs, double *cp, double *u, double *v, double *x)
+ * pipeline instead of each waiting on its own chain. Arrays are (ni, n) row-major. Split like
+ * the radial solve: the factorisation holds cp, the reciprocal pivots, the rhs-free second
+ * solution v (after its back substitution) and each row's closing denominator. */
+static void factor_periodic(int ni, int n, const double *lo, const double *di, const double *up,
+                            double *cp, double *inv, double *v, double *den)
 {
     const int m = n - 1;
     for (int i = 0; i < ni; i++) {
         size_t k = (size_t)i * n;
-        double inv = 1.0 / di[k];
-        cp[k] = up[k] * inv;
-        u[k] = rhs[k] * inv;
-        v[k] = -lo[k] * inv;
+        inv[k] = 1.0 / di[k];
+        cp[k] = up[k] * inv[k];
+        v[k] = -lo[k] * inv[k];
     }
     for (int j = 1; j < m; j++) {
         for (int i = 0; i < ni; i++) {
             size_t k = (size_t)i * n + j;
-            double inv = 1.0 / (di[k] - lo[k] * cp[k - 1]);
-            cp[k] = up[k] * inv;
-            u[k] = (rhs[k] - lo[k] * u[k - 1]) * inv;
+            inv[k] = 1.0 / (di[k] - lo[k] * cp[k - 1]);
+            cp[k] = up[k] * inv[k];
             double vr = (j == m - 1) ? -up[(size_t)i * n + m - 1] : 0.0;
-            v[k] = (vr - lo[k] * v[k - 1]) * inv;
+            v[k] = (vr - lo[k] * v[k - 1]) * inv[k];
+        }
+    }
+    for (int j = m - 2; j >= 0; j--) {
+        for (int i = 0; i < ni; i++) {
+            size_t k = (size_t)i * n + j;
+            v[k] = v[k] - cp[k] * v[k + 1];
+        }
+    }
+    for (int i = 0; i < ni; i++) {
+        size_t r = (size_t)i * n;
+        den[i] = di[r + m] + up[r + m] * v[r] + lo[r + m] * v[r + m - 1];
+    }
+}
+
+static void solve_periodic(int ni, int n, const double *lo, const double *up, const double *cp,
+                           const double *inv, const double *v, const double *den,
+                           const double *rhs, double *u, double *x)
+{
+    const int m = n - 1;
+    for (int i = 0; i < ni; i++) {
+        size_t k = (size_t)i * n;
+        u[k] = rhs[k] * inv[k];
+    }
+    for (int j = 1; j < m; j++) {
+        for (int i = 0; i < ni; i++) {
+            size_t k = (size_t)i * n + j;
+            u[k] = (rhs[k] - lo[k] * u[k - 1]) * inv[k];
         }
     }
     for (int j = m - 2; j >= 0; j--) {
         for (int i = 0; i < ni; i++) {
             size_t k = (size_t)i * n + j;
             u[k] = u[k] - cp[k] * u[k + 1];
-            v[k] = v[k] - cp[k] * v[k + 1];
         }
     }
     for (int i = 0; i < ni; i++) {
         size_t r = (size_t)i * n;
-        double xl = (rhs[r + m] - up[r + m] * u[r] - lo[r + m] * u[r + m - 1])
-                    / (di[r + m] + up[r + m] * v[r] + lo[r + m] * v[r + m - 1]);
+        double xl = (rhs[r + m] - up[r + m] * u[r] - lo[r + m] * u[r + m - 1]) / den[i];
         for (int j = 0; j < m; j++) x[r + j] = u[r + j] + xl * v[r + j];
         x[r + m] = xl;
     }
@@ -334,8 +390,9 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                     w->qn[k] = extrap ? 2.0 * q[k] - w->qprev[k] : q[k];
             }
             if (traj != NULL) memcpy(traj + (size_t)n * a, q, a * sizeof(double));
-            int it = 0, nshift = 1;
-            double shifts[MAX_SHIFTS];
+            int it = 0, nshift = 1, refresh = 1;
+            int factored[MAX_SHIFTS];
+            double shifts[MAX_SHIFTS], drift = 0.0;
             for (;;) {
                 apply_operator(pb, w, w->qn, cr, ct, w->op);
                 rmax = 0.0;
@@ -344,9 +401,15 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                     double r = w->cst[k] + half * w->op[k] - w->h1[k] * pq;
                     w->pn[k] = pq;
                     w->res[k] = r;
-                    w->d[k] = w->h1[k] / (2.0 * pq);
+                    /* the Newton diagonal is frozen after the first evaluation (chord
+                     * corrections: the factorisations are reused, the residual is exact) */
+                    if (refresh) w->d[k] = w->h1[k] / (2.0 * pq);
                     double ar = fabs(r);
                     if (!(ar <= rmax)) rmax = ar; /* also propagates NaN */
+                }
+                if (refresh) {
+                    refresh = 0;
+                    memset(factored, 0, sizeof factored);
                 }
                 if (fixed) {
                     if (it == inner_max) break;
@@ -358,35 +421,55 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                 }
                 if (it == 0) nshift = (nth > 1) ? adi_shifts(pb, w, half, shifts) : 1;
                 if (nth == 1) shifts[0] = 0.5;
-                double r = shifts[it % nshift], rp = r + 0.5, r2 = 2.0 * r;
-                for (size_t k = 0; k < a; k++) w->di_t[k] = rp * w->d[k] + w->di_r[k];
-                solve_radial(pb, w, w->lo_r, w->di_t, w->up_r, w->res, w->y);
-                if (nth > 1) {
-                    for (int i = 0; i < ni; i++) {
-                        const double *ci = ct + (size_t)i * nth;
-                        const double *di = w->d + (size_t)i * nth, *yi = w->y + (size_t)i * nth;
-                        double *xt = w->x_t + (size_t)i * nth, *rh = w->rhs_t + (size_t)i * nth;
-                        for (int j = 0; j < nth; j++) {
-                            int jm = (j == 0) ? nth - 1 : j - 1;
-                            xt[j] = rp * di[j] + half * (ci[j] + ci[jm]);
-                            rh[j] = r2 * di[j] * yi[j];
+                int sh = it % nshift;
+                double r = shifts[sh], rp = r + 0.5, r2 = 2.0 * r;
+                double *cp_r = w->f_cp_r + (size_t)sh * a, *inv_r = w->f_inv_r + (size_t)sh * a;
+                double *cp_t = w->f_cp_t + (size_t)sh * a, *inv_t = w->f_inv_t + (size_t)sh * a;
+                double *v_t = w->f_v_t + (size_t)sh * a, *den_t = w->f_den_t + (size_t)sh * ni;
+                if (!factored[sh]) { /* factorise on first use with this diagonal */
+                    for (size_t k = 0; k < a; k++) w->di_t[k] = rp * w->d[k] + w->di_r[k];
+                    factor_radial(pb, w->lo_r, w->di_t, w->up_r, cp_r, inv_r);
+                    if (nth > 1) {
+                        for (int i = 0; i < ni; i++) {
+                            const double *ci = ct + (size_t)i * nth;
+                            const double *di = w->d + (size_t)i * nth;
+                            double *xt = w->x_t + (size_t)i * nth;
+                            for (int j = 0; j < nth; j++) {
+                                int jm = (j == 0) ? nth - 1 : j - 1;
+                                xt[j] = rp * di[j] + half * (ci[j] + ci[jm]);
+                            }
                         }
+                        factor_periodic(ni, nth, w->lo_t, w->x_t, w->up_t, cp_t, inv_t, v_t,
+                                        den_t);
                     }
-                    solve_periodic(ni, nth, w->lo_t, w->x_t, w->up_t, w->rhs_t, w->cp_t,
-                                   w->u_t, w->v_t, w->delta);
+                    factored[sh] = 1;
+                }
+                solve_radial(pb, w->lo_r, cp_r, inv_r, w->res, w->y);
+                if (nth > 1) {
+                    for (size_t k = 0; k < a; k++) w->rhs_t[k] = r2 * w->d[k] * w->y[k];
+                    solve_periodic(ni, nth, w->lo_t, w->up_t, cp_t, inv_t, v_t, den_t, w->rhs_t,
+                                   w->u_t, w->delta);
                 } else {
                     for (size_t k = 0; k < a; k++) w->delta[k] = w->y[k];
                 }
                 int bad = 0;
+                double dmax = 0.0, qmin = INFINITY;
                 for (size_t k = 0; k < a; k++) {
-                    double v = w->qn[k] + w->delta[k];
+                    double v = w->qn[k] + w->delta[k], ad = fabs(w->delta[k]);
                     w->qn[k] = v;
                     if (!(v > 0.0) || !isfinite(v)) bad = 1;
+                    if (ad > dmax) dmax = ad;
+                    if (v < qmin) qmin = v;
                 }
                 it++;
                 if (bad) {
                     st->status = STATUS_NONPOSITIVE;
                     break;
+                }
+                drift += dmax / qmin;
+                if (drift > CHORD_DRIFT) {
+                    refresh = 1;
+                    drift = 0.0;
                 }
             }
             st->inner_total += it;

@@ -573,6 +573,9 @@ PRECOND_MIN_SIGMA = 3000.0
 #: at most INEXACT_MAX (1e-3 saved more corrections but cost Anderson periods at closure 0.9)
 INEXACT_FACTOR = 1e-5
 INEXACT_MAX = 1e-6
+#: the first period of the "precond" driver is integrated at the step tolerance INEXACT_MAX
+#: too (no start is a periodic state to 1e-6, and the period is never the accepted one)
+FIRST_PERIOD_INEXACT = True
 #: periods after which a preconditioned iteration that has not converged drops the model
 #: (plain Anderson from there; never needed on the bench's range, a safety net)
 PRECOND_GIVE_UP = 60
@@ -627,6 +630,8 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
         step_tol = inner_tol
         if new and history:
             step_tol = max(inner_tol, min(INEXACT_MAX, INEXACT_FACTOR * history[-1]))
+        elif new and FIRST_PERIOD_INEXACT:
+            step_tol = max(inner_tol, INEXACT_MAX)
         g, sums, stats = period_map(prob, x, 1, step_tol, inner_max, kernel, traj, use_traj)
         iterations += stats["inner_total"]
         if stats["status"] != squeeze_ref.STATUS_OK:

@@ -17,7 +17,11 @@ solver tolerance). Time: Crank-Nicolson on ``(P H)_t = A(H) Q``; each step solve
 pointwise nonlinearity ``P = sqrt(Q)``, the linear correction by an approximately factorised ADI
 operator ``(D - dt/2 A_r) D^-1 (D - dt/2 A_th)`` (tridiagonal solves in rho, periodic tridiagonal
 in theta), iterated until the CN residual is below ``inner_tol`` (defect correction, so the ADI
-factorisation error does not enter the converged step).
+factorisation error does not enter the converged step). The Newton diagonal
+``D = H / (2 sqrt(Q))`` is taken at the step's first iterate and kept through its corrections (a
+chord iteration: the step starts within ~1e-4 of its solution, so D changes by less than that,
+the corrections converge as fast, measured on the table's range, and the converged step is the
+same: the residual is always the exact one).
 
 :func:`period_map` integrates whole periods; ``sim._squeeze.period_map`` does exactly the same
 arithmetic in C (tests compare them to ~1e-12).
@@ -34,6 +38,9 @@ STATUS_OK = 0
 STATUS_INNER_NOT_CONVERGED = 1
 STATUS_NONPOSITIVE = 2  # Q <= 0 or not finite in an inner iterate
 MAX_SHIFTS = 32
+#: the frozen Newton diagonal of a step is refreshed once the corrections since it was taken add
+#: up to this relative change of Q (sum over corrections of max|delta| / min Q), as in squeeze.c
+CHORD_DRIFT = 1e-2
 
 
 @dataclass(frozen=True)
@@ -277,6 +284,7 @@ def period_map(prob: DiscreteProblem, q: np.ndarray, n_periods: int = 1,
             if traj is not None:
                 traj[n] = q  # the old level n is not needed any more
             it = 0
+            refresh, drift = True, 0.0
             while True:
                 pq = np.sqrt(qn)
                 res = cst + half * apply_operator(qn, cr, ct, g) - h1 * pq
@@ -289,7 +297,12 @@ def period_map(prob: DiscreteProblem, q: np.ndarray, n_periods: int = 1,
                 elif it == inner_max or not np.isfinite(rmax):
                     stats["status"] = STATUS_INNER_NOT_CONVERGED
                     break
-                d = h1 / (2.0 * pq)
+                if refresh:
+                    # the Newton diagonal is frozen through the step's corrections (chord
+                    # corrections on the exact residual: the C kernel factorises each shift's
+                    # tridiagonal systems once per diagonal and reuses them) until CHORD_DRIFT
+                    d = h1 / (2.0 * pq)
+                    refresh = False
                 if it == 0:
                     shifts = adi_shifts(d, di_r, di_t) if prob.nth > 1 else np.array([0.5])
                 r = shifts[it % shifts.size]
@@ -304,6 +317,9 @@ def period_map(prob: DiscreteProblem, q: np.ndarray, n_periods: int = 1,
                 if not (np.all(np.isfinite(qn)) and np.min(qn) > 0.0):
                     stats["status"] = STATUS_NONPOSITIVE
                     break
+                drift += float(np.max(np.abs(delta))) / float(np.min(qn))
+                if drift > CHORD_DRIFT:
+                    refresh, drift = True, 0.0
             stats["inner_total"] += it
             stats["inner_peak"] = max(stats["inner_peak"], it)
             stats["inner_res"] = max(stats["inner_res"], rmax)
