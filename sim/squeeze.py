@@ -431,6 +431,7 @@ class SteadyState:
     iterations: int
     residual: float
     history: list
+    precond: Any = None  # the SlowModePreconditioner built (None without one)
 
 
 def initial_state(prob: DiscreteProblem) -> np.ndarray:
@@ -553,10 +554,11 @@ class SlowModePreconditioner:
     of the period map to ``tol``.
     """
 
-    def __init__(self, prob: DiscreteProblem):
+    def __init__(self, prob: DiscreteProblem, lu: BlockTridiagonalLU | None = None):
         bn, _ = squeeze_ref.wave_phasors(prob)
         self.h = 1.0 - prob.r_node[1:-1, None] * bn.real[None, :]  # H at tau = 0
-        self.lu = BlockTridiagonalLU(*slow_mode_operator(prob))  # S0: S = S0 diag(m)
+        # S0: S = S0 diag(m); a neighbour's factorisation may be passed (REUSE_PRECOND)
+        self.lu = BlockTridiagonalLU(*slow_mode_operator(prob)) if lu is None else lu
 
     def __call__(self, x: np.ndarray, f: np.ndarray) -> np.ndarray:
         p = np.sqrt(x)
@@ -584,7 +586,8 @@ PRECOND_GIVE_UP = 60
 def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_periods: int = 400,
                           accel: str = "precond", depth: int = 8, kernel: str = "c",
                           inner_tol: float | None = None, inner_max: int = 40,
-                          q0: np.ndarray | None = None) -> SteadyState:
+                          q0: np.ndarray | None = None,
+                          precond_lu: BlockTridiagonalLU | None = None) -> SteadyState:
     """Fixed point ``Q = Phi(Q)`` of the period map, accelerated.
 
     Parameters
@@ -665,7 +668,7 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
         res = float(np.max(np.abs(f)))
         history.append(res)
         if res <= tol and step_tol <= inner_tol:
-            return SteadyState(x, sums, periods, iterations, res, history)
+            return SteadyState(x, sums, periods, iterations, res, history, precond)
         if accel == "none" or depth <= 0:
             x = g
             continue
@@ -676,7 +679,7 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
             f_prev = g_prev = None
         if use_pc:
             if precond is None:
-                precond = SlowModePreconditioner(prob)
+                precond = SlowModePreconditioner(prob, precond_lu)
             f = precond(x, f)
             g = x + f
         if f_prev is not None:
@@ -845,8 +848,11 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
         # solve unless a neighbour's does
         q0_c = _transfer(warm["q_c"], warm["rho_c"], prob_c) if "q_c" in warm else None
         ss_c = periodic_steady_state(prob_c, tol=tol, max_periods=max_periods, accel=accel,
-                                     kernel=kernel, q0=q0_c)
+                                     kernel=kernel, q0=q0_c,
+                                     precond_lu=_neighbour_lu(warm, "lu_c", prob_c))
         state.update(rho_c=prob_c.rho, q_c=ss_c.q)
+        if ss_c.precond is not None:
+            state["lu_c"] = (prob_c.sigma, prob_c.shape, ss_c.precond.lu)
         if q0 is None and accel == "precond" and n_wl == 1:
             q0 = _transfer(ss_c.q, prob_c.rho, prob)
         elif q0 is not None and q0_c is not None:
@@ -856,8 +862,10 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
             if dq is not None and np.min(q0 + dq) > 0.05:
                 q0 = q0 + dq
     ss = periodic_steady_state(prob, tol=tol, max_periods=max_periods, accel=accel,
-                               kernel=kernel, q0=q0)
+                               kernel=kernel, q0=q0, precond_lu=_neighbour_lu(warm, "lu", prob))
     state["q"] = ss.q
+    if ss.precond is not None:
+        state["lu"] = (prob.sigma, prob.shape, ss.precond.lu)
     lift, torque, tang = _forces(s, prob, ss, n_wl, tangential_velocity, plate_thickness)
     err_l = err_t = float("nan")
     if error_estimate:
@@ -874,6 +882,19 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
         error_lift=err_l, error_torque=err_t, sigma=s.sigma, torque_tangential_Nm=tang,
         rho=prob.rho, mean_p=ss.sums["P"] / prob.nsteps, mean_h3p2=ss.sums["H3Q"] / prob.nsteps,
         local_shear_Pa=_local_shear(s, prob, ss), state=state)
+
+
+#: start a warm solve's slow-mode preconditioner from its neighbour's factorisation of S0 (same
+#: grid and squeeze number) instead of building its own
+REUSE_PRECOND = True
+
+
+def _neighbour_lu(warm: dict, key: str, prob: DiscreteProblem) -> BlockTridiagonalLU | None:
+    """The neighbour's S0 factorisation when it was made for this grid and squeeze number."""
+    if not REUSE_PRECOND or key not in warm:
+        return None
+    sigma, shape, lu = warm[key]
+    return lu if (shape == prob.shape and sigma == prob.sigma) else None
 
 
 def _transfer(q: np.ndarray, rho: np.ndarray, prob: DiscreteProblem,
