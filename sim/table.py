@@ -205,22 +205,27 @@ def table_points(spec: TableSpec) -> list[dict[str, Any]]:
 def table_chains(spec: TableSpec) -> list[list[dict[str, Any]]]:
     """The table's nodes in chains of neighbours, each solved in order with warm starts.
 
-    One chain per gap (the solver grid depends on the gap only through sigma, so a chain
-    shares its grid), its nodes snaking through (closure, SWR^-1) so that each node starts
-    from its neighbour's periodic state (:func:`solve_chain`). Chains are ordered expensive
-    first (small gaps). The chains, not the nodes, are the units of parallel work, so that
-    serial, local-process and Dask runs compute exactly the same table.
+    Two chains per gap (the solver grid depends on the gap only through sigma, so a chain
+    shares its grid): the lower and the upper half of the closure nodes, each snaking through
+    (closure, SWR^-1) so that each node starts from its neighbour's periodic state
+    (:func:`solve_chain`). Halves rather than whole gaps so that the units are small enough to
+    keep two workers busy to the end (a unit is ~1/30 of the table; the extra cold start costs
+    ~2 %); the upper halves (larger closures, more periods) come first, so that no long unit
+    starts last. The chains, not the nodes, are the units of parallel work, so that serial,
+    local-process and Dask runs compute exactly the same table.
     """
     by_gap: dict[int, list[dict[str, Any]]] = {}
     for p in table_points(spec):
         by_gap.setdefault(p["index"][0], []).append(p)
-    chains = []
+    split = (spec.amp_points + 1) // 2
+    upper, lower = [], []
     for i in sorted(by_gap):
         pts = by_gap[i]
         pts.sort(key=lambda p: (p["index"][1],
                                 p["index"][2] if p["index"][1] % 2 == 0 else -p["index"][2]))
-        chains.append(pts)
-    return chains
+        lower.append([p for p in pts if p["index"][1] < split])
+        upper.append([p for p in pts if p["index"][1] >= split])
+    return [c for c in upper + lower if c]
 
 
 def solve_entry(point: Mapping[str, Any], initial: Any = None) -> tuple[dict[str, Any], Any]:
@@ -354,8 +359,8 @@ def compute_table(spec: TableSpec, *, workers: int = 0, scheduler: Any = None,
         Dask scheduler address (``tcp://HOST:PORT``) or a connected client: run the nodes on
         that cluster instead of local processes.
     progress : callable, optional
-        Called with the number of nodes just finished after each chain (the nodes of one
-        gap, :func:`table_chains`).
+        Called with the number of nodes just finished after each chain (half the closure
+        nodes of one gap, :func:`table_chains`).
 
     Returns
     -------
