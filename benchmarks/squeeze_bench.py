@@ -9,6 +9,11 @@ warm start) on the previous C kernel: give ``--old-kernel`` the ``_squeeze*.so``
 earlier commit (e.g. ``git worktree add /tmp/old d9ae05b && make -C /tmp/old venv``, then
 ``/tmp/old/sim/_squeeze.cpython-311-x86_64-linux-gnu.so``); without it the previous driver runs
 on today's kernel (that isolates the driver's share of the gain).
+
+``--old-tree OLD`` (a checkout of the previous commit with its own ``make venv``) measures
+``labctl sim table`` of both checkouts side by side through the CLI (wall and CPU time, median
+of 3, alternating); ``--table-only --old-tree OLD`` runs only that (~5 minutes) and replaces just
+its paragraph of the section.
 """
 
 from __future__ import annotations
@@ -206,11 +211,120 @@ def _fig4(accel: str) -> float:
     return time.perf_counter() - t
 
 
+def _table_in_process() -> list[str]:
+    """The default table in this process (2 local workers), against the shipped table."""
+    from sim import table as ft
+
+    shipped = ft.default_table()
+    t = time.perf_counter()
+    data = ft.compute_table(ft.TableSpec(), workers=2)
+    t_table = time.perf_counter() - t
+    d_lift = float(np.max(np.abs(data.lift / shipped.lift - 1)))
+    d_torque = float(np.max(np.abs(data.torque / shipped.torque - 1)))
+    return [f"`sim table` default (720 solves, 32 x 32 x 64 with error estimates, 2 "
+            f"processes, chains of neighbours with warm starts): {t_table:.1f} s (the shipped "
+            f"table, made by the previous solver, recorded "
+            f"{float(shipped.attrs['wall_total_s']):.0f} s). Against the shipped table: lift "
+            f"within {d_lift:.1e}, torque within {d_torque:.1e} (relative, max over the 720 "
+            "nodes; the largest, at 5 um and the smallest closure, is the previous solver's: "
+            "docs/simulator.md).", ""]
+
+
+def _run_table_cli(tree: Path, out: Path) -> tuple[float, float, dict]:
+    """``labctl sim table`` (default grid, 2 workers) of the checkout ``tree``: (wall s, CPU s
+    of the command and its worker processes, the --json summary)."""
+    import json
+    import resource
+    import subprocess
+
+    out.mkdir(parents=True, exist_ok=True)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    proc = subprocess.run([str(tree / ".venv" / "bin" / "labctl"), "sim", "table", "--workers",
+                           "2", "--out", str(out), "-o", "table.h5", "--json"],
+                          capture_output=True, text=True, check=True, cwd=str(tree))
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, json.loads(proc.stdout)
+
+
+def _table_side_by_side(old_tree: Path, reps: int = 3) -> list[str]:
+    """The default table by the previous checkout and by this one, alternating, median of 3,
+    and the two tables' largest relative differences."""
+    import tempfile
+
+    from sim import table as ft
+
+    walls: dict[str, list[float]] = {"old": [], "new": []}
+    cpus: dict[str, list[float]] = {"old": [], "new": []}
+    loads = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for rep in range(reps):
+            for which, tree in (("old", old_tree), ("new", ROOT)):
+                loads.append(os.getloadavg()[0])
+                wall, cpu, _ = _run_table_cli(tree, Path(tmp) / f"{which}{rep}")
+                walls[which].append(wall)
+                cpus[which].append(cpu)
+        old = ft.FilmTable.load(Path(tmp) / "old0" / "table.h5")
+        new = ft.FilmTable.load(Path(tmp) / f"new{reps - 1}" / "table.h5")
+        shipped = ft.default_table()
+        d_lift = float(np.max(np.abs(new.lift / old.lift - 1)))
+        d_torque = float(np.max(np.abs(new.torque / old.torque - 1)))
+        s_lift = float(np.max(np.abs(new.lift / shipped.lift - 1)))
+        s_torque = float(np.max(np.abs(new.torque / shipped.torque - 1)))
+        err = max(float(np.max(new.error_lift)), float(np.max(new.error_torque)))
+    wo, wn = statistics.median(walls["old"]), statistics.median(walls["new"])
+    co, cn = statistics.median(cpus["old"]), statistics.median(cpus["new"])
+    n = old.lift.size
+    return [
+        f"`sim table` default ({n} solves, 32 x 32 x 64 with error estimates, `labctl sim "
+        f"table --workers 2`, whole command): previous checkout (`--old-tree`) against this "
+        f"one, alternating, median of {reps}: wall **{wo:.1f} s -> {wn:.1f} s** "
+        f"({wo / wn:.2f}x); CPU of the command and its two workers {co:.1f} s -> {cn:.1f} s, "
+        f"i.e. **{co / n * 1e3:.0f} -> {cn / n * 1e3:.0f} ms per solve** ({co / cn:.2f}x; "
+        f"CPU time is the less noisy figure on a shared machine). 1-min load average before "
+        f"each run: {', '.join(f'{x:.1f}' for x in loads)} (2 cores: above 2 the wall times "
+        "include waiting for other jobs). New table against the previous code's: lift within "
+        f"{d_lift:.1e}, torque within {d_torque:.1e} (relative, max over the nodes); against "
+        f"the shipped table: {s_lift:.1e} / {s_torque:.1e}; largest solver error estimate "
+        f"{err:.2%}.", ""]
+
+
+def _splice_table_paragraph(lines: list[str]) -> None:
+    """Replace only the ``sim table`` paragraph of the existing squeeze-film section."""
+    from _report import DOC
+
+    text = DOC.read_text()
+    begin = text.index("<!-- begin squeeze-film-solver -->")
+    end = text.index("<!-- end squeeze-film-solver -->")
+    section = text[begin:end]
+    start = section.index("`sim table` default")
+    stop = section.index("\n\n", start)
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    para = (lines[0] + f" (measured {stamp} with `benchmarks/squeeze_bench.py --table-only "
+            "--old-tree OLD`; the rest of this section is from the full run named above)")
+    DOC.write_text(text[:begin] + section[:start] + para + section[stop:] + text[end:])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--old-kernel", help="_squeeze*.so of the previous solver")
     parser.add_argument("--no-mol", action="store_true", help="skip the method-of-lines rows")
+    parser.add_argument("--old-tree", type=Path,
+                        help="checkout of the previous commit with its .venv (made by `make "
+                             "venv`): the table is then measured side by side through its CLI")
+    parser.add_argument("--table-only", action="store_true",
+                        help="only the side-by-side table run (needs --old-tree); replaces "
+                             "just that paragraph of the section")
     args = parser.parse_args()
+    if args.table_only:
+        if args.old_tree is None:
+            parser.error("--table-only needs --old-tree")
+        lines = _table_side_by_side(args.old_tree)
+        _splice_table_paragraph(lines)
+        print("\n".join(lines))
+        return
     from sim import _squeeze
 
     KERNELS["new"] = _squeeze
@@ -247,21 +361,10 @@ def main() -> None:
               f"{statistics.median(t_old):.2f} s, new {statistics.median(t_new):.2f} s "
               f"({statistics.median(t_old) / statistics.median(t_new):.1f}x).", ""]
     # the film table
-    from sim import table as ft
-
-    shipped = ft.default_table()
-    t = time.perf_counter()
-    data = ft.compute_table(ft.TableSpec(), workers=2)
-    t_table = time.perf_counter() - t
-    d_lift = float(np.max(np.abs(data.lift / shipped.lift - 1)))
-    d_torque = float(np.max(np.abs(data.torque / shipped.torque - 1)))
-    lines += [f"`sim table` default (720 solves, 32 x 32 x 64 with error estimates, 2 "
-              f"processes, chains of neighbours with warm starts): {t_table:.1f} s (the shipped "
-              f"table, made by the previous solver, recorded "
-              f"{float(shipped.attrs['wall_total_s']):.0f} s). Against the shipped table: lift "
-              f"within {d_lift:.1e}, torque within {d_torque:.1e} (relative, max over the 720 "
-              "nodes; the largest, at 5 um and the smallest closure, is the previous solver's: "
-              "docs/simulator.md).", ""]
+    if args.old_tree is not None:
+        lines += _table_side_by_side(args.old_tree)
+    else:
+        lines += _table_in_process()
     # 1. reference case, default grid
     walls = []
     for _ in range(3):
