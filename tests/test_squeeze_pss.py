@@ -1,5 +1,6 @@
 """The periodic-steady-state driver (issue 16): trajectory predictor (C = NumPy spec), the
-slow-mode preconditioner, inexact early periods, warm starts, and the table's chains.
+slow-mode preconditioner, inexact early periods, warm starts, chord corrections with reused
+factorisations, and the table's chains.
 
 Every new piece changes only where the iterations start or how they are accelerated, so the
 checks are: the same fixed point as the previous driver (plain Anderson) to the tolerance,
@@ -211,4 +212,99 @@ def test_table_chains_cover_every_node_once_as_neighbours() -> None:
         for a, b in zip(ch, ch[1:], strict=False):
             step = np.abs(np.subtract(b["index"], a["index"]))
             assert step.sum() == 1  # neighbours: one index apart
-    assert [ch[0]["h0"] for ch in chains] == sorted(ch[0]["h0"] for ch in chains)
+    # two chains per gap (closure halves), the upper halves (slower) first
+    assert len(chains) == 2 * spec.h0_points
+    split = (spec.amp_points + 1) // 2
+    upper = chains[:spec.h0_points]
+    assert all(p["index"][1] >= split for ch in upper for p in ch)
+    assert all(p["index"][1] < split for ch in chains[spec.h0_points:] for p in ch)
+    assert [ch[0]["h0"] for ch in upper] == sorted(ch[0]["h0"] for ch in upper)
+
+
+def test_chord_corrections_refresh_the_diagonal_when_a_step_starts_far() -> None:
+    """The Newton diagonal is frozen through a step's corrections (so the C kernel reuses each
+    shift's factorisations) until the corrections have moved Q by CHORD_DRIFT. From ambient at
+    closure 0.9 the first steps move Q by tens of percent: on the diagonal of the first iterate
+    the corrections stall (a step misses 1e-11 in 40), with the refresh they converge, and the
+    C kernel takes exactly the spec's corrections."""
+    prob = _prob(5e-6, 0.54 * 5e-6, 0.36 * 5e-6, nr=16, nth=12, nsteps=32)
+    q0 = np.ones(prob.shape)
+    qn, _, st = period_map(prob, q0, 1, 1e-11, 40, kernel="numpy")
+    qc, _, stc = period_map(prob, q0, 1, 1e-11, 40, kernel="c")
+    assert st["status"] == stc["status"] == squeeze_ref.STATUS_OK
+    assert st["inner_total"] == stc["inner_total"]  # measured 147
+    assert np.max(np.abs(qc - qn)) < 1e-12
+    old = squeeze_ref.CHORD_DRIFT
+    try:
+        squeeze_ref.CHORD_DRIFT = math.inf  # never refresh
+        _, _, stale = period_map(prob, q0, 1, 1e-11, 40, kernel="numpy")
+    finally:
+        squeeze_ref.CHORD_DRIFT = old
+    assert stale["status"] == squeeze_ref.STATUS_INNER_NOT_CONVERGED
+
+
+def test_chord_corrections_converge_as_fast_as_newton_near_steady_state() -> None:
+    """Near the periodic state (the table's regime) the frozen diagonal costs no corrections:
+    the spec with a refresh after every correction (full Newton, the previous scheme) takes
+    the same number, and reaches the same period map to the step tolerance."""
+    prob = _prob(150e-6, 60e-6, 20e-6, nr=16, nth=12, nsteps=32)  # sigma ~60: ~10 per step
+    ss = periodic_steady_state(prob, kernel="numpy")
+    q1, _, chord = period_map(prob, ss.q, 1, 1e-11, 40, kernel="numpy")
+    old = squeeze_ref.CHORD_DRIFT
+    try:
+        squeeze_ref.CHORD_DRIFT = 0.0  # refresh D after every correction
+        q2, _, newton = period_map(prob, ss.q, 1, 1e-11, 40, kernel="numpy")
+    finally:
+        squeeze_ref.CHORD_DRIFT = old
+    assert chord["inner_total"] <= newton["inner_total"] + prob.nsteps // 8
+    assert chord["inner_total"] >= 4 * prob.nsteps  # the regime where reuse pays
+    assert np.max(np.abs(q1 - q2)) < 1e-10
+
+
+def test_first_period_is_integrated_at_the_inexact_tolerance(monkeypatch) -> None:
+    from sim import squeeze
+
+    tols = []
+    real = squeeze.period_map
+
+    def spy(prob, q, n, inner_tol, *args):
+        tols.append(inner_tol)
+        return real(prob, q, n, inner_tol, *args)
+
+    prob = _prob(20e-6, 3e-6, 1e-6, nr=16, nth=12, nsteps=32)
+    monkeypatch.setattr(squeeze, "period_map", spy)
+    ss = periodic_steady_state(prob)
+    assert tols[0] == squeeze.INEXACT_MAX and tols[-1] == 1e-11  # never accepted inexact
+    tols.clear()
+    monkeypatch.setattr(squeeze, "FIRST_PERIOD_INEXACT", False)
+    exact_first = periodic_steady_state(prob)
+    assert tols[0] == 1e-11
+    assert np.max(np.abs(ss.q - exact_first.q)) < 1e-8  # the same fixed point
+
+
+def test_warm_solve_reuses_the_neighbours_slow_mode_factorisation(monkeypatch) -> None:
+    from sim import squeeze
+
+    kw = dict(nr=16, nth=12, nsteps=32, tol=1e-10)
+    nb = solve(R_IN, R_OUT, 5e-6, 1e-6, 0.5e-6, K, F, **kw)  # sigma 8.5e4: preconditioned
+    assert {"lu", "lu_c"} <= set(nb.state)
+    built = []
+    real = squeeze.BlockTridiagonalLU.__init__
+
+    def count(self, *args):
+        built.append(1)
+        real(self, *args)
+
+    monkeypatch.setattr(squeeze.BlockTridiagonalLU, "__init__", count)
+    warm = solve(R_IN, R_OUT, 5e-6, 1.5e-6, 0.5e-6, K, F, **kw, initial=nb)
+    assert built == [] and warm.state["lu"][2] is nb.state["lu"][2]
+    monkeypatch.setattr(squeeze, "REUSE_PRECOND", False)
+    own = solve(R_IN, R_OUT, 5e-6, 1.5e-6, 0.5e-6, K, F, **kw, initial=nb)
+    assert len(built) == 2  # main and coarse grids
+    assert warm.lift_N == pytest.approx(own.lift_N, rel=1e-8)
+    assert warm.torque_Nm == pytest.approx(own.torque_Nm, rel=1e-8)
+    # another gap (another sigma and radial grid): not reused
+    built.clear()
+    monkeypatch.setattr(squeeze, "REUSE_PRECOND", True)
+    solve(R_IN, R_OUT, 6e-6, 1.5e-6, 0.5e-6, K, F, **kw, initial=nb)
+    assert len(built) == 2
