@@ -109,7 +109,9 @@ class SqueezeResult:
         The periodic states at tau = 0 (nondimensional Q = (p/p_a)^2 at the interior nodes)
         for a warm start of a neighbouring solve (``solve(..., initial=result)``): ``"rho"``,
         ``"q"`` of the main grid and ``"rho_c"``, ``"q_c"`` of the error estimate's coarse
-        grid (absent without the estimate).
+        grid (absent without the estimate); ``"lu"``, ``"lu_c"``: (sigma, shape, the
+        :class:`BlockTridiagonalLU` of S0) when the slow-mode preconditioner was used, which a
+        warm-started neighbour on the same grid reuses (``REUSE_PRECOND``).
     """
 
     lift_N: float
@@ -603,7 +605,8 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
         safeguarded to Q > 0) of the period map preconditioned by the slow-mode model
         (:class:`SlowModePreconditioner`, for sigma >= ``PRECOND_MIN_SIGMA``), inexact periods
         while far from the fixed point (step tolerance ``max(inner_tol, 1e-5 residual)``, at
-        most 1e-6) and each step started from the previous period's trajectory. The same fixed
+        most 1e-6; the first period at 1e-6, ``FIRST_PERIOD_INEXACT``) and each step started
+        from the previous period's trajectory. The same fixed
         point as ``"anderson"`` (the previous solver: plain Anderson, exact periods, linear
         extrapolation) to the tolerance; ``"none"`` is period-after-period integration.
     kernel : {"c", "numpy"}
@@ -611,6 +614,9 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
         Step-iteration tolerance (default tol / 20, at most 1e-11) and cap.
     q0 : array, optional
         Starting state (default ambient pressure), e.g. a neighbouring solution.
+    precond_lu : BlockTridiagonalLU, optional
+        A factorisation of the slow-mode operator S0 to precondition with (a neighbour's, same
+        grid and sigma) instead of building one; only the iterations change.
     """
     if accel not in ("precond", "anderson", "none"):
         raise InputError(f"accel = {accel!r} must be 'precond', 'anderson' or 'none'")
