@@ -60,8 +60,8 @@ typedef struct {
     double *g, *wr, *wt, *bn_re, *bn_im, *bf_re, *bf_im, *wn, *wf, *wf1;
     double *hn, *h1, *cr, *ct, *cr1, *ct1;
     double *p, *pn, *qn, *qprev, *cst, *res, *d, *y, *delta, *op, *flux;
-    double *lo_r, *up_r, *di_r, *cp_r;
-    double *lo_t, *up_t, *di_t, *cp_t, *u_t, *v_t, *x_t, *rhs_t;
+    double *lo_r, *up_r, *di_r, *dth;  /* dth: the theta diagonal without D, (ct_j + ct_j-1)/2 dt */
+    double *lo_t, *up_t, *di_t, *rat_r, *u_t, *rat_t, *x_t, *rhs_t;
     /* the step's factorisations, one per ADI shift (D is frozen through a step's corrections,
      * so each shift's two factorisations are made once per step and reused by the cycle):
      * radial Thomas cp and 1/pivot, theta periodic Thomas cp, 1/pivot, the second solution v
@@ -89,9 +89,9 @@ static int work_alloc(work *w, const problem *pb)
     TAKE(w->ct, a); TAKE(w->ct1, a);
     TAKE(w->p, a); TAKE(w->pn, a); TAKE(w->qn, a); TAKE(w->qprev, a); TAKE(w->cst, a); TAKE(w->res, a); TAKE(w->d, a);
     TAKE(w->y, a); TAKE(w->delta, a); TAKE(w->op, a); TAKE(w->di_r, a); TAKE(w->flux, f);
-    TAKE(w->lo_r, a); TAKE(w->up_r, a); TAKE(w->cp_r, a); TAKE(w->di_t, a);
-    TAKE(w->lo_t, a); TAKE(w->up_t, a); TAKE(w->cp_t, a); TAKE(w->u_t, a);
-    TAKE(w->v_t, a); TAKE(w->x_t, a); TAKE(w->rhs_t, a); (void)nth;
+    TAKE(w->lo_r, a); TAKE(w->up_r, a); TAKE(w->dth, a); TAKE(w->di_t, a);
+    TAKE(w->lo_t, a); TAKE(w->up_t, a); TAKE(w->rat_r, a); TAKE(w->u_t, a);
+    TAKE(w->rat_t, a); TAKE(w->x_t, a); TAKE(w->rhs_t, a); (void)nth;
     TAKE(w->f_cp_r, MAX_SHIFTS * a); TAKE(w->f_inv_r, MAX_SHIFTS * a);
     TAKE(w->f_cp_t, MAX_SHIFTS * a); TAKE(w->f_inv_t, MAX_SHIFTS * a);
     TAKE(w->f_v_t, MAX_SHIFTS * a); TAKE(w->f_den_t, MAX_SHIFTS * ni);
@@ -219,38 +219,44 @@ static void solve_radial(const problem *pb, const double *lo, const double *cp, 
 
 /* Periodic tridiagonal solves of all ni rows of length n >= 3 at once (solve_periodic_rows in
  * squeeze_ref.py): the same arithmetic, row by row, as one solve per row, but with the loop over
- * rows inside the loop over j, so that the rows' independent recurrences overlap in the
- * pipeline instead of each waiting on its own chain. Arrays are (ni, n) row-major. Split like
- * the radial solve: the factorisation holds cp, the reciprocal pivots, the rhs-free second
- * solution v (after its back substitution) and each row's closing denominator. */
+ * ROW_BLOCK rows inside the loop over j, so that the rows' independent recurrences overlap in
+ * the pipeline instead of each waiting on its own chain, while the block's six arrays stay in
+ * the L1 cache (all 31 rows of a 32-point period do not: 48 KB). Arrays are (ni, n) row-major.
+ * Split like the radial solve: the factorisation holds cp, the reciprocal pivots, the rhs-free
+ * second solution v (after its back substitution) and each row's closing denominator. */
+#define ROW_BLOCK 8
+
 static void factor_periodic(int ni, int n, const double *lo, const double *di, const double *up,
                             double *cp, double *inv, double *v, double *den)
 {
     const int m = n - 1;
-    for (int i = 0; i < ni; i++) {
-        size_t k = (size_t)i * n;
-        inv[k] = 1.0 / di[k];
-        cp[k] = up[k] * inv[k];
-        v[k] = -lo[k] * inv[k];
-    }
-    for (int j = 1; j < m; j++) {
-        for (int i = 0; i < ni; i++) {
-            size_t k = (size_t)i * n + j;
-            inv[k] = 1.0 / (di[k] - lo[k] * cp[k - 1]);
+    for (int i0 = 0; i0 < ni; i0 += ROW_BLOCK) {
+        const int i1 = (i0 + ROW_BLOCK < ni) ? i0 + ROW_BLOCK : ni;
+        for (int i = i0; i < i1; i++) {
+            size_t k = (size_t)i * n;
+            inv[k] = 1.0 / di[k];
             cp[k] = up[k] * inv[k];
-            double vr = (j == m - 1) ? -up[(size_t)i * n + m - 1] : 0.0;
-            v[k] = (vr - lo[k] * v[k - 1]) * inv[k];
+            v[k] = -lo[k] * inv[k];
         }
-    }
-    for (int j = m - 2; j >= 0; j--) {
-        for (int i = 0; i < ni; i++) {
-            size_t k = (size_t)i * n + j;
-            v[k] = v[k] - cp[k] * v[k + 1];
+        for (int j = 1; j < m; j++) {
+            for (int i = i0; i < i1; i++) {
+                size_t k = (size_t)i * n + j;
+                inv[k] = 1.0 / (di[k] - lo[k] * cp[k - 1]);
+                cp[k] = up[k] * inv[k];
+                double vr = (j == m - 1) ? -up[(size_t)i * n + m - 1] : 0.0;
+                v[k] = (vr - lo[k] * v[k - 1]) * inv[k];
+            }
         }
-    }
-    for (int i = 0; i < ni; i++) {
-        size_t r = (size_t)i * n;
-        den[i] = di[r + m] + up[r + m] * v[r] + lo[r + m] * v[r + m - 1];
+        for (int j = m - 2; j >= 0; j--) {
+            for (int i = i0; i < i1; i++) {
+                size_t k = (size_t)i * n + j;
+                v[k] = v[k] - cp[k] * v[k + 1];
+            }
+        }
+        for (int i = i0; i < i1; i++) {
+            size_t r = (size_t)i * n;
+            den[i] = di[r + m] + up[r + m] * v[r] + lo[r + m] * v[r + m - 1];
+        }
     }
 }
 
@@ -259,46 +265,49 @@ static void solve_periodic(int ni, int n, const double *lo, const double *up, co
                            const double *rhs, double *u, double *x)
 {
     const int m = n - 1;
-    for (int i = 0; i < ni; i++) {
-        size_t k = (size_t)i * n;
-        u[k] = rhs[k] * inv[k];
-    }
-    for (int j = 1; j < m; j++) {
-        for (int i = 0; i < ni; i++) {
-            size_t k = (size_t)i * n + j;
-            u[k] = (rhs[k] - lo[k] * u[k - 1]) * inv[k];
+    for (int i0 = 0; i0 < ni; i0 += ROW_BLOCK) {
+        const int i1 = (i0 + ROW_BLOCK < ni) ? i0 + ROW_BLOCK : ni;
+        for (int i = i0; i < i1; i++) {
+            size_t k = (size_t)i * n;
+            u[k] = rhs[k] * inv[k];
         }
-    }
-    for (int j = m - 2; j >= 0; j--) {
-        for (int i = 0; i < ni; i++) {
-            size_t k = (size_t)i * n + j;
-            u[k] = u[k] - cp[k] * u[k + 1];
+        for (int j = 1; j < m; j++) {
+            for (int i = i0; i < i1; i++) {
+                size_t k = (size_t)i * n + j;
+                u[k] = (rhs[k] - lo[k] * u[k - 1]) * inv[k];
+            }
         }
-    }
-    for (int i = 0; i < ni; i++) {
-        size_t r = (size_t)i * n;
-        double xl = (rhs[r + m] - up[r + m] * u[r] - lo[r + m] * u[r + m - 1]) / den[i];
-        for (int j = 0; j < m; j++) x[r + j] = u[r + j] + xl * v[r + j];
-        x[r + m] = xl;
+        for (int j = m - 2; j >= 0; j--) {
+            for (int i = i0; i < i1; i++) {
+                size_t k = (size_t)i * n + j;
+                u[k] = u[k] - cp[k] * u[k + 1];
+            }
+        }
+        for (int i = i0; i < i1; i++) {
+            size_t r = (size_t)i * n;
+            double xl = (rhs[r + m] - up[r + m] * u[r] - lo[r + m] * u[r + m - 1]) / den[i];
+            for (int j = 0; j < m; j++) x[r + j] = u[r + j] + xl * v[r + j];
+            x[r + m] = xl;
+        }
     }
 }
 
 /* Peaceman-Rachford shift cycle (see adi_shifts in squeeze_ref.py): geometric shifts over
- * [1/2, beta], beta = 1/2 + 2 min(max di_r/D, max di_t/D), about one per factor e. di_t must hold
- * the theta diagonal half (ct_j + ct_{j-1}) here: it is computed on the fly. */
-static int adi_shifts(const problem *pb, const work *w, double half, double *shifts)
+ * [1/2, beta], beta = 1/2 + 2 min(max di_r/D, max di_t/D), about one per factor e, with di_t
+ * the theta diagonal without D, half (ct_j + ct_{j-1}) (w->dth, made with the step's
+ * off-diagonals). */
+static int adi_shifts(const problem *pb, const work *w, double *shifts)
 {
-    const int nth = pb->nth;
+    const size_t a = (size_t)pb->ni * pb->nth;
     double mr = 0.0, mt = 0.0;
-    for (int i = 0; i < pb->ni; i++) {
-        for (int j = 0; j < nth; j++) {
-            size_t k = (size_t)i * nth + j;
-            int jm = (j == 0) ? nth - 1 : j - 1;
-            double dr = w->di_r[k] / w->d[k];
-            double dt = (half * (w->ct[k] + w->ct[(size_t)i * nth + jm])) / w->d[k];
-            if (dr > mr) mr = dr;
-            if (dt > mt) mt = dt;
-        }
+    /* the ratios first, in a loop of their own (the divisions vectorise), then the maxima */
+    for (size_t k = 0; k < a; k++) {
+        w->rat_r[k] = w->di_r[k] / w->d[k];
+        w->rat_t[k] = w->dth[k] / w->d[k];
+    }
+    for (size_t k = 0; k < a; k++) {
+        if (w->rat_r[k] > mr) mr = w->rat_r[k];
+        if (w->rat_t[k] > mt) mt = w->rat_t[k];
     }
     double alpha = 0.5, beta = alpha + 2.0 * (mr < mt ? mr : mt);
     int count = (int)ceil(log(beta / alpha));
@@ -366,9 +375,12 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
             for (int i = 0; i < ni && nth > 1; i++) {
                 const double *ci = ct + (size_t)i * nth;
                 double *lo = w->lo_t + (size_t)i * nth, *up = w->up_t + (size_t)i * nth;
+                double *dth = w->dth + (size_t)i * nth;
                 for (int j = 0; j < nth; j++) {
-                    lo[j] = -half * ci[(j == 0) ? nth - 1 : j - 1];
+                    int jm = (j == 0) ? nth - 1 : j - 1;
+                    lo[j] = -half * ci[jm];
                     up[j] = -half * ci[j];
+                    dth[j] = half * (ci[j] + ci[jm]);
                 }
             }
             /* initial guess: from the stored trajectory (traj[n+1] + Q^n - traj[n]), else linear
@@ -401,12 +413,14 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                     double r = w->cst[k] + half * w->op[k] - w->h1[k] * pq;
                     w->pn[k] = pq;
                     w->res[k] = r;
-                    /* the Newton diagonal is frozen after the first evaluation (chord
-                     * corrections: the factorisations are reused, the residual is exact) */
-                    if (refresh) w->d[k] = w->h1[k] / (2.0 * pq);
                     double ar = fabs(r);
                     if (!(ar <= rmax)) rmax = ar; /* also propagates NaN */
                 }
+                /* the Newton diagonal is frozen after the first evaluation (chord corrections:
+                 * the factorisations are reused, the residual is exact); a loop of its own, so
+                 * that the divisions vectorise */
+                if (refresh)
+                    for (size_t k = 0; k < a; k++) w->d[k] = w->h1[k] / (2.0 * w->pn[k]);
                 if (refresh) {
                     refresh = 0;
                     memset(factored, 0, sizeof factored);
@@ -419,7 +433,7 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                     st->status = STATUS_INNER_NOT_CONVERGED;
                     break;
                 }
-                if (it == 0) nshift = (nth > 1) ? adi_shifts(pb, w, half, shifts) : 1;
+                if (it == 0) nshift = (nth > 1) ? adi_shifts(pb, w, shifts) : 1;
                 if (nth == 1) shifts[0] = 0.5;
                 int sh = it % nshift;
                 double r = shifts[sh], rp = r + 0.5, r2 = 2.0 * r;
@@ -430,15 +444,7 @@ static void run(const problem *pb, work *w, double *q, double *sum_p, double *su
                     for (size_t k = 0; k < a; k++) w->di_t[k] = rp * w->d[k] + w->di_r[k];
                     factor_radial(pb, w->lo_r, w->di_t, w->up_r, cp_r, inv_r);
                     if (nth > 1) {
-                        for (int i = 0; i < ni; i++) {
-                            const double *ci = ct + (size_t)i * nth;
-                            const double *di = w->d + (size_t)i * nth;
-                            double *xt = w->x_t + (size_t)i * nth;
-                            for (int j = 0; j < nth; j++) {
-                                int jm = (j == 0) ? nth - 1 : j - 1;
-                                xt[j] = rp * di[j] + half * (ci[j] + ci[jm]);
-                            }
-                        }
+                        for (size_t k = 0; k < a; k++) w->x_t[k] = rp * w->d[k] + w->dth[k];
                         factor_periodic(ni, nth, w->lo_t, w->x_t, w->up_t, cp_t, inv_t, v_t,
                                         den_t);
                     }
