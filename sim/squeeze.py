@@ -109,7 +109,9 @@ class SqueezeResult:
         The periodic states at tau = 0 (nondimensional Q = (p/p_a)^2 at the interior nodes)
         for a warm start of a neighbouring solve (``solve(..., initial=result)``): ``"rho"``,
         ``"q"`` of the main grid and ``"rho_c"``, ``"q_c"`` of the error estimate's coarse
-        grid (absent without the estimate).
+        grid (absent without the estimate); ``"lu"``, ``"lu_c"``: (sigma, shape, the
+        :class:`BlockTridiagonalLU` of S0) when the slow-mode preconditioner was used, which a
+        warm-started neighbour on the same grid reuses (``REUSE_PRECOND``).
     """
 
     lift_N: float
@@ -431,6 +433,7 @@ class SteadyState:
     iterations: int
     residual: float
     history: list
+    precond: Any = None  # the SlowModePreconditioner built (None without one)
 
 
 def initial_state(prob: DiscreteProblem) -> np.ndarray:
@@ -553,10 +556,11 @@ class SlowModePreconditioner:
     of the period map to ``tol``.
     """
 
-    def __init__(self, prob: DiscreteProblem):
+    def __init__(self, prob: DiscreteProblem, lu: BlockTridiagonalLU | None = None):
         bn, _ = squeeze_ref.wave_phasors(prob)
         self.h = 1.0 - prob.r_node[1:-1, None] * bn.real[None, :]  # H at tau = 0
-        self.lu = BlockTridiagonalLU(*slow_mode_operator(prob))  # S0: S = S0 diag(m)
+        # S0: S = S0 diag(m); a neighbour's factorisation may be passed (REUSE_PRECOND)
+        self.lu = BlockTridiagonalLU(*slow_mode_operator(prob)) if lu is None else lu
 
     def __call__(self, x: np.ndarray, f: np.ndarray) -> np.ndarray:
         p = np.sqrt(x)
@@ -573,6 +577,9 @@ PRECOND_MIN_SIGMA = 3000.0
 #: at most INEXACT_MAX (1e-3 saved more corrections but cost Anderson periods at closure 0.9)
 INEXACT_FACTOR = 1e-5
 INEXACT_MAX = 1e-6
+#: the first period of the "precond" driver is integrated at the step tolerance INEXACT_MAX
+#: too (no start is a periodic state to 1e-6, and the period is never the accepted one)
+FIRST_PERIOD_INEXACT = True
 #: periods after which a preconditioned iteration that has not converged drops the model
 #: (plain Anderson from there; never needed on the bench's range, a safety net)
 PRECOND_GIVE_UP = 60
@@ -581,7 +588,8 @@ PRECOND_GIVE_UP = 60
 def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_periods: int = 400,
                           accel: str = "precond", depth: int = 8, kernel: str = "c",
                           inner_tol: float | None = None, inner_max: int = 40,
-                          q0: np.ndarray | None = None) -> SteadyState:
+                          q0: np.ndarray | None = None,
+                          precond_lu: BlockTridiagonalLU | None = None) -> SteadyState:
     """Fixed point ``Q = Phi(Q)`` of the period map, accelerated.
 
     Parameters
@@ -597,7 +605,8 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
         safeguarded to Q > 0) of the period map preconditioned by the slow-mode model
         (:class:`SlowModePreconditioner`, for sigma >= ``PRECOND_MIN_SIGMA``), inexact periods
         while far from the fixed point (step tolerance ``max(inner_tol, 1e-5 residual)``, at
-        most 1e-6) and each step started from the previous period's trajectory. The same fixed
+        most 1e-6; the first period at 1e-6, ``FIRST_PERIOD_INEXACT``) and each step started
+        from the previous period's trajectory. The same fixed
         point as ``"anderson"`` (the previous solver: plain Anderson, exact periods, linear
         extrapolation) to the tolerance; ``"none"`` is period-after-period integration.
     kernel : {"c", "numpy"}
@@ -605,6 +614,9 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
         Step-iteration tolerance (default tol / 20, at most 1e-11) and cap.
     q0 : array, optional
         Starting state (default ambient pressure), e.g. a neighbouring solution.
+    precond_lu : BlockTridiagonalLU, optional
+        A factorisation of the slow-mode operator S0 to precondition with (a neighbour's, same
+        grid and sigma) instead of building one; only the iterations change.
     """
     if accel not in ("precond", "anderson", "none"):
         raise InputError(f"accel = {accel!r} must be 'precond', 'anderson' or 'none'")
@@ -627,6 +639,8 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
         step_tol = inner_tol
         if new and history:
             step_tol = max(inner_tol, min(INEXACT_MAX, INEXACT_FACTOR * history[-1]))
+        elif new and FIRST_PERIOD_INEXACT:
+            step_tol = max(inner_tol, INEXACT_MAX)
         g, sums, stats = period_map(prob, x, 1, step_tol, inner_max, kernel, traj, use_traj)
         iterations += stats["inner_total"]
         if stats["status"] != squeeze_ref.STATUS_OK:
@@ -660,7 +674,7 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
         res = float(np.max(np.abs(f)))
         history.append(res)
         if res <= tol and step_tol <= inner_tol:
-            return SteadyState(x, sums, periods, iterations, res, history)
+            return SteadyState(x, sums, periods, iterations, res, history, precond)
         if accel == "none" or depth <= 0:
             x = g
             continue
@@ -671,7 +685,7 @@ def periodic_steady_state(prob: DiscreteProblem, *, tol: float = 1e-9, max_perio
             f_prev = g_prev = None
         if use_pc:
             if precond is None:
-                precond = SlowModePreconditioner(prob)
+                precond = SlowModePreconditioner(prob, precond_lu)
             f = precond(x, f)
             g = x + f
         if f_prev is not None:
@@ -840,8 +854,11 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
         # solve unless a neighbour's does
         q0_c = _transfer(warm["q_c"], warm["rho_c"], prob_c) if "q_c" in warm else None
         ss_c = periodic_steady_state(prob_c, tol=tol, max_periods=max_periods, accel=accel,
-                                     kernel=kernel, q0=q0_c)
+                                     kernel=kernel, q0=q0_c,
+                                     precond_lu=_neighbour_lu(warm, "lu_c", prob_c))
         state.update(rho_c=prob_c.rho, q_c=ss_c.q)
+        if ss_c.precond is not None:
+            state["lu_c"] = (prob_c.sigma, prob_c.shape, ss_c.precond.lu)
         if q0 is None and accel == "precond" and n_wl == 1:
             q0 = _transfer(ss_c.q, prob_c.rho, prob)
         elif q0 is not None and q0_c is not None:
@@ -851,8 +868,10 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
             if dq is not None and np.min(q0 + dq) > 0.05:
                 q0 = q0 + dq
     ss = periodic_steady_state(prob, tol=tol, max_periods=max_periods, accel=accel,
-                               kernel=kernel, q0=q0)
+                               kernel=kernel, q0=q0, precond_lu=_neighbour_lu(warm, "lu", prob))
     state["q"] = ss.q
+    if ss.precond is not None:
+        state["lu"] = (prob.sigma, prob.shape, ss.precond.lu)
     lift, torque, tang = _forces(s, prob, ss, n_wl, tangential_velocity, plate_thickness)
     err_l = err_t = float("nan")
     if error_estimate:
@@ -869,6 +888,19 @@ def solve(r_in: float, r_out: float, h0: float, af: complex, ab: complex, k: int
         error_lift=err_l, error_torque=err_t, sigma=s.sigma, torque_tangential_Nm=tang,
         rho=prob.rho, mean_p=ss.sums["P"] / prob.nsteps, mean_h3p2=ss.sums["H3Q"] / prob.nsteps,
         local_shear_Pa=_local_shear(s, prob, ss), state=state)
+
+
+#: start a warm solve's slow-mode preconditioner from its neighbour's factorisation of S0 (same
+#: grid and squeeze number) instead of building its own
+REUSE_PRECOND = True
+
+
+def _neighbour_lu(warm: dict, key: str, prob: DiscreteProblem) -> BlockTridiagonalLU | None:
+    """The neighbour's S0 factorisation when it was made for this grid and squeeze number."""
+    if not REUSE_PRECOND or key not in warm:
+        return None
+    sigma, shape, lu = warm[key]
+    return lu if (shape == prob.shape and sigma == prob.sigma) else None
 
 
 def _transfer(q: np.ndarray, rho: np.ndarray, prob: DiscreteProblem,
