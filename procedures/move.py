@@ -134,16 +134,18 @@ def move(bench: Bench, run: RunSink, loop: dict[str, Any], params: MoveParams,
                         axes=["t"], default=True)
     say(f"moving from {math.degrees(start):.2f} deg to {math.degrees(target):.2f} deg"
         + ("; holding until Ctrl-C" if params.hold else ""))
-    t_off = 0.0
+    t_off, t_first = 0.0, None
     while True:
         log = run_closed(bench, [(0.0, target)], HOLD_CHUNK_S if params.hold
                          else params.timeout_s, end, relative=False)
         bench.check()
         # freq_hz: the drive frequency at the end of each chunk (tracked or fixed)
-        stream.append_many({"t": log.t_s - log.t_s[0] + t_off, "reference": log.ref_rad,
+        # one time axis on the device's clock: a join between operations keeps their gap
+        t_first = float(log.t_s[0]) if t_first is None else t_first
+        stream.append_many({"t": log.t_s - t_first, "reference": log.ref_rad,
                             "position": log.theta_rad, "u": np.asarray(log.u),
                             "freq_hz": np.full(len(log.t_s), frequency_now(bench))})
-        t_off += float(log.t_s[-1] - log.t_s[0])
+        t_off = float(log.t_s[-1] - t_first)
         if not params.hold:
             break
     if end.how == "hold" and not params.hold and t_off < params.timeout_s - 0.05:

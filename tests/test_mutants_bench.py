@@ -585,8 +585,8 @@ def test_move_hold_holds_until_interrupted(tmp_path: Path, monkeypatch) -> None:
         bench.fpga.ramp_to_zero()
     assert checks == 4
     # three whole operations on disk (the fourth was interrupted before it was stored), on
-    # one time axis (each join repeats a time: the device's time between them is not known)
-    assert t[0] == 0.0 and np.all(np.diff(t) >= 0) and np.sum(np.diff(t) == 0) == 2
+    # one time axis, the device's: strictly increasing across the joins (no repeated time)
+    assert t[0] == 0.0 and np.all(np.diff(t) > 0)
     assert t[-1] == pytest.approx(3 * 4.0, abs=0.01)
     # held: the rotor is where the loop last read it, near the target
     assert abs(angle - pos[-1]) <= 2 * 2 * math.pi / cpr

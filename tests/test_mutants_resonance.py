@@ -95,3 +95,63 @@ def test_summary_reports_every_figure_of_the_fit() -> None:
     for key, value in expected.items():
         assert s[key] == pytest.approx(value), key
         assert isinstance(s[key], list) == isinstance(value, list), key
+
+
+def _fit(freqs: tuple[float, float], zetas: tuple[float, float]) -> DoubletFit:
+    return DoubletFit(freqs_hz=freqs, zetas=zetas, freqs_sigma_hz=(0.01, 0.02),
+                      zetas_sigma=(1e-6, 2e-6), orientation_rad=(0.3, 1.87), residual_rel=0.0)
+
+
+def test_fine_band_spans_the_split_and_three_half_widths_each_side() -> None:
+    from procedures.resonance import fine_band
+
+    coarse = np.linspace(27500.0, 28500.0, 101)           # 10 Hz steps
+    # the lower mode is the wider: zeta w of mode 0 (27990 * 3e-4 = 8.397 Hz) sets the band
+    band = fine_band(_fit(FREQS, (3e-4, 1e-4)), coarse, 5, 1000.0)
+    width = 20.0 + 6 * 27990.0 * 3e-4
+    assert band == pytest.approx(np.linspace(28000.0 - width / 2, 28000.0 + width / 2, 5),
+                                 rel=0, abs=1e-9)
+    # the upper mode the wider
+    band = fine_band(_fit(FREQS, (1e-4, 3e-4)), coarse, 3, 1000.0)
+    width = 20.0 + 6 * 28010.0 * 3e-4
+    assert band[-1] - band[0] == pytest.approx(width, abs=1e-9)
+    # one mode (no split): 6 half-widths alone, but at least 4 coarse steps (40 Hz)
+    narrow = fine_band(_fit((28000.0, 28000.0), (5e-4, 5e-4)), coarse, 3, 1000.0)
+    assert narrow[-1] - narrow[0] == pytest.approx(6 * 28000.0 * 5e-4, abs=1e-9)
+    floor = fine_band(_fit(FREQS, (1e-5, 1e-5)), coarse, 3, 1000.0)
+    assert floor[-1] - floor[0] == pytest.approx(40.0, abs=1e-9)
+    # and at most the coarse span
+    capped = fine_band(_fit(FREQS, (1e-5, 1e-5)), coarse, 3, 30.0)
+    assert capped[-1] - capped[0] == pytest.approx(30.0, abs=1e-9)
+    assert capped[1] == pytest.approx(28000.0)
+
+
+def test_join_pads_the_shorter_captures_and_masks_the_padding() -> None:
+    from procedures.doublet import Windows
+    from procedures.resonance import _join
+
+    rng = np.random.default_rng(3)
+    a = Windows(values=rng.normal(size=(2, 7, 4)) + 1j, mask=np.ones((2, 7), bool),
+                window_s=np.full(2, 1e-3))
+    b = Windows(values=rng.normal(size=(3, 5, 4)) + 2j, mask=np.ones((3, 5), bool),
+                window_s=np.full(3, 2e-3))
+    j = _join(a, b)
+    assert j.values.shape == (5, 7, 4) and j.values.dtype == complex
+    assert j.mask.dtype == bool and j.mask.shape == (5, 7)
+    assert j.mask[:2].all() and j.mask[2:, :5].all() and not j.mask[2:, 5:].any()
+    assert np.array_equal(j.values[:2], a.values) and np.array_equal(j.values[2:, :5], b.values)
+    assert not j.values[2:, 5:].any()
+    assert np.array_equal(j.window_s, [1e-3, 1e-3, 2e-3, 2e-3, 2e-3])
+
+
+def test_a_windows_row_holds_its_waves() -> None:
+    from labctl.core.waves import physical_modal_from_sensors, wave_amplitudes
+    from procedures.resonance import _wave_capture
+
+    x = np.array([1e-6 + 2e-7j, -3e-7 + 8e-7j, 4e-7 - 6e-7j])
+    cap = _wave_capture(x, 11, 1.25)
+    C, S, eta0 = physical_modal_from_sensors(x, 11)
+    A_f, A_b = wave_amplitudes(C, S)
+    assert (cap.C, cap.S, cap.eta0, cap.A_f, cap.A_b) == (C, S, eta0, A_f, A_b)
+    assert all(isinstance(v, complex) for v in (cap.C, cap.S, cap.eta0, cap.A_f, cap.A_b))
+    assert cap.t_s == 1.25 and np.array_equal(cap.x, x)
