@@ -467,6 +467,7 @@ def test_move_reports_where_the_rotor_ended(tmp_path: Path, monkeypatch) -> None
     waits: list[dict] = []
     monkeypatch.setattr(pm, "wait_still_held", lambda _bench, **kw: waits.append(kw))
     with _on_eq27_path() as (bench, handle, loop, cpr):
+        bench.fpga.wait_device(0.3)      # the device's clock is not 0 when the move starts
         start = handle.truth()["angle_rad"]
         run = RunStore(tmp_path).create("move", params={}, bench={}, bench_id=bench.bench_id)
         mp = MoveParams(value_rad=math.radians(15.0), mode="by", timeout_s=8.0,
@@ -559,6 +560,7 @@ def test_move_hold_holds_until_interrupted(tmp_path: Path, monkeypatch) -> None:
 
     monkeypatch.setattr(pm, "HOLD_CHUNK_S", 4.0)
     with _on_eq27_path() as (bench, handle, loop, cpr):
+        bench.fpga.wait_device(0.3)      # the device's clock is not 0 when the move starts
         checks = 0
         check = bench.check
 
