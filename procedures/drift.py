@@ -150,8 +150,9 @@ def check_calibration(bench: Bench, run: RunSink, state: BenchState, calibration
     res.drift_hz = -float(np.mean(errs))
     res.range_hz = float(ref.get("range_hz", 50.0))
     if abs(res.drift_hz) > res.range_hz:
-        res.advice.append(f"the ring drifted {res.drift_hz:+.1f} Hz since the calibration, "
-                          f"beyond what tracking covers (+-{res.range_hz:.1f} Hz)")
+        res.advice.append(f"the ring drifted about {res.drift_hz:+.0f} Hz since the "
+                          f"calibration, beyond what tracking covers (+-{res.range_hz:.1f} Hz; "
+                          "the detector's estimate is approximate out there)")
         return res
     bench.fpga.frequency_hz = float(cal["freq_hz"]) + res.drift_hz
     tracked, _ = _ends(bench, cal, None)

@@ -193,7 +193,10 @@ def check_drift(bench, handle, cal, params) -> None:
         res = check_calibration(bench, _Use(entry), None, twr_tol=0.03)  # type: ignore[arg-type]
         print(f"check, {shift:g} Hz planted: drift_hz {res.drift_hz:.3f}, tracked TWR "
               f"{res.tracked_twr}, advised {res.recalibrate_advised}")
-        assert res.drift_hz == pytest.approx(shift, abs=0.5), res
+        # inside the lock range the detector is linearised well (0.05 Hz off at 12 Hz);
+        # beyond it, its one-mode phase law is off by a model error (0.7 Hz at 70 Hz on the
+        # built-in ring, the two ends agreeing to 0.15 Hz): there only "beyond" is the claim
+        assert res.drift_hz == pytest.approx(shift, abs=0.5 if shift < 50 else 2.0), res
         assert res.drifted and res.recalibrate_advised is advised, res.advice
         if not advised:
             assert res.tracked_twr is not None and max(res.tracked_twr.values()) <= 0.02
