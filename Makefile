@@ -22,7 +22,7 @@ bytecode:
 
 venv: $(STAMP)
 
-# The main job, on the built-in emulated bench: the whole bench session (~40 s), then one
+# The main job, on the built-in emulated bench: the whole bench session (~17 s), then one
 # HTML page of it. The sweep uses a reduced grid (21 points instead of 41) to keep it short.
 run: $(STAMP) bytecode
 	$(BIN)/labctl resonance
