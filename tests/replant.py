@@ -1,5 +1,5 @@
 """Re-plant the five bugs an audit once planted in a copy of the code (and a sixth, milder
-form of the last), and check that the suite catches each one (docs/testing.md, "Planted
+form of the last, as the resonance search now runs), and check that the suite catches each one (docs/testing.md, "Planted
 bugs").
 
 Each bug is a one-place text substitution in a fresh copy of the source tree (the built C
@@ -60,15 +60,16 @@ BUGS = (
     Bug("no-settle", "the resonance sweep run without settling",
         "procedures/resonance.py",
         (("coarse, params.settle_s, say)", "coarse, 0.0, say)"),
-         ("settle = max(FINE_SETTLE_TC * first.time_constant_s, 1e-3)", "settle = 0.0")),
-        ("tests/test_calibrate.py::test_hard_ring_with_lags_split_noise_contamination",)),
-    # without any settling the doublet fit refuses the data (its residual criterion): this
-    # one passes that criterion, so only the truth can catch it (modes 1.7 / 5.4 Hz off)
-    Bug("short-settle", "the fine resonance sweep settled 2 time constants, not 7",
+         ("settle = min(max(params.fine_settle_tc * first.time_constant_s, 1e-3), "
+          "MAX_FINE_SETTLE_S)", "settle = 0.0")),
+        ("tests/test_resonance_bench.py",)),
+    # the search settles ~2 ring time constants and fits each capture's relaxation: its
+    # unsettled captures fitted as if settled is the milder form (modes 2.8 / 4.7 Hz off)
+    Bug("as-settled", "the resonance search's unsettled captures fitted as settled",
         "procedures/resonance.py",
-        (("settle = max(FINE_SETTLE_TC * first.time_constant_s, 1e-3)",
-          "settle = max(2.0 * first.time_constant_s, 1e-3)"),),
-        ("tests/test_calibrate.py::test_hard_ring_with_lags_split_noise_contamination",)),
+        (("fit = fit_doublet(freqs, y, windows, start=first)",
+          "fit = fit_doublet(freqs, y, None, start=first)"),),
+        ("tests/test_resonance_bench.py",)),
 )
 
 
