@@ -1,6 +1,6 @@
 """Re-plant the five bugs an audit once planted in a copy of the code (and a sixth, milder
-form of the last, as the resonance search now runs), and check that the suite catches each one (docs/testing.md, "Planted
-bugs").
+form of the last, as the resonance search now runs), and check that the suite catches each
+one (docs/testing.md, "Planted bugs").
 
 Each bug is a one-place text substitution in a fresh copy of the source tree (the built C
 extensions included); the tests named for it, all part of ``make test``, are run on that copy
