@@ -20,6 +20,7 @@ from labctl.core.config import resolve_bench
 from sim import operations
 from sim.fpga_device import Device
 from sim.tracker import Tracker
+from tests.helpers.device_requests import drive_test_path
 
 LOADED = resolve_bench(None)
 FREQ = 28035.0
@@ -49,23 +50,7 @@ def device(fast: bool, idle: str = "frozen", clock: Clock | None = None):
         d = Device(LOADED.emulator.params, LOADED.config.stator, "f", idle=idle,
                    clock=clock or Clock())
     assert d.fast is fast
-    seq = [0]
-
-    def req(cmd: str, **fields):
-        seq[0] += 1
-        reply = C.decode_reply(d.handle(C.encode_request(cmd, seq[0], **fields))[0])
-        assert reply.ok, reply
-        return reply
-
-    req("set_watchdog", timeout_s=600.0)
-    req("set_frequency", freq_hz=FREQ)
-    req("amp_enable", enable=1)
-    us = np.linspace(-1, 1, 21)
-    pts = [(0.5, ph) for u in us for ph in (0.0, np.pi / 3 * u + np.pi, -np.pi / 3 * u + np.pi)]
-    req("load_path", u_min=-1.0, u_max=1.0, n_points=21, n_channels=3, points=pts)
-    req("set_u", u=0.5)
-    req("output_enable", enable=1)
-    return d, req
+    return d, drive_test_path(d, FREQ)
 
 
 def run(d: Device, req, cmd: str, **fields) -> np.ndarray:

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 
 import sim.plant as plant_mod
-from drivers import codec as C
 from drivers.looplaw import REST_OFF, LoopLaw
 from sim import _plant
 from sim.fpga_device import Device
 from sim.operations import LAW_FIELDS, LoopLog, law_pack, law_unpack
+from tests.helpers.device_requests import drive_test_path
 from tests.test_plant_kernel import FREQ, LOOP, STATOR, params
 
 COUNT = 2 * math.pi / 16384
@@ -172,24 +172,7 @@ def device(loop_kernel: bool, plant_kernel: bool = True, rate_hz: float = 1000.0
         mp.setattr(plant_mod, "USE_KERNEL", plant_kernel)
         d = Device(params(), STATOR, "k", idle="frozen")
     d.plant.loop_kernel = loop_kernel
-    seq = [0]
-
-    def req(cmd: str, ok: bool = True, **fields):
-        seq[0] += 1
-        reply = C.decode_reply(d.handle(C.encode_request(cmd, seq[0], **fields))[0])
-        assert reply.ok or not ok, reply
-        return reply
-
-    req("set_watchdog", timeout_s=600.0)
-    req("set_frequency", freq_hz=FREQ)
-    req("amp_enable", enable=1)
-    us = np.linspace(-1, 1, 21)
-    pts = [(0.5, ph) for u in us for ph in (0.0, np.pi / 3 * u + np.pi, -np.pi / 3 * u + np.pi)]
-    req("load_path", u_min=-1.0, u_max=1.0, n_points=21, n_channels=3, points=pts)
-    req("set_u", u=0.5)
-    req("output_enable", enable=1)
-    req("configure_loop", **dict(LOOP, rate_hz=rate_hz, deadzone=0.02))
-    return d, req
+    return d, drive_test_path(d, FREQ, **dict(LOOP, rate_hz=rate_hz, deadzone=0.02))
 
 
 def run(d: Device, req, cmd: str, **fields) -> tuple:

@@ -20,11 +20,11 @@ import numpy as np
 import pytest
 
 import sim.plant as plant_mod
-from drivers import codec as C
 from labctl.core.config import parse_bench
 from sim import _plant
 from sim.fpga_device import Device
 from sim.plant import Plant, kernel_available, plant_params
+from tests.helpers.device_requests import drive_test_path
 from tests.test_plant import BASE, FORWARD, STATOR
 
 FREQ = 28035.0
@@ -297,24 +297,7 @@ def device(kernel: bool, **sections) -> tuple[Device, object]:
         mp.setattr(plant_mod, "USE_KERNEL", kernel)
         d = Device(params(**sections), STATOR, "k", idle="frozen")
     assert d.plant.kernel is kernel
-    seq = [0]
-
-    def req(cmd: str, **fields):
-        seq[0] += 1
-        reply = C.decode_reply(d.handle(C.encode_request(cmd, seq[0], **fields))[0])
-        assert reply.ok, reply
-        return reply
-
-    req("set_watchdog", timeout_s=600.0)
-    req("set_frequency", freq_hz=FREQ)
-    req("amp_enable", enable=1)
-    us = np.linspace(-1, 1, 21)
-    pts = [(0.5, ph) for u in us for ph in (0.0, np.pi / 3 * u + np.pi, -np.pi / 3 * u + np.pi)]
-    req("load_path", u_min=-1.0, u_max=1.0, n_points=21, n_channels=3, points=pts)
-    req("set_u", u=0.5)
-    req("output_enable", enable=1)
-    req("configure_loop", **LOOP)
-    return d, req
+    return d, drive_test_path(d, FREQ, **LOOP)
 
 
 def run_op(d: Device, req, cmd: str, **fields) -> list:
