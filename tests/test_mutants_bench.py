@@ -19,13 +19,12 @@ import h5py
 import numpy as np
 import pytest
 
-from drivers.bench import SerialBench
-from labctl.cli.benchctx import emulated_or_real
 from labctl.core.config import parse_bench
 from labctl.core.store.writer import RunStore
 from procedures.calibrate import STAGES, CalibrateParams, calibrate, check_targets
 from procedures.capture import capture_current, energise
 from procedures.influence import ideal_twr
+from tests.helpers.benches import bench_of
 
 #: gains, lags, a split and an orientation the search must undo; default noise
 PLANTED = """
@@ -57,14 +56,6 @@ initial_angle_rad = 0.7
 NEWTON = PLANTED + "[emulator.sensors]\nnoise_m = 2e-10\n"
 FREQ = 28000.0
 TRUTH_SETTLE_S = 0.05
-
-
-@contextlib.contextmanager
-def bench_of(text: str):
-    loaded = parse_bench(text, "mutants.toml")
-    with emulated_or_real(loaded, quiet=True) as (url, _amp, handle), \
-            SerialBench(loaded.config, fpga_url=url, handle_signals=False) as bench:
-        yield bench, handle
 
 
 def true_waves(bench, handle, u: float) -> tuple[float, float]:

@@ -16,29 +16,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.bench import SerialBench
-from labctl.cli.benchctx import emulated_or_real
-from labctl.core.config import BUILTIN_BENCH, parse_bench
+from labctl.core.config import BUILTIN_BENCH
 from labctl.core.store.reader import open_run
 from labctl.core.store.writer import RunStore
 from procedures.resonance import ResonanceParams, find_resonance
+from tests.helpers.benches import bench_of
+from tests.test_tracking import BENCHES as TRACKING_BENCHES
 
 #: the built-in bench (split 20 Hz at 28035 Hz, Q 700), the tracking tests' second bench,
 #: and a low-Q ring with a wide split far off the band's centre
 BENCHES = {
     "built-in": BUILTIN_BENCH.read_text(),
-    "second": """
-[emulator]
-seed = 11
-[emulator.actuators]
-gains = [0.7, 1.0, 0.85]
-phase_lags_deg = [10.0, -25.0, 15.0]
-[emulator.ring]
-freq_offset_Hz = 20.0
-split_Hz = 14.0
-orientation_deg = 7.0
-contamination = [0.005, -0.005]
-""",
+    "second": TRACKING_BENCHES["second"],
     "low-Q": """
 [emulator]
 seed = 6
@@ -48,14 +37,6 @@ split_Hz = 40.0
 freq_offset_Hz = -300.0
 """,
 }
-
-
-@contextlib.contextmanager
-def bench_of(text: str):
-    loaded = parse_bench(text, "resonance-test.toml")
-    with emulated_or_real(loaded, quiet=True) as (url, _amp, handle), \
-            SerialBench(loaded.config, fpga_url=url, handle_signals=False) as bench:
-        yield bench, handle
 
 
 def search(text: str, out: Path, params: ResonanceParams | None = None):
