@@ -690,6 +690,7 @@ class Fpga(Device):
             raise InputError(f"set_drive: a {ramp_s:.3g} s ramp exceeds the protocol's 60 s",
                              hint="change the amplitude in smaller steps")
         self._request("set_drive", ramp_s=ramp_s, channels={"amplitude": a, "phase_rad": ph})
+        self._pending_ramp = None       # this drive replaces any ramp not waited for
         self._ramp_from = self._drive.copy() if self._outputs_on else a.copy()
         self._drive = a.copy()
         self._mode = P.DriveMode.DIRECT
@@ -808,6 +809,7 @@ class Fpga(Device):
         allows is refused: use :meth:`ramp_to_u`)."""
         self._check_u(u)
         self._request("set_u", u=float(u))
+        self._pending_ramp = None
         a, _ = self.path.at(float(u))   # type: ignore[union-attr]
         self._ramp_from = self._drive.copy()
         self._drive, self._mode, self._u = a, P.DriveMode.PATH, float(u)

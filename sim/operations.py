@@ -343,17 +343,13 @@ def _block_records(op: Operation, t0: float, rate: float, j: int, n: int, per: i
     return int(k[-1]) + 1
 
 
-def _load_ramp_run() -> Callable[..., int] | None:
-    """The kernel's ``ramp_run`` (sim/_plant.c); None when the kernel is not built (or
-    predates it): the ramps then step one kernel call per step."""
-    try:
-        import sim._plant as kernel
-    except ImportError:
-        return None
-    return getattr(kernel, "ramp_run", None)
-
-
-_RAMP_RUN = _load_ramp_run()
+#: the kernel's ``ramp_run`` (sim/_plant.c); None where the kernel is not built: the ramps
+#: then step one kernel call per step
+_RAMP_RUN: Callable[..., int] | None
+try:
+    from sim._plant import ramp_run as _RAMP_RUN
+except ImportError:
+    _RAMP_RUN = None
 
 
 def ramp_steps(plant: Plant, q: np.ndarray, dts: list[float]) -> tuple[np.ndarray, np.ndarray]:

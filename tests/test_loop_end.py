@@ -182,3 +182,17 @@ def test_a_1_0_loop_ended_away_from_u0_is_zeroed_and_its_log_still_read(bench_on
         assert truth["u"] == 0.0 and truth["mode"] == "path"
         assert not bench.fpga.status().ramping
         assert len(ramps) == 1 and ramps[0] > 0      # ramped from where the loop left it
+
+
+def test_a_ramp_not_waited_for_is_superseded_by_the_next_drive(bench_on) -> None:
+    """``ramp_to_u(u, wait=False)`` leaves the path's u to :meth:`finish_ramp`; a drive
+    commanded in between replaces it, and a later ``finish_ramp`` must not switch the drive
+    back to the path."""
+    with bench_on() as (bench, h):
+        bench.fpga.ramp_to_u(0.0)
+        bench.fpga.ramp_to_u(0.6, wait=False)
+        assert h.truth()["drive"]["mode"] == "direct"        # ramping, not yet on the path
+        bench.fpga.ramp_to_zero()
+        bench.fpga.finish_ramp()
+        drive = h.truth()["drive"]
+        assert drive["mode"] == "direct" and not any(drive["amplitude"]), drive
